@@ -235,3 +235,256 @@ def invert(T: FloatArray) -> FloatArray:
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ t
     return out
+
+
+# --- inverse kinematics (CSM engineer) ------------------------------------------------------------------------
+#
+# Closed form for the UR geometry (Hawkins 2013, "Analytic inverse kinematics for the Universal Robots UR-5/UR-10
+# arms"): joints 2, 3, 4 are parallel, joints 4-5-6 form a non-spherical offset wrist with a1 = a4 = a5 = a6 = 0
+# and alpha = (pi/2, 0, 0, pi/2, -pi/2, 0). Up to 8 solutions: shoulder left/right (theta1), wrist up/down
+# (theta5), elbow up/down (theta3). Joint zero offsets are handled exactly (the table's angle is q + offset);
+# any other deviation from the ideal structure (a perturbed table) makes the closed form approximate, which is
+# why `inverse_numeric` refines it with damped Gauss-Newton on the full table.
+
+_TWO_PI = 2 * math.pi
+
+
+def _ideal_structure(dh: DhParams) -> DhParams:
+    """The table with the UR structure enforced: twists rounded to multiples of pi/2, a1 = a4 = a5 = a6 = 0."""
+    return replace(
+        dh,
+        a_m=(0.0, dh.a_m[1], dh.a_m[2], 0.0, 0.0, 0.0),
+        alpha_rad=tuple(round(v / _HALF_PI) * _HALF_PI for v in dh.alpha_rad),
+    )
+
+
+def _is_ur_structure(dh: DhParams, tol: float = 1e-12) -> bool:
+    ideal = (_HALF_PI, 0.0, 0.0, _HALF_PI, -_HALF_PI, 0.0)
+    return all(abs(a - b) <= tol for a, b in zip(dh.alpha_rad, ideal, strict=True)) and all(
+        abs(dh.a_m[i]) <= tol for i in (0, 3, 4, 5)
+    )
+
+
+def _wrap(angle: FloatArray | float) -> FloatArray:
+    """Angles wrapped into [-pi, pi)."""
+    return (np.asarray(angle, dtype=float) + math.pi) % _TWO_PI - math.pi
+
+
+def _inverse_ur(dh: DhParams, T: FloatArray) -> list[FloatArray]:
+    """Closed-form solutions (table angles theta, wrapped) of an ideal UR table for T_base_flange."""
+    d1, d4, d5, d6 = dh.d_m[0], dh.d_m[3], dh.d_m[4], dh.d_m[5]
+    a2, a3 = dh.a_m[1], dh.a_m[2]
+    R, p = T[:3, :3], T[:3, 3]
+    # theta1: the wrist centre p05 (joint-5 origin) lies at distance d4 from the plane of the arm.
+    p05 = p - d6 * R[:, 2]
+    r = math.hypot(p05[0], p05[1])
+    if r < abs(d4) - 1e-12:
+        return []
+    phi = math.atan2(p05[1], p05[0])
+    psi = math.acos(max(-1.0, min(1.0, d4 / r))) if r > 0 else 0.0
+    out: list[FloatArray] = []
+    for t1 in (phi + psi + _HALF_PI, phi - psi + _HALF_PI):
+        s1, c1 = math.sin(t1), math.cos(t1)
+        # theta5 from the flange position projected on joint 1's "sideways" axis.
+        c5 = (p[0] * s1 - p[1] * c1 - d4) / d6
+        if abs(c5) > 1.0 + 1e-9:
+            continue
+        t5a = math.acos(max(-1.0, min(1.0, c5)))
+        for t5 in (t5a, -t5a):
+            s5 = math.sin(t5)
+            # theta6 from the base x and y axes seen in the flange frame (rows of R); undefined when s5 = 0
+            # (wrist singularity): then joints 4 and 6 are coaxial and any split works; take theta6 = 0.
+            if abs(s5) < 1e-10:
+                t6 = 0.0
+            else:
+                t6 = math.atan2((-R[0, 1] * s1 + R[1, 1] * c1) / s5, (R[0, 0] * s1 - R[1, 0] * c1) / s5)
+            T01 = _dh_matrix(t1, d1, 0.0, _HALF_PI)
+            T45 = _dh_matrix(t5, d5, 0.0, -_HALF_PI)
+            T56 = _dh_matrix(t6, d6, 0.0, 0.0)
+            T14 = invert(T01) @ T @ invert(T45 @ T56)
+            # Joint 3's origin in frame 1: joint 4's origin minus d4 along the (parallel) joint axes z1.
+            x, y = T14[0, 3], T14[1, 3]
+            c3 = (x * x + y * y - a2 * a2 - a3 * a3) / (2 * a2 * a3)
+            if abs(c3) > 1.0 + 1e-9:
+                continue
+            t3a = math.acos(max(-1.0, min(1.0, c3)))
+            for t3 in (t3a, -t3a):
+                t2 = math.atan2(y, x) - math.atan2(a3 * math.sin(t3), a2 + a3 * math.cos(t3))
+                t234 = math.atan2(T14[1, 0], T14[0, 0])
+                t4 = t234 - t2 - t3
+                out.append(_wrap(np.array([t1, t2, t3, t4, t5, t6])))
+    return out
+
+
+def _pose_error(T_have: FloatArray, T_want: FloatArray) -> FloatArray:
+    """6-vector (position m, rotation vector rad in the base frame) from T_have to T_want."""
+    return np.concatenate([T_want[:3, 3] - T_have[:3, 3], matrix_to_rotvec(T_want[:3, :3] @ T_have[:3, :3].T)])
+
+
+def _fits(dh: DhParams, q: FloatArray, T: FloatArray, pos_tol_m: float, rot_tol_rad: float) -> bool:
+    e = _pose_error(forward(dh, q), T)
+    return float(np.linalg.norm(e[:3])) <= pos_tol_m and float(np.linalg.norm(e[3:])) <= rot_tol_rad
+
+
+def inverse_all(dh: DhParams, T_base_flange: FloatArray) -> list[FloatArray]:
+    """Every closed-form joint solution (up to 8) for a flange pose, each wrapped into [-pi, pi).
+
+    Exact for tables with the UR structure (all nominal tables; joint zero offsets are allowed). For a
+    perturbed table the closed form of its ideal structure is returned, refined by `inverse_numeric`; solutions
+    that do not converge are dropped.
+
+    Args:
+        dh: DH table.
+        T_base_flange: requested flange pose, 4x4.
+    """
+    T = np.asarray(T_base_flange, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_base_flange must be 4x4, got shape {T.shape}")
+    exact = _is_ur_structure(dh)
+    ideal = dh if exact else _ideal_structure(dh)
+    offsets = np.asarray(dh.theta_offset_rad, dtype=float)
+    sols = [_wrap(th - offsets) for th in _inverse_ur(ideal, T)]
+    if not exact:
+        refined = []
+        for q in sols:
+            q2 = _refine(dh, T, q)
+            if q2 is not None:
+                refined.append(_wrap(q2))
+        sols = refined
+    # Drop numerical garbage near the workspace boundary (clamped acos) and duplicates at singularities.
+    out: list[FloatArray] = []
+    for q in sols:
+        if not _fits(dh, q, T, 1e-6, 1e-6):
+            continue
+        if any(np.all(np.abs(_wrap(q - o)) < 1e-9) for o in out):
+            continue
+        out.append(q)
+    return out
+
+
+def _nearest_equivalent(q: FloatArray, q_seed: FloatArray, limit_rad: float) -> FloatArray | None:
+    """q shifted joint-wise by multiples of 2 pi to be nearest the seed, within +-limit; None if impossible."""
+    qn = q_seed + _wrap(q - q_seed)
+    for i in range(6):
+        if qn[i] > limit_rad:
+            qn[i] -= _TWO_PI
+        elif qn[i] < -limit_rad:
+            qn[i] += _TWO_PI
+        if abs(qn[i]) > limit_rad + 1e-12:
+            return None
+    return qn
+
+
+def _choose_nearest(dh: DhParams, sols: list[FloatArray], q_seed: FloatArray) -> FloatArray | None:
+    best: FloatArray | None = None
+    best_d = math.inf
+    for q in sols:
+        qn = _nearest_equivalent(q, q_seed, dh.q_limit_rad)
+        if qn is None:
+            continue
+        d = float(np.linalg.norm(_wrap(qn - q_seed)))
+        if d < best_d:
+            best, best_d = qn, d
+    return best
+
+
+def _check_seed(q_seed: FloatArray) -> FloatArray:
+    q = np.asarray(q_seed, dtype=float)
+    if q.shape != (6,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"q_seed must be 6 finite joint angles, got {q!r}")
+    return q
+
+
+def inverse(dh: DhParams, T_base_flange: FloatArray, q_seed: FloatArray) -> FloatArray:
+    """The closed-form joint solution nearest the seed (joint-wise wrapped distance), rad (6,).
+
+    Each joint is returned as the 2 pi-equivalent nearest the seed that lies within the joint limits, so a
+    move from the seed never winds a joint the long way round.
+
+    Args:
+        dh: DH table (nominal: exact; perturbed: refined numerically, see `inverse_numeric`).
+        T_base_flange: requested flange pose, 4x4.
+        q_seed: current or expected joint angles, rad (6,).
+
+    Raises:
+        NoIkSolution: the pose is out of reach or no solution lies within the joint limits.
+    """
+    from cellctl.faults import NoIkSolution
+
+    seed = _check_seed(q_seed)
+    q = _choose_nearest(dh, inverse_all(dh, T_base_flange), seed)
+    if q is None:
+        p = np.asarray(T_base_flange, dtype=float)[:3, 3]
+        raise NoIkSolution(f"no joint solution reaches flange position {np.round(p, 4).tolist()} m", model=dh.model)
+    return q
+
+
+def _jacobian(dh: DhParams, q: FloatArray) -> FloatArray:
+    """Geometric Jacobian (6x6: linear rows, then angular rows) of the flange in the base frame."""
+    Ts = forward_all(dh, q)
+    p_end = Ts[-1][:3, 3]
+    J = np.zeros((6, 6))
+    # Joint i rotates about z of frame i-1 (frame 0 = base).
+    frames = [np.eye(4), *Ts[:-1]]
+    for i, F in enumerate(frames):
+        z, o = F[:3, 2], F[:3, 3]
+        J[:3, i] = np.cross(z, p_end - o)
+        J[3:, i] = z
+    return J
+
+
+def _refine(
+    dh: DhParams, T: FloatArray, q0: FloatArray, iterations: int = 20, pos_tol_m: float = 1e-9
+) -> FloatArray | None:
+    """Levenberg-Marquardt on the pose error from q0; None if it does not converge."""
+    q = np.array(q0, dtype=float)
+    lam = 1e-6
+    for _ in range(iterations):
+        e = _pose_error(forward(dh, q), T)
+        if np.linalg.norm(e[:3]) < pos_tol_m and np.linalg.norm(e[3:]) < pos_tol_m:
+            return q
+        J = _jacobian(dh, q)
+        H = J.T @ J
+        dq = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), J.T @ e)
+        q_new = q + dq
+        e_new = _pose_error(forward(dh, q_new), T)
+        if np.linalg.norm(e_new) < np.linalg.norm(e):
+            q, lam = q_new, max(lam / 10, 1e-12)
+        else:
+            lam *= 10
+    e = _pose_error(forward(dh, q), T)
+    return q if np.linalg.norm(e[:3]) < 1e-7 and np.linalg.norm(e[3:]) < 1e-7 else None
+
+
+def inverse_numeric(dh: DhParams, T_base_flange: FloatArray, q_seed: FloatArray) -> FloatArray:
+    """Joint angles reaching the pose on any table (e.g. a perturbed one), nearest the seed, rad (6,).
+
+    Takes the closed-form solution of the table's ideal UR structure nearest the seed and refines it with
+    Levenberg-Marquardt iterations on the full table; falls back to refining from the seed itself.
+
+    Args:
+        dh: DH table, possibly perturbed.
+        T_base_flange: requested flange pose, 4x4.
+        q_seed: current or expected joint angles, rad (6,).
+
+    Raises:
+        NoIkSolution: no converged solution within the joint limits.
+    """
+    from cellctl.faults import NoIkSolution
+
+    seed = _check_seed(q_seed)
+    T = np.asarray(T_base_flange, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_base_flange must be 4x4, got shape {T.shape}")
+    sols = inverse_all(dh, T)
+    # Near a singularity of the ideal structure (shoulder, elbow, wrist) its closed form can be far from the
+    # perturbed arm's solutions; a refinement from the seed itself then finds the branch the arm is on.
+    q_from_seed = _refine(dh, T, seed, iterations=50)
+    if q_from_seed is not None:
+        sols.append(q_from_seed)
+    q = _choose_nearest(dh, sols, seed)
+    if q is None:
+        raise NoIkSolution(
+            f"no joint solution reaches flange position {np.round(T[:3, 3], 4).tolist()} m", model=dh.model
+        )
+    return q
