@@ -1,0 +1,270 @@
+"""The twin's pan/tilt unit, driven by pyserial over a real pseudo-terminal."""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cellctl.twin.ptu_sim import ARCSEC_PER_RAD, PtuConfig, PtuSimulator, evaluate_move, move_duration, plan_move
+
+# --- leak check: threads, TCP sockets and ptys opened by a test must be gone at its end ---------------------
+
+
+def _tcp_inodes() -> set[str]:
+    inodes: set[str] = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(name) as f:
+                inodes.update(line.split()[9] for line in list(f)[1:])
+        except OSError:
+            pass
+    return inodes
+
+
+def _resources() -> set[tuple[str, str]]:
+    tcp = _tcp_inodes()
+    out: set[tuple[str, str]] = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith(("/dev/pts/", "/dev/ptmx")) or (target.startswith("socket:[") and target[8:-1] in tcp):
+            out.add((fd, target))
+    return out
+
+
+@pytest.fixture(autouse=True)
+def no_leaks() -> Iterator[None]:
+    threads = set(threading.enumerate())
+    before = _resources()
+    yield
+    deadline = time.monotonic() + 5.0
+    while True:
+        leaked_threads = [t for t in threading.enumerate() if t not in threads and t.is_alive()]
+        leaked = _resources() - before
+        if not (leaked_threads or leaked) or time.monotonic() > deadline:
+            break
+        time.sleep(0.01)
+    assert not leaked_threads, f"leaked threads: {leaked_threads}"
+    assert not leaked, f"leaked fds: {leaked}"
+
+
+@pytest.fixture
+def sim() -> Iterator[PtuSimulator]:
+    with PtuSimulator(speed=20.0) as unit:
+        yield unit
+
+
+@pytest.fixture
+def port(sim: PtuSimulator) -> Iterator[serial.Serial]:
+    ser = serial.Serial(sim.device_path, 9600, timeout=2.0)
+    yield ser
+    ser.close()
+
+
+def ask(ser: serial.Serial, cmd: str) -> str:
+    ser.write(cmd.encode() + b" ")
+    line = ser.read_until(b"\n")
+    assert line.endswith(b"\r\n"), f"no complete answer to {cmd!r}: {line!r}"
+    return line.decode().strip()
+
+
+# --- protocol -------------------------------------------------------------------------------------------------
+
+
+def test_absolute_position_set_await_query(sim: PtuSimulator, port: serial.Serial) -> None:
+    assert ask(port, "PP") == "* 0"
+    assert ask(port, "PP1000") == "*"
+    assert ask(port, "TP-500") == "*"
+    assert ask(port, "A") == "*"
+    assert ask(port, "PP") == "* 1000"
+    assert ask(port, "TP") == "* -500"
+    assert not sim.moving
+    pan, tilt = sim.angles()
+    assert pan == pytest.approx(1000 * 185.1428 / ARCSEC_PER_RAD, abs=1e-9)
+    assert tilt == pytest.approx(-500 * 185.1428 / ARCSEC_PER_RAD, abs=1e-9)
+
+
+def test_commands_are_case_insensitive_and_any_delimiter(port: serial.Serial) -> None:
+    port.write(b"pp200\rA\n")
+    assert port.read_until(b"\n") == b"*\r\n"
+    assert port.read_until(b"\n") == b"*\r\n"
+    assert ask(port, "pp") == "* 200"
+
+
+def test_position_mid_move_lies_between_start_and_target(sim: PtuSimulator, port: serial.Serial) -> None:
+    assert ask(port, "PS100") == "*"  # 3000 steps at 100 steps/s: 30 s cell time, 1.5 s wall
+    assert ask(port, "PP3000") == "*"
+    p = int(ask(port, "PP").split()[1])
+    assert 0 <= p < 3000
+    assert ask(port, "PD") == "* 3000"
+    deadline = time.monotonic() + 10.0
+    while sim.steps()[0] < 100 and time.monotonic() < deadline:  # let it get going, bounded
+        time.sleep(0.01)
+    assert ask(port, "H") == "*"
+    assert ask(port, "A") == "*"
+    stopped = int(ask(port, "PP").split()[1])
+    assert 0 < stopped < 3000
+    assert ask(port, "PD") == f"* {stopped}"
+
+
+def test_relative_offset_adds_to_destination(port: serial.Serial) -> None:
+    assert ask(port, "PP100") == "*"
+    assert ask(port, "PO50") == "*"
+    assert ask(port, "PO-20") == "*"
+    assert ask(port, "TO-30") == "*"
+    assert ask(port, "A") == "*"
+    assert ask(port, "PP") == "* 130"
+    assert ask(port, "TP") == "* -30"
+    assert ask(port, "PO") == "* 0"
+
+
+def test_speed_and_acceleration_set_and_query(sim: PtuSimulator, port: serial.Serial) -> None:
+    assert ask(port, "PS") == "* 1000"
+    assert ask(port, "PS1500") == "*"
+    assert ask(port, "TS250") == "*"
+    assert ask(port, "PA5000") == "*"
+    assert ask(port, "PS") == "* 1500"
+    assert ask(port, "TS") == "* 250"
+    assert ask(port, "PA") == "* 5000"
+    assert ask(port, "TA") == "* 2000"
+    s = sim.axis_settings()
+    assert s["pan"]["speed_sps"] == 1500 and s["tilt"]["speed_sps"] == 250
+
+
+def test_resolution_and_limit_queries(port: serial.Serial) -> None:
+    assert ask(port, "PR") == "* 185.1428"
+    assert ask(port, "TR") == "* 185.1428"
+    assert ask(port, "PN") == "* -3090"
+    assert ask(port, "PX") == "* 3090"
+    assert ask(port, "TN") == "* -1555"
+    assert ask(port, "TX") == "* 604"
+    assert ask(port, "PU") == "* 2900"
+    assert ask(port, "TL") == "* 10"
+
+
+def test_error_replies_change_nothing(port: serial.Serial) -> None:
+    assert ask(port, "PP3091") == "! Maximum allowable Pan position is 3090"
+    assert ask(port, "TP-1556") == "! Minimum allowable Tilt position is -1555"
+    assert ask(port, "PO4000") == "! Maximum allowable Pan position is 3090"
+    assert ask(port, "PS9999") == "! Maximum allowable Pan speed is 2900"
+    assert ask(port, "TS1") == "! Minimum allowable Tilt speed is 10"
+    assert ask(port, "PA0") == "! Minimum allowable Pan acceleration is 1"
+    assert ask(port, "PPabc") == "! Illegal argument"
+    assert ask(port, "PR5") == "! Illegal argument"
+    assert ask(port, "XYZ") == "! Illegal command"
+    assert ask(port, "PD") == "* 0"
+    assert ask(port, "PS") == "* 1000"
+    assert ask(port, "PP3090") == "*"  # the limit itself is allowed
+
+
+def test_verbose_feedback_and_echo(port: serial.Serial) -> None:
+    assert ask(port, "FV") == "*"
+    assert ask(port, "PP") == "* Current Pan position is 0"
+    assert ask(port, "PR") == "* 185.1428 seconds arc per Pan position"
+    assert ask(port, "TS") == "* Target Tilt speed is 1000 positions/sec"
+    assert ask(port, "TP9999") == "! Maximum allowable Tilt position is 604"
+    assert ask(port, "EE") == "*"  # echo applies from the next command on
+    assert ask(port, "PN") == "PN * Minimum Pan position is -3090"
+    assert ask(port, "ED") == "ED *"
+    assert ask(port, "FT") == "*"
+    assert ask(port, "PN") == "* -3090"
+
+
+def test_slaved_mode_moves_on_await(sim: PtuSimulator, port: serial.Serial) -> None:
+    assert ask(port, "S") == "*"
+    assert ask(port, "PP500") == "*"
+    assert ask(port, "PD") == "* 500"
+    assert not sim.moving and sim.steps() == (0.0, 0.0)
+    assert ask(port, "A") == "*"
+    assert ask(port, "PP") == "* 500"
+    assert ask(port, "I") == "*"
+
+
+def test_reset_drives_home(port: serial.Serial) -> None:
+    assert ask(port, "PP300") == "*"
+    assert ask(port, "A") == "*"
+    assert ask(port, "R") == "!T!T!P!P*"
+    assert ask(port, "PP") == "* 0"
+    assert ask(port, "V").startswith("* Pan-Tilt Controller")
+
+
+def test_stall_drops_commands_then_recovers(sim: PtuSimulator, port: serial.Serial) -> None:
+    sim.stall(0.3)
+    port.timeout = 0.1
+    port.write(b"PP ")
+    assert port.read_until(b"\n") == b""
+    deadline = time.monotonic() + 5.0
+    while sim._stalled() and time.monotonic() < deadline:  # bounded wait for the fault window to end
+        time.sleep(0.02)
+    port.timeout = 2.0
+    port.reset_input_buffer()
+    assert ask(port, "PP") == "* 0"
+
+
+def test_symlink_is_created_and_removed(tmp_path: object) -> None:
+    link = os.path.join(str(tmp_path), "ptu0")
+    with PtuSimulator(link_path=link) as unit:
+        assert os.path.realpath(link) == unit.device_path
+        assert unit.port == link
+        with serial.Serial(link, timeout=2.0) as ser:
+            assert ask(ser, "PR") == "* 185.1428"
+    assert not os.path.lexists(link)
+
+
+def test_custom_config_is_served() -> None:
+    cfg = PtuConfig(pan_resolution_arcsec=46.2857, pan_min_steps=-100, pan_max_steps=100)
+    with PtuSimulator(config=cfg) as unit, serial.Serial(unit.device_path, timeout=2.0) as ser:
+        assert ask(ser, "PR") == "* 46.2857"
+        assert ask(ser, "PP101") == "! Maximum allowable Pan position is 100"
+
+
+def test_bad_speed_is_refused() -> None:
+    with pytest.raises(ValueError, match="speed"):
+        PtuSimulator(speed=0)
+
+
+# --- the motion profile (pure) --------------------------------------------------------------------------------
+
+finite = st.floats(-5000, 5000, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(p0=finite, v0=st.floats(-3000, 3000), p1=finite, vmax=st.floats(1, 3000), amax=st.floats(1, 10000))
+def test_plan_move_reaches_target_at_rest_within_limits(
+    p0: float, v0: float, p1: float, vmax: float, amax: float
+) -> None:
+    phases = plan_move(p0, v0, p1, vmax, amax)
+    assert all(ph.duration_s >= 0 and abs(ph.accel) <= amax * (1 + 1e-12) for ph in phases)
+    end_p, end_v = evaluate_move(p0, v0, phases, math.inf)
+    scale = max(1.0, abs(p0), abs(p1), v0 * v0 / amax)
+    assert end_p == pytest.approx(p1, abs=1e-6 * scale)
+    assert end_v == 0.0
+    # Speed never exceeds the larger of the limit and the start speed, sampled along the profile.
+    total = move_duration(phases)
+    for k in range(21):
+        _, v = evaluate_move(p0, v0, phases, total * k / 20)
+        assert abs(v) <= max(vmax, abs(v0)) * (1 + 1e-9) + 1e-9
+
+
+@given(p0=finite, p1=finite, vmax=st.floats(1, 3000), amax=st.floats(1, 10000))
+def test_plan_move_from_rest_is_symmetric_and_optimal(p0: float, p1: float, vmax: float, amax: float) -> None:
+    phases = plan_move(p0, 0.0, p1, vmax, amax)
+    d = abs(p1 - p0)
+    # Time-optimal bang-coast-bang duration, derived independently.
+    expected = 2 * math.sqrt(d / amax) if d < vmax * vmax / amax else d / vmax + vmax / amax
+    assert move_duration(phases) == pytest.approx(expected, rel=1e-9, abs=1e-9)
+
+
+def test_plan_move_rejects_bad_limits() -> None:
+    with pytest.raises(ValueError):
+        plan_move(0, 0, 1, 0, 1)
