@@ -1,0 +1,430 @@
+"""Laser spots in camera space (paper 000, section III): on/off differencing, the 7x7 mask of Fig. 7, peaks.
+
+The paper's procedure: image with the laser on, image with the laser off, difference so that only the spot
+stands out, condition the difference with the mask of Fig. 7, take the pixel with the largest value. On a real
+floor the two frames are not taken under the same light and not from exactly the same camera pose, so before
+the difference this module estimates, by one linear least-squares solve on a subsample of pixels,
+
+    on(x) ~= g * off(x + u) + b          (gain g of the ambient flicker, offset b, camera shake u in px)
+
+and differences against the registered, gain-corrected laser-off frame. Texture then cancels to the noise
+level, which is what makes the spots independent of bag printing and lighting.
+
+Sub-pixel centres are the intensity-weighted centroid of the difference above a fraction of the spot's peak
+(robust to saturated, flat-topped spots, where a Gaussian fit is biased).
+
+Pixel coordinates are (x, y) = (column, row), the centre of pixel (0, 0) is (0.0, 0.0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from cellctl.faults import FrameInvalid
+
+__all__ = [
+    "MASK_FIG7",
+    "SpotParams",
+    "detect_spot",
+    "detect_spots",
+    "detect_spots_scored",
+    "difference_image",
+    "mask_response",
+]
+
+# Fig. 7 of paper 000. Its weights sum to 100, so the response divided by 100 is in the units of the difference
+# (8-bit DN): a weighted mean over a diamond about 7 px across.
+MASK_FIG7: NDArray[np.float32] = np.array(
+    [
+        [0, 0, 0, 1, 0, 0, 0],
+        [0, 1, 2, 4, 2, 1, 0],
+        [0, 2, 6, 7, 6, 2, 0],
+        [1, 4, 7, 8, 7, 4, 1],
+        [0, 2, 6, 7, 6, 2, 0],
+        [0, 1, 2, 4, 2, 1, 0],
+        [0, 0, 0, 1, 0, 0, 0],
+    ],
+    dtype=np.float32,
+)
+_MASK_NORM = MASK_FIG7 / MASK_FIG7.sum()
+# Noise gain of the normalised mask: sigma(response) = sigma(difference) * sqrt(sum w^2).
+_MASK_NOISE_GAIN = float(np.sqrt((_MASK_NORM**2).sum()))
+_BORDER = 3  # the paper leaves the outer 3 rows/columns out of the mask pass
+_SATURATED = 250
+
+
+@dataclass(frozen=True)
+class SpotParams:
+    """Tuning of the spot detector (defaults suit 1280x1024 mono8 frames with spots 2-8 px across).
+
+    Args:
+        min_peak_dn: smallest mask response (DN of the difference) that can be a spot.
+        min_snr: smallest response in units of the response's robust noise sigma.
+        min_separation_px: two peaks closer than this are one spot (keep the stronger).
+        centroid_radius_px: half-size of the centroid window.
+        centroid_fraction: pixels below this fraction of the spot's peak difference are left out of the centroid.
+        min_confidence: `detect_spots` keeps spots at or above this confidence.
+        max_spots: at most this many spots (strongest first) are refined.
+        max_spot_sigma_px: blobs wider than this (second moment above the centroid threshold) lose confidence.
+        register: estimate and undo camera shake between the two frames.
+        max_shift_px: a registration estimate beyond this is not trusted (no shift applied).
+        sample_stride: stride of the pixel subsample for the gain/shift estimate and the noise estimate.
+    """
+
+    min_peak_dn: float = 8.0
+    min_snr: float = 8.0
+    min_separation_px: int = 7
+    centroid_radius_px: int = 4
+    centroid_fraction: float = 0.2
+    min_confidence: float = 0.5
+    max_spots: int = 400
+    max_spot_sigma_px: float = 3.0
+    register: bool = True
+    max_shift_px: float = 3.0
+    sample_stride: int = 6
+
+
+DEFAULT_PARAMS = SpotParams()
+
+
+def _check_frames(on: object, off: object) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    for name, img in (("on", on), ("off", off)):
+        if not isinstance(img, np.ndarray):
+            raise FrameInvalid(f"{name} frame is {type(img).__name__}, not a numpy array", frame=name)
+        if img.dtype != np.uint8:
+            raise FrameInvalid(f"{name} frame has dtype {img.dtype}, expected uint8 (mono8)", frame=name)
+        if img.ndim != 2:
+            raise FrameInvalid(f"{name} frame has shape {img.shape}, expected (H, W) mono8", frame=name)
+        if img.shape[0] < 2 * _BORDER + 1 or img.shape[1] < 2 * _BORDER + 1:
+            raise FrameInvalid(f"{name} frame {img.shape} is smaller than the 7x7 mask", frame=name)
+    assert isinstance(on, np.ndarray) and isinstance(off, np.ndarray)
+    if on.shape != off.shape:
+        raise FrameInvalid(f"laser-on frame {on.shape} and laser-off frame {off.shape} differ in shape")
+    return on, off
+
+
+def _check_roi(roi: tuple[int, int, int, int] | None, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
+    h, w = shape
+    if roi is None:
+        return 0, 0, w, h
+    x0, y0, x1, y1 = (round(float(v)) for v in roi)
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+    if x1 - x0 < 2 * _BORDER + 1 or y1 - y0 < 2 * _BORDER + 1:
+        raise ValueError(f"roi {roi} leaves less than 7x7 pixels inside the {w}x{h} frame")
+    return x0, y0, x1, y1
+
+
+def _estimate_photometry(
+    on: NDArray[np.uint8], off: NDArray[np.uint8], params: SpotParams
+) -> tuple[float, float, float, float]:
+    """Gain g, offset b and shift (ux, uy) with on(x) ~= g * off(x + u) + b, by robust linear least squares.
+
+    Linearised: on ~= g*off + (g*ux) * d(off)/dx + (g*uy) * d(off)/dy + b, four unknowns, solved twice with the
+    largest residuals (the laser spots, saturated pixels) left out the second time.
+    """
+    s = max(1, params.sample_stride)
+    # Sample on a sparse lattice with one pixel of margin for the central differences.
+    a = off[1:-1:s, 1:-1:s].astype(np.float32)
+    o = on[1:-1:s, 1:-1:s].astype(np.float32)
+    # Both neighbour slices have the same length as the centre slice, so they line up element by element.
+    gx = 0.5 * (off[1:-1:s, 2::s].astype(np.float32) - off[1:-1:s, 0:-2:s].astype(np.float32))
+    gy = 0.5 * (off[2::s, 1:-1:s].astype(np.float32) - off[0:-2:s, 1:-1:s].astype(np.float32))
+    a, o, gx, gy = a.ravel(), o.ravel(), gx.ravel(), gy.ravel()
+    ok = (a < _SATURATED) & (o < _SATURATED) & (a > 2)
+    if ok.sum() < 50:
+        return 1.0, 0.0, 0.0, 0.0
+    use_shift = params.register
+    cols = [a, np.ones_like(a)] + ([gx, gy] if use_shift else [])
+    A = np.stack(cols, axis=1).astype(np.float64)
+    y = o.astype(np.float64)
+    sol = np.zeros(A.shape[1])
+    sol[0] = 1.0
+    for _ in range(3):
+        # Normal equations on the inliers: a 4x4 solve, far cheaper than lstsq on the full design matrix.
+        Ai = A[ok]
+        try:
+            sol = np.linalg.solve(Ai.T @ Ai, Ai.T @ y[ok])
+        except np.linalg.LinAlgError:
+            return 1.0, 0.0, 0.0, 0.0
+        r = y - A @ sol
+        sig = 1.4826 * float(np.median(np.abs(r[ok]))) + 1e-3
+        ok_next = ok & (np.abs(r) < 4.0 * sig + 1.0)
+        if ok_next.sum() < 50:
+            break
+        ok = ok_next
+    g = float(sol[0])
+    b = float(sol[1])
+    if not np.isfinite(g) or g <= 0.05:
+        return 1.0, 0.0, 0.0, 0.0
+    ux = float(sol[2]) / g if use_shift else 0.0
+    uy = float(sol[3]) / g if use_shift else 0.0
+    if not (abs(ux) <= params.max_shift_px and abs(uy) <= params.max_shift_px):
+        ux = uy = 0.0
+    return g, b, ux, uy
+
+
+def difference_image(
+    on: NDArray[np.uint8], off: NDArray[np.uint8], params: SpotParams = DEFAULT_PARAMS
+) -> NDArray[np.float32]:
+    """Laser-on minus the registered, gain-corrected laser-off frame, float32 DN.
+
+    Pixels saturated in the laser-off frame (and their 2 px rim) are set to zero: nothing can be seen there, and
+    leaving them would turn every highlight into a spot when the ambient light dims between the frames.
+
+    Raises:
+        FrameInvalid: frames are not uint8 (H, W) of the same shape.
+    """
+    on, off = _check_frames(on, off)
+    g, b, ux, uy = _estimate_photometry(on, off, params)
+    if params.register and (abs(ux) > 0.02 or abs(uy) > 0.02):
+        M = np.array([[1.0, 0.0, ux], [0.0, 1.0, uy]], dtype=np.float64)
+        off_f = cv2.warpAffine(
+            off.astype(np.float32),
+            M,
+            (off.shape[1], off.shape[0]),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+    else:
+        off_f = off.astype(np.float32)
+    d = on.astype(np.float32) - (g * off_f + b)
+    # Dilated by 2 px: the rim of a highlight shifts with shake and clips differently in the two frames.
+    sat = cv2.dilate((off >= _SATURATED).view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
+    d[sat] = 0.0
+    return d
+
+
+def mask_response(diff: NDArray[np.float32]) -> NDArray[np.float32]:
+    """The difference conditioned with the Fig. 7 mask (normalised to DN); the outer 3 rows/columns are zero."""
+    r = cv2.filter2D(diff, cv2.CV_32F, _MASK_NORM, borderType=cv2.BORDER_CONSTANT)
+    r[:_BORDER, :] = 0.0
+    r[-_BORDER:, :] = 0.0
+    r[:, :_BORDER] = 0.0
+    r[:, -_BORDER:] = 0.0
+    return r
+
+
+def _noise_sigma(diff: NDArray[np.float32], stride: int) -> float:
+    """Robust sigma of the difference image (MAD of horizontal neighbour differences / sqrt 2: blind to spots)."""
+    s = max(1, stride)
+    sub = diff[::s, :]
+    dd = (sub[:, 1::s][:, :-1] - sub[:, 0::s][:, : sub[:, 1::s].shape[1] - 1]).ravel()
+    if dd.size < 10:
+        return 1.0
+    return max(0.25, 1.4826 * float(np.median(np.abs(dd))) / np.sqrt(2.0))
+
+
+def _centroid(
+    diff: NDArray[np.float32],
+    x: int,
+    y: int,
+    radius: int,
+    fraction: float,
+    others: NDArray[np.int64] | None = None,
+) -> tuple[float, float, float, float, float, float]:
+    """Weighted centroid about (x, y): cx, cy, peak difference, compactness, anisotropy, major sigma (px).
+
+    The centroid uses the `radius` window; the shape measures use a window of radius 7 so that an elongated
+    glint longer than the centroid window still shows as elongated. Pixels nearer to one of the `others` peaks
+    (M, 2) (x, y) than to this one belong to that neighbour and are left out.
+    """
+    h, w = diff.shape
+    # Peak of the spot: the brightest pixel in its 3x3 core (not the whole window: a neighbour may be brighter).
+    core = diff[max(0, y - 1) : y + 2, max(0, x - 1) : x + 2]
+    peak = float(core.max())
+    if peak <= 0:
+        return float(x), float(y), peak, 0.0, 1.0, 0.0
+    R = max(7, radius)
+    x0, x1 = max(0, x - R), min(w, x + R + 1)
+    y0, y1 = max(0, y - R), min(h, y + R + 1)
+    big = diff[y0:y1, x0:x1].astype(np.float64) - fraction * peak
+    big[big < 0] = 0.0
+    # Only the blob that contains the peak: the tails of a brighter neighbouring spot are not this spot's shape.
+    n, lab = cv2.connectedComponents((big > 0).astype(np.uint8), connectivity=8)
+    pk = lab[min(y, h - 1) - y0, min(x, w - 1) - x0]
+    if n > 2 and pk > 0:
+        big[lab != pk] = 0.0
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    if others is not None and len(others):
+        d_self = (xs - x) ** 2 + (ys - y) ** 2
+        for ox, oy in others:
+            big[(xs - ox) ** 2 + (ys - oy) ** 2 < d_self] = 0.0
+    inner = (np.abs(xs - x) <= radius) & (np.abs(ys - y) <= radius)
+    wts = np.where(inner, big, 0.0)
+    tot = wts.sum()
+    if tot <= 0:
+        return float(x), float(y), peak, 0.0, 1.0, 0.0
+    cx = float((wts * xs).sum() / tot)
+    cy = float((wts * ys).sum() / tot)
+    # Shape: moments of everything above the threshold in the big window.
+    btot = big.sum()
+    dx, dy = xs - cx, ys - cy
+    sxx = float((big * dx * dx).sum() / btot)
+    syy = float((big * dy * dy).sum() / btot)
+    sxy = float((big * dx * dy).sum() / btot)
+    tr = sxx + syy
+    det = sxx * syy - sxy * sxy
+    disc = max(0.0, tr * tr / 4 - det)
+    l1, l2 = tr / 2 + np.sqrt(disc), max(1e-6, tr / 2 - np.sqrt(disc))
+    aniso = float(np.sqrt(l1 / l2))
+    # Compactness: share of the above-threshold difference within 4 px of the centroid.
+    compact = float(big[(dx * dx + dy * dy) <= 16.0].sum() / btot)
+    return cx, cy, peak, compact, aniso, float(np.sqrt(l1))
+
+
+def _separate_neighbours(
+    resp: NDArray[np.float32],
+    xs: NDArray[np.int64],
+    ys: NDArray[np.int64],
+    vals: NDArray[np.float32],
+    px: int,
+    py: int,
+) -> NDArray[np.int64]:
+    """Candidate peaks within 20 px of (px, py) with a valley between: other spots, not parts of the same blob.
+
+    A valley means the mask response along the segment drops below half of the weaker peak; the peaks along one
+    elongated glint have no valley between them and so stay one shape (which the shape test then rejects).
+    """
+    near = (np.abs(xs - px) <= 20) & (np.abs(ys - py) <= 20) & ((xs != px) | (ys != py))
+    out = []
+    v0 = float(resp[py, px])
+    t = np.linspace(0.0, 1.0, 11)[1:-1]
+    for ox, oy, ov in zip(xs[near], ys[near], vals[near], strict=True):
+        sx = np.rint(px + t * (ox - px)).astype(int)
+        sy = np.rint(py + t * (oy - py)).astype(int)
+        if float(resp[sy, sx].min()) < 0.5 * min(v0, float(ov)):
+            out.append((int(ox), int(oy)))
+    return np.asarray(out, dtype=np.int64).reshape(-1, 2)
+
+
+def _texture_response(off: NDArray[np.uint8], x: int, y: int) -> float:
+    """Fig. 7 mask applied to |off - its 3x3 mean| about (x, y): how much sharp print lies under a candidate."""
+    h, w = off.shape
+    if x < 4 or y < 4 or x >= w - 4 or y >= h - 4:
+        return 0.0
+    win = off[y - 4 : y + 5, x - 4 : x + 5].astype(np.float32)
+    box = cv2.blur(win, (3, 3), borderType=cv2.BORDER_REPLICATE)
+    hp = np.abs(win - box)[1:-1, 1:-1]
+    return float((hp * _MASK_NORM).sum())
+
+
+def detect_spots_scored(
+    on: NDArray[np.uint8],
+    off: NDArray[np.uint8],
+    *,
+    params: SpotParams = DEFAULT_PARAMS,
+    roi: tuple[int, int, int, int] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Every spot candidate with a confidence in [0, 1], strongest first.
+
+    Confidence is the product of a signal-to-noise term, a shape term (a laser spot is compact and round;
+    residual texture edges and stray reflections are elongated or diffuse) and a penalty for spots whose core is
+    saturated in the laser-off frame.
+
+    Args:
+        on: laser-on frame, uint8 (H, W).
+        off: laser-off frame, uint8 (H, W), same shape.
+        params: detector tuning.
+        roi: optional (x0, y0, x1, y1) pixel box (end exclusive) to search; coordinates stay full-frame.
+
+    Returns:
+        xy (N, 2) float64 sub-pixel centres (x = column, y = row) and confidence (N,).
+
+    Raises:
+        FrameInvalid: frames are not uint8 (H, W) of the same shape.
+        ValueError: the roi leaves less than the 7x7 mask inside the frame.
+    """
+    on, off = _check_frames(on, off)
+    x0, y0, x1, y1 = _check_roi(roi, on.shape)
+    on_c, off_c = on[y0:y1, x0:x1], off[y0:y1, x0:x1]
+    diff = difference_image(on_c, off_c, params)
+    resp = mask_response(diff)
+    sigma_d = _noise_sigma(diff, params.sample_stride)
+    sigma_r = sigma_d * _MASK_NOISE_GAIN
+    thr = max(params.min_peak_dn, params.min_snr * sigma_r)
+    k = max(3, int(params.min_separation_px) | 1)
+    dil = cv2.dilate(resp, np.ones((k, k), np.uint8))
+    cand = (resp >= dil) & (resp > thr)
+    ys, xs = np.nonzero(cand)
+    if ys.size == 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    vals = resp[ys, xs]
+    order = np.argsort(-vals, kind="stable")[: 4 * params.max_spots]
+    xy_out: list[tuple[float, float]] = []
+    conf_out: list[float] = []
+    # Occupancy of accepted peaks on a coarse grid, to keep one peak per min_separation (plateaus of saturated
+    # spots give several equal maxima).
+    sep = max(1, int(params.min_separation_px))
+    taken: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for i in order:
+        if len(xy_out) >= params.max_spots:
+            break
+        px, py = int(xs[i]), int(ys[i])
+        cell = (px // sep, py // sep)
+        near = [p for dx in (-1, 0, 1) for dy in (-1, 0, 1) for p in taken.get((cell[0] + dx, cell[1] + dy), [])]
+        if any((px - tx) ** 2 + (py - ty) ** 2 < sep * sep for tx, ty in near):
+            continue
+        taken.setdefault(cell, []).append((px, py))
+        others = _separate_neighbours(resp, xs, ys, vals, px, py)
+        cx, cy, _peak, compact, aniso, size = _centroid(
+            diff, px, py, params.centroid_radius_px, params.centroid_fraction, others
+        )
+        snr = float(vals[i]) / sigma_r
+        c_snr = 1.0 - np.exp(-((snr / (2.0 * params.min_snr)) ** 2))
+        c_shape = float(np.clip((compact - 0.6) / 0.25, 0.0, 1.0)) * float(np.clip((2.2 - aniso) / 0.8, 0.0, 1.0))
+        # Texture under the spot: sharp print in the laser-off frame leaves residuals when the two frames do not
+        # register perfectly; a candidate that is not well above what the print alone could leave is doubtful.
+        tex = _texture_response(off_c, px, py)
+        q = float(vals[i]) / (tex + sigma_r)
+        c_tex = float(np.clip((q - 0.5) / 1.5, 0.0, 1.0))
+        c_size = float(np.clip((params.max_spot_sigma_px - size) / 1.0 + 1.0, 0.0, 1.0))
+        # A highlight next to the candidate hides part of it (masked out): its shape cannot be checked.
+        near_sat = off_c[max(0, py - 6) : py + 7, max(0, px - 6) : px + 7].max() >= _SATURATED
+        c_sat = 0.3 if near_sat else 1.0
+        xy_out.append((cx + x0, cy + y0))
+        conf_out.append(float(c_snr * c_shape * c_size * c_tex * c_sat))
+    xy = np.asarray(xy_out, dtype=np.float64).reshape(-1, 2)
+    conf = np.asarray(conf_out, dtype=np.float64)
+    o = np.argsort(-conf, kind="stable")
+    return xy[o], conf[o]
+
+
+def detect_spots(
+    on: NDArray[np.uint8],
+    off: NDArray[np.uint8],
+    *,
+    params: SpotParams = DEFAULT_PARAMS,
+    roi: tuple[int, int, int, int] | None = None,
+) -> NDArray[np.float64]:
+    """All spots of a grid pointer with confidence >= `params.min_confidence`, (N, 2) (x, y), most confident first.
+
+    Raises:
+        FrameInvalid: frames are not uint8 (H, W) of the same shape.
+    """
+    xy, conf = detect_spots_scored(on, off, params=params, roi=roi)
+    return xy[conf >= params.min_confidence]
+
+
+def detect_spot(
+    on: NDArray[np.uint8],
+    off: NDArray[np.uint8],
+    *,
+    params: SpotParams = DEFAULT_PARAMS,
+    roi: tuple[int, int, int, int] | None = None,
+) -> tuple[float, float] | None:
+    """The single pointer's spot: the largest Fig. 7 mask response, refined to sub-pixel; None when no spot.
+
+    Returns None when the strongest candidate is below the detection threshold or its confidence is below
+    `params.min_confidence` (a texture edge or reflection is not reported as the spot).
+
+    Raises:
+        FrameInvalid: frames are not uint8 (H, W) of the same shape.
+    """
+    xy, conf = detect_spots_scored(on, off, params=params, roi=roi)
+    if xy.shape[0] == 0 or conf[0] < params.min_confidence:
+        return None
+    return float(xy[0, 0]), float(xy[0, 1])
