@@ -21,6 +21,7 @@ than `disk_budget_bytes` (the open segment is never deleted).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
@@ -61,7 +62,7 @@ from mcap.writer import CompressionType
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
 from cellctl.faults import CellFault, RecorderFailed
-from cellctl.recording import topics as T
+from cellctl.recording import topics as tp
 
 _log = logging.getLogger("cellctl.recording")
 
@@ -70,7 +71,7 @@ SEGMENT_RE = re.compile(r"^(?P<stem>.+_\d{8}T\d{6}(?:\d{3})?Z_\d{4,})\.(?P<kind>
 
 _STOP = object()
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-_LATCHED = frozenset({T.STATE, T.CSM_MODEL, T.VISION_SCENE})
+_LATCHED = frozenset({tp.STATE, tp.CSM_MODEL, tp.VISION_SCENE})
 
 
 def to_json(value: Any) -> str:
@@ -107,17 +108,17 @@ def versions() -> dict[str, str]:
     """Versions of cellctl and the libraries that shape the recording, for the MCAP metadata."""
     from importlib import metadata
 
-    out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for dist in ("cellctl", "mcap", "mcap-protobuf-support", "foxglove-schemas-protobuf", "protobuf", "numpy"):
+    import cellctl
+
+    out = {"python": sys.version.split()[0], "platform": platform.platform(), "cellctl": cellctl.__version__}
+    for dist in ("mcap", "mcap-protobuf-support", "foxglove-schemas-protobuf", "protobuf", "numpy"):
         try:
             out[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             out[dist] = "unknown"
     for dist in ("opencv-python-headless", "scipy", "open3d"):
-        try:
+        with contextlib.suppress(metadata.PackageNotFoundError):
             out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            pass
     return out
 
 
@@ -268,10 +269,10 @@ class Recorder:
         Raises:
             ValueError: not a known state name.
         """
-        number = T.state_number(name)
-        previous = T.state_number(self._state) if self._state else 0
+        number = tp.state_number(name)
+        previous = tp.state_number(self._state) if self._state else 0
         self._state = name
-        self._put(T.STATE, "state", t_ns, (number, previous, trigger, self._group_index, self._cycle_id))
+        self._put(tp.STATE, "state", t_ns, (number, previous, trigger, self._group_index, self._cycle_id))
 
     def decision(
         self,
@@ -292,9 +293,9 @@ class Recorder:
         g = self._group_index if group_index is None else int(group_index)
         c = self._cycle_id if cycle_id is None else cycle_id
         with self._lock:
-            dseq = self._seq[T.DECISION]
+            dseq = self._seq[tp.DECISION]
         args = (name, to_json(inputs), to_json(outcome), reason, g, c, dseq, self._state)
-        return self._put(T.DECISION, "decision", t_ns, args)
+        return self._put(tp.DECISION, "decision", t_ns, args)
 
     def fault(self, fault: CellFault | Mapping[str, Any], *, t_ns: int | None = None) -> None:
         """Record a fault (a `CellFault` or its `to_dict()`) on `/cell/fault`."""
@@ -308,7 +309,7 @@ class Recorder:
             str(d.get("state", self._state)),
             self._group_index,
         )
-        self._put(T.FAULT, "fault", t_ns, args)
+        self._put(tp.FAULT, "fault", t_ns, args)
 
     def image(self, cam_id: str, img: np.ndarray, t_acq_ns: int | None = None) -> int:
         """Record one camera frame (uint8 mono8 or uint16 mono16) on `/camera/<id>/image`; returns its sequence.
@@ -319,7 +320,7 @@ class Recorder:
             ValueError: not a 2-D uint8/uint16 array.
         """
         _check_image(img)
-        return self._put(T.camera_image(cam_id), "image", t_acq_ns, (cam_id, img))
+        return self._put(tp.camera_image(cam_id), "image", t_acq_ns, (cam_id, img))
 
     def annotations(
         self,
@@ -337,7 +338,7 @@ class Recorder:
         """
         xy = np.asarray(spots_xy, dtype=float).reshape(-1, 2)
         args = (xy, None if labels is None else list(labels), float(diameter_px), color)
-        self._put(T.camera_annotations(cam_id), "annotations", t_acq_ns, args)
+        self._put(tp.camera_annotations(cam_id), "annotations", t_acq_ns, args)
 
     def tof(self, depth: np.ndarray, ir: np.ndarray | None = None, t_acq_ns: int | None = None) -> int:
         """Record a ToF capture: depth uint16 mm on `/tof/depth`, IR on `/tof/ir`; returns the depth sequence.
@@ -346,15 +347,13 @@ class Recorder:
             ValueError: not 2-D uint8/uint16 arrays.
         """
         _check_image(depth)
-        seq = self._put(T.TOF_DEPTH, "raw", t_acq_ns, ("tof", depth))
+        seq = self._put(tp.TOF_DEPTH, "raw", t_acq_ns, ("tof", depth))
         if ir is not None:
             _check_image(ir)
-            self._put(T.TOF_IR, "raw", t_acq_ns, ("tof", ir))
+            self._put(tp.TOF_IR, "raw", t_acq_ns, ("tof", ir))
         return seq
 
-    def points(
-        self, topic: str, pts: np.ndarray, t_ns: int | None = None, *, frame_id: str = T.ROOT_FRAME
-    ) -> int:
+    def points(self, topic: str, pts: np.ndarray, t_ns: int | None = None, *, frame_id: str = tp.ROOT_FRAME) -> int:
         """Record an (N, 3) point cloud (m) as `foxglove.PointCloud` on `/tof/points` or `/vision/spots`.
 
         Raises:
@@ -365,15 +364,13 @@ class Recorder:
             raise ValueError(f"points must be (N, 3), got shape {p.shape}")
         return self._put(topic, "points", t_ns, (np.ascontiguousarray(p), frame_id))
 
-    def transforms(
-        self, tfs: Iterable[tuple[str, str, np.ndarray]], t_ns: int | None = None
-    ) -> None:
+    def transforms(self, tfs: Iterable[tuple[str, str, np.ndarray]], t_ns: int | None = None) -> None:
         """Record transforms `(parent, child, T_parent_child 4x4)` on `/tf`; the root frame is `world`.
 
         The latest transform of each child is re-written at the start of each new segment.
         """
         items = [(str(p), str(c), np.asarray(m, dtype=float).reshape(4, 4)) for p, c, m in tfs]
-        self._put(T.TF, "tf", t_ns, (items,))
+        self._put(tp.TF, "tf", t_ns, (items,))
 
     def scene(
         self,
@@ -402,16 +399,24 @@ class Recorder:
             "tool": bool(tool),
             "deletions": list(deletions),
         }
-        self._put(T.VISION_SCENE, "scene", t_ns, (spec,))
+        self._put(tp.VISION_SCENE, "scene", t_ns, (spec,))
 
-    def log(self, level: int | str, msg: str, *, name: str = "cellctl", file: str = "", line: int = 0,
-            t_ns: int | None = None) -> None:
+    def log(
+        self,
+        level: int | str,
+        msg: str,
+        *,
+        name: str = "cellctl",
+        file: str = "",
+        line: int = 0,
+        t_ns: int | None = None,
+    ) -> None:
         """Record a log line on `/log` (`foxglove.Log`); level is a stdlib level number or name."""
-        self._put(T.LOG, "log", t_ns, (_log_level(level), str(msg), name, file, int(line)))
+        self._put(tp.LOG, "log", t_ns, (_log_level(level), str(msg), name, file, int(line)))
 
     def plc_io(self, plc_to_cell: Sequence[int], cell_to_plc: Sequence[int], t_ns: int | None = None) -> None:
         """Record the PLC registers (0..3 PLC->cell, 100..105 cell->PLC, DESIGN.md map) on `/plc/io`."""
-        self._put(T.PLC_IO, "plc_io", t_ns, (list(map(int, plc_to_cell)), list(map(int, cell_to_plc))))
+        self._put(tp.PLC_IO, "plc_io", t_ns, (list(map(int, plc_to_cell)), list(map(int, cell_to_plc))))
 
     def joints(
         self,
@@ -426,9 +431,16 @@ class Recorder:
         mode: str = "",
     ) -> None:
         """Record a robot sample on `/robot/joints` (joints, TCP pose (x, y, z, rx, ry, rz), I/O bits, mode)."""
-        args = (list(q_rad), list(qd_rps), list(tcp_pose), int(digital_out), int(digital_in), int(tool_digital_in),
-                mode)
-        self._put(T.ROBOT_JOINTS, "joints", t_ns, args)
+        args = (
+            list(q_rad),
+            list(qd_rps),
+            list(tcp_pose),
+            int(digital_out),
+            int(digital_in),
+            int(tool_digital_in),
+            mode,
+        )
+        self._put(tp.ROBOT_JOINTS, "joints", t_ns, args)
 
     def csm_model(
         self,
@@ -442,18 +454,22 @@ class Recorder:
     ) -> None:
         """Record the CSM view parameters per camera (C1..C6) on `/csm/model`."""
         cams = [
-            (str(cid), [float(x) for x in p], float((residual_px or {}).get(cid, math.nan)),
-             int((n_samples or {}).get(cid, 0)))
+            (
+                str(cid),
+                [float(x) for x in p],
+                float((residual_px or {}).get(cid, math.nan)),
+                int((n_samples or {}).get(cid, 0)),
+            )
             for cid, p in params.items()
         ]
         args = (cams, [float(x) for x in origin_m], self._group_index, to_json(summary or {}))
-        self._put(T.CSM_MODEL, "csm_model", t_ns, args)
+        self._put(tp.CSM_MODEL, "csm_model", t_ns, args)
 
     def truth(self, truth: Mapping[str, Any], t_ns: int | None = None, *, group_index: int | None = None) -> None:
         """Record the twin's ground truth on `/sim/truth` (keys corner_m, gap_center_m, gap_height_m,
         clearance_m, contact are also typed fields; everything goes to truth_json)."""
         g = self._group_index if group_index is None else int(group_index)
-        self._put(T.SIM_TRUTH, "truth", t_ns, (dict(truth), to_json(truth), g))
+        self._put(tp.SIM_TRUTH, "truth", t_ns, (dict(truth), to_json(truth), g))
 
     # --- stats and shutdown -----------------------------------------------------------------------------------
 
@@ -540,13 +556,13 @@ class Recorder:
             self._tf_seq = seq
         elif topic in _LATCHED:
             self._latched[topic] = (log_ns, pub_ns, seq, msg)
-        frames = T.is_frames_topic(topic)
+        frames = tp.is_frames_topic(topic)
         w = seg.frames if frames else seg.events
         w.write_message(topic, msg, log_time=log_ns, publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
         seg.dirty = True
         self._written += 1
         self._last_written_log_ns = log_ns
-        if frames and seg.frames_fh.tell() > self.max_file_bytes or seg.events_fh.tell() > self.max_file_bytes:
+        if (frames and seg.frames_fh.tell() > self.max_file_bytes) or seg.events_fh.tell() > self.max_file_bytes:
             self._rotate()
 
     def _periodic(self, now: float) -> None:
@@ -557,12 +573,12 @@ class Recorder:
         if drops != getattr(self, "_reported_drops", 0):
             self._reported_drops = drops
             with self._lock:
-                seq = self._seq[T.LOG]
-                self._seq[T.LOG] = seq + 1
+                seq = self._seq[tp.LOG]
+                self._seq[tp.LOG] = seq + 1
                 log_ns = max(time.time_ns(), self._last_log_ns + 1)
                 self._last_log_ns = log_ns
             text = f"recorder dropped {drops} messages so far: {dict(self._drops)}"
-            self._write_item((T.LOG, "log", log_ns, log_ns, seq, (3, text, "cellctl.recording", "", 0)))
+            self._write_item((tp.LOG, "log", log_ns, log_ns, seq, (3, text, "cellctl.recording", "", 0)))
         if now - seg.started_mono >= self.max_file_s:
             self._rotate()
         else:
@@ -596,8 +612,8 @@ class Recorder:
         self._files.extend(str(p) for p in seg.paths)
         # Latched topics: a segment opened on its own still shows the state, the transforms and the scene.
         if self._tf_latest:
-            tf = T.FrameTransforms(transforms=list(self._tf_latest.values()))
-            events.write_message(T.TF, tf, log_time=self._last_written_log_ns, sequence=self._tf_seq & 0xFFFFFFFF)
+            tf = tp.FrameTransforms(transforms=list(self._tf_latest.values()))
+            events.write_message(tp.TF, tf, log_time=self._last_written_log_ns, sequence=self._tf_seq & 0xFFFFFFFF)
         for topic, (log_ns, pub_ns, seq, msg) in self._latched.items():
             events.write_message(topic, msg, log_time=log_ns, publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
         return seg
@@ -657,8 +673,9 @@ class Recorder:
 def _check_image(img: np.ndarray) -> None:
     if not isinstance(img, np.ndarray) or img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
         shape = getattr(img, "shape", None)
-        raise ValueError(f"image must be a 2-D uint8 or uint16 array, got {type(img).__name__} {shape} "
-                         f"{getattr(img, 'dtype', '')}")
+        raise ValueError(
+            f"image must be a 2-D uint8 or uint16 array, got {type(img).__name__} {shape} {getattr(img, 'dtype', '')}"
+        )
 
 
 _LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "critical": 5, "fatal": 5}
@@ -677,19 +694,27 @@ def _ts(msg: Any, t_ns: int) -> Any:
 
 
 def _b_state(t: int, number: int, previous: int, trigger: str, group: int, cycle: str) -> Any:
-    return _ts(T.CellState(state=number, previous=previous, trigger=trigger, group_index=group, cycle_id=cycle), t)
+    return _ts(tp.CellState(state=number, previous=previous, trigger=trigger, group_index=group, cycle_id=cycle), t)
 
 
-def _b_decision(t: int, name: str, inputs: str, outcome: str, reason: str, group: int, cycle: str, seq: int,
-                state: str) -> Any:
-    m = T.Decision(name=name, inputs_json=inputs, outcome_json=outcome, reason=reason, group_index=group,
-                   cycle_id=cycle, seq=seq, state=state)
+def _b_decision(
+    t: int, name: str, inputs: str, outcome: str, reason: str, group: int, cycle: str, seq: int, state: str
+) -> Any:
+    m = tp.Decision(
+        name=name,
+        inputs_json=inputs,
+        outcome_json=outcome,
+        reason=reason,
+        group_index=group,
+        cycle_id=cycle,
+        seq=seq,
+        state=state,
+    )
     return _ts(m, t)
 
 
 def _b_fault(t: int, code: int, name: str, sev: str, message: str, ctx: str, state: str, group: int) -> Any:
-    m = T.Fault(code=code, name=name, severity=sev, message=message, context_json=ctx, state=state,
-                group_index=group)
+    m = tp.Fault(code=code, name=name, severity=sev, message=message, context_json=ctx, state=state, group_index=group)
     return _ts(m, t)
 
 
@@ -697,8 +722,14 @@ def _b_raw(t: int, frame_id: str, img: np.ndarray) -> Any:
     enc = "mono8" if img.dtype == np.uint8 else "mono16"
     # mono16 is little-endian on the wire; numpy's native order here is little-endian too.
     data = np.ascontiguousarray(img).tobytes()
-    m = T.RawImage(frame_id=frame_id, width=img.shape[1], height=img.shape[0], encoding=enc,
-                   step=img.shape[1] * img.itemsize, data=data)
+    m = tp.RawImage(
+        frame_id=frame_id,
+        width=img.shape[1],
+        height=img.shape[0],
+        encoding=enc,
+        step=img.shape[1] * img.itemsize,
+        data=data,
+    )
     return _ts(m, t)
 
 
@@ -710,22 +741,35 @@ def _color(c: Sequence[float]) -> Color:
     return Color(r=c[0], g=c[1], b=c[2], a=c[3] if len(c) > 3 else 1.0)
 
 
-def _b_annotations(t: int, xy: np.ndarray, labels: list[str] | None, diameter: float,
-                   color: tuple[float, ...]) -> Any:
-    m = T.ImageAnnotations()
+def _b_annotations(t: int, xy: np.ndarray, labels: list[str] | None, diameter: float, color: tuple[float, ...]) -> Any:
+    m = tp.ImageAnnotations()
     for i, (x, y) in enumerate(xy):
-        c = CircleAnnotation(position=Point2(x=float(x), y=float(y)), diameter=diameter, thickness=2.0,
-                             outline_color=_color(color), fill_color=Color(r=0, g=0, b=0, a=0))
+        c = CircleAnnotation(
+            position=Point2(x=float(x), y=float(y)),
+            diameter=diameter,
+            thickness=2.0,
+            outline_color=_color(color),
+            fill_color=Color(r=0, g=0, b=0, a=0),
+        )
         c.timestamp.FromNanoseconds(t)
         m.circles.append(c)
         if labels is not None and i < len(labels):
-            tx = TextAnnotation(position=Point2(x=float(x) + diameter, y=float(y)), text=labels[i], font_size=14.0,
-                                text_color=_color(color), background_color=Color(r=0, g=0, b=0, a=0.5))
+            tx = TextAnnotation(
+                position=Point2(x=float(x) + diameter, y=float(y)),
+                text=labels[i],
+                font_size=14.0,
+                text_color=_color(color),
+                background_color=Color(r=0, g=0, b=0, a=0.5),
+            )
             tx.timestamp.FromNanoseconds(t)
             m.texts.append(tx)
     if len(xy):
-        p = PointsAnnotation(type=PointsAnnotation.Type.POINTS, thickness=3.0, outline_color=_color(color),
-                             points=[Point2(x=float(x), y=float(y)) for x, y in xy])
+        p = PointsAnnotation(
+            type=PointsAnnotation.Type.POINTS,
+            thickness=3.0,
+            outline_color=_color(color),
+            points=[Point2(x=float(x), y=float(y)) for x, y in xy],
+        )
         p.timestamp.FromNanoseconds(t)
         m.points.append(p)
     return m
@@ -733,7 +777,7 @@ def _b_annotations(t: int, xy: np.ndarray, labels: list[str] | None, diameter: f
 
 def _b_points(t: int, pts: np.ndarray, frame_id: str) -> Any:
     f32 = PackedElementField.NumericType.FLOAT32
-    m = T.PointCloud(
+    m = tp.PointCloud(
         frame_id=frame_id,
         point_stride=12,
         fields=[PackedElementField(name=n, offset=4 * i, type=f32) for i, n in enumerate("xyz")],
@@ -769,10 +813,14 @@ def _quat(R: np.ndarray) -> Quaternion:
 
 
 def _b_tf(t: int, items: list[tuple[str, str, np.ndarray]]) -> Any:
-    m = T.FrameTransforms()
+    m = tp.FrameTransforms()
     for parent, child, M in items:
-        tf = FrameTransform(parent_frame_id=parent, child_frame_id=child,
-                            translation=Vector3(x=M[0, 3], y=M[1, 3], z=M[2, 3]), rotation=_quat(M[:3, :3]))
+        tf = FrameTransform(
+            parent_frame_id=parent,
+            child_frame_id=child,
+            translation=Vector3(x=M[0, 3], y=M[1, 3], z=M[2, 3]),
+            rotation=_quat(M[:3, :3]),
+        )
         tf.timestamp.FromNanoseconds(t)
         m.transforms.append(tf)
     return m
@@ -800,21 +848,27 @@ def _pose(p: Sequence[float], R: np.ndarray | None = None) -> Pose:
 
 
 def _arrow(p: Sequence[float], d: Sequence[float], length: float, color: Color) -> ArrowPrimitive:
-    return ArrowPrimitive(pose=_pose(p, _rot_from_to([1, 0, 0], d)), shaft_length=length * 0.8,
-                          shaft_diameter=0.008, head_length=length * 0.2, head_diameter=0.02, color=color)
+    return ArrowPrimitive(
+        pose=_pose(p, _rot_from_to([1, 0, 0], d)),
+        shaft_length=length * 0.8,
+        shaft_diameter=0.008,
+        head_length=length * 0.2,
+        head_diameter=0.02,
+        color=color,
+    )
 
 
 _PLANE_COLORS = {"front": (0.2, 0.5, 1.0, 0.35), "side": (0.2, 0.9, 0.3, 0.35), "top": (1.0, 0.8, 0.2, 0.35)}
 
 
-def _entity(t: int, eid: str, frame_id: str = T.ROOT_FRAME, *, frame_locked: bool = False) -> SceneEntity:
+def _entity(t: int, eid: str, frame_id: str = tp.ROOT_FRAME, *, frame_locked: bool = False) -> SceneEntity:
     e = SceneEntity(frame_id=frame_id, id=eid, frame_locked=frame_locked)
     e.timestamp.FromNanoseconds(t)
     return e
 
 
 def _b_scene(t: int, spec: dict[str, Any]) -> Any:
-    m = T.SceneUpdate()
+    m = tp.SceneUpdate()
     for eid in spec["deletions"]:
         d = SceneEntityDeletion(type=SceneEntityDeletion.Type.MATCHING_ID, id=eid)
         d.timestamp.FromNanoseconds(t)
@@ -823,16 +877,23 @@ def _b_scene(t: int, spec: dict[str, Any]) -> Any:
         point, normal = v[0], v[1]
         w, h = (v[2][0], v[2][1]) if len(v) > 2 else (0.6, 0.6)
         e = _entity(t, f"plane/{name}")
-        e.cubes.append(CubePrimitive(pose=_pose(point, _rot_from_to([0, 0, 1], normal)),
-                                     size=Vector3(x=w, y=h, z=0.002),
-                                     color=_color(_PLANE_COLORS.get(name, (0.7, 0.7, 0.7, 0.35)))))
+        e.cubes.append(
+            CubePrimitive(
+                pose=_pose(point, _rot_from_to([0, 0, 1], normal)),
+                size=Vector3(x=w, y=h, z=0.002),
+                color=_color(_PLANE_COLORS.get(name, (0.7, 0.7, 0.7, 0.35))),
+            )
+        )
         e.arrows.append(_arrow(point, normal, 0.1, _color(_PLANE_COLORS.get(name, (0.7, 0.7, 0.7, 1.0)))))
         m.entities.append(e)
     if spec["corner"] is not None:
         point, normals = spec["corner"]
         e = _entity(t, "corner")
-        e.spheres.append(SpherePrimitive(pose=_pose(point), size=Vector3(x=0.02, y=0.02, z=0.02),
-                                         color=Color(r=1, g=0.1, b=0.1, a=1)))
+        e.spheres.append(
+            SpherePrimitive(
+                pose=_pose(point), size=Vector3(x=0.02, y=0.02, z=0.02), color=Color(r=1, g=0.1, b=0.1, a=1)
+            )
+        )
         for i, n in enumerate(normals):
             rgb = [0.0, 0.0, 0.0]
             rgb[i % 3] = 1.0
@@ -852,24 +913,39 @@ def _b_scene(t: int, spec: dict[str, Any]) -> Any:
         hw, hh = float(g.get("width_m", 0.3)) / 2, float(g.get("height_m", 0.04)) / 2
         corners = [c + sa * hw * along + su * hh * up for sa, su in ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))]
         e = _entity(t, "gap")
-        e.lines.append(LinePrimitive(type=LinePrimitive.Type.LINE_STRIP, thickness=3.0, scale_invariant=True,
-                                     points=[Point3(x=p[0], y=p[1], z=p[2]) for p in corners],
-                                     color=Color(r=1, g=0, b=1, a=1), pose=_pose([0, 0, 0])))
+        e.lines.append(
+            LinePrimitive(
+                type=LinePrimitive.Type.LINE_STRIP,
+                thickness=3.0,
+                scale_invariant=True,
+                points=[Point3(x=p[0], y=p[1], z=p[2]) for p in corners],
+                color=Color(r=1, g=0, b=1, a=1),
+                pose=_pose([0, 0, 0]),
+            )
+        )
         e.arrows.append(_arrow(c - 0.15 * d, d, 0.15, Color(r=1, g=0, b=1, a=1)))
         m.entities.append(e)
     if spec["tool"]:
         # Finger blade along flange +z from 0.10 to 0.25 m, 0.20 wide (x), 0.012 thick (y) (brief's tool geometry).
         e = _entity(t, "tool", "flange", frame_locked=True)
-        e.cubes.append(CubePrimitive(pose=_pose([0, 0, 0.175]), size=Vector3(x=0.20, y=0.012, z=0.15),
-                                     color=Color(r=0.7, g=0.7, b=0.75, a=0.9)))
-        e.spheres.append(SpherePrimitive(pose=_pose([0, 0, 0.25]), size=Vector3(x=0.015, y=0.015, z=0.015),
-                                         color=Color(r=1, g=1, b=0, a=1)))
+        e.cubes.append(
+            CubePrimitive(
+                pose=_pose([0, 0, 0.175]),
+                size=Vector3(x=0.20, y=0.012, z=0.15),
+                color=Color(r=0.7, g=0.7, b=0.75, a=0.9),
+            )
+        )
+        e.spheres.append(
+            SpherePrimitive(
+                pose=_pose([0, 0, 0.25]), size=Vector3(x=0.015, y=0.015, z=0.015), color=Color(r=1, g=1, b=0, a=1)
+            )
+        )
         m.entities.append(e)
     return m
 
 
 def _b_log(t: int, level: int, msg: str, name: str, file: str, line: int) -> Any:
-    return _ts(T.Log(level=level, message=msg, name=name, file=file, line=line), t)
+    return _ts(tp.Log(level=level, message=msg, name=name, file=file, line=line), t)
 
 
 def _bits(v: int, n: int) -> list[bool]:
@@ -881,23 +957,39 @@ def _b_plc_io(t: int, inputs: list[int], outputs: list[int]) -> Any:
     outs = [*outputs, 0, 0][:2]
     cmd = _bits(ins[0], 4)
     st = _bits(ins[1], 4)
-    m = T.PlcIo(plc_to_cell=inputs, cell_to_plc=outputs, start=cmd[0], cycle_stop=cmd[1], reset=cmd[2],
-                halt=cmd[3], safety_ok=st[0], pallet_present=st[1], outfeed_ready=st[2], new_pallet=st[3],
-                plc_heartbeat=ins[2], recipe=ins[3], state_code=outs[0], fault_code=outs[1])
+    m = tp.PlcIo(
+        plc_to_cell=inputs,
+        cell_to_plc=outputs,
+        start=cmd[0],
+        cycle_stop=cmd[1],
+        reset=cmd[2],
+        halt=cmd[3],
+        safety_ok=st[0],
+        pallet_present=st[1],
+        outfeed_ready=st[2],
+        new_pallet=st[3],
+        plc_heartbeat=ins[2],
+        recipe=ins[3],
+        state_code=outs[0],
+        fault_code=outs[1],
+    )
     return _ts(m, t)
 
 
-def _b_joints(t: int, q: list[float], qd: list[float], tcp: list[float], do: int, di: int, tdi: int,
-              mode: str) -> Any:
-    m = T.RobotJoints(q_rad=q, qd_rps=qd, tcp_pose=tcp, digital_out=do, digital_in=di, tool_digital_in=tdi,
-                      mode=mode)
+def _b_joints(t: int, q: list[float], qd: list[float], tcp: list[float], do: int, di: int, tdi: int, mode: str) -> Any:
+    m = tp.RobotJoints(q_rad=q, qd_rps=qd, tcp_pose=tcp, digital_out=do, digital_in=di, tool_digital_in=tdi, mode=mode)
     return _ts(m, t)
 
 
-def _b_csm(t: int, cams: list[tuple[str, list[float], float, int]], origin: list[float], group: int,
-           summary: str) -> Any:
-    m = T.CsmModel(cameras=[T.CsmCamera(camera_id=c, params=p, residual_px=r, n_samples=n) for c, p, r, n in cams],
-                   origin_m=origin, group_index=group, summary_json=summary)
+def _b_csm(
+    t: int, cams: list[tuple[str, list[float], float, int]], origin: list[float], group: int, summary: str
+) -> Any:
+    m = tp.CsmModel(
+        cameras=[tp.CsmCamera(camera_id=c, params=p, residual_px=r, n_samples=n) for c, p, r, n in cams],
+        origin_m=origin,
+        group_index=group,
+        summary_json=summary,
+    )
     return _ts(m, t)
 
 
@@ -906,11 +998,15 @@ def _floats(v: Any) -> list[float]:
 
 
 def _b_truth(t: int, truth: dict[str, Any], truth_json: str, group: int) -> Any:
-    m = T.SimTruth(group_index=group, corner_m=_floats(truth.get("corner_m")),
-                   gap_center_m=_floats(truth.get("gap_center_m")),
-                   gap_height_m=float(truth.get("gap_height_m", 0.0) or 0.0),
-                   clearance_m=float(truth.get("clearance_m", 0.0) or 0.0), contact=bool(truth.get("contact", False)),
-                   truth_json=truth_json)
+    m = tp.SimTruth(
+        group_index=group,
+        corner_m=_floats(truth.get("corner_m")),
+        gap_center_m=_floats(truth.get("gap_center_m")),
+        gap_height_m=float(truth.get("gap_height_m", 0.0) or 0.0),
+        clearance_m=float(truth.get("clearance_m", 0.0) or 0.0),
+        contact=bool(truth.get("contact", False)),
+        truth_json=truth_json,
+    )
     return _ts(m, t)
 
 
@@ -956,7 +1052,13 @@ class RecorderLogHandler(logging.Handler):
                 text = " ".join([event, *(f"{k}={v}" for k, v in d.items())])
             else:
                 text = record.getMessage()
-            self.recorder.log(record.levelno, text, name=record.name, file=record.pathname, line=record.lineno,
-                              t_ns=int(record.created * 1e9))
+            self.recorder.log(
+                record.levelno,
+                text,
+                name=record.name,
+                file=record.pathname,
+                line=record.lineno,
+                t_ns=int(record.created * 1e9),
+            )
         except Exception:
             self.handleError(record)

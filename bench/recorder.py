@@ -1,0 +1,162 @@
+"""Recorder throughput and the control loop's tick lateness, with and without the recorder, side by side.
+
+3 cameras at 1280x1024 mono8 and 10 Hz, ToF 640x480 (depth + IR, uint16) at 10 Hz, joints and PLC I/O every
+10 ms tick, a state and a decision per second. Blocks alternate without / with the recorder (a fresh recorder
+per block) so machine-load drift hits both sides alike. Prints one JSON object.
+
+    .venv/bin/python bench/recorder.py [--seconds 60] [--block-s 10] [--compression zstd|lz4|none]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cellctl.recording.recorder import Recorder
+
+TICK_S = 0.010
+
+
+def make_frames(rng: np.random.Generator, n: int, shape: tuple[int, int]) -> list[np.ndarray]:
+    """Scene-like frames: smooth structure + gradient + sigma=2 noise (ecosystem notes 1.3 'scene')."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = []
+    for i in range(n):
+        base = 80 + 60 * np.sin(xx / (37.0 + i)) * np.cos(yy / (53.0 + i)) + 40 * xx / w
+        out.append(np.clip(base + rng.normal(0, 2.0, shape), 0, 255).astype(np.uint8))
+    return out
+
+
+async def tick_loop(
+    seconds: float,
+    rec: Recorder | None,
+    cams: list[list[np.ndarray]],
+    tof: list[np.ndarray],
+) -> list[float]:
+    lateness_ms: list[float] = []
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    target = start
+    n = 0
+    while target - start < seconds:
+        target += TICK_S
+        await asyncio.sleep(max(0.0, target - loop.time()))
+        lateness_ms.append((loop.time() - target) * 1e3)
+        n += 1
+        if rec is None:
+            continue
+        t = time.time_ns()
+        rec.joints([0.1 * n % 6.28, -1.2, 1.3, -1.6, -1.57, 0.0], t, tcp_pose=[0.5, -0.2, 0.3, 0, 3.14, 0])
+        rec.plc_io([1, 3, n & 0xFFFF, 1], [7, 0, 3, n & 0xFFFF, 2, 9000], t)
+        if n % 10 == 0:
+            k = n // 10
+            for i, frames in enumerate(cams):
+                rec.image(f"cam{i}", frames[k % len(frames)], t)
+            rec.tof(tof[k % len(tof)], tof[(k + 1) % len(tof)], t)
+        if n % 100 == 0:
+            rec.state("laser_scan" if n % 200 else "fit_corner", t)
+            rec.decision("bench", {"n": n}, {"ok": True}, "bench tick")
+    return lateness_ms
+
+
+def pct(v: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(v), q)) if v else float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="recording time (and as much baseline time)")
+    ap.add_argument("--block-s", type=float, default=10.0, help="length of each alternating block")
+    ap.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
+    ap.add_argument("--queue-size", type=int, default=256)
+    ap.add_argument("--out", default=None, help="directory for the files (default: a temp dir, removed)")
+    args = ap.parse_args()
+
+    rng = np.random.default_rng(0)
+    cams = [make_frames(rng, 6, (1024, 1280)) for _ in range(3)]
+    tof = [np.clip(rng.normal(1500, 8, (480, 640)), 0, 65535).astype(np.uint16) for _ in range(4)]
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-recorder-"))
+    out.mkdir(parents=True, exist_ok=True)
+
+    without: list[float] = []
+    with_rec: list[float] = []
+    written = dropped = enqueued = 0
+    rec_s = 0.0
+    queue_peak = 0
+    lag_ms: list[float] = []
+    blocks = max(1, round(args.seconds / args.block_s))
+    block_s = args.seconds / blocks
+    try:
+        for _ in range(blocks):
+            without += asyncio.run(tick_loop(block_s, None, cams, tof))
+            rec = Recorder(
+                out,
+                max_file_bytes=1024**3,
+                max_file_s=3600,
+                disk_budget_bytes=50 * 1024**3,
+                queue_size=args.queue_size,
+                frames_compression=args.compression,
+                metadata={"bench": "recorder"},
+            )
+            t0 = time.monotonic()
+            with_rec += asyncio.run(tick_loop(block_s, rec, cams, tof))
+            s_mid = rec.stats()
+            lag_ms.append((time.time_ns() - s_mid["durable_log_time_ns"]) / 1e6 if s_mid["durable_log_time_ns"] else 0)
+            s = rec.close()
+            rec_s += time.monotonic() - t0  # includes draining the queue at close
+            written += s["written_bytes"]
+            dropped += s["dropped"]
+            enqueued += s["enqueued"]
+            queue_peak = max(queue_peak, s["queue_peak"])
+    finally:
+        if not args.out:
+            shutil.rmtree(out, ignore_errors=True)
+
+    res = {
+        "bench": "recorder",
+        "seconds": args.seconds,
+        "blocks": blocks,
+        "compression": args.compression,
+        "cameras": "3 x 1280x1024 mono8 @ 10 Hz, ToF 640x480 depth+IR @ 10 Hz, joints+plc @ 100 Hz",
+        "written_MB": round(written / 1e6, 1),
+        "written_MB_per_s": round(written / 1e6 / rec_s, 2),
+        "raw_input_MB_per_s": round((3 * 1280 * 1024 + 2 * 640 * 480 * 2) * 10 / 1e6, 2),
+        "enqueued": enqueued,
+        "dropped": dropped,
+        "queue_peak": queue_peak,
+        "durable_lag_ms_at_block_end": [round(x, 1) for x in lag_ms],
+        "tick_lateness_ms": {
+            "without": {
+                "p50": round(pct(without, 50), 3),
+                "p99": round(pct(without, 99), 3),
+                "max": round(max(without), 3),
+                "ticks": len(without),
+            },
+            "with": {
+                "p50": round(pct(with_rec, 50), 3),
+                "p99": round(pct(with_rec, 99), 3),
+                "max": round(max(with_rec), 3),
+                "ticks": len(with_rec),
+            },
+        },
+        "added_p99_ms": round(pct(with_rec, 99) - pct(without, 99), 3),
+        "target_added_p99_ms": 5.0,
+        "note": "shared 2-core VM loaded by other sessions; compare with/without within this run only",
+    }
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""Re-runnable decisions: the registry `cellctl replay --check` uses to recompute recorded outcomes.
+
+A decision is re-runnable when its inputs are fully recorded: frames by reference (`{"topic": ..., "seq": ...}`,
+see `recorder.frame_ref`), everything else inline (small arrays as lists, parameters as plain values). The
+checker resolves every frame reference to the recorded image, calls the registered function on the inputs and
+compares its result with the recorded outcome, number by number.
+
+Decision conventions (what the states record, name -> inputs -> outcome):
+
+- `laser_spot`:  {camera, on: ref, off: ref, params?: SpotParams fields, roi?}  -> {xy: [x, y] | null}
+- `laser_spots`: {camera, on: ref, off: ref, params?, roi?}                     -> {xy: [[x, y], ...]}
+- `csm_locate`:  {samples: {cam: {xyz: (N,3), xy: (N,2)}}, target: {cam: [x, y]}, params?} -> {xyz: [x, y, z]}
+- `fit_corner`:  {points: (N,3), params?}                   -> {point, normals, perpendicularity_deg, rms_m}
+- `locate_gap`:  {corner: {...fit_corner outcome}, points: (N,3), params?} -> whatever `locate_gap` returns
+
+Adding one: decorate a function `(inputs with frames resolved) -> outcome` with `@register("name")`. The math
+modules are imported inside the functions, so a check whose module is not there yet reports "skipped".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+CheckFn = Callable[[dict[str, Any]], Any]
+
+
+@dataclass(frozen=True)
+class Check:
+    """A registered re-runnable decision."""
+
+    name: str
+    fn: CheckFn
+    rtol: float
+    atol: float
+
+
+REGISTRY: dict[str, Check] = {}
+
+
+def register(name: str, *, rtol: float = 1e-9, atol: float = 1e-9) -> Callable[[CheckFn], CheckFn]:
+    """Register `fn(inputs) -> outcome` as the re-run of decisions called `name`.
+
+    Tolerances are tight on purpose: the same code on the same frames must give the same numbers; they only
+    absorb float formatting, not algorithm changes.
+    """
+
+    def deco(fn: CheckFn) -> CheckFn:
+        REGISTRY[name] = Check(name, fn, rtol, atol)
+        return fn
+
+    return deco
+
+
+class Skip(Exception):
+    """A check cannot run (its math module is missing, a referenced frame was not recorded)."""
+
+
+# --- frame references -----------------------------------------------------------------------------------------
+
+
+def is_ref(v: Any) -> bool:
+    """True for a frame reference dict `{"topic": str, "seq": int}`."""
+    return isinstance(v, dict) and set(v) == {"topic", "seq"} and isinstance(v["topic"], str)
+
+
+def iter_refs(v: Any) -> Iterator[tuple[str, int]]:
+    """Every (topic, seq) referenced anywhere in decision inputs."""
+    if is_ref(v):
+        yield v["topic"], int(v["seq"])
+    elif isinstance(v, dict):
+        for x in v.values():
+            yield from iter_refs(x)
+    elif isinstance(v, list):
+        for x in v:
+            yield from iter_refs(x)
+
+
+def resolve(v: Any, frames: Mapping[tuple[str, int], np.ndarray]) -> Any:
+    """Inputs with each frame reference replaced by the recorded image.
+
+    Raises:
+        Skip: a referenced frame is not in the recording (dropped, or lost in a crash).
+    """
+    if is_ref(v):
+        key = (v["topic"], int(v["seq"]))
+        if key not in frames:
+            raise Skip(f"frame {key[0]} #{key[1]} not in the recording")
+        return frames[key]
+    if isinstance(v, dict):
+        return {k: resolve(x, frames) for k, x in v.items()}
+    if isinstance(v, list):
+        return [resolve(x, frames) for x in v]
+    return v
+
+
+# --- comparison -----------------------------------------------------------------------------------------------
+
+
+def plain(v: Any) -> Any:
+    """An outcome as JSON-like data (arrays to lists, dataclasses to dicts), as the recorder stores it."""
+    from cellctl.recording.recorder import to_json
+
+    return json.loads(to_json(v))
+
+
+def diff(recorded: Any, recomputed: Any, *, rtol: float = 1e-9, atol: float = 1e-9, path: str = "") -> list[str]:
+    """Differences between two JSON-like values; numbers compare within tolerance, NaN equals NaN."""
+    where = path or "outcome"
+    if isinstance(recorded, bool) or isinstance(recomputed, bool):
+        return [] if recorded == recomputed else [f"{where}: recorded {recorded!r}, re-run {recomputed!r}"]
+    if isinstance(recorded, (int, float)) and isinstance(recomputed, (int, float)):
+        a, b = float(recorded), float(recomputed)
+        if (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=rtol, abs_tol=atol):
+            return []
+        return [f"{where}: recorded {a!r}, re-run {b!r} (delta {b - a:.3g})"]
+    if isinstance(recorded, dict) and isinstance(recomputed, dict):
+        out: list[str] = []
+        for k in sorted(set(recorded) | set(recomputed)):
+            if k not in recorded:
+                out.append(f"{where}.{k}: not recorded, re-run has {recomputed[k]!r}")
+            elif k not in recomputed:
+                out.append(f"{where}.{k}: recorded {recorded[k]!r}, missing in re-run")
+            else:
+                out += diff(recorded[k], recomputed[k], rtol=rtol, atol=atol, path=f"{where}.{k}")
+        return out
+    if isinstance(recorded, list) and isinstance(recomputed, list):
+        if len(recorded) != len(recomputed):
+            return [f"{where}: recorded {len(recorded)} items, re-run {len(recomputed)}"]
+        out = []
+        for i, (a, b) in enumerate(zip(recorded, recomputed, strict=True)):
+            out += diff(a, b, rtol=rtol, atol=atol, path=f"{where}[{i}]")
+        return out
+    return [] if recorded == recomputed else [f"{where}: recorded {recorded!r}, re-run {recomputed!r}"]
+
+
+def error_outcome(exc: BaseException) -> dict[str, str]:
+    """The outcome to record when the decision's function raised (a fault): re-runs raise the same."""
+    return {"error": f"{type(exc).__name__}: {exc}"}
+
+
+def run_check(name: str, inputs: Any, outcome: Any, frames: Mapping[tuple[str, int], np.ndarray]) -> list[str]:
+    """Re-run one recorded decision; returns the differences (empty: identical).
+
+    Raises:
+        Skip: no check is registered for this name, or it cannot run.
+    """
+    check = REGISTRY.get(name)
+    if check is None:
+        raise Skip(f"no re-run registered for decision {name!r}")
+    resolved = resolve(inputs, frames)
+    try:
+        recomputed = plain(check.fn(resolved))
+    except (ImportError, AttributeError) as e:
+        raise Skip(f"{name}: math not available ({e})") from e
+    except Exception as e:  # a re-run that raises is compared like any outcome (see `error_outcome`)
+        recomputed = error_outcome(e)
+    return diff(outcome, recomputed, rtol=check.rtol, atol=check.atol)
+
+
+# --- the cell's decisions -------------------------------------------------------------------------------------
+
+
+def _arr(v: Any, cols: int | None = None) -> np.ndarray:
+    a = np.asarray(v, dtype=float)
+    return a.reshape(-1, cols) if cols else a
+
+
+def _dataclass_kwargs(cls: Any, params: Mapping[str, Any] | None) -> Any:
+    if not params:
+        return cls()
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(params) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}")
+    return cls(**params)
+
+
+def _spot_args(inputs: dict[str, Any]) -> dict[str, Any]:
+    from cellctl.vision.laser import SpotParams
+
+    kw: dict[str, Any] = {"params": _dataclass_kwargs(SpotParams, inputs.get("params"))}
+    if inputs.get("roi") is not None:
+        kw["roi"] = tuple(int(x) for x in inputs["roi"])
+    return kw
+
+
+@register("laser_spot")
+def _laser_spot(inputs: dict[str, Any]) -> Any:
+    from cellctl.vision.laser import detect_spot
+
+    xy = detect_spot(inputs["on"], inputs["off"], **_spot_args(inputs))
+    return {"xy": None if xy is None else [float(xy[0]), float(xy[1])]}
+
+
+@register("laser_spots")
+def _laser_spots(inputs: dict[str, Any]) -> Any:
+    from cellctl.vision.laser import detect_spots
+
+    return {"xy": np.asarray(detect_spots(inputs["on"], inputs["off"], **_spot_args(inputs))).reshape(-1, 2)}
+
+
+@register("csm_locate", rtol=1e-7, atol=1e-9)
+def _csm_locate(inputs: dict[str, Any]) -> Any:
+    from cellctl.csm.solver import CsmSolver
+
+    samples = {cam: (_arr(s["xyz"], 3), _arr(s["xy"], 2)) for cam, s in inputs["samples"].items()}
+    kw = dict(inputs.get("params") or {})
+    if kw.get("target_hint") is not None:
+        kw["target_hint"] = _arr(kw["target_hint"])
+    if kw.get("sample_weights") is not None:
+        kw["sample_weights"] = {c: _arr(w) for c, w in kw["sample_weights"].items()}
+    solver = CsmSolver(samples, **kw)
+    target = {cam: (float(v[0]), float(v[1])) for cam, v in inputs["target"].items()}
+    return {"xyz": np.asarray(solver.locate(target), dtype=float).ravel()}
+
+
+def corner_outcome(c: Any) -> dict[str, Any]:
+    """The recorded form of a `fit_corner` result (the states record exactly this)."""
+    return {
+        "point": np.asarray(c.point, dtype=float).ravel(),
+        "normals": np.asarray(c.normals, dtype=float).reshape(3, 3),
+        "perpendicularity_deg": float(c.perpendicularity_deg),
+        "rms_m": float(c.rms_m),
+    }
+
+
+@register("fit_corner", rtol=1e-7, atol=1e-9)
+def _fit_corner(inputs: dict[str, Any]) -> Any:
+    from cellctl.vision.stack import fit_corner  # type: ignore[attr-defined]
+
+    return corner_outcome(fit_corner(_arr(inputs["points"], 3), **(inputs.get("params") or {})))
+
+
+@register("locate_gap", rtol=1e-7, atol=1e-9)
+def _locate_gap(inputs: dict[str, Any]) -> Any:
+    from cellctl.vision.stack import locate_gap  # type: ignore[attr-defined]
+
+    kw = dict(inputs.get("params") or {})
+    args = {k: (_arr(v) if isinstance(v, list) else v) for k, v in inputs.items() if k != "params"}
+    return locate_gap(**args, **kw)
