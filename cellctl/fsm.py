@@ -71,6 +71,7 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition("homed", "home", "survey", note="robot at home, tool empty"),
     Transition("parked", "home", "idle", note="after cycle stop or empty pallet"),
     Transition("surveyed", "survey", "sample", note="ToF workspace found (skipped when no ToF)"),
+    Transition("emptied", "survey", "home", note="no group left on the pallet (extension of the table)"),
     Transition("sampled", "sample", "calibrate_csm", note="tool cues observed near the next target"),
     Transition("calibrated", "calibrate_csm", "laser_scan", note="view parameters within limits"),
     Transition("scanned", "laser_scan", "fit_corner", note="spots detected, matched, located"),

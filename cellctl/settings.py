@@ -226,6 +226,17 @@ class ToolSettings(Section):
         return cues
 
 
+class PalletSettings(Section):
+    """Where the pallet and its stack are, nominally, in the robot base frame; the survey refines it."""
+
+    top_z_m: float = -0.756
+    base_groups: Annotated[int, Field(ge=0, le=5)] = 1
+    max_groups: Annotated[int, Field(ge=1, le=30)] = 12
+    nominal_corner_xy_m: tuple[float, float] = (0.60, -0.30)
+    nominal_yaw_deg: Annotated[float, Field(ge=-45, le=45)] = 0.0
+    survey_eye_m: Vec3 = (0.20, -0.40, 0.90)
+
+
 # --- algorithms -----------------------------------------------------------------------------------------------
 
 
@@ -308,6 +319,7 @@ class Settings(Section):
     vision: VisionSettings = VisionSettings()
     recipes: dict[str, RecipeSettings] = Field(default_factory=lambda: {"bag-50kg": RecipeSettings(code=1)})
     place: PlaceSettings = PlaceSettings()
+    pallet: PalletSettings = PalletSettings()
     recording: RecordingSettings = RecordingSettings()
     logging: LoggingSettings = LoggingSettings()
 

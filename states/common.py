@@ -1,0 +1,165 @@
+"""What several states do: timed motions, synchronous captures from every camera, laser and cue differencing.
+
+Motion time and vision compute time are accumulated on the context, so the report can tell robot motion from
+everything else in a cycle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cellctl.context import CellContext
+from cellctl.csm.kinematics import dh_for, forward
+from cellctl.faults import CameraTimeout, CuesNotVisible
+
+FloatArray = NDArray[np.float64]
+
+
+def nominal_dh(ctx: CellContext) -> Any:
+    """The robot's nominal DH table (the controller's model, CSM's nominal world)."""
+    return dh_for(ctx.settings.robot.model)
+
+
+def current_q(ctx: CellContext) -> FloatArray:
+    """The latest joint angles from the robot."""
+    return np.asarray(ctx.devices.robot.state().q, dtype=float)
+
+
+async def move_joints(ctx: CellContext, q: Sequence[float], *, speed_rps: float | None = None) -> None:
+    """A joint move at the configured speed; its duration counts as motion time."""
+    r = ctx.settings.robot
+    t0 = time.monotonic()
+    await ctx.devices.robot.move_joints(
+        np.asarray(q, dtype=float), speed_rps=speed_rps or r.joint_speed_rps, accel_rps2=r.joint_accel_rps2
+    )
+    ctx.motion_s += time.monotonic() - t0
+
+
+async def move_linear(ctx: CellContext, T_base_flange: FloatArray, *, speed_mps: float | None = None) -> None:
+    """A straight flange move (nominal model) to a 4x4 pose; its duration counts as motion time."""
+    from cellctl.csm.kinematics import matrix_to_pose
+
+    r = ctx.settings.robot
+    t0 = time.monotonic()
+    await ctx.devices.robot.move_linear(
+        matrix_to_pose(T_base_flange), speed_mps=speed_mps or r.linear_speed_mps, accel_mps2=r.linear_accel_mps2
+    )
+    ctx.motion_s += time.monotonic() - t0
+
+
+def juncture_q(
+    ctx: CellContext, point_m: FloatArray, direction: FloatArray, q_seed: FloatArray, roll_rad: float = 0.0
+) -> FloatArray:
+    """Joint angles putting the tool juncture at `point_m` (nominal world) with the blade along `direction`.
+
+    The direction is made horizontal first: the blade goes in flat whatever tilt a fit reports.
+    """
+    from cellctl.csm.positioning import joints_for_juncture
+
+    d = np.asarray(direction, dtype=float).copy()
+    d[2] = 0.0
+    return joints_for_juncture(
+        nominal_dh(ctx),
+        np.asarray(point_m, dtype=float),
+        d / np.linalg.norm(d),
+        q_seed,
+        roll_rad=roll_rad,
+        juncture_flange_m=np.asarray(ctx.settings.tool.juncture_m),
+    )
+
+
+def flange_pose(ctx: CellContext, q: FloatArray) -> FloatArray:
+    """Nominal T_base_flange at q."""
+    return forward(nominal_dh(ctx), q)
+
+
+async def capture_all(ctx: CellContext) -> dict[str, Any]:
+    """One frame from every camera, requested together.
+
+    Raises:
+        CameraTimeout, FrameInvalid: from the camera drivers.
+    """
+    cams = ctx.devices.cameras
+    timeout = ctx.settings.vision.capture_timeout_s
+    frames = await asyncio.gather(*(cam.capture(timeout) for cam in cams.values()))
+    out = dict(zip(cams, frames, strict=True))
+    if ctx.recorder is not None:
+        for cam_id, f in out.items():
+            ctx.recorder.image(cam_id, f.image, f.t_acq_ns)
+    return out
+
+
+async def capture_with_output(ctx: CellContext, do_index: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(on, off) frames of every camera around switching one robot digital output (a laser or a cue LED)."""
+    robot = ctx.devices.robot
+    off = await capture_all(ctx)
+    await robot.set_digital_out(do_index, True)
+    try:
+        await asyncio.sleep(ctx.settings.laser.settle_s)
+        on = await capture_all(ctx)
+    finally:
+        await robot.set_digital_out(do_index, False)
+    return on, off
+
+
+async def sample_cues(ctx: CellContext) -> int:
+    """Cue samples at the current pose into `ctx.samples`: nominal cue positions against their pixels.
+
+    Each cue LED is lit alone against one shared dark frame, so a blob's identity is certain.
+
+    Returns:
+        Samples added (one per cue per camera that saw it).
+
+    Raises:
+        CuesNotVisible: fewer than two cameras saw any cue.
+    """
+    from cellctl.vision.laser import detect_spot
+
+    robot = ctx.devices.robot
+    io = ctx.settings.robot.io
+    q = current_q(ctx)
+    n_cues = len(ctx.settings.tool.cue_positions_m)
+    pixels = {c: np.full((n_cues, 2), np.nan) for c in ctx.devices.cameras}
+    off = await capture_all(ctx)
+    for k, do in enumerate(io.cue_led_do[:n_cues]):
+        await robot.set_digital_out(do, True)
+        try:
+            await asyncio.sleep(ctx.settings.laser.settle_s)
+            on = await capture_all(ctx)
+        finally:
+            await robot.set_digital_out(do, False)
+        t0 = time.monotonic()
+        for cam in ctx.devices.cameras:
+            xy = detect_spot(on[cam].image, off[cam].image)
+            if xy is not None:
+                pixels[cam][k] = xy
+        ctx.vision_s += time.monotonic() - t0
+    seen = [c for c, px in pixels.items() if np.isfinite(px).all(axis=1).any()]
+    if len(seen) < 2:
+        raise CuesNotVisible(f"cues seen by {len(seen)} camera(s) at q={np.round(q, 3).tolist()}", cameras=seen)
+    cues = np.asarray(ctx.settings.tool.cue_positions_m, dtype=float)
+    return int(ctx.samples.add_pose(nominal_dh(ctx), q, cues, {c: pixels[c] for c in seen}, time.monotonic()))
+
+
+def distance_to_samples(ctx: CellContext, xyz: FloatArray) -> float:
+    """Distance from a point to the nearest cue sample of any camera (inf without samples)."""
+    if ctx.samples is None:
+        return float("inf")
+    pts = [p for p, _ in ctx.samples.samples().values() if len(p)]
+    if not pts:
+        return float("inf")
+    return float(np.min(np.linalg.norm(np.vstack(pts) - np.asarray(xyz, dtype=float), axis=1)))
+
+
+async def with_timeout(coro: Any, timeout_s: float, what: str) -> Any:
+    """Await with a limit; a timeout becomes a CameraTimeout naming `what` (used for device waits)."""
+    try:
+        return await asyncio.wait_for(coro, timeout_s)
+    except TimeoutError:
+        raise CameraTimeout(f"{what} did not finish within {timeout_s} s") from None

@@ -1,0 +1,38 @@
+"""fit_corner: three perpendicular planes through the located spots, intersected into the stack's corner."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from cellctl.context import CellContext, StateHandler
+from cellctl.fsm import State
+
+
+def fit(ctx: CellContext) -> None:
+    """Fit the corner to `ctx.scan.points_m` (raises CornerFitFailed when the diagnosis fails)."""
+    from cellctl.vision.stack import fit_corner
+
+    v = ctx.settings.vision
+    t0 = time.monotonic()
+    ctx.corner = fit_corner(
+        ctx.scan.points_m,
+        weights_toward=np.asarray(ctx.survey.corner_m, dtype=float),
+        yaw_rad=ctx.survey.yaw_rad,
+        max_perpendicularity_deg=v.max_perpendicularity_deg,
+        max_rms_m=v.max_plane_rms_m,
+    )
+    ctx.vision_s += time.monotonic() - t0
+
+
+class FitCorner(StateHandler):
+    """A failed diagnosis is a RETRY fault: the daemon shifts the pan/tilt positions and rescans."""
+
+    state = State.FIT_CORNER
+    timeout_s = 10.0
+
+    async def run(self, ctx: CellContext) -> str:
+        fit(ctx)
+        ctx.decision("corner", {"points": len(ctx.scan.points_m)}, ctx.corner.summary(), "perpendicularity passed")
+        return "corner_found"

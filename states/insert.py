@@ -1,0 +1,89 @@
+"""insert: approach the located gap, refresh the CSM model with cue samples taken there, then slide the finger in.
+
+The approach point stands off the front face along the insertion direction; the cue samples taken there are the
+ones nearest the target, so the final model is the most accurate one the cell ever has for this gap (paper 000:
+samples near the target get the most weight). The stored camera-space observations of the gap are located
+again with that model before the final motion.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cellctl.context import CellContext, StateHandler
+from cellctl.fsm import State
+from states.calibrate_csm import build_solver
+from states.common import current_q, flange_pose, juncture_q, move_joints, move_linear, sample_cues
+from states.fit_corner import fit
+from states.laser_scan import locate_scan
+from states.locate_gap import locate
+
+APPROACH_STANDOFF_M = 0.10
+# What a failed model refresh may raise without stopping the insertion (robot and PLC faults still do).
+REFRESH_FAULTS = (
+    faults.CsmFitFailed,
+    faults.CsmTooFewSamples,
+    faults.CsmTargetOutsideModel,
+    faults.CsmNotEnoughCameras,
+    faults.CuesNotVisible,
+    faults.CameraTimeout,
+    faults.FrameInvalid,
+    faults.CornerFitFailed,
+    faults.GapNotFound,
+    faults.GapNotVerified,
+)
+
+
+class Insert(StateHandler):
+    """Approach, re-sample, re-locate, then a slow straight move to the insertion depth."""
+
+    state = State.INSERT
+    timeout_s = 60.0
+
+    async def run(self, ctx: CellContext) -> str:
+        gap = ctx.gap
+        direction = np.asarray(gap.insertion_dir, dtype=float)
+        direction[2] = 0.0
+        direction /= np.linalg.norm(direction)
+        approach = np.asarray(gap.centre, dtype=float) - direction * APPROACH_STANDOFF_M
+        q_app = juncture_q(ctx, approach, direction, current_q(ctx))
+        await move_joints(ctx, q_app)
+        # Samples during an ordinary motion: refresh the model right where the finger will go.
+        previous_gap, previous_csm = gap, ctx.csm
+        try:
+            await sample_cues(ctx)
+            ctx.csm = build_solver(ctx, target_hint=gap.centre)
+            locate_scan(ctx, ctx.scan)
+            fit(ctx)
+            locate(ctx)
+            gap = ctx.gap
+            ctx.decision(
+                "csm_refresh",
+                {"target_m": np.asarray(gap.centre).tolist()},
+                {"refreshed": True, "gap": gap.summary()},
+                "samples at the approach pose",
+            )
+        except REFRESH_FAULTS as exc:
+            # A failed refresh keeps the model and the gap found with it: both passed their own checks.
+            ctx.gap, ctx.csm, gap = previous_gap, previous_csm, previous_gap
+            ctx.decision("csm_refresh", {}, {"refreshed": False}, f"kept the previous model: {exc}")
+        target = np.asarray(gap.centre, dtype=float) + direction * ctx.recipe.insert_depth_m
+        approach = np.asarray(gap.centre, dtype=float) - direction * APPROACH_STANDOFF_M
+        q_app2 = juncture_q(ctx, approach, direction, current_q(ctx))
+        q_in = juncture_q(ctx, target, direction, q_app2)
+        ctx.insert_plan = {
+            "target_m": target.tolist(),
+            "approach_m": approach.tolist(),
+            "direction": direction.tolist(),
+            "q_insert": q_in.tolist(),
+        }
+        ctx.decision(
+            "insert_plan",
+            {"gap_center_m": np.asarray(gap.centre).tolist()},
+            ctx.insert_plan,
+            "CSM-located gap, nominal IK",
+        )
+        if np.max(np.abs(q_app2 - current_q(ctx))) > 1e-4:
+            await move_joints(ctx, q_app2)
+        await move_linear(ctx, flange_pose(ctx, q_in), speed_mps=ctx.settings.robot.insert_speed_mps)
+        return "inserted"

@@ -1,0 +1,53 @@
+"""locate_gap: the slot's centre, height, width and insertion direction from the front face and the spots that
+fell into the gap, each verified two ways; a doubtful gap is never inserted into."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from cellctl.context import CellContext, StateHandler
+from cellctl.faults import GapNotVerified
+from cellctl.fsm import State
+from states.laser_scan import ptu_mount
+
+
+def locate(ctx: CellContext) -> None:
+    """Locate the gap from `ctx.scan` and `ctx.corner` into `ctx.gap` (raises the gap faults)."""
+    from cellctl.vision.stack import locate_gap
+
+    t0 = time.monotonic()
+    gap = locate_gap(
+        ctx.scan.points_m,
+        ctx.corner,
+        ctx.recipe,
+        beam_origins=ptu_mount(ctx)[:3, 3],
+        finger_thickness_m=ctx.settings.tool.finger_thickness_m,
+        min_clearance_m=ctx.settings.vision.min_clearance_m,
+    )
+    ctx.vision_s += time.monotonic() - t0
+    if not gap.verified:
+        raise GapNotVerified("gap found one way only", **gap.summary())
+    ctx.gap = gap
+
+
+class LocateGap(StateHandler):
+    """Found and verified, or a RETRY fault (rescan); GapTooSmall stops the cell."""
+
+    state = State.LOCATE_GAP
+    timeout_s = 10.0
+
+    async def run(self, ctx: CellContext) -> str:
+        locate(ctx)
+        ctx.decision(
+            "gap",
+            {"points": len(ctx.scan.points_m), "corner_m": ctx.corner.point.tolist()},
+            ctx.gap.summary(),
+            "verified two ways",
+        )
+        # The next layer's gap is one group lower: the best guess for the next sampling and scan.
+        nxt = np.asarray(ctx.gap.centre, dtype=float).copy()
+        nxt[2] -= ctx.recipe.group_size_m[2]
+        ctx.scratch["target_estimate"] = nxt
+        return "gap_found"

@@ -1,0 +1,65 @@
+"""sample: observe the tool's cues at planned poses near the next target (CSM samples)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cellctl.context import CellContext, StateHandler
+from cellctl.csm.sampling import SampleStore, plan_samples
+from cellctl.fsm import State
+from states.common import current_q, move_joints, nominal_dh, sample_cues
+
+
+def target_estimate(ctx: CellContext) -> np.ndarray:
+    """The best guess of the next gap centre: the last located gap lowered, or the survey's rough gap."""
+    if "target_estimate" in ctx.scratch:
+        return np.asarray(ctx.scratch["target_estimate"], dtype=float)
+    return ctx.survey.rough_gap_center(ctx.recipe)
+
+
+class Sample(StateHandler):
+    """Visit the sampling plan's poses, lighting each cue LED in turn, and store the samples."""
+
+    state = State.SAMPLE
+    timeout_s = 180.0
+
+    async def run(self, ctx: CellContext) -> str:
+        s = ctx.settings
+        if ctx.samples is None:
+            ctx.samples = SampleStore(max_age_s=s.csm.max_sample_age_s)
+        target = target_estimate(ctx)
+        direction = ctx.survey.insertion_direction()
+        plan = plan_samples(
+            nominal_dh(ctx),
+            target,
+            direction,
+            current_q(ctx) if ctx.scratch.get("sampled_once") else self._seed(ctx, target, direction),
+            n_poses=s.csm.samples_per_target,
+            min_poses=max(3, s.csm.samples_per_target // 2),
+            standoff_m=0.12,
+            spread_m=s.csm.sample_radius_m,
+            tilt_rad=math.radians(8.0),
+            juncture_flange_m=np.asarray(s.tool.juncture_m),
+            seed=ctx.memory.cycles_total,
+        )
+        added = 0
+        for q in plan.poses:
+            await move_joints(ctx, q)
+            added += await sample_cues(ctx)
+        ctx.scratch["sampled_once"] = True
+        ctx.store.save_samples(ctx.samples.samples())
+        ctx.decision(
+            "sampled",
+            {"target_m": target.tolist(), "poses": len(plan)},
+            {"samples_added": added, "per_camera": {c: ctx.samples.count(c) for c in ctx.samples.cameras}},
+        )
+        return "sampled"
+
+    @staticmethod
+    def _seed(ctx: CellContext, target: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """A joint seed in the insertion posture's IK branch, from the home pose."""
+        from states.common import juncture_q
+
+        return juncture_q(ctx, target - 0.12 * direction, direction, np.asarray(ctx.settings.robot.home_q_rad))
