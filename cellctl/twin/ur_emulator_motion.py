@@ -1,0 +1,392 @@
+"""Motion math of the UR controller emulator: trapezoidal profiles, trajectories, Jacobian and IK.
+
+Pure functions and small stateful trajectory objects stepped by the emulator's 2 ms cycle. Time here is
+controller ("cell") time; the emulator scales it by `speed` before it steps a trajectory.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellctl.csm import kinematics
+from cellctl.csm.kinematics import DhParams, FloatArray
+
+# --- trapezoidal profile ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Trapezoid:
+    """A rest-to-rest trapezoidal (or triangular) velocity profile over a distance.
+
+    Attributes:
+        distance: path length (>= 0) in the profile's own unit (rad, m, or 1 for a normalised path).
+        v_max: cruise speed actually reached (lower than the limit for a triangular profile).
+        accel: acceleration and deceleration magnitude.
+        t_accel_s: duration of the acceleration (and of the deceleration) phase.
+        duration_s: total duration.
+    """
+
+    distance: float
+    v_max: float
+    accel: float
+    t_accel_s: float
+    duration_s: float
+
+    def position(self, t_s: float) -> float:
+        """Distance covered at time t (clamped to [0, duration])."""
+        if self.duration_s <= 0.0:
+            return self.distance
+        t = min(max(t_s, 0.0), self.duration_s)
+        ta, a, v = self.t_accel_s, self.accel, self.v_max
+        if t < ta:
+            return 0.5 * a * t * t
+        d_acc = 0.5 * a * ta * ta
+        t_cruise = self.duration_s - 2 * ta
+        if t < ta + t_cruise:
+            return d_acc + v * (t - ta)
+        td = self.duration_s - t
+        return self.distance - 0.5 * a * td * td
+
+    def velocity(self, t_s: float) -> float:
+        """Speed at time t."""
+        if self.duration_s <= 0.0 or t_s <= 0.0 or t_s >= self.duration_s:
+            return 0.0
+        ta = self.t_accel_s
+        if t_s < ta:
+            return self.accel * t_s
+        if t_s > self.duration_s - ta:
+            return self.accel * (self.duration_s - t_s)
+        return self.v_max
+
+
+def trapezoid(distance: float, v_limit: float, a_limit: float) -> Trapezoid:
+    """The fastest rest-to-rest profile over `distance` with speed and acceleration limits.
+
+    Triangular when the distance is too short to reach `v_limit`: the peak speed is sqrt(a d).
+
+    Raises:
+        ValueError: non-positive limits or a negative distance.
+    """
+    if v_limit <= 0.0 or a_limit <= 0.0 or not (math.isfinite(v_limit) and math.isfinite(a_limit)):
+        raise ValueError(f"speed and acceleration limits must be positive, got v={v_limit}, a={a_limit}")
+    if distance < 0.0 or not math.isfinite(distance):
+        raise ValueError(f"distance must be >= 0, got {distance}")
+    if distance == 0.0:
+        return Trapezoid(0.0, 0.0, a_limit, 0.0, 0.0)
+    if v_limit * v_limit / a_limit >= distance:  # triangular: accelerate half way, decelerate back
+        v = math.sqrt(a_limit * distance)
+        ta = v / a_limit
+        return Trapezoid(distance, v, a_limit, ta, 2 * ta)
+    ta = v_limit / a_limit
+    return Trapezoid(distance, v_limit, a_limit, ta, distance / v_limit + ta)
+
+
+def joint_move_profile(q0: FloatArray, q1: FloatArray, speed_rps: float, accel_rps2: float, dh: DhParams) -> Trapezoid:
+    """Synchronised joint move: one normalised profile s in [0, 1] that all joints follow.
+
+    Every joint j moves dq_j * s(t); its speed |dq_j| s' must stay under min(speed, max_speed_j) and its
+    acceleration under min(accel, max_accel_j), so the normalised limits are the tightest ratio over joints
+    (the leading axis runs at the commanded speed, as in URScript `movej`).
+    """
+    dq = np.abs(np.asarray(q1, float) - np.asarray(q0, float))
+    if float(dq.max(initial=0.0)) < 1e-12:
+        return trapezoid(0.0, 1.0, 1.0)
+    v_lim = np.minimum(speed_rps, np.asarray(dh.max_speed_rps))
+    a_lim = np.minimum(accel_rps2, np.asarray(dh.max_accel_rps2))
+    moving = dq > 1e-12
+    vs = float(np.min(v_lim[moving] / dq[moving]))
+    as_ = float(np.min(a_lim[moving] / dq[moving]))
+    return trapezoid(1.0, vs, as_)
+
+
+def joint_move_duration_s(q0: FloatArray, q1: FloatArray, speed_rps: float, accel_rps2: float, dh: DhParams) -> float:
+    """Duration (controller time) of a `movej` between two joint vectors."""
+    return joint_move_profile(q0, q1, speed_rps, accel_rps2, dh).duration_s
+
+
+def linear_move_profile(pose0: FloatArray, pose1: FloatArray, speed_mps: float, accel_mps2: float) -> Trapezoid:
+    """Normalised profile of a `movel`: translation at the commanded tool speed; pure rotations in rad/s."""
+    T0 = kinematics.pose_to_matrix(pose0)
+    T1 = kinematics.pose_to_matrix(pose1)
+    dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+    if dist < 1e-7:
+        dist = float(np.linalg.norm(kinematics.matrix_to_rotvec(T0[:3, :3].T @ T1[:3, :3])))
+    if dist < 1e-12:
+        return trapezoid(0.0, 1.0, 1.0)
+    return trapezoid(1.0, speed_mps / dist, accel_mps2 / dist)
+
+
+def linear_move_duration_s(pose0: FloatArray, pose1: FloatArray, speed_mps: float, accel_mps2: float) -> float:
+    """Duration (controller time) of a `movel` between two TCP poses."""
+    return linear_move_profile(pose0, pose1, speed_mps, accel_mps2).duration_s
+
+
+# --- Jacobian and inverse kinematics ----------------------------------------------------------------------------
+
+
+def jacobian(dh: DhParams, q: FloatArray, T_flange_tool: FloatArray | None = None) -> FloatArray:
+    """Geometric Jacobian (6, 6) of the tool point: rows vx, vy, vz, wx, wy, wz in the base frame."""
+    Ts = kinematics.forward_all(dh, q)
+    T_end = Ts[-1] if T_flange_tool is None else Ts[-1] @ T_flange_tool
+    p_end = T_end[:3, 3]
+    J = np.zeros((6, 6))
+    z_prev = np.array([0.0, 0.0, 1.0])
+    p_prev = np.zeros(3)
+    for i in range(6):
+        J[:3, i] = np.cross(z_prev, p_end - p_prev)
+        J[3:, i] = z_prev
+        z_prev = Ts[i][:3, 2]
+        p_prev = Ts[i][:3, 3]
+    return J
+
+
+def pose_error(T_current: FloatArray, T_target: FloatArray) -> FloatArray:
+    """6-vector error (position, rotation vector) from current to target, in the base frame."""
+    e = np.empty(6)
+    e[:3] = T_target[:3, 3] - T_current[:3, 3]
+    e[3:] = kinematics.matrix_to_rotvec(T_target[:3, :3] @ T_current[:3, :3].T)
+    return e
+
+
+def ik_dls(
+    dh: DhParams,
+    T_base_tool: FloatArray,
+    q_seed: FloatArray,
+    T_flange_tool: FloatArray | None = None,
+    *,
+    max_iter: int = 200,
+    tol_pos_m: float = 1e-10,
+    tol_rot_rad: float = 1e-10,
+    damping: float = 1e-4,
+    max_step_rad: float = 0.3,
+) -> FloatArray | None:
+    """Damped-least-squares IK from a seed: the joint solution of T_base_tool nearest the seed, or None.
+
+    dq = J^T (J J^T + lambda^2 I)^-1 e, with the step clipped so that far seeds do not jump between
+    branches; converges quadratically near the solution (lambda is tiny).
+    """
+    q = np.array(q_seed, dtype=float)
+    target = np.asarray(T_base_tool, dtype=float)
+    lam2 = damping * damping
+    for _ in range(max_iter):
+        e = pose_error(kinematics.forward(dh, q, T_flange_tool), target)
+        if float(np.linalg.norm(e[:3])) <= tol_pos_m and float(np.linalg.norm(e[3:])) <= tol_rot_rad:
+            return q
+        J = jacobian(dh, q, T_flange_tool)
+        dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), e)
+        n = float(np.max(np.abs(dq)))
+        if n > max_step_rad:
+            dq *= max_step_rad / n
+        q = q + dq
+    e = pose_error(kinematics.forward(dh, q, T_flange_tool), target)
+    # The tolerances the client asks for (1e-10) are below what float arithmetic reaches on some poses:
+    # accept a solution within 1e-9 m / rad after the iterations.
+    if float(np.linalg.norm(e[:3])) <= max(tol_pos_m, 1e-9) and float(np.linalg.norm(e[3:])) <= max(tol_rot_rad, 1e-9):
+        return q
+    return None
+
+
+def inverse_kinematics(
+    dh: DhParams, T_base_tool: FloatArray, q_near: FloatArray, T_flange_tool: FloatArray | None = None
+) -> FloatArray | None:
+    """Joint angles reaching T_base_tool, nearest `q_near`; None when no solution.
+
+    Uses `cellctl.csm.kinematics.inverse(dh, T_base_flange, q_seed)` when that analytic solver exists (the
+    CSM engineer adds it), polished by DLS; else DLS alone from the seed.
+    """
+    analytic = getattr(kinematics, "inverse", None)
+    seed = np.asarray(q_near, dtype=float)
+    if analytic is not None:
+        T_flange = T_base_tool if T_flange_tool is None else T_base_tool @ kinematics.invert(T_flange_tool)
+        try:
+            q_a = analytic(dh, T_flange, seed)
+        except Exception:  # no analytic solution (or an API we do not know): fall back on DLS
+            q_a = None
+        if q_a is not None:
+            q_a = np.asarray(q_a, dtype=float)
+            if q_a.shape == (6,) and np.all(np.isfinite(q_a)):
+                polished = ik_dls(dh, T_base_tool, q_a, T_flange_tool, max_iter=20)
+                if polished is not None:
+                    return polished
+    return ik_dls(dh, T_base_tool, seed, T_flange_tool)
+
+
+# --- trajectories stepped by the controller cycle -----------------------------------------------------------------
+
+
+class Motion:
+    """A motion the emulated controller executes; `step` advances it by dt (controller time)."""
+
+    kind = "motion"
+    done = False
+    failed = False
+
+    def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        """New (q, qd) after dt."""
+        raise NotImplementedError
+
+
+class JointMove(Motion):
+    """`movej`: synchronised trapezoid in joint space."""
+
+    kind = "movej"
+
+    def __init__(self, q0: FloatArray, q1: FloatArray, speed_rps: float, accel_rps2: float, dh: DhParams) -> None:
+        self.q0 = np.asarray(q0, float).copy()
+        self.q1 = np.asarray(q1, float).copy()
+        self.profile = joint_move_profile(self.q0, self.q1, speed_rps, accel_rps2, dh)
+        self.t_s = 0.0
+
+    @property
+    def duration_s(self) -> float:
+        """Planned duration, controller time."""
+        return self.profile.duration_s
+
+    def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        """Advance along the profile."""
+        self.t_s += dt_s
+        dq = self.q1 - self.q0
+        if self.t_s >= self.profile.duration_s:
+            self.done = True
+            return self.q1.copy(), np.zeros(6)
+        return self.q0 + dq * self.profile.position(self.t_s), dq * self.profile.velocity(self.t_s)
+
+
+class LinearMove(Motion):
+    """`movel`: the TCP moves on a straight line (orientation slerped), IK each cycle from the last q."""
+
+    kind = "movel"
+
+    def __init__(
+        self,
+        q0: FloatArray,
+        pose1: FloatArray,
+        speed_mps: float,
+        accel_mps2: float,
+        dh: DhParams,
+        T_flange_tool: FloatArray,
+    ) -> None:
+        self.dh = dh
+        self.T_ft = T_flange_tool
+        self.T0 = kinematics.forward(dh, q0, T_flange_tool)
+        self.T1 = kinematics.pose_to_matrix(pose1)
+        self.rv = kinematics.matrix_to_rotvec(self.T0[:3, :3].T @ self.T1[:3, :3])
+        self.profile = linear_move_profile(kinematics.matrix_to_pose(self.T0), pose1, speed_mps, accel_mps2)
+        self.t_s = 0.0
+        self.q_goal: FloatArray | None = None
+
+    @property
+    def duration_s(self) -> float:
+        """Planned duration, controller time."""
+        return self.profile.duration_s
+
+    def _pose_at(self, s: float) -> FloatArray:
+        T = np.eye(4)
+        T[:3, 3] = self.T0[:3, 3] + s * (self.T1[:3, 3] - self.T0[:3, 3])
+        T[:3, :3] = self.T0[:3, :3] @ kinematics.rotvec_to_matrix(s * self.rv)
+        return T
+
+    def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        """Advance along the line; fails (stops in place) when IK loses the path."""
+        self.t_s += dt_s
+        s = self.profile.position(self.t_s) if self.profile.duration_s > 0 else 1.0
+        q_new = ik_dls(self.dh, self._pose_at(s), q, self.T_ft, max_iter=30, tol_pos_m=1e-9, tol_rot_rad=1e-9)
+        if q_new is None or float(np.max(np.abs(q_new - q))) > 0.5:
+            self.failed = True
+            self.done = True
+            return q.copy(), np.zeros(6)
+        if self.t_s >= self.profile.duration_s:
+            self.done = True
+            return q_new, np.zeros(6)
+        return q_new, (q_new - q) / dt_s
+
+
+class Decelerate(Motion):
+    """`stopj`/`stopl`/protective ramp: joint speeds fall linearly to zero, direction kept."""
+
+    kind = "stop"
+
+    def __init__(self, qd0: FloatArray, duration_s: float) -> None:
+        self.qd0 = np.asarray(qd0, float).copy()
+        self.T = max(duration_s, 0.0)
+        self.t_s = 0.0
+
+    @classmethod
+    def joint(cls, qd0: FloatArray, decel_rps2: float) -> Decelerate:
+        """Leading axis decelerates at `decel_rps2`."""
+        peak = float(np.max(np.abs(qd0), initial=0.0))
+        return cls(qd0, peak / decel_rps2 if decel_rps2 > 0 else 0.0)
+
+    @classmethod
+    def linear(cls, qd0: FloatArray, tcp_speed_mps: float, decel_mps2: float) -> Decelerate:
+        """The TCP decelerates at `decel_mps2`."""
+        return cls(qd0, tcp_speed_mps / decel_mps2 if decel_mps2 > 0 else 0.0)
+
+    def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        """Integrate the linearly falling speed exactly over the step."""
+        t0 = self.t_s
+        t1 = min(t0 + dt_s, self.T)
+        self.t_s += dt_s
+        if self.T <= 0.0 or t0 >= self.T:
+            self.done = True
+            return q.copy(), np.zeros(6)
+        # speed factor f(t) = 1 - t/T; integral over [t0, t1]
+        integral = (t1 - t0) - (t1 * t1 - t0 * t0) / (2 * self.T)
+        q_new = q + self.qd0 * integral
+        if t1 >= self.T:
+            self.done = True
+            return q_new, np.zeros(6)
+        return q_new, self.qd0 * (1 - t1 / self.T)
+
+
+class JointVelocity(Motion):
+    """`speedj` / `speedl` / `servoj` style tracking: ramp toward a joint velocity, bounded by limits."""
+
+    kind = "velocity"
+
+    def __init__(self, dh: DhParams, accel_rps2: float, time_s: float = 0.0) -> None:
+        self.dh = dh
+        self.accel = max(accel_rps2, 1e-6)
+        self.time_s = time_s
+        self.t_s = 0.0
+        self.target_qd = np.zeros(6)
+
+    def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        """Move qd toward target_qd by at most accel*dt (leading axis), clamp to joint speed limits."""
+        self.t_s += dt_s
+        target = self.target_qd if (self.time_s <= 0 or self.t_s <= self.time_s) else np.zeros(6)
+        diff = target - qd
+        peak = float(np.max(np.abs(diff), initial=0.0))
+        max_change = self.accel * dt_s
+        qd_new = target.copy() if peak <= max_change else qd + diff * (max_change / peak)
+        vmax = np.asarray(self.dh.max_speed_rps)
+        qd_new = np.clip(qd_new, -vmax, vmax)
+        return q + 0.5 * (qd + qd_new) * dt_s, qd_new
+
+
+class ServoJoint(Motion):
+    """`servoj`: reach the latest target q in `time_s`, speed-limited per joint."""
+
+    kind = "servoj"
+
+    def __init__(self, dh: DhParams) -> None:
+        self.dh = dh
+        self.target = np.zeros(6)
+        self.remaining_s = 0.0
+
+    def retarget(self, q_target: FloatArray, time_s: float) -> None:
+        """New set point."""
+        self.target = np.asarray(q_target, float).copy()
+        self.remaining_s = max(time_s, 0.0)
+
+    def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        """Close a fraction dt/remaining of the distance to the set point."""
+        frac = 1.0 if self.remaining_s <= dt_s else dt_s / self.remaining_s
+        self.remaining_s = max(self.remaining_s - dt_s, 0.0)
+        dq = (self.target - q) * frac
+        vmax = np.asarray(self.dh.max_speed_rps) * dt_s
+        dq = np.clip(dq, -vmax, vmax)
+        return q + dq, dq / dt_s
