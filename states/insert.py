@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cellctl import faults
 from cellctl.context import CellContext, StateHandler
 from cellctl.fsm import State
 from states.calibrate_csm import build_solver
