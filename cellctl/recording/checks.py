@@ -114,7 +114,8 @@ def diff(recorded: Any, recomputed: Any, *, rtol: float = 1e-9, atol: float = 1e
     """Differences between two JSON-like values; numbers compare within tolerance, NaN equals NaN."""
     where = path or "outcome"
     if isinstance(recorded, bool) or isinstance(recomputed, bool):
-        return [] if recorded == recomputed else [f"{where}: recorded {recorded!r}, re-run {recomputed!r}"]
+        same = type(recorded) is type(recomputed) and recorded == recomputed
+        return [] if same else [f"{where}: recorded {recorded!r}, re-run {recomputed!r}"]
     if isinstance(recorded, (int, float)) and isinstance(recomputed, (int, float)):
         a, b = float(recorded), float(recomputed)
         if (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=rtol, abs_tol=atol):

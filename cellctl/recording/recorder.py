@@ -210,6 +210,7 @@ class Recorder:
         self._latched: dict[str, tuple[int, int, int, Any]] = {}
         self._tf_latest: dict[str, FrameTransform] = {}
         self._tf_seq = 0
+        self._reported_drops = 0
 
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -532,12 +533,16 @@ class Recorder:
             if now >= next_flush:
                 next_flush = now + self.flush_period_s
                 self._guard(self._periodic, now)
+        self._guard(self._report_drops)
         self._guard(self._finish_segment)
 
     def _guard(self, fn: Any, *args: Any) -> None:
         if self._error is not None:
-            if fn is self._write_item:
+            if fn == self._write_item:
                 self._drops[args[0][0]] += 1
+            elif fn == self._finish_segment:
+                with contextlib.suppress(Exception):  # best effort: a footer if the disk lets us
+                    fn()
             return
         try:
             fn(*args)
@@ -569,20 +574,24 @@ class Recorder:
         seg = self._seg
         assert seg is not None
         self._flush(seg)
-        drops = sum(self._drops.values())
-        if drops != getattr(self, "_reported_drops", 0):
-            self._reported_drops = drops
-            with self._lock:
-                seq = self._seq[tp.LOG]
-                self._seq[tp.LOG] = seq + 1
-                log_ns = max(time.time_ns(), self._last_log_ns + 1)
-                self._last_log_ns = log_ns
-            text = f"recorder dropped {drops} messages so far: {dict(self._drops)}"
-            self._write_item((tp.LOG, "log", log_ns, log_ns, seq, (3, text, "cellctl.recording", "", 0)))
+        self._report_drops()
         if now - seg.started_mono >= self.max_file_s:
             self._rotate()
         else:
             self._enforce_budget()
+
+    def _report_drops(self) -> None:
+        drops = sum(self._drops.values())
+        if drops == self._reported_drops:
+            return
+        self._reported_drops = drops
+        with self._lock:
+            seq = self._seq[tp.LOG]
+            self._seq[tp.LOG] = seq + 1
+            log_ns = max(time.time_ns(), self._last_log_ns + 1)
+            self._last_log_ns = log_ns
+        text = f"recorder dropped {drops} messages so far: {dict(self._drops)}"
+        self._write_item((tp.LOG, "log", log_ns, log_ns, seq, (3, text, "cellctl.recording", "", 0)))
 
     def _flush(self, seg: _Segment) -> None:
         if not seg.dirty:

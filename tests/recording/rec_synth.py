@@ -1,0 +1,159 @@
+"""Synthetic recordings for the recording tests: laser frames with known spots, decisions, every topic."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cellctl.recording import topics as tp
+from cellctl.recording.checks import REGISTRY, corner_outcome, error_outcome
+from cellctl.recording.recorder import Recorder, frame_ref
+
+CAMS = ("cam0", "cam1", "cam2")
+SHAPE = (256, 320)
+
+
+def spot_pair(rng: np.random.Generator, xy: tuple[float, float], amp: float = 160.0) -> tuple[np.ndarray, np.ndarray]:
+    """(on, off) mono8 frames: textured background plus sensor noise, a Gaussian spot at xy in `on` only."""
+    h, w = SHAPE
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = 70 + 25 * np.sin(xx / 9.0) * np.cos(yy / 13.0)
+    off = np.clip(base + rng.normal(0, 2.0, SHAPE), 0, 255)
+    blob = amp * np.exp(-((xx - xy[0]) ** 2 + (yy - xy[1]) ** 2) / (2 * 1.6**2))
+    on = np.clip(base + blob + rng.normal(0, 2.0, SHAPE), 0, 255)
+    return on.astype(np.uint8), off.astype(np.uint8)
+
+
+def corner_points(rng: np.random.Generator) -> np.ndarray:
+    """Spots on the front (x=0.6), side (y=-0.3) and top (z=0.324) faces near the corner, 1 mm noise."""
+    n = 15
+    front = np.c_[np.full(n, 0.6), rng.uniform(-0.3, 0.0, n), rng.uniform(0.1, 0.324, n)]
+    side = np.c_[rng.uniform(0.6, 0.9, n), np.full(n, -0.3), rng.uniform(0.1, 0.324, n)]
+    top = np.c_[rng.uniform(0.6, 0.9, n), rng.uniform(-0.3, 0.0, n), np.full(n, 0.324)]
+    return np.vstack([front, side, top]) + rng.normal(0, 0.001, (3 * n, 3))
+
+
+def _run(name: str, inputs: dict[str, Any], frames: dict[tuple[str, int], np.ndarray]) -> Any:
+    """The outcome the daemon would record: the registered function on the same inputs (or its fault)."""
+    from cellctl.recording.checks import plain, resolve
+
+    try:
+        return plain(REGISTRY[name].fn(resolve(inputs, frames)))
+    except Exception as e:
+        return error_outcome(e)
+
+
+def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2, **kw: Any) -> tuple[Path, Path]:
+    """Record `groups` synthetic cycles with every topic; returns (events, frames) paths.
+
+    Args:
+        out_dir: directory for the segment.
+        alter: name of a decision whose recorded outcome is falsified (what `--check` must catch).
+        groups: cycles to record.
+        **kw: Recorder overrides.
+    """
+    rng = np.random.default_rng(7)
+    rec = Recorder(
+        out_dir,
+        metadata={"config": {"recording": {"flush_period_s": 0.2}}, "scenario": "synthetic"},
+        flush_period_s=kw.pop("flush_period_s", 0.2),
+        queue_size=kw.pop("queue_size", 512),
+        **kw,
+    )
+    frames: dict[tuple[str, int], np.ndarray] = {}
+    rec.transforms([(tp.ROOT_FRAME, c, np.eye(4)) for c in (*CAMS, "flange", "tof")])
+    for s in ("boot", "idle", "home", "survey"):
+        rec.state(s)
+    depth = rng.integers(800, 2000, (48, 64)).astype(np.uint16)
+    rec.tof(depth, depth // 4)
+    rec.points(tp.TOF_POINTS, rng.normal(0, 1, (50, 3)))
+    rec.plc_io([1, 3, 17, 2], [6, 0, 3, 4, 0, 0])
+    rec.joints([0.0, -1.2, 1.3, -1.6, -1.57, 0.0], tcp_pose=[0.5, -0.2, 0.3, 0.0, 3.14, 0.0], digital_out=1)
+    rec.log("info", "synthetic recording")
+    for g in range(groups):
+        rec.set_context(group_index=g, cycle_id=f"c{g}")
+        rec.state("calibrate_csm")
+        rec.csm_model({c: [1.0, 0.1, 0.2, 0.3, 100.0 + g, 200.0] for c in CAMS}, residual_px={c: 0.3 for c in CAMS})
+        rec.state("laser_scan")
+        spots = []
+        for i, cam in enumerate(CAMS):
+            xy = (60.0 + 30 * i + 11.3 * g, 80.0 + 20 * g + 0.37 * i)
+            on, off = spot_pair(rng, xy)
+            t = time.time_ns()
+            s_off = rec.image(cam, off, t)
+            s_on = rec.image(cam, on, t + 1)
+            frames[(tp.camera_image(cam), s_on)] = on
+            frames[(tp.camera_image(cam), s_off)] = off
+            inputs = {
+                "camera": cam,
+                "on": frame_ref(tp.camera_image(cam), s_on),
+                "off": frame_ref(tp.camera_image(cam), s_off),
+                "params": {"min_snr": 8.0},
+            }
+            outcome = _run("laser_spot", inputs, frames)
+            if alter == "laser_spot" and g == groups - 1 and i == 1:
+                outcome = {"xy": [outcome["xy"][0] + 0.5, outcome["xy"][1]]}
+            rec.decision("laser_spot", inputs, outcome, "largest mask response")
+            if outcome.get("xy"):
+                spots.append(outcome["xy"])
+                rec.annotations(cam, [outcome["xy"]], t + 1, labels=["s0"])
+        rec.state("fit_corner")
+        pts = corner_points(rng)
+        rec.points(tp.VISION_SPOTS, pts)
+        inputs = {"points": pts}
+        outcome = _run("fit_corner", inputs, frames)
+        if alter == "fit_corner" and g == groups - 1 and "point" in outcome:
+            outcome["point"][2] += 1e-4
+        rec.decision("fit_corner", inputs, outcome, "three planes")
+        # planes and corner are drawn even while fit_corner is not available (error outcome)
+        if outcome is not None:
+            point = outcome.get("point", [0.6, -0.3, 0.324])
+            n = np.asarray(outcome.get("normals", [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]))
+            rec.scene(
+                planes={
+                    "front": ([0.6, -0.15, 0.2], [-1, 0, 0]),
+                    "side": ([0.75, -0.3, 0.2], [0, -1, 0]),
+                    "top": ([0.75, -0.15, 0.324], [0, 0, 1]),
+                },
+                corner=(point, n),
+                tool=g == 0,
+            )
+        rec.state("locate_gap")
+        rec.scene(
+            gap={"center_m": [0.6, -0.05, 0.2 - 0.12 * g], "direction": [1, 0, 0], "width_m": 0.3, "height_m": 0.04}
+        )
+        rec.decision("gap_plan", {"corner": outcome.get("point")}, {"ok": True}, "not re-runnable")
+        rec.truth(
+            {
+                "corner_m": [0.6, -0.3, 0.324],
+                "gap_center_m": [0.6, -0.05, 0.2],
+                "gap_height_m": 0.04,
+                "clearance_m": 0.01,
+                "contact": False,
+            }
+        )
+        for s in ("insert", "press", "lift", "place"):
+            rec.state(s)
+    rec.fault(
+        {"code": 62, "name": "RetriesExhausted", "severity": "stop", "message": "synthetic", "context": {"retries": 3}}
+    )
+    rec.state("fault")
+    stats = rec.close()
+    assert stats["dropped"] == 0, stats
+    ev = Path(stats["files"][0])
+    fr = Path(stats["files"][1])
+    return ev, fr
+
+
+def fit_corner_available() -> bool:
+    try:
+        from cellctl.vision.stack import fit_corner  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+__all__ = ["CAMS", "build_recording", "corner_outcome", "corner_points", "fit_corner_available", "spot_pair"]

@@ -1,0 +1,156 @@
+"""`cellctl replay`: timeline, clear errors on bad files, --check on fresh and altered recordings, --plot."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from mcap_protobuf.writer import Writer as ProtobufWriter
+from rec_synth import CAMS, build_recording, fit_corner_available
+
+from cellctl.recording import checks
+from cellctl.recording import topics as tp
+from cellctl.recording.recover import recover_command
+from cellctl.recording.replay import replay_command
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    return build_recording(tmp_path_factory.mktemp("fresh"))
+
+
+def test_timeline_lists_states_faults_decisions_in_order(fresh, capsys: pytest.CaptureFixture[str]) -> None:
+    ev, _ = fresh
+    assert replay_command(ev) == 0
+    out = capsys.readouterr().out
+    assert ": complete," in out
+    lines = [ln for ln in out.splitlines() if "s  " in ln]
+    kinds = [ln.split()[2] for ln in lines]
+    assert kinds[:4] == ["state"] * 4 and "FAULT" in kinds and "decision" in kinds
+    assert "62 RetriesExhausted (stop) in place: synthetic" in out
+    assert "laser_spot #0 [group 0]" in out
+    times = [float(ln.split()[1].rstrip("s")) for ln in lines]
+    assert times == sorted(times)
+
+
+def test_check_passes_on_a_fresh_recording(fresh, capsys: pytest.CaptureFixture[str]) -> None:
+    ev, _ = fresh
+    assert replay_command(ev, check=True) == 0
+    out = capsys.readouterr().out
+    assert out.count("laser_spot") and "check laser_spot #5 [group 1]: identical" in out
+    assert "DIFFERS" not in out
+    assert "gap_plan #" in out and "skipped (no re-run registered" in out
+
+
+def test_check_fails_when_a_spot_decision_was_altered(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _ev, fr = build_recording(tmp_path, alter="laser_spot")
+    assert replay_command(fr, check=True) == 1  # given the frames file, it finds the events beside it
+    out = capsys.readouterr().out
+    assert "check laser_spot #6 [group 1]: DIFFERS" in out
+    assert "outcome.xy[0]: recorded" in out and "delta -0.5" in out
+    assert "1 differ" in out
+
+
+@pytest.mark.skipif(not fit_corner_available(), reason="cellctl.vision.stack.fit_corner not written yet")
+def test_check_fails_when_a_corner_decision_was_altered(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ev, _ = build_recording(tmp_path, alter="fit_corner", groups=1)
+    assert replay_command(ev, check=True) == 1
+    assert "outcome.point[2]" in capsys.readouterr().out
+
+
+def test_check_registry_is_extensible(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A new re-runnable decision is one decorated function; frames arrive resolved to arrays."""
+    from cellctl.recording.recorder import Recorder, frame_ref
+
+    @checks.register("mean_level")
+    def _mean(inputs: dict) -> dict:
+        return {"mean": float(inputs["img"].mean()) * inputs["params"]["gain"]}
+
+    try:
+        with Recorder(tmp_path) as rec:
+            img = np.arange(64, dtype=np.uint8).reshape(8, 8)
+            s = rec.image("cam0", img)
+            ref = frame_ref(tp.camera_image("cam0"), s)
+            rec.decision("mean_level", {"img": ref, "params": {"gain": 2.0}}, {"mean": 63.0})
+            rec.decision("mean_level", {"img": ref, "params": {"gain": 2.0}}, {"mean": 64.0})
+            rec.decision("mean_level", {"img": frame_ref(tp.camera_image("cam0"), 99), "params": {"gain": 1}}, {})
+            ev = rec.current_files[0]  # type: ignore[index]
+        assert replay_command(ev, check=True) == 1
+        out = capsys.readouterr().out
+        assert "mean_level #0: identical" in out and "mean_level #1: DIFFERS" in out
+        assert "mean_level #2: skipped (frame /camera/cam0/image #99 not in the recording)" in out
+    finally:
+        checks.REGISTRY.pop("mean_level")
+
+
+def test_diff_compares_numbers_within_tolerance() -> None:
+    assert checks.diff({"a": [1.0, float("nan")], "b": None}, {"a": [1.0 + 1e-12, float("nan")], "b": None}) == []
+    assert checks.diff({"a": [1.0, 2.0]}, {"a": [1.0]}) == ["outcome.a: recorded 2 items, re-run 1"]
+    assert checks.diff({"xy": None}, {"xy": [1.0, 2.0]}) == ["outcome.xy: recorded None, re-run [1.0, 2.0]"]
+    assert checks.diff(True, 1) != []
+
+
+def test_plot_writes_spots_per_camera_and_scene(fresh, tmp_path: Path) -> None:
+    ev, _ = fresh
+    assert replay_command(ev, plot_dir=tmp_path) == 0
+    for g in (0, 1):
+        for cam in CAMS:
+            img = cv2.imread(str(tmp_path / f"group{g:02d}_{cam}.png"))
+            assert img is not None and img.shape == (256, 320, 3)
+            assert (img[..., 2] > 200).sum() > 20  # the red spot circle
+        scene = cv2.imread(str(tmp_path / f"group{g:02d}_scene.png"))
+        assert scene is not None and (np.abs(scene.astype(int) - 255).sum(axis=2) > 0).sum() > 500
+
+
+def test_not_mcap_empty_missing_give_exit_2_naming_the_file(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    text = tmp_path / "notes.mcap"
+    text.write_text("just text\n")
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    for p, why in ((text, "not an MCAP file"), (empty, "empty file"), (tmp_path / "nope.mcap", "no such file")):
+        assert replay_command(p) == 2
+        err = capsys.readouterr().err
+        assert str(p) in err and why in err
+        assert recover_command(p, tmp_path / "out.mcap") == 2
+        assert why in capsys.readouterr().err
+    assert not (tmp_path / "out.mcap").exists()
+
+
+def test_mcap_that_is_not_ours_gives_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f, ProtobufWriter(f) as w:
+        w.write_message("/chatter", tp.Log(message="hi"), log_time=1, publish_time=1)
+    assert replay_command(other) == 2
+    err = capsys.readouterr().err
+    assert str(other) in err and "not a cellctl recording" in err and "/chatter" in err
+
+
+def test_corrupted_file_gives_exit_2_with_offset(fresh, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _, fr = fresh
+    data = bytearray(fr.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = bytes(64)  # zero a run inside a chunk: CRC mismatch or a broken record
+    bad = tmp_path / "bad.frames.mcap"
+    bad.write_bytes(bytes(data))
+    assert replay_command(bad, check=True) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "damaged near byte" in err
+
+
+def test_decision_json_is_exact(tmp_path: Path) -> None:
+    """Floats survive the recording bit for bit, which is what lets --check demand identity."""
+    from cellctl.recording.reader import iter_messages
+    from cellctl.recording.recorder import Recorder
+
+    vals = np.random.default_rng(5).normal(size=20)
+    with Recorder(tmp_path) as rec:
+        rec.decision("x", {"v": vals}, {"v": vals[::-1]})
+        ev = rec.current_files[0]  # type: ignore[index]
+    d = next(m.decoded() for m in iter_messages(ev, topics=[tp.DECISION]))
+    assert np.array_equal(np.array(json.loads(d.inputs_json)["v"]), vals)

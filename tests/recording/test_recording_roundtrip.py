@@ -1,0 +1,227 @@
+"""Recorder: every topic written, read back and decoded; split, rotation, budget, drops, failure, log bridge."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from rec_synth import CAMS, build_recording
+
+from cellctl.faults import CornerFitFailed, RecorderFailed
+from cellctl.recording import topics as tp
+from cellctl.recording.reader import iter_messages
+from cellctl.recording.recorder import Recorder, RecorderLogHandler, quat_from_matrix
+
+DESIGN_TOPICS = {
+    tp.STATE: "cell.CellState",
+    tp.DECISION: "cell.Decision",
+    tp.FAULT: "cell.Fault",
+    tp.PLC_IO: "cell.PlcIo",
+    tp.ROBOT_JOINTS: "cell.RobotJoints",
+    tp.TF: "foxglove.FrameTransforms",
+    tp.TOF_DEPTH: "foxglove.RawImage",
+    tp.TOF_IR: "foxglove.RawImage",
+    tp.TOF_POINTS: "foxglove.PointCloud",
+    tp.CSM_MODEL: "cell.CsmModel",
+    tp.VISION_SPOTS: "foxglove.PointCloud",
+    tp.VISION_SCENE: "foxglove.SceneUpdate",
+    tp.LOG: "foxglove.Log",
+    tp.SIM_TRUTH: "cell.SimTruth",
+    **{tp.camera_image(c): "foxglove.RawImage" for c in CAMS},
+    **{tp.camera_annotations(c): "foxglove.ImageAnnotations" for c in CAMS},
+}
+
+
+def _read_indexed(path: Path) -> tuple[dict[str, str], dict[str, int], dict[str, dict[str, str]]]:
+    """Topics -> schema, message counts, metadata, via the seeking reader (needs a finished file)."""
+    with open(path, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = r.get_summary()
+        assert summary is not None and summary.statistics is not None
+        schemas = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+        counts: dict[str, int] = {}
+        for _schema, ch, _msg, decoded in r.iter_decoded_messages():
+            assert decoded is not None
+            counts[ch.topic] = counts.get(ch.topic, 0) + 1
+        meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+    return schemas, counts, meta
+
+
+def test_every_topic_is_written_split_and_decodable(tmp_path: Path) -> None:
+    ev, fr = build_recording(tmp_path)
+    ev_schemas, ev_counts, ev_meta = _read_indexed(ev)
+    fr_schemas, fr_counts, fr_meta = _read_indexed(fr)
+    both = {**ev_schemas, **fr_schemas}
+    assert both == DESIGN_TOPICS
+    assert all(tp.is_frames_topic(t) for t in fr_schemas)
+    assert not any(tp.is_frames_topic(t) for t in ev_schemas)
+    assert ev_counts[tp.camera_annotations("cam1")] == 2
+    assert fr_counts[tp.camera_image("cam0")] == 4  # on + off per group
+    for meta, role in ((ev_meta, "events"), (fr_meta, "frames")):
+        assert meta["cellctl"]["file_role"] == role
+        assert json.loads(meta["cellctl"]["config"]) == {"recording": {"flush_period_s": 0.2}}
+        assert meta["versions"]["mcap"] and meta["versions"]["cellctl"]
+
+
+def test_decoded_values_round_trip(tmp_path: Path) -> None:
+    ev, fr = build_recording(tmp_path, groups=1)
+    states = [tp.state_name(m.decoded().state) for m in iter_messages(ev, topics=[tp.STATE])]
+    assert states[:4] == ["boot", "idle", "home", "survey"] and states[-1] == "fault"
+    img = next(m.decoded() for m in iter_messages(fr, topics=[tp.TOF_DEPTH]))
+    assert (img.encoding, img.width, img.height, img.step) == ("mono16", 64, 48, 128)
+    cam = next(m.decoded() for m in iter_messages(fr, topics=[tp.camera_image("cam2")]))
+    assert (cam.encoding, cam.frame_id, len(cam.data)) == ("mono8", "cam2", 256 * 320)
+    fault = next(m.decoded() for m in iter_messages(ev, topics=[tp.FAULT]))
+    assert (fault.code, fault.name, json.loads(fault.context_json)) == (62, "RetriesExhausted", {"retries": 3})
+    scene = [m.decoded() for m in iter_messages(ev, topics=[tp.VISION_SCENE])]
+    ids = {e.id for s in scene for e in s.entities}
+    assert {"plane/front", "plane/side", "plane/top", "gap", "tool"} <= ids
+    pc = next(m.decoded() for m in iter_messages(fr, topics=[tp.VISION_SPOTS]))
+    assert np.frombuffer(pc.data, np.float32).reshape(-1, 3).shape == (45, 3)
+
+
+def test_cell_fault_objects_and_log_handler(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, flush_period_s=0.1)
+    handler = RecorderLogHandler(rec)
+    logger = logging.getLogger("cellctl.test.recording")
+    logger.addHandler(handler)
+    try:
+        logger.info("not mirrored")
+        logger.warning("mirrored %d", 42)
+    finally:
+        logger.removeHandler(handler)
+    rec.state("fit_corner")
+    rec.fault(CornerFitFailed("planes not perpendicular", perpendicularity_deg=7.5))
+    ev = Path(rec.close()["files"][0])
+    logs = [m.decoded() for m in iter_messages(ev, topics=[tp.LOG])]
+    assert [(x.message, x.level) for x in logs] == [("mirrored 42", 3)]
+    f = next(m.decoded() for m in iter_messages(ev, topics=[tp.FAULT]))
+    assert (f.code, f.severity, f.state) == (50, "retry", "fit_corner")
+
+
+def test_rotation_by_size_relatches_state_and_tf(tmp_path: Path) -> None:
+    rec = Recorder(
+        tmp_path, max_file_bytes=200_000, chunk_size_bytes=64 * 1024, flush_period_s=5.0, frames_compression="none"
+    )
+    rec.transforms([("world", "cam0", np.eye(4))])
+    rec.state("laser_scan")
+    for _ in range(12):
+        rec.image("cam0", np.zeros((200, 250), np.uint8))
+    stats = rec.close()
+    frames = sorted(p for p in stats["files"] if p.endswith(".frames.mcap"))
+    assert len(frames) >= 3
+    last_events = sorted(p for p in stats["files"] if p.endswith(".events.mcap"))[-1]
+    _schemas, counts, _ = _read_indexed(Path(last_events))
+    assert counts[tp.STATE] == 1 and counts[tp.TF] == 1  # latched copies open the new segment
+    total = sum(_read_indexed(Path(p))[1].get(tp.camera_image("cam0"), 0) for p in frames)
+    assert total == 12
+
+
+def test_rotation_by_time(tmp_path: Path) -> None:
+    # the writer checks segment age on its flush timer; 10 periods of 20 ms against a 50 ms segment limit
+    rec = Recorder(tmp_path, max_file_s=0.05, flush_period_s=0.02)
+    done = threading.Event()
+    for _ in range(200):
+        rec.log("info", "tick")
+        done.wait(0.005)
+        if len(rec.stats()["files"]) >= 4:
+            break
+    assert len(rec.close()["files"]) >= 4
+
+
+def test_disk_budget_deletes_oldest_whole_segments(tmp_path: Path) -> None:
+    stranger = tmp_path / "notes.mcap"
+    stranger.write_bytes(b"x" * 10)
+    rec = Recorder(
+        tmp_path,
+        max_file_bytes=150_000,
+        disk_budget_bytes=600_000,
+        chunk_size_bytes=32 * 1024,
+        frames_compression="none",
+    )
+    for _ in range(40):
+        rec.image("cam0", np.zeros((200, 250), np.uint8))
+    stats = rec.close()
+    assert stats["deleted"], "the budget never deleted anything"
+    left = sorted(p for p in tmp_path.iterdir() if p.name.endswith(".mcap") and p != stranger)
+    assert sum(p.stat().st_size for p in left) <= 600_000 + 150_000 + 100_000  # budget + the open segment
+    stems = {p.name.split(".")[0] for p in left}
+    for s in stems:  # never half a segment
+        assert (tmp_path / f"{s}.events.mcap").exists() and (tmp_path / f"{s}.frames.mcap").exists()
+    assert stranger.exists()
+    assert stats["files"][-1] in {str(p) for p in left}
+
+
+def test_full_queue_drops_are_counted_per_topic_and_never_block(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, queue_size=3)
+    gate = threading.Event()
+    original = rec._write_item
+
+    def slow(item: tuple) -> None:
+        gate.wait(10)
+        original(item)
+
+    rec._write_item = slow  # type: ignore[method-assign]
+    for _ in range(10):
+        rec.image("cam1", np.zeros((8, 8), np.uint8))
+    for _ in range(5):
+        rec.state("idle")
+    s = rec.stats()
+    gate.set()
+    stats = rec.close()
+    # the writer holds at most one item, the queue three: at least 11 of 15 dropped
+    assert s["dropped"] >= 11
+    assert set(s["dropped_by_topic"]) <= {tp.camera_image("cam1"), tp.STATE}
+    assert stats["written"] + stats["dropped"] == 15 + 1  # + the drop report on /log at close
+
+
+def test_writer_failure_is_reported_not_raised(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, flush_period_s=0.05)
+
+    def broken(item: tuple) -> None:
+        raise OSError(28, "No space left on device")
+
+    rec._write_item = broken  # type: ignore[method-assign]
+    rec.state("idle")
+    for _ in range(100):
+        if rec.error is not None:
+            break
+        threading.Event().wait(0.01)
+    with pytest.raises(RecorderFailed, match="No space left"):
+        rec.check()
+    rec.state("home")  # still never raises
+    assert rec.close()["dropped"] >= 1
+
+
+def test_bad_inputs_are_refused_at_the_call(tmp_path: Path) -> None:
+    with Recorder(tmp_path) as rec:
+        with pytest.raises(ValueError, match="2-D uint8 or uint16"):
+            rec.image("cam0", np.zeros((4, 4, 3), np.uint8))
+        with pytest.raises(ValueError, match="unknown cell state"):
+            rec.state("dancing")
+        with pytest.raises(ValueError, match=r"\(N, 3\)"):
+            rec.points(tp.TOF_POINTS, np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="frames_compression"):
+        Recorder(tmp_path, frames_compression="gzip")
+
+
+def test_quaternion_of_rotations() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        q *= np.sign(np.linalg.det(q))
+        x, y, z, w = quat_from_matrix(q)
+        R = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        np.testing.assert_allclose(R, q, atol=1e-9)
