@@ -1,0 +1,321 @@
+"""Scenario files for the twin: the TOML schema of DESIGN.md section 5, as frozen pydantic models.
+
+Every table forbids unknown keys and every key has a default, so an empty file is the default scenario.
+Keys beyond the DESIGN table (all optional, defaults from the BRIEF cell layout): `[cell]` (pallet, floor,
+pan/tilt mount), `cameras.position_m` / `look_at_m` / `focal_px` / `bump_camera`, `laser.beam_radius_m`,
+`tool.cue_positions_m`, `tool.press_*`, `tof.T_flange_tof` translation and `tof.focal_px`, and `layer` on faults.
+
+`load_scenario(path)` raises `ScenarioError` (a `ValueError`) whose message lists every problem, one per line,
+as `FILE: key.path: reason`.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+FAULT_KINDS = (
+    "plc_drop",
+    "rtde_drop",
+    "protective_stop",
+    "camera_timeout",
+    "laser_fail",
+    "ptu_timeout",
+    "tof_fail",
+    "power_loss",
+)
+FSM_STATES = (
+    "boot",
+    "idle",
+    "home",
+    "survey",
+    "sample",
+    "calibrate_csm",
+    "laser_scan",
+    "fit_corner",
+    "locate_gap",
+    "insert",
+    "press",
+    "lift",
+    "place",
+    "fault",
+)
+
+FaultKind = Literal[
+    "plc_drop",
+    "rtde_drop",
+    "protective_stop",
+    "camera_timeout",
+    "laser_fail",
+    "ptu_timeout",
+    "tof_fail",
+    "power_loss",
+]
+
+NonNeg = Annotated[float, Field(ge=0.0)]
+Pos = Annotated[float, Field(gt=0.0)]
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ScenarioMeta(_Model):
+    """`[scenario]`: name, RNG seed, pickable groups."""
+
+    name: str = "default"
+    seed: Annotated[int, Field(ge=0)] = 0
+    groups: Annotated[int, Field(ge=1, le=20)] = 8
+
+
+class StackSpec(_Model):
+    """`[stack]`: group slabs, gap slots and the stack's imperfections."""
+
+    group_size_m: tuple[
+        Annotated[float, Field(ge=0.3, le=2.0)],
+        Annotated[float, Field(ge=0.3, le=2.0)],
+        Annotated[float, Field(ge=0.05, le=0.5)],
+    ] = (0.90, 0.60, 0.12)
+    gap_height_m: Annotated[float, Field(ge=0.005, le=0.2)] = 0.040
+    gap_depth_m: Annotated[float, Field(ge=0.01, le=0.5)] = 0.10
+    gap_width_m: Annotated[float, Field(ge=0.02, le=1.5)] = 0.30
+    gap_offset_m: Annotated[float, Field(ge=0.0, le=1.5)] = 0.10
+    crunch: Annotated[float, Field(ge=0.0, le=0.8)] = 0.3
+    yaw_deg: Annotated[float, Field(ge=-15.0, le=15.0)] = 0.0
+    offset_m: tuple[
+        Annotated[float, Field(ge=-0.2, le=0.2)],
+        Annotated[float, Field(ge=-0.2, le=0.2)],
+    ] = (0.0, 0.0)
+    lean_m: Annotated[float, Field(ge=0.0, le=0.03)] = 0.003
+    roughness_m: Annotated[float, Field(ge=0.0, le=0.01)] = 0.002
+    edge_round_m: Annotated[float, Field(ge=0.0, le=0.03)] = 0.01
+
+    @model_validator(mode="after")
+    def _gap_fits(self) -> StackSpec:
+        width, depth, height = self.group_size_m
+        problems = []
+        if self.gap_offset_m + self.gap_width_m > width:
+            problems.append(
+                f"gap_offset_m + gap_width_m = {self.gap_offset_m + self.gap_width_m:.3f} m exceeds the front face "
+                f"width group_size_m[0] = {width:.3f} m"
+            )
+        if self.gap_depth_m >= depth:
+            problems.append(f"gap_depth_m {self.gap_depth_m} must be less than the group depth {depth}")
+        if self.gap_height_m >= height:
+            problems.append(f"gap_height_m {self.gap_height_m} must be less than the group height {height}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+
+class CameraSpec(_Model):
+    """`[cameras]`: the ceiling cameras (their poses are truth, never given to the controller)."""
+
+    count: Annotated[int, Field(ge=1, le=3)] = 3
+    resolution: tuple[Annotated[int, Field(ge=64, le=4096)], Annotated[int, Field(ge=64, le=4096)]] = (1280, 1024)
+    jitter_deg: Annotated[float, Field(ge=0.0, le=1.0)] = 0.02
+    bump_deg: Annotated[float, Field(ge=0.0, le=10.0)] = 0.0
+    bump_after_group: Annotated[int, Field(ge=-1, le=20)] = -1
+    bump_camera: Annotated[int, Field(ge=0, le=2)] = 0
+    noise_sigma: Annotated[float, Field(ge=0.0, le=20.0)] = 2.0
+    distortion_k1: Annotated[float, Field(ge=-0.5, le=0.5)] = -0.05
+    position_m: tuple[Vec3, ...] = ((-1.00, -0.45, 1.29), (-0.62, -1.34, 1.11), (0.45, -1.80, 1.35))
+    look_at_m: tuple[Vec3, ...] = ((0.66, -0.22, -0.15), (0.67, -0.21, -0.13), (0.66, -0.20, -0.16))
+    focal_px: tuple[Annotated[float, Field(ge=200.0, le=10000.0)], ...] = (1250.0, 1300.0, 1200.0)
+
+    @model_validator(mode="after")
+    def _enough_poses(self) -> CameraSpec:
+        for key in ("position_m", "look_at_m", "focal_px"):
+            if len(getattr(self, key)) < self.count:
+                raise ValueError(f"{key} has {len(getattr(self, key))} entries, cameras.count is {self.count}")
+        if self.bump_camera >= self.count:
+            raise ValueError(f"bump_camera {self.bump_camera} is not a camera (count {self.count})")
+        return self
+
+
+class LightingSpec(_Model):
+    """`[lighting]`: ambient level, frame-to-frame flicker, bag texture."""
+
+    ambient: Annotated[float, Field(ge=0.0, le=1.0)] = 0.6
+    flicker: Annotated[float, Field(ge=0.0, le=0.5)] = 0.1
+    texture: Literal["plain", "kraft", "printed"] = "printed"
+
+
+class LaserSpec(_Model):
+    """`[laser]`: the multiple pointer's grid and the spots' brightness."""
+
+    grid: tuple[Annotated[int, Field(ge=1, le=15)], Annotated[int, Field(ge=1, le=15)]] = (7, 7)
+    pitch_deg: Annotated[float, Field(gt=0.0, le=10.0)] = 1.0
+    power: Annotated[float, Field(ge=0.0, le=1.0)] = 0.8
+    beam_radius_m: Annotated[float, Field(gt=0.0, le=0.02)] = 0.0025
+
+
+class RobotSpec(_Model):
+    """`[robot]`: arm model and the sigmas of its true kinematic errors."""
+
+    model: Literal["ur5e", "ur10e", "ur16e", "ur20"] = "ur10e"
+    length_error_m: Annotated[float, Field(ge=0.0, le=0.01)] = 0.001
+    angle_error_deg: Annotated[float, Field(ge=0.0, le=1.0)] = 0.05
+
+
+_DEFAULT_CUES: tuple[Vec3, ...] = (
+    (0.09, 0.06, 0.04),
+    (-0.09, 0.06, 0.04),
+    (0.09, -0.06, 0.04),
+    (-0.09, -0.06, 0.04),
+    (0.0, 0.09, 0.16),
+    (0.0, -0.09, 0.16),
+)
+
+
+class ToolSpec(_Model):
+    """`[tool]`: finger blade, press board and cue LEDs, in the flange frame (z out of the flange)."""
+
+    finger_thickness_m: Annotated[float, Field(ge=0.002, le=0.05)] = 0.012
+    finger_width_m: Annotated[float, Field(ge=0.02, le=0.6)] = 0.20
+    finger_length_m: Annotated[float, Field(ge=0.02, le=0.5)] = 0.15
+    finger_root_z_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.10
+    cue_positions_m: tuple[Vec3, ...] = _DEFAULT_CUES
+    cue_diameter_m: Annotated[float, Field(gt=0.0, le=0.05)] = 0.008
+    press_retracted_y_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.20
+    press_extended_y_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.13
+
+    @field_validator("cue_positions_m")
+    @classmethod
+    def _six_cues(cls, v: tuple[Vec3, ...]) -> tuple[Vec3, ...]:
+        if not 1 <= len(v) <= 6:
+            raise ValueError(f"need 1..6 cue positions (LEDs on DO3..DO8), got {len(v)}")
+        return v
+
+
+class TofSpec(_Model):
+    """`[tof]`: the wrist ToF camera."""
+
+    resolution: tuple[Annotated[int, Field(ge=32, le=2048)], Annotated[int, Field(ge=32, le=2048)]] = (640, 480)
+    noise_rel: Annotated[float, Field(ge=0.0, le=0.1)] = 0.005
+    flying_pixels: Annotated[float, Field(ge=0.0, le=1.0)] = 0.02
+    focal_px: Annotated[float, Field(gt=0.0, le=5000.0)] = 525.0
+    translation_m: Vec3 = (0.0, 0.075, 0.02)
+    min_range_m: Annotated[float, Field(ge=0.0, le=1.0)] = 0.15
+    max_range_m: Annotated[float, Field(gt=0.5, le=20.0)] = 4.0
+    dropout: Annotated[float, Field(ge=0.0, le=0.5)] = 0.002
+
+
+class CellSpec(_Model):
+    """`[cell]`: fixed layout of the simulated cell (BRIEF numbers)."""
+
+    floor_z_m: float = -0.90
+    pallet_size_m: Vec3 = (0.80, 1.20, 0.144)
+    pallet_center_m: Vec2 = (0.90, 0.15)
+    corner_m: Vec2 = (0.60, -0.30)
+    ptu_mount_m: Vec3 = (0.05, -0.95, 0.95)
+    ptu_tilt_axis_height_m: Annotated[float, Field(ge=0.0, le=0.3)] = 0.06
+
+
+class FaultSpec(_Model):
+    """One `[[faults]]` entry: a fault to inject at a time or on entering a state."""
+
+    kind: FaultKind
+    at_s: Annotated[float, Field(ge=0.0)] | None = None
+    at_state: Literal[FSM_STATES] | None = None  # type: ignore[valid-type]
+    layer: Annotated[int, Field(ge=0, le=20)] | None = None
+    duration_s: Annotated[float, Field(ge=0.0, le=3600.0)] = 2.0
+
+    @model_validator(mode="after")
+    def _one_trigger(self) -> FaultSpec:
+        if (self.at_s is None) == (self.at_state is None):
+            raise ValueError("a fault needs exactly one of at_s or at_state")
+        return self
+
+
+class Scenario(_Model):
+    """A whole scenario file."""
+
+    scenario: ScenarioMeta = ScenarioMeta()
+    stack: StackSpec = StackSpec()
+    cameras: CameraSpec = CameraSpec()
+    lighting: LightingSpec = LightingSpec()
+    laser: LaserSpec = LaserSpec()
+    robot: RobotSpec = RobotSpec()
+    tool: ToolSpec = ToolSpec()
+    tof: TofSpec = TofSpec()
+    cell: CellSpec = CellSpec()
+    faults: tuple[FaultSpec, ...] = ()
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message has one `FILE: key.path: reason` line per problem."""
+
+    def __init__(self, path: str, problems: list[tuple[str, str]]) -> None:
+        self.path = path
+        self.problems = problems
+        super().__init__("\n".join(f"{path}: {key}: {reason}" for key, reason in problems))
+
+
+def _loc(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + part
+    return out or "(top level)"
+
+
+def _problems(err: ValidationError) -> list[tuple[str, str]]:
+    out = []
+    for e in err.errors():
+        # Drop pydantic's union/literal branch tags (e.g. 'float', 'literal[...]') from the path.
+        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and ("[" in p or p in {"float", "int"})))
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        elif e["type"] == "missing":
+            msg = "required key missing"
+        if "input" in e and e["type"] not in {"extra_forbidden", "missing"} and not isinstance(e["input"], dict):
+            msg = f"{msg} (got {e['input']!r})"
+        out.append((_loc(loc), msg.removeprefix("Value error, ")))
+    return out
+
+
+def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
+    """Validate an already-parsed TOML document.
+
+    Raises:
+        ScenarioError: every problem, named by key path.
+    """
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ScenarioError(source, _problems(err)) from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file.
+
+    Args:
+        path: the scenario file.
+
+    Raises:
+        ScenarioError: unreadable file, TOML syntax error, or any schema problem (all listed).
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ScenarioError(str(p), [("(file)", f"cannot read: {err.strerror or err}")]) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(str(p), [("(toml)", str(err))]) from None
+    return parse_scenario(data, str(p))
+
+
+def default_scenario() -> Scenario:
+    """The default scenario (an empty file)."""
+    return Scenario()

@@ -1,0 +1,812 @@
+"""The twin's simulated world: pallet, bag stack with gap slots, true robot and tool, lasers, device state.
+
+Geometry (BRIEF layout). The stack frame S has its origin at the stack corner on the pallet top
+(x = 0.60 + offset_x, y = -0.30 + offset_y, z = pallet top), axes u (into the stack, +x world at yaw 0),
+v (along the front face, +y world at yaw 0), w (up); yaw rotates S about the vertical through the corner.
+Group i (0 = base group, never picked; 1..N pickable) is the slab u in [du_i, du_i + depth],
+v in [dv_i, dv_i + width], w in [i h, (i + 1) h], where (du_i, dv_i) is its random lean shift. Each pickable
+group has a slot at its bottom on the front face: u in [du_i, du_i + gap_depth], v in
+[dv_i + gap_offset, dv_i + gap_offset + gap_width], w in [i h, i h + gap_height_i]. Crunch: gap_height_i falls
+linearly from the uncompressed height at the top group to (1 - crunch) times it at group 1.
+
+A slotted group is the union of four boxes (above the slot, behind it, left and right of it), so ray casts are
+slab tests against axis-aligned boxes in S: exact for rays that start outside the stack. Surface bumps
+(roughness) and rounded edges are applied to the hit as a displacement along the face normal (one
+first-order step along the ray), with the normal tilted accordingly; the judge uses the sharp boxes.
+
+All device state (joint angles, digital outputs, pan/tilt, press) is behind one lock; servers in threads set it.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cellctl.csm.kinematics import DhParams, dh_for, forward, perturbed
+from cellctl.twin.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+# Surface codes returned by `World.raycast_detailed`.
+SURF_NONE = 0
+SURF_FLOOR = 1
+SURF_PALLET = 2
+SURF_FRONT = 3
+SURF_SIDE = 4
+SURF_TOP = 5
+SURF_SLOT = 6
+SURF_BACK = 7
+SURF_TOOL = 8
+
+# Digital outputs (BRIEF robot I/O map).
+DO_LASER_SINGLE = 0
+DO_LASER_GRID = 1
+DO_PRESS = 2
+DO_CUE0 = 3
+
+_FAR = 1e9
+
+
+class RayHits(NamedTuple):
+    """Result of `World.raycast`: distance along each unit ray (inf on a miss), hit points, unit normals."""
+
+    distance_m: FloatArray
+    points: FloatArray
+    normals: FloatArray
+
+
+class RayHitsDetailed(NamedTuple):
+    """`RayHits` plus what was hit: surface code, group index (-1 if none), face coordinates (s, t) in m."""
+
+    distance_m: FloatArray
+    points: FloatArray
+    normals: FloatArray
+    surface: NDArray[np.int8]
+    group: NDArray[np.int16]
+    face_st: FloatArray
+
+
+@dataclass(frozen=True)
+class WorldState:
+    """A consistent snapshot of the device state the other servers set."""
+
+    q: tuple[float, ...]
+    digital_outputs: int
+    pan_rad: float
+    tilt_rad: float
+    press_position: float
+    picked: int
+    version: int
+
+    def do(self, index: int) -> bool:
+        """Digital output `index` on?"""
+        return bool((self.digital_outputs >> index) & 1)
+
+
+@dataclass(frozen=True)
+class GroupTruth:
+    """Ground truth of one pickable group (world frame, m)."""
+
+    index: int
+    corner_m: tuple[float, float, float]
+    normals: tuple[tuple[float, float, float], ...]  # front, side, top (outward)
+    gap_centre_m: tuple[float, float, float]  # centre of the slot's mouth on the front face
+    gap_centre_inside_m: tuple[float, float, float]  # centre of the slot volume
+    gap_height_m: float
+    gap_width_m: float
+    gap_depth_m: float
+    insertion_dir: tuple[float, float, float]  # unit, into the stack (horizontal)
+    lean_m: tuple[float, float]  # (du, dv) shift in the stack frame
+    top_z_m: float
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-able form."""
+        return {
+            "index": self.index,
+            "corner_m": list(self.corner_m),
+            "normals": [list(n) for n in self.normals],
+            "gap_centre_m": list(self.gap_centre_m),
+            "gap_centre_inside_m": list(self.gap_centre_inside_m),
+            "gap_height_m": self.gap_height_m,
+            "gap_width_m": self.gap_width_m,
+            "gap_depth_m": self.gap_depth_m,
+            "insertion_dir": list(self.insertion_dir),
+            "lean_m": list(self.lean_m),
+            "top_z_m": self.top_z_m,
+        }
+
+
+def _rz(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def ray_boxes(
+    o: FloatArray, d: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, NDArray[np.intp], FloatArray]:
+    """Nearest entry of rays into a set of axis-aligned boxes (slab test), vectorised over rays.
+
+    Args:
+        o: ray origins (N, 3). d: unit directions (N, 3). lo, hi: box corners (M, 3).
+
+    Returns:
+        t (N,) entry distance (inf on a miss; 0 when the origin is inside a box), box index (N,) (-1 on a miss),
+        entry normals (N, 3).
+    """
+    n = o.shape[0]
+    best_t = np.full(n, np.inf)
+    best_box = np.full(n, -1, dtype=np.intp)
+    if n == 0 or lo.shape[0] == 0:
+        return best_t, best_box, np.zeros((n, 3))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(d == 0.0, 1e-300, d)
+    # Per-axis 1-D arrays: reductions over a length-3 axis are slow in numpy.
+    oc = [np.ascontiguousarray(o[:, k]) for k in range(3)]
+    ic = [np.ascontiguousarray(inv[:, k]) for k in range(3)]
+    for m in range(lo.shape[0]):
+        tn = None
+        tf = None
+        for k in range(3):
+            t1 = (lo[m, k] - oc[k]) * ic[k]
+            t2 = (hi[m, k] - oc[k]) * ic[k]
+            a = np.minimum(t1, t2)
+            b = np.maximum(t1, t2, out=t1)
+            tn = a if tn is None else np.maximum(tn, a, out=tn)
+            tf = b if tf is None else np.minimum(tf, b, out=tf)
+        assert tn is not None and tf is not None
+        np.maximum(tn, 0.0, out=tn)
+        better = (tf >= tn) & (tf > 0.0) & (tn < best_t)
+        best_t[better] = tn[better]
+        best_box[better] = m
+    normals = np.zeros((n, 3))
+    idx = np.nonzero(best_box >= 0)[0]
+    if idx.size:
+        # Entry axis of the winning box: the one whose near slab distance is the largest.
+        b = best_box[idx]
+        t1 = (lo[b] - o[idx]) * inv[idx]
+        t2 = (hi[b] - o[idx]) * inv[idx]
+        axis = np.argmax(np.minimum(t1, t2), axis=1)
+        normals[idx, axis] = -np.sign(d[idx, axis])
+    return best_t, best_box, normals
+
+
+class World:
+    """The simulated cell: stack, pallet, true robot and tool, lasers, and the devices' state.
+
+    Args:
+        scenario: the validated scenario.
+        clock: cell time source in seconds (the twin passes its speed-scaled clock).
+    """
+
+    def __init__(self, scenario: Scenario, clock: Callable[[], float] = time.time) -> None:
+        self.scenario = scenario
+        self.seed = scenario.scenario.seed
+        self.clock = clock
+        self._lock = threading.RLock()
+        sc = scenario
+        st = sc.stack
+        self.n_groups = sc.scenario.groups
+        self.group_w_m, self.group_d_m, self.group_h_m = (float(v) for v in st.group_size_m)
+        self.gap_depth_m = st.gap_depth_m
+        self.gap_width_m = st.gap_width_m
+        self.gap_offset_m = st.gap_offset_m
+        self.yaw_rad = math.radians(st.yaw_deg)
+        cell = sc.cell
+        self.floor_z_m = cell.floor_z_m
+        self.pallet_top_z_m = cell.floor_z_m + cell.pallet_size_m[2]
+        px, py = cell.pallet_center_m
+        sx, sy, _sz = cell.pallet_size_m
+        self.pallet_lo = np.array([px - sx / 2, py - sy / 2, cell.floor_z_m])
+        self.pallet_hi = np.array([px + sx / 2, py + sy / 2, self.pallet_top_z_m])
+        self.R_world_stack = _rz(self.yaw_rad)
+        self.origin_stack = np.array(
+            [cell.corner_m[0] + st.offset_m[0], cell.corner_m[1] + st.offset_m[1], self.pallet_top_z_m]
+        )
+
+        # Independent random streams, so adding a feature to one never changes another.
+        ss = np.random.SeedSequence(self.seed)
+        rng_lean, rng_kin, rng_bump, rng_tex = (np.random.default_rng(s) for s in ss.spawn(4))
+        self.texture_seed = int(rng_tex.integers(0, 2**31 - 1))
+        n = self.n_groups
+        lean = rng_lean.normal(0.0, st.lean_m, size=(n + 1, 2)) if st.lean_m > 0 else np.zeros((n + 1, 2))
+        lean[0] = 0.0
+        self.lean_uv = lean
+        gh = st.gap_height_m
+        self.gap_height_m = np.zeros(n + 1)
+        for i in range(1, n + 1):
+            frac = (n - i) / (n - 1) if n > 1 else 0.0
+            self.gap_height_m[i] = gh * (1.0 - st.crunch * frac)
+        # Bump field: per group, per face kind (front, side, top), K sinusoids with wavelengths 4..30 cm.
+        K = 5
+        self.roughness_m = st.roughness_m
+        self.edge_round_m = st.edge_round_m
+        wl = rng_bump.uniform(0.04, 0.30, size=(n + 1, 3, K))
+        ang = rng_bump.uniform(0, 2 * math.pi, size=(n + 1, 3, K))
+        self._bump_k = np.stack([np.cos(ang) / wl, np.sin(ang) / wl], axis=-1) * 2 * math.pi  # rad/m
+        self._bump_phase = rng_bump.uniform(0, 2 * math.pi, size=(n + 1, 3, K))
+        w = rng_bump.uniform(0.5, 1.0, size=(n + 1, 3, K))
+        self._bump_w = w / w.sum(axis=-1, keepdims=True)
+
+        # Robot: nominal table for the controller, perturbed for the truth.
+        self.nominal_dh: DhParams = dh_for(sc.robot.model)
+        self.true_dh: DhParams = perturbed(
+            self.nominal_dh, rng_kin, sc.robot.length_error_m, math.radians(sc.robot.angle_error_deg)
+        )
+        tool = sc.tool
+        self.cue_positions_flange = np.array(tool.cue_positions_m, dtype=float)
+        self.T_flange_tof = np.eye(4)
+        self.T_flange_tof[:3, 3] = sc.tof.translation_m
+        self.tool_juncture_flange = np.array([0.0, 0.0, tool.finger_root_z_m + tool.finger_length_m])
+
+        # Device state.
+        self._q = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
+        self._do = 0
+        self._pan = 0.0
+        self._tilt = 0.0
+        self._press = 0.0
+        self._picked = 0
+        self._version = 0
+        self._listeners: list[Callable[[str], None]] = []
+        self._rebuild()
+
+    # --- state ------------------------------------------------------------------------------------------------
+
+    def snapshot(self) -> WorldState:
+        """A consistent copy of the device state."""
+        with self._lock:
+            return WorldState(
+                tuple(float(v) for v in self._q),
+                self._do,
+                self._pan,
+                self._tilt,
+                self._press,
+                self._picked,
+                self._version,
+            )
+
+    def set_joints(self, q: FloatArray) -> None:
+        """Actual joint angles of the arm, rad (set by the UR emulator)."""
+        qa = np.asarray(q, dtype=float)
+        if qa.shape != (6,):
+            raise ValueError(f"q must have 6 joint angles, got shape {qa.shape}")
+        with self._lock:
+            self._q = qa.copy()
+
+    def joints(self) -> FloatArray:
+        """Current joint angles, rad."""
+        with self._lock:
+            return self._q.copy()
+
+    def set_digital_outputs(self, bits: int) -> None:
+        """All robot digital outputs as a bit mask (DO0 single laser, DO1 grid, DO2 press, DO3..8 cues)."""
+        with self._lock:
+            self._do = int(bits) & 0xFFFF
+
+    def set_digital_output(self, index: int, value: bool) -> None:
+        """One robot digital output."""
+        if not 0 <= index < 16:
+            raise ValueError(f"digital output {index} out of range 0..15")
+        with self._lock:
+            self._do = (self._do | (1 << index)) if value else (self._do & ~(1 << index))
+
+    def digital_outputs(self) -> int:
+        """All digital outputs as a bit mask."""
+        with self._lock:
+            return self._do
+
+    def set_ptu(self, pan_rad: float, tilt_rad: float) -> None:
+        """Pan/tilt angles of the laser head, rad (set by the PTU server)."""
+        with self._lock:
+            self._pan, self._tilt = float(pan_rad), float(tilt_rad)
+
+    def ptu(self) -> tuple[float, float]:
+        """(pan_rad, tilt_rad)."""
+        with self._lock:
+            return self._pan, self._tilt
+
+    def set_press_position(self, fraction: float) -> None:
+        """Press board travel, 0 retracted .. 1 extended (the robot emulator animates it from DO2)."""
+        with self._lock:
+            self._press = min(1.0, max(0.0, float(fraction)))
+
+    def press_position(self) -> float:
+        """Press board travel, 0..1."""
+        with self._lock:
+            return self._press
+
+    def add_listener(self, fn: Callable[[str], None]) -> None:
+        """Call `fn(event)` on world events ("group_removed")."""
+        with self._lock:
+            self._listeners.append(fn)
+
+    # --- stack ------------------------------------------------------------------------------------------------
+
+    @property
+    def picked(self) -> int:
+        """Groups lifted off so far."""
+        with self._lock:
+            return self._picked
+
+    @property
+    def groups_remaining(self) -> int:
+        """Pickable groups still on the pallet."""
+        with self._lock:
+            return self.n_groups - self._picked
+
+    @property
+    def top_group(self) -> int | None:
+        """Index of the topmost pickable group (1..N), None when only the base group is left."""
+        with self._lock:
+            top = self.n_groups - self._picked
+            return top if top >= 1 else None
+
+    @property
+    def version(self) -> int:
+        """Changes whenever the stack geometry changes (renderers cache on it)."""
+        with self._lock:
+            return self._version
+
+    def remove_top_group(self) -> int:
+        """Lift the top group off the stack.
+
+        Raises:
+            ValueError: only the base group is left.
+        """
+        with self._lock:
+            top = self.n_groups - self._picked
+            if top < 1:
+                raise ValueError("no pickable group left on the pallet")
+            self._picked += 1
+            self._version += 1
+            self._rebuild()
+            listeners = list(self._listeners)
+        for fn in listeners:
+            fn("group_removed")
+        return top
+
+    def _rebuild(self) -> None:
+        """Boxes of the remaining stack in the stack frame, with per-box metadata."""
+        top = self.n_groups - self._picked
+        h, D, W = self.group_h_m, self.group_d_m, self.group_w_m
+        gd, gw, go = self.gap_depth_m, self.gap_width_m, self.gap_offset_m
+        lo: list[list[float]] = []
+        hi: list[list[float]] = []
+        grp: list[int] = []
+        for i in range(top + 1):
+            du, dv = self.lean_uv[i]
+            z0, z1 = i * h, (i + 1) * h
+            if i == 0:
+                lo.append([du, dv, z0])
+                hi.append([du + D, dv + W, z1])
+                grp.append(i)
+                continue
+            zg = z0 + self.gap_height_m[i]
+            for b_lo, b_hi in (
+                ([du, dv, zg], [du + D, dv + W, z1]),  # above the slot
+                ([du + gd, dv, z0], [du + D, dv + W, zg]),  # behind it
+                ([du, dv, z0], [du + gd, dv + go, zg]),  # left of it (corner side)
+                ([du, dv + go + gw, z0], [du + gd, dv + W, zg]),  # right of it
+            ):
+                if b_hi[1] - b_lo[1] > 1e-9:
+                    lo.append(b_lo)
+                    hi.append(b_hi)
+                    grp.append(i)
+        self._box_lo = np.array(lo)
+        self._box_hi = np.array(hi)
+        self._box_group = np.array(grp, dtype=np.int16)
+        self._stack_top_local = (top + 1) * h
+        self._n_levels = top + 1
+        # Group bounding boxes, for a cheap first test.
+        glo, ghi = [], []
+        for i in range(top + 1):
+            du, dv = self.lean_uv[i]
+            glo.append([du, dv, i * h])
+            ghi.append([du + D, dv + W, (i + 1) * h])
+        self._grp_lo = np.array(glo)
+        self._grp_hi = np.array(ghi)
+
+    def stack_boxes_local(self) -> tuple[FloatArray, FloatArray, NDArray[np.int16]]:
+        """(lo (M, 3), hi (M, 3), group (M,)) of the solid boxes in the stack frame (copies)."""
+        with self._lock:
+            return self._box_lo.copy(), self._box_hi.copy(), self._box_group.copy()
+
+    def to_stack(self, pts_world: FloatArray) -> FloatArray:
+        """World points (N, 3) in the stack frame."""
+        return (np.asarray(pts_world, dtype=float) - self.origin_stack) @ self.R_world_stack
+
+    def from_stack(self, pts_stack: FloatArray) -> FloatArray:
+        """Stack-frame points (N, 3) in the world frame."""
+        return np.asarray(pts_stack, dtype=float) @ self.R_world_stack.T + self.origin_stack
+
+    def stack_top_z(self) -> float:
+        """World z of the current stack top (flat; without bumps)."""
+        with self._lock:
+            return self.pallet_top_z_m + self._stack_top_local
+
+    # --- truth ------------------------------------------------------------------------------------------------
+
+    def group_truth(self, index: int) -> GroupTruth:
+        """Ground truth of pickable group `index` (1..N), whether or not it is still on the stack.
+
+        Raises:
+            ValueError: index outside 1..N.
+        """
+        if not 1 <= index <= self.n_groups:
+            raise ValueError(f"group index {index} outside 1..{self.n_groups}")
+        h = self.group_h_m
+        du, dv = self.lean_uv[index]
+        gh = float(self.gap_height_m[index])
+        z0 = index * h
+        R = self.R_world_stack
+        corner = self.from_stack(np.array([[du, dv, (index + 1) * h]]))[0]
+        mouth = self.from_stack(np.array([[du, dv + self.gap_offset_m + self.gap_width_m / 2, z0 + gh / 2]]))[0]
+        inside = self.from_stack(
+            np.array([[du + self.gap_depth_m / 2, dv + self.gap_offset_m + self.gap_width_m / 2, z0 + gh / 2]])
+        )[0]
+        normals = (tuple(-R[:, 0]), tuple(-R[:, 1]), (0.0, 0.0, 1.0))
+        return GroupTruth(
+            index=index,
+            corner_m=tuple(float(v) for v in corner),
+            normals=tuple(tuple(float(v) for v in n) for n in normals),
+            gap_centre_m=tuple(float(v) for v in mouth),
+            gap_centre_inside_m=tuple(float(v) for v in inside),
+            gap_height_m=gh,
+            gap_width_m=self.gap_width_m,
+            gap_depth_m=self.gap_depth_m,
+            insertion_dir=tuple(float(v) for v in R[:, 0]),
+            lean_m=(float(du), float(dv)),
+            top_z_m=float(self.pallet_top_z_m + (index + 1) * h),
+        )  # type: ignore[arg-type]
+
+    def truth_dict(self) -> dict[str, object]:
+        """JSON-able ground truth of the whole cell (for `/sim/truth` and report.json)."""
+        with self._lock:
+            picked = self._picked
+            q = self._q.copy()
+        T = self.T_base_flange_true(q)
+        return {
+            "seed": self.seed,
+            "scenario": self.scenario.scenario.name,
+            "groups": self.n_groups,
+            "picked": picked,
+            "top_group": self.top_group,
+            "stack_yaw_rad": self.yaw_rad,
+            "stack_origin_m": self.origin_stack.tolist(),
+            "stack_top_z_m": self.stack_top_z(),
+            "group_truth": [self.group_truth(i).as_dict() for i in range(1, self.n_groups + 1)],
+            "robot": {
+                "model": self.nominal_dh.model,
+                "true_dh": {
+                    "a_m": list(self.true_dh.a_m),
+                    "d_m": list(self.true_dh.d_m),
+                    "alpha_rad": list(self.true_dh.alpha_rad),
+                    "theta_offset_rad": list(self.true_dh.theta_offset_rad),
+                },
+                "q_rad": q.tolist(),
+                "T_base_flange_true": T.tolist(),
+                "juncture_true_m": (T[:3, :3] @ self.tool_juncture_flange + T[:3, 3]).tolist(),
+            },
+        }
+
+    # --- robot and tool ---------------------------------------------------------------------------------------
+
+    def T_base_flange_true(self, q: FloatArray | None = None) -> FloatArray:
+        """True flange pose for joint angles q (default: current), 4x4."""
+        return forward(self.true_dh, self.joints() if q is None else np.asarray(q, dtype=float))
+
+    def T_base_flange_nominal(self, q: FloatArray | None = None) -> FloatArray:
+        """Flange pose the controller reports (nominal DH) for q, 4x4."""
+        return forward(self.nominal_dh, self.joints() if q is None else np.asarray(q, dtype=float))
+
+    def cue_positions_true(self, q: FloatArray | None = None) -> FloatArray:
+        """True world positions of the tool cues (C, 3) for q (default: current)."""
+        T = self.T_base_flange_true(q)
+        return self.cue_positions_flange @ T[:3, :3].T + T[:3, 3]
+
+    def tool_boxes_flange(self, press_position: float | None = None) -> list[tuple[str, FloatArray, FloatArray]]:
+        """Tool parts as boxes in the flange frame: (name, lo (3,), hi (3,)): bracket, blade, press board."""
+        tool = self.scenario.tool
+        p = self.press_position() if press_position is None else press_position
+        z0 = tool.finger_root_z_m
+        half_w, half_t = tool.finger_width_m / 2, tool.finger_thickness_m / 2
+        y_board = tool.press_retracted_y_m + p * (tool.press_extended_y_m - tool.press_retracted_y_m)
+        return [
+            ("bracket", np.array([-0.10, -0.05, 0.0]), np.array([0.10, 0.05, z0])),
+            ("blade", np.array([-half_w, -half_t, z0]), np.array([half_w, half_t, z0 + tool.finger_length_m])),
+            ("column_l", np.array([-0.10, 0.05, z0]), np.array([-0.085, tool.press_retracted_y_m + 0.01, z0 + 0.03])),
+            ("column_r", np.array([0.085, 0.05, z0]), np.array([0.10, tool.press_retracted_y_m + 0.01, z0 + 0.03])),
+            ("press", np.array([-0.10, y_board, z0]), np.array([0.10, y_board + 0.01, z0 + tool.finger_length_m])),
+        ]
+
+    def raycast_tool(
+        self, origins: FloatArray, dirs: FloatArray, q: FloatArray | None = None, press_position: float | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """Rays against the tool's boxes (true pose): distance (N,) (inf on a miss), world normals (N, 3)."""
+        T = self.T_base_flange_true(q)
+        R, t = T[:3, :3], T[:3, 3]
+        o_f = (np.asarray(origins, dtype=float) - t) @ R
+        d_f = np.asarray(dirs, dtype=float) @ R
+        parts = self.tool_boxes_flange(press_position)
+        lo = np.array([p[1] for p in parts])
+        hi = np.array([p[2] for p in parts])
+        dist, _, n_f = ray_boxes(o_f, d_f, lo, hi)
+        return dist, n_f @ R.T
+
+    # --- lasers -----------------------------------------------------------------------------------------------
+
+    def laser_head(self, pan_rad: float | None = None, tilt_rad: float | None = None) -> FloatArray:
+        """T_world_head (4x4): at the tilt axis, x along the beam at zero grid angle, z up at zero tilt."""
+        if pan_rad is None or tilt_rad is None:
+            pan_rad, tilt_rad = self.ptu()
+        cell = self.scenario.cell
+        cp, sp = math.cos(pan_rad), math.sin(pan_rad)
+        ct, st = math.cos(tilt_rad), math.sin(tilt_rad)
+        Rz = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
+        Ry = np.array([[ct, 0.0, -st], [0.0, 1.0, 0.0], [st, 0.0, ct]])  # positive tilt raises the beam
+        T = np.eye(4)
+        T[:3, :3] = Rz @ Ry
+        T[:3, 3] = np.array(cell.ptu_mount_m) + np.array([0.0, 0.0, cell.ptu_tilt_axis_height_m])
+        return T
+
+    def laser_beams(self, state: WorldState | None = None, which: str = "on") -> tuple[FloatArray, FloatArray]:
+        """Beams of the lasers (origins (B, 3), unit directions (B, 3)), world frame.
+
+        Args:
+            state: device snapshot (default: now).
+            which: "on" (lasers whose DO bit is set), "single", "grid" or "all".
+        """
+        s = self.snapshot() if state is None else state
+        T = self.laser_head(s.pan_rad, s.tilt_rad)
+        R, c = T[:3, :3], T[:3, 3]
+        want_single = which in ("single", "all") or (which == "on" and s.do(DO_LASER_SINGLE))
+        want_grid = which in ("grid", "all") or (which == "on" and s.do(DO_LASER_GRID))
+        origins, dirs = [], []
+        if want_single:
+            origins.append((R @ np.array([0.03, 0.0, 0.025]) + c)[None])
+            dirs.append(R[:, 0][None])
+        if want_grid:
+            gx, gy = self.scenario.laser.grid
+            pitch = math.radians(self.scenario.laser.pitch_deg)
+            a = (np.arange(gx) - (gx - 1) / 2) * pitch
+            b = (np.arange(gy) - (gy - 1) / 2) * pitch
+            A, B = np.meshgrid(a, b)
+            A, B = A.ravel(), B.ravel()
+            d_h = np.stack([np.cos(B) * np.cos(A), np.cos(B) * np.sin(A), np.sin(B)], axis=1)
+            dirs.append(d_h @ R.T)
+            origins.append(np.repeat((R @ np.array([0.03, 0.0, -0.025]) + c)[None], len(A), axis=0))
+        if not dirs:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        return np.concatenate(origins), np.concatenate(dirs)
+
+    def laser_hits(self, state: WorldState | None = None, which: str = "on") -> RayHitsDetailed:
+        """Where the laser beams land (stack, pallet, floor or tool)."""
+        s = self.snapshot() if state is None else state
+        o, d = self.laser_beams(s, which)
+        return self.raycast_detailed(o, d, include_tool=True, state=s)
+
+    # --- ray casting ------------------------------------------------------------------------------------------
+
+    def raycast(self, origins: FloatArray, dirs: FloatArray, include_tool: bool = False) -> RayHits:
+        """Cast rays against the world (stack with slots, bumps and rounded edges, pallet, floor, optional tool).
+
+        Args:
+            origins: (N, 3) world points outside the stack. dirs: (N, 3) directions (normalised here).
+            include_tool: also hit the tool at its true pose.
+        """
+        r = self.raycast_detailed(origins, dirs, include_tool=include_tool)
+        return RayHits(r.distance_m, r.points, r.normals)
+
+    def raycast_detailed(
+        self,
+        origins: FloatArray,
+        dirs: FloatArray,
+        include_tool: bool = False,
+        state: WorldState | None = None,
+        surface_detail: bool = True,
+    ) -> RayHitsDetailed:
+        """`raycast` with what was hit: surface code, group index and face coordinates (s, t)."""
+        o = np.atleast_2d(np.asarray(origins, dtype=float))
+        d = np.atleast_2d(np.asarray(dirs, dtype=float))
+        if o.shape != d.shape or o.shape[1] != 3:
+            raise ValueError(f"origins {o.shape} and dirs {d.shape} must both be (N, 3)")
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        n = o.shape[0]
+        with self._lock:
+            box_lo, box_hi, box_grp = self._box_lo, self._box_hi, self._box_group
+            grp_lo, grp_hi = self._grp_lo, self._grp_hi
+            s = self.snapshot() if state is None else state
+        R, c = self.R_world_stack, self.origin_stack
+        o_s = (o - c) @ R
+        d_s = d @ R
+
+        # Stack: test group bounding boxes first, then that group's boxes on the rays that hit it.
+        t_stack = np.full(n, np.inf)
+        b_stack = np.full(n, -1, dtype=np.intp)
+        n_stack = np.zeros((n, 3))
+        tg, _, _ = ray_boxes(o_s, d_s, np.array([grp_lo.min(axis=0)]), np.array([grp_hi.max(axis=0)]))
+        cand = np.nonzero(np.isfinite(tg))[0]
+        if cand.size:
+            oc, dc = o_s[cand], d_s[cand]
+            for g in range(grp_lo.shape[0]):
+                tgg, _, _ = ray_boxes(oc, dc, grp_lo[g : g + 1], grp_hi[g : g + 1])
+                sub = np.nonzero(np.isfinite(tgg) & (tgg < t_stack[cand]))[0]
+                if not sub.size:
+                    continue
+                sel = np.nonzero(box_grp == g)[0]
+                t, b, nn = ray_boxes(oc[sub], dc[sub], box_lo[sel], box_hi[sel])
+                rows = cand[sub]
+                better = t < t_stack[rows]
+                rb = rows[better]
+                t_stack[rb] = t[better]
+                b_stack[rb] = sel[b[better]]
+                n_stack[rb] = nn[better]
+
+        # Pallet (world axis-aligned) and floor.
+        t_pal, _, n_pal = ray_boxes(o, d, self.pallet_lo[None], self.pallet_hi[None])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_floor = np.where(d[:, 2] < 0, (self.floor_z_m - o[:, 2]) / d[:, 2], np.inf)
+        t_floor = np.where(t_floor > 0, t_floor, np.inf)
+
+        dist = np.full(n, np.inf)
+        normals = np.zeros((n, 3))
+        surface = np.zeros(n, dtype=np.int8)
+        group = np.full(n, -1, dtype=np.int16)
+        face_st = np.zeros((n, 2))
+
+        m = t_floor < dist
+        dist[m] = t_floor[m]
+        normals[m] = (0.0, 0.0, 1.0)
+        surface[m] = SURF_FLOOR
+        m = t_pal < dist
+        dist[m] = t_pal[m]
+        normals[m] = n_pal[m]
+        surface[m] = SURF_PALLET
+        ms = t_stack < dist
+        idx = np.nonzero(ms)[0]
+        if idx.size:
+            dist_s, n_loc, surf, grp, st = self._stack_surface(
+                o_s[idx], d_s[idx], t_stack[idx], b_stack[idx], n_stack[idx], box_grp, surface_detail
+            )
+            dist[idx] = dist_s
+            normals[idx] = n_loc @ R.T
+            surface[idx] = surf
+            group[idx] = grp
+            face_st[idx] = st
+        if include_tool:
+            t_tool, n_tool = self.raycast_tool(o, d, np.array(s.q), s.press_position)
+            m = t_tool < dist
+            dist[m] = t_tool[m]
+            normals[m] = n_tool[m]
+            surface[m] = SURF_TOOL
+            group[m] = -1
+        points = o + d * np.where(np.isfinite(dist), dist, 0.0)[:, None]
+        points[~np.isfinite(dist)] = np.nan
+        return RayHitsDetailed(dist, points, normals, surface, group, face_st)
+
+    def _bump(self, grp: NDArray[np.int16], face: NDArray[np.intp], st: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Bump height (m, outward) and its gradient (d/ds, d/dt) at face coordinates."""
+        k = self._bump_k[grp, face]  # (N, K, 2)
+        ph = self._bump_phase[grp, face]
+        w = self._bump_w[grp, face]
+        arg = k[..., 0] * st[:, 0:1] + k[..., 1] * st[:, 1:2] + ph
+        a = self.roughness_m
+        h = a * np.sum(w * np.sin(arg), axis=1)
+        cw = a * w * np.cos(arg)
+        grad = np.stack([np.sum(cw * k[..., 0], axis=1), np.sum(cw * k[..., 1], axis=1)], axis=1)
+        return h, grad
+
+    def _stack_surface(
+        self,
+        o_s: FloatArray,
+        d_s: FloatArray,
+        t: FloatArray,
+        box: NDArray[np.intp],
+        n_loc: FloatArray,
+        box_grp: NDArray[np.int16],
+        detail: bool,
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.int8], NDArray[np.int16], FloatArray]:
+        """Classify stack hits, apply bumps and rounded edges; returns distance, normal, surface, group, (s, t)."""
+        p = o_s + d_s * t[:, None]
+        g = box_grp[box].astype(np.int16)
+        du = self.lean_uv[g, 0]
+        dv = self.lean_uv[g, 1]
+        h = self.group_h_m
+        z0 = g * h
+        z1 = z0 + h
+        gh = self.gap_height_m[g]
+        u_rel = p[:, 0] - du
+        v_rel = p[:, 1] - dv
+        go, gw = self.gap_offset_m, self.gap_width_m
+        eps = 1e-7
+        nu, nv, nw = n_loc[:, 0], n_loc[:, 1], n_loc[:, 2]
+        front = (nu < -0.5) & (np.abs(u_rel) < eps * 10 + 1e-9)
+        side = (nv < -0.5) & (np.abs(v_rel) < 1e-8)
+        top = nw > 0.5
+        # The top of group g is the floor of group g+1's slot where that slot is.
+        top_g = self._n_levels - 1
+        above = np.minimum(g + 1, self.n_groups)
+        in_next_slot = (
+            top
+            & (g < top_g)
+            & (p[:, 0] - self.lean_uv[above, 0] < self.gap_depth_m)
+            & (p[:, 1] - self.lean_uv[above, 1] > go)
+            & (p[:, 1] - self.lean_uv[above, 1] < go + gw)
+        )
+        surf = np.full(p.shape[0], SURF_BACK, dtype=np.int8)
+        surf[front] = SURF_FRONT
+        surf[side] = SURF_SIDE
+        surf[top & ~in_next_slot] = SURF_TOP
+        slot = ~(front | side | top) & ~((nu > 0.5) | ((nv > 0.5) & (v_rel > self.group_w_m - 1e-6)))
+        slot |= in_next_slot
+        surf[slot & ~front & ~side] = SURF_SLOT
+        st = np.zeros((p.shape[0], 2))
+        st[front] = np.stack([v_rel[front], p[front, 2]], axis=1)
+        st[side] = np.stack([u_rel[side], p[side, 2]], axis=1)
+        tm = surf == SURF_TOP
+        st[tm] = np.stack([u_rel[tm], v_rel[tm]], axis=1)
+        sl = surf == SURF_SLOT
+        st[sl] = np.stack([p[sl, 1] - dv[sl], p[sl, 2] + p[sl, 0]], axis=1)
+        if not detail or (self.roughness_m <= 0 and self.edge_round_m <= 0):
+            return t, n_loc, surf, g, st
+
+        n_out = n_loc.copy()
+        disp = np.zeros(p.shape[0])  # inward displacement along -normal, m
+        r = self.edge_round_m
+        for code, fidx in ((SURF_FRONT, 0), (SURF_SIDE, 1), (SURF_TOP, 2)):
+            m = np.nonzero(surf == code)[0]
+            if not m.size:
+                continue
+            gm = g[m]
+            hb, grad = self._bump(gm, np.full(m.size, fidx), st[m])
+            # Tangent axes of the face coordinates (s, t) in the stack frame.
+            if code == SURF_FRONT:
+                ts, tt, nf = np.array([0, 1.0, 0]), np.array([0, 0, 1.0]), np.array([-1.0, 0, 0])
+            elif code == SURF_SIDE:
+                ts, tt, nf = np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), np.array([0, -1.0, 0])
+            else:
+                ts, tt, nf = np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])
+            nb = nf[None] - grad[:, 0:1] * ts[None] - grad[:, 1:2] * tt[None]
+            disp[m] -= hb  # bumps stick out
+            if r > 0:
+                # Distances to the face's convex edges and the outward normal of the face across each edge.
+                rr = r * (1.0 + 0.3 * hb / max(self.roughness_m, 1e-9))  # frayed: radius varies with the bumps
+                edges: list[tuple[FloatArray, FloatArray]] = []
+                um, vm, wm = u_rel[m], v_rel[m], p[m, 2]
+                z0m, z1m, ghm = z0[m], z1[m], gh[m]
+                if code == SURF_FRONT:
+                    in_slot_v = (vm > go) & (vm < go + gw) & (gm > 0)
+                    bottom = np.where(in_slot_v, wm - (z0m + ghm), wm - z0m)
+                    edges.append((vm, np.array([0, -1.0, 0])))
+                    edges.append((z1m - wm, np.array([0, 0, 1.0])))
+                    edges.append((bottom, np.array([0, 0, -1.0])))
+                    below_ceiling = (wm < z0m + ghm) & (gm > 0)
+                    edges.append((np.where(below_ceiling & (vm <= go), go - vm, 1.0), np.array([0, 1.0, 0])))
+                    edges.append((np.where(below_ceiling & (vm >= go + gw), vm - go - gw, 1.0), np.array([0, -1.0, 0])))
+                elif code == SURF_SIDE:
+                    edges.append((um, np.array([-1.0, 0, 0])))
+                    edges.append((z1m - wm, np.array([0, 0, 1.0])))
+                    edges.append((wm - z0m, np.array([0, 0, -1.0])))
+                else:
+                    edges.append((um, np.array([-1.0, 0, 0])))
+                    edges.append((vm, np.array([0, -1.0, 0])))
+                a2 = np.zeros(m.size)
+                n_edge = np.zeros((m.size, 3))
+                for s_k, n_k in edges:
+                    a_k = np.clip(rr - s_k, 0.0, None)
+                    a2 += a_k**2
+                    n_edge += (a_k / rr)[:, None] * n_k[None]
+                a2 = np.minimum(a2, rr**2)
+                disp[m] += rr - np.sqrt(rr**2 - a2)
+                nb = nb * (np.sqrt(rr**2 - a2) / rr)[:, None] + n_edge
+            n_out[m] = nb / np.linalg.norm(nb, axis=1, keepdims=True)
+        cos_inc = np.abs(np.sum(d_s * n_loc, axis=1))
+        dt = disp / np.maximum(cos_inc, 0.2)
+        dt = np.clip(dt, -3 * max(self.roughness_m, 1e-4), 3 * max(r, 1e-4))
+        return np.maximum(t + dt, 0.0), n_out, surf, g, st
