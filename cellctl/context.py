@@ -98,6 +98,8 @@ class CellContext:
         self.scan_shift = 0
         self.retries.clear()
         logs.bind_context(group=self.group_index, cycle_id=self.cycle_id)
+        if self.recorder is not None:
+            self.recorder.set_context(group_index=self.group_index, cycle_id=self.cycle_id)
 
     def decision(self, name: str, inputs: dict[str, Any], outcome: dict[str, Any], reason: str = "") -> None:
         """Record a decision (what, from which inputs, why) to MCAP and the log."""

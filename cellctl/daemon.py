@@ -366,13 +366,9 @@ class Daemon:
         self._write_outputs()
 
     def _record_fault(self, fault: CellFault, state: State, retried: bool) -> None:
-        entry = {
-            **fault.to_dict(),
-            "state": state.label,
-            "retried": retried,
-            "group": self.ctx.group_index,
-            "t_s": time.time(),
-        }
+        entry = fault.to_dict()
+        entry["context"] = {**entry["context"], "retried": retried, "group": self.ctx.group_index}
+        entry.update(state=state.label, retried=retried, group=self.ctx.group_index, t_s=time.time())
         self.fault_history.append(entry)
         if self.recorder is not None:
             self.recorder.fault(entry)

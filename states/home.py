@@ -38,4 +38,5 @@ class Home(StateHandler):
                 "cycle stop or empty pallet",
             )
             return "parked"
+        ctx.new_cycle()
         return "homed"

@@ -1,0 +1,291 @@
+"""`cellctl sim`: the twin and the production daemon as two processes on loopback, one simulated pallet.
+
+The twin (`cellctl twin`) plays every device over its real protocol; the daemon (`cellctl run`) gets
+`config/sim.toml` with the endpoints the twin printed. This process is the operator: it presses START on the
+simulated PLC panel, CYCLE STOP after `--layers` groups, RESET after an injected fault has passed, and at the
+end asks the twin for its ground truth and judge log, reads the daemon's decisions back from its MCAP events
+file, and writes `report.json` (DESIGN.md section 5).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from cellctl.fsm import State
+
+REPO_CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.toml"
+STARTUP_TIMEOUT_S = 120.0
+
+
+class SimError(RuntimeError):
+    """The simulation could not be run (twin or daemon did not start, bad scenario)."""
+
+
+def _read_endpoints(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
+    """The twin's one JSON line with its endpoints."""
+    import selectors
+
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SimError(f"the twin exited with code {proc.returncode} before it was ready")
+        if sel.select(timeout=0.5):
+            line = proc.stdout.readline()
+            if not line:
+                continue
+            try:
+                return dict(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # not the endpoints line
+    raise SimError(f"the twin did not report its endpoints within {timeout_s} s")
+
+
+def derive_config(base: Path, endpoints: dict[str, Any], out: Path) -> Path:
+    """The daemon's config: `base` with the twin's endpoints and the run's own state and recording dirs."""
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(base.read_text(encoding="utf-8"))
+    cell = data.setdefault("cell", {})
+    if cell.get("recipes_dir"):
+        rd = Path(cell["recipes_dir"])
+        cell["recipes_dir"] = str(rd if rd.is_absolute() else (base.parent / rd).resolve())
+    cell["state_dir"] = str((out / "state").resolve())
+    data.setdefault("recording", {})["dir"] = str((out / "mcap").resolve())
+    robot = data.setdefault("robot", {})
+    robot["host"] = endpoints["robot"]["host"]
+    plc = data.setdefault("plc", {})
+    plc["host"], plc["port"] = endpoints["plc"]["host"], int(endpoints["plc"]["port"])
+    data.setdefault("ptu", {})["port"] = endpoints["ptu"]["device"]
+    fh, fp = endpoints["frames"]["host"], int(endpoints["frames"]["port"])
+    for cam in data.get("cameras", []):
+        cam["host"], cam["port"] = fh, fp
+    tof = data.setdefault("tof", {})
+    tof["host"], tof["port"] = fh, fp
+    path = out / "config.toml"
+    path.write_text(tomli_w.dumps(data), encoding="utf-8")
+    return path
+
+
+class TwinControl:
+    """The operator's side channel to the twin (sim only): panel buttons, status and ground truth."""
+
+    def __init__(self, host: str, port: int) -> None:
+        import socket
+
+        self._sock = socket.create_connection((host, port), timeout=10.0)
+
+    def request(self, header: dict[str, Any]) -> dict[str, Any]:
+        """One request/reply on the frame server's protocol."""
+        from cellctl.twin.frames import encode_message
+
+        self._sock.sendall(encode_message(header))
+        raw = self._recv(4)
+        n = int.from_bytes(raw, "big")
+        reply = dict(json.loads(self._recv(n)))
+        extra = int(reply.get("payload_bytes", 0) or 0)
+        if extra:
+            self._recv(extra)
+        if not reply.get("ok", False):
+            raise SimError(f"twin refused {header.get('op')}: {reply.get('error')}")
+        return reply
+
+    def _recv(self, n: int) -> bytes:
+        buf = bytearray()
+        while len(buf) < n:
+            chunk = self._sock.recv(n - len(buf))
+            if not chunk:
+                raise SimError("the twin closed the control connection")
+            buf += chunk
+        return bytes(buf)
+
+    def panel(self, action: str) -> dict[str, Any]:
+        """Press a button on the simulated PLC's operator panel."""
+        return self.request({"op": "control", "action": action})
+
+    def status(self) -> dict[str, Any]:
+        """What the simulated PLC sees of the cell (state, fault, groups delivered, ...)."""
+        return self.request({"op": "control", "action": "status"})["status"]
+
+    def truth(self) -> dict[str, Any]:
+        """Ground truth and judge log."""
+        return dict(self.request({"op": "truth"})["truth"])
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self._sock.close()
+
+
+def _stop(proc: subprocess.Popen[Any] | None, timeout_s: float = 20.0) -> None:
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=5.0)
+
+
+def run_pallet(
+    scenario: Path,
+    out: Path,
+    *,
+    layers: int | None = None,
+    speed: float = 1.0,
+    config: Path | None = None,
+    max_resets: int = 3,
+    timeout_s: float | None = None,
+    on_status: Any = None,
+) -> dict[str, Any]:
+    """Run one simulated pallet and return the report (also written to `out/report.json`).
+
+    Args:
+        scenario: scenario TOML.
+        out: output directory.
+        layers: stop after this many groups (cycle stop), None for the whole pallet.
+        speed: twin time scale.
+        config: daemon config (default `config/sim.toml`).
+        max_resets: operator resets after faults before the run is given up.
+        timeout_s: wall-time limit of the run (default from the number of groups and the speed).
+        on_status: optional callable(status dict, TwinControl) called on every poll (tests drive the panel).
+
+    Raises:
+        SimError: the twin or the daemon did not start.
+        ScenarioError: the scenario file is invalid.
+    """
+    from cellctl.twin.scenario import load_scenario
+
+    scen = load_scenario(scenario)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = scen.scenario.groups if layers is None else min(layers, scen.scenario.groups)
+    if timeout_s is None:
+        timeout_s = 120.0 + groups * 90.0 / min(speed, 4.0)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    twin_log = (out / "twin.log").open("w")
+    daemon_log = (out / "daemon.log").open("w")
+    twin = daemon = None
+    control: TwinControl | None = None
+    events: list[dict[str, Any]] = []
+    try:
+        twin = subprocess.Popen(
+            [sys.executable, "-m", "cellctl", "twin", "--scenario", str(scenario), "--speed", str(speed)],
+            stdout=subprocess.PIPE,
+            stderr=twin_log,
+            text=True,
+            env=env,
+        )
+        endpoints = _read_endpoints(twin, STARTUP_TIMEOUT_S)
+        (out / "endpoints.json").write_text(json.dumps(endpoints, indent=1))
+        cfg = derive_config(config or REPO_CONFIG, endpoints, out)
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "cellctl", "run", "--config", str(cfg)],
+            stdout=daemon_log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+        control = TwinControl(endpoints["frames"]["host"], int(endpoints["frames"]["port"]))
+        events = _operate(control, daemon, groups, layers is not None, max_resets, timeout_s, on_status)
+        truth = control.truth()
+    finally:
+        _stop(daemon)
+        if control is not None:
+            control.close()
+        _stop(twin)
+        twin_log.close()
+        daemon_log.close()
+    from cellctl.simreport import build_report
+
+    report = build_report(scen, truth, out, events=events, requested_layers=layers, speed=speed)
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def _operate(
+    control: TwinControl,
+    daemon: subprocess.Popen[Any],
+    groups: int,
+    limited: bool,
+    max_resets: int,
+    timeout_s: float,
+    on_status: Any,
+) -> list[dict[str, Any]]:
+    """Drive the panel until the pallet (or `groups` layers) is done; the operator's actions as events."""
+    events: list[dict[str, Any]] = []
+    deadline = time.monotonic() + timeout_s
+    started = stopped = False
+    resets = 0
+    fault_since: float | None = None
+    while time.monotonic() < deadline:
+        if daemon.poll() is not None:
+            events.append({"t": time.time(), "event": "daemon_exited", "code": daemon.returncode})
+            break
+        st = control.status()
+        if on_status is not None:
+            on_status(st, control)
+        state = st.get("state_code", 0)
+        delivered = int(st.get("groups_delivered", 0))
+        if state == State.IDLE and not started:
+            control.panel("start")
+            started = True
+            events.append({"t": time.time(), "event": "start"})
+        elif state == State.IDLE and started and (stopped or st.get("pallet_empty") or delivered >= groups):
+            events.append({"t": time.time(), "event": "done", "delivered": delivered})
+            break
+        if limited and delivered >= groups and not stopped and state not in (State.IDLE, State.BOOT):
+            control.panel("cycle_stop")
+            stopped = True
+            events.append({"t": time.time(), "event": "cycle_stop", "delivered": delivered})
+        if state == State.FAULT:
+            if fault_since is None:
+                fault_since = time.monotonic()
+                events.append(
+                    {"t": time.time(), "event": "fault", "code": st.get("fault_code", 0), "delivered": delivered}
+                )
+            # The operator resets once the injected disturbance is over (the twin says so).
+            if st.get("faults_active", 0) == 0 and time.monotonic() - fault_since > 1.0:
+                if resets >= max_resets:
+                    events.append({"t": time.time(), "event": "gave_up", "resets": resets})
+                    break
+                control.panel("reset")
+                resets += 1
+                fault_since = None
+                events.append({"t": time.time(), "event": "reset"})
+        time.sleep(0.2)
+    else:
+        events.append({"t": time.time(), "event": "timeout"})
+    return events
+
+
+def sim_command(
+    scenario: Path, out: Path, *, layers: int | None = None, speed: float = 1.0, config: Path | None = None
+) -> int:
+    """`cellctl sim`: 0 only if every layer was picked without contact."""
+    from cellctl.twin.scenario import ScenarioError
+
+    try:
+        report = run_pallet(scenario, out, layers=layers, speed=speed, config=config)
+    except ScenarioError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    except SimError as exc:
+        print(f"cellctl sim: {exc} (see {out}/twin.log and {out}/daemon.log)", file=sys.stderr)
+        return 1
+    from cellctl.simreport import summary_text
+
+    print(summary_text(report))
+    s = report["summary"]
+    ok = s["picked"] == len(report["layers"]) and s["contacts"] == 0 and len(report["layers"]) > 0
+    return 0 if ok else 1
