@@ -1,0 +1,771 @@
+"""Stack geometry from located laser spots (paper 000, section IV): corner, edges, gap.
+
+Frames and names. Points are (N, 3) in the nominal world frame (z up), m. The corner is where the top, front and
+side faces of the topmost group meet. `Corner.normals` rows are the outward normals (front, side, top), the same
+order as the twin's `GroupTruth.normals`; `Corner.edges` rows are unit directions from the corner along
+(front ∩ top: along the front face, away from the side), (side ∩ top: along the side face, into the stack),
+(front ∩ side: down).
+
+Gap coordinates (`gap_frame`): origin at the corner, s along the front-top edge, h up along the top normal
+(negative below the top), d behind the front plane (into the stack). The recipe's slot, for the topmost group,
+is s in [gap_offset, gap_offset + gap_width], h in [-group_height, -group_height + gap_height], d in [0, depth].
+
+How the gap is found and verified (Fig. 14 of the paper). A beam that crosses the front plane inside the slot's
+mouth lands on the slot floor (the top of the group below), behind the front plane; a beam that crosses above it
+lands on the front face (or on its rounded lip, a little behind it). With the beam's direction (from the
+pan/tilt head to the spot) each spot gives the height at which its beam crossed the mouth plane. So:
+
+- gap bottom, way 1: the height of the floor spots (spots behind the front plane, a tight horizontal cluster);
+  way 2: the crossing heights of the beams on either side of the bottom edge (floor spots above, lower-face
+  spots below) bracket it. Both must agree.
+- gap top, way 1: the floor spots' crossing heights bound it from below (their beams passed under the top
+  edge); way 2: the lowest spots on the face above (the absence of face spots below it) bound it from above.
+  The bracket must be consistent (no face spot below a floor beam) and narrow.
+- the slot's sides: the same bracketing along s; the gap's lateral position must match the corner + recipe.
+- insertion direction: the normal of the front plane fitted to the face spots around the gap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooSmall
+
+__all__ = [
+    "Corner",
+    "Gap",
+    "GapGeometry",
+    "fit_corner",
+    "fit_plane",
+    "gap_frame",
+    "locate_gap",
+    "rough_gap",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+class GapGeometry(Protocol):
+    """What the gap search needs from a recipe (`cellctl.settings.RecipeSettings` has these fields)."""
+
+    @property
+    def group_size_m(self) -> tuple[float, float, float]: ...
+    @property
+    def gap_height_m(self) -> float: ...
+    @property
+    def gap_depth_m(self) -> float: ...
+    @property
+    def gap_width_m(self) -> float: ...
+    @property
+    def gap_offset_m(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A plain `GapGeometry` (for tests, benches and tools without the settings)."""
+
+    group_size_m: tuple[float, float, float] = (0.90, 0.60, 0.12)
+    gap_height_m: float = 0.040
+    gap_depth_m: float = 0.10
+    gap_width_m: float = 0.30
+    gap_offset_m: float = 0.10
+
+
+@dataclass(frozen=True)
+class Corner:
+    """The stack corner from three fitted planes.
+
+    Attributes:
+        point: corner, (3,), m.
+        normals: outward unit normals, rows (front, side, top), (3, 3).
+        edges: unit edge directions from the corner, rows (front∩top, side∩top, front∩side downwards), (3, 3).
+        perpendicularity_deg: largest deviation of a pair of normals from 90 degrees.
+        rms_m: weighted RMS distance of the face points to their planes (all faces).
+        face_rms_m: per face (front, side, top).
+        counts: points used per face (front, side, top).
+        labels: per input point: 0 front, 1 side, 2 top, -1 not used.
+    """
+
+    point: FloatArray
+    normals: FloatArray
+    edges: FloatArray
+    perpendicularity_deg: float
+    rms_m: float
+    face_rms_m: tuple[float, float, float]
+    counts: tuple[int, int, int]
+    labels: NDArray[np.int8] = field(repr=False)
+
+    def summary(self) -> dict[str, object]:
+        """Plain data for decisions and `/vision/scene`."""
+        return {
+            "point_m": [float(v) for v in self.point],
+            "normals": self.normals.round(6).tolist(),
+            "perpendicularity_deg": round(self.perpendicularity_deg, 4),
+            "rms_mm": round(self.rms_m * 1e3, 3),
+            "face_rms_mm": [round(v * 1e3, 3) for v in self.face_rms_m],
+            "counts": list(self.counts),
+        }
+
+
+@dataclass(frozen=True)
+class Gap:
+    """A gap (slot) in the front face: where the finger goes.
+
+    Attributes:
+        centre: centre of the slot's mouth on the front plane (the insertion target), (3,), m.
+        height_m: measured slot height (top minus bottom), m.
+        width_m: measured width along the front face, m (the recipe's when `verified` is False).
+        insertion_dir: unit direction into the stack (minus the front plane's normal), (3,).
+        verified: True only when every property was found two ways and the two agree.
+        bottom_h_m, top_h_m: bottom and top of the slot, height relative to the corner along the top normal, m.
+        uncertainty_m: half-width of the bracket on the slot's top plus the bottom's spread, m (height of the
+            band in which the true edges lie).
+        clearance_m: (height - finger thickness) / 2 - uncertainty_m: what the finger is sure to have above
+            and below it when inserted at `centre`.
+        checks: the numbers behind each verification (for the decision record).
+    """
+
+    centre: FloatArray
+    height_m: float
+    width_m: float
+    insertion_dir: FloatArray
+    verified: bool
+    bottom_h_m: float = float("nan")
+    top_h_m: float = float("nan")
+    uncertainty_m: float = float("nan")
+    clearance_m: float = float("nan")
+    checks: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, object]:
+        """Plain data for decisions and `/vision/scene`."""
+        return {
+            "centre_m": [float(v) for v in self.centre],
+            "height_mm": round(self.height_m * 1e3, 3),
+            "width_mm": round(self.width_m * 1e3, 3),
+            "insertion_dir": [round(float(v), 6) for v in self.insertion_dir],
+            "verified": self.verified,
+            "uncertainty_mm": round(self.uncertainty_m * 1e3, 3),
+            "clearance_mm": round(self.clearance_m * 1e3, 3),
+            "checks": {k: round(float(v), 6) for k, v in self.checks.items()},
+        }
+
+
+# --- planes ------------------------------------------------------------------------------------------------
+
+
+def _as_points(points: object) -> FloatArray:
+    p = np.asarray(points, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("points contain NaN or inf")
+    return p
+
+
+def fit_plane(points: FloatArray, weights: FloatArray | None = None) -> tuple[FloatArray, float, float]:
+    """Weighted least-squares plane: (unit normal, offset d with n.x = d, weighted RMS distance).
+
+    The normal is the eigenvector of the weighted scatter matrix with the smallest eigenvalue; its sign is
+    arbitrary.
+
+    Raises:
+        ValueError: fewer than 3 points or zero total weight.
+    """
+    p = _as_points(points)
+    if p.shape[0] < 3:
+        raise ValueError(f"a plane needs at least 3 points, got {p.shape[0]}")
+    w = np.ones(p.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+    tw = float(w.sum())
+    if tw <= 0:
+        raise ValueError("weights sum to zero")
+    c = (w[:, None] * p).sum(axis=0) / tw
+    q = p - c
+    S = (w[:, None] * q).T @ q / tw
+    evals, evecs = np.linalg.eigh(S)
+    n = evecs[:, 0]
+    d = float(n @ c)
+    rms = float(np.sqrt(max(evals[0], 0.0)))
+    return n, d, rms
+
+
+def _ransac_plane(
+    p: FloatArray,
+    rng: np.random.Generator,
+    tol: float,
+    accept: object,
+    iters: int = 300,
+    weights: FloatArray | None = None,
+) -> tuple[FloatArray, float, NDArray[np.bool_]] | None:
+    """Best plane by (weighted) inlier count among random triples whose normal passes `accept(n)`."""
+    n_pts = p.shape[0]
+    if n_pts < 3:
+        return None
+    w = np.ones(n_pts) if weights is None else weights
+    idx = rng.integers(0, n_pts, size=(iters, 3))
+    a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
+    nrm = np.cross(b - a, c - a)
+    ln = np.linalg.norm(nrm, axis=1)
+    # Non-degenerate triples only: nearly collinear spots (one row of a grid) define no plane.
+    ok = ln > 0.25 * np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - a, axis=1) + 1e-12
+    nrm[ok] /= ln[ok, None]
+    best: tuple[float, FloatArray, float, NDArray[np.bool_]] | None = None
+    assert callable(accept)
+    for k in np.nonzero(ok)[0]:
+        n = nrm[k]
+        if not accept(n):
+            continue
+        d = float(n @ a[k])
+        inl = np.abs(p @ n - d) < tol
+        score = float(w[inl].sum())
+        if best is None or score > best[0]:
+            best = (score, n, d, inl)
+    if best is None:
+        return None
+    return best[1], best[2], best[3]
+
+
+def _orient(n: FloatArray, want: FloatArray) -> FloatArray:
+    return n if float(n @ want) >= 0 else -n
+
+
+def _intersect3(normals: FloatArray, offsets: FloatArray) -> FloatArray:
+    return np.linalg.solve(normals, offsets)
+
+
+def _perp_deg(normals: FloatArray) -> float:
+    worst = 0.0
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        ang = np.degrees(np.arccos(np.clip(abs(float(normals[i] @ normals[j])), 0.0, 1.0)))
+        worst = max(worst, 90.0 - ang)
+    return float(worst)
+
+
+def _expected_normals(yaw_rad: float) -> FloatArray:
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[-c, -s, 0.0], [s, -c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def fit_corner(
+    points: FloatArray,
+    *,
+    weights_toward: FloatArray | None = None,
+    yaw_rad: float | None = None,
+    corner_sigma_m: float = 0.10,
+    face_tol_m: float = 0.006,
+    edge_margin_m: float = 0.018,
+    max_perpendicularity_deg: float = 5.0,
+    max_rms_m: float = 0.006,
+    min_points_per_face: int = 6,
+    seed: int = 0,
+) -> Corner:
+    """Three mutually perpendicular planes (front, side, top) fitted to spots near the corner, intersected.
+
+    Faces are found by RANSAC with the prior that the top is near horizontal and front/side near vertical
+    (the stack stands on a pallet); front is the vertical face whose normal is nearest the expected front
+    normal (yaw 0: -x, facing the robot). Each face is then refitted by weighted least squares with weights
+    falling off as a Gaussian of the distance to the current corner estimate (the paper's preference for spots
+    near the corner), leaving out spots within `edge_margin_m` of another face (rounded, frayed edges), and
+    iterated with the new corner. The perpendicularity of the three normals is the diagnosis of a wrong fit.
+
+    Args:
+        points: located spots (N, 3), m.
+        weights_toward: a rough corner (e.g. from the ToF survey) to weight toward from the first round.
+        yaw_rad: expected stack yaw (rotation about z); None: 0 (layout default, the survey may refine it).
+        corner_sigma_m: the Gaussian's sigma for the weights toward the corner.
+        face_tol_m: distance from a plane for a spot to count as on that face.
+        edge_margin_m: spots closer than this to another face's plane are not used (rounded edges).
+        max_perpendicularity_deg: larger deviation from 90 degrees raises `CornerFitFailed`.
+        max_rms_m: larger weighted RMS residual of any face raises `CornerFitFailed`.
+        min_points_per_face: fewer spots on a face raises `CornerFitFailed`.
+        seed: RANSAC seed (the fit is deterministic for a given input).
+
+    Raises:
+        ValueError: points are not a finite (N, 3) array.
+        CornerFitFailed: a face has too few spots, the planes are not perpendicular, or the residual is high.
+    """
+    p = _as_points(points)
+    if p.shape[0] < 3 * min_points_per_face:
+        raise CornerFitFailed(
+            f"{p.shape[0]} spots; need at least {3 * min_points_per_face} for three faces", spots=p.shape[0]
+        )
+    rng = np.random.default_rng(seed)
+    exp_n = _expected_normals(0.0 if yaw_rad is None else yaw_rad)
+    cos_tilt = np.cos(np.radians(25.0))
+    w0 = None
+    if weights_toward is not None:
+        c0 = np.asarray(weights_toward, dtype=float).reshape(3)
+        w0 = np.exp(-0.5 * np.sum((p - c0) ** 2, axis=1) / (2.0 * corner_sigma_m) ** 2)
+
+    # 1. Top: near-horizontal planes; of the well-supported ones, the highest (the gap floor is horizontal too).
+    cands = []
+    taken = np.zeros(p.shape[0], bool)
+    for _ in range(6):
+        r = _ransac_plane(
+            p[~taken], rng, face_tol_m, lambda n: abs(n[2]) > cos_tilt, weights=None if w0 is None else w0[~taken]
+        )
+        if r is None:
+            break
+        n, d, inl_sub = r
+        inl = np.zeros(p.shape[0], bool)
+        inl[np.nonzero(~taken)[0][inl_sub]] = True
+        taken |= inl
+        n = _orient(n, exp_n[2])
+        d = float(n @ p[inl].mean(axis=0))
+        cands.append((int(inl.sum()), d, n, inl))
+        if inl.sum() < min_points_per_face:
+            break
+    # The top is the highest surface: (almost) no spot lies above it. That rejects the gap floor and planes
+    # through one row of spots on a vertical face.
+    cands = [
+        c
+        for c in cands
+        if c[0] >= min_points_per_face and np.sum(p @ c[2] - c[1] > 3 * face_tol_m) <= max(3, 0.02 * p.shape[0])
+    ]
+    if not cands:
+        raise CornerFitFailed("no near-horizontal top face among the spots", spots=p.shape[0])
+    top = max(cands, key=lambda c: c[0])
+    n_top, d_top = top[2], top[1]
+    below = (p @ n_top - d_top) < -face_tol_m * 0.5
+
+    # 2. Vertical faces among the spots below the top: the best, then the best perpendicular to it.
+    rest = p[below]
+    w_rest = None if w0 is None else w0[below]
+    if rest.shape[0] < 2 * min_points_per_face:
+        raise CornerFitFailed(f"only {rest.shape[0]} spots below the top face", spots=int(rest.shape[0]))
+    r1 = _ransac_plane(rest, rng, face_tol_m, lambda n: abs(n[2]) < 0.42, weights=w_rest)
+    if r1 is None:
+        raise CornerFitFailed("no vertical face among the spots below the top")
+    n1, d1, inl1 = r1
+    rest2 = rest[~inl1]
+    w_rest2 = None if w_rest is None else w_rest[~inl1]
+    r2 = _ransac_plane(
+        rest2, rng, face_tol_m, lambda n: abs(n[2]) < 0.42 and abs(float(n @ n1)) < 0.34, weights=w_rest2
+    )
+    if r2 is None:
+        raise CornerFitFailed("only one vertical face among the spots: need front and side")
+    n2, d2, _ = r2
+    # Which is front: nearest to the expected front normal (up to sign).
+    if abs(float(n1 @ exp_n[0])) >= abs(float(n2 @ exp_n[0])):
+        nf, df, ns, ds = n1, d1, n2, d2
+    else:
+        nf, df, ns, ds = n2, d2, n1, d1
+    if float(nf @ exp_n[0]) < 0:
+        nf, df = -nf, -df
+    if float(ns @ exp_n[1]) < 0:
+        ns, ds = -ns, -ds
+    N = np.array([nf, ns, n_top])
+    D = np.array([df, ds, d_top])
+
+    # 3. Weighted refinement about the corner.
+    labels = np.full(p.shape[0], -1, dtype=np.int8)
+    face_rms = [0.0, 0.0, 0.0]
+    counts = [0, 0, 0]
+    try:
+        corner = _intersect3(N, D)
+    except np.linalg.LinAlgError:
+        raise CornerFitFailed("the three faces do not meet in a point (parallel planes)") from None
+    for _ in range(4):
+        dist = p @ N.T - D  # signed, outward positive, (N, 3)
+        w = np.exp(-0.5 * np.sum((p - corner) ** 2, axis=1) / corner_sigma_m**2)
+        newN, newD = N.copy(), D.copy()
+        labels[:] = -1
+        for f in range(3):
+            others = [g for g in range(3) if g != f]
+            on_face = np.abs(dist[:, f]) < face_tol_m
+            # Behind the other faces by more than the margin: away from the rounded edges, and on this face.
+            inside = np.all(dist[:, others] < -edge_margin_m, axis=1)
+            m = on_face & inside
+            counts[f] = int(m.sum())
+            if counts[f] < min_points_per_face:
+                raise CornerFitFailed(
+                    f"{['front', 'side', 'top'][f]} face has {counts[f]} spots away from the edges; need "
+                    f"{min_points_per_face}",
+                    face=["front", "side", "top"][f],
+                    spots=counts[f],
+                    counts=counts,
+                )
+            n, d, _ = fit_plane(p[m], w[m])
+            n = _orient(n, N[f])
+            d = float(n @ (w[m, None] * p[m]).sum(axis=0) / w[m].sum())
+            res = p[m] @ n - d
+            # One robust pass: drop spots beyond 3 sigma (min 1.5 mm) and refit.
+            sig = max(1.5e-3, 3.0 * float(np.sqrt(np.average(res**2, weights=w[m]))))
+            keep = np.abs(res) < sig
+            if keep.sum() >= min_points_per_face:
+                mi = np.nonzero(m)[0][keep]
+                n, d, _ = fit_plane(p[mi], w[mi])
+                n = _orient(n, N[f])
+                d = float(n @ (w[mi, None] * p[mi]).sum(axis=0) / w[mi].sum())
+            else:
+                mi = np.nonzero(m)[0]
+            labels[mi] = f
+            counts[f] = int(mi.size)
+            res = p[mi] @ n - d
+            face_rms[f] = float(np.sqrt(np.average(res**2, weights=w[mi])))
+            newN[f], newD[f] = n, d
+        N, D = newN, newD
+        try:
+            new_corner = _intersect3(N, D)
+        except np.linalg.LinAlgError:
+            raise CornerFitFailed("the three faces do not meet in a point (parallel planes)") from None
+        moved = float(np.linalg.norm(new_corner - corner))
+        corner = new_corner
+        if moved < 1e-5:
+            break
+
+    perp = _perp_deg(N)
+    rms = float(np.sqrt(np.mean(np.square(face_rms))))
+    ctx = {"perpendicularity_deg": perp, "face_rms_m": face_rms, "counts": counts}
+    if perp > max_perpendicularity_deg:
+        raise CornerFitFailed(f"faces {perp:.2f} deg off perpendicular (limit {max_perpendicularity_deg})", **ctx)
+    if max(face_rms) > max_rms_m:
+        raise CornerFitFailed(f"plane residual {max(face_rms) * 1e3:.2f} mm above {max_rms_m * 1e3:.2f} mm", **ctx)
+
+    # Edges: cross products of the normals, oriented away from the corner into each face's spots.
+    e_ft = np.cross(N[0], N[2])
+    e_st = np.cross(N[1], N[2])
+    e_fs = np.cross(N[0], N[1])
+    edges = []
+    for e, f in ((e_ft, 0), (e_st, 1)):
+        e = e / np.linalg.norm(e)
+        if float((p[labels == f] - corner).mean(axis=0) @ e) < 0:
+            e = -e
+        edges.append(e)
+    e_fs = e_fs / np.linalg.norm(e_fs)
+    edges.append(e_fs if float(e_fs @ N[2]) < 0 else -e_fs)
+    return Corner(
+        point=corner,
+        normals=N,
+        edges=np.array(edges),
+        perpendicularity_deg=perp,
+        rms_m=rms,
+        face_rms_m=(face_rms[0], face_rms[1], face_rms[2]),
+        counts=(counts[0], counts[1], counts[2]),
+        labels=labels,
+    )
+
+
+# --- gap ---------------------------------------------------------------------------------------------------
+
+
+def gap_frame(corner: Corner) -> FloatArray:
+    """Rotation (3, 3) whose rows are the gap frame's axes (s along the front edge, h up, d into the stack).
+
+    The axes are made orthonormal about the front normal (d = -front normal exactly; h = top normal made
+    perpendicular to it; s = h x d... oriented along the front-top edge).
+    """
+    d = -corner.normals[0] / np.linalg.norm(corner.normals[0])
+    h = corner.normals[2] - (corner.normals[2] @ d) * d
+    h /= np.linalg.norm(h)
+    s = np.cross(h, d)
+    if float(s @ corner.edges[0]) < 0:
+        s = -s
+    return np.array([s, h, d])
+
+
+def rough_gap(corner: Corner, recipe: GapGeometry) -> Gap:
+    """Where the recipe says the topmost gap is, from the corner alone (paper Step 3; not verified)."""
+    R = gap_frame(corner)
+    G = float(recipe.group_size_m[2])
+    s_mid = recipe.gap_offset_m + recipe.gap_width_m / 2
+    h_mid = -G + recipe.gap_height_m / 2
+    centre = corner.point + s_mid * R[0] + h_mid * R[1]
+    return Gap(
+        centre=centre,
+        height_m=float(recipe.gap_height_m),
+        width_m=float(recipe.gap_width_m),
+        insertion_dir=R[2].copy(),
+        verified=False,
+        bottom_h_m=-G,
+        top_h_m=-G + recipe.gap_height_m,
+    )
+
+
+def _densest(values: FloatArray, width: float) -> tuple[float, int]:
+    """Centre and count of the densest window of `width` in a 1-D sample."""
+    v = np.sort(values)
+    j = np.searchsorted(v, v + width, side="right")
+    counts = j - np.arange(v.size)
+    k = int(np.argmax(counts))
+    sel = v[k : j[k]]
+    return float(np.median(sel)), int(counts[k])
+
+
+def locate_gap(
+    points: FloatArray,
+    corner: Corner,
+    recipe: GapGeometry,
+    *,
+    beam_origins: FloatArray | None = None,
+    finger_thickness_m: float = 0.012,
+    min_clearance_m: float = 0.006,
+    face_tol_m: float = 0.004,
+    floor_tol_m: float = 0.0025,
+    lip_margin_m: float = 0.015,
+    max_bracket_m: float = 0.006,
+    max_lateral_error_m: float = 0.015,
+    min_floor_spots: int = 3,
+) -> Gap:
+    """The topmost gap from the spots on and in the front face, verified two ways (see the module docstring).
+
+    Args:
+        points: located spots (N, 3), m (all of them; the ones near the recipe's slot are used).
+        corner: the fitted corner of the topmost group.
+        recipe: slot geometry (group height, gap offset, width, nominal height, depth).
+        beam_origins: where each spot's beam left the pan/tilt head, (N, 3) or (3,), m. Needed for the
+            crossing heights; without it the top of the slot can only be bounded by the face spots, and the
+            gap is not verified.
+        finger_thickness_m: blade thickness, m.
+        min_clearance_m: the finger must be sure of this much above and below it.
+        face_tol_m: a spot within this of the front plane is on the face.
+        floor_tol_m: a spot within this of the floor height is on the floor.
+        lip_margin_m: spots closer than this to the slot's sides (along s) are not used for heights.
+        max_bracket_m: a bracket (on the top or on the bottom) wider than this is not a verification.
+        max_lateral_error_m: the measured slot sides must be within this of the recipe's (about the corner).
+        min_floor_spots: fewer floor spots raises `GapNotFound`.
+
+    Raises:
+        ValueError: malformed points or beam origins.
+        GapNotFound: no floor spots behind the front plane where the recipe puts the slot.
+        GapNotVerified: the two ways disagree, or a bracket is too wide to trust.
+        GapTooSmall: the verified gap leaves less than `min_clearance_m` above or below the finger.
+    """
+    p = _as_points(points)
+    R = gap_frame(corner)
+    q = (p - corner.point) @ R.T  # (s, h, d)
+    s, h, d = q[:, 0], q[:, 1], q[:, 2]
+    G = float(recipe.group_size_m[2])
+    s0n, s1n = recipe.gap_offset_m, recipe.gap_offset_m + recipe.gap_width_m
+    gh_n = float(recipe.gap_height_m)
+    checks: dict[str, float] = {}
+
+    # 1. Front plane near the gap: face spots of the top group around the slot (above it and beside it).
+    region = (s > s0n - 0.08) & (s < s1n + 0.08) & (h < -lip_margin_m) & (h > -G - 0.04)
+    face_top = region & (np.abs(d) < face_tol_m * 2) & (h > -G + gh_n + lip_margin_m)
+    nf = corner.normals[0]
+    if face_top.sum() >= 6:
+        n_loc, _, rms_loc = fit_plane(p[face_top])
+        n_loc = _orient(n_loc, nf)
+        if np.degrees(np.arccos(np.clip(n_loc @ nf, -1, 1))) < 5.0:
+            nf = n_loc
+        checks["front_rms_m"] = rms_loc
+    insertion_dir = -nf / np.linalg.norm(nf)
+    checks["front_spots"] = float(face_top.sum())
+    # The gap frame on the local front plane: crossing heights are measured on the plane the beams actually
+    # cross there (a face tilted by its bumps would move them by the beam slope times the offset).
+    origin = corner.point
+    if face_top.sum() >= 6:
+        d_loc = float(nf @ p[face_top].mean(axis=0))
+        origin = corner.point - (float(nf @ corner.point) - d_loc) * nf
+        ax_d = -nf / np.linalg.norm(nf)
+        ax_h = corner.normals[2] - (corner.normals[2] @ ax_d) * ax_d
+        ax_h /= np.linalg.norm(ax_h)
+        ax_s = np.cross(ax_h, ax_d)
+        if float(ax_s @ R[0]) < 0:
+            ax_s = -ax_s
+        R = np.array([ax_s, ax_h, ax_d])
+        q = (p - origin) @ R.T
+        s, h, d = q[:, 0], q[:, 1], q[:, 2]
+
+    # Beam directions in the gap frame: the crossing of the mouth plane (d = 0) is spot - d * (dir / dir_d).
+    if beam_origins is not None:
+        o = np.asarray(beam_origins, dtype=float)
+        o = np.broadcast_to(o.reshape(-1, 3), p.shape) if o.size == 3 else o
+        if o.shape != p.shape:
+            raise ValueError(f"beam_origins must be (3,) or (N, 3) like points, got {np.shape(beam_origins)}")
+        b = (p - o) @ R.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ks = b[:, 0] / b[:, 2]
+            kh = b[:, 1] / b[:, 2]
+        valid_beam = b[:, 2] > 1e-6  # beam goes into the stack
+    else:
+        ks = kh = np.zeros(p.shape[0])
+        valid_beam = np.zeros(p.shape[0], bool)
+
+    # 2. Floor spots: behind the face, in the slot's s range, in a tight horizontal cluster near -G.
+    in_s = (s > s0n + lip_margin_m) & (s < s1n - lip_margin_m)
+    deep = in_s & (d > face_tol_m) & (d < recipe.gap_depth_m + 0.01) & (np.abs(h + G) < gh_n)
+    if deep.sum() < min_floor_spots:
+        raise GapNotFound(
+            f"{int(deep.sum())} spots behind the front plane where the recipe puts the slot; need {min_floor_spots}",
+            deep_spots=int(deep.sum()),
+        )
+    h_f0, _n_mode = _densest(h[deep], 2 * floor_tol_m)
+    floor = deep & (np.abs(h - h_f0) < floor_tol_m)
+    if floor.sum() < min_floor_spots:
+        raise GapNotFound(f"no floor: {int(floor.sum())} spots at one height behind the front plane")
+    # Way 1 for the bottom: the floor height (mean of the cluster; the floor is flat in the slot).
+    h_bot_1 = float(np.mean(h[floor]))
+    checks["floor_spots"] = float(floor.sum())
+    checks["bottom_floor_h_m"] = h_bot_1
+    checks["floor_spread_m"] = float(np.std(h[floor]))
+
+    if not valid_beam[floor].any():
+        raise GapNotVerified("no beam origins: the slot's top cannot be bracketed", floor_spots=int(floor.sum()))
+
+    # Crossing heights of every beam at the mouth plane (d = 0) and at the lower face's plane.
+    h_cross = h - d * kh
+    s_cross = s - d * ks
+    # 3. Top, two ways: the beams that went in crossed the mouth below the top (way 1); the face and lip spots
+    # above the slot crossed above it, and there are no face spots below it (way 2). The threshold that best
+    # separates the two sets is the top; how many fall on the wrong side and how wide the empty bracket around
+    # it is tell whether the two ways agree.
+    lip_depth = 2.0 * lip_margin_m
+    upper = (
+        in_s
+        & valid_beam
+        & ~floor
+        & (h > h_bot_1 + floor_tol_m)
+        & (d < lip_depth)
+        & (d > -face_tol_m)
+        & (h < -G + 2 * gh_n + 0.02)
+    )
+    fl = floor & valid_beam
+    entered = fl | (
+        in_s
+        & valid_beam
+        & (d >= lip_depth)
+        & (d < recipe.gap_depth_m + 0.01)
+        & (h > h_bot_1 - floor_tol_m)
+        & (h < -G + 2 * gh_n)
+    )
+    if not upper.any():
+        raise GapNotVerified("no spots on the face above the slot: the top is not bounded from above")
+    # Noise of a crossing height: the floor's spread, amplified by the beam slope.
+    sig_h = max(float(np.std(h[floor])), 2e-4)
+    sig_cross = sig_h * float(np.sqrt(1.0 + np.median(kh[fl] ** 2)))
+    h_top, top_bracket, top_bad = _boundary(h_cross[entered], h_cross[upper])
+    n_top = int(entered.sum() + upper.sum())
+    checks["top_h_m"] = h_top
+    checks["top_bracket_m"] = top_bracket
+    checks["top_misplaced"] = float(top_bad)
+    checks["entered_spots"] = float(entered.sum())
+    checks["upper_spots"] = float(upper.sum())
+    checks["sigma_cross_m"] = sig_cross
+
+    # 4. Bottom, way 2: beams on the lower group's face (below the floor) crossed its plane below the floor
+    # height; floor beams crossed it above. The lower face may stand a few mm proud or recessed (lean).
+    lower = in_s & valid_beam & (h < h_bot_1 - floor_tol_m) & (h > h_bot_1 - 0.04) & (np.abs(d) < 0.015)
+    far_low = lower & (h < h_bot_1 - lip_margin_m)
+    bot_2 = bot_bracket = float("nan")
+    bot_bad = 0
+    if lower.sum() >= 2:
+        d_low = float(np.median(d[far_low])) if far_low.any() else float(np.median(d[lower]))
+        hc_low = h - (d - d_low) * kh
+        bot_2, bot_bracket, bot_bad = _boundary(hc_low[lower], hc_low[fl])
+        checks["lower_face_d_m"] = d_low
+    checks["bottom_pattern_h_m"] = bot_2
+    checks["bottom_bracket_m"] = bot_bracket
+    checks["bottom_misplaced"] = float(bot_bad)
+
+    # 5. Sides, along s, among beams that crossed the mouth's height band: entered vs on the face beside.
+    band = valid_beam & (h_cross > h_bot_1 + 0.01) & (h_cross < h_top - 0.003)
+    went_in = band & entered
+    on_face = band & (np.abs(d) < 2 * face_tol_m)
+    sides: list[tuple[str, float, float, int]] = []
+    for name, want, face_m, in_m in (
+        ("left", s0n, on_face & (s_cross < s0n + 0.03), went_in & (s_cross < s0n + 0.08)),
+        ("right", s1n, on_face & (s_cross > s1n - 0.03), went_in & (s_cross > s1n - 0.08)),
+    ):
+        if face_m.any() and in_m.any():
+            lo, hi = (s_cross[face_m], s_cross[in_m]) if name == "left" else (s_cross[in_m], s_cross[face_m])
+            edge, br, bad = _boundary(lo, hi)
+        else:
+            edge, br, bad = float("nan"), float("inf"), 0
+        sides.append((name, edge, br, bad))
+        checks[f"side_{name}_s_m"] = edge
+        checks[f"side_{name}_bracket_m"] = br
+        checks[f"side_{name}_offset_m"] = edge - want
+
+    # Verification: every property two ways, agreeing.
+    def allowed(n: int) -> int:
+        return max(2, int(0.05 * n))
+
+    problems: list[str] = []
+    if top_bad > allowed(n_top):
+        problems.append(f"top: {top_bad} spots on the wrong side of the slot's top (beams in vs face above)")
+    if top_bracket > max_bracket_m:
+        problems.append(f"top bracket {top_bracket * 1e3:.1f} mm is wider than {max_bracket_m * 1e3:.1f} mm")
+    if not np.isfinite(bot_2):
+        problems.append("bottom: no spots on the face below the slot to confirm the floor")
+    else:
+        if bot_bad > allowed(int(lower.sum() + fl.sum())):
+            problems.append(f"bottom: {bot_bad} spots on the wrong side of the slot's bottom edge")
+        if bot_bracket > max_bracket_m:
+            problems.append(f"bottom bracket {bot_bracket * 1e3:.1f} mm too wide to confirm the floor")
+        elif abs(bot_2 - h_bot_1) > 0.5 * bot_bracket + 3 * sig_cross + 1e-3:
+            problems.append(
+                f"bottom: floor at {h_bot_1 * 1e3:.1f} mm, face pattern says {bot_2 * 1e3:.1f} mm "
+                f"(bracket {bot_bracket * 1e3:.1f} mm)"
+            )
+    for name, edge, br, bad in sides:
+        want = s0n if name == "left" else s1n
+        if not np.isfinite(edge) or br > 2 * max_lateral_error_m:
+            problems.append(f"{name} side of the slot not resolved (no spots on both sides of it)")
+        elif abs(edge - want) > max_lateral_error_m or bad > 2:
+            problems.append(
+                f"{name} side at {edge * 1e3:.1f} mm from the corner, recipe {want * 1e3:.1f} mm ({bad} misplaced)"
+            )
+    if abs(h_bot_1 + G) > 0.5 * gh_n:
+        problems.append(f"floor {(h_bot_1 + G) * 1e3:.1f} mm from where the recipe puts it")
+
+    height = h_top - h_bot_1
+    s_left, s_right = sides[0][1], sides[1][1]
+    width = (s_right - s_left) if np.isfinite(s_left) and np.isfinite(s_right) else float(recipe.gap_width_m)
+    # Lateral centre from the corner and the recipe (the slot is cut at a known offset); the sides verify it.
+    s_mid = 0.5 * (s0n + s1n)
+    h_mid = 0.5 * (h_top + h_bot_1)
+    centre = origin + s_mid * R[0] + h_mid * R[1]
+    uncertainty = 0.5 * (min(top_bracket, 1.0) + 2.0 * sig_cross) + 2.0 * sig_h
+    clearance = 0.5 * (height - finger_thickness_m) - uncertainty
+    gap = Gap(
+        centre=centre,
+        height_m=float(height),
+        width_m=float(width),
+        insertion_dir=insertion_dir,
+        verified=not problems,
+        bottom_h_m=h_bot_1,
+        top_h_m=h_top,
+        uncertainty_m=uncertainty,
+        clearance_m=clearance,
+        checks=checks,
+    )
+    if problems:
+        raise GapNotVerified("; ".join(problems), problems=problems, gap=gap.summary())
+    if clearance < min_clearance_m:
+        raise GapTooSmall(
+            f"gap {height * 1e3:.1f} mm leaves {clearance * 1e3:.1f} mm clearance (need {min_clearance_m * 1e3:.1f})",
+            gap=gap.summary(),
+        )
+    return gap
+
+
+def _boundary(lo: FloatArray, hi: FloatArray) -> tuple[float, float, int]:
+    """Threshold between samples that belong below it (`lo`) and above it (`hi`).
+
+    Minimises the number of samples on the wrong side; among equally good thresholds takes the widest empty
+    interval. Returns (threshold at the middle of that interval, its width, samples on the wrong side).
+    """
+    vals = np.concatenate([lo, hi])
+    lab = np.concatenate([np.zeros(lo.size, bool), np.ones(hi.size, bool)])
+    order = np.argsort(vals, kind="stable")
+    v, lb = vals[order], lab[order]
+    n = v.size
+    # Threshold between v[k-1] and v[k] (k = 0..n): wrong = lo at or after k + hi before k.
+    hi_before = np.concatenate([[0], np.cumsum(lb)])
+    lo_before = np.concatenate([[0], np.cumsum(~lb)])
+    wrong = (lo.size - lo_before) + hi_before
+    best = int(wrong.min())
+    ks = np.nonzero(wrong == best)[0]
+    lower = np.where(ks > 0, v[np.maximum(ks - 1, 0)], -np.inf)
+    upper = np.where(ks < n, v[np.minimum(ks, n - 1)], np.inf)
+    widths = upper - lower
+    j = int(np.argmax(widths))
+    if not np.isfinite(widths[j]):
+        edge = float(upper[j]) if np.isfinite(upper[j]) else float(lower[j])
+        return edge, float("inf"), best
+    return float(0.5 * (lower[j] + upper[j])), float(widths[j]), best
