@@ -10,8 +10,11 @@ Decision conventions (what the states record, name -> inputs -> outcome):
 - `laser_spot`:  {camera, on: ref, off: ref, params?: SpotParams fields, roi?}  -> {xy: [x, y] | null}
 - `laser_spots`: {camera, on: ref, off: ref, params?, roi?}                     -> {xy: [[x, y], ...]}
 - `csm_locate`:  {samples: {cam: {xyz: (N,3), xy: (N,2)}}, target: {cam: [x, y]}, params?} -> {xyz: [x, y, z]}
-- `fit_corner`:  {points: (N,3), params?}                   -> {point, normals, perpendicularity_deg, rms_m}
-- `locate_gap`:  {corner: {...fit_corner outcome}, points: (N,3), params?} -> whatever `locate_gap` returns
+- `fit_corner`:  {points: (N,3), params?: fit_corner keywords}  -> every field of `Corner` (`corner_outcome`)
+- `locate_gap`:  {points: (N,3), corner: a fit_corner outcome, recipe: `Recipe` fields, params?: keywords
+                  (beam_origins as a list)}                     -> every field of `Gap`
+
+On a fault, record `error_outcome(exc)`: the re-run raises the same fault and compares equal.
 
 Adding one: decorate a function `(inputs with frames resolved) -> outcome` with `@register("name")`. The math
 modules are imported inside the functions, so a check whose module is not there yet reports "skipped".
@@ -222,27 +225,45 @@ def _csm_locate(inputs: dict[str, Any]) -> Any:
     return {"xyz": np.asarray(solver.locate(target), dtype=float).ravel()}
 
 
+def _array_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Keyword parameters with lists turned back into arrays (beam origins, weights toward a point)."""
+    return {k: (np.asarray(v, dtype=float) if isinstance(v, list) else v) for k, v in (params or {}).items()}
+
+
 def corner_outcome(c: Any) -> dict[str, Any]:
-    """The recorded form of a `fit_corner` result (the states record exactly this)."""
-    return {
-        "point": np.asarray(c.point, dtype=float).ravel(),
-        "normals": np.asarray(c.normals, dtype=float).reshape(3, 3),
-        "perpendicularity_deg": float(c.perpendicularity_deg),
-        "rms_m": float(c.rms_m),
-    }
+    """The recorded form of a `fit_corner` result: every field of `Corner` (the states record exactly this)."""
+    return plain(c)
 
 
-@register("fit_corner", rtol=1e-7, atol=1e-9)
+def corner_from(d: Mapping[str, Any]) -> Any:
+    """A `cellctl.vision.stack.Corner` back from its recorded form (`corner_outcome`)."""
+    from cellctl.vision.stack import Corner
+
+    return Corner(
+        point=_arr(d["point"]),
+        normals=_arr(d["normals"], 3),
+        edges=_arr(d["edges"], 3),
+        perpendicularity_deg=float(d["perpendicularity_deg"]),
+        rms_m=float(d["rms_m"]),
+        face_rms_m=tuple(float(x) for x in d["face_rms_m"]),  # type: ignore[arg-type]
+        counts=tuple(int(x) for x in d["counts"]),  # type: ignore[arg-type]
+        labels=np.asarray(d["labels"], dtype=np.int8),
+    )
+
+
+@register("fit_corner", rtol=1e-9, atol=1e-12)
 def _fit_corner(inputs: dict[str, Any]) -> Any:
-    from cellctl.vision.stack import fit_corner  # type: ignore[attr-defined]
+    from cellctl.vision.stack import fit_corner
 
-    return corner_outcome(fit_corner(_arr(inputs["points"], 3), **(inputs.get("params") or {})))
+    return corner_outcome(fit_corner(_arr(inputs["points"], 3), **_array_params(inputs.get("params"))))
 
 
-@register("locate_gap", rtol=1e-7, atol=1e-9)
+@register("locate_gap", rtol=1e-9, atol=1e-12)
 def _locate_gap(inputs: dict[str, Any]) -> Any:
-    from cellctl.vision.stack import locate_gap  # type: ignore[attr-defined]
+    from cellctl.vision.stack import Recipe, locate_gap
 
-    kw = dict(inputs.get("params") or {})
-    args = {k: (_arr(v) if isinstance(v, list) else v) for k, v in inputs.items() if k != "params"}
-    return locate_gap(**args, **kw)
+    recipe = Recipe(**{k: tuple(v) if isinstance(v, list) else v for k, v in inputs["recipe"].items()})
+    gap = locate_gap(
+        _arr(inputs["points"], 3), corner_from(inputs["corner"]), recipe, **_array_params(inputs.get("params"))
+    )
+    return plain(gap)

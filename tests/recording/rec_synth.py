@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from cellctl.recording import topics as tp
-from cellctl.recording.checks import REGISTRY, corner_outcome, error_outcome
+from cellctl.recording.checks import corner_from, corner_outcome, error_outcome
 from cellctl.recording.recorder import Recorder, frame_ref
 
 CAMS = ("cam0", "cam1", "cam2")
@@ -36,14 +36,49 @@ def corner_points(rng: np.random.Generator) -> np.ndarray:
     return np.vstack([front, side, top]) + rng.normal(0, 0.001, (3 * n, 3))
 
 
-def _run(name: str, inputs: dict[str, Any], frames: dict[tuple[str, int], np.ndarray]) -> Any:
-    """The outcome the daemon would record: the registered function on the same inputs (or its fault)."""
-    from cellctl.recording.checks import plain, resolve
+def _direct(fn: Any, *args: Any, **kw: Any) -> Any:
+    """What the daemon records: the vision function's result as plain data, or the fault it raised."""
+    from cellctl.recording.checks import plain
 
     try:
-        return plain(REGISTRY[name].fn(resolve(inputs, frames)))
+        return plain(fn(*args, **kw))
     except Exception as e:
         return error_outcome(e)
+
+
+def pinhole_samples(rng: np.random.Generator, target: np.ndarray) -> tuple[dict[str, Any], dict[str, list[float]]]:
+    """CSM samples {cam: {xyz, xy}} of 12 cue positions near `target` for 3 pinhole cameras, and the target's
+    pixels; 0.2 px noise."""
+    samples: dict[str, Any] = {}
+    tpx: dict[str, list[float]] = {}
+    xyz = target + rng.uniform(-0.08, 0.08, (12, 3))
+    for i, cam in enumerate(CAMS):
+        yaw = np.radians(-30 + 25 * i)
+        eye = target + 2.0 * np.array([-np.cos(yaw), np.sin(yaw) - 0.5, 0.6])
+        z = (target - eye) / np.linalg.norm(target - eye)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z])
+
+        def proj(p: np.ndarray, R: np.ndarray = R, eye: np.ndarray = eye) -> np.ndarray:
+            c = (np.atleast_2d(p) - eye) @ R.T
+            return 1800.0 * c[:, :2] / c[:, 2:3] + [640.0, 512.0]
+
+        samples[cam] = {"xyz": xyz, "xy": proj(xyz) + rng.normal(0, 0.2, (12, 2))}
+        tpx[cam] = proj(target)[0].tolist()
+    return samples, tpx
+
+
+def gap_points(rng: np.random.Generator, corner: Any) -> np.ndarray:
+    """Floor spots inside the top group's slot and face spots above it, in the corner's gap frame."""
+    from cellctl.vision.stack import gap_frame
+
+    R = gap_frame(corner)
+    n = 12
+    floor = np.c_[rng.uniform(0.15, 0.35, n), np.full(n, -0.12), rng.uniform(0.02, 0.08, n)]
+    face = np.c_[rng.uniform(0.05, 0.45, 20), rng.uniform(-0.06, -0.02, 20), np.zeros(20)]
+    return corner.point + np.vstack([floor, face]) @ R
 
 
 def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2, **kw: Any) -> tuple[Path, Path]:
@@ -76,6 +111,18 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
     for g in range(groups):
         rec.set_context(group_index=g, cycle_id=f"c{g}")
         rec.state("calibrate_csm")
+        from cellctl.csm.solver import CsmSolver
+
+        target = np.array([0.6, -0.25, 0.3 - 0.12 * g])
+        samples, tpx = pinhole_samples(rng, target)
+        pairs = {c: (v["xyz"], v["xy"]) for c, v in samples.items()}
+        located = _direct(lambda p, t, x: {"xyz": CsmSolver(p, target_hint=t).locate(x)}, pairs, target, tpx)
+        rec.decision(
+            "csm_locate",
+            {"samples": samples, "target": tpx, "params": {"target_hint": target}},
+            located,
+            "weighted CSM fit, origin iterated",
+        )
         rec.csm_model({c: [1.0, 0.1, 0.2, 0.3, 100.0 + g, 200.0] for c in CAMS}, residual_px={c: 0.3 for c in CAMS})
         rec.state("laser_scan")
         spots = []
@@ -93,7 +140,10 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
                 "off": frame_ref(tp.camera_image(cam), s_off),
                 "params": {"min_snr": 8.0},
             }
-            outcome = _run("laser_spot", inputs, frames)
+            from cellctl.vision.laser import SpotParams, detect_spot
+
+            xy_found = detect_spot(on, off, params=SpotParams(min_snr=8.0))
+            outcome = {"xy": None if xy_found is None else list(xy_found)}
             if alter == "laser_spot" and g == groups - 1 and i == 1:
                 outcome = {"xy": [outcome["xy"][0] + 0.5, outcome["xy"][1]]}
             rec.decision("laser_spot", inputs, outcome, "largest mask response")
@@ -104,7 +154,9 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
         pts = corner_points(rng)
         rec.points(tp.VISION_SPOTS, pts)
         inputs = {"points": pts}
-        outcome = _run("fit_corner", inputs, frames)
+        from cellctl.vision.stack import Recipe, fit_corner, locate_gap
+
+        outcome = _direct(fit_corner, pts)
         if alter == "fit_corner" and g == groups - 1 and "point" in outcome:
             outcome["point"][2] += 1e-4
         rec.decision("fit_corner", inputs, outcome, "three planes")
@@ -122,6 +174,13 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
                 tool=g == 0,
             )
         rec.state("locate_gap")
+        if "point" in outcome:
+            corner = corner_from(outcome)
+            gpts = np.vstack([pts, gap_points(rng, corner)])
+            recipe = Recipe()
+            gap = _direct(locate_gap, gpts, corner, recipe)
+            gin = {"points": gpts, "corner": outcome, "recipe": recipe, "params": {}}
+            rec.decision("locate_gap", gin, gap, "floor spots behind the front plane")
         rec.scene(
             gap={"center_m": [0.6, -0.05, 0.2 - 0.12 * g], "direction": [1, 0, 0], "width_m": 0.3, "height_m": 0.04}
         )

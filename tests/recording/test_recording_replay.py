@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -31,7 +32,7 @@ def test_timeline_lists_states_faults_decisions_in_order(fresh, capsys: pytest.C
     kinds = [ln.split()[2] for ln in lines]
     assert kinds[:4] == ["state"] * 4 and "FAULT" in kinds and "decision" in kinds
     assert "62 RetriesExhausted (stop) in place: synthetic" in out
-    assert "laser_spot #0 [group 0]" in out
+    assert "csm_locate #0 [group 0]" in out and "laser_spot #1 [group 0]" in out
     times = [float(ln.split()[1].rstrip("s")) for ln in lines]
     assert times == sorted(times)
 
@@ -40,7 +41,9 @@ def test_check_passes_on_a_fresh_recording(fresh, capsys: pytest.CaptureFixture[
     ev, _ = fresh
     assert replay_command(ev, check=True) == 0
     out = capsys.readouterr().out
-    assert out.count("laser_spot") and "check laser_spot #5 [group 1]: identical" in out
+    assert re.search(r"check laser_spot #\d+ \[group 1\]: identical", out)
+    for name in ("laser_spot", "csm_locate", "fit_corner", "locate_gap"):
+        assert f"check {name} #" in out
     assert "DIFFERS" not in out
     assert "gap_plan #" in out and "skipped (no re-run registered" in out
 
@@ -49,7 +52,7 @@ def test_check_fails_when_a_spot_decision_was_altered(tmp_path: Path, capsys: py
     _ev, fr = build_recording(tmp_path, alter="laser_spot")
     assert replay_command(fr, check=True) == 1  # given the frames file, it finds the events beside it
     out = capsys.readouterr().out
-    assert "check laser_spot #6 [group 1]: DIFFERS" in out
+    assert re.search(r"check laser_spot #\d+ \[group 1\]: DIFFERS", out)
     assert "outcome.xy[0]: recorded" in out and "delta -0.5" in out
     assert "1 differ" in out
 
