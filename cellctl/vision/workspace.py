@@ -70,7 +70,10 @@ __all__ = [
 
 _SUB = 4  # pixel stride of the coarse subsample (1 in 16 pixels)
 _STAT_SAMPLE = 600  # points used to estimate the statistical filter's threshold
-_Z_BATCH = 256  # highest-point candidates checked per batch
+_Z_BATCH = 512  # highest-point candidates checked per batch
+_K0 = 5  # first pixel window half-size of the neighbour search
+_K_MAX = 12  # largest window half-size (a 25 x 25 pixel window)
+_PAD = _K_MAX
 
 
 @dataclass(frozen=True)
@@ -258,83 +261,73 @@ class _Fast:
         self.h, self.w = depth.shape
         self.stage: dict[str, float] = {}
 
-    # -- helpers on flat pixel indices --
+    # -- helpers on pixel indices (flat indices into the padded point image) --
 
-    def _cam(self, flat: NDArray) -> NDArray[np.float32]:
-        """Optical-frame points of pixels (any shape), m."""
-        w_m = self.dflat[flat].astype(np.float32) * np.float32(1e-3)
-        return self.rays_flat[flat] * w_m[..., None]
+    def _base(self, pflat: NDArray) -> FloatArray:
+        return self.pcam_flat[pflat].astype(np.float64) @ self.T[:3, :3].T + self.T[:3, 3]
 
-    def _base(self, flat: NDArray) -> FloatArray:
-        return self._cam(flat).astype(np.float64) @ self.T[:3, :3].T + self.T[:3, 3]
+    def _offsets(self, k: int) -> NDArray[np.int64]:
+        if k not in self._off_cache:
+            r = np.arange(-k, k + 1)
+            dr, dc = np.meshgrid(r, r, indexing="ij")
+            off = (dr * self.wp + dc).ravel()
+            self._off_cache[k] = off[off != 0]
+        return self._off_cache[k]
 
-    def _neighbours(self, flat: NDArray, k: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        """Squared distances (M, (2k+1)^2 - 1) from each pixel's point to the valid points in its window.
+    def _window_d2(self, pflat: NDArray, k: int) -> NDArray[np.float32]:
+        """Squared distances (M, (2k+1)^2 - 1) from each pixel's point to the points of its pixel window.
 
-        Invalid or outside pixels get +inf. Also returns |P| (M,) of the centre points.
+        Pixels outside the mask, invalid or in the padding hold the camera origin, at least the minimum range
+        away from every real point: they never count as neighbours.
         """
-        r = np.arange(-k, k + 1)
-        dr, dc = np.meshgrid(r, r, indexing="ij")
-        off = (dr * self.w + dc).ravel()
-        keep = off != 0
-        off, dr, dc = off[keep], dr.ravel()[keep], dc.ravel()[keep]
-        row, col = np.divmod(flat, self.w)
-        inside = (
-            (row[:, None] + dr >= 0)
-            & (row[:, None] + dr < self.h)
-            & (col[:, None] + dc >= 0)
-            & (col[:, None] + dc < self.w)
-        )
-        nb = np.where(inside, flat[:, None] + off, 0)
-        ok = inside & self.vflat[nb]
-        pc = self._cam(flat)
-        pn = self._cam(nb)
-        d2 = ((pn - pc[:, None, :]) ** 2).sum(axis=-1)
-        d2[~ok] = np.inf
-        return d2, np.sqrt((pc * pc).sum(axis=-1))
+        nb = pflat[:, None] + self._offsets(k)
+        d2 = np.zeros(nb.shape, dtype=np.float32)
+        for plane in self.planes:  # three scalar gathers are much faster than one gather of 3-vectors
+            diff = plane.take(nb) - plane.take(pflat)[:, None]
+            d2 += diff * diff
+        return d2
 
-    def _window_for(self, flat: NDArray, dist_m: NDArray, rng_m: NDArray) -> NDArray[np.int64]:
+    def _window_for(self, pflat: NDArray, dist_m: NDArray) -> NDArray[np.int64]:
         """Smallest window half-size that holds every point within `dist_m` of each pixel's point.
 
         A point P at range |P| is at least |P| sin(theta) from any ray at angle theta from its own; rays k + 1
         pixels away (Chebyshev) are at least (k + 1) cos^2(alpha) / f_max apart in angle, alpha = off-axis angle.
         """
-        f_max = max(self.K[0], self.K[1])
-        cos_a = np.clip(self.rays_flat[flat, 2], 0.05, 1.0).astype(np.float64)
-        ratio = np.clip(dist_m / np.maximum(rng_m, 1e-6), 0.0, 1.0)
-        theta = np.arcsin(ratio)
-        return np.ceil(theta * f_max / (cos_a * cos_a)).astype(np.int64)
+        pc = self.pcam_flat[pflat].astype(np.float64)
+        rng_m = np.sqrt((pc * pc).sum(axis=1))
+        cos_a = np.clip(pc[:, 2] / np.maximum(rng_m, 1e-9), 0.05, 1.0)
+        theta = np.arcsin(np.clip(dist_m / np.maximum(rng_m, 1e-6), 0.0, 1.0))
+        return np.ceil(theta * self.f_max / (cos_a * cos_a)).astype(np.int64)
 
-    def _filters(self, flat: NDArray, k_max: int = 12) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
-        """Radial-filter verdict and 45-neighbour mean distance per pixel, exact within windows up to k_max."""
-        n = len(flat)
+    def _filters(self, pflat: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+        """Radial-filter verdict and 45-neighbour mean distance per pixel.
+
+        First from a 5-pixel window: enough neighbours there prove a radial survivor, and a mean over the 44
+        nearest in any subset bounds the true mean from above. Pixels whose window could miss a neighbour are
+        redone with a window proven large enough (up to `_K_MAX`).
+        """
+        n = len(pflat)
         keep = np.zeros(n, dtype=bool)
         mean_d = np.full(n, np.inf)
-        if n == 0:
-            return keep, mean_d
-        k = 5
-        todo = np.arange(n)
         r2 = self.p.radius_m**2
         need = self.p.radius_min_points
         kk = self.p.stat_neighbors - 1  # the point itself is one of its 45 neighbours (distance 0)
+        todo = np.arange(n)
+        k = _K0
         while len(todo):
-            d2, rng = self._neighbours(flat[todo], k)
-            cnt = (d2 < r2).sum(axis=1)
-            m = d2.shape[1]
-            if m >= kk:
-                part = np.partition(d2, kk - 1, axis=1)[:, :kk]
-                dk = np.sqrt(part.max(axis=1))
-                md = np.sqrt(part).sum(axis=1) / (kk + 1)
-            else:
-                dk = np.full(len(todo), np.inf)
-                md = dk
-            need_k = self._window_for(flat[todo], np.maximum(np.where(np.isfinite(dk), dk, 0.0), self.p.radius_m), rng)
-            done = (need_k <= k) | (k >= k_max)
-            idx = todo[done]
-            keep[idx] = cnt[done] >= need
-            mean_d[idx] = md[done]
+            d2 = self._window_d2(pflat[todo], k)
+            cnt = np.count_nonzero(d2 < r2, axis=1)
+            part = np.partition(d2, kk - 1, axis=1)[:, :kk]
+            dk = np.sqrt(part.max(axis=1)).astype(np.float64)
+            md = np.sqrt(part).sum(axis=1) / (kk + 1)
+            need_k = self._window_for(pflat[todo], np.maximum(dk, self.p.radius_m))
+            exact = need_k <= k
+            sure = exact | (cnt >= need) & (md < self.stat_thr)  # a pass on a subset is a pass
+            done = sure | (k >= _K_MAX)
+            keep[todo[done]] = cnt[done] >= need
+            mean_d[todo[done]] = md[done]
             todo = todo[~done]
-            k = min(k_max, max(k + 3, int(need_k[~done].max(initial=0))))
+            k = min(_K_MAX, max(k + 2, int(need_k[~done].max(initial=0))))
         return keep, mean_d
 
     def _in_cluster(self, pts: FloatArray) -> NDArray[np.bool_]:
@@ -346,9 +339,9 @@ class _Fast:
         out[inside] = self.cluster_grid[k[:, 0], k[:, 1], k[:, 2]]
         return out
 
-    def _survives(self, flat: NDArray, pts: FloatArray) -> NDArray[np.bool_]:
-        keep, mean_d = self._filters(flat)
-        return keep & (mean_d < self.stat_thr) & self._in_cluster(pts)
+    def _survives(self, pflat: NDArray) -> NDArray[np.bool_]:
+        keep, mean_d = self._filters(pflat)
+        return keep & (mean_d < self.stat_thr) & self._in_cluster(self._base(pflat))
 
     # -- the pipeline --
 
@@ -360,34 +353,48 @@ class _Fast:
         self.stage["segment"] = (t1 - t0) * 1e3
 
         valid = (mask > 0) & (self.depth != 0) & (self.depth != 65535)
-        self.vflat = valid.ravel()
-        self.dflat = self.depth.ravel()
-        self.rays_flat = unit_rays((self.h, self.w), self.K).reshape(-1, 3)
-        n_valid = int(np.count_nonzero(self.vflat))
+        n_valid = int(np.count_nonzero(valid))
         if n_valid < p.min_points:
             raise WorkspaceNotFound(f"{n_valid} valid depth points in the mask < {p.min_points}", reason="too_few_points")
+        # Point image in the optical frame (radial depth times unit ray), zero where there is no cloud point,
+        # padded so that pixel windows never leave the array; and the same points in the base frame.
+        w_m = np.where(valid, self.depth, 0).astype(np.float32) * np.float32(1e-3)
+        pcam = cv2.multiply(unit_rays((self.h, self.w), self.K), cv2.merge([w_m, w_m, w_m]))
+        pbase = cv2.transform(pcam, self.T[:3, :].astype(np.float32))
+        padded = cv2.copyMakeBorder(pcam, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=(0.0, 0.0, 0.0))
+        self.wp = self.w + 2 * _PAD
+        self.pcam_flat = padded.reshape(-1, 3)
+        self.planes = [np.ascontiguousarray(padded[:, :, i]).ravel() for i in range(3)]
+        self.f_max = max(self.K[0], self.K[1])
+        self._off_cache: dict[int, NDArray[np.int64]] = {}
+        self.stat_thr = -np.inf  # no pass certificates until the threshold is known
 
+        def to_pad(flat: NDArray) -> NDArray[np.int64]:
+            r, c = np.divmod(flat, self.w)
+            return (r + _PAD) * self.wp + (c + _PAD)
+
+        self.to_pad = to_pad
         # Coarse subsample: 1 in 16 pixels, for the cluster, the rough box and the candidate thresholds.
         sub = np.zeros_like(valid)
         sub[::_SUB, ::_SUB] = valid[::_SUB, ::_SUB]
         flat_c = np.flatnonzero(sub)
-        pts_c = self._base(flat_c)
+        pts_c = pbase.reshape(-1, 3)[flat_c].astype(np.float64)
         t2 = time.perf_counter()
         self.stage["deproject"] = (t2 - t1) * 1e3
 
         self._cluster_coarse(pts_c)
         in_c = self._in_cluster(pts_c)
-        flat_c, pts_c = flat_c[in_c], pts_c[in_c]
-        if len(flat_c) * _SUB * _SUB < p.min_points:
-            raise WorkspaceNotFound("largest cluster too small", reason="too_few_points", points=len(flat_c) * 16)
+        pts_c = pts_c[in_c]
+        if len(pts_c) * _SUB * _SUB < p.min_points:
+            raise WorkspaceNotFound("largest cluster too small", reason="too_few_points", points=len(pts_c) * 16)
         t3 = time.perf_counter()
         self.stage["cluster"] = (t3 - t2) * 1e3
 
         # Statistical threshold: mean + 2 sigma of the neighbour mean distance over radial survivors.
         rng = np.random.default_rng(0)
-        all_valid = np.flatnonzero(self.vflat)
+        all_valid = np.flatnonzero(valid)
         sample = all_valid[rng.choice(len(all_valid), size=min(_STAT_SAMPLE, len(all_valid)), replace=False)]
-        keep_s, md_s = self._filters(sample)
+        keep_s, md_s = self._filters(to_pad(sample))
         md_s = md_s[keep_s & np.isfinite(md_s)]
         if len(md_s) < 10:
             raise WorkspaceNotFound("almost no point survives the radial filter", reason="too_few_points")
@@ -395,11 +402,13 @@ class _Fast:
         t4 = time.perf_counter()
         self.stage["statistical"] = (t4 - t3) * 1e3
 
-        z_max = self._highest(pts_c)
+        z_flat = pbase[:, :, 2].ravel().copy()
+        z_flat[~valid.ravel()] = -np.inf
+        z_max = self._highest(z_flat, pts_c)
         t5 = time.perf_counter()
         self.stage["top"] = (t5 - t4) * 1e3
 
-        hull_xy = self._hull(flat_c, pts_c)
+        hull_xy = self._hull(pbase[:, :, :2].reshape(-1, 2), valid.ravel(), pts_c)
         vertices = box_top_vertices(hull_xy, z_max, p)
         t6 = time.perf_counter()
         self.stage["hull_box"] = (t6 - t5) * 1e3
@@ -426,73 +435,81 @@ class _Fast:
         shape = tuple(int(s) for s in key.max(axis=0) + 2)
         if math.prod(shape) > 20_000_000:
             raise WorkspaceNotFound("cloud spans an implausible volume", reason="implausible_box", shape=shape)
-        count = np.zeros(shape, dtype=np.int32)
-        np.add.at(count, (key[:, 0], key[:, 1], key[:, 2]), 1)
+        lin = np.ravel_multi_index((key[:, 0], key[:, 1], key[:, 2]), shape)
+        count = np.bincount(lin, minlength=math.prod(shape)).reshape(shape)
         occupied = count >= 2
         labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3), dtype=bool))
         if n == 0:
             raise WorkspaceNotFound("no cluster in the cloud", reason="too_few_points")
-        sizes = ndimage.sum_labels(count, labels, index=np.arange(1, n + 1))
+        sizes = np.bincount(labels.ravel(), weights=count.ravel(), minlength=n + 1)[1:]
         largest = labels == (int(np.argmax(sizes)) + 1)
         self.cluster_grid = ndimage.binary_dilation(largest, structure=np.ones((3, 3, 3), dtype=bool))
         self.vox_origin = lo
 
-    def _highest(self, pts_c: FloatArray) -> float:
+    def _highest(self, z_flat: NDArray[np.float32], pts_c: FloatArray) -> float:
         """The highest point that survives both filters and is in the cluster (exact; see module doc)."""
-        R, t = self.T[:3, :3], self.T[:3, 3]
-        rz = cv2.transform(unit_rays((self.h, self.w), self.K), R[2:3].astype(np.float32).reshape(1, 3))
-        z_img = rz.reshape(-1) * (self.dflat.astype(np.float32) * np.float32(1e-3)) + np.float32(t[2])
-        z_img[~self.vflat] = -np.inf
         # Start above the subsample's 99th percentile and go lower only if nothing there survives.
         for q in (99.0, 95.0, 80.0, 0.0):
             thr = float(np.percentile(pts_c[:, 2], q)) if q > 0 else -np.inf
-            cand = np.flatnonzero(z_img > thr)
-            cand = cand[np.argsort(-z_img[cand], kind="stable")]
+            cand = np.flatnonzero(z_flat > thr)
+            cand = cand[np.argsort(-z_flat[cand], kind="stable")]
             for s in range(0, len(cand), _Z_BATCH):
                 batch = cand[s : s + _Z_BATCH]
-                ok = self._survives(batch, self._base(batch))
+                ok = self._survives(self.to_pad(batch))
                 if np.any(ok):
-                    return float(z_img[batch[int(np.argmax(ok))]])
-            z_img[cand] = -np.inf  # all checked and rejected
+                    return float(z_flat[batch[int(np.argmax(ok))]])
+            z_flat[cand] = -np.inf  # all checked and rejected
         raise WorkspaceNotFound("no point survives the filters", reason="too_few_points")
 
-    def _hull(self, flat_c: NDArray, pts_c: FloatArray) -> FloatArray:
+    def _hull(self, xy: NDArray[np.float32], valid: NDArray[np.bool_], pts_c: FloatArray) -> FloatArray:
         """Hull (xy) of the points that survive the filters and lie in the cluster (exact; see module doc)."""
-        corners, _ = min_area_rect(pts_c[:, :2])
-        centre = corners.mean(axis=0)
-        R, t = self.T[:3, :3].astype(np.float32), self.T[:3, 3]
-        rays = unit_rays((self.h, self.w), self.K)
-        rxy = cv2.transform(rays, R[:2]).reshape(-1, 2)
-        w_m = (self.dflat.astype(np.float32) * np.float32(1e-3))[:, None]
-        xy = rxy * w_m + t[:2].astype(np.float32)
-        checked = np.zeros(len(self.dflat), dtype=bool)
-        alive = self.vflat.copy()
+        # The subsample's hull, simplified to a few vertices, shrunk by a margin: points inside it are far from
+        # the boundary and cannot be hull vertices unless the peeling eats through the margin (checked below).
+        hull_c = cv2.convexHull(pts_c[:, :2].astype(np.float32))
+        simple = cv2.convexHull(cv2.approxPolyDP(hull_c, 0.01, True)).reshape(-1, 2).astype(np.float64)
+        centre = simple.mean(axis=0)
+        checked = np.zeros(len(valid), dtype=bool)
+        alive = valid.copy()
+        self._nb8 = np.array([dr * self.w + dc for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc])
         for margin in (0.03, 0.08, 0.2, 10.0):
-            inner = centre + (corners - centre) * np.maximum(0.0, 1.0 - margin / np.linalg.norm(corners - centre, axis=1))[:, None]
-            band = np.flatnonzero(alive & ~_inside_convex(xy, inner))
-            while True:
+            half = np.linalg.norm(simple - centre, axis=1)
+            inner = centre + (simple - centre) * np.maximum(0.0, 1.0 - margin / np.maximum(half, 1e-9))[:, None]
+            cand = np.flatnonzero(alive)
+            band = cand[~_inside_convex(xy[cand], inner)]
+            band_mask = np.zeros(len(valid), dtype=bool)
+            band_mask[band] = True
+            while len(band) >= 3:
                 hull_idx = cv2.convexHull(xy[band], returnPoints=False).reshape(-1)
                 vert = band[hull_idx]
                 new = vert[~checked[vert]]
                 if len(new) == 0:
                     break
-                ok = self._survives(new, self._base(new))
+                # Rejected points come in runs along depth edges (flying pixels): check the vertices' 3x3 pixel
+                # neighbourhoods in the same batch, which saves many hull recomputations.
+                near = (new[:, None] + self._nb8[None, :]).ravel()
+                near = near[(near >= 0) & (near < len(valid))]
+                new = np.unique(np.concatenate([new, near[alive[near] & ~checked[near] & band_mask[near]]]))
+                ok = self._survives(self.to_pad(new))
                 checked[new] = True
                 dead = new[~ok]
                 if len(dead):
                     alive[dead] = False
                     band = band[alive[band]]
-                if len(band) < 3:
-                    break
+                # Points inside the hull of proven survivors can never be vertices of the final hull: drop them.
+                good = vert[alive[vert] & checked[vert]]
+                if len(good) >= 3:
+                    sh = xy[good[cv2.convexHull(xy[good], returnPoints=False).reshape(-1)]]
+                    if len(sh) >= 3:
+                        band = np.union1d(band[~_inside_convex(xy[band], sh, strict=True)], good)
             if len(band) >= 3:
                 hull_xy = xy[band[cv2.convexHull(xy[band], returnPoints=False).reshape(-1)]].astype(np.float64)
-                if np.all(_inside_convex(inner.astype(np.float32), hull_xy)):
+                if np.all(_inside_convex(inner, hull_xy)):
                     return hull_xy
         raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
 
 
-def _inside_convex(xy: NDArray, poly: NDArray) -> NDArray[np.bool_]:
-    """Whether points (N, 2) lie inside a convex polygon (K, 2), either orientation."""
+def _inside_convex(xy: NDArray, poly: NDArray, strict: bool = False) -> NDArray[np.bool_]:
+    """Whether points (N, 2) lie inside a convex polygon (K, 2), either orientation (strictly: not on it)."""
     poly = np.asarray(poly, dtype=np.float64)
     a = poly
     b = np.roll(poly, -1, axis=0)
@@ -501,5 +518,5 @@ def _inside_convex(xy: NDArray, poly: NDArray) -> NDArray[np.bool_]:
     inside = np.ones(len(xy), dtype=bool)
     for (ax, ay), (bx, by) in zip(a, b, strict=True):
         cross = (bx - ax) * (xy[:, 1] - ay) - (by - ay) * (xy[:, 0] - ax)
-        inside &= sign * cross >= 0
+        inside &= (sign * cross > 0) if strict else (sign * cross >= 0)
     return inside

@@ -120,10 +120,11 @@ def ir_to_u8(ir: NDArray) -> NDArray[np.uint8]:
     """IR as mono8: uint16 IR is scaled by its 99.9th percentile (a few hot pixels must not set the scale)."""
     if ir.dtype == np.uint8:
         return ir
-    top = float(np.percentile(ir, 99.9))
+    unsat = ir[ir != 65535]  # 65535 marks saturated IR pixels: keep them bright without setting the scale
+    top = float(np.percentile(unsat[::7], 99.9)) if unsat.size else 0.0
     if top <= 0:
-        return np.zeros(ir.shape, np.uint8)
-    return np.clip(ir.astype(np.float32) * (255.0 / top), 0, 255).astype(np.uint8)
+        return np.where(ir == 65535, 255, 0).astype(np.uint8)
+    return cv2.convertScaleAbs(ir, alpha=255.0 / top)
 
 
 def segment_ir(ir: NDArray, params: WorkspaceParams) -> tuple[NDArray[np.uint8], NDArray[np.int32]]:
