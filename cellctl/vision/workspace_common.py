@@ -117,14 +117,17 @@ def tcp_matrix(tcp_pose: tuple[float, float, float, float, float, float]) -> Flo
 
 
 def ir_to_u8(ir: NDArray) -> NDArray[np.uint8]:
-    """IR as mono8: uint16 IR is scaled by its 99.9th percentile (a few hot pixels must not set the scale)."""
+    """IR as mono8: uint16 IR scaled by its 99.9th percentile (hot pixels must not set the scale); saturated = 0."""
     if ir.dtype == np.uint8:
         return ir
-    unsat = ir[ir != 65535]  # 65535 marks saturated IR pixels: keep them bright without setting the scale
+    # 65535 marks saturated IR (too close or too strong a return, e.g. the tool in view): no data, like 0.
+    unsat = ir[ir != 65535]
     top = float(np.percentile(unsat[::7], 99.9)) if unsat.size else 0.0
     if top <= 0:
-        return np.where(ir == 65535, 255, 0).astype(np.uint8)
-    return cv2.convertScaleAbs(ir, alpha=255.0 / top)
+        return np.zeros(ir.shape, np.uint8)
+    out = cv2.convertScaleAbs(ir, alpha=255.0 / top)
+    out[ir == 65535] = 0
+    return out
 
 
 def segment_ir(ir: NDArray, params: WorkspaceParams) -> tuple[NDArray[np.uint8], NDArray[np.int32]]:
