@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.csm.kinematics import forward
-from cellctl.twin.world import World
+from cellctl.twin.world import World, WorldState
 
 FloatArray = NDArray[np.float64]
 
@@ -102,6 +102,20 @@ def _box_surface_samples(lo: FloatArray, hi: FloatArray, step_m: float) -> Float
     return np.unique(np.round(np.concatenate(pts), 9), axis=0)
 
 
+def _box_edge_samples(lo: FloatArray, hi: FloatArray, step_m: float) -> FloatArray:
+    """Points along the 12 edges of a box, spaced at most `step_m`."""
+    pts = []
+    for k in range(3):
+        a, b = [j for j in range(3) if j != k]
+        ts = np.linspace(lo[k], hi[k], max(2, int(np.ceil((hi[k] - lo[k]) / step_m)) + 1))
+        for va in (lo[a], hi[a]):
+            for vb in (lo[b], hi[b]):
+                P = np.zeros((ts.size, 3))
+                P[:, k], P[:, a], P[:, b] = ts, va, vb
+                pts.append(P)
+    return np.concatenate(pts)
+
+
 class InsertionJudge:
     """Judges the finger against the true stack; reports contacts through a callback.
 
@@ -132,7 +146,17 @@ class InsertionJudge:
         z0 = tool.finger_root_z_m
         self.blade_lo = np.array([-half_w, -half_t, z0])
         self.blade_hi = np.array([half_w, half_t, z0 + tool.finger_length_m])
-        self.blade_samples = _box_surface_samples(self.blade_lo, self.blade_hi, sample_step_m)
+        # Vertices and edges densely, faces coarser: against boxes, penetration starts at a blade vertex or edge
+        # or at a stack edge (sampled separately).
+        self.blade_samples = np.unique(
+            np.concatenate(
+                [
+                    _box_edge_samples(self.blade_lo, self.blade_hi, sample_step_m),
+                    _box_surface_samples(self.blade_lo, self.blade_hi, 2.5 * sample_step_m),
+                ]
+            ),
+            axis=0,
+        )
         self.tip_flange = world.tool_juncture_flange.copy()
         self._records: dict[int, GroupRecord] = {}
         self._in_contact = False
@@ -149,6 +173,7 @@ class InsertionJudge:
         lo, hi, grp = w.stack_boxes_local()
         self._lo, self._hi, self._grp = lo, hi, grp
         self._top = w.top_group
+        self._truth = w.group_truth(self._top) if self._top is not None else None
         # Convex edges near the gap of every group left: slot mouth (4 edges) and the back wall's top and bottom.
         edges: list[FloatArray] = []
         groups: list[FloatArray] = []
@@ -182,10 +207,14 @@ class InsertionJudge:
         Args:
             q: joint angles, rad. exclude_group: a group carried by the tool (not an obstacle).
         """
+        return self.clearance_at(forward(self.world.true_dh, np.asarray(q, dtype=float)), exclude_group)
+
+    def clearance_at(self, T_base_flange: FloatArray, exclude_group: int | None = None) -> tuple[float, FloatArray]:
+        """Signed blade-to-bags clearance (m) for a true flange pose (4x4), and the tip position (world, m)."""
         w = self.world
         if w.version != self._version:
             self._refresh()
-        T = forward(w.true_dh, np.asarray(q, dtype=float))
+        T = np.asarray(T_base_flange, dtype=float)
         R, t = T[:3, :3], T[:3, 3]
         tip = R @ self.tip_flange + t
         # Blade samples in the stack frame.
@@ -226,7 +255,9 @@ class InsertionJudge:
         event: ContactEvent | None = None
         removed = False
         with self._lock:
-            top = w.top_group
+            if w.version != self._version:
+                self._refresh()
+            top = self._top
             rec = self._record(top) if top is not None else None
             exclude = top if rec is not None and rec.held else None
             c, tip = self.clearance(q, exclude_group=exclude)
@@ -234,7 +265,8 @@ class InsertionJudge:
             if rec is not None and top is not None:
                 rec.checks += 1
                 rec.min_clearance_m = min(rec.min_clearance_m, c)
-                truth = w.group_truth(top)
+                truth = self._truth
+                assert truth is not None
                 mouth = np.array(truth.gap_centre_m)
                 ins = np.array(truth.insertion_dir)
                 along = np.array([-ins[1], ins[0], 0.0])  # +v of the stack frame
@@ -308,3 +340,26 @@ class InsertionJudge:
                 "groups": [r.as_dict() for r in sorted(self._records.values(), key=lambda r: -r.index)],
             }
         return out
+
+
+class Judge(InsertionJudge):
+    """`InsertionJudge` with the twin process's interface: `step(state, t_s)` and `report()`."""
+
+    def step(self, state: WorldState, t_s: float) -> dict[str, object] | None:
+        """Judge the arm at `state.q`; a contact description on every tick in contact, else None.
+
+        Args:
+            state: world snapshot (its joint angles are judged). t_s: cell time of the sample.
+        """
+        c = self.check(np.asarray(state.q, dtype=float))
+        if c >= 0:
+            return None
+        return {"group": self._top, "clearance_m": c, "t_s": t_s}
+
+    def report(self) -> dict[str, object]:
+        """Per-group judge records, JSON-able."""
+        with self._lock:
+            return {
+                "in_contact": self._in_contact,
+                "groups": [r.as_dict() for r in sorted(self._records.values(), key=lambda r: -r.index)],
+            }

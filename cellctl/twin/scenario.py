@@ -218,7 +218,12 @@ class CellSpec(_Model):
 
 
 class FaultSpec(_Model):
-    """One `[[faults]]` entry: a fault to inject at a time or on entering a state."""
+    """One `[[faults]]` entry: a fault to inject at a cell time or on entering a state.
+
+    `at_s` is cell time since the twin started; `at_state` fires when the daemon reports that state (PLC
+    register 100), on the cycle `layer` (groups lifted so far, 0 = first pick; None = the first time).
+    `duration_s` is how long the device stays failed.
+    """
 
     kind: FaultKind
     at_s: Annotated[float, Field(ge=0.0)] | None = None
@@ -275,6 +280,8 @@ def _problems(err: ValidationError) -> list[tuple[str, str]]:
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
             msg = "unknown key"
+        elif e["type"] == "missing" and loc and isinstance(loc[-1], int):
+            loc, msg = loc[:-1], f"too few items (item [{loc[-1]}] missing)"
         elif e["type"] == "missing":
             msg = "required key missing"
         if "input" in e and e["type"] not in {"extra_forbidden", "missing"} and not isinstance(e["input"], dict):

@@ -555,6 +555,19 @@ class World:
         T[:3, 3] = np.array(cell.ptu_mount_m) + np.array([0.0, 0.0, cell.ptu_tilt_axis_height_m])
         return T
 
+    def aim_ptu(self, target_m: FloatArray, laser: str = "single") -> tuple[float, float]:
+        """(pan_rad, tilt_rad) that put the single beam (or the grid's centre beam) on a world point."""
+        target = np.asarray(target_m, dtype=float)
+        exit_h = np.array([0.03, 0.0, 0.025 if laser == "single" else -0.025])
+        pan, tilt = 0.0, 0.0
+        for _ in range(20):
+            T = self.laser_head(pan, tilt)
+            v = target - (T[:3, :3] @ exit_h + T[:3, 3])
+            # The exit point sits off the tilt axis: aim the beam, not the axis, at the target.
+            pan = math.atan2(v[1], v[0])
+            tilt = math.atan2(v[2], math.hypot(v[0], v[1]))
+        return pan, tilt
+
     def laser_beams(self, state: WorldState | None = None, which: str = "on") -> tuple[FloatArray, FloatArray]:
         """Beams of the lasers (origins (B, 3), unit directions (B, 3)), world frame.
 
