@@ -49,7 +49,6 @@ from cellctl.vision.workspace_common import (
     WorkspaceParams,
     box_top_vertices,
     check_intrinsics,
-    min_area_rect,
     segment_ir,
     tcp_matrix,
     unit_rays,
@@ -355,7 +354,9 @@ class _Fast:
         valid = (mask > 0) & (self.depth != 0) & (self.depth != 65535)
         n_valid = int(np.count_nonzero(valid))
         if n_valid < p.min_points:
-            raise WorkspaceNotFound(f"{n_valid} valid depth points in the mask < {p.min_points}", reason="too_few_points")
+            raise WorkspaceNotFound(
+                f"{n_valid} valid depth points in the mask < {p.min_points}", reason="too_few_points"
+            )
         # Point image in the optical frame (radial depth times unit ray), zero where there is no cloud point,
         # padded so that pixel windows never leave the array; and the same points in the base frame.
         w_m = np.where(valid, self.depth, 0).astype(np.float32) * np.float32(1e-3)

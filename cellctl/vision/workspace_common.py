@@ -162,9 +162,7 @@ def segment_ir(ir: NDArray, params: WorkspaceParams) -> tuple[NDArray[np.uint8],
     return mask, poly.reshape(-1, 2).astype(np.int32)
 
 
-def deproject_paper(
-    u: NDArray, v: NDArray, w_m: NDArray, intrinsics: tuple[float, float, float, float]
-) -> FloatArray:
+def deproject_paper(u: NDArray, v: NDArray, w_m: NDArray, intrinsics: tuple[float, float, float, float]) -> FloatArray:
     """Equations 1-3 of the paper, literally, then into the optical frame.
 
     w is the RADIAL distance (what the ToF measures), so z = w / sqrt(1 + a^2 + b^2) with a = (cx - u) / fx and

@@ -1,0 +1,223 @@
+"""Workspace detection (paper 001) on hand-made ray-cast frames with known geometry and on the twin's ToF."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cellctl.csm.kinematics import rpy_to_matrix
+from cellctl.faults import FrameInvalid, WorkspaceNotFound
+from cellctl.vision.workspace import WorkspaceParams, detect_workspace, detect_workspace_full, groups_left, survey_stack
+from cellctl.vision.workspace_common import deproject_paper, order_vertices, tcp_matrix
+from cellctl.vision.workspace_synth import (
+    Box,
+    Scene,
+    TofModel,
+    look_at,
+    pose_from_matrix,
+    render_frame,
+    stack_scene,
+)
+
+# Full resolution: the paper's filter radii are tuned to this pixel density (at half resolution the radial
+# filter rejects most of the cloud).
+SMALL = TofModel()
+TOP_DOWN = look_at([0.9, 0.15, 1.2], [0.9, 0.15, 0.3])
+TILTED = look_at([0.35, -0.3, 1.2], [0.85, 0.12, 0.3])
+
+
+def _frame(scene: Scene, T: np.ndarray, model: TofModel = SMALL) -> tuple[np.ndarray, np.ndarray]:
+    return render_frame(scene, T, model)
+
+
+def _err_mm(found: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(found - order_vertices(truth), axis=1) * 1e3
+
+
+@pytest.fixture(scope="module")
+def stack8() -> tuple[Scene, Box]:
+    return stack_scene(8)
+
+
+def test_top_down_vertices_within_noise(stack8: tuple[Scene, Box]) -> None:
+    scene, stack = stack8
+    ir, depth = _frame(scene, TOP_DOWN)
+    v = detect_workspace(ir, depth, SMALL.intrinsics, pose_from_matrix(TOP_DOWN))
+    truth = order_vertices(stack.top_vertices())
+    assert v.shape == (4, 3)
+    # xy is set by the edges (sub-centimetre); z by the highest surviving noisy point (range noise 0.5 %).
+    assert np.abs(v[:, :2] - truth[:, :2]).max() < 0.008
+    assert 0.0 < v[0, 2] - truth[0, 2] < 0.02
+
+
+def test_tilted_view_with_clutter_behind(stack8: tuple[Scene, Box]) -> None:
+    scene, stack = stack8
+    ir, depth = _frame(scene, TILTED)
+    res = detect_workspace_full(ir, depth, SMALL.intrinsics, pose_from_matrix(TILTED))
+    assert _err_mm(res.vertices_base, stack.top_vertices()).max() < 25.0
+    assert abs(res.top_z_m - stack.top_vertices()[0, 2]) < 0.006
+
+
+def test_invalid_pixels_are_ignored(stack8: tuple[Scene, Box]) -> None:
+    scene, stack = stack8
+    model = TofModel(dropout=0.05, saturated=0.02, flying_pixels=1.0, seed=3)
+    ir, depth = _frame(scene, TOP_DOWN, model)
+    assert np.count_nonzero(depth == 65535) > 1000 and np.count_nonzero(depth == 0) > 1000
+    v = detect_workspace(ir, depth, SMALL.intrinsics, pose_from_matrix(TOP_DOWN))
+    assert _err_mm(v, stack.top_vertices()).max() < 25.0
+
+
+def test_uint16_ir_with_saturation_is_accepted(stack8: tuple[Scene, Box]) -> None:
+    scene, stack = stack8
+    ir, depth = _frame(scene, TOP_DOWN)
+    ir16 = ir.astype(np.uint16) * 200
+    ir16[:10, :] = 65535  # the tool in view saturates the IR: not the workspace
+    v = detect_workspace(ir16, depth, SMALL.intrinsics, pose_from_matrix(TOP_DOWN))
+    assert _err_mm(v, stack.top_vertices()).max() < 25.0
+
+
+@pytest.mark.parametrize("yaw_deg", [-12.0, 0.0, 8.0])
+def test_survey_stack_yaw_corner_height(yaw_deg: float) -> None:
+    groups = 5
+    scene, stack = stack_scene(groups, yaw_rad=math.radians(yaw_deg), offset_m=(0.02, -0.01))
+    T = look_at([0.9, 0.15, 0.95], [0.9, 0.15, 0.0])
+    ir, depth = _frame(scene, T)
+    s = survey_stack(ir, depth, SMALL.intrinsics, pose_from_matrix(T))
+    assert abs(math.degrees(s.yaw_rad) - yaw_deg) < 1.0
+    corner_true = np.array([0.60 + 0.02, -0.30 - 0.01])
+    assert np.linalg.norm(s.corner_m[:2] - corner_true) < 0.015
+    assert abs(s.top_z_m - stack.top_vertices()[0, 2]) < 0.006
+    assert s.groups_left == groups
+    assert abs(s.footprint_m[0] - 0.90) < 0.02 and abs(s.footprint_m[1] - 0.60) < 0.02
+
+
+def test_survey_rejects_partial_view(stack8: tuple[Scene, Box]) -> None:
+    scene, _ = stack8
+    T = look_at([0.6, 0.0, 0.9], [0.75, 0.0, 0.3])  # too close: the far part of the top is out of view
+    ir, depth = _frame(scene, T)
+    with pytest.raises(WorkspaceNotFound) as exc:
+        survey_stack(ir, depth, SMALL.intrinsics, pose_from_matrix(T))
+    assert exc.value.context["reason"] == "implausible_box"
+
+
+def test_no_contour_in_black_ir(stack8: tuple[Scene, Box]) -> None:
+    scene, _ = stack8
+    _, depth = _frame(scene, TOP_DOWN)
+    with pytest.raises(WorkspaceNotFound) as exc:
+        detect_workspace(np.zeros_like(depth, dtype=np.uint8), depth, SMALL.intrinsics, pose_from_matrix(TOP_DOWN))
+    assert exc.value.context["reason"] == "no_contour"
+
+
+def test_too_few_points_when_depth_missing_in_mask(stack8: tuple[Scene, Box]) -> None:
+    scene, _ = stack8
+    ir, depth = _frame(scene, TOP_DOWN)
+    depth = depth.copy()
+    depth[ir > 60] = 0  # the bright top returns no range
+    with pytest.raises(WorkspaceNotFound) as exc:
+        detect_workspace(ir, depth, SMALL.intrinsics, pose_from_matrix(TOP_DOWN))
+    assert exc.value.context["reason"] == "too_few_points"
+
+
+def test_implausible_box_too_small() -> None:
+    scene = Scene((Box((0.9, 0.15, -0.2), (0.08, 0.10, 1.4), 0.0, 0.9),))
+    T = look_at([0.9, 0.15, 0.9], [0.9, 0.15, 0.0])
+    ir, depth = _frame(scene, T)
+    with pytest.raises(WorkspaceNotFound) as exc:
+        detect_workspace(ir, depth, SMALL.intrinsics, pose_from_matrix(T), WorkspaceParams(min_contour_area_px=200))
+    assert exc.value.context["reason"] == "implausible_box"
+
+
+@pytest.mark.parametrize(
+    ("ir", "depth"),
+    [
+        (np.zeros((480, 640), np.uint8), np.zeros((480, 641), np.uint16)),  # shapes differ
+        (np.zeros((480, 640), np.uint8), np.ones((480, 640), np.float32)),  # depth not uint16
+        (np.zeros((480, 640), np.float64), np.ones((480, 640), np.uint16)),  # ir dtype
+        (np.zeros((480, 640, 3), np.uint8), np.ones((480, 640, 3), np.uint16)),  # not 2D
+        (np.zeros((480, 640), np.uint8), np.full((480, 640), 65535, np.uint16)),  # no valid depth
+    ],
+)
+def test_bad_frames_raise_frame_invalid(ir: np.ndarray, depth: np.ndarray) -> None:
+    with pytest.raises(FrameInvalid):
+        detect_workspace(ir, depth, SMALL.intrinsics, (0, 0, 1, 0, 0, 0))
+
+
+def test_bad_intrinsics_and_pose_raise_frame_invalid(stack8: tuple[Scene, Box]) -> None:
+    scene, _ = stack8
+    ir, depth = _frame(scene, TOP_DOWN)
+    with pytest.raises(FrameInvalid):
+        detect_workspace(ir, depth, (0.0, 525.0, 319.5, 239.5), pose_from_matrix(TOP_DOWN))
+    with pytest.raises(FrameInvalid):
+        detect_workspace(ir, depth, SMALL.intrinsics, (0.0, 0.0, float("nan"), 0.0, 0.0, 0.0))
+    with pytest.raises(FrameInvalid):
+        detect_workspace(ir, depth, SMALL.intrinsics, (0.0, 0.0, 1.0))  # type: ignore[arg-type]
+
+
+def test_fast_path_matches_open3d_reference(stack8: tuple[Scene, Box]) -> None:
+    from cellctl.vision.workspace_reference import detect_workspace_reference
+
+    scene, _ = stack8
+    T = look_at([0.3, -0.4, 1.4], [0.9, 0.15, 0.3])  # far: few points, so the reference stays quick
+    ir, depth = _frame(scene, T)
+    pose = pose_from_matrix(T)
+    fast = detect_workspace(ir, depth, SMALL.intrinsics, pose)
+    ref = detect_workspace_reference(ir, depth, SMALL.intrinsics, pose)
+    assert np.linalg.norm(fast - ref.vertices_base, axis=1).max() < 0.002
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    u=st.floats(0, 639),
+    v=st.floats(0, 479),
+    r=st.floats(0.2, 4.0),
+)
+def test_deprojection_round_trip(u: float, v: float, r: float) -> None:
+    fx, fy, cx, cy = 525.0, 520.0, 319.5, 239.5
+    p = deproject_paper(np.array([u]), np.array([v]), np.array([r]), (fx, fy, cx, cy))[0]
+    assert math.isclose(float(np.linalg.norm(p)), r, rel_tol=1e-9)  # depth is radial
+    assert math.isclose(fx * p[0] / p[2] + cx, u, abs_tol=1e-6)  # and projects back onto its pixel
+    assert math.isclose(fy * p[1] / p[2] + cy, v, abs_tol=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.tuples(*[st.floats(-3.0, 3.0)] * 3))
+def test_tcp_matrix_is_mz_my_mx(rpy: tuple[float, float, float]) -> None:
+    T = tcp_matrix((0.1, 0.2, 0.3, *rpy))
+    rx, ry, rz = rpy
+    Mx = np.array([[1, 0, 0], [0, math.cos(rx), -math.sin(rx)], [0, math.sin(rx), math.cos(rx)]])
+    My = np.array([[math.cos(ry), 0, math.sin(ry)], [0, 1, 0], [-math.sin(ry), 0, math.cos(ry)]])
+    Mz = np.array([[math.cos(rz), -math.sin(rz), 0], [math.sin(rz), math.cos(rz), 0], [0, 0, 1]])
+    assert np.allclose(T[:3, :3], Mz @ My @ Mx)
+    assert np.allclose(T[:3, :3], rpy_to_matrix(*rpy))
+
+
+def test_groups_left() -> None:
+    assert groups_left(0.324) == 8
+    assert groups_left(-0.636) == 0
+    assert groups_left(-0.516 + 0.004) == 1
+
+
+def test_twin_frame() -> None:
+    tof = pytest.importorskip("cellctl.twin.tof")
+    from cellctl.csm.kinematics import forward, inverse, invert
+    from cellctl.twin.scenario import Scenario
+    from cellctl.twin.world import World
+
+    world = World(Scenario())
+    z = world.stack_top_z() - world.pallet_top_z_m
+    truth = world.from_stack(np.array([[0, 0, z], [0.6, 0, z], [0.6, 0.9, z], [0, 0.9, z]]))
+    T_cam = look_at([0.4, 0.15, 1.15], [0.9, 0.15, 0.32])
+    q = inverse(world.nominal_dh, T_cam @ invert(world.T_flange_tof), world.joints())
+    world.set_joints(q)
+    depth, ir, K, _ = tof.render_tof(world, 0)
+    # The daemon knows only the nominal kinematics: FK(q) @ T_flange_tof.
+    T_nom = forward(world.nominal_dh, q) @ world.T_flange_tof
+    s = survey_stack(ir, depth, K, pose_from_matrix(T_nom))
+    assert _err_mm(s.vertices_base, truth).max() < 30.0
+    assert abs(s.top_z_m - world.stack_top_z()) < 0.01
+    assert s.groups_left == world.groups_remaining
+    assert abs(s.yaw_rad) < math.radians(1.5)
