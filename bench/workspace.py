@@ -1,0 +1,183 @@
+"""Workspace detection (paper 001): fast path vs Open3D reference, side by side, on 640x480 ToF frames.
+
+For each camera pose (several distances and view angles over the stack top, in the spirit of the paper's
+repeatability table) one frame is rendered by the twin's ToF camera (`cellctl.twin.tof.render_tof`, falling
+back to the hand-made ray-cast if the twin is not importable); both detectors run on it; the vertex error
+against the twin's truth (mean, max, mm) and the stage timings are collected. Prints one JSON document.
+
+    .venv/bin/python bench/workspace.py [--repeats N] [--ref-repeats N] [--synthetic]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from cellctl.faults import CellFault  # noqa: E402
+from cellctl.vision.workspace import detect_workspace_full  # noqa: E402
+from cellctl.vision.workspace_common import order_vertices  # noqa: E402
+from cellctl.vision.workspace_reference import detect_workspace_reference  # noqa: E402
+from cellctl.vision.workspace_synth import look_at, pose_from_matrix, render_frame, stack_scene  # noqa: E402
+
+# (eye, target): camera above and in front of the stack, looking at the top from several distances and angles.
+POSES = [
+    ([0.40, 0.15, 1.15], [0.90, 0.15, 0.32]),
+    ([0.30, 0.15, 1.10], [0.92, 0.15, 0.32]),
+    ([0.35, 0.00, 1.15], [0.92, 0.15, 0.32]),
+    ([0.35, 0.30, 1.15], [0.92, 0.15, 0.32]),
+    ([0.45, 0.15, 1.20], [0.90, 0.15, 0.32]),
+    ([0.25, 0.15, 1.05], [0.95, 0.15, 0.32]),
+]
+
+
+def _twin_frames() -> list[dict]:
+    from cellctl.csm.kinematics import forward, invert, inverse
+    from cellctl.twin.scenario import Scenario
+    from cellctl.twin.tof import render_tof
+    from cellctl.twin.world import World
+
+    world = World(Scenario())
+    z = world.stack_top_z() - world.pallet_top_z_m
+    truth = world.from_stack(np.array([[0, 0, z], [0.6, 0, z], [0.6, 0.9, z], [0, 0.9, z]]))
+    out = []
+    for i, (eye, tgt) in enumerate(POSES):
+        T_cam = look_at(eye, tgt)
+        try:
+            q = inverse(world.nominal_dh, T_cam @ invert(world.T_flange_tof), world.joints())
+        except CellFault:
+            continue
+        world.set_joints(q)
+        depth, ir, K, _ = render_tof(world, i)
+        T_nom = forward(world.nominal_dh, q) @ world.T_flange_tof  # what the daemon knows
+        out.append(_frame_info(i, eye, tgt, ir, depth, K, T_nom, truth))
+    return out
+
+
+def _synthetic_frames() -> list[dict]:
+    scene, stack = stack_scene(8)
+    out = []
+    for i, (eye, tgt) in enumerate(POSES):
+        T = look_at(eye, tgt)
+        ir, depth = render_frame(scene, T)
+        out.append(_frame_info(i, eye, tgt, ir, depth, (525.0, 525.0, 319.5, 239.5), T, stack.top_vertices()))
+    return out
+
+
+def _frame_info(i: int, eye: list, tgt: list, ir, depth, K, T, truth) -> dict:
+    dist = float(np.linalg.norm(np.asarray(tgt) - np.asarray(eye)))
+    view = np.asarray(tgt) - np.asarray(eye)
+    tilt = math.degrees(math.acos(-view[2] / np.linalg.norm(view)))
+    return {
+        "pose": i,
+        "distance_m": round(dist, 3),
+        "tilt_deg": round(tilt, 1),
+        "ir": ir,
+        "depth": depth,
+        "K": tuple(float(v) for v in K),
+        "tcp": pose_from_matrix(T),
+        "truth": order_vertices(np.asarray(truth, dtype=float)),
+    }
+
+
+def _stats(ms: list[float]) -> dict:
+    a = np.asarray(ms)
+    return {"median_ms": round(float(np.median(a)), 2), "p95_ms": round(float(np.percentile(a, 95)), 2)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeats", type=int, default=15, help="fast-path runs per frame")
+    ap.add_argument("--ref-repeats", type=int, default=1, help="reference runs per frame")
+    ap.add_argument("--synthetic", action="store_true", help="use the hand-made ray-cast instead of the twin")
+    args = ap.parse_args()
+    source = "synthetic"
+    frames = []
+    if not args.synthetic:
+        try:
+            frames = _twin_frames()
+            source = "twin"
+        except ImportError:
+            frames = []
+    if not frames:
+        frames = _synthetic_frames()
+        source = "synthetic"
+
+    fast_total: list[float] = []
+    ref_total: list[float] = []
+    fast_stage: dict[str, list[float]] = {}
+    ref_stage: dict[str, list[float]] = {}
+    rows = []
+    err_fast_all: list[float] = []
+    err_ref_all: list[float] = []
+    for f in frames:
+        row: dict = {"pose": f["pose"], "distance_m": f["distance_m"], "tilt_deg": f["tilt_deg"]}
+        args_ = (f["ir"], f["depth"], f["K"], f["tcp"])
+        fast = ref = None
+        try:
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                fast = detect_workspace_full(*args_)
+                fast_total.append((time.perf_counter() - t0) * 1e3)
+                for k, v in fast.stage_ms.items():
+                    fast_stage.setdefault(k, []).append(v)
+        except CellFault as exc:
+            row["fast_fault"] = exc.message
+        try:
+            for _ in range(args.ref_repeats):
+                t0 = time.perf_counter()
+                ref = detect_workspace_reference(*args_)
+                ref_total.append((time.perf_counter() - t0) * 1e3)
+                for k, v in ref.stage_ms.items():
+                    ref_stage.setdefault(k, []).append(v)
+        except CellFault as exc:
+            row["ref_fault"] = exc.message
+        if fast is not None:
+            e = np.linalg.norm(fast.vertices_base - f["truth"], axis=1) * 1e3
+            err_fast_all.extend(e.tolist())
+            row["fast_err_mm"] = {"mean": round(float(e.mean()), 2), "max": round(float(e.max()), 2)}
+            row["fast_top_z_err_mm"] = round((fast.top_z_m - float(f["truth"][0, 2])) * 1e3, 2)
+            row["points"] = fast.n_points
+        if ref is not None:
+            e = np.linalg.norm(ref.vertices_base - f["truth"], axis=1) * 1e3
+            err_ref_all.extend(e.tolist())
+            row["ref_err_mm"] = {"mean": round(float(e.mean()), 2), "max": round(float(e.max()), 2)}
+            eo = np.linalg.norm(ref.obb_vertices_base - f["truth"], axis=1) * 1e3
+            row["ref_open3d_obb_err_mm"] = {"mean": round(float(eo.mean()), 2), "max": round(float(eo.max()), 2)}
+        if fast is not None and ref is not None:
+            d = np.linalg.norm(fast.vertices_base - ref.vertices_base, axis=1) * 1e3
+            row["fast_vs_ref_mm"] = {"mean": round(float(d.mean()), 3), "max": round(float(d.max()), 3)}
+        rows.append(row)
+
+    def errs(v: list[float]) -> dict:
+        return {"mean_mm": round(float(np.mean(v)), 2), "max_mm": round(float(np.max(v)), 2)} if v else {}
+
+    out = {
+        "bench": "workspace",
+        "frames": source,
+        "resolution": [int(frames[0]["depth"].shape[1]), int(frames[0]["depth"].shape[0])],
+        "cpu_count": os.cpu_count(),
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
+        "note": "shared 2-core machine, loaded by other engineers while measuring",
+        "fast": {**_stats(fast_total), "stages": {k: _stats(v) for k, v in fast_stage.items()}} if fast_total else {},
+        "reference": {**_stats(ref_total), "stages": {k: _stats(v) for k, v in ref_stage.items()}} if ref_total else {},
+        "speedup_median": round(float(np.median(ref_total) / np.median(fast_total)), 1)
+        if fast_total and ref_total
+        else None,
+        "target": {"fast_median_ms": 7.25, "speedup": 5.0},
+        "vertex_error": {"fast": errs(err_fast_all), "reference": errs(err_ref_all)},
+        "poses": rows,
+    }
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
