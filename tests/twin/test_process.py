@@ -1,0 +1,283 @@
+"""The assembled twin: endpoints, world wiring and scenario faults, through the devices' own protocols."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymodbus.client import ModbusTcpClient
+
+from cellctl.faults import CameraTimeout, PtuTimeout, TofFailed
+from cellctl.twin.process import Twin, twin_command
+from cellctl.twin.scenario import parse_scenario
+from cellctl.twin.tof import tof_intrinsics
+from cellctl.twin.ur_emulator import UrControllerEmulator, UrCycleSnapshot
+from drivers.camera.frame_client import FrameServerCamera
+from drivers.ptu.serial import FlirPanTilt
+from drivers.tof.frame_client import FrameServerTof
+
+# --- leak check: threads, TCP sockets and ptys opened by a test must be gone at its end ---------------------
+
+
+def _tcp_inodes() -> set[str]:
+    inodes: set[str] = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(name) as f:
+                inodes.update(line.split()[9] for line in list(f)[1:])
+        except OSError:
+            pass
+    return inodes
+
+
+def _resources() -> set[tuple[str, str]]:
+    tcp = _tcp_inodes()
+    out: set[tuple[str, str]] = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith(("/dev/pts/", "/dev/ptmx")) or (target.startswith("socket:[") and target[8:-1] in tcp):
+            out.add((fd, target))
+    return out
+
+
+@pytest.fixture(autouse=True, scope="module")
+def no_leaks() -> Iterator[None]:
+    threads = set(threading.enumerate())
+    before = _resources()
+    yield
+    deadline = time.monotonic() + 5.0
+    while True:
+        leaked_threads = [t for t in threading.enumerate() if t not in threads and t.is_alive()]
+        leaked = _resources() - before
+        if not (leaked_threads or leaked) or time.monotonic() > deadline:
+            break
+        time.sleep(0.01)
+    assert not leaked_threads, f"leaked threads: {leaked_threads}"
+    assert not leaked, f"leaked fds: {leaked}"
+
+
+# Small images keep the renders cheap; the geometry is the default cell's.
+SMALL = {"cameras": {"resolution": [320, 256]}, "tof": {"resolution": [160, 120]}}
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def twin(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Twin]:
+    link = str(tmp_path_factory.mktemp("twin") / "dev" / "ptu")
+    tw = Twin(parse_scenario(SMALL), speed=10.0, host="127.0.3.2", plc_port=0, frames_port=0, ptu_link=link)
+    tw.start()
+    tw.warm_up()
+    yield tw
+    tw.stop()
+
+
+def test_endpoints(twin: Twin) -> None:
+    ep = json.loads(json.dumps(twin.endpoints()))
+    assert ep["robot"] == {
+        "host": "127.0.3.2",
+        "rtde_port": 30004,
+        "dashboard_port": 29999,
+        "script_port": 30003,
+        "model": "ur10e",
+    }
+    assert ep["plc"]["host"] == "127.0.3.2" and ep["plc"]["port"] > 0
+    assert os.path.realpath(ep["ptu"]["port"]) == ep["ptu"]["device"]
+    assert ep["frames"]["devices"] == ["cam0", "cam1", "cam2", "tof"]
+
+
+async def test_ptu_moves_the_worlds_laser_head(twin: Twin) -> None:
+    async with FlirPanTilt(twin.endpoints()["ptu"]["port"]) as ptu:
+        await ptu.move_to(0.7, -0.8, timeout_s=10.0)
+        pan, tilt = await ptu.position()
+    deadline = time.monotonic() + 5.0
+    while twin.world.ptu() != pytest.approx((pan, tilt)) and time.monotonic() < deadline:
+        time.sleep(0.01)  # the world is refreshed each controller cycle
+    assert twin.world.ptu() == pytest.approx((pan, tilt), abs=1e-9)
+    assert (pan, tilt) == pytest.approx((0.7, -0.8), abs=1e-3)
+
+
+async def test_cameras_and_tof_serve_rendered_frames(twin: Twin) -> None:
+    host, port = twin.frames.address  # type: ignore[union-attr]
+    cams = [FrameServerCamera(host, port, f"cam{i}", resolution=(320, 256)) for i in range(3)]
+    tof = FrameServerTof(host, port, resolution=(160, 120))
+    try:
+        frames = [await c.capture(timeout_s=20.0) for c in cams]
+        depth = await tof.capture(timeout_s=20.0)
+    finally:
+        for c in cams:
+            await c.close()
+        await tof.close()
+    for f in frames:
+        assert f.image.shape == (256, 320) and 5 < float(f.image.mean()) < 250  # a scene, not a blank frame
+    assert not np.array_equal(frames[0].image, frames[1].image)
+    assert depth.intrinsics == pytest.approx(tof_intrinsics(twin.world))
+    assert depth.depth_mm.shape == (120, 160)
+
+
+def test_truth_names_the_stack_and_the_faults(twin: Twin) -> None:
+    truth = json.loads(json.dumps(twin.truth()))
+    assert truth["groups"] == 8 and len(truth["group_truth"]) == 8
+    assert truth["faults"] == [] and truth["contacts"] == []
+
+
+async def test_injected_device_faults(twin: Twin) -> None:
+    host, port = twin.frames.address  # type: ignore[union-attr]
+    cam, tof = FrameServerCamera(host, port, "cam1"), FrameServerTof(host, port)
+    try:
+        twin.inject(parse_scenario({"faults": [{"kind": "camera_timeout", "at_s": 0, "duration_s": 1.0}]}).faults[0])
+        with pytest.raises(CameraTimeout):
+            await cam.capture(timeout_s=0.2)
+        twin.inject(parse_scenario({"faults": [{"kind": "tof_fail", "at_s": 0, "duration_s": 1.0}]}).faults[0])
+        with pytest.raises(TofFailed):
+            await tof.capture(timeout_s=5.0)
+    finally:
+        await cam.close()
+        await tof.close()
+    twin.inject(parse_scenario({"faults": [{"kind": "ptu_timeout", "at_s": 0, "duration_s": 1.0}]}).faults[0])
+    ptu = FlirPanTilt(twin.endpoints()["ptu"]["port"], timeout_s=0.2)
+    try:
+        with pytest.raises(PtuTimeout):
+            await ptu.open()
+    finally:
+        await ptu.close()
+
+
+# --- wiring of one controller cycle (unstarted twin: the test plays the controller's cycle) -----------------
+
+
+def snapshot(t_s: float, do_bits: int, q: tuple[float, ...] = (0.1, -1.5, 1.4, -1.5, -1.6, 0.2)) -> UrCycleSnapshot:
+    return UrCycleSnapshot(
+        t_s=t_s,
+        q=np.array(q),
+        qd=np.zeros(6),
+        tcp_pose=np.zeros(6),
+        digital_output_bits=do_bits,
+        digital_input_bits=0,
+        protective_stopped=False,
+        program_running=True,
+        robot_mode=7,
+        safety_mode=1,
+    )
+
+
+def test_cycle_copies_joints_outputs_and_animates_the_press() -> None:
+    tw = Twin(parse_scenario(SMALL), speed=1.0, ptu_link=None, press_travel_s=0.4)
+    tw.ur = UrControllerEmulator(host="127.0.3.9")  # never started: only its I/O image is used
+    tw.judge = None
+    tw._on_cycle(snapshot(0.0, 0b1))
+    s = tw.world.snapshot()
+    assert s.q == pytest.approx((0.1, -1.5, 1.4, -1.5, -1.6, 0.2)) and s.do(0) and not s.do(1)
+    tw._on_cycle(snapshot(0.1, 0b101))  # DO2: press extends
+    assert tw.world.press_position() == 0.25
+    assert not tw.ur.digital_input_bits & (1 << 16)
+    for k in range(2, 6):
+        tw._on_cycle(snapshot(0.1 * k, 0b101))
+    assert tw.world.press_position() == 1.0
+    assert tw.ur.digital_input_bits & (1 << 16)  # tool DI0: press at its end position
+    tw._on_cycle(snapshot(0.6, 0b001))
+    assert tw.world.press_position() == pytest.approx(0.75)
+    assert not tw.ur.digital_input_bits & (1 << 16)
+
+
+def test_laser_fail_keeps_the_lasers_dark() -> None:
+    tw = Twin(parse_scenario(SMALL), speed=1.0, ptu_link=None)
+    tw.ur = UrControllerEmulator(host="127.0.3.9")
+    tw.judge = None
+    tw.inject(parse_scenario({"faults": [{"kind": "laser_fail", "at_s": 0, "duration_s": 30.0}]}).faults[0])
+    tw._on_cycle(snapshot(0.0, 0b1011))
+    s = tw.world.snapshot()
+    assert not s.do(0) and not s.do(1) and s.do(3)
+
+
+# --- the scenario's fault schedule --------------------------------------------------------------------------
+
+
+def test_faults_fire_at_time_and_on_state() -> None:
+    sc = parse_scenario(
+        {
+            **SMALL,
+            "faults": [
+                {"kind": "ptu_timeout", "at_s": 0.0, "duration_s": 0.5},
+                {"kind": "tof_fail", "at_state": "laser_scan", "duration_s": 0.5},
+                {"kind": "camera_timeout", "at_state": "insert", "layer": 3, "duration_s": 0.5},
+            ],
+        }
+    )
+    with Twin(sc, speed=10.0, host="127.0.3.4", plc_port=0, frames_port=0, ptu_link=None) as tw:
+        deadline = time.monotonic() + 10.0
+        while tw.faults[0].fired_cell_s is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert tw.faults[0].fired_cell_s is not None
+        assert tw.faults[1].fired_cell_s is None
+        # The cell reports its state in PLC register 100 over Modbus: 7 = laser_scan.
+        client = ModbusTcpClient("127.0.3.4", port=tw.plc.port)
+        try:
+            assert client.connect()
+            assert not client.write_register(100, 10, device_id=1).isError()  # insert, but layer 0
+            assert not client.write_register(100, 7, device_id=1).isError()
+            deadline = time.monotonic() + 10.0
+            while tw.faults[1].fired_cell_s is None and time.monotonic() < deadline:
+                time.sleep(0.02)
+        finally:
+            client.close()
+        assert tw.faults[1].fired_cell_s is not None and tw.faults[1].error is None
+        assert tw.faults[2].fired_cell_s is None  # its layer has not come
+        assert [f["kind"] for f in tw.truth()["faults"]] == ["ptu_timeout", "tof_fail", "camera_timeout"]
+
+
+# --- the command ----------------------------------------------------------------------------------------------
+
+
+def test_twin_command_prints_endpoints_and_stops_on_sigterm(tmp_path: Path) -> None:
+    scenario = tmp_path / "small.toml"
+    scenario.write_text("[cameras]\nresolution = [320, 256]\n[tof]\nresolution = [160, 120]\n")
+    code = (
+        "import sys; from cellctl.twin.process import twin_command; "
+        f"sys.exit(twin_command({str(scenario)!r}, 10.0, host='127.0.3.3', plc_port=0, frames_port=0, "
+        f"ptu_link={str(tmp_path / 'ptu')!r}))"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        ep = json.loads(line)
+        assert ep["robot"]["host"] == "127.0.3.3" and ep["ptu"]["port"] == str(tmp_path / "ptu")
+        assert os.path.islink(tmp_path / "ptu")
+        proc.terminate()
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    assert out == ""  # exactly one line on stdout
+    assert not os.path.lexists(tmp_path / "ptu")
+
+
+def test_twin_command_rejects_a_bad_scenario(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[stack]\nyaw_degrees = 5\n")
+    assert twin_command(bad, 1.0) == 2
+    assert "stack.yaw_degrees: unknown key" in capsys.readouterr().err
+    good = tmp_path / "good.toml"
+    good.write_text("")
+    assert twin_command(good, -1.0) == 2
+    assert "speed must be a positive number" in capsys.readouterr().err
