@@ -1,0 +1,269 @@
+"""Vision accuracy on the twin: spots, corner, gap, insertion target, compute time per group. Prints JSON.
+
+For every seed and scenario (default, hard) and every group from the top down: the scan plan from a rough
+corner (truth plus a ToF-like error), the twin renders every camera for the laser-off frame and each shot's
+laser-on frame, spots are detected, matched among the cameras and located, the corner is fitted and the gap
+located and verified; then the top group is lifted. Errors are against the twin's ground truth.
+
+3D location: a solver with the twin's TRUE cameras (per-frame jitter included) in the same `locate`/`project`
+API as `cellctl.csm.CsmSolver` -- i.e. this bench measures the vision (spots, matching, fits), not the CSM
+model error (see bench/csm_accuracy.py for that).
+
+Usage: .venv/bin/python bench/vision_accuracy.py [--seeds 3] [--groups 8] [--scenarios default,hard]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cellctl.faults import CellFault
+from cellctl.twin.render import rig_for
+from cellctl.twin.scenario import parse_scenario
+from cellctl.twin.world import World
+from cellctl.vision.laser import detect_spots
+from cellctl.vision.matching import match_spots
+from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan
+from cellctl.vision.stack import Recipe, fit_corner, locate_gap
+
+HARD = {
+    "stack": {
+        "yaw_deg": 8.0,
+        "offset_m": [0.04, -0.03],
+        "lean_m": 0.005,
+        "roughness_m": 0.003,
+        "edge_round_m": 0.015,
+        "crunch": 0.4,
+    },
+    "cameras": {"jitter_deg": 0.05, "noise_sigma": 4.0},
+    "lighting": {"flicker": 0.25, "texture": "printed", "ambient": 0.75},
+    "laser": {"power": 0.5},
+}
+
+
+class TrueCameras:
+    """`locate`/`project` with the twin's true cameras for one shot's frames (seq per camera)."""
+
+    def __init__(self, world: World, seqs: dict[str, int]) -> None:
+        self.rig = rig_for(world)
+        self.seqs = seqs
+
+    def project(self, xyz: np.ndarray) -> dict[str, np.ndarray]:
+        return {c: self.rig.project_true(c, np.asarray(xyz)[None], s)[0] for c, s in self.seqs.items()}
+
+    def project_many(self, xyz: np.ndarray, *, origin: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        return {c: self.rig.project_true(c, np.atleast_2d(xyz), s) for c, s in self.seqs.items()}
+
+    def locate(self, targets_px: dict[str, np.ndarray]) -> np.ndarray:
+        cams = [c for c, v in targets_px.items() if np.all(np.isfinite(v))]
+
+        def res(X: np.ndarray) -> np.ndarray:
+            return np.concatenate([self.rig.project_true(c, X[None], self.seqs[c])[0] - targets_px[c] for c in cams])
+
+        x0 = np.array([0.7, -0.1, 0.2])
+        return least_squares(res, x0, method="lm").x
+
+    def locate_many(self, targets_px: dict[str, np.ndarray], *, origin: np.ndarray | None = None) -> np.ndarray:
+        """Vectorised Gauss-Newton on the true projections (numerical Jacobian), all targets at once."""
+        cams = list(targets_px)
+        M = next(iter(targets_px.values())).shape[0]
+        seen = np.stack([np.all(np.isfinite(targets_px[c]), axis=1) for c in cams], axis=1)  # (M, C)
+        X = np.repeat((np.zeros(3) if origin is None else np.asarray(origin, float))[None], M, axis=0)
+        eps = 1e-6
+        for _ in range(8):
+            J = np.zeros((M, 2 * len(cams), 3))
+            r = np.zeros((M, 2 * len(cams)))
+            for k, c in enumerate(cams):
+                p0 = self.rig.project_true(c, X, self.seqs[c])
+                rk = np.where(seen[:, k : k + 1], p0 - np.nan_to_num(targets_px[c]), 0.0)
+                r[:, 2 * k : 2 * k + 2] = rk
+                for a in range(3):
+                    Xa = X.copy()
+                    Xa[:, a] += eps
+                    pa = self.rig.project_true(c, Xa, self.seqs[c])
+                    J[:, 2 * k : 2 * k + 2, a] = np.where(seen[:, k : k + 1], (pa - p0) / eps, 0.0)
+            JtJ = np.einsum("mij,mik->mjk", J, J) + 1e-9 * np.eye(3)
+            Jtr = np.einsum("mij,mi->mj", J, r)
+            dX = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+            X = X - dX
+            if np.nanmax(np.abs(dX)) < 1e-8:
+                break
+        X[seen.sum(axis=1) < 2] = np.nan
+        return X
+
+
+def run_group(world: World, rng: np.random.Generator, seq0: int) -> tuple[dict, int]:
+    rig = rig_for(world)
+    cams = [f"cam{i}" for i in range(len(rig.models))]
+    top = world.top_group
+    assert top is not None
+    gt = world.group_truth(top)
+    st = world.scenario.stack
+    recipe = Recipe(
+        group_size_m=tuple(st.group_size_m),  # type: ignore[arg-type]
+        gap_height_m=st.gap_height_m,
+        gap_depth_m=st.gap_depth_m,
+        gap_width_m=st.gap_width_m,
+        gap_offset_m=st.gap_offset_m,
+    )
+    mount = PtuMount(position_m=tuple(world.scenario.cell.ptu_mount_m))  # type: ignore[arg-type]
+    rough = np.array(gt.corner_m) + rng.normal(0, 0.01, 3)
+    yaw = math.radians(st.yaw_deg) + rng.normal(0, math.radians(0.5))
+    plan = plan_scan(rough, yaw, recipe, mount, pitch_deg=world.scenario.laser.pitch_deg)
+    seq = seq0
+    world.set_digital_outputs(0)
+    off = {}
+    for c in cams:
+        off[c] = rig.render(c, 0.0, seq)[0]
+        seq += 1
+    spot_err: list[float] = []
+    n_true = n_found = n_false = 0
+    t_detect = t_match = 0.0
+    pts: list[np.ndarray] = []
+    origins: list[np.ndarray] = []
+    for shot in plan.shots:
+        world.set_ptu(shot.pan_rad, shot.tilt_rad)
+        world.set_digital_outputs(1 << 1)
+        found = {}
+        seqs = {}
+        for c in cams:
+            on = rig.render(c, 0.0, seq)[0]
+            _, px, vis = rig.laser_spot_truth(c, seq)
+            seqs[c] = seq
+            seq += 1
+            t0 = time.perf_counter()
+            xy = detect_spots(on, off[c])
+            t_detect += time.perf_counter() - t0
+            found[c] = xy
+            tru = px[vis & np.isfinite(px).all(axis=1)]
+            tru = tru[(tru[:, 0] > 4) & (tru[:, 0] < rig.width - 5) & (tru[:, 1] > 4) & (tru[:, 1] < rig.height - 5)]
+            n_true += len(tru)
+            if len(xy) and len(tru):
+                dm = np.linalg.norm(xy[:, None] - tru[None], axis=2)
+                near = dm.min(axis=1)
+                spot_err += near[near < 2.0].tolist()
+                n_found += int((dm.min(axis=0) < 2.0).sum())
+                n_false += int((near >= 2.0).sum())
+            else:
+                n_false += len(xy)
+        solver = TrueCameras(world, seqs)
+        t0 = time.perf_counter()
+        beams = grid_beams(
+            shot.pan_rad, shot.tilt_rad, mount, tuple(world.scenario.laser.grid), world.scenario.laser.pitch_deg
+        )
+        loc = match_spots(found, solver, region_centre_m=np.array(shot.aim_m), region_radius_m=0.25, beams=beams)
+        t_match += time.perf_counter() - t0
+        pts.append(loc.xyz)
+        origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, mount)[None], len(loc), axis=0))
+    world.set_digital_outputs(0)
+    P = np.concatenate(pts)
+    O = np.concatenate(origins)
+    out: dict = {
+        "group": top,
+        "shots": len(plan),
+        "spots_located": len(P),
+        "spot_err_px": spot_err,
+        "spot_recall": n_found / max(1, n_true),
+        "spot_false": n_false,
+    }
+    t0 = time.perf_counter()
+    try:
+        corner = fit_corner(P, weights_toward=rough, yaw_rad=yaw)
+        out["corner_err_mm"] = float(np.linalg.norm(corner.point - np.array(gt.corner_m)) * 1e3)
+        gap = locate_gap(P, corner, recipe, beam_origins=O)
+        err = gap.centre - np.array(gt.gap_centre_m)
+        out["found"] = True
+        out["target_err_mm"] = float(np.linalg.norm(err) * 1e3)
+        out["target_err_vertical_mm"] = float(err[2] * 1e3)
+        out["height_err_mm"] = float((gap.height_m - gt.gap_height_m) * 1e3)
+        # True clearance of a finger centred on our target: the truth slot's top/bottom minus the blade.
+        t_f = world.scenario.tool.finger_thickness_m
+        z_true_bot = gt.gap_centre_m[2] - gt.gap_height_m / 2
+        z_true_top = gt.gap_centre_m[2] + gt.gap_height_m / 2
+        out["true_clearance_mm"] = float(
+            min(z_true_top - (gap.centre[2] + t_f / 2), (gap.centre[2] - t_f / 2) - z_true_bot) * 1e3
+        )
+        out["claimed_clearance_mm"] = float(gap.clearance_m * 1e3)
+    except CellFault as e:
+        out["found"] = False
+        out["fault"] = f"{type(e).__name__}: {e.message[:160]}"
+    t_fit = time.perf_counter() - t0
+    out["compute_ms"] = (t_detect + t_match + t_fit) * 1e3
+    out["detect_ms"] = t_detect * 1e3
+    out["match_ms"] = t_match * 1e3
+    out["fit_ms"] = t_fit * 1e3
+    return out, seq
+
+
+def pct(v: list[float], q: float) -> float | None:
+    return float(np.percentile(v, q)) if v else None
+
+
+def summarise(rows: list[dict]) -> dict:
+    found = [r for r in rows if r.get("found")]
+    te = [r["target_err_mm"] for r in found]
+    he = [abs(r["height_err_mm"]) for r in found]
+    se = [e for r in rows for e in r["spot_err_px"]]
+    ce = [r["corner_err_mm"] for r in rows if "corner_err_mm" in r]
+    return {
+        "groups": len(rows),
+        "found_verified_fraction": len(found) / max(1, len(rows)),
+        "spot_err_px": {"median": pct(se, 50), "p95": pct(se, 95), "n": len(se)},
+        "spot_recall": float(np.mean([r["spot_recall"] for r in rows])),
+        "spot_false_per_group": float(np.mean([r["spot_false"] for r in rows])),
+        "corner_err_mm": {"median": pct(ce, 50), "p95": pct(ce, 95)},
+        "target_err_mm": {"median": pct(te, 50), "p95": pct(te, 95), "max": max(te) if te else None},
+        "gap_height_err_mm": {"median": pct(he, 50), "p95": pct(he, 95), "max": max(he) if he else None},
+        "min_true_clearance_mm": min((r["true_clearance_mm"] for r in found), default=None),
+        "unsafe_found": sum(1 for r in found if r["true_clearance_mm"] < 0),
+        "compute_ms": {
+            "median": pct([r["compute_ms"] for r in rows], 50),
+            "detect_median": pct([r["detect_ms"] for r in rows], 50),
+            "match_median": pct([r["match_ms"] for r in rows], 50),
+            "fit_median": pct([r["fit_ms"] for r in rows], 50),
+        },
+        "shots_per_group": float(np.mean([r["shots"] for r in rows])),
+        "faults": sorted({r["fault"].split(":")[0] for r in rows if "fault" in r}),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--groups", type=int, default=8)
+    ap.add_argument("--scenarios", default="default,hard")
+    ap.add_argument("--verbose", action="store_true")
+    args = ap.parse_args()
+    result: dict = {"bench": "vision_accuracy", "locate": "twin true cameras (vision error only)", "scenarios": {}}
+    for name in args.scenarios.split(","):
+        rows: list[dict] = []
+        for seed in range(args.seeds):
+            data: dict = {"scenario": {"name": name, "seed": seed, "groups": args.groups}}
+            if name == "hard":
+                data.update(HARD)
+            world = World(parse_scenario(data, f"<{name}>"))
+            rng = np.random.default_rng(seed + 1000)
+            seq = 0
+            while world.top_group is not None:
+                r, seq = run_group(world, rng, seq)
+                r["seed"] = seed
+                rows.append(r)
+                if args.verbose:
+                    print(json.dumps({k: v for k, v in r.items() if k != "spot_err_px"}), file=sys.stderr)
+                world.remove_top_group()
+        result["scenarios"][name] = summarise(rows)
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
