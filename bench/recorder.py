@@ -78,7 +78,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="recording time (and as much baseline time)")
     ap.add_argument("--block-s", type=float, default=10.0, help="length of each alternating block")
-    ap.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
+    ap.add_argument("--compression", default="none", choices=["zstd", "lz4", "none"])
     ap.add_argument("--queue-size", type=int, default=256)
     ap.add_argument("--out", default=None, help="directory for the files (default: a temp dir, removed)")
     args = ap.parse_args()

@@ -118,27 +118,24 @@ def _draw_views(points: np.ndarray, geom: dict[str, list[tuple[str, np.ndarray]]
     return canvas
 
 
-def plot_groups(tl: Timeline, frames_path: Path | None, out_dir: Path) -> list[Path]:
+def plot_groups(tl: Timeline, frames_paths: list[Path | None], out_dir: Path) -> list[Path]:
     """Write the PNGs for every group of the timeline; returns their paths.
 
     Raises:
         RecordingError: the frames file is damaged.
     """
-    from cellctl.recording.replay import load_frames
+    from cellctl.recording.replay import SegmentFrames
 
     out_dir.mkdir(parents=True, exist_ok=True)
     by_group: dict[int, list[Any]] = defaultdict(list)
     for d in tl.decisions:
         by_group[d.group_index].append(d)
-    refs = set()
-    for d in tl.decisions:
-        if d.name in SPOT_DECISIONS and isinstance(d.inputs, dict) and checks.is_ref(d.inputs.get("on")):
-            refs.add((d.inputs["on"]["topic"], int(d.inputs["on"]["seq"])))
-    frames, _ = load_frames(frames_path, refs)
+    seg_frames = SegmentFrames(frames_paths, tl.decisions, SPOT_DECISIONS)
     written: list[Path] = []
     for g in sorted(set(by_group) | set(tl.scenes)):
         tag = f"group{g:02d}" if g >= 0 else "nogroup"
         spots: dict[str, tuple[tuple[str, int], list[list[float]]]] = {}
+        frames: dict[tuple[str, int], np.ndarray] = {}
         for d in by_group.get(g, []):
             if d.name not in SPOT_DECISIONS or not isinstance(d.inputs, dict) or not isinstance(d.outcome, dict):
                 continue
@@ -148,6 +145,7 @@ def plot_groups(tl: Timeline, frames_path: Path | None, out_dir: Path) -> list[P
             xy = d.outcome.get("xy")
             pts = [] if xy is None else ([xy] if xy and not isinstance(xy[0], list) else list(xy))
             cam = str(d.inputs.get("camera", on["topic"]))
+            frames.update(seg_frames.for_decision(d))
             prev = spots.get(cam, ((on["topic"], int(on["seq"])), []))[1]
             spots[cam] = ((on["topic"], int(on["seq"])), prev + pts)
         for cam, (key, pts) in spots.items():

@@ -21,6 +21,7 @@ than `disk_budget_bytes` (the open segment is never deleted).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import dataclasses
 import itertools
@@ -150,7 +151,9 @@ class Recorder:
         metadata: resolved config and anything else worth keeping; written as MCAP metadata `cellctl` in every
             file (strings as they are, other values as JSON), beside `versions`.
         prefix: file name prefix.
-        frames_compression: "zstd" (about 19 % smaller on noisy images, ~0.3 core), "lz4" or "none".
+        frames_compression: "none" (default: cheapest, no drops on a loaded 2-core box), "zstd" (about 19 %
+            smaller on noisy images for ~0.3 core; can drop frames when the CPU is contended) or "lz4" (no gain on
+            noisy images). The events file is always zstd.
         chunk_size_bytes: MCAP chunk size of the frames file (4 MiB: ~3 frames, notes 1.3).
 
     Raises:
@@ -168,7 +171,7 @@ class Recorder:
         queue_size: int = 256,
         metadata: Mapping[str, Any] | None = None,
         prefix: str = "cell",
-        frames_compression: str = "zstd",
+        frames_compression: str = "none",
         chunk_size_bytes: int = 4 * 1024 * 1024,
     ) -> None:
         if frames_compression not in _COMPRESSION:
@@ -220,6 +223,8 @@ class Recorder:
         self._enforce_budget()
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
+        # A process that exits without close() (an uncaught exception) still gets finished files.
+        atexit.register(self.close)
 
     # --- context ----------------------------------------------------------------------------------------------
 
@@ -293,9 +298,7 @@ class Recorder:
         """
         g = self._group_index if group_index is None else int(group_index)
         c = self._cycle_id if cycle_id is None else cycle_id
-        with self._lock:
-            dseq = self._seq[tp.DECISION]
-        args = (name, to_json(inputs), to_json(outcome), reason, g, c, dseq, self._state)
+        args = (name, to_json(inputs), to_json(outcome), reason, g, c, self._state)
         return self._put(tp.DECISION, "decision", t_ns, args)
 
     def fault(self, fault: CellFault | Mapping[str, Any], *, t_ns: int | None = None) -> None:
@@ -499,6 +502,7 @@ class Recorder:
         """Write what is queued, finish both files (summary and footer) and stop the writer; returns `stats()`."""
         if not self._closed:
             self._closed = True
+            atexit.unregister(self.close)
             try:
                 self._queue.put(_STOP, timeout=timeout_s)
             except queue.Full:
@@ -552,6 +556,8 @@ class Recorder:
 
     def _write_item(self, item: tuple[Any, ...]) -> None:
         topic, kind, log_ns, pub_ns, seq, args = item
+        if kind == "decision":  # the decision carries its own sequence number (what --check reports)
+            args = (*args, seq)
         msg = _BUILDERS[kind](pub_ns, *args)
         seg = self._seg
         assert seg is not None
@@ -707,7 +713,7 @@ def _b_state(t: int, number: int, previous: int, trigger: str, group: int, cycle
 
 
 def _b_decision(
-    t: int, name: str, inputs: str, outcome: str, reason: str, group: int, cycle: str, seq: int, state: str
+    t: int, name: str, inputs: str, outcome: str, reason: str, group: int, cycle: str, state: str, seq: int
 ) -> Any:
     m = tp.Decision(
         name=name,

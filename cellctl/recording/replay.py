@@ -38,13 +38,14 @@ class Decision:
     inputs: Any
     outcome: Any
     reason: str
+    segment: int = 0
 
 
 @dataclass
 class Timeline:
-    """What the events file says happened."""
+    """What the events file(s) say happened."""
 
-    info: ReadInfo
+    infos: list[ReadInfo]
     entries: list[tuple[int, str, str]] = field(default_factory=list)  # (log ns, kind, text)
     decisions: list[Decision] = field(default_factory=list)
     scenes: dict[int, list[Any]] = field(default_factory=lambda: defaultdict(list))  # group -> SceneUpdates
@@ -64,56 +65,61 @@ def _loads(path: Path, what: str, text: str) -> Any:
         raise RecordingError(f"{path}: {what} is not valid JSON: {e}") from e
 
 
-def read_timeline(path: Path, *, progress: bool = True) -> Timeline:
-    """States, faults and decisions of one events (or frames) file, in log-time order.
+def read_timeline(paths: Path | list[Path], *, progress: bool = True) -> Timeline:
+    """States, faults and decisions of one or more events files (segments in order), in log-time order.
+
+    Latched messages that a new segment repeats (state, scene, tf) are shown once.
 
     Raises:
         RecordingError: not MCAP, damaged, or not a cellctl recording.
     """
-    info = ReadInfo(path)
-    tl = Timeline(info)
+    plist = [paths] if isinstance(paths, Path) else list(paths)
+    tl = Timeline([])
     group = -1
     seen: set[tuple[str, int, int]] = set()
-    for m in iter_messages(path, info, topics=TIMELINE_TOPICS, progress=progress):
-        key = (m.topic, m.sequence, m.log_time_ns)
-        if key in seen:  # latched messages re-written at a segment start
-            continue
-        seen.add(key)
-        msg = m.decoded()
-        if m.topic == tp.STATE:
-            tl.states += 1
-            group = msg.group_index
-            name = tp.state_name(msg.state)
-            extra = f"  (trigger {msg.trigger})" if msg.trigger else ""
-            extra += f"  [group {msg.group_index}]" if msg.group_index >= 0 else ""
-            tl.entries.append((m.log_time_ns, "state", f"{name}{extra}"))
-        elif m.topic == tp.FAULT:
-            tl.faults += 1
-            ctx = f" {_short(msg.context_json, 80)}" if msg.context_json not in ("", "{}") else ""
-            where = f" in {msg.state}" if msg.state else ""
-            tl.entries.append(
-                (m.log_time_ns, "FAULT", f"{msg.code} {msg.name} ({msg.severity}){where}: {msg.message}{ctx}")
-            )
-        elif m.topic == tp.DECISION:
-            d = Decision(
-                msg.name,
-                int(msg.seq),
-                m.log_time_ns,
-                msg.group_index,
-                msg.cycle_id,
-                msg.state,
-                _loads(path, f"decision {msg.name} #{msg.seq} inputs", msg.inputs_json),
-                _loads(path, f"decision {msg.name} #{msg.seq} outcome", msg.outcome_json),
-                msg.reason,
-            )
-            tl.decisions.append(d)
-            group = d.group_index
-            g = f" [group {d.group_index}]" if d.group_index >= 0 else ""
-            why = f"  because {d.reason}" if d.reason else ""
-            tl.entries.append((m.log_time_ns, "decision", f"{d.name} #{d.seq}{g} -> {_short(d.outcome)}{why}"))
-        elif m.topic == tp.VISION_SCENE:
-            tl.scenes[group].append(msg)
-    require_ours(info)
+    for seg, path in enumerate(plist):
+        info = ReadInfo(path)
+        tl.infos.append(info)
+        for m in iter_messages(path, info, topics=TIMELINE_TOPICS, progress=progress):
+            key = (m.topic, m.sequence, m.log_time_ns)
+            if key in seen:  # latched messages re-written at a segment start
+                continue
+            seen.add(key)
+            msg = m.decoded()
+            if m.topic == tp.STATE:
+                tl.states += 1
+                group = msg.group_index
+                name = tp.state_name(msg.state)
+                extra = f"  (trigger {msg.trigger})" if msg.trigger else ""
+                extra += f"  [group {msg.group_index}]" if msg.group_index >= 0 else ""
+                tl.entries.append((m.log_time_ns, "state", f"{name}{extra}"))
+            elif m.topic == tp.FAULT:
+                tl.faults += 1
+                ctx = f" {_short(msg.context_json, 80)}" if msg.context_json not in ("", "{}") else ""
+                where = f" in {msg.state}" if msg.state else ""
+                text = f"{msg.code} {msg.name} ({msg.severity}){where}: {msg.message}{ctx}"
+                tl.entries.append((m.log_time_ns, "FAULT", text))
+            elif m.topic == tp.DECISION:
+                d = Decision(
+                    msg.name,
+                    int(msg.seq),
+                    m.log_time_ns,
+                    msg.group_index,
+                    msg.cycle_id,
+                    msg.state,
+                    _loads(path, f"decision {msg.name} #{msg.seq} inputs", msg.inputs_json),
+                    _loads(path, f"decision {msg.name} #{msg.seq} outcome", msg.outcome_json),
+                    msg.reason,
+                    seg,
+                )
+                tl.decisions.append(d)
+                group = d.group_index
+                g = f" [group {d.group_index}]" if d.group_index >= 0 else ""
+                why = f"  because {d.reason}" if d.reason else ""
+                tl.entries.append((m.log_time_ns, "decision", f"{d.name} #{d.seq}{g} -> {_short(d.outcome)}{why}"))
+            elif m.topic == tp.VISION_SCENE:
+                tl.scenes[group].append(msg)
+        require_ours(info)
     tl.entries.sort(key=lambda e: e[0])
     return tl
 
@@ -124,18 +130,18 @@ def _fmt_time(ns: int) -> str:
 
 def print_timeline(tl: Timeline, out: TextIO) -> None:
     """Write the timeline as aligned text."""
-    info = tl.info
-    status = "complete" if info.complete else "TRUNCATED (no summary/footer: cut by a crash; read up to the cut)"
-    out.write(f"{info.path}: {status}, {info.messages} messages\n")
-    meta = info.metadata.get("versions", {})
-    if meta:
-        out.write(
-            f"  recorded with cellctl {meta.get('cellctl', '?')}, mcap {meta.get('mcap', '?')}, "
-            f"python {meta.get('python', '?')}\n"
-        )
-    if info.first_log_ns is not None and info.last_log_ns is not None:
-        start = datetime.fromtimestamp(info.first_log_ns / 1e9, UTC).isoformat(timespec="milliseconds")
-        out.write(f"  start {start}, {(info.last_log_ns - info.first_log_ns) / 1e9:.3f} s\n")
+    for info in tl.infos:
+        status = "complete" if info.complete else "TRUNCATED (no summary/footer: cut by a crash; read up to the cut)"
+        out.write(f"{info.path}: {status}, {info.messages} messages\n")
+        meta = info.metadata.get("versions", {})
+        if meta:
+            out.write(
+                f"  recorded with cellctl {meta.get('cellctl', '?')}, mcap {meta.get('mcap', '?')}, "
+                f"python {meta.get('python', '?')}\n"
+            )
+        if info.first_log_ns is not None and info.last_log_ns is not None:
+            start = datetime.fromtimestamp(info.first_log_ns / 1e9, UTC).isoformat(timespec="milliseconds")
+            out.write(f"  start {start}, {(info.last_log_ns - info.first_log_ns) / 1e9:.3f} s\n")
     t0 = tl.entries[0][0] if tl.entries else 0
     for ns, kind, text in tl.entries:
         out.write(f"{_fmt_time(ns)} {(ns - t0) / 1e9:+10.3f}s  {kind:<9} {text}\n")
@@ -164,11 +170,8 @@ def image_of(msg: Any) -> np.ndarray:
 
 
 def load_frames(
-    path: Path | None,
-    wanted: Iterable[tuple[str, int]],
-    *,
-    progress: bool = True,
-) -> tuple[dict[tuple[str, int], np.ndarray], ReadInfo | None]:
+    path: Path | None, wanted: Iterable[tuple[str, int]], *, progress: bool = True
+) -> dict[tuple[str, int], np.ndarray]:
     """The referenced frames (topic, seq) from a frames file; others are skipped without decoding.
 
     Raises:
@@ -176,38 +179,66 @@ def load_frames(
     """
     want = {(t, s & 0xFFFFFFFF): (t, s) for t, s in wanted}
     if path is None or not want:
-        return {}, None
-    info = ReadInfo(path)
+        return {}
     topics = {t for t, _ in want}
     out: dict[tuple[str, int], np.ndarray] = {}
-    for m in iter_messages(path, info, topics=topics, progress=progress):
+    for m in iter_messages(path, ReadInfo(path), topics=topics, progress=progress):
         key = want.get((m.topic, m.sequence))
         if key is not None and key not in out:
             try:
                 out[key] = image_of(m.decoded())
             except ValueError as e:
                 raise RecordingError(f"{path}: frame {m.topic} #{m.sequence}: {e}") from e
-    return out, info
+    return out
 
 
-def _paths(path: Path) -> tuple[Path, Path | None]:
-    """(events file, frames file or None) for either file of a segment."""
+class SegmentFrames:
+    """Referenced frames per segment; a decision looks in its own segment, then the one before (a cycle can
+    straddle a rotation)."""
+
+    def __init__(
+        self, frames_paths: list[Path | None], decisions: list[Decision], names: Iterable[str], *, progress: bool = True
+    ) -> None:
+        wanted: dict[int, set[tuple[str, int]]] = {}
+        keep = set(names)
+        for d in decisions:
+            if d.name in keep:
+                refs = set(checks.iter_refs(d.inputs))
+                for seg in (d.segment, d.segment - 1):
+                    if 0 <= seg < len(frames_paths):
+                        wanted.setdefault(seg, set()).update(refs)
+        self._by_seg = {seg: load_frames(frames_paths[seg], refs, progress=progress) for seg, refs in wanted.items()}
+
+    def for_decision(self, d: Decision) -> dict[tuple[str, int], np.ndarray]:
+        """The frames visible to one decision (its segment's win over the previous one's)."""
+        return {**self._by_seg.get(d.segment - 1, {}), **self._by_seg.get(d.segment, {})}
+
+
+def _paths(path: Path) -> tuple[list[Path], list[Path | None]]:
+    """(events files, frames files or None) for either file of a segment, or every segment in a directory.
+
+    Raises:
+        RecordingError: a directory without recordings.
+    """
+    if path.is_dir():
+        events = sorted(path.glob("*.events.mcap"))
+        if not events:
+            raise RecordingError(f"{path}: directory holds no *.events.mcap recordings")
+        return events, [sibling(e, "frames") for e in events]
     if path.name.endswith(".frames.mcap"):
         ev = sibling(path, "events")
-        return (ev, path) if ev is not None else (path, path)
-    return path, sibling(path, "frames")
+        return ([ev], [path]) if ev is not None else ([path], [path])
+    return [path], [sibling(path, "frames")]
 
 
-def check_decisions(tl: Timeline, frames_path: Path | None, out: TextIO, *, progress: bool = True) -> int:
+def check_decisions(tl: Timeline, frames_paths: list[Path | None], out: TextIO, *, progress: bool = True) -> int:
     """Re-run every registered decision; returns 1 if any differs, else 0."""
-    runnable = [d for d in tl.decisions if d.name in checks.REGISTRY]
-    refs = {r for d in runnable for r in checks.iter_refs(d.inputs)}
-    frames, _ = load_frames(frames_path, refs, progress=progress)
+    frames = SegmentFrames(frames_paths, tl.decisions, checks.REGISTRY, progress=progress)
     same = differ = skipped = 0
     for d in tl.decisions:
         label = f"{d.name} #{d.seq}" + (f" [group {d.group_index}]" if d.group_index >= 0 else "")
         try:
-            diffs = checks.run_check(d.name, d.inputs, d.outcome, frames)
+            diffs = checks.run_check(d.name, d.inputs, d.outcome, frames.for_decision(d))
         except checks.Skip as e:
             skipped += 1
             out.write(f"check {label}: skipped ({e})\n")
@@ -230,7 +261,7 @@ def replay_command(path: str | Path, check: bool = False, plot_dir: str | Path |
     """Print the timeline of a recording; optionally re-run its decisions and draw pictures.
 
     Args:
-        path: an `.events.mcap` or `.frames.mcap` file (or any cellctl MCAP file).
+        path: an `.events.mcap` or `.frames.mcap` file (or any cellctl MCAP file), or a directory of segments.
         check: re-run the registered decisions on the recorded frames; exit 1 if any differs.
         plot_dir: write PNGs per group (spots on each camera image, planes/corner/gap) into this directory.
 
@@ -244,8 +275,9 @@ def replay_command(path: str | Path, check: bool = False, plot_dir: str | Path |
         print_timeline(tl, out)
         rc = 0
         if check:
-            if frames is None:
-                out.write(f"check: no frames file beside {events}; frame-based decisions are skipped\n")
+            for ev, fr in zip(events, frames, strict=True):
+                if fr is None:
+                    out.write(f"check: no frames file beside {ev}; its frame-based decisions are skipped\n")
             rc = check_decisions(tl, frames, out)
         if plot_dir is not None:
             from cellctl.recording.plot import plot_groups

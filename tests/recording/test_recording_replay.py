@@ -157,3 +157,31 @@ def test_decision_json_is_exact(tmp_path: Path) -> None:
         ev = rec.current_files[0]  # type: ignore[index]
     d = next(m.decoded() for m in iter_messages(ev, topics=[tp.DECISION]))
     assert np.array_equal(np.array(json.loads(d.inputs_json)["v"]), vals)
+
+
+def test_directory_replay_checks_across_rotations(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A cycle can straddle a rotation: the decision is in the new segment, its frames in the old one."""
+    from rec_synth import spot_pair
+
+    from cellctl.recording.recorder import Recorder, frame_ref
+    from cellctl.vision.laser import detect_spot
+
+    rng = np.random.default_rng(11)
+    with Recorder(tmp_path, max_file_bytes=300_000, frames_compression="none", chunk_size_bytes=64 * 1024) as rec:
+        rec.state("laser_scan")
+        for i in range(8):
+            on, off = spot_pair(rng, (50.0 + 20 * i, 60.0 + 9.5 * i))
+            topic = tp.camera_image("cam0")
+            s_off, s_on = rec.image("cam0", off), rec.image("cam0", on)
+            xy = detect_spot(on, off)
+            inputs = {"camera": "cam0", "on": frame_ref(topic, s_on), "off": frame_ref(topic, s_off)}
+            rec.decision("laser_spot", inputs, {"xy": None if xy is None else list(xy)})
+    assert len(list(tmp_path.glob("*.events.mcap"))) >= 3
+    assert replay_command(tmp_path, check=True) == 0
+    out = capsys.readouterr().out
+    assert "check: 8 identical, 0 differ, 0 skipped" in out
+    assert out.count("state     laser_scan") == 1  # latched copies in later segments are shown once
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert replay_command(empty) == 2
+    assert "no *.events.mcap" in capsys.readouterr().err

@@ -225,3 +225,36 @@ def test_quaternion_of_rotations() -> None:
             ]
         )
         np.testing.assert_allclose(R, q, atol=1e-9)
+
+
+def test_structlog_warnings_reach_log_topic(tmp_path: Path) -> None:
+    import io
+
+    from cellctl import logs
+
+    root = logging.getLogger()
+    saved = (list(root.handlers), root.level)
+    try:
+        logs.configure("info", stream=io.StringIO())
+        rec = Recorder(tmp_path)
+        root.addHandler(RecorderLogHandler(rec))
+        logs.get_logger("cellctl.daemon").warning("gap doubtful", group=3, clearance_mm=1.2)
+        logs.get_logger("cellctl.daemon").info("not mirrored")
+        ev = Path(rec.close()["files"][0])
+    finally:
+        root.handlers[:] = saved[0]
+        root.setLevel(saved[1])
+    got = [(m.decoded().name, m.decoded().message) for m in iter_messages(ev, topics=[tp.LOG])]
+    assert got == [("cellctl.daemon", "gap doubtful group=3 clearance_mm=1.2")]
+
+
+def test_progress_bar_on_long_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cellctl.recording import reader
+
+    ev, _ = build_recording(tmp_path, groups=1)
+    monkeypatch.setattr(reader, "PROGRESS_MIN_BYTES", 0)
+    list(reader.iter_messages(ev, progress=True))
+    err = capsys.readouterr().err
+    assert ev.name in err and "%" in err and "MB" in err
