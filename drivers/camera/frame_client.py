@@ -77,11 +77,20 @@ class FrameServerLink:
             except OSError as exc:
                 await self._drop()
                 raise LinkNoAnswer(f"frame server {self.host}:{self.port}: {exc}") from exc
+            except asyncio.CancelledError:
+                # Cancelled mid-exchange: the stream position is unknown, so the connection cannot be reused.
+                self._drop_now()
+                raise
 
     async def close(self) -> None:
         """Close the connection. Idempotent."""
         async with self._lock:
             await self._drop()
+
+    def _drop_now(self) -> None:
+        writer, self._reader, self._writer = self._writer, None, None
+        if writer is not None:
+            writer.close()
 
     async def _drop(self) -> None:
         writer, self._reader, self._writer = self._writer, None, None

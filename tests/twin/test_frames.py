@@ -372,3 +372,18 @@ async def test_server_close_with_clients_connected() -> None:
     with pytest.raises(CameraTimeout):
         await cam.capture(timeout_s=1.0)
     await cam.close()
+
+
+async def test_cancelled_capture_does_not_poison_the_next(server: FrameServer) -> None:
+    cam = FrameServerCamera(*server.address, "cam1")
+    try:
+        server.delay("cam1", 0.3)
+        task = asyncio.ensure_future(cam.capture(timeout_s=5.0))
+        await asyncio.sleep(0.05)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        frame = await cam.capture(timeout_s=5.0)
+        assert frame.seq == 1 and np.array_equal(frame.image, cam_image("cam1", 1))
+    finally:
+        await cam.close()
