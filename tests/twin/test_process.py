@@ -281,3 +281,16 @@ def test_twin_command_rejects_a_bad_scenario(tmp_path: Path, capsys: pytest.Capt
     good.write_text("")
     assert twin_command(good, -1.0) == 2
     assert "speed must be a positive number" in capsys.readouterr().err
+
+
+def test_served_frames_are_deterministic_for_seed_and_sequence() -> None:
+    def frames(seed: int) -> list[bytes]:
+        tiny = {"cameras": {"resolution": [128, 96]}, "scenario": {"seed": seed}}
+        tw = Twin(parse_scenario(tiny), speed=1.0, ptu_link=None)
+        render = tw._renderers()["cam0"]
+        return [render(seq).image.tobytes() for seq in (0, 1)]  # type: ignore[union-attr]
+
+    a, b, c = frames(3), frames(3), frames(4)
+    assert a == b
+    assert a[0] != a[1]  # noise, jitter and flicker change per frame
+    assert a[0] != c[0]
