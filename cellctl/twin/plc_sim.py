@@ -598,7 +598,8 @@ class PlcSimulator:
                     raise TimeoutError(f"PLC simulator condition not met within {timeout_s} s")
                 event.clear()
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(event.wait(), remaining)
+                    async with asyncio.timeout(remaining):
+                        await event.wait()
         finally:
             with self._lock:
                 self._async_waiters.remove(entry)

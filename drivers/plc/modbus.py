@@ -114,6 +114,7 @@ class ModbusCellPlc:
         self._task_error: BaseException | None = None
         self._first_attempt: asyncio.Event | None = None
         self._inflight: asyncio.Task[object] | None = None
+        self._stopping = False
         self._conn_lost = False
 
         self._outputs = PlcOutputs()
@@ -144,11 +145,13 @@ class ModbusCellPlc:
         if self._task is not None:
             raise RuntimeError("ModbusCellPlc already started")
         self._task_error = None
+        self._stopping = False
         self._first_attempt = asyncio.Event()
         self._task = asyncio.get_running_loop().create_task(self._run(), name=f"plc-poll {self.host}:{self.port}")
         self._task.add_done_callback(self._task_done)
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._first_attempt.wait(), self.connect_timeout_s + self.request_timeout_s)
+            async with asyncio.timeout(self.connect_timeout_s + self.request_timeout_s):
+                await self._first_attempt.wait()
 
     async def stop(self) -> None:
         """Stop polling and close the link. Idempotent.
@@ -157,10 +160,12 @@ class ModbusCellPlc:
             BaseException: whatever ended the poll task abnormally (an exception from a subscriber).
         """
         task, self._task = self._task, None
+        self._stopping = True
         if task is not None:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+        self._stopping = False
         self._close_client()
         # Let the transport's close callbacks run so the socket is really gone when stop() returns.
         await asyncio.sleep(0)
@@ -270,7 +275,8 @@ class ModbusCellPlc:
             fut: asyncio.Future[None] = loop.create_future()
             self._waiters.add(fut)
             try:
-                await asyncio.wait_for(fut, remaining)
+                async with asyncio.timeout(remaining):
+                    await fut
             except TimeoutError:
                 raise TimeoutError(f"PLC condition not met within {timeout_s} s") from None
             finally:
@@ -296,7 +302,7 @@ class ModbusCellPlc:
         lo, hi = self.reconnect_backoff_s
         backoff = lo
         try:
-            while True:
+            while not self._stopping:
                 if not await self._connect():
                     self._notify_first_attempt()
                     await asyncio.sleep(backoff)
@@ -333,7 +339,8 @@ class ModbusCellPlc:
             trace_connect=self._on_trace_connect,
         )
         try:
-            ok = await asyncio.wait_for(client.connect(), self.connect_timeout_s)
+            async with asyncio.timeout(self.connect_timeout_s):
+                ok = await client.connect()
         except (TimeoutError, OSError, ModbusException):
             ok = False
         if not ok or not client.connected:
@@ -374,7 +381,8 @@ class ModbusCellPlc:
             raise _LinkError(f"{what}: {exc}") from exc
         self._inflight = task
         try:
-            return await asyncio.wait_for(task, self.request_timeout_s)
+            async with asyncio.timeout(self.request_timeout_s):
+                return await task
         except TimeoutError:
             raise _LinkError(f"{what}: no answer within {self.request_timeout_s} s") from None
         except asyncio.CancelledError:
@@ -394,7 +402,7 @@ class ModbusCellPlc:
         write_what = f"write of registers {r.output_start}..{r.output_start + r.output_count - 1}"
         write_fault: CellFault | None = None
         next_t = time.monotonic()
-        while True:
+        while not self._stopping:
             client = self._client
             if client is None or not client.connected or self._conn_lost:
                 raise _LinkError("connection closed by the PLC")
