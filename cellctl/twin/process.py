@@ -327,6 +327,15 @@ class Twin:
     def truth(self) -> dict[str, Any]:
         """Ground truth for the sim report: the world's truth, judge results, contacts and injected faults."""
         out: dict[str, Any] = dict(self.world.truth_dict())
+        s = self.world.snapshot()
+        out["devices"] = {
+            "q_rad": list(s.q),
+            "digital_outputs": s.digital_outputs,
+            "pan_rad": s.pan_rad,
+            "tilt_rad": s.tilt_rad,
+            "press_position": s.press_position,
+            "picked": s.picked,
+        }
         if self.judge is not None and hasattr(self.judge, "report"):
             out["judge"] = self.judge.report()
         out["contacts"] = list(self.contacts)

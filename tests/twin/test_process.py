@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -239,7 +241,24 @@ def test_faults_fire_at_time_and_on_state() -> None:
 # --- the command ----------------------------------------------------------------------------------------------
 
 
-def test_twin_command_prints_endpoints_and_stops_on_sigterm(tmp_path: Path) -> None:
+def frames_truth(ep: dict) -> dict:
+    """The twin's truth over the frame server's `truth` op (what the sim report uses)."""
+    with socket.create_connection((ep["frames"]["host"], ep["frames"]["port"]), timeout=10.0) as s:
+        body = json.dumps({"op": "truth"}).encode()
+        s.sendall(struct.pack(">I", len(body)) + body)
+        f = s.makefile("rb")
+        (n,) = struct.unpack(">I", f.read(4))
+        header = json.loads(f.read(n))
+        f.close()
+    assert header["ok"], header
+    return header["truth"]
+
+
+async def test_twin_command_serves_the_real_clients_and_stops_on_sigterm(tmp_path: Path) -> None:
+    # ur_rtde holds the GIL while it connects, so its peer must live in another process: the real `cellctl twin`.
+    import rtde_io
+    import rtde_receive
+
     scenario = tmp_path / "small.toml"
     scenario.write_text("[cameras]\nresolution = [320, 256]\n[tof]\nresolution = [160, 120]\n")
     code = (
@@ -257,10 +276,41 @@ def test_twin_command_prints_endpoints_and_stops_on_sigterm(tmp_path: Path) -> N
     )
     try:
         assert proc.stdout is not None
-        line = proc.stdout.readline()
-        ep = json.loads(line)
+        ep = json.loads(proc.stdout.readline())
         assert ep["robot"]["host"] == "127.0.3.3" and ep["ptu"]["port"] == str(tmp_path / "ptu")
         assert os.path.islink(tmp_path / "ptu")
+
+        # Robot digital outputs -> world (lasers, press), press end position -> tool DI0, over RTDE.
+        rcv = rtde_receive.RTDEReceiveInterface("127.0.3.3")
+        io = rtde_io.RTDEIOInterface("127.0.3.3")
+        try:
+            assert io.setStandardDigitalOut(0, True) and io.setStandardDigitalOut(2, True)
+            deadline = time.monotonic() + 10.0
+            while frames_truth(ep)["devices"]["press_position"] < 1.0 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            dev = frames_truth(ep)["devices"]
+            assert dev["digital_outputs"] & 0b111 == 0b101 and dev["press_position"] == 1.0
+            while not rcv.getActualDigitalInputBits() & (1 << 16) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert rcv.getActualDigitalInputBits() & (1 << 16)  # tool DI0
+        finally:
+            io.disconnect()
+            rcv.disconnect()
+            del io, rcv
+
+        # PTU over the pty symlink -> the world's laser head.
+        async with FlirPanTilt(ep["ptu"]["port"]) as ptu:
+            await ptu.move_to(0.5, -0.6, timeout_s=10.0)
+            pan, tilt = await ptu.position()
+        dev = frames_truth(ep)["devices"]
+        assert (dev["pan_rad"], dev["tilt_rad"]) == pytest.approx((pan, tilt), abs=1e-9)
+
+        cam = FrameServerCamera(ep["frames"]["host"], ep["frames"]["port"], "cam2", resolution=(320, 256))
+        try:
+            assert (await cam.capture(timeout_s=10.0)).seq == 0
+        finally:
+            await cam.close()
+
         proc.terminate()
         out, err = proc.communicate(timeout=30)
     finally:
