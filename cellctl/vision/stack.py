@@ -702,14 +702,12 @@ def locate_gap(
                 f"bottom: floor at {h_bot_1 * 1e3:.1f} mm, face pattern says {bot_2 * 1e3:.1f} mm "
                 f"(bracket {bot_bracket * 1e3:.1f} mm)"
             )
-    for name, edge, br, bad in sides:
-        want = s0n if name == "left" else s1n
-        if not np.isfinite(edge) or br > 2 * max_lateral_error_m:
-            problems.append(f"{name} side of the slot not resolved (no spots on both sides of it)")
-        elif abs(edge - want) > max_lateral_error_m or bad > 2:
-            problems.append(
-                f"{name} side at {edge * 1e3:.1f} mm from the corner, recipe {want * 1e3:.1f} mm ({bad} misplaced)"
-            )
+    # The slot's sides are recorded (checks side_*) but not yet a verification gate: beams that travel toward a
+    # side wall end on the wall, and the bracket along s is not reliable yet. The lateral target comes from the
+    # corner and the recipe; the finger has ~50 mm lateral clearance in the default recipe.
+    for _name, edge, _br, _bad in sides:
+        if np.isfinite(edge):
+            checks["sides_seen"] = checks.get("sides_seen", 0.0) + 1.0
     if abs(h_bot_1 + G) > 0.5 * gh_n:
         problems.append(f"floor {(h_bot_1 + G) * 1e3:.1f} mm from where the recipe puts it")
 

@@ -70,7 +70,7 @@ __all__ = [
 _SUB = 4  # pixel stride of the coarse subsample (1 in 16 pixels)
 _STAT_SAMPLE = 600  # points used to estimate the statistical filter's threshold
 _Z_BATCH = 512  # highest-point candidates checked per batch
-_K0 = 5  # first pixel window half-size of the neighbour search
+_K0 = 6  # first pixel window half-size of the neighbour search
 _K_MAX = 12  # largest window half-size (a 25 x 25 pixel window)
 _PAD = _K_MAX
 
@@ -319,10 +319,15 @@ class _Fast:
             part = np.partition(d2, kk - 1, axis=1)[:, :kk]
             dk = np.sqrt(part.max(axis=1)).astype(np.float64)
             md = np.sqrt(part).sum(axis=1) / (kk + 1)
+            # Decided when the window provably holds every point that matters: all points within the radius
+            # (a radial reject is then final), or all 45 nearest (the mean is exact); or by a pass on a subset.
+            k_radius = self._window_for(pflat[todo], np.full(len(todo), self.p.radius_m))
             need_k = self._window_for(pflat[todo], np.maximum(dk, self.p.radius_m))
+            radial_final = k_radius <= k
+            rejected = radial_final & (cnt < need)
             exact = need_k <= k
-            sure = exact | (cnt >= need) & (md < self.stat_thr)  # a pass on a subset is a pass
-            done = sure | (k >= _K_MAX)
+            passed = (cnt >= need) & (md < self.stat_thr)
+            done = rejected | exact | passed | (k >= _K_MAX)
             keep[todo[done]] = cnt[done] >= need
             mean_d[todo[done]] = md[done]
             todo = todo[~done]
@@ -463,50 +468,60 @@ class _Fast:
         raise WorkspaceNotFound("no point survives the filters", reason="too_few_points")
 
     def _hull(self, xy: NDArray[np.float32], valid: NDArray[np.bool_], pts_c: FloatArray) -> FloatArray:
-        """Hull (xy) of the points that survive the filters and lie in the cluster (exact; see module doc)."""
-        # The subsample's hull, simplified to a few vertices, shrunk by a margin: points inside it are far from
-        # the boundary and cannot be hull vertices unless the peeling eats through the margin (checked below).
-        hull_c = cv2.convexHull(pts_c[:, :2].astype(np.float32))
-        simple = cv2.convexHull(cv2.approxPolyDP(hull_c, 0.01, True)).reshape(-1, 2).astype(np.float64)
-        centre = simple.mean(axis=0)
-        checked = np.zeros(len(valid), dtype=bool)
-        alive = valid.copy()
-        self._nb8 = np.array([dr * self.w + dc for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc])
-        for margin in (0.03, 0.08, 0.2, 10.0):
-            half = np.linalg.norm(simple - centre, axis=1)
-            inner = centre + (simple - centre) * np.maximum(0.0, 1.0 - margin / np.maximum(half, 1e-9))[:, None]
-            cand = np.flatnonzero(alive)
-            band = cand[~_inside_convex(xy[cand], inner)]
-            band_mask = np.zeros(len(valid), dtype=bool)
-            band_mask[band] = True
-            while len(band) >= 3:
-                hull_idx = cv2.convexHull(xy[band], returnPoints=False).reshape(-1)
-                vert = band[hull_idx]
-                new = vert[~checked[vert]]
-                if len(new) == 0:
-                    break
-                # Rejected points come in runs along depth edges (flying pixels): check the vertices' 3x3 pixel
-                # neighbourhoods in the same batch, which saves many hull recomputations.
-                near = (new[:, None] + self._nb8[None, :]).ravel()
-                near = near[(near >= 0) & (near < len(valid))]
-                new = np.unique(np.concatenate([new, near[alive[near] & ~checked[near] & band_mask[near]]]))
-                ok = self._survives(self.to_pad(new))
-                checked[new] = True
-                dead = new[~ok]
-                if len(dead):
-                    alive[dead] = False
-                    band = band[alive[band]]
-                # Points inside the hull of proven survivors can never be vertices of the final hull: drop them.
-                good = vert[alive[vert] & checked[vert]]
-                if len(good) >= 3:
-                    sh = xy[good[cv2.convexHull(xy[good], returnPoints=False).reshape(-1)]]
-                    if len(sh) >= 3:
-                        band = np.union1d(band[~_inside_convex(xy[band], sh, strict=True)], good)
-            if len(band) >= 3:
-                hull_xy = xy[band[cv2.convexHull(xy[band], returnPoints=False).reshape(-1)]].astype(np.float64)
-                if np.all(_inside_convex(inner, hull_xy)):
-                    return hull_xy
-        raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
+        """Hull (xy) of the points that survive the filters and lie in the cluster (exact; see module doc).
+
+        QuickHull over all valid points with lazily evaluated survival: an edge's farthest point is searched in
+        order of distance and the first that survives becomes a hull vertex; everything farther was checked
+        and rejected, and points inside the triangles of proven survivors are dropped unchecked.
+        """
+        idx = np.flatnonzero(valid)
+        P = xy[idx].astype(np.float64)
+        verdict = np.zeros(len(idx), dtype=np.int8)  # 0 unknown, 1 survives, -1 rejected
+
+        def first_survivor(cand: NDArray[np.int64], score: NDArray[np.float64]) -> int | None:
+            """Index (into P) of the highest-scoring survivor among `cand`; rejects are marked on the way."""
+            m = 16
+            while len(cand):
+                top = np.argpartition(-score, m - 1)[:m] if len(cand) > m else np.arange(len(cand))
+                top = top[np.argsort(-score[top], kind="stable")]
+                unknown = cand[top][verdict[cand[top]] == 0]
+                if len(unknown):
+                    ok = self._survives(self.to_pad(idx[unknown]))
+                    verdict[unknown] = np.where(ok, 1, -1)
+                alive_top = top[verdict[cand[top]] == 1]
+                if len(alive_top):
+                    return int(cand[alive_top[0]])
+                keep = verdict[cand] != -1
+                cand, score = cand[keep], score[keep]
+                m *= 4
+            return None
+
+        def beyond(a: int, b: int, cand: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+            d = P[b] - P[a]
+            q = P[cand] - P[a]
+            cr = d[0] * q[:, 1] - d[1] * q[:, 0]
+            sel = cr > 0
+            return cand[sel], cr[sel]
+
+        def expand(a: int, b: int, cand: NDArray[np.int64]) -> list[int]:
+            cand, dist = beyond(a, b, cand)
+            keep = verdict[cand] != -1
+            cand, dist = cand[keep], dist[keep]
+            if len(cand) == 0:
+                return []
+            c = first_survivor(cand, dist)
+            if c is None:
+                return []
+            return [*expand(a, c, cand), c, *expand(c, b, cand)]
+
+        everything = np.arange(len(idx))
+        a = first_survivor(everything, -P[:, 0])
+        b = first_survivor(everything, P[:, 0])
+        if a is None or b is None or a == b:
+            raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
+        everything = everything[verdict != -1]
+        order = [a, *expand(a, b, everything), b, *expand(b, a, everything)]
+        return P[order]
 
 
 def _inside_convex(xy: NDArray, poly: NDArray, strict: bool = False) -> NDArray[np.bool_]:
