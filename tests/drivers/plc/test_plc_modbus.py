@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import time
 from collections.abc import AsyncIterator, Iterator
 
@@ -136,7 +137,7 @@ async def test_subscriber_sees_halt_in_the_poll_task(sim: PlcSimulator, plc: Mod
     n = len(got)
     await plc.wait_for(lambda s: s.t_s > got[-1].t_s, 2.0)
     assert len(got) == n
-    assert all(b.t_s > a.t_s for a, b in zip(got, got[1:], strict=False))
+    assert all(b.t_s > a.t_s for a, b in itertools.pairwise(got))
 
 
 async def test_wait_for_times_out_with_timeouterror(plc: ModbusCellPlc) -> None:
@@ -215,9 +216,7 @@ async def test_plc_absent_at_start_then_appears() -> None:
         await p.stop()
 
 
-async def test_frozen_heartbeat_is_stale_within_the_limit_then_recovers(
-    sim: PlcSimulator, plc: ModbusCellPlc
-) -> None:
+async def test_frozen_heartbeat_is_stale_within_the_limit_then_recovers(sim: PlcSimulator, plc: ModbusCellPlc) -> None:
     log = LinkLog()
     plc.subscribe_link(log)
     sim.freeze_heartbeat(0.9)

@@ -45,7 +45,8 @@ def test_default_map_is_design_section_5() -> None:
 
 
 def test_bit_definitions_are_design_section_5() -> None:
-    assert [int(b) for b in (PlcCommand.START, PlcCommand.CYCLE_STOP, PlcCommand.RESET, PlcCommand.HALT)] == [1, 2, 4, 8]
+    commands = (PlcCommand.START, PlcCommand.CYCLE_STOP, PlcCommand.RESET, PlcCommand.HALT)
+    assert [int(b) for b in commands] == [1, 2, 4, 8]
     assert [int(b) for b in PlcStatus] == [1, 2, 4, 8]
     assert [b.name for b in PlcStatus] == ["SAFETY_OK", "PALLET_PRESENT", "OUTFEED_READY", "NEW_PALLET"]
     assert [int(b) for b in CellStatus] == [1, 2, 4, 8, 16, 32]
@@ -76,11 +77,11 @@ def test_overlapping_addresses_are_refused() -> None:
 
 
 def test_gapped_block_and_bad_address_are_refused() -> None:
-    with pytest.raises(ConfigInvalid, match="input block .* not contiguous"):
+    with pytest.raises(ConfigInvalid, match=r"input block .* not contiguous"):
         RegisterMap(recipe=9)
-    with pytest.raises(ConfigInvalid, match="0..65535"):
+    with pytest.raises(ConfigInvalid, match=r"0\.\.65535"):
         RegisterMap(last_cycle_ms=70000)
-    with pytest.raises(ConfigInvalid, match="0..65535"):
+    with pytest.raises(ConfigInvalid, match=r"0\.\.65535"):
         RegisterMap(command=-1)
 
 
