@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import itertools
 import json
 import os
 import platform
@@ -29,7 +30,7 @@ def _summary(values_s: list[float]) -> dict[str, float]:
     v = sorted(x * 1e3 for x in values_s)
     if not v:
         return {"n": 0}
-    p = lambda q: v[min(len(v) - 1, int(round(q * (len(v) - 1))))]  # noqa: E731
+    p = lambda q: v[min(len(v) - 1, round(q * (len(v) - 1)))]  # noqa: E731
     return {
         "n": len(v),
         "median": round(statistics.median(v), 4),
@@ -61,7 +62,7 @@ async def run(seconds: float, period_s: float, halts: int) -> dict[str, object]:
     await plc.start()
     try:
         await asyncio.sleep(seconds)
-        periods = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+        periods = [b - a for a, b in itertools.pairwise(stamps)]
         stats = plc.stats()
 
         latencies: list[float] = []
