@@ -73,6 +73,11 @@ _Z_BATCH = 512  # highest-point candidates checked per batch
 _K0 = 6  # first pixel window half-size of the neighbour search
 _K_MAX = 12  # largest window half-size (a 25 x 25 pixel window)
 _PAD = _K_MAX
+_BAND_M = 0.03  # margin of the hull band inside the subsample's hull, m
+
+
+class _BandTooNarrow(Exception):
+    """Internal: the hull band was too narrow for this frame; the hull is recomputed over all points."""
 
 
 @dataclass(frozen=True)
@@ -298,6 +303,14 @@ class _Fast:
         theta = np.arcsin(np.clip(dist_m / np.maximum(rng_m, 1e-6), 0.0, 1.0))
         return np.ceil(theta * self.f_max / (cos_a * cos_a)).astype(np.int64)
 
+    def _outside_distance(self, pflat: NDArray, k: int) -> NDArray[np.float64]:
+        """Lower bound on the distance from each pixel's point to any point outside its (2k+1)^2 window."""
+        pc = self.pcam_flat[pflat].astype(np.float64)
+        rng_m = np.sqrt((pc * pc).sum(axis=1))
+        cos_a = np.clip(pc[:, 2] / np.maximum(rng_m, 1e-9), 0.05, 1.0)
+        theta = np.minimum((k + 1) * cos_a * cos_a / self.f_max, math.pi / 2)
+        return rng_m * np.sin(theta)
+
     def _filters(self, pflat: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
         """Radial-filter verdict and 45-neighbour mean distance per pixel.
 
@@ -324,7 +337,11 @@ class _Fast:
             k_radius = self._window_for(pflat[todo], np.full(len(todo), self.p.radius_m))
             need_k = self._window_for(pflat[todo], np.maximum(dk, self.p.radius_m))
             radial_final = k_radius <= k
-            rejected = radial_final & (cnt < need)
+            # Anything outside the window is at least d_out away, so the true j-th nearest distance is at least
+            # min(window's j-th, d_out): a mean of those at or above the threshold is a proven reject.
+            d_out = self._outside_distance(pflat[todo], k)
+            lower = np.minimum(np.sqrt(part), d_out[:, None].astype(np.float32)).sum(axis=1) / (kk + 1)
+            rejected = (radial_final & (cnt < need)) | (lower >= self.stat_thr)
             exact = need_k <= k
             passed = (cnt >= need) & (md < self.stat_thr)
             done = rejected | exact | passed | (k >= _K_MAX)
@@ -384,7 +401,9 @@ class _Fast:
         sub = np.zeros_like(valid)
         sub[::_SUB, ::_SUB] = valid[::_SUB, ::_SUB]
         flat_c = np.flatnonzero(sub)
+        flat_all_c = flat_c
         pts_c = pbase.reshape(-1, 3)[flat_c].astype(np.float64)
+        pts_all_c = pts_c
         t2 = time.perf_counter()
         self.stage["deproject"] = (t2 - t1) * 1e3
 
@@ -398,8 +417,13 @@ class _Fast:
 
         # Statistical threshold: mean + 2 sigma of the neighbour mean distance over radial survivors.
         rng = np.random.default_rng(0)
-        all_valid = np.flatnonzero(valid)
-        sample = all_valid[rng.choice(len(all_valid), size=min(_STAT_SAMPLE, len(all_valid)), replace=False)]
+        # A uniform sample of valid pixels: subsample pixels moved by a random offset inside their 4x4 block.
+        pick = flat_all_c[rng.choice(len(flat_all_c), size=min(2 * _STAT_SAMPLE, len(flat_all_c)), replace=False)]
+        r_s, c_s = np.divmod(pick, self.w)
+        r_s = np.minimum(r_s + rng.integers(0, _SUB, len(pick)), self.h - 1)
+        c_s = np.minimum(c_s + rng.integers(0, _SUB, len(pick)), self.w - 1)
+        sample = r_s * self.w + c_s
+        sample = sample[valid.ravel()[sample]][:_STAT_SAMPLE]
         keep_s, md_s = self._filters(to_pad(sample))
         md_s = md_s[keep_s & np.isfinite(md_s)]
         if len(md_s) < 10:
@@ -414,7 +438,12 @@ class _Fast:
         t5 = time.perf_counter()
         self.stage["top"] = (t5 - t4) * 1e3
 
-        hull_xy = self._hull(pbase[:, :, :2].reshape(-1, 2), valid.ravel(), pts_c)
+        xy_img = pbase[:, :, :2].reshape(-1, 2)
+        band = self._band(valid, sub, flat_all_c, pts_all_c, pts_c)
+        try:
+            hull_xy = self._hull(xy_img, band)
+        except _BandTooNarrow:
+            hull_xy = self._hull(xy_img, (np.flatnonzero(valid), np.empty((0, 2))))
         vertices = box_top_vertices(hull_xy, z_max, p)
         t6 = time.perf_counter()
         self.stage["hull_box"] = (t6 - t5) * 1e3
@@ -467,14 +496,39 @@ class _Fast:
             z_flat[cand] = -np.inf  # all checked and rejected
         raise WorkspaceNotFound("no point survives the filters", reason="too_few_points")
 
-    def _hull(self, xy: NDArray[np.float32], valid: NDArray[np.bool_], pts_c: FloatArray) -> FloatArray:
+    def _band(
+        self, valid: NDArray[np.bool_], sub: NDArray[np.bool_], flat_c: NDArray, pts_c: FloatArray, pts_cl: FloatArray
+    ) -> tuple[NDArray[np.int64], FloatArray]:
+        """Pixels that can hold hull vertices, and the inner polygon the final hull must contain.
+
+        Inner polygon: the cluster subsample's hull, simplified and shrunk by `_BAND_M`. Band: every valid pixel
+        of a 4x4 block whose subsample point lies outside the inner polygon or is missing, grown by one block
+        (a pixel away from the band would have to jump more than the margin from all its subsample neighbours).
+        """
+        hull_c = cv2.convexHull(pts_cl[:, :2].astype(np.float32))
+        simple = cv2.convexHull(cv2.approxPolyDP(hull_c, 0.01, True)).reshape(-1, 2).astype(np.float64)
+        centre = simple.mean(axis=0)
+        half = np.linalg.norm(simple - centre, axis=1)
+        inner = centre + (simple - centre) * np.maximum(0.0, 1.0 - _BAND_M / np.maximum(half, 1e-9))[:, None]
+        hc, wc = (self.h + _SUB - 1) // _SUB, (self.w + _SUB - 1) // _SUB
+        outside = np.zeros(self.h * self.w, dtype=np.uint8)
+        outside[flat_c] = ~_inside_convex(pts_c[:, :2], inner)
+        coarse = np.ascontiguousarray(outside.reshape(self.h, self.w)[::_SUB, ::_SUB])
+        # Blocks whose subsample pixel is not a valid point but which hold valid pixels are band too.
+        has_valid = cv2.resize(valid.astype(np.uint8), (wc, hc), interpolation=cv2.INTER_AREA) > 0
+        coarse |= (has_valid & ~sub[::_SUB, ::_SUB]).astype(np.uint8)
+        coarse = cv2.dilate(coarse, np.ones((3, 3), np.uint8))
+        full = np.kron(coarse, np.ones((_SUB, _SUB), np.uint8))[: self.h, : self.w].astype(bool)
+        return np.flatnonzero(full & valid), inner
+
+    def _hull(self, xy: NDArray[np.float32], band: tuple[NDArray[np.int64], FloatArray]) -> FloatArray:
         """Hull (xy) of the points that survive the filters and lie in the cluster (exact; see module doc).
 
         QuickHull over all valid points with lazily evaluated survival: an edge's farthest point is searched in
         order of distance and the first that survives becomes a hull vertex; everything farther was checked
         and rejected, and points inside the triangles of proven survivors are dropped unchecked.
         """
-        idx = np.flatnonzero(valid)
+        idx, inner = band
         P = xy[idx].astype(np.float64)
         verdict = np.zeros(len(idx), dtype=np.int8)  # 0 unknown, 1 survives, -1 rejected
 
@@ -493,7 +547,7 @@ class _Fast:
                     return int(cand[alive_top[0]])
                 keep = verdict[cand] != -1
                 cand, score = cand[keep], score[keep]
-                m *= 4
+                m *= 2
             return None
 
         def beyond(a: int, b: int, cand: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
@@ -521,7 +575,11 @@ class _Fast:
             raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
         everything = everything[verdict != -1]
         order = [a, *expand(a, b, everything), b, *expand(b, a, everything)]
-        return P[order]
+        hull = P[order]
+        if not np.all(_inside_convex(inner, hull)):
+            # The filters ate through the margin somewhere: the band may have missed vertices. Redo on all.
+            raise _BandTooNarrow
+        return hull
 
 
 def _inside_convex(xy: NDArray, poly: NDArray, strict: bool = False) -> NDArray[np.bool_]:
