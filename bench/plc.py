@@ -30,7 +30,10 @@ def _summary(values_s: list[float]) -> dict[str, float]:
     v = sorted(x * 1e3 for x in values_s)
     if not v:
         return {"n": 0}
-    p = lambda q: v[min(len(v) - 1, round(q * (len(v) - 1)))]  # noqa: E731
+
+    def p(q: float) -> float:
+        return v[min(len(v) - 1, round(q * (len(v) - 1)))]
+
     return {
         "n": len(v),
         "median": round(statistics.median(v), 4),

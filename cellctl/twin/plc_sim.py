@@ -270,7 +270,7 @@ class PlcSimulator:
         with self._lock:
             self._link_up = False
         if server is not None:
-            await server.shutdown()
+            await server.shutdown()  # type: ignore[no-untyped-call]
             # Give the closed transports one loop turn to release their sockets.
             await asyncio.sleep(0)
 

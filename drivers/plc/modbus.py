@@ -19,12 +19,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import functools
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Awaitable, Callable, Collection
 from dataclasses import dataclass
 
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
+from pymodbus.pdu import ModbusPDU
 
 from cellctl.faults import CellFault, PlcHeartbeatStale, PlcLinkLost, PlcRegisterInvalid
 
@@ -113,7 +115,7 @@ class ModbusCellPlc:
         self._task: asyncio.Task[None] | None = None
         self._task_error: BaseException | None = None
         self._first_attempt: asyncio.Event | None = None
-        self._inflight: asyncio.Task[object] | None = None
+        self._inflight: asyncio.Future[ModbusPDU] | None = None
         self._stopping = False
         self._conn_lost = False
 
@@ -373,10 +375,10 @@ class ModbusCellPlc:
         if client is not None:
             client.close()
 
-    async def _request(self, what: str, call: Callable[[], object]) -> object:
+    async def _request(self, what: str, call: Callable[[], Awaitable[ModbusPDU]]) -> ModbusPDU:
         try:
             # pymodbus raises ConnectionException synchronously when the transport is already gone.
-            task = asyncio.ensure_future(call())  # type: ignore[arg-type]
+            task: asyncio.Future[ModbusPDU] = asyncio.ensure_future(call())
         except (ModbusException, OSError) as exc:
             raise _LinkError(f"{what}: {exc}") from exc
         self._inflight = task
@@ -409,7 +411,9 @@ class ModbusCellPlc:
             t0 = time.monotonic()
             rr = await self._request(
                 read_what,
-                lambda c=client: c.read_holding_registers(r.input_start, count=r.input_count, device_id=self.unit_id),
+                functools.partial(
+                    client.read_holding_registers, r.input_start, count=r.input_count, device_id=self.unit_id
+                ),
             )
             t1 = time.monotonic()
             sample, read_fault = self._on_read(rr, t1, read_what)
@@ -423,10 +427,10 @@ class ModbusCellPlc:
             self._out_heartbeat = (self._out_heartbeat + 1) & 0xFFFF
             words = encode_output_block(self._outputs.image(self._out_heartbeat), r)
             wr = await self._request(
-                write_what, lambda c=client, w=words: c.write_registers(r.output_start, w, device_id=self.unit_id)
+                write_what, functools.partial(client.write_registers, r.output_start, words, device_id=self.unit_id)
             )
             t2 = time.monotonic()
-            if wr.isError():  # type: ignore[attr-defined]
+            if wr.isError():
                 write_fault = PlcRegisterInvalid(
                     f"PLC refused the {write_what} (Modbus exception {getattr(wr, 'exception_code', '?')})",
                     address=r.output_start,
@@ -446,16 +450,16 @@ class ModbusCellPlc:
                 next_t = now + period
             await asyncio.sleep(next_t - now)
 
-    def _on_read(self, rr: object, t_s: float, what: str) -> tuple[PlcInputs | None, CellFault | None]:
+    def _on_read(self, rr: ModbusPDU, t_s: float, what: str) -> tuple[PlcInputs | None, CellFault | None]:
         """Decode a read: the new sample (None if invalid) and the fault it shows (invalid, stale) or None."""
         r = self.registers
-        if rr.isError():  # type: ignore[attr-defined]
+        if rr.isError():
             return None, PlcRegisterInvalid(
                 f"PLC refused the {what} (Modbus exception {getattr(rr, 'exception_code', '?')})",
                 address=r.input_start,
             )
         try:
-            image = decode_input_block(list(rr.registers)[: r.input_count], r, self.recipes)  # type: ignore[attr-defined]
+            image = decode_input_block(list(rr.registers)[: r.input_count], r, self.recipes)
         except PlcRegisterInvalid as exc:
             return None, exc
 

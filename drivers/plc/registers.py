@@ -114,7 +114,7 @@ class RegisterMap:
     @property
     def input_start(self) -> int:
         """First address of the PLC -> cell block."""
-        return min(getattr(self, n) for n in INPUT_FIELDS)
+        return min(int(getattr(self, n)) for n in INPUT_FIELDS)
 
     @property
     def input_count(self) -> int:
@@ -124,7 +124,7 @@ class RegisterMap:
     @property
     def output_start(self) -> int:
         """First address of the cell -> PLC block."""
-        return min(getattr(self, n) for n in OUTPUT_FIELDS)
+        return min(int(getattr(self, n)) for n in OUTPUT_FIELDS)
 
     @property
     def output_count(self) -> int:

@@ -8,6 +8,8 @@ store and reads what the cell wrote the same way.
 from __future__ import annotations
 
 import asyncio
+import re
+import shutil
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -17,6 +19,7 @@ import pytest
 from conftest import free_port
 
 from cellctl.faults import PlcLinkLost, PlcRegisterInvalid
+from cellctl.twin.plc_sim import PlcSimulator
 from drivers.plc.modbus import ModbusCellPlc
 from drivers.plc.registers import PlcCommand, PlcStatus
 
@@ -137,3 +140,28 @@ async def test_foreign_plc_restart_is_link_lost_then_recovers() -> None:
             assert get_regs(100, 1) == [3]
     finally:
         await plc.stop()
+
+
+MBPOLL = shutil.which("mbpoll")
+
+
+@pytest.mark.skipif(MBPOLL is None, reason="Debian mbpoll not installed")
+async def test_mbpoll_reads_what_the_driver_wrote_at_the_documented_references() -> None:
+    async with PlcSimulator(pallet_present=True) as sim:
+        plc = ModbusCellPlc("127.0.0.1", sim.port, **OPTS)
+        await plc.start()
+        try:
+            plc.set_outputs(state_code=21, fault_code=4, busy=True, holding_load=True, groups_delivered=3,
+                            last_cycle_ms=12345)  # fmt: skip
+            await sim.wait_until_async(lambda s: s.state_code() == 21, 2.0)
+            proc = await asyncio.create_subprocess_exec(
+                MBPOLL, "-m", "tcp", "-a", "1", "-t", "4", "-r", "101", "-c", "6", "-p", str(sim.port),
+                "127.0.0.1", "-1", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+            )  # fmt: skip
+            out, err = await proc.communicate()
+            assert proc.returncode == 0, err
+            regs = {int(a): int(v) for a, v in re.findall(rb"^\[(\d+)\]:\s+(\d+)", out, re.M)}
+            # 1-based references 101..106 are protocol addresses 100..105 (DESIGN.md section 5).
+            assert regs[101] == 21 and regs[102] == 4 and regs[103] == 0b110 and regs[105] == 3 and regs[106] == 12345
+        finally:
+            await plc.stop()

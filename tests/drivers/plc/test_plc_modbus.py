@@ -303,3 +303,44 @@ def test_bad_parameters() -> None:
         ModbusCellPlc("127.0.0.1", reconnect_backoff_s=(1.0, 0.5))
     with pytest.raises(ValueError, match="heartbeat_timeout_s"):
         ModbusCellPlc("127.0.0.1", poll_period_s=0.5, heartbeat_timeout_s=0.2)
+
+
+async def test_silent_peer_is_link_lost_after_the_request_timeout() -> None:
+    # A TCP peer that accepts and reads but never answers (a PLC whose Modbus task hangs).
+    conns: list[asyncio.StreamWriter] = []
+
+    async def swallow(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        conns.append(writer)
+        while await reader.read(256):
+            pass
+
+    server = await asyncio.start_server(swallow, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    p = ModbusCellPlc("127.0.0.1", port, request_timeout_s=0.1, **FAST)
+    log = LinkLog()
+    p.subscribe_link(log)
+    try:
+        await p.start()
+        _, fault = await log.wait(lambda f: isinstance(f, PlcLinkLost) and "no answer" in f.message)
+        assert "no answer within 0.1 s" in fault.message and "read of registers 0..3" in fault.message
+        assert p.stats().connects >= 1 and p.stats().cycles == 0
+    finally:
+        await p.stop()
+        server.close()
+        for w in conns:
+            w.close()
+        await server.wait_closed()
+
+
+async def test_absent_plc_is_retried_with_backoff_not_a_busy_loop() -> None:
+    p = ModbusCellPlc("127.0.0.1", free_port(), heartbeat_timeout_s=0.5, reconnect_backoff_s=(0.05, 0.1))
+    t0 = time.monotonic()
+    await p.start()
+    try:
+        await asyncio.sleep(0.5)
+        elapsed = time.monotonic() - t0
+        attempts = p.stats().connect_failures
+        # Back-off 0.05 s doubling to 0.1 s: at most one attempt per 0.05 s (a busy loop would make thousands).
+        assert 2 <= attempts <= 2 + elapsed / 0.05
+    finally:
+        await p.stop()
