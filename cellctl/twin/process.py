@@ -140,6 +140,9 @@ class Twin:
         self._last_cycle_t: float | None = None
         self._contact_reported = False
         self.contacts: list[dict[str, Any]] = []
+        self.judge_error: str | None = None
+        self._judge_key: tuple[Any, ...] | None = None
+        self._stop_clearance_m: float | None = None
         self._stop = threading.Event()
         self._scheduler: threading.Thread | None = None
         self._started = False
@@ -197,6 +200,7 @@ class Twin:
             speed=self.speed,
             exposure_s=self.exposure_s,
             truth=self.truth,
+            control=self.control,
         ).start()
         self.plc = PlcSimulator(host=self.host, port=self._plc_port, pallet_present=True)
         self.plc.start()
@@ -319,10 +323,30 @@ class Twin:
             self._judge_step(snap)
 
     def _judge_step(self, snap: Any) -> None:
-        contact = self.judge.step(self.world.snapshot(), float(snap.t_s))
-        if contact and not snap.protective_stopped:
-            self.contacts.append({"cell_s": float(snap.t_s), "detail": contact})
-            self.ur.trigger_protective_stop(f"contact: {contact}")
+        state = self.world.snapshot()
+        key = (state.q, round(state.press_position, 6), state.version)
+        if key == self._judge_key:
+            return  # nothing moved since the last check: same clearance, same verdict
+        self._judge_key = key
+        try:
+            contact = self.judge.step(state, float(snap.t_s))
+        except Exception as exc:
+            # A judge bug: say it loudly once, keep the devices serving, and mark the truth as unjudged.
+            log.exception("twin: judge failed; contacts are no longer detected")
+            self.judge_error = repr(exc)
+            self.judge = None
+            return
+        if not contact:
+            self._stop_clearance_m = None
+            return
+        c = float(contact.get("clearance_m", -1.0)) if isinstance(contact, dict) else -1.0
+        # Stop at the onset of a contact, and again if the arm pushes further in (2 mm deeper than at the last
+        # stop); after an unlock the daemon may back out of a contact without being stopped again.
+        if self._stop_clearance_m is None or c < self._stop_clearance_m - 0.002:
+            self._stop_clearance_m = c
+            self.contacts.append({"cell_s": float(snap.t_s), "wall_ns": time.time_ns(), "detail": contact})
+            if not snap.protective_stopped:
+                self.ur.trigger_protective_stop(f"contact: clearance {c * 1e3:.1f} mm")
 
     def truth(self) -> dict[str, Any]:
         """Ground truth for the sim report: the world's truth, judge results, contacts and injected faults."""
@@ -339,11 +363,55 @@ class Twin:
         if self.judge is not None and hasattr(self.judge, "report"):
             out["judge"] = self.judge.report()
         out["contacts"] = list(self.contacts)
+        out["judge_error"] = self.judge_error
         out["faults"] = [f.as_dict() for f in self.faults]
         out["cell_time_s"] = self.cell_time_s()
         return out
 
     # --- faults ---
+
+    def control(self, request: dict[str, Any]) -> dict[str, Any]:
+        """The simulated operator panel and what the PLC sees of the cell (sim only, via the frame server).
+
+        Raises:
+            ValueError: an unknown action.
+        """
+        action = request.get("action")
+        plc = self.plc
+        buttons: dict[str, Callable[[], Any]] = {
+            "start": plc.press_start,
+            "cycle_stop": plc.press_cycle_stop,
+            "reset": plc.press_reset,
+            "halt": plc.press_halt,
+            "release_halt": plc.release_halt,
+            "open_safety": plc.open_safety,
+            "close_safety": plc.close_safety,
+            "load_pallet": plc.load_pallet,
+        }
+        if action == "status":
+            out = plc.cell_outputs()
+            now_ns = time.time_ns()
+            return {
+                "status": {
+                    "state_code": out.state_code,
+                    "fault_code": out.fault_code,
+                    "groups_delivered": out.groups_delivered,
+                    "pallet_empty": bool(out.pallet_empty),
+                    "holding_load": bool(out.holding_load),
+                    "reset_required": bool(out.reset_required),
+                    "faults_active": sum(
+                        1
+                        for f in self.faults
+                        if f.fired_wall_ns is not None and now_ns < f.fired_wall_ns + f.duration_s * 1e9
+                    ),
+                    "faults_pending": sum(1 for f in self.faults if f.fired_wall_ns is None),
+                    "cell_time_s": self.cell_time_s(),
+                }
+            }
+        if action not in buttons:
+            raise ValueError(f"unknown action {action!r}; expected status or one of {sorted(buttons)}")
+        buttons[str(action)]()
+        return {"action": action}
 
     def _state_label(self) -> str | None:
         plc = self.plc

@@ -344,3 +344,43 @@ def test_served_frames_are_deterministic_for_seed_and_sequence() -> None:
     assert a == b
     assert a[0] != a[1]  # noise, jitter and flicker change per frame
     assert a[0] != c[0]
+
+
+def insertion_q(tw: Twin, tip_world: tuple[float, float, float]) -> tuple[float, ...]:
+    """Joint angles (true kinematics) that put the blade tip at a world point in the insertion posture."""
+    from cellctl.csm.kinematics import inverse_numeric
+
+    R = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # flange z -> +x, flange y -> up
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.array(tip_world) - R @ tw.world.tool_juncture_flange
+    q = inverse_numeric(tw.world.true_dh, T, np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0]))
+    return tuple(float(v) for v in q)
+
+
+def test_contact_raises_a_protective_stop_once_per_push() -> None:
+    tw = Twin(parse_scenario(SMALL), speed=1.0, ptu_link=None)
+    from cellctl.twin.judge import Judge
+
+    tw.ur = UrControllerEmulator(host="127.0.3.9")
+    tw.judge = Judge(tw.world)
+    # The top group spans z 0.204..0.324 and x from 0.60; its gap slot is at y -0.2..0.1: stay clear of it.
+    free = insertion_q(tw, (0.52, 0.40, 0.28))  # 8 cm in front of the top group's face
+    inside = insertion_q(tw, (0.62, 0.40, 0.30))  # 2 cm into the bags (clearance about -18 mm)
+    deeper = insertion_q(tw, (0.66, 0.40, 0.29))  # further in (about -40 mm)
+    tw._on_cycle(snapshot(0.0, 0, free))
+    assert not tw.ur.protective_stopped and tw.contacts == []
+    tw._on_cycle(snapshot(0.002, 0, inside))
+    assert tw.ur.protective_stopped and len(tw.contacts) == 1
+    assert tw.contacts[0]["detail"]["clearance_m"] < 0
+    assert tw.ur.unlock_protective_stop()
+    tw._on_cycle(snapshot(0.004, 0, inside))  # still in contact, not pushing: the daemon may back out
+    assert not tw.ur.protective_stopped
+    tw._on_cycle(snapshot(0.006, 0, deeper))  # pushing further in: stopped again
+    assert tw.ur.protective_stopped and len(tw.contacts) == 2
+    assert tw.ur.unlock_protective_stop()
+    tw._on_cycle(snapshot(0.008, 0, free))
+    tw._on_cycle(snapshot(0.010, 0, inside))  # a new contact after backing out
+    assert tw.ur.protective_stopped and len(tw.contacts) == 3
+    report = tw.truth()["judge"]
+    assert any(g["contact"] for g in report["groups"])
