@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -76,9 +77,10 @@ def pct(v: list[float], q: float) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="recording time (and as much baseline time)")
+    ap.add_argument("--seconds", type=float, default=60.0, help="recording time per backend (and as much baseline)")
     ap.add_argument("--block-s", type=float, default=10.0, help="length of each alternating block")
     ap.add_argument("--compression", default="none", choices=["zstd", "lz4", "none"])
+    ap.add_argument("--backend", default="both", choices=["thread", "process", "both"])
     ap.add_argument("--queue-size", type=int, default=256)
     ap.add_argument("--out", default=None, help="directory for the files (default: a temp dir, removed)")
     args = ap.parse_args()
@@ -88,71 +90,83 @@ def main() -> int:
     tof = [np.clip(rng.normal(1500, 8, (480, 640)), 0, 65535).astype(np.uint16) for _ in range(4)]
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-recorder-"))
     out.mkdir(parents=True, exist_ok=True)
+    backends = ["thread", "process"] if args.backend == "both" else [args.backend]
 
     without: list[float] = []
-    with_rec: list[float] = []
-    written = dropped = enqueued = 0
-    rec_s = 0.0
-    queue_peak = 0
-    lag_ms: list[float] = []
+    res_b = {
+        b: {"lat": [], "written": 0, "dropped": 0, "enqueued": 0, "rec_s": 0.0, "peak": 0, "lag": []} for b in backends
+    }
     blocks = max(1, round(args.seconds / args.block_s))
     block_s = args.seconds / blocks
     try:
         for _ in range(blocks):
             without += asyncio.run(tick_loop(block_s, None, cams, tof))
-            rec = Recorder(
-                out,
-                max_file_bytes=1024**3,
-                max_file_s=3600,
-                disk_budget_bytes=50 * 1024**3,
-                queue_size=args.queue_size,
-                frames_compression=args.compression,
-                metadata={"bench": "recorder"},
-            )
-            t0 = time.monotonic()
-            with_rec += asyncio.run(tick_loop(block_s, rec, cams, tof))
-            s_mid = rec.stats()
-            lag_ms.append((time.time_ns() - s_mid["durable_log_time_ns"]) / 1e6 if s_mid["durable_log_time_ns"] else 0)
-            s = rec.close()
-            rec_s += time.monotonic() - t0  # includes draining the queue at close
-            written += s["written_bytes"]
-            dropped += s["dropped"]
-            enqueued += s["enqueued"]
-            queue_peak = max(queue_peak, s["queue_peak"])
+            for b in backends:
+                r = res_b[b]
+                rec = Recorder(
+                    out / b,
+                    max_file_bytes=1024**3,
+                    max_file_s=3600,
+                    disk_budget_bytes=50 * 1024**3,
+                    queue_size=args.queue_size,
+                    frames_compression=args.compression,
+                    metadata={"bench": "recorder"},
+                    backend=b,
+                )
+                t0 = time.monotonic()
+                r["lat"] += asyncio.run(tick_loop(block_s, rec, cams, tof))
+                mid = rec.stats()
+                if mid["durable_log_time_ns"]:
+                    r["lag"].append(round((time.time_ns() - mid["durable_log_time_ns"]) / 1e6, 1))
+                st = rec.close()
+                r["rec_s"] += time.monotonic() - t0  # includes draining the queue at close
+                r["written"] += st["written_bytes"]
+                r["dropped"] += st["dropped"]
+                r["enqueued"] += st["enqueued"]
+                r["peak"] = max(r["peak"], st["queue_peak"])
+                shutil.rmtree(out / b, ignore_errors=True)  # keep the disk use of a long run bounded
     finally:
         if not args.out:
             shutil.rmtree(out, ignore_errors=True)
 
+    lat = {
+        "without": {
+            "p50": round(pct(without, 50), 3),
+            "p99": round(pct(without, 99), 3),
+            "max": round(max(without), 3),
+            "ticks": len(without),
+        }
+    }
+    per: dict[str, dict[str, object]] = {}
+    for b, r in res_b.items():
+        lat[b] = {
+            "p50": round(pct(r["lat"], 50), 3),
+            "p99": round(pct(r["lat"], 99), 3),
+            "max": round(max(r["lat"]), 3),
+            "ticks": len(r["lat"]),
+        }
+        per[b] = {
+            "written_MB": round(r["written"] / 1e6, 1),
+            "written_MB_per_s": round(r["written"] / 1e6 / r["rec_s"], 2),
+            "enqueued": r["enqueued"],
+            "dropped": r["dropped"],
+            "queue_peak_items": r["peak"],
+            "durable_lag_ms_at_block_end": r["lag"],
+            "added_p99_ms": round(pct(r["lat"], 99) - pct(without, 99), 3),
+            "added_p50_ms": round(pct(r["lat"], 50) - pct(without, 50), 3),
+        }
     res = {
         "bench": "recorder",
-        "seconds": args.seconds,
+        "seconds_per_backend": args.seconds,
         "blocks": blocks,
         "compression": args.compression,
-        "cameras": "3 x 1280x1024 mono8 @ 10 Hz, ToF 640x480 depth+IR @ 10 Hz, joints+plc @ 100 Hz",
-        "written_MB": round(written / 1e6, 1),
-        "written_MB_per_s": round(written / 1e6 / rec_s, 2),
+        "load": "3 x 1280x1024 mono8 @ 10 Hz, ToF 640x480 depth+IR @ 10 Hz, joints+plc @ 100 Hz",
         "raw_input_MB_per_s": round((3 * 1280 * 1024 + 2 * 640 * 480 * 2) * 10 / 1e6, 2),
-        "enqueued": enqueued,
-        "dropped": dropped,
-        "queue_peak": queue_peak,
-        "durable_lag_ms_at_block_end": [round(x, 1) for x in lag_ms],
-        "tick_lateness_ms": {
-            "without": {
-                "p50": round(pct(without, 50), 3),
-                "p99": round(pct(without, 99), 3),
-                "max": round(max(without), 3),
-                "ticks": len(without),
-            },
-            "with": {
-                "p50": round(pct(with_rec, 50), 3),
-                "p99": round(pct(with_rec, 99), 3),
-                "max": round(max(with_rec), 3),
-                "ticks": len(with_rec),
-            },
-        },
-        "added_p99_ms": round(pct(with_rec, 99) - pct(without, 99), 3),
-        "target_added_p99_ms": 5.0,
-        "note": "shared 2-core VM loaded by other sessions; compare with/without within this run only",
+        "tick_lateness_ms": lat,
+        "backends": per,
+        "target": {"added_p99_ms": 5.0, "dropped": 0},
+        "loadavg_at_end": os.getloadavg(),
+        "note": "shared 2-core VM loaded by other sessions; compare columns within this run only",
     }
     print(json.dumps(res, indent=2))
     return 0

@@ -29,9 +29,13 @@ import json
 import logging
 import math
 import os
+import pickle
 import platform
 import queue
 import re
+import select
+import struct
+import subprocess
 import sys
 import threading
 import time
@@ -138,8 +142,597 @@ class _Segment:
         return Path(f"{self.stem}.events.mcap"), Path(f"{self.stem}.frames.mcap")
 
 
+@dataclasses.dataclass(frozen=True)
+class WriterConfig:
+    """What the writer needs (plain data, so it can be handed to a writer process)."""
+
+    out_dir: str
+    max_file_bytes: int
+    max_file_s: float
+    disk_budget_bytes: int
+    flush_period_s: float
+    prefix: str
+    frames_compression: str
+    chunk_size_bytes: int
+    metadata: dict[str, str]
+    versions: dict[str, str]
+
+
+_DROP_REPORT_SEQ = 0x80000000  # the writer's own /log lines (drop reports) count from here
+
+
+class _WriterCore:
+    """Owns both MCAP files of the open segment; driven by exactly one loop (a thread or a process)."""
+
+    def __init__(self, cfg: WriterConfig, drops: Any) -> None:
+        self.cfg = cfg
+        self.out_dir = Path(cfg.out_dir)
+        self._compression = _COMPRESSION[cfg.frames_compression]
+        self._drops = drops  # callable: {topic: count} of the caller's drops (for the report on /log)
+        self.error: BaseException | None = None
+        self.lost: Counter[str] = Counter()  # items that arrived after an error
+        self.written = 0
+        self.written_bytes = 0
+        self.durable_log_ns = 0
+        self.last_written_log_ns = 0
+        self.files: list[str] = []
+        self.deleted: list[str] = []
+        self._segment_counter = itertools.count()
+        self._latched: dict[str, tuple[int, int, int, Any]] = {}
+        self._tf_latest: dict[str, FrameTransform] = {}
+        self._tf_seq = 0
+        self._reported_drops = 0
+        self._report_seq = _DROP_REPORT_SEQ
+        self._bytes_before = 0
+        self.seg: _Segment | None = None
+        self._next_flush = 0.0
+
+    def open(self) -> None:
+        """Create the directory and the first segment.
+
+        Raises:
+            OSError: the directory or the files cannot be created.
+        """
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.seg = self._open_segment()
+        self._enforce_budget()
+        self._next_flush = time.monotonic() + self.cfg.flush_period_s
+
+    def timeout(self) -> float:
+        """Seconds until the flush timer is due."""
+        return max(0.0, self._next_flush - time.monotonic())
+
+    def handle(self, item: tuple[Any, ...]) -> None:
+        """Write one item, then run the flush timer if it is due; never raises (errors are kept in `error`)."""
+        self._guard(self._write_item, item)
+        self.tick()
+
+    def tick(self) -> None:
+        """Run the flush timer if it is due."""
+        now = time.monotonic()
+        if now >= self._next_flush:
+            self._next_flush = now + self.cfg.flush_period_s
+            self._guard(self._periodic, now)
+
+    def finish(self) -> None:
+        """Report drops and finish the open segment (summary, footer, fsync)."""
+        self._guard(self._report_drops)
+        self._guard(self._finish_segment)
+
+    def _guard(self, fn: Any, *args: Any) -> None:
+        if self.error is not None:
+            if fn == self._write_item:
+                self.lost[args[0][0]] += 1
+            elif fn == self._finish_segment:
+                with contextlib.suppress(Exception):  # best effort: a footer if the disk lets us
+                    fn()
+            return
+        try:
+            fn(*args)
+        except Exception as e:  # the writer must survive to count drops; the daemon sees it via check()
+            self.error = e
+            _log.error("MCAP writer failed: %s", e, exc_info=True)
+
+    def _write_item(self, item: tuple[Any, ...]) -> None:
+        topic, kind, log_ns, pub_ns, seq, args = item
+        if kind == "decision":  # the decision carries its own sequence number (what --check reports)
+            args = (*args, seq)
+        msg = _BUILDERS[kind](pub_ns, *args)
+        seg = self.seg
+        assert seg is not None
+        if kind == "tf":
+            for tf in msg.transforms:
+                self._tf_latest[tf.child_frame_id] = tf
+            self._tf_seq = seq
+        elif topic in _LATCHED:
+            self._latched[topic] = (log_ns, pub_ns, seq, msg)
+        frames = tp.is_frames_topic(topic)
+        w = seg.frames if frames else seg.events
+        w.write_message(topic, msg, log_time=log_ns, publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
+        seg.dirty = True
+        self.written += 1
+        self.last_written_log_ns = log_ns
+        big = self.cfg.max_file_bytes
+        if (frames and seg.frames_fh.tell() > big) or seg.events_fh.tell() > big:
+            self._rotate()
+
+    def _periodic(self, now: float) -> None:
+        seg = self.seg
+        assert seg is not None
+        self._flush(seg)
+        self._report_drops()
+        if now - seg.started_mono >= self.cfg.max_file_s:
+            self._rotate()
+        else:
+            self._enforce_budget()
+
+    def _report_drops(self) -> None:
+        drops = self._drops()
+        total = sum(drops.values())
+        if total == self._reported_drops:
+            return
+        self._reported_drops = total
+        log_ns = max(time.time_ns(), self.last_written_log_ns + 1)
+        text = f"recorder dropped {total} messages so far: {dict(drops)}"
+        self._report_seq += 1
+        self._write_item((tp.LOG, "log", log_ns, log_ns, self._report_seq, (3, text, "cellctl.recording", "", 0)))
+
+    def _flush(self, seg: _Segment) -> None:
+        if not seg.dirty:
+            return
+        watermark = self.last_written_log_ns
+        for w, fh in ((seg.events, seg.events_fh), (seg.frames, seg.frames_fh)):
+            w._writer.flush()  # closes the chunk in progress; the wrapper has no public flush (notes 1.1)
+            os.fsync(fh.fileno())
+        seg.dirty = False
+        self.durable_log_ns = watermark
+        self.written_bytes = self._bytes_before + seg.events_fh.tell() + seg.frames_fh.tell()
+
+    def _open_segment(self) -> _Segment:
+        now = datetime.now(UTC)
+        stamp = now.strftime("%Y%m%dT%H%M%S") + f"{now.microsecond // 1000:03d}Z"
+        stem = self.out_dir / f"{self.cfg.prefix}_{stamp}_{next(self._segment_counter):04d}"
+        events_fh = open(f"{stem}.events.mcap", "wb")  # noqa: SIM115 (owned by the segment, closed in finish)
+        frames_fh = open(f"{stem}.frames.mcap", "wb")  # noqa: SIM115
+        events = ProtobufWriter(events_fh, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        frames = ProtobufWriter(frames_fh, chunk_size=self.cfg.chunk_size_bytes, compression=self._compression)
+        for w, role in ((events, "events"), (frames, "frames")):
+            w.add_metadata("cellctl", {**self.cfg.metadata, "file_role": role, "segment": stem.name})
+            w.add_metadata("versions", self.cfg.versions)
+        seg = _Segment(stem, time.monotonic(), events_fh, frames_fh, events, frames)
+        self.files.extend(str(p) for p in seg.paths)
+        # Latched topics: a segment opened on its own still shows the state, the transforms and the scene.
+        if self._tf_latest:
+            tf = tp.FrameTransforms(transforms=list(self._tf_latest.values()))
+            events.write_message(tp.TF, tf, log_time=self.last_written_log_ns, sequence=self._tf_seq & 0xFFFFFFFF)
+        for topic, (log_ns, pub_ns, seq, msg) in self._latched.items():
+            events.write_message(topic, msg, log_time=log_ns, publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
+        return seg
+
+    def _finish_segment(self) -> None:
+        seg = self.seg
+        if seg is None:
+            return
+        self.seg = None
+        for w, fh in ((seg.events, seg.events_fh), (seg.frames, seg.frames_fh)):
+            w.finish()
+            fh.flush()
+            os.fsync(fh.fileno())
+            self._bytes_before += fh.tell()
+            fh.close()
+        self.written_bytes = self._bytes_before
+        self.durable_log_ns = self.last_written_log_ns
+
+    def _rotate(self) -> None:
+        self._finish_segment()
+        self.seg = self._open_segment()
+        self._enforce_budget()
+
+    def _enforce_budget(self) -> None:
+        current = {p.name for p in self.seg.paths} if self.seg else set()
+        segs: dict[str, list[Path]] = {}
+        total = 0
+        for p in self.out_dir.iterdir():
+            m = SEGMENT_RE.match(p.name)
+            if not m:
+                continue
+            try:
+                total += p.stat().st_size
+            except FileNotFoundError:
+                continue
+            segs.setdefault(m["stem"], []).append(p)
+        # Names carry the UTC start time, so name order is age order.
+        for stem in sorted(segs):
+            if total <= self.cfg.disk_budget_bytes:
+                break
+            if any(p.name in current for p in segs[stem]):
+                continue
+            for p in segs[stem]:
+                try:
+                    size = p.stat().st_size
+                    p.unlink()
+                    total -= size
+                    self.deleted.append(str(p))
+                except FileNotFoundError:
+                    pass
+            _log.warning("disk budget %d B: deleted recording %s", self.cfg.disk_budget_bytes, stem)
+
+
+# --- backends: where the writer core runs ---------------------------------------------------------------------
+
+
+class _ThreadBackend:
+    """Bounded `queue.Queue` and one writer thread in this process."""
+
+    def __init__(self, cfg: WriterConfig, queue_size: int, drops: Any) -> None:
+        self.core = _WriterCore(cfg, drops)
+        self.core.open()
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self.queue_peak = 0
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, item: tuple[Any, ...]) -> bool:
+        try:
+            self._queue.put_nowait(item)
+            return True
+        except queue.Full:
+            return False
+
+    def _run(self) -> None:
+        core = self.core
+        while True:
+            try:
+                item = self._queue.get(timeout=core.timeout())
+            except queue.Empty:
+                core.tick()
+                continue
+            if item is _STOP:
+                break
+            qlen = self._queue.qsize() + 1
+            if qlen > self.queue_peak:
+                self.queue_peak = qlen
+            core.handle(item)
+        core.finish()
+
+    def stats(self) -> dict[str, Any]:
+        c = self.core
+        return {
+            "written": c.written,
+            "written_bytes": c.written_bytes,
+            "durable_log_time_ns": c.durable_log_ns,
+            "files": list(c.files),
+            "deleted": list(c.deleted),
+            "lost": dict(c.lost),
+            "queue_peak": self.queue_peak,
+            "queue_len": self._queue.qsize(),
+            "error": None if c.error is None else f"{type(c.error).__name__}: {c.error}",
+        }
+
+    @property
+    def error(self) -> BaseException | None:
+        return self.core.error
+
+    def close(self, timeout_s: float) -> None:
+        try:
+            self._queue.put(_STOP, timeout=timeout_s)
+        except queue.Full:
+            _log.error("recorder queue still full at close; files will lack their summary")
+        self._thread.join(timeout_s)
+
+
+_CTRL_SLOTS = 16
+_CTRL_BYTES = 8 * _CTRL_SLOTS
+# control slots in the shared memory, each int64: written by the child unless noted
+_TAIL, _DROPS, _WRITTEN, _WBYTES, _DURABLE, _DONE, _ERRFLAG = 0, 1, 2, 3, 4, 5, 6  # _DROPS: by the parent
+_STOP_POS = 0xFFFFFFFFFFFFFFFF
+_NOTE = struct.Struct("<QQ")  # (absolute start, total bytes) of one item in the ring
+
+
+def _status_of(core: _WriterCore) -> dict[str, Any]:
+    return {
+        "files": core.files[-8:],
+        "deleted": core.deleted[-8:],
+        "n_files": len(core.files),
+        "n_deleted": len(core.deleted),
+        "lost": sum(core.lost.values()),
+        "error": None if core.error is None else f"{type(core.error).__name__}: {core.error}"[:1000],
+    }
+
+
+def _send_status(fd: int, status: dict[str, Any]) -> bool:
+    """One length-prefixed pickle, written atomically (<= PIPE_BUF) or not at all (the pipe is non-blocking)."""
+    data = pickle.dumps(status)
+    if len(data) > 4000:
+        status = {**status, "files": status["files"][-2:], "deleted": status["deleted"][-2:]}
+        data = pickle.dumps(status)
+    try:
+        os.write(fd, struct.pack("<I", len(data)) + data)
+        return True
+    except (BlockingIOError, BrokenPipeError):
+        return False
+
+
+def _writer_process_main(cfg: WriterConfig, ring_fd: int, cap: int, fd: int, sfd: int) -> None:
+    """The writer process: items arrive in the shared ring, their positions through the notify pipe `fd`."""
+    import mmap
+    import select
+    import signal
+
+    # Ctrl-C and systemd's SIGTERM reach the whole process group: the parent decides when we stop (STOP record,
+    # or the notify pipe closing when the parent dies), and we always finish the files.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    mm = mmap.mmap(ring_fd, _CTRL_BYTES + cap)
+    os.close(ring_fd)
+    buf = memoryview(mm)
+    ctrl = np.ndarray((_CTRL_SLOTS,), dtype=np.int64, buffer=buf[:_CTRL_BYTES])
+    data = buf[_CTRL_BYTES : _CTRL_BYTES + cap]
+    os.set_blocking(sfd, False)
+    core = _WriterCore(cfg, lambda: {"all topics": int(ctrl[_DROPS])})
+    try:
+        core.open()
+    except OSError as e:
+        _send_status(sfd, {"error": f"{type(e).__name__}: {e}", "files": [], "deleted": []})
+        return
+    pending = b""
+    last: dict[str, Any] | None = None
+    done = 0
+
+    def publish() -> None:
+        nonlocal last
+        ctrl[_WRITTEN] = core.written
+        ctrl[_WBYTES] = core.written_bytes
+        ctrl[_DURABLE] = core.durable_log_ns
+        ctrl[_DONE] = done
+        ctrl[_ERRFLAG] = 0 if core.error is None else 1
+        st = _status_of(core)
+        if st != last and _send_status(sfd, st):
+            last = st
+
+    publish()
+    stop = False
+    while not stop:
+        ready, _, _ = select.select([fd], [], [], core.timeout())
+        if not ready:
+            core.tick()
+            publish()
+            continue
+        chunk = os.read(fd, 1 << 16)
+        if not chunk:
+            break  # the parent is gone (crash, kill -9): finish what arrived
+        pending += chunk
+        n = len(pending) // _NOTE.size
+        for i in range(n):
+            start, total = _NOTE.unpack_from(pending, i * _NOTE.size)
+            if start == _STOP_POS:
+                stop = True
+                break
+            off = start % cap
+            hlen, nbuf = struct.unpack_from("<II", data, off)
+            o = off + 8
+            header = bytes(data[o : o + hlen])
+            o += hlen
+            lens = struct.unpack_from(f"<{nbuf}Q", data, o)
+            o += 8 * nbuf
+            views = []
+            for ln in lens:
+                views.append(data[o : o + ln])
+                o += ln
+            item = pickle.loads(header, buffers=views)
+            core.handle(item)  # the builders copy what they keep: the ring slot can be reused after this
+            del item
+            for v in views:
+                v.release()
+            done += 1
+            ctrl[_TAIL] = start + total
+        pending = pending[n * _NOTE.size :]
+        publish()
+    core.finish()
+    publish()
+
+
+def _writer_child_entry() -> None:
+    """Entry point of the writer process (`python -c ...`): argv ring_fd cap notify_fd status_fd; config on stdin."""
+    ring_fd, cap, fd, sfd = (int(x) for x in sys.argv[1:5])
+    cfg = pickle.loads(sys.stdin.buffer.read())
+    _writer_process_main(cfg, ring_fd, cap, fd, sfd)
+
+
+class _ProcessBackend:
+    """A writer process fed through a shared-memory ring: no GIL shared with the control loop.
+
+    The caller pickles each item (protocol 5: numpy arrays out of band), copies it into the ring and writes a
+    16-byte note (position, size) into a non-blocking pipe; a full ring or pipe is a drop. The child builds the
+    messages, writes the files and frees ring space by advancing the tail.
+    """
+
+    def __init__(self, cfg: WriterConfig, ring_bytes: int) -> None:
+        import mmap
+        import subprocess
+
+        import cellctl
+
+        self.cap = int(ring_bytes)
+        # An anonymous memory file, inherited by the child: no name to leak, freed when both sides close it.
+        ring_fd = os.memfd_create("cellctl-mcap-ring")
+        os.ftruncate(ring_fd, _CTRL_BYTES + self.cap)
+        self._mm = mmap.mmap(ring_fd, _CTRL_BYTES + self.cap)
+        self._buf: memoryview | None = memoryview(self._mm)
+        self.ctrl: np.ndarray | None = np.ndarray((_CTRL_SLOTS,), dtype=np.int64, buffer=self._buf[:_CTRL_BYTES])
+        self.data: memoryview | None = self._buf[_CTRL_BYTES : _CTRL_BYTES + self.cap]
+        notify_r, self._fd = os.pipe()
+        self._sfd, status_w = os.pipe()
+        # A fresh interpreter, not multiprocessing: nothing of the caller's __main__ is re-run, no fork of threads.
+        root = str(Path(cellctl.__file__).resolve().parents[1])
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+        code = "from cellctl.recording.recorder import _writer_child_entry; _writer_child_entry()"
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", code, str(ring_fd), str(self.cap), str(notify_r), str(status_w)],
+                stdin=subprocess.PIPE,
+                pass_fds=(ring_fd, notify_r, status_w),
+                env=env,
+            )
+            assert self.proc.stdin is not None
+            self.proc.stdin.write(pickle.dumps(cfg))
+            self.proc.stdin.close()
+        finally:
+            for f in (ring_fd, notify_r, status_w):
+                os.close(f)
+        os.set_blocking(self._fd, False)
+        os.set_blocking(self._sfd, False)
+        # Touch every page now, so the first lap of the ring does not page-fault in the control loop's copies.
+        np.frombuffer(self.data, dtype=np.uint8)[:] = 0
+        self._closing = False
+        self._sbuf = b""
+        self._status: dict[str, Any] = {"files": [], "deleted": []}
+        self._lock = threading.Lock()
+        self.head = 0
+        self.n_put = 0
+        self.queue_peak = 0
+        self._final: dict[str, Any] | None = None
+        self._dead = False
+        # Wait for the first segment (or the reason it cannot be opened): same contract as the thread backend.
+        deadline = time.monotonic() + 60.0
+        while not self._status.get("files") and self._status.get("error") is None:
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                self._release()
+                raise OSError(f"writer process did not start (exit code {self.proc.poll()})")
+            select.select([self._sfd], [], [], 0.05)
+            self._drain_status()
+        if self._status.get("error"):
+            self.proc.wait(5)
+            self._release()
+            raise OSError(self._status["error"])
+
+    def _drain_status(self) -> None:
+        while True:
+            try:
+                chunk = os.read(self._sfd, 1 << 16)
+            except OSError:  # BlockingIOError: nothing more for now; others: the pipe is gone
+                break
+            if not chunk:
+                break
+            self._sbuf += chunk
+        while len(self._sbuf) >= 4:
+            (n,) = struct.unpack_from("<I", self._sbuf)
+            if len(self._sbuf) < 4 + n:
+                break
+            self._status = pickle.loads(self._sbuf[4 : 4 + n])
+            self._sbuf = self._sbuf[4 + n :]
+
+    def put(self, item: tuple[Any, ...]) -> bool:
+        bufs: list[pickle.PickleBuffer] = []
+        header = pickle.dumps(item, protocol=5, buffer_callback=bufs.append)
+        raws = [b.raw() for b in bufs]
+        lens = [r.nbytes for r in raws]
+        total = (8 + len(header) + 8 * len(raws) + sum(lens) + 7) & ~7
+        cap = self.cap
+        with self._lock:
+            if self._dead or self.ctrl is None or self.data is None or total > cap:
+                return False
+            tail = int(self.ctrl[_TAIL])
+            pos = self.head % cap
+            start = self.head + (cap - pos if pos + total > cap else 0)  # never wrap an item
+            if start + total - tail > cap:
+                return False
+            d = self.data
+            off = start % cap
+            struct.pack_into("<II", d, off, len(header), len(raws))
+            o = off + 8
+            d[o : o + len(header)] = header
+            o += len(header)
+            struct.pack_into(f"<{len(lens)}Q", d, o, *lens)
+            o += 8 * len(lens)
+            for r, n in zip(raws, lens, strict=True):
+                d[o : o + n] = r
+                o += n
+            try:
+                os.write(self._fd, _NOTE.pack(start, total))  # <= PIPE_BUF: all or nothing
+            except BlockingIOError:
+                return False
+            except OSError:
+                self._dead = True
+                return False
+            self.head = start + total
+            self.n_put += 1
+            pending = self.n_put - int(self.ctrl[_DONE])
+            if pending > self.queue_peak:
+                self.queue_peak = pending
+            return True
+
+    def note_drops(self, total: int) -> None:
+        if self.ctrl is not None:
+            self.ctrl[_DROPS] = total
+
+    def stats(self) -> dict[str, Any]:
+        if self._final is not None:
+            return dict(self._final)
+        self._drain_status()
+        c = self.ctrl
+        assert c is not None
+        st = self._status
+        return {
+            "written": int(c[_WRITTEN]),
+            "written_bytes": int(c[_WBYTES]),
+            "durable_log_time_ns": int(c[_DURABLE]),
+            "files": list(st.get("files", [])),
+            "deleted": list(st.get("deleted", [])),
+            "lost": {"all topics": st["lost"]} if st.get("lost") else {},
+            "queue_peak": self.queue_peak,
+            "queue_len": self.n_put - int(c[_DONE]),
+            "error": self._error_text(),
+        }
+
+    def _error_text(self) -> str | None:
+        if self._status.get("error"):
+            return str(self._status["error"])
+        if self._final is None and self.proc.poll() is not None and not (self._closing and self.proc.returncode == 0):
+            return f"writer process exited (code {self.proc.returncode})"
+        return None
+
+    @property
+    def error(self) -> BaseException | None:
+        if self._final is None:
+            self._drain_status()
+        text = self._error_text()
+        return None if text is None else OSError(text)
+
+    def close(self, timeout_s: float) -> None:
+        with self._lock:
+            self._dead = True
+            self._closing = True
+            try:
+                os.set_blocking(self._fd, True)
+                os.write(self._fd, _NOTE.pack(_STOP_POS, 0))
+            except OSError:
+                pass
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            _log.error("MCAP writer process did not finish in %.0f s; its files may lack their summary", timeout_s)
+        self._drain_status()  # non-blocking: whatever the child said before it exited
+        final = self.stats()
+        final["queue_len"] = 0
+        self._final = final
+        self._release()
+
+    def _release(self) -> None:
+        self.ctrl = None
+        for v in (self.data, self._buf):
+            if v is not None:
+                v.release()
+        self.data = self._buf = None
+        with contextlib.suppress(BufferError):
+            self._mm.close()
+        for f in (self._fd, self._sfd):
+            with contextlib.suppress(OSError):
+                os.close(f)
+
+
 class Recorder:
-    """Non-blocking MCAP recorder: typed methods enqueue, one writer thread writes.
+    """Non-blocking MCAP recorder: typed methods enqueue, one writer (thread or process) writes.
 
     Args:
         out_dir: directory of the segment files; created if missing.
@@ -147,7 +740,8 @@ class Recorder:
         max_file_s: rotate when the segment is older than this.
         disk_budget_bytes: delete the oldest segments while the directory's recordings exceed this.
         flush_period_s: close chunks, flush and fsync both files this often (the crash-loss window).
-        queue_size: bounded queue length between caller and writer; a full queue drops (counted per topic).
+        queue_size: bounded queue length between caller and writer thread; a full queue drops (counted per
+            topic). With `backend="process"` the bound is `ring_bytes` instead.
         metadata: resolved config and anything else worth keeping; written as MCAP metadata `cellctl` in every
             file (strings as they are, other values as JSON), beside `versions`.
         prefix: file name prefix.
@@ -155,9 +749,14 @@ class Recorder:
             smaller on noisy images for ~0.3 core; can drop frames when the CPU is contended) or "lz4" (no gain on
             noisy images). The events file is always zstd.
         chunk_size_bytes: MCAP chunk size of the frames file (4 MiB: ~3 frames, notes 1.3).
+        backend: "thread" (a writer thread in this process) or "process" (a writer process fed through shared
+            memory: it shares no GIL with the control loop; if this process is killed, the writer still finishes
+            the files).
+        ring_bytes: shared-memory ring of the process backend (256 MiB: ~5 s of 3 cameras + ToF).
 
     Raises:
         RecorderFailed: the directory cannot be created or the first files cannot be opened.
+        ValueError: a bad argument.
     """
 
     def __init__(
@@ -173,56 +772,46 @@ class Recorder:
         prefix: str = "cell",
         frames_compression: str = "none",
         chunk_size_bytes: int = 4 * 1024 * 1024,
+        backend: str = "thread",
+        ring_bytes: int = 256 * 1024 * 1024,
     ) -> None:
         if frames_compression not in _COMPRESSION:
             raise ValueError(f"frames_compression must be one of {sorted(_COMPRESSION)}, not {frames_compression!r}")
+        if backend not in ("thread", "process"):
+            raise ValueError(f"backend must be 'thread' or 'process', not {backend!r}")
         if max_file_bytes <= 0 or max_file_s <= 0 or disk_budget_bytes <= 0 or flush_period_s <= 0 or queue_size < 1:
             raise ValueError("max_file_bytes, max_file_s, disk_budget_bytes, flush_period_s, queue_size must be > 0")
         self.out_dir = Path(out_dir)
-        self.max_file_bytes = int(max_file_bytes)
-        self.max_file_s = float(max_file_s)
-        self.disk_budget_bytes = int(disk_budget_bytes)
-        self.flush_period_s = float(flush_period_s)
-        self.prefix = prefix
-        self._compression = _COMPRESSION[frames_compression]
-        self._chunk_size = int(chunk_size_bytes)
-        self._metadata = {k: v if isinstance(v, str) else to_json(v) for k, v in (metadata or {}).items()}
-        self._versions = versions()
-
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self.backend = backend
+        self.config = WriterConfig(
+            out_dir=str(self.out_dir),
+            max_file_bytes=int(max_file_bytes),
+            max_file_s=float(max_file_s),
+            disk_budget_bytes=int(disk_budget_bytes),
+            flush_period_s=float(flush_period_s),
+            prefix=prefix,
+            frames_compression=frames_compression,
+            chunk_size_bytes=int(chunk_size_bytes),
+            metadata={k: v if isinstance(v, str) else to_json(v) for k, v in (metadata or {}).items()},
+            versions=versions(),
+        )
         self._lock = threading.Lock()
         self._last_log_ns = 0
         self._seq: Counter[str] = Counter()
         self._drops: Counter[str] = Counter()
         self._enqueued = 0
         self._closed = False
-        self._error: BaseException | None = None
         self._state = ""
         self._group_index = -1
         self._cycle_id = ""
-
-        # writer-thread side (read by stats() without a lock: plain ints/floats, GIL-atomic)
-        self._written = 0
-        self._written_bytes = 0
-        self._durable_log_ns = 0
-        self._last_written_log_ns = 0
-        self._queue_peak = 0
-        self._segment_counter = itertools.count()
-        self._files: list[str] = []
-        self._deleted: list[str] = []
-        self._latched: dict[str, tuple[int, int, int, Any]] = {}
-        self._tf_latest: dict[str, FrameTransform] = {}
-        self._tf_seq = 0
-        self._reported_drops = 0
-
+        self._backend: _ThreadBackend | _ProcessBackend
         try:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            self._seg: _Segment | None = self._open_segment()
+            if backend == "thread":
+                self._backend = _ThreadBackend(self.config, queue_size, lambda: dict(self._drops))
+            else:
+                self._backend = _ProcessBackend(self.config, ring_bytes)
         except OSError as e:
             raise RecorderFailed(f"cannot open recording in {self.out_dir}: {e}", dir=str(self.out_dir)) from e
-        self._enforce_budget()
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
-        self._thread.start()
         # A process that exits without close() (an uncaught exception) still gets finished files.
         atexit.register(self.close)
 
@@ -237,8 +826,8 @@ class Recorder:
 
     @property
     def error(self) -> BaseException | None:
-        """The writer's first error (disk full, I/O error), or None while it is healthy."""
-        return self._error
+        """The writer's first error (disk full, I/O error, writer process gone), or None while it is healthy."""
+        return self._backend.error
 
     def check(self) -> None:
         """Raise the writer's error as a fault, so the daemon can stop on a broken recorder.
@@ -246,8 +835,9 @@ class Recorder:
         Raises:
             RecorderFailed: the writer thread hit an error; since then every message is dropped.
         """
-        if self._error is not None:
-            raise RecorderFailed(f"MCAP writer failed: {self._error}", dir=str(self.out_dir))
+        err = self.error
+        if err is not None:
+            raise RecorderFailed(f"MCAP writer failed: {err}", dir=str(self.out_dir))
 
     # --- enqueue ----------------------------------------------------------------------------------------------
 
@@ -259,14 +849,13 @@ class Recorder:
             self._last_log_ns = log_ns
             seq = self._seq[topic]
             self._seq[topic] = seq + 1
-        if self._closed or self._error is not None:
-            self._drops[topic] += 1
-            return seq
-        try:
-            self._queue.put_nowait((topic, kind, log_ns, log_ns if t_ns is None else int(t_ns), seq, args))
+        item = (topic, kind, log_ns, log_ns if t_ns is None else int(t_ns), seq, args)
+        if not self._closed and self._backend.put(item):
             self._enqueued += 1
-        except queue.Full:
+        else:
             self._drops[topic] += 1
+            if isinstance(self._backend, _ProcessBackend):
+                self._backend.note_drops(sum(self._drops.values()))
         return seq
 
     def state(self, name: str, t_ns: int | None = None, *, trigger: str = "") -> None:
@@ -478,36 +1067,33 @@ class Recorder:
     # --- stats and shutdown -----------------------------------------------------------------------------------
 
     def stats(self) -> dict[str, Any]:
-        """Counters: enqueued, written, dropped (total and per topic), bytes, queue peak, durable log time, files."""
+        """Counters: enqueued, written, dropped (total and per topic), bytes, queue peak, durable log time, files.
+
+        `files` and `deleted` are complete with the thread backend; the process backend reports the last 8.
+        """
+        b = self._backend.stats()
+        drops = Counter(self._drops)
+        drops.update(b.pop("lost"))
         return {
+            "backend": self.backend,
             "enqueued": self._enqueued,
-            "written": self._written,
-            "dropped": sum(self._drops.values()),
-            "dropped_by_topic": dict(self._drops),
-            "written_bytes": self._written_bytes,
-            "queue_peak": self._queue_peak,
-            "queue_len": self._queue.qsize(),
-            "durable_log_time_ns": self._durable_log_ns,
-            "files": list(self._files),
-            "deleted": list(self._deleted),
-            "error": None if self._error is None else str(self._error),
+            "dropped": sum(drops.values()),
+            "dropped_by_topic": dict(drops),
+            **b,
         }
 
     @property
     def current_files(self) -> tuple[Path, Path] | None:
-        """(events, frames) paths of the open segment."""
-        return None if self._seg is None else self._seg.paths
+        """(events, frames) paths of the newest segment."""
+        files = self._backend.stats()["files"]
+        return (Path(files[-2]), Path(files[-1])) if len(files) >= 2 else None
 
     def close(self, timeout_s: float = 30.0) -> dict[str, Any]:
         """Write what is queued, finish both files (summary and footer) and stop the writer; returns `stats()`."""
         if not self._closed:
             self._closed = True
             atexit.unregister(self.close)
-            try:
-                self._queue.put(_STOP, timeout=timeout_s)
-            except queue.Full:
-                _log.error("recorder queue still full at close; files will lack their summary")
-            self._thread.join(timeout_s)
+            self._backend.close(timeout_s)
         return self.stats()
 
     def __enter__(self) -> Recorder:
@@ -515,171 +1101,6 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    # --- writer thread ----------------------------------------------------------------------------------------
-
-    def _run(self) -> None:
-        next_flush = time.monotonic() + self.flush_period_s
-        while True:
-            timeout = max(0.0, next_flush - time.monotonic())
-            try:
-                item = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                break
-            if item is not None:
-                qlen = self._queue.qsize() + 1
-                if qlen > self._queue_peak:
-                    self._queue_peak = qlen
-                self._guard(self._write_item, item)
-            now = time.monotonic()
-            if now >= next_flush:
-                next_flush = now + self.flush_period_s
-                self._guard(self._periodic, now)
-        self._guard(self._report_drops)
-        self._guard(self._finish_segment)
-
-    def _guard(self, fn: Any, *args: Any) -> None:
-        if self._error is not None:
-            if fn == self._write_item:
-                self._drops[args[0][0]] += 1
-            elif fn == self._finish_segment:
-                with contextlib.suppress(Exception):  # best effort: a footer if the disk lets us
-                    fn()
-            return
-        try:
-            fn(*args)
-        except Exception as e:  # the writer must survive to count drops; the daemon sees it via check()
-            self._error = e
-            _log.error("MCAP writer failed: %s", e, exc_info=True)
-
-    def _write_item(self, item: tuple[Any, ...]) -> None:
-        topic, kind, log_ns, pub_ns, seq, args = item
-        if kind == "decision":  # the decision carries its own sequence number (what --check reports)
-            args = (*args, seq)
-        msg = _BUILDERS[kind](pub_ns, *args)
-        seg = self._seg
-        assert seg is not None
-        if kind == "tf":
-            for tf in msg.transforms:
-                self._tf_latest[tf.child_frame_id] = tf
-            self._tf_seq = seq
-        elif topic in _LATCHED:
-            self._latched[topic] = (log_ns, pub_ns, seq, msg)
-        frames = tp.is_frames_topic(topic)
-        w = seg.frames if frames else seg.events
-        w.write_message(topic, msg, log_time=log_ns, publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
-        seg.dirty = True
-        self._written += 1
-        self._last_written_log_ns = log_ns
-        if (frames and seg.frames_fh.tell() > self.max_file_bytes) or seg.events_fh.tell() > self.max_file_bytes:
-            self._rotate()
-
-    def _periodic(self, now: float) -> None:
-        seg = self._seg
-        assert seg is not None
-        self._flush(seg)
-        self._report_drops()
-        if now - seg.started_mono >= self.max_file_s:
-            self._rotate()
-        else:
-            self._enforce_budget()
-
-    def _report_drops(self) -> None:
-        drops = sum(self._drops.values())
-        if drops == self._reported_drops:
-            return
-        self._reported_drops = drops
-        with self._lock:
-            seq = self._seq[tp.LOG]
-            self._seq[tp.LOG] = seq + 1
-            log_ns = max(time.time_ns(), self._last_log_ns + 1)
-            self._last_log_ns = log_ns
-        text = f"recorder dropped {drops} messages so far: {dict(self._drops)}"
-        self._write_item((tp.LOG, "log", log_ns, log_ns, seq, (3, text, "cellctl.recording", "", 0)))
-
-    def _flush(self, seg: _Segment) -> None:
-        if not seg.dirty:
-            return
-        watermark = self._last_written_log_ns
-        for w, fh in ((seg.events, seg.events_fh), (seg.frames, seg.frames_fh)):
-            w._writer.flush()  # closes the chunk in progress; the wrapper has no public flush (notes 1.1)
-            os.fsync(fh.fileno())
-        seg.dirty = False
-        self._durable_log_ns = watermark
-        self._written_bytes = self._bytes_before + seg.events_fh.tell() + seg.frames_fh.tell()
-
-    _bytes_before = 0
-
-    def _open_segment(self) -> _Segment:
-        now = datetime.now(UTC)
-        stamp = now.strftime("%Y%m%dT%H%M%S") + f"{now.microsecond // 1000:03d}Z"
-        stem = self.out_dir / f"{self.prefix}_{stamp}_{next(self._segment_counter):04d}"
-        events_fh = open(f"{stem}.events.mcap", "wb")  # noqa: SIM115 (owned by the segment, closed in finish)
-        frames_fh = open(f"{stem}.frames.mcap", "wb")  # noqa: SIM115
-        events = ProtobufWriter(events_fh, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
-        frames = ProtobufWriter(frames_fh, chunk_size=self._chunk_size, compression=self._compression)
-        for w, role in ((events, "events"), (frames, "frames")):
-            w.add_metadata("cellctl", {**self._metadata, "file_role": role, "segment": stem.name})
-            w.add_metadata("versions", self._versions)
-        seg = _Segment(stem, time.monotonic(), events_fh, frames_fh, events, frames)
-        self._files.extend(str(p) for p in seg.paths)
-        # Latched topics: a segment opened on its own still shows the state, the transforms and the scene.
-        if self._tf_latest:
-            tf = tp.FrameTransforms(transforms=list(self._tf_latest.values()))
-            events.write_message(tp.TF, tf, log_time=self._last_written_log_ns, sequence=self._tf_seq & 0xFFFFFFFF)
-        for topic, (log_ns, pub_ns, seq, msg) in self._latched.items():
-            events.write_message(topic, msg, log_time=log_ns, publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
-        return seg
-
-    def _finish_segment(self) -> None:
-        seg = self._seg
-        if seg is None:
-            return
-        self._seg = None
-        for w, fh in ((seg.events, seg.events_fh), (seg.frames, seg.frames_fh)):
-            w.finish()
-            fh.flush()
-            os.fsync(fh.fileno())
-            self._bytes_before += fh.tell()
-            fh.close()
-        self._written_bytes = self._bytes_before
-        self._durable_log_ns = self._last_written_log_ns
-
-    def _rotate(self) -> None:
-        self._finish_segment()
-        self._seg = self._open_segment()
-        self._enforce_budget()
-
-    def _enforce_budget(self) -> None:
-        current = {p.name for p in self._seg.paths} if self._seg else set()
-        segs: dict[str, list[Path]] = {}
-        total = 0
-        for p in self.out_dir.iterdir():
-            m = SEGMENT_RE.match(p.name)
-            if not m:
-                continue
-            try:
-                total += p.stat().st_size
-            except FileNotFoundError:
-                continue
-            segs.setdefault(m["stem"], []).append(p)
-        # Names carry the UTC start time, so name order is age order.
-        for stem in sorted(segs):
-            if total <= self.disk_budget_bytes:
-                break
-            if any(p.name in current for p in segs[stem]):
-                continue
-            for p in segs[stem]:
-                try:
-                    size = p.stat().st_size
-                    p.unlink()
-                    total -= size
-                    self._deleted.append(str(p))
-                except FileNotFoundError:
-                    pass
-            _log.warning("disk budget %d B: deleted recording %s", self.disk_budget_bytes, stem)
 
 
 # --- message builders (writer thread) -------------------------------------------------------------------------

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -21,10 +22,10 @@ REPO = Path(__file__).resolve().parents[2]
 CHILD = Path(__file__).with_name("writer_child.py")
 
 
-def _run_and_kill(out_dir: Path) -> list[dict[str, int]]:
+def _run_and_kill(out_dir: Path, backend: str = "thread") -> list[dict[str, int]]:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
-        [sys.executable, str(CHILD), str(out_dir)], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO
+        [sys.executable, str(CHILD), str(out_dir), backend], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO
     )
     lines: list[dict[str, int]] = []
     try:
@@ -102,3 +103,33 @@ def test_recover_rebuilds_finished_indexed_files(crashed, tmp_path: Path, capsys
         assert meta["test"] == "kill9"
     assert replay_command(tmp_path / ev.name.replace(".mcap", ".recovered.mcap")) == 0
     assert "complete" in capsys.readouterr().out
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except FileNotFoundError:
+        return True
+
+
+def test_process_backend_finishes_the_files_when_the_daemon_is_killed(tmp_path: Path) -> None:
+    """With the writer in its own process, kill -9 of the daemon loses nothing: the writer sees the pipe close,
+    writes what is in the ring and finishes both files (summary and footer)."""
+    lines = _run_and_kill(tmp_path, "process")
+    writer = lines[-1]["writer"]
+    assert writer > 0
+    for _ in range(600):  # bounded wait (<= 60 s) for the orphaned writer to finish
+        if _gone(writer):
+            break
+        threading.Event().wait(0.1)
+    assert _gone(writer)
+    ev = next(tmp_path.glob("*.events.mcap"))
+    fr = next(tmp_path.glob("*.frames.mcap"))
+    for p in (ev, fr):
+        info = ReadInfo(p)
+        sum(1 for _ in iter_messages(p, info))
+        assert info.complete, f"{p.name} was not finished"
+    seqs = [m.sequence for m in iter_messages(fr, topics=[tp.camera_image("cam0")])]
+    assert seqs == list(range(len(seqs)))
+    assert seqs[-1] >= lines[-1]["seq"]  # everything handed over before the kill made it to disk

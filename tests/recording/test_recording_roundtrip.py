@@ -53,8 +53,9 @@ def _read_indexed(path: Path) -> tuple[dict[str, str], dict[str, int], dict[str,
     return schemas, counts, meta
 
 
-def test_every_topic_is_written_split_and_decodable(tmp_path: Path) -> None:
-    ev, fr = build_recording(tmp_path)
+@pytest.mark.parametrize("backend", ["thread", "process"])
+def test_every_topic_is_written_split_and_decodable(tmp_path: Path, backend: str) -> None:
+    ev, fr = build_recording(tmp_path, backend=backend)
     ev_schemas, ev_counts, ev_meta = _read_indexed(ev)
     fr_schemas, fr_counts, fr_meta = _read_indexed(fr)
     both = {**ev_schemas, **fr_schemas}
@@ -161,13 +162,14 @@ def test_disk_budget_deletes_oldest_whole_segments(tmp_path: Path) -> None:
 def test_full_queue_drops_are_counted_per_topic_and_never_block(tmp_path: Path) -> None:
     rec = Recorder(tmp_path, queue_size=3)
     gate = threading.Event()
-    original = rec._write_item
+    core = rec._backend.core  # type: ignore[union-attr]
+    original = core._write_item
 
     def slow(item: tuple) -> None:
         gate.wait(10)
         original(item)
 
-    rec._write_item = slow  # type: ignore[method-assign]
+    core._write_item = slow  # type: ignore[method-assign]
     for _ in range(10):
         rec.image("cam1", np.zeros((8, 8), np.uint8))
     for _ in range(5):
@@ -187,7 +189,7 @@ def test_writer_failure_is_reported_not_raised(tmp_path: Path) -> None:
     def broken(item: tuple) -> None:
         raise OSError(28, "No space left on device")
 
-    rec._write_item = broken  # type: ignore[method-assign]
+    rec._backend.core._write_item = broken  # type: ignore[method-assign, union-attr]
     rec.state("idle")
     for _ in range(100):
         if rec.error is not None:
@@ -258,3 +260,32 @@ def test_progress_bar_on_long_files(
     list(reader.iter_messages(ev, progress=True))
     err = capsys.readouterr().err
     assert ev.name in err and "%" in err and "MB" in err
+
+
+def test_process_backend_counts_drops_when_the_ring_is_full(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, backend="process", ring_bytes=3 * 1024 * 1024)
+    img = np.zeros((1024, 1280), np.uint8)
+    for _ in range(20):  # 20 x 1.3 MB handed over at once into a 3 MB ring: most cannot fit
+        rec.image("cam0", img)
+    rec.state("idle")
+    stats = rec.close()
+    assert stats["dropped"] >= 10 and stats["dropped_by_topic"].get(tp.camera_image("cam0"), 0) >= 10
+    assert stats["written"] >= stats["enqueued"]  # + the writer's drop report on /log
+    assert stats["error"] is None
+    logs = [m.decoded().message for m in iter_messages(Path(stats["files"][0]), topics=[tp.LOG])]
+    assert logs and "recorder dropped" in logs[-1]
+
+
+def test_process_backend_reports_a_dead_writer(tmp_path: Path) -> None:
+    import os
+    import signal
+
+    rec = Recorder(tmp_path, backend="process", ring_bytes=4 * 1024 * 1024)
+    proc = rec._backend.proc  # type: ignore[union-attr]
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(30)
+    with pytest.raises(RecorderFailed, match="writer process exited"):
+        rec.check()
+    for _ in range(50):  # the notify pipe breaks or the ring fills: drops, never an exception
+        rec.image("cam0", np.zeros((256, 256), np.uint8))
+    assert rec.close(timeout_s=5)["dropped"] > 0

@@ -17,9 +17,17 @@ from cellctl.recording.recorder import Recorder
 
 def main() -> None:
     out_dir = sys.argv[1]
+    backend = sys.argv[2] if len(sys.argv) > 2 else "thread"
     rec = Recorder(
-        out_dir, flush_period_s=0.2, queue_size=512, chunk_size_bytes=4 * 1024 * 1024, metadata={"test": "kill9"}
+        out_dir,
+        flush_period_s=0.2,
+        queue_size=512,
+        chunk_size_bytes=4 * 1024 * 1024,
+        metadata={"test": "kill9"},
+        backend=backend,
+        ring_bytes=16 * 1024 * 1024,
     )
+    writer_pid = rec._backend.proc.pid if backend == "process" else 0  # type: ignore[union-attr]
     rng = np.random.default_rng(3)
     frames = [rng.integers(0, 255, (120, 160), dtype=np.uint8) for _ in range(4)]
     rec.state("boot")
@@ -31,7 +39,10 @@ def main() -> None:
             rec.state("laser_scan" if i % 20 else "fit_corner")
         s = rec.stats()
         sys.stdout.write(
-            json.dumps({"seq": seq, "handed_ns": time.time_ns(), "durable_ns": s["durable_log_time_ns"]}) + "\n"
+            json.dumps(
+                {"seq": seq, "handed_ns": time.time_ns(), "durable_ns": s["durable_log_time_ns"], "writer": writer_pid}
+            )
+            + "\n"
         )
         sys.stdout.flush()
         i += 1
