@@ -39,6 +39,7 @@ from cellctl.twin.world import (
     SURF_TOP,
     World,
     WorldState,
+    mul3,
 )
 
 FloatArray = NDArray[np.float64]
@@ -172,6 +173,8 @@ class _CamCache:
         self.version = -1
         self.base: NDArray[np.uint8] | None = None
         self.depth: NDArray[np.float32] | None = None
+        self.group: NDArray[np.int16] | None = None
+        self.picked = 0
 
 
 class CameraRig:
@@ -268,7 +271,7 @@ class CameraRig:
         i = self.cam_index(cam_id)
         m = self.models[i]
         pts = np.atleast_2d(np.asarray(pts_world, dtype=float))
-        pc = (pts - m.C) @ self.R_world_cam_true(i, seq, picked)
+        pc = mul3(pts - m.C, self.R_world_cam_true(i, seq, picked))
         with np.errstate(divide="ignore", invalid="ignore"):
             xn, yn = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
         xd, yd = distort(xn, yn, m.k1)
@@ -382,7 +385,7 @@ class CameraRig:
 
     def shade(self, surface: NDArray[np.int8], normals: FloatArray, albedo: FloatArray) -> FloatArray:
         """Radiance in DN (before flicker and noise): ambient plus a diffuse ceiling light."""
-        ndl = np.clip(normals @ _LIGHT_DIR, 0.0, None)
+        ndl = np.clip(mul3(normals, _LIGHT_DIR), 0.0, None)
         val = 255.0 * self.lighting.ambient * albedo * (0.45 + 0.8 * ndl)
         val[surface == SURF_SLOT] *= 0.3  # little light reaches into the slot
         val[surface == SURF_NONE] = 18.0
@@ -402,32 +405,49 @@ class CameraRig:
             return r
 
     def _static(self, i: int) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
-        """The static scene at the nominal pose (uint8 image, depth along the ray, m); re-cast on stack change."""
+        """The static scene at the nominal pose (uint8 image, depth along the ray, m); re-cast on stack change.
+
+        After groups were lifted only the pixels that showed them or the new top group are cast again: every
+        other pixel's ray ended on something in front of them and still does.
+        """
         cache = self._caches[i]
         with cache.lock:
             version = self.world.version
+            picked = self.world.picked
             if cache.version == version and cache.base is not None and cache.depth is not None:
                 return cache.base, cache.depth
             m = self.models[i]
-            rays = self._rays_cam(i).reshape(-1, 2).astype(float)
             H, W = self.height, self.width
-            img = np.empty(H * W, dtype=np.float32)
-            depth = np.empty(H * W, dtype=np.float32)
+            rays = self._rays_cam(i).reshape(-1, 2)
+            if cache.base is not None and cache.depth is not None and cache.group is not None and picked > cache.picked:
+                img = cache.base.reshape(-1).astype(np.float32)
+                depth = cache.depth.reshape(-1).copy()
+                group = cache.group.reshape(-1).copy()
+                todo = np.nonzero(group >= self.world.n_groups - picked)[0]
+            else:
+                img = np.empty(H * W, dtype=np.float32)
+                depth = np.empty(H * W, dtype=np.float32)
+                group = np.empty(H * W, dtype=np.int16)
+                todo = np.arange(H * W)
             R = m.R
             chunk = 1 << 17
-            for k in range(0, H * W, chunk):
-                rr = rays[k : k + chunk]
-                d = np.concatenate([rr, np.ones((rr.shape[0], 1))], axis=1) @ R.T
+            for k in range(0, todo.size, chunk):
+                sel = todo[k : k + chunk]
+                rr = rays[sel].astype(float)
+                d = mul3(np.concatenate([rr, np.ones((rr.shape[0], 1))], axis=1), R.T)
                 o = np.broadcast_to(m.C, d.shape)
                 hits = self.world.raycast_detailed(o, d)
                 alb = self.albedo(hits.surface, hits.group, hits.face_st, hits.points)
-                img[k : k + chunk] = self.shade(hits.surface, hits.normals, alb)
+                img[sel] = self.shade(hits.surface, hits.normals, alb)
                 dist = hits.distance_m.copy()
                 dist[~np.isfinite(dist)] = 1e3
-                depth[k : k + chunk] = dist
+                depth[sel] = dist
+                group[sel] = hits.group
             cache.base = np.clip(np.rint(img), 0, 255).astype(np.uint8).reshape(H, W)
             cache.depth = depth.reshape(H, W)
+            cache.group = group.reshape(H, W)
             cache.version = version
+            cache.picked = picked
             return cache.base, cache.depth
 
     def _warp(self, i: int, base: NDArray[np.uint8], R_f: FloatArray) -> NDArray[np.uint8]:
@@ -514,20 +534,26 @@ class CameraRig:
         y1 = int(min(self.height, math.ceil(np.nanmax(px[:, 1])) + 7))
         if x1 <= x0 or y1 <= y0:
             return
-        rays = self._rays_cam(i)[y0:y1, x0:x1].reshape(-1, 2).astype(float)
-        d = np.concatenate([rays, np.ones((rays.shape[0], 1))], axis=1) @ (m.R @ R_f).T
+        # Only pixels inside the tool's silhouette (convex hull of each box's projected corners, padded for the
+        # distortion's curved edges) are ray-cast.
+        mask = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
+        for b in range(len(px) // 8):
+            hull = cv2.convexHull(np.round(px[8 * b : 8 * b + 8] - [x0, y0]).astype(np.int32))
+            cv2.fillConvexPoly(mask, hull, 1)
+        mask = cv2.dilate(mask, np.ones((5, 5), np.uint8))
+        rows, cols = np.nonzero(mask)
+        if not rows.size:
+            return
+        rays = self._rays_cam(i)[rows + y0, cols + x0].astype(float)
+        d = mul3(np.concatenate([rays, np.ones((rays.shape[0], 1))], axis=1), (m.R @ R_f).T)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         t_tool, n_tool = self.world.raycast_tool(np.broadcast_to(m.C, d.shape), d, np.array(s.q), s.press_position)
-        bg = depth[y0:y1, x0:x1].reshape(-1)
-        hit = t_tool < bg
+        hit = t_tool < depth[rows + y0, cols + x0]
         if not hit.any():
             return
-        shade = self.shade(
-            np.full(int(hit.sum()), SURF_TOOL, dtype=np.int8), n_tool[hit], np.full(int(hit.sum()), 0.28)
-        )
-        patch = img[y0:y1, x0:x1].reshape(-1)
-        patch[hit] = shade * gain
-        img[y0:y1, x0:x1] = patch.reshape(y1 - y0, x1 - x0)
+        n_hit = int(hit.sum())
+        shade = self.shade(np.full(n_hit, SURF_TOOL, dtype=np.int8), n_tool[hit], np.full(n_hit, 0.28))
+        img[rows[hit] + y0, cols[hit] + x0] = (shade * gain).astype(np.float32)
 
     def _stamp(self, img: NDArray[np.float32], x: float, y: float, sigma: float, peak: float) -> None:
         r = math.ceil(3.5 * sigma)

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.twin.render import rig_for
-from cellctl.twin.world import SURF_NONE, World, WorldState
+from cellctl.twin.world import SURF_NONE, World, WorldState, mul3
 
 FloatArray = NDArray[np.float64]
 
@@ -67,7 +67,7 @@ def render_tof(
     W, H = spec.resolution
     T = tof_pose_true(world, np.array(s.q))
     d_cam = tof_rays(world).reshape(-1, 3)
-    d = d_cam @ T[:3, :3].T
+    d = mul3(d_cam, T[:3, :3].T)
     o = np.broadcast_to(T[:3, 3], d.shape)
     hits = world.raycast_detailed(o, d, include_tool=True, state=s)
     rng = np.random.default_rng(np.random.SeedSequence([world.seed, 8000, int(seq)]))
@@ -89,7 +89,10 @@ def render_tof(
     pad = np.pad(rf, 1, mode="edge")
     neigh = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
     lo, hi = np.minimum(neigh.min(axis=0), rf), np.maximum(neigh.max(axis=0), rf)
-    edge = ((hi - lo) > _EDGE_JUMP_M).reshape(-1)
+    # Only between two real returns: next to "no return" a pixel sees just its foreground.
+    hit_pad = np.pad(hit.reshape(H, W), 1, mode="edge")
+    all_hit = hit_pad[:-2, 1:-1] & hit_pad[2:, 1:-1] & hit_pad[1:-1, :-2] & hit_pad[1:-1, 2:] & hit.reshape(H, W)
+    edge = (((hi - lo) > _EDGE_JUMP_M) & all_hit).reshape(-1)
     fly = edge & (rng.random(r.shape) < spec.flying_pixels)
     mix = rng.uniform(0.15, 0.85, size=r.shape)
     lo_f, hi_f = lo.reshape(-1), np.minimum(hi.reshape(-1), spec.max_range_m)

@@ -54,6 +54,17 @@ DO_CUE0 = 3
 _FAR = 1e9
 
 
+def mul3(x: FloatArray, M: FloatArray) -> FloatArray:
+    """x (N, 3) @ M (3, 3), or x (N, 3) @ v (3,), without BLAS for large N.
+
+    OpenBLAS spreads such thin products over threads; on a loaded machine that is 50x slower than a plain loop.
+    """
+    x = np.asarray(x, dtype=float)
+    if x.shape[0] < 1024:
+        return x @ M
+    return np.einsum("ij,j->i", x, M) if M.ndim == 1 else np.einsum("ij,jk->ik", x, M)
+
+
 class RayHits(NamedTuple):
     """Result of `World.raycast`: distance along each unit ray (inf on a miss), hit points, unit normals."""
 
@@ -162,9 +173,12 @@ def ray_boxes(
             tf = b if tf is None else np.minimum(tf, b, out=tf)
         assert tn is not None and tf is not None
         np.maximum(tn, 0.0, out=tn)
-        better = (tf >= tn) & (tf > 0.0) & (tn < best_t)
-        best_t[better] = tn[better]
-        best_box[better] = m
+        better = tf >= tn
+        better &= tf > 0.0
+        better &= tn < best_t
+        # copyto with a mask is several times faster than boolean-index assignment.
+        np.copyto(best_t, tn, where=better)
+        np.copyto(best_box, m, where=better)
     normals = np.zeros((n, 3))
     idx = np.nonzero(best_box >= 0)[0]
     if idx.size:
@@ -419,11 +433,11 @@ class World:
 
     def to_stack(self, pts_world: FloatArray) -> FloatArray:
         """World points (N, 3) in the stack frame."""
-        return (np.asarray(pts_world, dtype=float) - self.origin_stack) @ self.R_world_stack
+        return mul3(np.asarray(pts_world, dtype=float) - self.origin_stack, self.R_world_stack)
 
     def from_stack(self, pts_stack: FloatArray) -> FloatArray:
         """Stack-frame points (N, 3) in the world frame."""
-        return np.asarray(pts_stack, dtype=float) @ self.R_world_stack.T + self.origin_stack
+        return mul3(np.asarray(pts_stack, dtype=float), self.R_world_stack.T) + self.origin_stack
 
     def stack_top_z(self) -> float:
         """World z of the current stack top (flat; without bumps)."""
@@ -531,13 +545,13 @@ class World:
         """Rays against the tool's boxes (true pose): distance (N,) (inf on a miss), world normals (N, 3)."""
         T = self.T_base_flange_true(q)
         R, t = T[:3, :3], T[:3, 3]
-        o_f = (np.asarray(origins, dtype=float) - t) @ R
-        d_f = np.asarray(dirs, dtype=float) @ R
+        o_f = mul3(np.asarray(origins, dtype=float) - t, R)
+        d_f = mul3(np.asarray(dirs, dtype=float), R)
         parts = self.tool_boxes_flange(press_position)
         lo = np.array([p[1] for p in parts])
         hi = np.array([p[2] for p in parts])
         dist, _, n_f = ray_boxes(o_f, d_f, lo, hi)
-        return dist, n_f @ R.T
+        return dist, mul3(n_f, R.T)
 
     # --- lasers -----------------------------------------------------------------------------------------------
 
@@ -636,8 +650,8 @@ class World:
             grp_lo, grp_hi = self._grp_lo, self._grp_hi
             s = self.snapshot() if state is None else state
         R, c = self.R_world_stack, self.origin_stack
-        o_s = (o - c) @ R
-        d_s = d @ R
+        o_s = mul3(o - c, R)
+        d_s = mul3(d, R)
 
         # Stack: test group bounding boxes first, then that group's boxes on the rays that hit it.
         t_stack = np.full(n, np.inf)
@@ -688,7 +702,7 @@ class World:
                 o_s[idx], d_s[idx], t_stack[idx], b_stack[idx], n_stack[idx], box_grp, surface_detail
             )
             dist[idx] = dist_s
-            normals[idx] = n_loc @ R.T
+            normals[idx] = mul3(n_loc, R.T)
             surface[idx] = surf
             group[idx] = grp
             face_st[idx] = st
