@@ -18,6 +18,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,6 +45,7 @@ async def tick_loop(
     rec: Recorder | None,
     cams: list[list[np.ndarray]],
     tof: list[np.ndarray],
+    call_ms: list[float] | None = None,
 ) -> list[float]:
     lateness_ms: list[float] = []
     loop = asyncio.get_running_loop()
@@ -58,6 +60,7 @@ async def tick_loop(
         if rec is None:
             continue
         t = time.time_ns()
+        c0 = time.perf_counter()
         rec.joints([0.1 * n % 6.28, -1.2, 1.3, -1.6, -1.57, 0.0], t, tcp_pose=[0.5, -0.2, 0.3, 0, 3.14, 0])
         rec.plc_io([1, 3, n & 0xFFFF, 1], [7, 0, 3, n & 0xFFFF, 2, 9000], t)
         if n % 10 == 0:
@@ -68,6 +71,8 @@ async def tick_loop(
         if n % 100 == 0:
             rec.state("laser_scan" if n % 200 else "fit_corner", t)
             rec.decision("bench", {"n": n}, {"ok": True}, "bench tick")
+        if call_ms is not None and n % 10 == 0:  # the frame ticks: 3 images + ToF + small topics
+            call_ms.append((time.perf_counter() - c0) * 1e3)
     return lateness_ms
 
 
@@ -93,9 +98,8 @@ def main() -> int:
     backends = ["thread", "process"] if args.backend == "both" else [args.backend]
 
     without: list[float] = []
-    res_b = {
-        b: {"lat": [], "written": 0, "dropped": 0, "enqueued": 0, "rec_s": 0.0, "peak": 0, "lag": []} for b in backends
-    }
+    fresh = {"written": 0, "dropped": 0, "enqueued": 0, "rec_s": 0.0, "peak": 0}
+    res_b: dict[str, dict[str, Any]] = {b: {**fresh, "lat": [], "lag": [], "call": []} for b in backends}
     blocks = max(1, round(args.seconds / args.block_s))
     block_s = args.seconds / blocks
     try:
@@ -114,7 +118,7 @@ def main() -> int:
                     backend=b,
                 )
                 t0 = time.monotonic()
-                r["lat"] += asyncio.run(tick_loop(block_s, rec, cams, tof))
+                r["lat"] += asyncio.run(tick_loop(block_s, rec, cams, tof, r["call"]))
                 mid = rec.stats()
                 if mid["durable_log_time_ns"]:
                     r["lag"].append(round((time.time_ns() - mid["durable_log_time_ns"]) / 1e6, 1))
@@ -154,6 +158,7 @@ def main() -> int:
             "durable_lag_ms_at_block_end": r["lag"],
             "added_p99_ms": round(pct(r["lat"], 99) - pct(without, 99), 3),
             "added_p50_ms": round(pct(r["lat"], 50) - pct(without, 50), 3),
+            "caller_ms_per_frame_tick": {"p50": round(pct(r["call"], 50), 3), "p99": round(pct(r["call"], 99), 3)},
         }
     res = {
         "bench": "recorder",

@@ -539,6 +539,20 @@ def _writer_child_entry() -> None:
     _writer_process_main(cfg, ring_fd, cap, fd, sfd)
 
 
+def _ring_file() -> int:
+    """A file descriptor for the ring: memfd, or (if a seccomp filter refuses it) an unlinked file in /dev/shm."""
+    try:
+        return os.memfd_create("cellctl-mcap-ring")
+    except OSError:
+        import tempfile
+
+        shm = "/dev/shm" if os.path.isdir("/dev/shm") else None
+        with tempfile.NamedTemporaryFile(dir=shm, prefix="cellctl-mcap-ring-", delete=False) as f:
+            fd = os.dup(f.fileno())
+            os.unlink(f.name)
+        return fd
+
+
 class _ProcessBackend:
     """A writer process fed through a shared-memory ring: no GIL shared with the control loop.
 
@@ -555,7 +569,7 @@ class _ProcessBackend:
 
         self.cap = int(ring_bytes)
         # An anonymous memory file, inherited by the child: no name to leak, freed when both sides close it.
-        ring_fd = os.memfd_create("cellctl-mcap-ring")
+        ring_fd = _ring_file()
         os.ftruncate(ring_fd, _CTRL_BYTES + self.cap)
         self._mm = mmap.mmap(ring_fd, _CTRL_BYTES + self.cap)
         self._buf: memoryview | None = memoryview(self._mm)
