@@ -476,9 +476,9 @@ class PlcSimulator:
     def _input_words(self, now: float) -> dict[int, int]:
         r = self.registers
         words = {
-            r.commands: int(self._commands(now)),
-            r.status: int(self._status(now)),
-            r.heartbeat: self._heartbeat(now),
+            r.command: int(self._commands(now)),
+            r.plc_status: int(self._status(now)),
+            r.plc_heartbeat: self._heartbeat(now),
             r.recipe: self._recipe,
         }
         words.update(self._pokes)
@@ -527,11 +527,11 @@ class PlcSimulator:
 
     def state_code(self) -> int:
         """State code the cell wrote."""
-        return self._word(self.registers.state)
+        return self._word(self.registers.state_code)
 
     def fault_code(self) -> int:
         """Fault code the cell wrote (0: none)."""
-        return self._word(self.registers.fault)
+        return self._word(self.registers.fault_code)
 
     def cell_status(self) -> CellStatus:
         """Status bits the cell wrote.

@@ -495,10 +495,10 @@ class ModbusCellPlc:
         age = t_s - self._hb_change_t
         if age > self.heartbeat_timeout_s:
             return sample, PlcHeartbeatStale(
-                f"PLC heartbeat (register {r.heartbeat}) stuck at {image.heartbeat} for {age:.3f} s"
+                f"PLC heartbeat (register {r.plc_heartbeat}) stuck at {image.heartbeat} for {age:.3f} s"
                 f" (limit {self.heartbeat_timeout_s} s)",
-                register="heartbeat",
-                address=r.heartbeat,
+                register="plc_heartbeat",
+                address=r.plc_heartbeat,
                 age_s=age,
             )
         return sample, None

@@ -20,8 +20,8 @@ from cellctl.faults import ConfigInvalid, PlcRegisterInvalid
 
 WORD_MAX = 0xFFFF
 
-INPUT_FIELDS = ("commands", "status", "heartbeat", "recipe")
-OUTPUT_FIELDS = ("state", "fault", "cell_status", "cell_heartbeat", "groups_delivered", "last_cycle_ms")
+INPUT_FIELDS = ("command", "plc_status", "plc_heartbeat", "recipe")
+OUTPUT_FIELDS = ("state_code", "fault_code", "cell_status", "cell_heartbeat", "groups_delivered", "last_cycle_ms")
 
 
 class PlcCommand(enum.IntFlag):
@@ -65,12 +65,12 @@ class RegisterMap:
     """Holding-register addresses (0-based, as on the wire) of every PLC <-> cell register.
 
     Args:
-        commands: PLC -> cell command bits (`PlcCommand`).
-        status: PLC -> cell status bits (`PlcStatus`).
-        heartbeat: PLC -> cell heartbeat counter (changes at least every 100 ms).
+        command: PLC -> cell command bits (`PlcCommand`).
+        plc_status: PLC -> cell status bits (`PlcStatus`).
+        plc_heartbeat: PLC -> cell heartbeat counter (changes at least every 100 ms).
         recipe: PLC -> cell recipe number (bag type).
-        state: cell -> PLC state code of the cell's state machine.
-        fault: cell -> PLC active fault code, 0 for none (README fault table).
+        state_code: cell -> PLC state code of the cell's state machine.
+        fault_code: cell -> PLC active fault code, 0 for none (README fault table).
         cell_status: cell -> PLC status bits (`CellStatus`).
         cell_heartbeat: cell -> PLC heartbeat, incremented by the driver every poll cycle.
         groups_delivered: cell -> PLC groups delivered on this pallet.
@@ -81,12 +81,12 @@ class RegisterMap:
             contiguous (each block must move in one Modbus request).
     """
 
-    commands: int = 0
-    status: int = 1
-    heartbeat: int = 2
+    command: int = 0
+    plc_status: int = 1
+    plc_heartbeat: int = 2
     recipe: int = 3
-    state: int = 100
-    fault: int = 101
+    state_code: int = 100
+    fault_code: int = 101
     cell_status: int = 102
     cell_heartbeat: int = 103
     groups_delivered: int = 104
@@ -197,7 +197,7 @@ def decode_commands(value: int, *, address: int | None = 0) -> PlcCommand:
     Raises:
         PlcRegisterInvalid: the value is not a 16-bit word or has undefined bits set.
     """
-    return PlcCommand(_decode_flags(value, PlcCommand, "commands", address))
+    return PlcCommand(_decode_flags(value, PlcCommand, "command", address))
 
 
 def decode_plc_status(value: int, *, address: int | None = 1) -> PlcStatus:
@@ -206,7 +206,7 @@ def decode_plc_status(value: int, *, address: int | None = 1) -> PlcStatus:
     Raises:
         PlcRegisterInvalid: the value is not a 16-bit word or has undefined bits set.
     """
-    return PlcStatus(_decode_flags(value, PlcStatus, "status", address))
+    return PlcStatus(_decode_flags(value, PlcStatus, "plc_status", address))
 
 
 def decode_cell_status(value: int, *, address: int | None = 102) -> CellStatus:
@@ -264,9 +264,9 @@ def decode_input_block(
         )
     r, s = registers, registers.input_start
     return InputImage(
-        commands=decode_commands(words[r.commands - s], address=r.commands),
-        status=decode_plc_status(words[r.status - s], address=r.status),
-        heartbeat=decode_counter(words[r.heartbeat - s], "heartbeat", address=r.heartbeat),
+        commands=decode_commands(words[r.command - s], address=r.command),
+        status=decode_plc_status(words[r.plc_status - s], address=r.plc_status),
+        heartbeat=decode_counter(words[r.plc_heartbeat - s], "plc_heartbeat", address=r.plc_heartbeat),
         recipe=decode_recipe(words[r.recipe - s], recipes, address=r.recipe),
     )
 
@@ -279,9 +279,9 @@ def encode_input_block(image: InputImage, registers: RegisterMap = RegisterMap()
     """
     r, s = registers, registers.input_start
     words = [0] * registers.input_count
-    words[r.commands - s] = int(decode_commands(int(image.commands), address=r.commands))
-    words[r.status - s] = int(decode_plc_status(int(image.status), address=r.status))
-    words[r.heartbeat - s] = decode_counter(image.heartbeat, "heartbeat", address=r.heartbeat)
+    words[r.command - s] = int(decode_commands(int(image.commands), address=r.command))
+    words[r.plc_status - s] = int(decode_plc_status(int(image.status), address=r.plc_status))
+    words[r.plc_heartbeat - s] = decode_counter(image.heartbeat, "plc_heartbeat", address=r.plc_heartbeat)
     words[r.recipe - s] = decode_recipe(image.recipe, address=r.recipe)
     return words
 
@@ -305,16 +305,16 @@ def decode_output_block(
             address=registers.output_start,
         )
     r, s = registers, registers.output_start
-    fault = decode_counter(words[r.fault - s], "fault", address=r.fault)
+    fault = decode_counter(words[r.fault_code - s], "fault_code", address=r.fault_code)
     if fault_codes is not None and fault != 0 and fault not in fault_codes:
         raise PlcRegisterInvalid(
-            f"register {r.fault} (fault) = {fault}: unknown fault code",
-            register="fault",
-            address=r.fault,
+            f"register {r.fault_code} (fault_code) = {fault}: unknown fault code",
+            register="fault_code",
+            address=r.fault_code,
             value=fault,
         )
     return OutputImage(
-        state_code=decode_counter(words[r.state - s], "state", address=r.state),
+        state_code=decode_counter(words[r.state_code - s], "state_code", address=r.state_code),
         fault_code=fault,
         status=decode_cell_status(words[r.cell_status - s], address=r.cell_status),
         heartbeat=decode_counter(words[r.cell_heartbeat - s], "cell_heartbeat", address=r.cell_heartbeat),
@@ -337,8 +337,8 @@ def encode_output_block(image: OutputImage, registers: RegisterMap = RegisterMap
     if isinstance(cycle_ms, int) and not isinstance(cycle_ms, bool) and cycle_ms > WORD_MAX:
         cycle_ms = WORD_MAX
     words = [0] * registers.output_count
-    words[r.state - s] = decode_counter(image.state_code, "state", address=r.state)
-    words[r.fault - s] = decode_counter(image.fault_code, "fault", address=r.fault)
+    words[r.state_code - s] = decode_counter(image.state_code, "state_code", address=r.state_code)
+    words[r.fault_code - s] = decode_counter(image.fault_code, "fault_code", address=r.fault_code)
     words[r.cell_status - s] = int(decode_cell_status(int(image.status), address=r.cell_status))
     words[r.cell_heartbeat - s] = decode_counter(image.heartbeat, "cell_heartbeat", address=r.cell_heartbeat)
     words[r.groups_delivered - s] = decode_counter(

@@ -252,7 +252,7 @@ def test_invalid_values_from_the_cell_are_named(sim: PlcSimulator) -> None:
         c = foreign_client(s2.port)
         c.write_multiple_registers(101, [77])
         c.close()
-        with pytest.raises(PlcRegisterInvalid, match=r"register 101 \(fault\) = 77"):
+        with pytest.raises(PlcRegisterInvalid, match=r"register 101 \(fault_code\) = 77"):
             s2.outputs()
     finally:
         s2.stop()

@@ -111,7 +111,7 @@ async def test_addresses_and_bits_agree_with_a_foreign_plc(name: str) -> None:
 
             # A value outside its meaning, written by the foreign PLC, is refused with the register named.
             set_regs(1, [0x0100])
-            with pytest.raises(PlcRegisterInvalid, match=r"register 1 \(status\) = 0x0100"):
+            with pytest.raises(PlcRegisterInvalid, match=r"register 1 \(plc_status\) = 0x0100"):
                 await plc.wait_for(lambda s: False, 2.0)
         finally:
             await plc.stop()

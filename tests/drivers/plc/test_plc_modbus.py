@@ -150,7 +150,7 @@ async def test_invalid_registers_name_the_register(sim: PlcSimulator, plc: Modbu
     plc.subscribe_link(log)
     sim.poke(0, 0x0010)
     await log.wait(lambda f: isinstance(f, PlcRegisterInvalid))
-    with pytest.raises(PlcRegisterInvalid, match=r"register 0 \(commands\) = 0x0010: undefined bits"):
+    with pytest.raises(PlcRegisterInvalid, match=r"register 0 \(command\) = 0x0010: undefined bits"):
         plc.inputs()
     assert not plc.link_ok()
     sim.poke(0, None)
@@ -255,7 +255,7 @@ async def test_simulator_in_the_same_event_loop() -> None:
 
 
 async def test_custom_map_and_unit_id() -> None:
-    r = RegisterMap(commands=200, status=201, heartbeat=202, recipe=203, state=10, fault=11,
+    r = RegisterMap(command=200, plc_status=201, plc_heartbeat=202, recipe=203, state_code=10, fault_code=11,
                     cell_status=12, cell_heartbeat=13, groups_delivered=14, last_cycle_ms=15)  # fmt: skip
     async with PlcSimulator(registers=r, unit_id=7) as s:
         p = ModbusCellPlc("127.0.0.1", s.port, unit_id=7, registers=r, **FAST)

@@ -31,8 +31,8 @@ from drivers.plc.registers import (
 
 def test_default_map_is_design_section_5() -> None:
     r = RegisterMap()
-    assert (r.commands, r.status, r.heartbeat, r.recipe) == (0, 1, 2, 3)
-    assert (r.state, r.fault, r.cell_status, r.cell_heartbeat, r.groups_delivered, r.last_cycle_ms) == (
+    assert (r.command, r.plc_status, r.plc_heartbeat, r.recipe) == (0, 1, 2, 3)
+    assert (r.state_code, r.fault_code, r.cell_status, r.cell_heartbeat, r.groups_delivered, r.last_cycle_ms) == (
         100,
         101,
         102,
@@ -61,19 +61,19 @@ def test_bit_definitions_are_design_section_5() -> None:
 
 
 def test_map_is_configurable() -> None:
-    r = RegisterMap(commands=10, status=11, heartbeat=12, recipe=13, state=0, fault=1,
+    r = RegisterMap(command=10, plc_status=11, plc_heartbeat=12, recipe=13, state_code=0, fault_code=1,
                     cell_status=2, cell_heartbeat=3, groups_delivered=4, last_cycle_ms=5)  # fmt: skip
     assert (r.input_start, r.output_start) == (10, 0)
     # Order inside a block is free as long as the block is contiguous.
-    r2 = RegisterMap(commands=3, recipe=0)
+    r2 = RegisterMap(command=3, recipe=0)
     assert r2.input_start == 0
 
 
 def test_overlapping_addresses_are_refused() -> None:
     with pytest.raises(ConfigInvalid, match="overlap at address 101"):
-        RegisterMap(state=101)
+        RegisterMap(state_code=101)
     with pytest.raises(ConfigInvalid, match="overlap at address 2"):
-        RegisterMap(state=2, fault=3, cell_status=4, cell_heartbeat=5, groups_delivered=6, last_cycle_ms=7)
+        RegisterMap(state_code=2, fault_code=3, cell_status=4, cell_heartbeat=5, groups_delivered=6, last_cycle_ms=7)
 
 
 def test_gapped_block_and_bad_address_are_refused() -> None:
@@ -82,15 +82,15 @@ def test_gapped_block_and_bad_address_are_refused() -> None:
     with pytest.raises(ConfigInvalid, match=r"0\.\.65535"):
         RegisterMap(last_cycle_ms=70000)
     with pytest.raises(ConfigInvalid, match=r"0\.\.65535"):
-        RegisterMap(commands=-1)
+        RegisterMap(command=-1)
 
 
 @pytest.mark.parametrize(
     ("fn", "value", "address", "name"),
     [
-        (decode_commands, 0x10, 0, "commands"),
-        (decode_commands, 0x8000, 0, "commands"),
-        (decode_plc_status, 0x30, 1, "status"),
+        (decode_commands, 0x10, 0, "command"),
+        (decode_commands, 0x8000, 0, "command"),
+        (decode_plc_status, 0x30, 1, "plc_status"),
         (decode_cell_status, 0x40, 102, "cell_status"),
     ],
 )
@@ -116,10 +116,10 @@ def test_recipe_checked_against_table() -> None:
 
 
 def test_input_block_uses_the_configured_addresses() -> None:
-    r = RegisterMap(commands=3, status=2, heartbeat=1, recipe=0)
+    r = RegisterMap(command=3, plc_status=2, plc_heartbeat=1, recipe=0)
     image = decode_input_block([5, 77, int(PlcStatus.SAFETY_OK), int(PlcCommand.HALT)], r)
     assert image == InputImage(commands=PlcCommand.HALT, status=PlcStatus.SAFETY_OK, heartbeat=77, recipe=5)
-    with pytest.raises(PlcRegisterInvalid, match=r"register 3 \(commands\)"):
+    with pytest.raises(PlcRegisterInvalid, match=r"register 3 \(command\)"):
         decode_input_block([5, 77, 1, 0x100], r)
     with pytest.raises(PlcRegisterInvalid, match="3 words, expected 4"):
         decode_input_block([0, 0, 0], r)
@@ -128,14 +128,14 @@ def test_input_block_uses_the_configured_addresses() -> None:
 def test_output_fault_code_checked_against_known_codes() -> None:
     words = encode_output_block(OutputImage(fault_code=4))
     assert decode_output_block(words, fault_codes={1, 4}).fault_code == 4
-    with pytest.raises(PlcRegisterInvalid, match=r"register 101 \(fault\) = 4: unknown fault code"):
+    with pytest.raises(PlcRegisterInvalid, match=r"register 101 \(fault_code\) = 4: unknown fault code"):
         decode_output_block(words, fault_codes={1})
 
 
 def test_encode_output_refuses_negative_and_saturates_cycle_time() -> None:
     with pytest.raises(PlcRegisterInvalid, match=r"register 104 \(groups_delivered\) = -1"):
         encode_output_block(OutputImage(groups_delivered=-1))
-    with pytest.raises(PlcRegisterInvalid, match=r"register 100 \(state\) = 65536"):
+    with pytest.raises(PlcRegisterInvalid, match=r"register 100 \(state_code\) = 65536"):
         encode_output_block(OutputImage(state_code=65536))
     with pytest.raises(PlcRegisterInvalid, match=r"register 105 \(last_cycle_ms\) = -5"):
         encode_output_block(OutputImage(last_cycle_ms=-5))
@@ -150,8 +150,8 @@ words_ = st.integers(0, 0xFFFF)
     perm=st.permutations([0, 1, 2, 3]), base=st.integers(0, 1000),
 )  # fmt: skip
 def test_input_block_round_trip(cmd: int, status: int, hb: int, recipe: int, perm: list[int], base: int) -> None:
-    r = RegisterMap(commands=base + perm[0], status=base + perm[1], heartbeat=base + perm[2],
-                    recipe=base + perm[3], state=2000, fault=2001, cell_status=2002, cell_heartbeat=2003,
+    r = RegisterMap(command=base + perm[0], plc_status=base + perm[1], plc_heartbeat=base + perm[2],
+                    recipe=base + perm[3], state_code=2000, fault_code=2001, cell_status=2002, cell_heartbeat=2003,
                     groups_delivered=2004, last_cycle_ms=2005)  # fmt: skip
     image = InputImage(commands=PlcCommand(cmd), status=PlcStatus(status), heartbeat=hb, recipe=recipe)
     words = encode_input_block(image, r)
@@ -186,8 +186,13 @@ def test_plc_outputs_fields_match_design() -> None:
                      "at_home", "groups_delivered", "last_cycle_ms"]  # fmt: skip
 
 
-def test_register_map_builds_from_the_config_schema() -> None:
-    # The lead's settings section uses the same field names, so the daemon wires RegisterMap(**section).
+def test_config_schema_defaults_agree_with_the_register_map() -> None:
+    # cellctl/wiring.py maps the [plc.registers] names onto RegisterMap; their defaults must be the same map.
     from cellctl.settings import PlcRegisters
 
-    assert RegisterMap(**PlcRegisters().model_dump()) == RegisterMap()
+    s = PlcRegisters()
+    assert RegisterMap(
+        command=s.commands, plc_status=s.status, plc_heartbeat=s.heartbeat, recipe=s.recipe, state_code=s.state,
+        fault_code=s.fault, cell_status=s.cell_status, cell_heartbeat=s.cell_heartbeat,
+        groups_delivered=s.groups_delivered, last_cycle_ms=s.last_cycle_ms,
+    ) == RegisterMap()  # fmt: skip
