@@ -142,6 +142,8 @@ class Twin:
         self.contacts: list[dict[str, Any]] = []
         self.judge_error: str | None = None
         self._judge_key: tuple[Any, ...] | None = None
+        self.last_cycle: Any = None
+        """The UR emulator's latest `UrCycleSnapshot`."""
         self._stop_clearance_m: float | None = None
         self._stop = threading.Event()
         self._scheduler: threading.Thread | None = None
@@ -301,6 +303,7 @@ class Twin:
 
     def _on_cycle(self, snap: Any) -> None:
         """Runs in the UR emulator's cycle thread after each 2 ms cycle (outside its lock)."""
+        self.last_cycle = snap
         self.world.set_joints(np.asarray(snap.q))
         bits = int(snap.digital_output_bits) & 0xFFFF
         if time.monotonic() < self._windows.laser_until:
@@ -360,6 +363,14 @@ class Twin:
             "press_position": s.press_position,
             "picked": s.picked,
         }
+        snap = self.last_cycle
+        if snap is not None:
+            out["devices"].update(
+                robot_mode=int(snap.robot_mode),
+                safety_mode=int(snap.safety_mode),
+                protective_stopped=bool(snap.protective_stopped),
+                program_running=bool(snap.program_running),
+            )
         if self.judge is not None and hasattr(self.judge, "report"):
             out["judge"] = self.judge.report()
         out["contacts"] = list(self.contacts)

@@ -384,3 +384,35 @@ def test_contact_raises_a_protective_stop_once_per_push() -> None:
     assert tw.ur.protective_stopped and len(tw.contacts) == 3
     report = tw.truth()["judge"]
     assert any(g["contact"] for g in report["groups"])
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "config" / "scenarios").glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_scenario_assembles(path: Path) -> None:
+    tw = Twin(path, speed=1.0, ptu_link=None)
+    assert len(tw.faults) == len(tw.scenario.faults)
+    assert set(tw._renderers()) == {f"cam{i}" for i in range(tw.scenario.cameras.count)} | {"tof"}
+
+
+def test_every_fault_kind_injects_on_a_running_twin() -> None:
+    from cellctl.twin.scenario import FaultKind
+
+    kinds = list(FaultKind.__args__)  # type: ignore[attr-defined]
+    sc = parse_scenario({**SMALL, "faults": [{"kind": k, "at_s": 1e6, "duration_s": 0.3} for k in kinds]})
+    with Twin(sc, speed=10.0, host="127.0.3.6", plc_port=0, frames_port=0, ptu_link=None) as tw:
+        for ev in tw.faults:
+            tw.inject(ev)
+            assert ev.error is None, (ev.kind, ev.error)
+            assert ev.fired_cell_s is not None
+            if ev.kind == "protective_stop":
+                assert tw.ur.protective_stopped
+            if ev.kind == "ptu_timeout":
+                assert tw.ptu._stalled()
+        assert not tw.plc.link_up()
+        time.sleep(0.05)  # a few controller cycles
+        assert tw.truth()["devices"]["safety_mode"] == 7  # power_loss came last: robot emergency stop
+        deadline = time.monotonic() + 10.0
+        while not (tw.plc.link_up() and tw.truth()["devices"]["safety_mode"] == 1) and time.monotonic() < deadline:
+            time.sleep(0.02)  # the windows end: PLC listens again, the e-stop is released
+        assert tw.plc.link_up()
+        dev = tw.truth()["devices"]
+        assert dev["safety_mode"] == 1 and dev["robot_mode"] == 3  # released, arm powered off
