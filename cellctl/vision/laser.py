@@ -312,6 +312,103 @@ def _texture_response(off: NDArray[np.uint8], x: int, y: int) -> float:
     return float((hp * _MASK_NORM).sum())
 
 
+_R_SHAPE = 7
+_OY, _OX = np.mgrid[-_R_SHAPE : _R_SHAPE + 1, -_R_SHAPE : _R_SHAPE + 1]
+_T_VALLEY = np.linspace(0.0, 1.0, 11)[1:-1]
+
+
+def _refine(
+    diff: NDArray[np.float32],
+    resp: NDArray[np.float32],
+    xs: NDArray[np.int64],
+    ys: NDArray[np.int64],
+    vals: NDArray[np.float32],
+    k_idx: NDArray[np.int64],
+    params: SpotParams,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Vectorised sub-pixel centroid and shape of the kept candidates: cx, cy, compactness, anisotropy, size.
+
+    Per candidate, a (15 x 15) window of the difference minus `centroid_fraction` of the spot's peak (its 3x3
+    core maximum), clipped at zero. Pixels nearer to another candidate peak that is separated from this one by a
+    valley of the mask response (below half the weaker peak) belong to that neighbour and are left out; peaks
+    along one elongated glint have no valley between them and stay one shape, which the shape test rejects.
+    The centroid uses the inner (2 r + 1)^2 window; compactness (share within 4 px of the centroid),
+    anisotropy (sqrt of the second-moment eigenvalue ratio) and size (major sigma) the whole window.
+    """
+    K = k_idx.size
+    if K == 0:
+        z = np.zeros(0)
+        return z, z, z, z, z
+    R = _R_SHAPE
+    pad = R + 1
+    dp = cv2.copyMakeBorder(diff, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+    kx, ky = xs[k_idx], ys[k_idx]
+    W = dp[(ky + pad)[:, None, None] + _OY[None], (kx + pad)[:, None, None] + _OX[None]].astype(np.float64)
+    peak = W[:, R - 1 : R + 2, R - 1 : R + 2].max(axis=(1, 2))
+    big = W - params.centroid_fraction * np.maximum(peak, 0.0)[:, None, None]
+    big[big < 0] = 0.0
+    # Separated neighbours (all candidate maxima within 20 px, not only the kept ones).
+    dxn = xs[None, :] - kx[:, None]
+    dyn = ys[None, :] - ky[:, None]
+    ki, nj = np.nonzero((np.abs(dxn) <= 20) & (np.abs(dyn) <= 20) & ((dxn != 0) | (dyn != 0)))
+    if ki.size:
+        sx = np.rint(kx[ki, None] + _T_VALLEY[None] * dxn[ki, nj][:, None]).astype(np.int64)
+        sy = np.rint(ky[ki, None] + _T_VALLEY[None] * dyn[ki, nj][:, None]).astype(np.int64)
+        valley = resp[sy, sx].min(axis=1)
+        sep_ok = valley < 0.5 * np.minimum(vals[k_idx][ki], vals[nj])
+        ki, nj = ki[sep_ok], nj[sep_ok]
+        if ki.size:
+            ox = dxn[ki, nj][:, None, None]
+            oy = dyn[ki, nj][:, None, None]
+            closer = (_OX[None] - ox) ** 2 + (_OY[None] - oy) ** 2 < (_OX**2 + _OY**2)[None]
+            mask = np.zeros(big.shape, dtype=bool)
+            np.logical_or.at(mask, ki, closer)
+            big[mask] = 0.0
+    r = params.centroid_radius_px
+    inner = (np.abs(_OX) <= r) & (np.abs(_OY) <= r)
+    wts = big * inner[None]
+    tot = wts.sum(axis=(1, 2))
+    ok = tot > 0
+    safe = np.where(ok, tot, 1.0)
+    mx = np.where(ok, (wts * _OX[None]).sum(axis=(1, 2)) / safe, 0.0)
+    my = np.where(ok, (wts * _OY[None]).sum(axis=(1, 2)) / safe, 0.0)
+    btot = big.sum(axis=(1, 2))
+    bsafe = np.where(btot > 0, btot, 1.0)
+    ddx = _OX[None] - mx[:, None, None]
+    ddy = _OY[None] - my[:, None, None]
+    sxx = (big * ddx * ddx).sum(axis=(1, 2)) / bsafe
+    syy = (big * ddy * ddy).sum(axis=(1, 2)) / bsafe
+    sxy = (big * ddx * ddy).sum(axis=(1, 2)) / bsafe
+    tr = sxx + syy
+    det = sxx * syy - sxy * sxy
+    disc = np.sqrt(np.maximum(0.0, tr * tr / 4 - det))
+    l1 = tr / 2 + disc
+    l2 = np.maximum(1e-6, tr / 2 - disc)
+    aniso = np.sqrt(l1 / l2)
+    compact = (big * ((ddx * ddx + ddy * ddy) <= 16.0)).sum(axis=(1, 2)) / bsafe
+    compact[~ok] = 0.0
+    aniso[~ok] = 1.0
+    return kx + mx, ky + my, compact, aniso, np.sqrt(np.maximum(l1, 0.0))
+
+
+def _texture_and_saturation(
+    off: NDArray[np.uint8], xs: NDArray[np.int64], ys: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Per candidate: Fig. 7 mask on |off - its 3x3 mean| (print under it), and a highlight within 6 px."""
+    if xs.size == 0:
+        return np.zeros(0), np.zeros(0, bool)
+    pad = 7
+    op = cv2.copyMakeBorder(off, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    o9y, o9x = np.mgrid[-4:5, -4:5]
+    win = op[(ys + pad)[:, None, None] + o9y[None], (xs + pad)[:, None, None] + o9x[None]].astype(np.float32)
+    box = sum(win[:, a : a + 7, b : b + 7] for a in range(3) for b in range(3)) / 9.0
+    hp = np.abs(win[:, 1:8, 1:8] - box)
+    tex = (hp * _MASK_NORM[None]).sum(axis=(1, 2)).astype(np.float64)
+    o13y, o13x = np.mgrid[-6:7, -6:7]
+    sat = op[(ys + pad)[:, None, None] + o13y[None], (xs + pad)[:, None, None] + o13x[None]].max(axis=(1, 2))
+    return tex, sat >= _SATURATED
+
+
 def detect_spots_scored(
     on: NDArray[np.uint8],
     off: NDArray[np.uint8],
@@ -354,14 +451,13 @@ def detect_spots_scored(
         return np.zeros((0, 2)), np.zeros(0)
     vals = resp[ys, xs]
     order = np.argsort(-vals, kind="stable")[: 4 * params.max_spots]
-    xy_out: list[tuple[float, float]] = []
-    conf_out: list[float] = []
-    # Occupancy of accepted peaks on a coarse grid, to keep one peak per min_separation (plateaus of saturated
-    # spots give several equal maxima).
+    # Keep one peak per min_separation (plateaus of saturated spots give several equal maxima), strongest
+    # first, on a coarse occupancy grid.
     sep = max(1, int(params.min_separation_px))
     taken: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    keep: list[int] = []
     for i in order:
-        if len(xy_out) >= params.max_spots:
+        if len(keep) >= params.max_spots:
             break
         px, py = int(xs[i]), int(ys[i])
         cell = (px // sep, py // sep)
@@ -369,26 +465,23 @@ def detect_spots_scored(
         if any((px - tx) ** 2 + (py - ty) ** 2 < sep * sep for tx, ty in near):
             continue
         taken.setdefault(cell, []).append((px, py))
-        others = _separate_neighbours(resp, xs, ys, vals, px, py)
-        cx, cy, _peak, compact, aniso, size = _centroid(
-            diff, px, py, params.centroid_radius_px, params.centroid_fraction, others
-        )
-        snr = float(vals[i]) / sigma_r
-        c_snr = 1.0 - np.exp(-((snr / (2.0 * params.min_snr)) ** 2))
-        c_shape = float(np.clip((compact - 0.6) / 0.25, 0.0, 1.0)) * float(np.clip((2.2 - aniso) / 0.8, 0.0, 1.0))
-        # Texture under the spot: sharp print in the laser-off frame leaves residuals when the two frames do not
-        # register perfectly; a candidate that is not well above what the print alone could leave is doubtful.
-        tex = _texture_response(off_c, px, py)
-        q = float(vals[i]) / (tex + sigma_r)
-        c_tex = float(np.clip((q - 0.5) / 1.5, 0.0, 1.0))
-        c_size = float(np.clip((params.max_spot_sigma_px - size) / 1.0 + 1.0, 0.0, 1.0))
-        # A highlight next to the candidate hides part of it (masked out): its shape cannot be checked.
-        near_sat = off_c[max(0, py - 6) : py + 7, max(0, px - 6) : px + 7].max() >= _SATURATED
-        c_sat = 0.3 if near_sat else 1.0
-        xy_out.append((cx + x0, cy + y0))
-        conf_out.append(float(c_snr * c_shape * c_size * c_tex * c_sat))
-    xy = np.asarray(xy_out, dtype=np.float64).reshape(-1, 2)
-    conf = np.asarray(conf_out, dtype=np.float64)
+        keep.append(int(i))
+    k_idx = np.asarray(keep, dtype=np.int64)
+    cx, cy, compact, aniso, size = _refine(diff, resp, xs, ys, vals, k_idx, params)
+    kv = vals[k_idx].astype(np.float64)
+    snr = kv / sigma_r
+    c_snr = 1.0 - np.exp(-((snr / (2.0 * params.min_snr)) ** 2))
+    c_shape = np.clip((compact - 0.6) / 0.25, 0.0, 1.0) * np.clip((2.2 - aniso) / 0.8, 0.0, 1.0)
+    c_size = np.clip((params.max_spot_sigma_px - size) / 1.0 + 1.0, 0.0, 1.0)
+    # Texture under the spot: sharp print in the laser-off frame leaves residuals when the two frames do not
+    # register perfectly; a candidate that is not well above what the print alone could leave is doubtful.
+    tex, near_sat = _texture_and_saturation(off_c, xs[k_idx], ys[k_idx])
+    q = kv / (tex + sigma_r)
+    c_tex = np.clip((q - 0.5) / 1.5, 0.0, 1.0)
+    # A highlight next to the candidate hides part of it (masked out): its shape cannot be checked.
+    c_sat = np.where(near_sat, 0.3, 1.0)
+    conf = c_snr * c_shape * c_size * c_tex * c_sat
+    xy = np.stack([cx + x0, cy + y0], axis=1).astype(np.float64).reshape(-1, 2)
     o = np.argsort(-conf, kind="stable")
     return xy[o], conf[o]
 

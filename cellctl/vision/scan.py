@@ -183,7 +183,10 @@ def plan_scan(
         steps = range(gap_substeps) if col % 2 == 0 else reversed(range(gap_substeps))
         for j in steps:
             dt = (j - (gap_substeps - 1) / 2) * pitch / gap_substeps
-            shots.append(ScanShot(pg, tg + dt, "gap", tuple(float(v) for v in X)))  # type: ignore[arg-type]
+            # Interleaved pan offsets of a third of the pitch: denser along the face (the slot's sides) at no
+            # extra shots.
+            dp = ((j % 3) - 1) * pitch / 3
+            shots.append(ScanShot(pg + dp, tg + dt, "gap", tuple(float(v) for v in X)))  # type: ignore[arg-type]
     return ScanPlan(shots=tuple(shots), attempt=0)
 
 

@@ -507,6 +507,7 @@ def locate_gap(
     floor_tol_m: float = 0.0025,
     lip_margin_m: float = 0.015,
     max_bracket_m: float = 0.006,
+    max_bottom_bracket_m: float = 0.010,
     max_lateral_error_m: float = 0.015,
     min_floor_spots: int = 3,
 ) -> Gap:
@@ -524,7 +525,10 @@ def locate_gap(
         face_tol_m: a spot within this of the front plane is on the face.
         floor_tol_m: a spot within this of the floor height is on the floor.
         lip_margin_m: spots closer than this to the slot's sides (along s) are not used for heights.
-        max_bracket_m: a bracket (on the top or on the bottom) wider than this is not a verification.
+        max_bracket_m: a bracket on the slot's top wider than this is not a verification (the top is estimated
+            from it).
+        max_bottom_bracket_m: the same for the bottom's face pattern (the floor spots measure the bottom; the
+            pattern only confirms it).
         max_lateral_error_m: the measured slot sides must be within this of the recipe's (about the corner).
         min_floor_spots: fewer floor spots raises `GapNotFound`.
 
@@ -664,8 +668,12 @@ def locate_gap(
 
     # 5. Sides, along s, among beams that crossed the mouth's height band: entered vs on the face beside.
     band = valid_beam & (h_cross > h_bot_1 + 0.01) & (h_cross < h_top - 0.003)
-    went_in = band & entered
-    on_face = band & (np.abs(d) < 2 * face_tol_m)
+    # Went in: more than a face tolerance behind the plane (floor, or the slot's end wall for beams travelling
+    # toward it). A rounded lip (radius r) only puts spots that deep within ~r - sqrt(r^2 - (r - tol)^2) of the
+    # edge (3 mm for r = 10 mm), so the side found is at most that much inside the true one.
+    near_s = (s > s0n - 0.06) & (s < s1n + 0.06)
+    went_in = band & near_s & (d >= face_tol_m) & (d < recipe.gap_depth_m + 0.01) & (h > h_bot_1 - floor_tol_m)
+    on_face = band & near_s & (d < face_tol_m) & (d > -2 * face_tol_m)
     sides: list[tuple[str, float, float, int]] = []
     for name, want, face_m, in_m in (
         ("left", s0n, on_face & (s_cross < s0n + 0.03), went_in & (s_cross < s0n + 0.08)),
@@ -695,19 +703,21 @@ def locate_gap(
     else:
         if bot_bad > allowed(int(lower.sum() + fl.sum())):
             problems.append(f"bottom: {bot_bad} spots on the wrong side of the slot's bottom edge")
-        if bot_bracket > max_bracket_m:
+        if bot_bracket > max_bottom_bracket_m:
             problems.append(f"bottom bracket {bot_bracket * 1e3:.1f} mm too wide to confirm the floor")
         elif abs(bot_2 - h_bot_1) > 0.5 * bot_bracket + 3 * sig_cross + 1e-3:
             problems.append(
                 f"bottom: floor at {h_bot_1 * 1e3:.1f} mm, face pattern says {bot_2 * 1e3:.1f} mm "
                 f"(bracket {bot_bracket * 1e3:.1f} mm)"
             )
-    # The slot's sides are recorded (checks side_*) but not yet a verification gate: beams that travel toward a
-    # side wall end on the wall, and the bracket along s is not reliable yet. The lateral target comes from the
-    # corner and the recipe; the finger has ~50 mm lateral clearance in the default recipe.
-    for _name, edge, _br, _bad in sides:
-        if np.isfinite(edge):
-            checks["sides_seen"] = checks.get("sides_seen", 0.0) + 1.0
+    for name, edge, br, bad in sides:
+        want = s0n if name == "left" else s1n
+        if not np.isfinite(edge) or br > 2 * max_lateral_error_m:
+            problems.append(f"{name} side of the slot not resolved (no spots on both sides of it)")
+        elif abs(edge - want) > max_lateral_error_m or bad > allowed(int(band.sum()) // 2):
+            problems.append(
+                f"{name} side at {edge * 1e3:.1f} mm from the corner, recipe {want * 1e3:.1f} mm ({bad} misplaced)"
+            )
     if abs(h_bot_1 + G) > 0.5 * gh_n:
         problems.append(f"floor {(h_bot_1 + G) * 1e3:.1f} mm from where the recipe puts it")
 

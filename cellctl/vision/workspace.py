@@ -68,7 +68,7 @@ __all__ = [
 ]
 
 _SUB = 4  # pixel stride of the coarse subsample (1 in 16 pixels)
-_STAT_SAMPLE = 600  # points used to estimate the statistical filter's threshold
+_STAT_SAMPLE = 400  # points used to estimate the statistical filter's threshold
 _Z_BATCH = 512  # highest-point candidates checked per batch
 _K0 = 6  # first pixel window half-size of the neighbour search
 _K_MAX = 12  # largest window half-size (a 25 x 25 pixel window)
@@ -311,12 +311,38 @@ class _Fast:
         theta = np.minimum((k + 1) * cos_a * cos_a / self.f_max, math.pi / 2)
         return rng_m * np.sin(theta)
 
-    def _filters(self, pflat: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
-        """Radial-filter verdict and 45-neighbour mean distance per pixel.
+    def _radial_ok(self, pflat: NDArray) -> NDArray[np.bool_]:
+        """Radial-filter verdict of pixels (any shape), cached; pixels without a point are rejects."""
+        flat = pflat.ravel()
+        v = self.radial[flat]
+        unknown = np.unique(flat[v == 0])
+        if len(unknown):
+            r2 = self.p.radius_m**2
+            need = self.p.radius_min_points
+            # Enough neighbours in the 5x5 window already prove a pass; otherwise count in a window proven to
+            # hold every point within the radius.
+            cnt = np.count_nonzero(self._window_d2(unknown, 2) < r2, axis=1)
+            verdict = np.where(cnt >= need, 1, 0).astype(np.int8)
+            rest = np.flatnonzero(verdict == 0)
+            if len(rest):
+                k_r = self._window_for(unknown[rest], np.full(len(rest), self.p.radius_m))
+                for k in np.unique(np.clip(k_r, 2, _K_MAX)):
+                    sel = rest[np.clip(k_r, 2, _K_MAX) == k]
+                    c = np.count_nonzero(self._window_d2(unknown[sel], int(k)) < r2, axis=1)
+                    verdict[sel] = np.where(c >= need, 1, -1)
+            self.radial[unknown] = verdict
+            v = self.radial[flat]
+        return (v == 1).reshape(pflat.shape)
 
-        First from a 5-pixel window: enough neighbours there prove a radial survivor, and a mean over the 44
-        nearest in any subset bounds the true mean from above. Pixels whose window could miss a neighbour are
-        redone with a window proven large enough (up to `_K_MAX`).
+    def _filters(self, pflat: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+        """Radial-filter verdict and 45-neighbour mean distance (among radial survivors) per pixel.
+
+        The radial count is over all points (Open3D filters the whole cloud); the statistical filter runs on the
+        radial survivors, so neighbours that fail the radial filter are dropped from the 45 (their own verdicts
+        are computed and cached). Decided from a pixel window when it provably suffices: enough neighbours
+        within the radius, a mean over a subset that is already below the threshold (the true mean can only be
+        smaller), a lower bound of the mean at or above it, or a window holding every one of the 45 nearest.
+        Otherwise the window grows (up to `_K_MAX`).
         """
         n = len(pflat)
         keep = np.zeros(n, dtype=bool)
@@ -327,25 +353,39 @@ class _Fast:
         todo = np.arange(n)
         k = _K0
         while len(todo):
-            d2 = self._window_d2(pflat[todo], k)
+            pf = pflat[todo]
+            d2 = self._window_d2(pf, k)
             cnt = np.count_nonzero(d2 < r2, axis=1)
-            part = np.partition(d2, kk - 1, axis=1)[:, :kk]
-            dk = np.sqrt(part.max(axis=1)).astype(np.float64)
-            md = np.sqrt(part).sum(axis=1) / (kk + 1)
-            # Decided when the window provably holds every point that matters: all points within the radius
-            # (a radial reject is then final), or all 45 nearest (the mean is exact); or by a pass on a subset.
-            k_radius = self._window_for(pflat[todo], np.full(len(todo), self.p.radius_m))
-            need_k = self._window_for(pflat[todo], np.maximum(dk, self.p.radius_m))
+            k_radius = self._window_for(pf, np.full(len(todo), self.p.radius_m))
             radial_final = k_radius <= k
+            cand = cnt >= need  # may survive the radial filter: its statistics matter
+            rows = np.flatnonzero(cand)
+            off = self._offsets(k)
+            for _ in range(6):  # drop radial rejects from the nearest neighbours until the nearest all pass
+                if len(rows) == 0:
+                    break
+                nn = np.argpartition(d2[rows], kk - 1, axis=1)[:, :kk]
+                ok = self._radial_ok(pf[rows][:, None] + off[nn]) | ~np.isfinite(np.take_along_axis(d2[rows], nn, 1))
+                bad_r, bad_c = np.nonzero(~ok)
+                if len(bad_r) == 0:
+                    break
+                d2[rows[bad_r], nn[bad_r, bad_c]] = np.inf
+                rows = np.unique(rows[bad_r])
+            part = np.partition(d2, kk - 1, axis=1)[:, :kk]
+            finite = np.isfinite(part)
+            dk = np.sqrt(np.where(finite, part, 0.0).max(axis=1)).astype(np.float64)
+            dk[~finite.all(axis=1)] = np.inf
+            md = np.sqrt(part).sum(axis=1) / (kk + 1)
+            need_k = self._window_for(pf, np.maximum(np.where(np.isfinite(dk), dk, 1.0), self.p.radius_m))
             # Anything outside the window is at least d_out away, so the true j-th nearest distance is at least
             # min(window's j-th, d_out): a mean of those at or above the threshold is a proven reject.
-            d_out = self._outside_distance(pflat[todo], k)
+            d_out = self._outside_distance(pf, k)
             lower = np.minimum(np.sqrt(part), d_out[:, None].astype(np.float32)).sum(axis=1) / (kk + 1)
-            rejected = (radial_final & (cnt < need)) | (lower >= self.stat_thr)
+            rejected = (radial_final & ~cand) | (lower >= self.stat_thr)
             exact = need_k <= k
-            passed = (cnt >= need) & (md < self.stat_thr)
+            passed = cand & (md < self.stat_thr)
             done = rejected | exact | passed | (k >= _K_MAX)
-            keep[todo[done]] = cnt[done] >= need
+            keep[todo[done]] = cand[done]
             mean_d[todo[done]] = md[done]
             todo = todo[~done]
             k = min(_K_MAX, max(k + 2, int(need_k[~done].max(initial=0))))
@@ -360,9 +400,38 @@ class _Fast:
         out[inside] = self.cluster_grid[k[:, 0], k[:, 1], k[:, 2]]
         return out
 
+    def _quick_reject(self, pflat: NDArray) -> NDArray[np.bool_]:
+        """Radial rejects proven from the range image alone (one gather per neighbour instead of three).
+
+        For points at ranges r_i, r_j on rays theta apart, |P_i - P_j|^2 = (r_i - r_j)^2 + 4 r_i r_j
+        sin^2(theta / 2) exactly; with theta bounded from below by the pixel distance this bounds every distance
+        from below, so fewer than `radius_min_points` pixels passing the bound is a proven reject.
+        """
+        pc = self.pcam_flat[pflat].astype(np.float64)
+        r_i = np.sqrt((pc * pc).sum(axis=1))
+        k = int(np.clip(self._window_for(pflat, np.full(len(pflat), self.p.radius_m)).max(initial=1), 1, _K_MAX))
+        if k not in self._disk_cache:
+            rr = np.arange(-k, k + 1)
+            dr, dc = np.meshgrid(rr, rr, indexing="ij")
+            rho = np.hypot(dr, dc).ravel()
+            sel = (rho > 0) & (rho <= k + 1)
+            self._disk_cache[k] = ((dr.ravel() * self.wp + dc.ravel())[sel], rho[sel])
+        off, rho = self._disk_cache[k]
+        alpha = np.arccos(np.clip(pc[:, 2] / np.maximum(r_i, 1e-9), 0.0, 1.0)) + (k + 1) / self.f_max
+        scale = np.cos(np.minimum(alpha, math.pi / 2 - 1e-3)) ** 2 / self.f_max  # rad per pixel, lower bound
+        s2 = np.sin(np.outer(scale, rho) / 2.0) ** 2
+        r_j = self.range_flat.take(pflat[:, None] + off)
+        r_i32 = r_i.astype(np.float32)[:, None]
+        d2_lb = (r_i32 - r_j) ** 2 + 4.0 * r_i32 * r_j * s2.astype(np.float32)
+        return np.count_nonzero(d2_lb < self.p.radius_m**2, axis=1) < self.p.radius_min_points
+
     def _survives(self, pflat: NDArray) -> NDArray[np.bool_]:
-        keep, mean_d = self._filters(pflat)
-        return keep & (mean_d < self.stat_thr) & self._in_cluster(self._base(pflat))
+        out = np.zeros(len(pflat), dtype=bool)
+        live = np.flatnonzero(~self._quick_reject(pflat))
+        if len(live):
+            keep, mean_d = self._filters(pflat[live])
+            out[live] = keep & (mean_d < self.stat_thr) & self._in_cluster(self._base(pflat[live]))
+        return out
 
     # -- the pipeline --
 
@@ -388,9 +457,16 @@ class _Fast:
         self.wp = self.w + 2 * _PAD
         self.pcam_flat = padded.reshape(-1, 3)
         self.planes = [np.ascontiguousarray(padded[:, :, i]).ravel() for i in range(3)]
+        rpad = np.where(valid, self.depth, 0).astype(np.float32) * np.float32(1e-3)
+        self.range_flat = cv2.copyMakeBorder(rpad, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=0.0).ravel()
+        self._disk_cache: dict[int, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
         self.f_max = max(self.K[0], self.K[1])
         self._off_cache: dict[int, NDArray[np.int64]] = {}
         self.stat_thr = -np.inf  # no pass certificates until the threshold is known
+        # Cached radial verdicts per padded pixel: 0 unknown, 1 survives, -1 rejected (or no point there).
+        self.radial = np.full(self.pcam_flat.shape[0], -1, dtype=np.int8)
+        vpad = cv2.copyMakeBorder(valid.astype(np.uint8), _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=0)
+        self.radial[vpad.ravel() > 0] = 0
 
         def to_pad(flat: NDArray) -> NDArray[np.int64]:
             r, c = np.divmod(flat, self.w)
