@@ -262,8 +262,56 @@ def _fit_corner(inputs: dict[str, Any]) -> Any:
 def _locate_gap(inputs: dict[str, Any]) -> Any:
     from cellctl.vision.stack import Recipe, locate_gap
 
-    recipe = Recipe(**{k: tuple(v) if isinstance(v, list) else v for k, v in inputs["recipe"].items()})
+    names = {f.name for f in dataclasses.fields(Recipe)}  # a settings recipe may carry more fields
+    recipe = Recipe(**{k: tuple(v) if isinstance(v, list) else v for k, v in inputs["recipe"].items() if k in names})
     gap = locate_gap(
         _arr(inputs["points"], 3), corner_from(inputs["corner"]), recipe, **_array_params(inputs.get("params"))
     )
     return plain(gap)
+
+
+# --- inputs builders: what a state records so that its decision can be re-run ------------------------------
+
+
+def spot_inputs(
+    camera: str, on: tuple[str, int] | int, off: tuple[str, int] | int, *, params: Any = None, roi: Any = None
+) -> dict[str, Any]:
+    """Inputs of a `laser_spot` / `laser_spots` decision: frames by (topic, seq) or by the camera's image seq."""
+    from cellctl.recording import topics as tp
+
+    def ref(x: tuple[str, int] | int) -> dict[str, Any]:
+        topic, seq = x if isinstance(x, tuple) else (tp.camera_image(camera), x)
+        return {"topic": topic, "seq": int(seq)}
+
+    out: dict[str, Any] = {"camera": camera, "on": ref(on), "off": ref(off)}
+    if params is not None:
+        out["params"] = plain(params)
+    if roi is not None:
+        out["roi"] = [int(v) for v in roi]
+    return out
+
+
+def corner_inputs(points: Any, **params: Any) -> dict[str, Any]:
+    """Inputs of a `fit_corner` decision (the keywords passed to `fit_corner`)."""
+    return {"points": np.asarray(points, dtype=float).reshape(-1, 3), "params": params}
+
+
+def gap_inputs(points: Any, corner: Any, recipe: Any, **params: Any) -> dict[str, Any]:
+    """Inputs of a `locate_gap` decision: the corner as `corner_outcome`, the recipe's gap fields, keywords."""
+    keys = ("group_size_m", "gap_height_m", "gap_depth_m", "gap_width_m", "gap_offset_m")
+    rec = {k: getattr(recipe, k) for k in keys} if not isinstance(recipe, Mapping) else dict(recipe)
+    return {
+        "points": np.asarray(points, dtype=float).reshape(-1, 3),
+        "corner": corner_outcome(corner) if not isinstance(corner, Mapping) else dict(corner),
+        "recipe": rec,
+        "params": params,
+    }
+
+
+def csm_locate_inputs(samples: Mapping[str, Any], target_px: Mapping[str, Any], **params: Any) -> dict[str, Any]:
+    """Inputs of a `csm_locate` decision: {cam: (xyz (N, 3), xy (N, 2))} samples, {cam: (x, y)}, solver keywords."""
+    return {
+        "samples": {c: {"xyz": np.asarray(v[0], float), "xy": np.asarray(v[1], float)} for c, v in samples.items()},
+        "target": {c: [float(v[0]), float(v[1])] for c, v in target_px.items()},
+        "params": params,
+    }

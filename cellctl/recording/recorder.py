@@ -1051,7 +1051,7 @@ class Recorder:
 
     def csm_model(
         self,
-        params: Mapping[str, Sequence[float]],
+        params: Mapping[str, Any],
         t_ns: int | None = None,
         *,
         residual_px: Mapping[str, float] | None = None,
@@ -1059,16 +1059,35 @@ class Recorder:
         origin_m: Sequence[float] = (),
         summary: Any = None,
     ) -> None:
-        """Record the CSM view parameters per camera (C1..C6) on `/csm/model`."""
-        cams = [
-            (
-                str(cid),
-                [float(x) for x in p],
-                float((residual_px or {}).get(cid, math.nan)),
-                int((n_samples or {}).get(cid, 0)),
-            )
-            for cid, p in params.items()
-        ]
+        """Record the CSM view parameters per camera (C1..C6) on `/csm/model`.
+
+        Args:
+            params: {camera: C1..C6}, or a `CsmSolver.summary()` ({"cameras": {cam: {"c", "rms_px", "samples",
+                "origin_m", ...}}, ...}), which is then also kept whole as `summary_json`.
+            t_ns: event time.
+            residual_px: per camera, px.
+            n_samples: per camera.
+            origin_m: the local origin of the flattening, m.
+            summary: anything else worth keeping (JSON).
+        """
+        cams_in = params.get("cameras") if isinstance(params, Mapping) else None
+        if isinstance(cams_in, Mapping):  # a solver summary
+            summary = params if summary is None else summary
+            per = {str(c): v for c, v in cams_in.items() if isinstance(v, Mapping)}
+            params = {c: v.get("c", ()) for c, v in per.items()}
+            residual_px = residual_px or {c: v.get("rms_px", math.nan) for c, v in per.items()}
+            n_samples = n_samples or {c: v.get("samples", v.get("n_samples", 0)) for c, v in per.items()}
+            if not origin_m and per:
+                origin_m = next(iter(per.values())).get("origin_m", ())
+        cams = []
+        for cid, p in params.items():
+            try:
+                vals = [float(x) for x in p]
+            except (TypeError, ValueError):
+                vals = []  # never raise into a state handler over a record's shape; the summary keeps it all
+            r = (residual_px or {}).get(cid, math.nan)
+            n = (n_samples or {}).get(cid, 0)
+            cams.append((str(cid), vals, float(r) if r is not None else math.nan, int(n or 0)))
         args = (cams, [float(x) for x in origin_m], self._group_index, to_json(summary or {}))
         self._put(tp.CSM_MODEL, "csm_model", t_ns, args)
 

@@ -9,7 +9,15 @@ from typing import Any
 import numpy as np
 
 from cellctl.recording import topics as tp
-from cellctl.recording.checks import corner_from, corner_outcome, error_outcome
+from cellctl.recording.checks import (
+    corner_from,
+    corner_inputs,
+    corner_outcome,
+    csm_locate_inputs,
+    error_outcome,
+    gap_inputs,
+    spot_inputs,
+)
 from cellctl.recording.recorder import Recorder, frame_ref
 
 CAMS = ("cam0", "cam1", "cam2")
@@ -117,13 +125,15 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
         samples, tpx = pinhole_samples(rng, target)
         pairs = {c: (v["xyz"], v["xy"]) for c, v in samples.items()}
         located = _direct(lambda p, t, x: {"xyz": CsmSolver(p, target_hint=t).locate(x)}, pairs, target, tpx)
-        rec.decision(
-            "csm_locate",
-            {"samples": samples, "target": tpx, "params": {"target_hint": target}},
-            located,
-            "weighted CSM fit, origin iterated",
-        )
-        rec.csm_model({c: [1.0, 0.1, 0.2, 0.3, 100.0 + g, 200.0] for c in CAMS}, residual_px={c: 0.3 for c in CAMS})
+        cin = csm_locate_inputs(pairs, tpx, target_hint=target)
+        rec.decision("csm_locate", cin, located, "weighted CSM fit, origin iterated")
+        if g == 0:  # the solver's own summary form, as states/calibrate_csm.py records it
+            try:
+                rec.csm_model(CsmSolver(pairs, target_hint=target).summary())
+            except Exception:
+                rec.csm_model({c: [1.0, 0.1, 0.2, 0.3, 100.0, 200.0] for c in CAMS})
+        else:
+            rec.csm_model({c: [1.0, 0.1, 0.2, 0.3, 100.0 + g, 200.0] for c in CAMS}, residual_px={c: 0.3 for c in CAMS})
         rec.state("laser_scan")
         spots = []
         for i, cam in enumerate(CAMS):
@@ -134,13 +144,17 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
             s_on = rec.image(cam, on, t + 1)
             frames[(tp.camera_image(cam), s_on)] = on
             frames[(tp.camera_image(cam), s_off)] = off
-            inputs = {
-                "camera": cam,
-                "on": frame_ref(tp.camera_image(cam), s_on),
-                "off": frame_ref(tp.camera_image(cam), s_off),
-                "params": {"min_snr": 8.0},
-            }
             from cellctl.vision.laser import SpotParams, detect_spot
+
+            if i == 0:  # by hand: the frame_ref form
+                inputs = {
+                    "camera": cam,
+                    "on": frame_ref(tp.camera_image(cam), s_on),
+                    "off": frame_ref(tp.camera_image(cam), s_off),
+                    "params": {"min_snr": 8.0},
+                }
+            else:  # the builder, with a dataclass for params
+                inputs = spot_inputs(cam, s_on, s_off, params=SpotParams(min_snr=8.0))
 
             xy_found = detect_spot(on, off, params=SpotParams(min_snr=8.0))
             outcome = {"xy": None if xy_found is None else list(xy_found)}
@@ -153,8 +167,9 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
         rec.state("fit_corner")
         pts = corner_points(rng)
         rec.points(tp.VISION_SPOTS, pts)
-        inputs = {"points": pts}
         from cellctl.vision.stack import Recipe, fit_corner, locate_gap
+
+        inputs = corner_inputs(pts)
 
         outcome = _direct(fit_corner, pts)
         if alter == "fit_corner" and g == groups - 1 and "point" in outcome:
@@ -178,8 +193,8 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
             corner = corner_from(outcome)
             gpts = np.vstack([pts, gap_points(rng, corner)])
             recipe = Recipe()
-            gap = _direct(locate_gap, gpts, corner, recipe)
-            gin = {"points": gpts, "corner": outcome, "recipe": recipe, "params": {}}
+            gap = _direct(locate_gap, gpts, corner, recipe, finger_thickness_m=0.012)
+            gin = gap_inputs(gpts, corner, recipe, finger_thickness_m=0.012)
             rec.decision("locate_gap", gin, gap, "floor spots behind the front plane")
         rec.scene(
             gap={"center_m": [0.6, -0.05, 0.2 - 0.12 * g], "direction": [1, 0, 0], "width_m": 0.3, "height_m": 0.04}

@@ -83,6 +83,9 @@ def test_decoded_values_round_trip(tmp_path: Path) -> None:
     scene = [m.decoded() for m in iter_messages(ev, topics=[tp.VISION_SCENE])]
     ids = {e.id for s in scene for e in s.entities}
     assert {"plane/front", "plane/side", "plane/top", "gap", "tool"} <= ids
+    csm = next(m.decoded() for m in iter_messages(ev, topics=[tp.CSM_MODEL]))  # from CsmSolver.summary()
+    assert [(c.camera_id, len(c.params), c.n_samples) for c in csm.cameras] == [(c, 6, 12) for c in CAMS]
+    assert json.loads(csm.summary_json)["worst_residual_px"] > 0
     pc = next(m.decoded() for m in iter_messages(fr, topics=[tp.VISION_SPOTS]))
     assert np.frombuffer(pc.data, np.float32).reshape(-1, 3).shape == (45, 3)
 
