@@ -135,6 +135,7 @@ class PlcSimulator:
         self._async_waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Event]] = []
 
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread: threading.Thread | None = None
         self._thread: threading.Thread | None = None
         self._server: ModbusTcpServer | None = None
         self._stopping: asyncio.Event | None = None
@@ -194,6 +195,7 @@ class PlcSimulator:
         if self._thread is not None or self._loop is not None:
             raise RuntimeError("PlcSimulator already running")
         self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.current_thread()
         self._stopping = asyncio.Event()
         try:
             await self._listen()
@@ -210,6 +212,7 @@ class PlcSimulator:
 
     async def _main(self, ready: threading.Event) -> None:
         self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.current_thread()
         self._stopping = asyncio.Event()
         try:
             await self._listen()
@@ -358,7 +361,7 @@ class PlcSimulator:
         loop = self._loop
         if loop is None:
             raise RuntimeError("PlcSimulator is not running")
-        if self._thread is None or threading.current_thread() is self._thread:
+        if threading.current_thread() is self._loop_thread:
             return fn()
         return asyncio.run_coroutine_threadsafe(_call(fn), loop).result(timeout_s)
 
