@@ -22,6 +22,7 @@ from cellctl.twin.process import Twin, twin_command
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.tof import tof_intrinsics
 from cellctl.twin.ur_emulator import UrControllerEmulator, UrCycleSnapshot
+from cellctl.twin.world import World
 from drivers.camera.frame_client import FrameServerCamera
 from drivers.ptu.serial import FlirPanTilt
 from drivers.tof.frame_client import FrameServerTof
@@ -260,7 +261,7 @@ async def test_twin_command_serves_the_real_clients_and_stops_on_sigterm(tmp_pat
     import rtde_receive
 
     scenario = tmp_path / "small.toml"
-    scenario.write_text("[cameras]\nresolution = [320, 256]\n[tof]\nresolution = [160, 120]\n")
+    scenario.write_text("[cameras]\nresolution = [640, 512]\n[tof]\nresolution = [160, 120]\n")
     code = (
         "import sys; from cellctl.twin.process import twin_command; "
         f"sys.exit(twin_command({str(scenario)!r}, 10.0, host='127.0.3.3', plc_port=0, frames_port=0, "
@@ -280,36 +281,41 @@ async def test_twin_command_serves_the_real_clients_and_stops_on_sigterm(tmp_pat
         assert ep["robot"]["host"] == "127.0.3.3" and ep["ptu"]["port"] == str(tmp_path / "ptu")
         assert os.path.islink(tmp_path / "ptu")
 
-        # Robot digital outputs -> world (lasers, press), press end position -> tool DI0, over RTDE.
-        rcv = rtde_receive.RTDEReceiveInterface("127.0.3.3")
-        io = rtde_io.RTDEIOInterface("127.0.3.3")
-        try:
-            assert io.setStandardDigitalOut(0, True) and io.setStandardDigitalOut(2, True)
-            deadline = time.monotonic() + 10.0
-            while frames_truth(ep)["devices"]["press_position"] < 1.0 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            dev = frames_truth(ep)["devices"]
-            assert dev["digital_outputs"] & 0b111 == 0b101 and dev["press_position"] == 1.0
-            while not rcv.getActualDigitalInputBits() & (1 << 16) and time.monotonic() < deadline:
-                time.sleep(0.01)
-            assert rcv.getActualDigitalInputBits() & (1 << 16)  # tool DI0
-        finally:
-            io.disconnect()
-            rcv.disconnect()
-            del io, rcv
-
-        # PTU over the pty symlink -> the world's laser head.
+        # PTU over the pty symlink -> the world's laser head, aimed (as the daemon would) near the corner.
+        world = World(parse_scenario({"cameras": {"resolution": [640, 512]}}))
+        target = np.array(world.group_truth(world.n_groups).corner_m) + np.array([0.05, 0.10, -0.05])
+        aim = world.aim_ptu(target, "grid")
         async with FlirPanTilt(ep["ptu"]["port"]) as ptu:
-            await ptu.move_to(0.5, -0.6, timeout_s=10.0)
+            await ptu.move_to(*aim, timeout_s=10.0)
             pan, tilt = await ptu.position()
         dev = frames_truth(ep)["devices"]
         assert (dev["pan_rad"], dev["tilt_rad"]) == pytest.approx((pan, tilt), abs=1e-9)
 
-        cam = FrameServerCamera(ep["frames"]["host"], ep["frames"]["port"], "cam2", resolution=(320, 256))
+        cam = FrameServerCamera(ep["frames"]["host"], ep["frames"]["port"], "cam0", resolution=(640, 512))
+        rcv = rtde_receive.RTDEReceiveInterface("127.0.3.3")
+        io = rtde_io.RTDEIOInterface("127.0.3.3")
         try:
-            assert (await cam.capture(timeout_s=10.0)).seq == 0
+            dark = await cam.capture(timeout_s=10.0)
+            assert dark.seq == 0
+            # Robot digital outputs -> world (grid laser, press), press end position -> tool DI0, over RTDE.
+            assert io.setStandardDigitalOut(1, True) and io.setStandardDigitalOut(2, True)
+            deadline = time.monotonic() + 10.0
+            while frames_truth(ep)["devices"]["press_position"] < 1.0 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            dev = frames_truth(ep)["devices"]
+            assert dev["digital_outputs"] & 0b111 == 0b110 and dev["press_position"] == 1.0
+            while not rcv.getActualDigitalInputBits() & (1 << 16) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert rcv.getActualDigitalInputBits() & (1 << 16)  # tool DI0
+            lit = await cam.capture(timeout_s=10.0)
         finally:
+            io.disconnect()
+            rcv.disconnect()
+            del io, rcv
             await cam.close()
+        # The grid's spots appear where the head points, and only with DO1 on.
+        diff = lit.image.astype(int) - dark.image.astype(int)
+        assert diff.max() > 60 and (diff > 40).sum() >= 10
 
         proc.terminate()
         out, err = proc.communicate(timeout=30)
