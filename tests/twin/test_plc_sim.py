@@ -206,13 +206,15 @@ def test_heartbeat_counts_and_freezes(sim: PlcSimulator) -> None:
     while sim.heartbeat() == h0:
         assert time.monotonic() < deadline
         time.sleep(0.01)
-    sim.freeze_heartbeat(0.3)
+    sim.freeze_heartbeat(0.6)
     frozen = sim.heartbeat()
     assert sim.heartbeat() == frozen
-    while sim.heartbeat() == frozen:
+    while (value := sim.heartbeat()) == frozen:
         assert time.monotonic() < deadline
         time.sleep(0.02)
-    assert sim.heartbeat() == (frozen + 1) & 0xFFFF  # counts on from where it stopped
+    # Counts on from where it stopped (+1 at the first look, a little more if this thread was descheduled),
+    # rather than jumping to the wall-clock count (+12 after 0.6 s at 50 ms).
+    assert 1 <= (value - frozen) % 65536 <= 4
 
 
 def test_drop_link_refuses_then_serves_again(sim: PlcSimulator) -> None:
