@@ -422,3 +422,10 @@ def test_every_fault_kind_injects_on_a_running_twin() -> None:
         assert tw.plc.link_up()
         dev = tw.truth()["devices"]
         assert dev["safety_mode"] == 1 and dev["robot_mode"] == 3  # released, arm powered off
+
+
+def test_a_second_twin_on_the_same_address_fails_cleanly(twin: Twin) -> None:
+    other = Twin(parse_scenario(SMALL), speed=1.0, host="127.0.3.2", plc_port=0, frames_port=0, ptu_link=None)
+    with pytest.raises(OSError):
+        other.start()  # the UR ports of 127.0.3.2 are taken; everything it started is closed again
+    assert other.frames is None and other.plc is None and other.ur is None
