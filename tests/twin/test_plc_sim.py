@@ -54,7 +54,7 @@ def no_leaks() -> Iterator[None]:
 
 @pytest.fixture
 def sim() -> Iterator[PlcSimulator]:
-    s = PlcSimulator(pallet_present=True, recipe=5, pulse_s=0.3, outfeed_busy_s=0.3, start_hold_s=1.0)
+    s = PlcSimulator(pallet_present=True, recipe=5, pulse_s=0.3, outfeed_busy_s=0.5, start_hold_s=1.0)
     s.start()
     yield s
     s.stop()
@@ -221,7 +221,7 @@ def test_drop_link_refuses_then_serves_again(sim: PlcSimulator) -> None:
     c = foreign_client(sim.port)
     try:
         assert c.read_holding_registers(3, 1) == [5]
-        sim.inject("plc_drop", 0.4)
+        sim.inject("plc_drop", 0.8)
         assert not sim.link_up()
         assert c.read_holding_registers(3, 1) is None  # the connection was closed
         c.close()

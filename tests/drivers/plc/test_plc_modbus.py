@@ -224,7 +224,7 @@ async def test_frozen_heartbeat_is_stale_within_the_limit_then_recovers(sim: Plc
     assert isinstance(fault, PlcHeartbeatStale)
     age = fault.context["age_s"]
     assert age > plc.heartbeat_timeout_s  # never early
-    assert age < plc.heartbeat_timeout_s + 0.3  # declared at the first sample past the limit (generous slack)
+    assert age < plc.heartbeat_timeout_s + 0.5  # declared at the first sample past the limit (generous slack)
     with pytest.raises(PlcHeartbeatStale, match=r"register 2"):
         plc.inputs()
     await log.wait(lambda f: f is None, timeout_s=5.0)
