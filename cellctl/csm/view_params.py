@@ -1,0 +1,485 @@
+"""The orthographic camera model of CSM with six view parameters (paper 000, eqs 1-10), and flattening.
+
+Model (eqs 1-10). A sample at nominal-world position r, relative to a local origin r0 (dr = r - r0, axes parallel
+to the nominal world frame), appears in camera space at
+
+    Xc = A11 dx + A12 dy + A13 dz + C5          A11 = C1^2 + C2^2 - C3^2 - C4^2,  A12 = 2 (C2 C3 + C1 C4),
+    Yc = A21 dx + A22 dy + A23 dz + C6          A13 = 2 (C2 C4 - C1 C3),          A21 = 2 (C2 C3 - C1 C4),
+                                                A22 = C1^2 - C2^2 + C3^2 - C4^2,  A23 = 2 (C3 C4 + C1 C2).
+
+(C1..C4) is an unnormalised quaternion: with s = C1^2 + C2^2 + C3^2 + C4^2 the rows A1 / s, A2 / s are the
+camera's X and Y axes in the nominal world frame, orthonormal, and s is the scale (pixels per metre at the
+local origin). Their cross product r3 = (A1 x A2) / s^2 is the optical axis Z (pointing from the camera into the
+scene for image x = column, y = row). C5, C6 are the camera-space position of the local origin.
+
+Flattening (paper section II, Fig. 6; Gonzalez-Galvan, Skaar et al.). Derivation: a pinhole camera with focal
+length f (px) and principal point p maps a point at camera coordinates (X, Y, Z) to x = p + f (X, Y) / Z. Write
+the point relative to the local origin, whose depth along the optical axis is Z0: X = X0 + r1.dr,
+Y = Y0 + r2.dr, Z = Z0 + r3.dr. Then
+
+    (x - p) Z / Z0 = (f / Z0) (X0 + r1.dr, Y0 + r2.dr),
+
+which is exactly the orthographic model above with s = f / Z0 and (C5, C6) = p + f (X0, Y0) / Z0. So the
+"flattened" sample x_flat = p + (x - p) Z_i / Z0, with Z_i = Z0 + r3.dr_i (the paper's X_ci Z_i / Z0 with image
+coordinates taken about the principal point), is what an orthographic camera at the local origin's depth would
+have seen; the orthographic fit to flattened samples is a perspective fit without knowing f. Z_i needs the
+optical axis, which comes from the current view parameters, so fitting and flattening alternate (a fixed point
+reached in two or three rounds). Z0 is an estimate of the camera's distance to the local origin; an error in it
+only rescales the (small) perspective correction, and the weighting keeps the model local where it matters.
+
+Inverting the flattening gives the model's prediction of a raw pixel, x = p + (x_flat - p) Z0 / Z, i.e. a
+pinhole with the fitted pose. For 3D location the same relation is linear in dr:
+A dr + C56 - p = (x - p)(1 + r3.dr / Z0), i.e. [A - (x - p) r3^T / Z0] dr = x - C56: two linear equations
+per camera (see `locate_linear`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ViewParams:
+    """Six view parameters of one camera about a local origin, plus the flattening they were fitted with.
+
+    Attributes:
+        c: (C1, ..., C6); C1..C4 an unnormalised quaternion, C5, C6 pixels of the local origin.
+        origin_m: the local origin in the nominal world frame, m.
+        z0_m: depth of the local origin along the optical axis used for flattening (None: pure orthographic).
+        principal_px: principal point used for flattening, px.
+        rms_px: weighted rms residual of the fit, raw pixels.
+        n_samples: samples with non-zero weight in the fit.
+    """
+
+    c: tuple[float, float, float, float, float, float]
+    origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    z0_m: float | None = None
+    principal_px: tuple[float, float] = (0.0, 0.0)
+    rms_px: float = 0.0
+    n_samples: int = 0
+
+    @property
+    def scale_px_per_m(self) -> float:
+        """s = C1^2 + C2^2 + C3^2 + C4^2: image scale at the local origin."""
+        return float(sum(v * v for v in self.c[:4]))
+
+    @property
+    def A(self) -> FloatArray:
+        """The 2x3 linear part (A11..A23) of eqs 1-2."""
+        return view_matrix(np.asarray(self.c, dtype=float))[:, :3]
+
+    @property
+    def rotation(self) -> FloatArray:
+        """Camera axes (rows X, Y, Z) in the nominal world frame, 3x3 orthonormal."""
+        return rotation_of(np.asarray(self.c, dtype=float))
+
+    @property
+    def optical_axis(self) -> FloatArray:
+        """Unit optical axis Z in the nominal world frame (into the scene)."""
+        return self.rotation[2]
+
+    def project(self, xyz: FloatArray) -> FloatArray:
+        """Raw camera-space positions (N, 2) the model predicts for nominal-world points (N, 3)."""
+        pts = np.atleast_2d(np.asarray(xyz, dtype=float))
+        d = pts - np.asarray(self.origin_m)
+        flat = project_ortho(np.asarray(self.c, dtype=float), d)
+        if self.z0_m is None:
+            return flat
+        p = np.asarray(self.principal_px)
+        z = self.z0_m + d @ self.optical_axis
+        return p + (flat - p) * (self.z0_m / z)[:, None]
+
+    def summary(self) -> dict[str, object]:
+        """Plain data for logs and MCAP."""
+        return {
+            "c": [round(v, 6) for v in self.c],
+            "origin_m": [round(v, 6) for v in self.origin_m],
+            "z0_m": self.z0_m,
+            "principal_px": list(self.principal_px),
+            "rms_px": round(self.rms_px, 4),
+            "n_samples": self.n_samples,
+            "scale_px_per_m": round(self.scale_px_per_m, 3),
+        }
+
+
+def view_matrix(c: FloatArray) -> FloatArray:
+    """The 2x4 matrix [A | (C5, C6)] of eqs 1-10 for view parameters c (6,)."""
+    c1, c2, c3, c4, c5, c6 = (float(v) for v in c)
+    return np.array(
+        [
+            [c1 * c1 + c2 * c2 - c3 * c3 - c4 * c4, 2 * (c2 * c3 + c1 * c4), 2 * (c2 * c4 - c1 * c3), c5],
+            [2 * (c2 * c3 - c1 * c4), c1 * c1 - c2 * c2 + c3 * c3 - c4 * c4, 2 * (c3 * c4 + c1 * c2), c6],
+        ]
+    )
+
+
+def rotation_of(c: FloatArray) -> FloatArray:
+    """Camera axes (rows) in the world frame from C1..C4; the third row completes a right-handed frame."""
+    M = view_matrix(c)[:, :3]
+    s = float(np.sum(np.asarray(c[:4], dtype=float) ** 2))
+    if s <= 0.0:
+        raise ValueError("view parameters C1..C4 are all zero")
+    r1, r2 = M[0] / s, M[1] / s
+    return np.vstack([r1, r2, np.cross(r1, r2)])
+
+
+def view_params_from_rotation(R_cam_world: FloatArray, scale_px_per_m: float, c5: float, c6: float) -> FloatArray:
+    """View parameters (6,) for a camera whose axes (rows of R) are given in the world frame.
+
+    The paper's matrix is R(q)^T of the usual unit-quaternion rotation R(q), q = (w, x, y, z) = (C1..C4) / sqrt(s).
+    """
+    R = np.asarray(R_cam_world, dtype=float).T  # R(q)
+    q = _quat_from_matrix(R)
+    return np.concatenate([q * math.sqrt(scale_px_per_m), [c5, c6]])
+
+
+def _quat_from_matrix(R: FloatArray) -> FloatArray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method: largest pivot for stability)."""
+    tr = float(np.trace(R))
+    cands = [tr, R[0, 0], R[1, 1], R[2, 2]]
+    i = int(np.argmax(cands))
+    if i == 0:
+        w = math.sqrt(max(1.0 + tr, 0.0)) / 2
+        q = [w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)]
+    elif i == 1:
+        x = math.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0)) / 2
+        q = [(R[2, 1] - R[1, 2]) / (4 * x), x, (R[0, 1] + R[1, 0]) / (4 * x), (R[0, 2] + R[2, 0]) / (4 * x)]
+    elif i == 2:
+        y = math.sqrt(max(1.0 - R[0, 0] + R[1, 1] - R[2, 2], 0.0)) / 2
+        q = [(R[0, 2] - R[2, 0]) / (4 * y), (R[0, 1] + R[1, 0]) / (4 * y), y, (R[1, 2] + R[2, 1]) / (4 * y)]
+    else:
+        z = math.sqrt(max(1.0 - R[0, 0] - R[1, 1] + R[2, 2], 0.0)) / 2
+        q = [(R[1, 0] - R[0, 1]) / (4 * z), (R[0, 2] + R[2, 0]) / (4 * z), (R[1, 2] + R[2, 1]) / (4 * z), z]
+    qa = np.array(q)
+    return qa / np.linalg.norm(qa)
+
+
+def project_ortho(c: FloatArray, dxyz: FloatArray) -> FloatArray:
+    """Eqs 1-2: camera-space positions (N, 2) of points (N, 3) relative to the local origin."""
+    M = view_matrix(c)
+    d = np.atleast_2d(np.asarray(dxyz, dtype=float))
+    return d @ M[:, :3].T + M[:, 3]
+
+
+def jacobian_ortho(c: FloatArray, dxyz: FloatArray) -> FloatArray:
+    """d(Xc, Yc)/d(C1..C6) for each point: (N, 2, 6)."""
+    c1, c2, c3, c4 = (float(v) for v in c[:4])
+    d = np.atleast_2d(np.asarray(dxyz, dtype=float))
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    n = d.shape[0]
+    J = np.zeros((n, 2, 6))
+    # Xc = (c1^2 + c2^2 - c3^2 - c4^2) dx + 2 (c2 c3 + c1 c4) dy + 2 (c2 c4 - c1 c3) dz + c5
+    J[:, 0, 0] = 2 * (c1 * dx + c4 * dy - c3 * dz)
+    J[:, 0, 1] = 2 * (c2 * dx + c3 * dy + c4 * dz)
+    J[:, 0, 2] = 2 * (-c3 * dx + c2 * dy - c1 * dz)
+    J[:, 0, 3] = 2 * (-c4 * dx + c1 * dy + c2 * dz)
+    J[:, 0, 4] = 1.0
+    # Yc = 2 (c2 c3 - c1 c4) dx + (c1^2 - c2^2 + c3^2 - c4^2) dy + 2 (c3 c4 + c1 c2) dz + c6
+    J[:, 1, 0] = 2 * (-c4 * dx + c1 * dy + c2 * dz)
+    J[:, 1, 1] = 2 * (c3 * dx - c2 * dy + c1 * dz)
+    J[:, 1, 2] = 2 * (c2 * dx + c3 * dy + c4 * dz)
+    J[:, 1, 3] = 2 * (-c1 * dx - c4 * dy + c3 * dz)
+    J[:, 1, 5] = 1.0
+    return J
+
+
+def _check_samples(xyz: FloatArray, xy: FloatArray, weights: FloatArray | None) -> tuple[FloatArray, ...]:
+    pts = np.asarray(xyz, dtype=float)
+    pix = np.asarray(xy, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"xyz must be (N, 3), got shape {pts.shape}")
+    if pix.shape != (pts.shape[0], 2):
+        raise ValueError(f"xy must be (N, 2) matching xyz (N={pts.shape[0]}), got shape {pix.shape}")
+    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+    if w.shape != (pts.shape[0],):
+        raise ValueError(f"weights must be (N,) with N={pts.shape[0]}, got shape {w.shape}")
+    if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(pix)) and np.all(np.isfinite(w))):
+        raise ValueError("samples and weights must be finite")
+    if np.any(w < 0):
+        raise ValueError("weights must be non-negative")
+    return pts, pix, w
+
+
+def initial_view_params(dxyz: FloatArray, xy: FloatArray, weights: FloatArray) -> FloatArray:
+    """A starting guess: weighted affine fit, then the nearest scaled rotation (polar decomposition).
+
+    Raises:
+        ValueError: the weighted samples do not span 3D (fewer than 4 non-coplanar points).
+    """
+    sw = np.sqrt(weights)
+    G = np.hstack([dxyz, np.ones((dxyz.shape[0], 1))]) * sw[:, None]
+    if np.linalg.matrix_rank(G, tol=1e-9 * max(1.0, float(np.abs(G).max()))) < 4:
+        raise ValueError("samples do not span three dimensions; cannot estimate view parameters")
+    sol, *_ = np.linalg.lstsq(G, xy * sw[:, None], rcond=None)
+    M = sol[:3].T  # 2x3, approximately s * [r1; r2]
+    U, S, Vt = np.linalg.svd(M, full_matrices=False)
+    s = float(np.mean(S))
+    R2 = U @ Vt  # nearest 2x3 with orthonormal rows
+    R = np.vstack([R2, np.cross(R2[0], R2[1])])
+    return view_params_from_rotation(R, s, float(sol[3, 0]), float(sol[3, 1]))
+
+
+def estimate_view_params(
+    xyz: FloatArray,
+    xy: FloatArray,
+    weights: FloatArray | None,
+    origin: FloatArray,
+    initial: ViewParams | FloatArray | None = None,
+) -> ViewParams:
+    """Weighted nonlinear least squares for the six view parameters of eqs 1-10 (no flattening).
+
+    Args:
+        xyz: nominal-world sample positions (N, 3), m.
+        xy: their camera-space positions (N, 2), px (already flattened if flattening is wanted).
+        weights: per-sample weights (N,), non-negative; None for equal weights.
+        origin: local origin (3,), m.
+        initial: starting view parameters (e.g. the previous fit); default from a linear fit.
+
+    Raises:
+        ValueError: bad shapes, non-finite values, fewer than 4 weighted samples or coplanar samples.
+    """
+    pts, pix, w = _check_samples(xyz, xy, weights)
+    o = np.asarray(origin, dtype=float).reshape(3)
+    used = w > 0
+    if int(used.sum()) < 4:
+        raise ValueError(f"need at least 4 samples with non-zero weight, got {int(used.sum())}")
+    d, pix, w = pts[used] - o, pix[used], w[used]
+    w = w / w.max()
+    if initial is None:
+        c0 = initial_view_params(d, pix, w)
+    else:
+        c0 = np.asarray(initial.c if isinstance(initial, ViewParams) else initial, dtype=float).copy()
+        if isinstance(initial, ViewParams):
+            # The same camera about another origin: only C5, C6 move.
+            shift = o - np.asarray(initial.origin_m)
+            c0[4:] = project_ortho(c0, shift[None, :])[0]
+    sw = np.sqrt(w)
+
+    def fun(c: FloatArray) -> FloatArray:
+        return ((project_ortho(c, d) - pix) * sw[:, None]).ravel()
+
+    def jac(c: FloatArray) -> FloatArray:
+        return (jacobian_ortho(c, d) * sw[:, None, None]).reshape(-1, 6)
+
+    res = least_squares(fun, c0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12, max_nfev=200)
+    c = res.x
+    r = project_ortho(c, d) - pix
+    rms = math.sqrt(float(np.sum(w * np.sum(r * r, axis=1)) / float(np.sum(w))))
+    return ViewParams(c=tuple(float(v) for v in c), origin_m=tuple(float(v) for v in o), rms_px=rms, n_samples=len(w))  # type: ignore[arg-type]
+
+
+def flatten(
+    xyz: FloatArray, xy: FloatArray, origin: FloatArray, optical_axis: FloatArray, z0_m: float, principal_px: FloatArray
+) -> FloatArray:
+    """Flattened camera-space samples x_flat = p + (x - p) Z_i / Z0 with Z_i = Z0 + axis.(r_i - r0).
+
+    Raises:
+        ValueError: a sample lies behind the camera for this Z0 and axis.
+    """
+    d = np.atleast_2d(np.asarray(xyz, dtype=float)) - np.asarray(origin, dtype=float)
+    z = z0_m + d @ np.asarray(optical_axis, dtype=float)
+    if np.any(z <= 0.0):
+        raise ValueError("a sample lies behind the camera for this Z0; Z0 is too small")
+    p = np.asarray(principal_px, dtype=float)
+    return p + (np.asarray(xy, dtype=float) - p) * (z / z0_m)[:, None]
+
+
+def estimate_view_params_flattened(
+    xyz: FloatArray,
+    xy: FloatArray,
+    weights: FloatArray | None,
+    origin: FloatArray,
+    z0_m: float,
+    principal_px: FloatArray,
+    initial: ViewParams | None = None,
+    rounds: int = 4,
+    tol_px: float = 1e-4,
+) -> ViewParams:
+    """View parameters from samples flattened about `origin`: fit, flatten with the fitted axis, refit.
+
+    Args:
+        xyz: nominal-world sample positions (N, 3), m.
+        xy: raw camera-space positions (N, 2), px.
+        weights: per-sample weights (N,) or None.
+        origin: local origin (3,), m.
+        z0_m: estimated depth of the local origin along the optical axis, m (> 0).
+        principal_px: estimated principal point (2,), px.
+        initial: starting view parameters.
+        rounds: at most this many flatten-and-refit rounds.
+        tol_px: stop when the flattened samples move less than this.
+
+    Raises:
+        ValueError: as `estimate_view_params`, or z0_m not positive.
+    """
+    if not z0_m > 0.0:
+        raise ValueError(f"z0_m must be positive, got {z0_m}")
+    pts, pix, w = _check_samples(xyz, xy, weights)
+    p = np.asarray(principal_px, dtype=float).reshape(2)
+    view = estimate_view_params(pts, pix, w, origin, initial)
+    flat_prev = pix
+    for _ in range(rounds):
+        flat = flatten(pts, pix, origin, view.optical_axis, z0_m, p)
+        view = estimate_view_params(pts, flat, w, origin, view)
+        moved = float(np.abs(flat - flat_prev).max())
+        flat_prev = flat
+        if moved < tol_px:
+            break
+    out = ViewParams(
+        c=view.c, origin_m=view.origin_m, z0_m=float(z0_m), principal_px=(float(p[0]), float(p[1])), n_samples=0
+    )
+    # Report the residual in raw pixels (what the camera saw), weighted like the fit.
+    used = w > 0
+    r = out.project(pts[used]) - pix[used]
+    wu = w[used]
+    rms = math.sqrt(float(np.sum(wu * np.sum(r * r, axis=1)) / float(np.sum(wu))))
+    return ViewParams(
+        c=out.c, origin_m=out.origin_m, z0_m=out.z0_m, principal_px=out.principal_px, rms_px=rms, n_samples=len(wu)
+    )
+
+
+def locate_linear(views: list[ViewParams], xy: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """3D points from two or more cameras' models, vectorised over M targets.
+
+    Each camera contributes [A - (x - p) r3^T / Z0] dr = x - C56 (see the module docstring), linear in the
+    offset dr from that camera's local origin; all views must share one origin.
+
+    Args:
+        views: K view parameter sets with the same origin.
+        xy: raw camera-space targets (K, M, 2); NaN where a camera did not see a target.
+
+    Returns:
+        (xyz (M, 3), cameras_used (M,)): NaN rows where fewer than two cameras saw the target.
+    """
+    obs = np.asarray(xy, dtype=float)
+    K, M = obs.shape[0], obs.shape[1]
+    if len(views) != K:
+        raise ValueError(f"{len(views)} views but observations for {K} cameras")
+    o = np.asarray(views[0].origin_m)
+    for v in views[1:]:
+        if not np.allclose(v.origin_m, o, atol=1e-12):
+            raise ValueError("all views must share one local origin")
+    H = np.zeros((M, 3, 3))
+    b = np.zeros((M, 3))
+    seen = np.zeros(M, dtype=int)
+    for k, v in enumerate(views):
+        W = view_matrix(np.asarray(v.c, dtype=float))
+        A, c56 = W[:, :3], W[:, 3]
+        x = obs[k]
+        ok = np.all(np.isfinite(x), axis=1)
+        x0 = np.where(ok[:, None], x, 0.0)
+        if v.z0_m is None:
+            L = np.broadcast_to(A, (M, 2, 3))
+        else:
+            p = np.asarray(v.principal_px)
+            L = A[None] - (x0 - p)[:, :, None] * (v.optical_axis / v.z0_m)[None, None, :]
+        rhs = x0 - c56
+        m = ok.astype(float)
+        H += np.einsum("mij,mik->mjk", L, L) * m[:, None, None]
+        b += np.einsum("mij,mi->mj", L, rhs) * m[:, None]
+        seen += ok
+    out = np.full((M, 3), np.nan)
+    good = seen >= 2
+    if np.any(good):
+        out[good] = np.linalg.solve(H[good], b[good][:, :, None])[:, :, 0] + o
+    return out, seen
+
+
+def project_perspective(c: FloatArray, inv_z0: float, dxyz: FloatArray, principal_px: FloatArray) -> FloatArray:
+    """The flattened model read back as raw pixels: x = p + (A dr + C56 - p) / (1 + r3.dr / Z0).
+
+    Parameterised by 1 / Z0 so that 0 is the pure orthographic model of eqs 1-2.
+    """
+    d = np.atleast_2d(np.asarray(dxyz, dtype=float))
+    flat = project_ortho(c, d)
+    p = np.asarray(principal_px, dtype=float)
+    return p + (flat - p) / (1.0 + inv_z0 * (d @ rotation_of(c)[2]))[:, None]
+
+
+def estimate_view_params_z0(
+    xyz: FloatArray,
+    xy: FloatArray,
+    weights: FloatArray | None,
+    origin: FloatArray,
+    z0_m: float,
+    principal_px: FloatArray,
+    initial: ViewParams | None = None,
+    z0_bounds_m: tuple[float, float] = (0.3, 30.0),
+    z0_sigma_rel: float = 0.25,
+    pixel_sigma_px: float = 0.3,
+    principal_sigma_px: float | None = None,
+) -> ViewParams:
+    """Flattened view parameters with the flattening depth Z0 estimated from the samples as well.
+
+    The perspective the flattening removes is itself a signal: over samples spread in depth, a wrong Z0 leaves a
+    residual that grows with the spread. So Z0 joins C1..C6 in one weighted least-squares fit on the raw pixels
+    (7 parameters, `project_perspective`), started from the flattened fit at the given Z0. The given Z0 is also
+    a prior (relative sigma `z0_sigma_rel` on 1 / Z0): samples with little depth spread hardly constrain Z0, and an
+    unconstrained Z0 then wanders and spoils extrapolation to the target. If the estimate still leaves the bounds,
+    the given Z0 is kept.
+
+    Args:
+        xyz, xy, weights, origin, principal_px, initial: as `estimate_view_params_flattened`.
+        z0_m: prior estimate of Z0, m (the layout's camera distance).
+        z0_bounds_m: plausible range for Z0, m.
+        z0_sigma_rel: relative uncertainty of the prior.
+        pixel_sigma_px: assumed pixel noise, which sets the prior's weight against the samples.
+        principal_sigma_px: if given, the principal point is estimated too, with the given one as a prior of
+            this sigma (px): flattening is about the principal point, and an error in it leaves a model error
+            linear in depth that a scalar Z0 cannot absorb.
+
+    Raises:
+        ValueError: as `estimate_view_params`.
+    """
+    pts, pix, w = _check_samples(xyz, xy, weights)
+    o = np.asarray(origin, dtype=float).reshape(3)
+    p = np.asarray(principal_px, dtype=float).reshape(2)
+    start = estimate_view_params_flattened(pts, pix, w, o, z0_m, p, initial)
+    if initial is not None and initial.z0_m is not None:
+        # The same camera about another origin: its depth moves with the origin along the optical axis.
+        z_init = initial.z0_m + float(initial.optical_axis @ (o - np.asarray(initial.origin_m)))
+        if z0_bounds_m[0] < z_init < z0_bounds_m[1]:
+            start = estimate_view_params_flattened(pts, pix, w, o, z_init, p, initial)
+    used = w > 0
+    d, pu, wu = pts[used] - o, pix[used], w[used] / w[used].max()
+    sw = np.sqrt(wu)
+
+    inv_prior = 1.0 / float(z0_m)
+    prior_scale = pixel_sigma_px / (z0_sigma_rel * inv_prior)
+
+    fit_pp = principal_sigma_px is not None
+
+    def fun(x: FloatArray) -> FloatArray:
+        pp = x[7:9] if fit_pp else p
+        r = ((project_perspective(x[:6], x[6], d, pp) - pu) * sw[:, None]).ravel()
+        r = np.append(r, prior_scale * (x[6] - inv_prior))
+        if fit_pp:
+            r = np.append(r, (x[7:9] - p) * (pixel_sigma_px / float(principal_sigma_px)))
+        return r
+
+    x0 = np.concatenate([np.asarray(start.c), [1.0 / float(start.z0_m)]])  # type: ignore[arg-type]
+    if fit_pp:
+        x0 = np.concatenate([x0, p])
+    res = least_squares(fun, x0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=600)
+    inv_z0 = float(res.x[6])
+    if not (1.0 / z0_bounds_m[1] < inv_z0 < 1.0 / z0_bounds_m[0]):
+        return start
+    p = res.x[7:9] if fit_pp else p
+    r = project_perspective(res.x[:6], inv_z0, d, p) - pu
+    rms = math.sqrt(float(np.sum(wu * np.sum(r * r, axis=1)) / float(np.sum(wu))))
+    if rms > start.rms_px:
+        return start
+    return ViewParams(
+        c=tuple(float(v) for v in res.x[:6]),  # type: ignore[arg-type]
+        origin_m=start.origin_m,
+        z0_m=1.0 / inv_z0,
+        principal_px=(float(p[0]), float(p[1])),
+        rms_px=rms,
+        n_samples=len(wu),
+    )
