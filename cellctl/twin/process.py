@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -269,7 +270,7 @@ class Twin:
                 "model": self.scenario.robot.model,
             },
             "plc": {"host": self.host, "port": self.plc.port, "unit_id": 1},
-            "ptu": {"port": self.ptu.port, "device": self.ptu.device_path, "baudrate": 9600},
+            "ptu": {"port": os.path.abspath(self.ptu.port), "device": self.ptu.device_path, "baudrate": 9600},
             "frames": {"host": fh, "port": fp, "devices": self.frames.devices},
         }
 
