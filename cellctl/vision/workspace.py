@@ -359,8 +359,13 @@ class _Fast:
             k_radius = self._window_for(pf, np.full(len(todo), self.p.radius_m))
             radial_final = k_radius <= k
             cand = cnt >= need  # may survive the radial filter: its statistics matter
-            rows = np.flatnonzero(cand)
             off = self._offsets(k)
+            # Dropping neighbours only raises the mean: a point already rejected on all neighbours needs no
+            # neighbour verdicts.
+            d_out = self._outside_distance(pf, k)
+            part0 = np.partition(d2, kk - 1, axis=1)[:, :kk]
+            lower0 = np.minimum(np.sqrt(part0), d_out[:, None].astype(np.float32)).sum(axis=1) / (kk + 1)
+            rows = np.flatnonzero(cand & ((lower0 < self.stat_thr) | (self.stat_thr == -np.inf)))
             for _ in range(6):  # drop radial rejects from the nearest neighbours until the nearest all pass
                 if len(rows) == 0:
                     break
@@ -379,7 +384,6 @@ class _Fast:
             need_k = self._window_for(pf, np.maximum(np.where(np.isfinite(dk), dk, 1.0), self.p.radius_m))
             # Anything outside the window is at least d_out away, so the true j-th nearest distance is at least
             # min(window's j-th, d_out): a mean of those at or above the threshold is a proven reject.
-            d_out = self._outside_distance(pf, k)
             lower = np.minimum(np.sqrt(part), d_out[:, None].astype(np.float32)).sum(axis=1) / (kk + 1)
             rejected = (radial_final & ~cand) | (lower >= self.stat_thr)
             exact = need_k <= k
@@ -553,8 +557,15 @@ class _Fast:
         if n == 0:
             raise WorkspaceNotFound("no cluster in the cloud", reason="too_few_points")
         sizes = np.bincount(labels.ravel(), weights=count.ravel(), minlength=n + 1)[1:]
-        largest = labels == (int(np.argmax(sizes)) + 1)
-        self.cluster_grid = ndimage.binary_dilation(largest, structure=np.ones((3, 3, 3), dtype=bool))
+        best = int(np.argmax(sizes)) + 1
+        sl = ndimage.find_objects(labels, max_label=best)[best - 1]
+        # Dilate only around the largest component (the grid can be large when clutter spans the view).
+        lo_i = [max(0, x.start - 1) for x in sl]
+        hi_i = [min(n_, x.stop + 1) for x, n_ in zip(sl, shape, strict=True)]
+        crop = tuple(slice(a, b) for a, b in zip(lo_i, hi_i, strict=True))
+        grid = np.zeros(shape, dtype=bool)
+        grid[crop] = ndimage.binary_dilation(labels[crop] == best, structure=np.ones((3, 3, 3), dtype=bool))
+        self.cluster_grid = grid
         self.vox_origin = lo
 
     def _highest(self, z_flat: NDArray[np.float32], pts_c: FloatArray) -> float:
@@ -608,49 +619,71 @@ class _Fast:
         P = xy[idx].astype(np.float64)
         verdict = np.zeros(len(idx), dtype=np.int8)  # 0 unknown, 1 survives, -1 rejected
 
-        def first_survivor(cand: NDArray[np.int64], score: NDArray[np.float64]) -> int | None:
-            """Index (into P) of the highest-scoring survivor among `cand`; rejects are marked on the way."""
-            m = 16
-            while len(cand):
-                top = np.argpartition(-score, m - 1)[:m] if len(cand) > m else np.arange(len(cand))
-                top = top[np.argsort(-score[top], kind="stable")]
-                unknown = cand[top][verdict[cand[top]] == 0]
-                if len(unknown):
-                    ok = self._survives(self.to_pad(idx[unknown]))
-                    verdict[unknown] = np.where(ok, 1, -1)
-                alive_top = top[verdict[cand[top]] == 1]
-                if len(alive_top):
-                    return int(cand[alive_top[0]])
-                keep = verdict[cand] != -1
-                cand, score = cand[keep], score[keep]
-                m *= 2
-            return None
-
         def beyond(a: int, b: int, cand: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
             d = P[b] - P[a]
             q = P[cand] - P[a]
             cr = d[0] * q[:, 1] - d[1] * q[:, 0]
-            sel = cr > 0
+            sel = (cr > 0) & (verdict[cand] != -1)
             return cand[sel], cr[sel]
 
-        def expand(a: int, b: int, cand: NDArray[np.int64]) -> list[int]:
-            cand, dist = beyond(a, b, cand)
-            keep = verdict[cand] != -1
-            cand, dist = cand[keep], dist[keep]
-            if len(cand) == 0:
-                return []
-            c = first_survivor(cand, dist)
-            if c is None:
-                return []
-            return [*expand(a, c, cand), c, *expand(c, b, cand)]
-
+        # Searches run breadth first, all pending ones checked in one batch per round (fewer, larger calls).
+        # A search is [key, candidates, score, m]; key ("x-", None) / ("x+", None) for the two starting
+        # extremes, (a, b) for the farthest survivor beyond the directed edge a -> b.
         everything = np.arange(len(idx))
-        a = first_survivor(everything, -P[:, 0])
-        b = first_survivor(everything, P[:, 0])
-        if a is None or b is None or a == b:
-            raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
-        everything = everything[verdict != -1]
-        order = [a, *expand(a, b, everything), b, *expand(b, a, everything)]
+        searches: list[list] = [[("x-", None), everything, -P[:, 0], 16], [("x+", None), everything, P[:, 0], 16]]
+        found: dict[tuple, int | None] = {}
+        while searches:
+            tops = []
+            for srch in searches:
+                _, cand, score, m = srch
+                top = np.argpartition(-score, m - 1)[:m] if len(cand) > m else np.arange(len(cand))
+                tops.append(top[np.argsort(-score[top], kind="stable")])
+            unknown = np.unique(np.concatenate([srch[1][t] for srch, t in zip(searches, tops, strict=True)]))
+            unknown = unknown[verdict[unknown] == 0]
+            if len(unknown):
+                verdict[unknown] = np.where(self._survives(self.to_pad(idx[unknown])), 1, -1)
+            pending: list[list] = []
+            for srch, top in zip(searches, tops, strict=True):
+                key, cand, score, m = srch
+                alive = top[verdict[cand[top]] == 1]
+                if len(alive):
+                    c = int(cand[alive[0]])
+                    found[key] = c
+                    if key[1] is not None:
+                        a, b = key
+                        for e in ((a, c), (c, b)):
+                            sub_c, sub_d = beyond(e[0], e[1], cand)
+                            if len(sub_c):
+                                pending.append([e, sub_c, sub_d, 16])
+                            else:
+                                found[e] = None
+                    continue
+                keep = verdict[cand] != -1
+                if not np.any(keep):
+                    found[key] = None
+                    continue
+                pending.append([key, cand[keep], score[keep], m * 2])
+            # Once both starting extremes are known, the two half-hulls start.
+            if ("x-", None) in found and ("x+", None) in found and ("a", "b") not in found:
+                found[("a", "b")] = -1
+                a, b = found[("x-", None)], found[("x+", None)]
+                if a is None or b is None or a == b:
+                    raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
+                for e in ((a, b), (b, a)):
+                    sub_c, sub_d = beyond(e[0], e[1], everything)
+                    if len(sub_c):
+                        pending.append([e, sub_c, sub_d, 16])
+                    else:
+                        found[e] = None
+            searches = pending
+
+        def chain(a: int, b: int) -> list[int]:
+            c = found.get((a, b))
+            return [] if c is None else [*chain(a, c), c, *chain(c, b)]
+
+        a, b = found[("x-", None)], found[("x+", None)]
+        assert a is not None and b is not None
+        order = [a, *chain(a, b), b, *chain(b, a)]
         hull = P[order]
         if not np.all(_inside_convex(inner, hull)):
             # The filters ate through the margin somewhere: the band may have missed vertices. Redo on all.
