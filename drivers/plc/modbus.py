@@ -32,6 +32,7 @@ from cellctl.faults import CellFault, PlcHeartbeatStale, PlcLinkLost, PlcRegiste
 
 from .interface import InputsCallback, LinkCallback, PlcInputs, PlcOutputs
 from .registers import PlcCommand, PlcStatus, RegisterMap, decode_input_block, encode_output_block
+from .supervision import HeartbeatMonitor, RisingEdgeLatch
 
 
 @dataclass(frozen=True)
@@ -123,12 +124,9 @@ class ModbusCellPlc:
         self._out_heartbeat = 0
         self._latest: PlcInputs | None = None
         self._fault: CellFault | None = PlcLinkLost("PLC link not started", host=host, port=port)
-        self._hb_value: int | None = None
-        self._hb_change_t = 0.0
-        self._prev_reset: bool | None = None
-        self._prev_new_pallet: bool | None = None
-        self._reset_latch = False
-        self._new_pallet_latch = False
+        self._heartbeat = HeartbeatMonitor(heartbeat_timeout_s)
+        self._reset_edge = RisingEdgeLatch()
+        self._new_pallet_edge = RisingEdgeLatch()
         self._subs: list[InputsCallback] = []
         self._link_subs: list[LinkCallback] = []
         self._waiters: set[asyncio.Future[None]] = set()
@@ -208,7 +206,9 @@ class ModbusCellPlc:
                 host=self.host,
                 port=self.port,
             )
-        return dataclasses.replace(self._latest, reset_edge=self._reset_latch, new_pallet_edge=self._new_pallet_latch)
+        return dataclasses.replace(
+            self._latest, reset_edge=self._reset_edge.latched, new_pallet_edge=self._new_pallet_edge.latched
+        )
 
     def link_ok(self) -> bool:
         """True when connected, the PLC heartbeat is fresh and the latest sample was valid and recent."""
@@ -286,13 +286,11 @@ class ModbusCellPlc:
 
     def consume_reset_edge(self) -> bool:
         """True once per RESET rising edge seen since the last call."""
-        edge, self._reset_latch = self._reset_latch, False
-        return edge
+        return self._reset_edge.consume()
 
     def consume_new_pallet_edge(self) -> bool:
         """True once per NEW_PALLET rising edge seen since the last call."""
-        edge, self._new_pallet_latch = self._new_pallet_latch, False
-        return edge
+        return self._new_pallet_edge.consume()
 
     def stats(self) -> PollStats:
         """Poll counters and the latest round-trip times."""
@@ -357,9 +355,9 @@ class ModbusCellPlc:
         self._stats = dataclasses.replace(self._stats, connects=self._stats.connects + 1)
         # A new connection starts new baselines: a level seen first after a reconnect is not an edge, and the
         # heartbeat gets a full timeout to move.
-        self._hb_value = None
-        self._prev_reset = None
-        self._prev_new_pallet = None
+        self._heartbeat.rebase()
+        self._reset_edge.rebase()
+        self._new_pallet_edge.rebase()
         return True
 
     def _on_trace_connect(self, connected: bool) -> None:
@@ -463,17 +461,11 @@ class ModbusCellPlc:
         except PlcRegisterInvalid as exc:
             return None, exc
 
-        if self._hb_value is None or image.heartbeat != self._hb_value:
-            self._hb_value = image.heartbeat
-            self._hb_change_t = t_s
+        age = self._heartbeat.update(image.heartbeat, t_s)
         reset = PlcCommand.RESET in image.commands
         new_pallet = PlcStatus.NEW_PALLET in image.status
-        if reset and self._prev_reset is False:
-            self._reset_latch = True
-        if new_pallet and self._prev_new_pallet is False:
-            self._new_pallet_latch = True
-        self._prev_reset = reset
-        self._prev_new_pallet = new_pallet
+        reset_edge = self._reset_edge.update(reset)
+        new_pallet_edge = self._new_pallet_edge.update(new_pallet)
 
         c, s = image.commands, image.status
         sample = PlcInputs(
@@ -487,13 +479,12 @@ class ModbusCellPlc:
             new_pallet=new_pallet,
             heartbeat=image.heartbeat,
             recipe=image.recipe,
-            reset_edge=self._reset_latch,
-            new_pallet_edge=self._new_pallet_latch,
+            reset_edge=reset_edge,
+            new_pallet_edge=new_pallet_edge,
             t_s=t_s,
         )
         self._latest = sample
-        age = t_s - self._hb_change_t
-        if age > self.heartbeat_timeout_s:
+        if self._heartbeat.stale(t_s):
             return sample, PlcHeartbeatStale(
                 f"PLC heartbeat (register {r.plc_heartbeat}) stuck at {image.heartbeat} for {age:.3f} s"
                 f" (limit {self.heartbeat_timeout_s} s)",
