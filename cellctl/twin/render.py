@@ -221,11 +221,32 @@ class CameraRig:
         self._grid_x, self._grid_y = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
         nc = (math.ceil(W / _COARSE_PX), math.ceil(H / _COARSE_PX))
         self._coarse_size = nc
+        self._coarse_rays: dict[tuple[str, int], FloatArray] = {}
         self._coarse_x = (np.arange(nc[0]) + 0.5) * W / nc[0] - 0.5
         self._coarse_y = (np.arange(nc[1]) + 0.5) * H / nc[1] - 0.5
-        nrng = np.random.default_rng(np.random.SeedSequence([world.seed, 7002]))
-        self._noise = nrng.standard_normal(_NOISE_BANK + W * H, dtype=np.float32) * np.float32(self.spec.noise_sigma)
+        self._noise_bank: NDArray[np.float32] | None = None
+        self._noise_lock = threading.Lock()
         self._textures = self._make_textures()
+
+    def _noise(self) -> NDArray[np.float32]:
+        """Seeded bank of Gaussian sensor noise (DN); each frame reads it at its own random offset.
+
+        Drawing 1.3 M normals per frame would cost more than the rest of the frame; offsets into a 5 M bank give
+        independent-looking noise per frame and identical noise for the same (seed, camera, seq).
+        """
+        with self._noise_lock:
+            if self._noise_bank is None:
+                nrng = np.random.default_rng(np.random.SeedSequence([self.world.seed, 7002]))
+                n = _NOISE_BANK + self.width * self.height
+                self._noise_bank = nrng.standard_normal(n, dtype=np.float32) * np.float32(self.spec.noise_sigma)
+            return self._noise_bank
+
+    def warm(self) -> None:
+        """Cast every camera's static scene now (about a second each), so the first frames come fast."""
+        for i in range(len(self.models)):
+            self._static(i)
+        if self.spec.noise_sigma > 0:
+            self._noise()
 
     # --- camera truth -----------------------------------------------------------------------------------------
 
@@ -456,16 +477,21 @@ class CameraRig:
             return base
         m = self.models[i]
         X, Y = np.meshgrid(self._coarse_x, self._coarse_y)
-        xn, yn = undistort((X - m.cx_px) / m.f_px, (Y - m.cy_px) / m.f_px, m.k1)
-        d = np.stack([xn, yn, np.ones_like(xn)], axis=-1) @ R_f.T
+        key = ("coarse", i)
+        d0 = self._coarse_rays.get(key)
+        if d0 is None:
+            xn, yn = undistort((X - m.cx_px) / m.f_px, (Y - m.cy_px) / m.f_px, m.k1)
+            d0 = np.stack([xn, yn, np.ones_like(xn)], axis=-1)
+            self._coarse_rays[key] = d0
+        d = d0 @ R_f.T
         xs, ys = distort(d[..., 0] / d[..., 2], d[..., 1] / d[..., 2], m.k1)
         dx = (m.f_px * xs + m.cx_px - X).astype(np.float32)
         dy = (m.f_px * ys + m.cy_px - Y).astype(np.float32)
         size = (self.width, self.height)
         map_x = cv2.resize(dx, size, interpolation=cv2.INTER_LINEAR)
         map_y = cv2.resize(dy, size, interpolation=cv2.INTER_LINEAR)
-        map_x += self._grid_x
-        map_y += self._grid_y
+        cv2.add(map_x, self._grid_x, dst=map_x)
+        cv2.add(map_y, self._grid_y, dst=map_y)
         return cv2.remap(base, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def flicker_gain(self, cam_id: int | str, seq: int) -> float:
@@ -488,29 +514,17 @@ class CameraRig:
         base, depth = self._static(i)
         R_f = self.frame_rotation(i, seq, s.picked)
         warped = self._warp(i, base, R_f)
-        img = warped.astype(np.float32)
-        img *= np.float32(self.flicker_gain(i, seq))
+        img = cv2.multiply(warped, self.flicker_gain(i, seq), dtype=cv2.CV_32F)
         self._draw_tool(i, img, depth, R_f, s, self.flicker_gain(i, seq))
         self._draw_spots(i, img, seq, s)
         self._draw_cues(i, img, seq, s)
         if self.spec.noise_sigma > 0:
             rng = np.random.default_rng(np.random.SeedSequence([self.world.seed, 7400, i, int(seq)]))
             off = int(rng.integers(0, _NOISE_BANK))
-            img += self._noise[off : off + img.size].reshape(img.shape)
+            cv2.add(img, self._noise()[off : off + img.size].reshape(img.shape), dst=img)
         cv2.max(img, 0.0, dst=img)
         out = cv2.convertScaleAbs(img)
         return out, round(t_s * 1e9)
-
-    def _tool_world_corners(self, s: WorldState) -> FloatArray:
-        T = self.world.T_base_flange_true(np.array(s.q))
-        pts = []
-        for _, lo, hi in self.world.tool_boxes_flange(s.press_position):
-            for cx in (lo[0], hi[0]):
-                for cy in (lo[1], hi[1]):
-                    for cz in (lo[2], hi[2]):
-                        pts.append([cx, cy, cz])
-        P = np.array(pts)
-        return P @ T[:3, :3].T + T[:3, 3]
 
     def _draw_tool(
         self,
@@ -521,39 +535,62 @@ class CameraRig:
         s: WorldState,
         gain: float,
     ) -> None:
+        """Tool silhouette: each box face turned to the camera is filled as a polygon and depth-tested per pixel
+        (plane distance along the pixel's true ray) against the static scene and the faces drawn before it."""
         m = self.models[i]
-        corners = self._tool_world_corners(s)
-        pc = (corners - m.C) @ (m.R @ R_f)
-        if (pc[:, 2] <= 0.05).any():
+        T = self.world.T_base_flange_true(np.array(s.q))
+        R_t, t_t = T[:3, :3], T[:3, 3]
+        R_true = m.R @ R_f
+        C = m.C
+        boxes = self.world.tool_boxes_flange(s.press_position)
+        faces = []
+        for _, lo, hi in boxes:
+            for k in range(3):
+                for side, v in ((-1.0, lo[k]), (1.0, hi[k])):
+                    a, b = [j for j in range(3) if j != k]
+                    quad = np.zeros((4, 3))
+                    quad[:, k] = v
+                    quad[:, a] = [lo[a], hi[a], hi[a], lo[a]]
+                    quad[:, b] = [lo[b], lo[b], hi[b], hi[b]]
+                    n_w = R_t[:, k] * side
+                    P = quad @ R_t.T + t_t
+                    if float(n_w @ (C - P[0])) <= 0.0:
+                        continue  # turned away from the camera
+                    faces.append((P, n_w))
+        if not faces:
             return
-        xd, yd = distort(pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2], m.k1)
-        px = np.stack([m.f_px * xd + m.cx_px, m.f_px * yd + m.cy_px], axis=1)
-        x0 = int(max(0, math.floor(np.nanmin(px[:, 0])) - 6))
-        x1 = int(min(self.width, math.ceil(np.nanmax(px[:, 0])) + 7))
-        y0 = int(max(0, math.floor(np.nanmin(px[:, 1])) - 6))
-        y1 = int(min(self.height, math.ceil(np.nanmax(px[:, 1])) + 7))
-        if x1 <= x0 or y1 <= y0:
+        proj = []
+        for P, _ in faces:
+            pc = (P - C) @ R_true
+            if (pc[:, 2] <= 0.05).any():
+                return  # the tool reaches behind the camera's image plane: not drawn
+            xd, yd = distort(pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2], m.k1)
+            proj.append(np.stack([m.f_px * xd + m.cx_px, m.f_px * yd + m.cy_px], axis=1))
+        allpx = np.concatenate(proj)
+        X0, X1 = max(0, math.floor(allpx[:, 0].min())), min(self.width, math.ceil(allpx[:, 0].max()) + 1)
+        Y0, Y1 = max(0, math.floor(allpx[:, 1].min())), min(self.height, math.ceil(allpx[:, 1].max()) + 1)
+        if X1 <= X0 or Y1 <= Y0:
             return
-        # Only pixels inside the tool's silhouette (convex hull of each box's projected corners, padded for the
-        # distortion's curved edges) are ray-cast.
-        mask = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
-        for b in range(len(px) // 8):
-            hull = cv2.convexHull(np.round(px[8 * b : 8 * b + 8] - [x0, y0]).astype(np.int32))
-            cv2.fillConvexPoly(mask, hull, 1)
-        mask = cv2.dilate(mask, np.ones((5, 5), np.uint8))
-        rows, cols = np.nonzero(mask)
-        if not rows.size:
-            return
-        rays = self._rays_cam(i)[rows + y0, cols + x0].astype(float)
-        d = mul3(np.concatenate([rays, np.ones((rays.shape[0], 1))], axis=1), (m.R @ R_f).T)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        t_tool, n_tool = self.world.raycast_tool(np.broadcast_to(m.C, d.shape), d, np.array(s.q), s.press_position)
-        hit = t_tool < depth[rows + y0, cols + x0]
-        if not hit.any():
-            return
-        n_hit = int(hit.sum())
-        shade = self.shade(np.full(n_hit, SURF_TOOL, dtype=np.int8), n_tool[hit], np.full(n_hit, 0.28))
-        img[rows[hit] + y0, cols[hit] + x0] = (shade * gain).astype(np.float32)
+        zbuf = depth[Y0:Y1, X0:X1].copy()  # z-buffer seeded with the static scene
+        patch = img[Y0:Y1, X0:X1]
+        rays = self._rays_cam(i)[Y0:Y1, X0:X1]
+        for (P, n_w), px in zip(faces, proj, strict=True):
+            mask = np.zeros((Y1 - Y0, X1 - X0), dtype=np.uint8)
+            cv2.fillConvexPoly(mask, np.round((px - [X0, Y0]) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
+            rr, cc = np.nonzero(mask)
+            if not rr.size:
+                continue
+            xy = rays[rr, cc].astype(float)
+            n_c = R_true.T @ n_w
+            denom = n_c[0] * xy[:, 0] + n_c[1] * xy[:, 1] + n_c[2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_unit = float(n_w @ (P[0] - C)) / denom * np.sqrt(xy[:, 0] ** 2 + xy[:, 1] ** 2 + 1.0)
+            front = (t_unit > 0) & (t_unit < zbuf[rr, cc])
+            if not front.any():
+                continue
+            val = float(self.shade(np.array([SURF_TOOL], dtype=np.int8), n_w[None], np.array([0.28]))[0]) * gain
+            patch[rr[front], cc[front]] = np.float32(val)
+            zbuf[rr[front], cc[front]] = t_unit[front]
 
     def _stamp(self, img: NDArray[np.float32], x: float, y: float, sigma: float, peak: float) -> None:
         r = math.ceil(3.5 * sigma)

@@ -191,6 +191,20 @@ def ray_boxes(
     return best_t, best_box, normals
 
 
+def _slab_interval(o: FloatArray, d: FloatArray, lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Entry and exit distances (N,) of rays through one axis-aligned box (tf < tn: miss), clipped at 0."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(d == 0.0, 1e-300, d)
+    tn = np.zeros(o.shape[0])
+    tf = np.full(o.shape[0], np.inf)
+    for k in range(3):  # per axis: reductions over a length-3 axis are slow in numpy
+        t1 = (lo[k] - o[:, k]) * inv[:, k]
+        t2 = (hi[k] - o[:, k]) * inv[:, k]
+        np.maximum(tn, np.minimum(t1, t2), out=tn)
+        np.minimum(tf, np.maximum(t1, t2), out=tf)
+    return tn, tf
+
+
 class World:
     """The simulated cell: stack, pallet, true robot and tool, lasers, and the devices' state.
 
@@ -550,8 +564,21 @@ class World:
         parts = self.tool_boxes_flange(press_position)
         lo = np.array([p[1] for p in parts])
         hi = np.array([p[2] for p in parts])
-        dist, _, n_f = ray_boxes(o_f, d_f, lo, hi)
-        return dist, mul3(n_f, R.T)
+        # Cull with the tool's bounding sphere first: most rays of a camera image never come near it.
+        c = (lo.min(axis=0) + hi.max(axis=0)) / 2
+        r = float(np.linalg.norm(hi.max(axis=0) - lo.min(axis=0))) / 2
+        dn = d_f / np.linalg.norm(d_f, axis=1, keepdims=True)
+        w = c - o_f
+        tc = np.einsum("ij,ij->i", w, dn)
+        miss2 = np.einsum("ij,ij->i", w, w) - tc * tc
+        cand = np.nonzero((miss2 <= r * r) & (tc >= -r))[0]
+        dist = np.full(o_f.shape[0], np.inf)
+        normals = np.zeros((o_f.shape[0], 3))
+        if cand.size:
+            dc, _, nc = ray_boxes(o_f[cand], d_f[cand], lo, hi)
+            dist[cand] = dc
+            normals[cand] = mul3(nc, R.T)
+        return dist, normals
 
     # --- lasers -----------------------------------------------------------------------------------------------
 
@@ -653,17 +680,20 @@ class World:
         o_s = mul3(o - c, R)
         d_s = mul3(d, R)
 
-        # Stack: test group bounding boxes first, then that group's boxes on the rays that hit it.
+        # Stack: clip each ray to the stack's bounding box; the z range it spans there picks the groups (slabs
+        # stacked in z) it can hit; only those groups' boxes are tested, from the top down.
         t_stack = np.full(n, np.inf)
         b_stack = np.full(n, -1, dtype=np.intp)
         n_stack = np.zeros((n, 3))
-        tg, _, _ = ray_boxes(o_s, d_s, np.array([grp_lo.min(axis=0)]), np.array([grp_hi.max(axis=0)]))
-        cand = np.nonzero(np.isfinite(tg))[0]
+        tn, tf = _slab_interval(o_s, d_s, grp_lo.min(axis=0), grp_hi.max(axis=0))
+        cand = np.nonzero(tf >= tn)[0]
         if cand.size:
             oc, dc = o_s[cand], d_s[cand]
-            for g in range(grp_lo.shape[0]):
-                tgg, _, _ = ray_boxes(oc, dc, grp_lo[g : g + 1], grp_hi[g : g + 1])
-                sub = np.nonzero(np.isfinite(tgg) & (tgg < t_stack[cand]))[0]
+            za = oc[:, 2] + dc[:, 2] * tn[cand]
+            zb = oc[:, 2] + dc[:, 2] * tf[cand]
+            zlo, zhi = np.minimum(za, zb) - 1e-9, np.maximum(za, zb) + 1e-9
+            for g in range(grp_lo.shape[0] - 1, -1, -1):
+                sub = np.nonzero((zhi >= grp_lo[g, 2]) & (zlo <= grp_hi[g, 2]))[0]
                 if not sub.size:
                     continue
                 sel = np.nonzero(box_grp == g)[0]

@@ -41,7 +41,13 @@ def clean() -> World:
 @pytest.fixture(scope="module")
 def jittery() -> World:
     t = {k: dict(v) for k, v in CLEAN.items()}
-    t["cameras"] = {"noise_sigma": 0.0, "jitter_deg": 0.05, "distortion_k1": -0.12}
+    t["cameras"] = {
+        "noise_sigma": 0.0,
+        "jitter_deg": 0.05,
+        "distortion_k1": -0.12,
+        "resolution": [640, 512],  # half size: the same optics at half the focal length, a quarter of the work
+        "focal_px": [625.0, 650.0, 600.0],
+    }
     return _world(t)
 
 

@@ -14,12 +14,12 @@ DOWN = np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # flange z do
 UP = np.column_stack([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
 
 
+SMALL = {"resolution": [160, 120], "focal_px": 131.25}  # the default camera at a quarter of the pixels
+
+
 def _world(**tof: object) -> World:
-    return World(
-        parse_scenario(
-            {"stack": {"lean_m": 0.0, "roughness_m": 0.0, "edge_round_m": 0.0}, "tof": {"dropout": 0.0, **tof}}
-        )
-    )
+    tof = {"dropout": 0.0, **SMALL, **tof}
+    return World(parse_scenario({"stack": {"lean_m": 0.0, "roughness_m": 0.0, "edge_round_m": 0.0}, "tof": tof}))
 
 
 def _pose(w: World, R: np.ndarray, p: list[float]) -> None:
@@ -30,7 +30,7 @@ def _pose(w: World, R: np.ndarray, p: list[float]) -> None:
 
 
 def test_format_and_intrinsics() -> None:
-    w = _world()
+    w = _world(resolution=[640, 480], focal_px=525.0)
     _pose(w, DOWN, [0.9, 0.15, 0.9])
     depth, ir, intr, t_ns = render_tof(w, 0, t_s=2.0)
     assert depth.shape == ir.shape == (480, 640) and depth.dtype == ir.dtype == np.uint16
@@ -46,11 +46,12 @@ def test_depth_on_the_flat_top_face(noise_rel: float) -> None:
     T = tof_pose_true(w)
     d = tof_rays(w) @ T[:3, :3].T
     r_true = (w.stack_top_z() - T[2, 3]) / d[..., 2]
-    patch = (slice(200, 280), slice(260, 380))  # image centre: top face of the stack
+    patch = (slice(50, 70), slice(65, 95))  # image centre: top face of the stack
     got = depth[patch].astype(float) / 1000.0
     assert (depth[patch] > 0).all() and (depth[patch] < 65535).all()
     rel = (got - r_true[patch]) / r_true[patch]
-    assert abs(np.median(got - r_true[patch])) < 0.001
+    err = got - r_true[patch]
+    assert abs(err.mean()) < 0.0005 + 4 * noise_rel * r_true[patch].mean() / np.sqrt(err.size)  # unbiased
     if noise_rel == 0.0:
         assert np.abs(got - r_true[patch]).max() <= 0.0005 + 1e-9  # mm rounding only
     else:
@@ -63,9 +64,9 @@ def test_invalid_pixels_no_return_and_saturated() -> None:
     depth, ir, _, _ = render_tof(w, 0)
     # The blade, 10-25 cm in front of the sensor, is in the upper image rows and saturates the sensor.
     sat = depth == INVALID_SATURATED
-    assert sat[:60].mean() > 0.5 and (ir[sat] == 65535).all()
+    assert sat[:15].mean() > 0.5 and (ir[sat] == 65535).all()
     # Nothing at all in the lower half (the press board is outside the field of view).
-    assert (depth[300:] == INVALID_NO_RETURN).all() and (ir[300:] == 0).all()
+    assert (depth[75:] == INVALID_NO_RETURN).all() and (ir[75:] == 0).all()
     assert (depth == INVALID_NO_RETURN).mean() > 0.7
 
 
@@ -81,7 +82,7 @@ def test_flying_pixels_on_depth_edges() -> None:
         # Flying pixels float in the air: well behind the top, well in front of the pallet and floor.
         between = valid & (dm > top + 0.1) & (dm < top + 0.8)
         counts.append(int(between.sum()))
-    assert counts[1] > counts[0] + 50  # (side faces seen at a grazing angle are in between too)
+    assert counts[1] > counts[0] + 10  # (side faces seen at a grazing angle are in between too)
 
 
 def test_same_seq_same_frame() -> None:
