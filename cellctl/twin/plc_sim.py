@@ -68,7 +68,7 @@ class PlcSimulator:
         outfeed_busy_s: OUTFEED_READY is low this long after each increment of groups delivered.
         safety_ok: initial SAFETY_OK.
         pallet_present: initial PALLET_PRESENT (no NEW_PALLET pulse for an initial pallet).
-        recipe: initial recipe number.
+        recipe: initial recipe number (0: the cell's default recipe).
         fault_codes: fault codes `outputs()` accepts (None accepts any).
 
     Raises:
@@ -88,7 +88,7 @@ class PlcSimulator:
         outfeed_busy_s: float = 0.5,
         safety_ok: bool = True,
         pallet_present: bool = False,
-        recipe: int = 1,
+        recipe: int = 0,
         fault_codes: Collection[int] | None = None,
     ) -> None:
         for name, value in (
