@@ -165,3 +165,30 @@ async def test_mbpoll_reads_what_the_driver_wrote_at_the_documented_references()
             assert regs[101] == 21 and regs[102] == 4 and regs[103] == 0b110 and regs[105] == 3 and regs[106] == 12345
         finally:
             await plc.stop()
+
+
+async def test_a_plc_without_the_cell_block_is_named_in_the_fault() -> None:
+    # A PLC programmed with a different map: the input block exists, 100..105 does not (exception 2 on write).
+    import modbus_tk.defines as cst
+    from modbus_tk import modbus_tcp
+
+    port = free_port()
+    server = modbus_tcp.TcpServer(port=port, address="127.0.0.1")
+    slave = server.add_slave(1)
+    slave.add_block("plc", cst.HOLDING_REGISTERS, 0, 4)
+    slave.set_values("plc", 0, [0, 1, 1, 1])
+    server.start()
+    wait_listening(port)
+    plc = ModbusCellPlc("127.0.0.1", port, **OPTS)
+    try:
+        await plc.start()
+        deadline = time.monotonic() + 3.0
+        while plc.stats().cycles == 0:
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.01)
+        refused = r"PLC refused the write of registers 100\.\.105 \(Modbus exception 2\)"
+        with pytest.raises(PlcRegisterInvalid, match=refused):
+            plc.inputs()
+    finally:
+        await plc.stop()
+        server.stop()
