@@ -104,7 +104,7 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], cell: int) -
     """Zero-mean unit-ish noise with features about `cell` texels across."""
     small = rng.standard_normal((max(2, shape[0] // cell + 2), max(2, shape[1] // cell + 2))).astype(np.float32)
     big = cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
-    return big / max(float(big.std()), 1e-6)
+    return np.asarray(big / max(float(big.std()), 1e-6), dtype=np.float32)
 
 
 def make_face_texture(
@@ -119,9 +119,9 @@ def make_face_texture(
     shape = (nt, ns)
     if kind == "plain":
         return (0.72 + 0.015 * _smooth_noise(rng, shape, 60)).astype(np.float32)
-    base = 0.58 + 0.03 * _smooth_noise(rng, shape, 40)
+    base: NDArray[np.float32] = (0.58 + 0.03 * _smooth_noise(rng, shape, 40)).astype(np.float32)
     fibre = rng.standard_normal(shape).astype(np.float32)
-    fibre = cv2.GaussianBlur(fibre, (0, 0), sigmaX=4.0, sigmaY=0.6)  # streaks along s
+    fibre = np.asarray(cv2.GaussianBlur(fibre, (0, 0), sigmaX=4.0, sigmaY=0.6), dtype=np.float32)  # streaks along s
     base += 0.05 * fibre / max(float(fibre.std()), 1e-6)
     s = np.arange(ns) * _TEXEL_M
     t = np.arange(nt) * _TEXEL_M
@@ -167,6 +167,10 @@ def _fill(img: NDArray[np.float32], s: float, t: float, w: float, h: float, val:
         img[j0:j1, i0:i1] = val
 
 
+def _v3(v: FloatArray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
 class _CamCache:
     def __init__(self) -> None:
         self.lock = threading.Lock()
@@ -203,8 +207,8 @@ class CameraRig:
             self.models.append(
                 CameraModel(
                     cam_id=i,
-                    centre_m=tuple(float(v) for v in C),
-                    R_world_cam=tuple(tuple(float(v) for v in row) for row in R),
+                    centre_m=_v3(C),
+                    R_world_cam=(_v3(R[0]), _v3(R[1]), _v3(R[2])),
                     f_px=f,
                     cx_px=(W - 1) / 2 + float(rng.normal(0, 4.0)),
                     cy_px=(H - 1) / 2 + float(rng.normal(0, 4.0)),
@@ -492,7 +496,8 @@ class CameraRig:
         map_y = cv2.resize(dy, size, interpolation=cv2.INTER_LINEAR)
         cv2.add(map_x, self._grid_x, dst=map_x)
         cv2.add(map_y, self._grid_y, dst=map_y)
-        return cv2.remap(base, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out = cv2.remap(base, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return np.asarray(out, dtype=np.uint8)
 
     def flicker_gain(self, cam_id: int | str, seq: int) -> float:
         """Ambient light gain of frame `seq` (1 +- flicker)."""
@@ -514,7 +519,9 @@ class CameraRig:
         base, depth = self._static(i)
         R_f = self.frame_rotation(i, seq, s.picked)
         warped = self._warp(i, base, R_f)
-        img = cv2.multiply(warped, self.flicker_gain(i, seq), dtype=cv2.CV_32F)
+        img: NDArray[np.float32] = np.asarray(
+            cv2.multiply(warped, self.flicker_gain(i, seq), dtype=cv2.CV_32F), dtype=np.float32
+        )
         self._draw_tool(i, img, depth, R_f, s, self.flicker_gain(i, seq))
         self._draw_spots(i, img, seq, s)
         self._draw_cues(i, img, seq, s)
@@ -523,7 +530,7 @@ class CameraRig:
             off = int(rng.integers(0, _NOISE_BANK))
             cv2.add(img, self._noise()[off : off + img.size].reshape(img.shape), dst=img)
         cv2.max(img, 0.0, dst=img)
-        out = cv2.convertScaleAbs(img)
+        out = np.asarray(cv2.convertScaleAbs(img), dtype=np.uint8)
         return out, round(t_s * 1e9)
 
     def _draw_tool(

@@ -134,6 +134,10 @@ class GroupTruth:
         }
 
 
+def _v3(v: FloatArray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
 def _rz(a: float) -> FloatArray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -478,17 +482,16 @@ class World:
         inside = self.from_stack(
             np.array([[du + self.gap_depth_m / 2, dv + self.gap_offset_m + self.gap_width_m / 2, z0 + gh / 2]])
         )[0]
-        normals = (tuple(-R[:, 0]), tuple(-R[:, 1]), (0.0, 0.0, 1.0))
         return GroupTruth(
             index=index,
-            corner_m=tuple(float(v) for v in corner),
-            normals=tuple(tuple(float(v) for v in n) for n in normals),
-            gap_centre_m=tuple(float(v) for v in mouth),
-            gap_centre_inside_m=tuple(float(v) for v in inside),
+            corner_m=_v3(corner),
+            normals=(_v3(-R[:, 0]), _v3(-R[:, 1]), (0.0, 0.0, 1.0)),
+            gap_centre_m=_v3(mouth),
+            gap_centre_inside_m=_v3(inside),
             gap_height_m=gh,
             gap_width_m=self.gap_width_m,
             gap_depth_m=self.gap_depth_m,
-            insertion_dir=tuple(float(v) for v in R[:, 0]),
+            insertion_dir=_v3(R[:, 0]),
             lean_m=(float(du), float(dv)),
             top_z_m=float(self.pallet_top_z_m + (index + 1) * h),
         )  # type: ignore[arg-type]
@@ -675,6 +678,7 @@ class World:
         with self._lock:
             box_lo, box_hi, box_grp = self._box_lo, self._box_hi, self._box_group
             grp_lo, grp_hi = self._grp_lo, self._grp_hi
+            n_levels = self._n_levels
             s = self.snapshot() if state is None else state
         R, c = self.R_world_stack, self.origin_stack
         o_s = mul3(o - c, R)
@@ -729,7 +733,7 @@ class World:
         idx = np.nonzero(ms)[0]
         if idx.size:
             dist_s, n_loc, surf, grp, st = self._stack_surface(
-                o_s[idx], d_s[idx], t_stack[idx], b_stack[idx], n_stack[idx], box_grp, surface_detail
+                o_s[idx], d_s[idx], t_stack[idx], b_stack[idx], n_stack[idx], box_grp, surface_detail, n_levels
             )
             dist[idx] = dist_s
             normals[idx] = mul3(n_loc, R.T)
@@ -768,6 +772,7 @@ class World:
         n_loc: FloatArray,
         box_grp: NDArray[np.int16],
         detail: bool,
+        n_levels: int,
     ) -> tuple[FloatArray, FloatArray, NDArray[np.int8], NDArray[np.int16], FloatArray]:
         """Classify stack hits, apply bumps and rounded edges; returns distance, normal, surface, group, (s, t)."""
         p = o_s + d_s * t[:, None]
@@ -787,7 +792,7 @@ class World:
         side = (nv < -0.5) & (np.abs(v_rel) < 1e-8)
         top = nw > 0.5
         # The top of group g is the floor of group g+1's slot where that slot is.
-        top_g = self._n_levels - 1
+        top_g = n_levels - 1
         above = np.minimum(g + 1, self.n_groups)
         in_next_slot = (
             top
