@@ -161,7 +161,7 @@ def run_check(name: str, inputs: Any, outcome: Any, frames: Mapping[tuple[str, i
     resolved = resolve(inputs, frames)
     try:
         recomputed = plain(check.fn(resolved))
-    except (ImportError, AttributeError) as e:
+    except ImportError as e:
         raise Skip(f"{name}: math not available ({e})") from e
     except Exception as e:  # a re-run that raises is compared like any outcome (see `error_outcome`)
         recomputed = error_outcome(e)

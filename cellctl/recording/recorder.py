@@ -754,8 +754,8 @@ class Recorder:
         max_file_s: rotate when the segment is older than this.
         disk_budget_bytes: delete the oldest segments while the directory's recordings exceed this.
         flush_period_s: close chunks, flush and fsync both files this often (the crash-loss window).
-        queue_size: bounded queue length between caller and writer thread; a full queue drops (counted per
-            topic). With `backend="process"` the bound is `ring_bytes` instead.
+        queue_size: bounded queue length of the thread backend; a full queue drops (counted per topic). The
+            process backend is bounded by `ring_bytes` instead.
         metadata: resolved config and anything else worth keeping; written as MCAP metadata `cellctl` in every
             file (strings as they are, other values as JSON), beside `versions`.
         prefix: file name prefix.
@@ -763,9 +763,11 @@ class Recorder:
             smaller on noisy images for ~0.3 core; can drop frames when the CPU is contended) or "lz4" (no gain on
             noisy images). The events file is always zstd.
         chunk_size_bytes: MCAP chunk size of the frames file (4 MiB: ~3 frames, notes 1.3).
-        backend: "thread" (a writer thread in this process) or "process" (a writer process fed through shared
-            memory: it shares no GIL with the control loop; if this process is killed, the writer still finishes
-            the files).
+        backend: "process" (default: a writer process fed through shared memory; it shares no GIL with the
+            control loop, and if this process is killed the writer still finishes the files; in bench/recorder.py
+            on a loaded 2-core VM it added 16 ms p99 tick lateness and dropped nothing, against 61 ms and 208
+            drops for the thread) or "thread" (a bounded queue and a writer thread in this process: cheapest
+            hand-over, no extra process).
         ring_bytes: shared-memory ring of the process backend (256 MiB: ~5 s of 3 cameras + ToF).
 
     Raises:
@@ -786,7 +788,7 @@ class Recorder:
         prefix: str = "cell",
         frames_compression: str = "none",
         chunk_size_bytes: int = 4 * 1024 * 1024,
-        backend: str = "thread",
+        backend: str = "process",
         ring_bytes: int = 256 * 1024 * 1024,
     ) -> None:
         if frames_compression not in _COMPRESSION:

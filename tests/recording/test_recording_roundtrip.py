@@ -163,7 +163,7 @@ def test_disk_budget_deletes_oldest_whole_segments(tmp_path: Path) -> None:
 
 
 def test_full_queue_drops_are_counted_per_topic_and_never_block(tmp_path: Path) -> None:
-    rec = Recorder(tmp_path, queue_size=3)
+    rec = Recorder(tmp_path, queue_size=3, backend="thread")
     gate = threading.Event()
     core = rec._backend.core  # type: ignore[union-attr]
     original = core._write_item
@@ -187,7 +187,7 @@ def test_full_queue_drops_are_counted_per_topic_and_never_block(tmp_path: Path) 
 
 
 def test_writer_failure_is_reported_not_raised(tmp_path: Path) -> None:
-    rec = Recorder(tmp_path, flush_period_s=0.05)
+    rec = Recorder(tmp_path, flush_period_s=0.05, backend="thread")
 
     def broken(item: tuple) -> None:
         raise OSError(28, "No space left on device")
