@@ -41,7 +41,8 @@ class Devices:
             if closer is None:
                 continue
             try:
-                await asyncio.wait_for(closer(), timeout=5.0)
+                async with asyncio.timeout(5.0):
+                    await closer()
             except Exception as exc:
                 log.warning("close failed", device=name, error=repr(exc))
         for cam in self.cameras.values():

@@ -56,6 +56,12 @@ MOTION_STATES = frozenset(
 RETRY_BUDGET = 2  # re-runs of a state after a RETRY fault before it counts as a stop
 
 
+async def _bounded(coro: Any, timeout_s: float) -> Any:
+    """Await with a time limit (TimeoutError past it)."""
+    async with asyncio.timeout(timeout_s):
+        return await coro
+
+
 class _Guards:
     """The state table's guards, answered from the latest PLC sample and the cell's memory."""
 
@@ -149,7 +155,8 @@ class Daemon:
                     next_t = time.monotonic()
                     delay = 0.0
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._stop.wait(), timeout=max(delay, 0.0))
+                    async with asyncio.timeout(max(delay, 0.0)):
+                        await self._stop.wait()
         finally:
             await self._shutdown()
 
@@ -181,7 +188,7 @@ class Daemon:
         self.log.info("shutting down", state=self.state.label)
         await self._cancel_handler()
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.devices.robot.stop(), timeout=2.0)
+            await _bounded(self.devices.robot.stop(), 2.0)
         if self._unsubscribe is not None:
             self._unsubscribe()
         with contextlib.suppress(Exception):
@@ -260,7 +267,7 @@ class Daemon:
         # The stop goes out first; everything else can wait for it.
         if self.state in MOTION_STATES:
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(self.devices.robot.stop(), timeout=1.0)
+                await _bounded(self.devices.robot.stop(), 1.0)
         await self._cancel_handler()
         await self._enter_fault(fault, self.state, trigger="halt")
 
@@ -274,7 +281,9 @@ class Daemon:
 
         async def run() -> str:
             try:
-                return await asyncio.wait_for(handler.run(self.ctx), timeout=handler.timeout_s)
+                # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancel that races completion.
+                async with asyncio.timeout(handler.timeout_s):
+                    return await handler.run(self.ctx)
             except TimeoutError:
                 raise StateTimeout(f"{state.label} took longer than {handler.timeout_s} s", state=state.label) from None
 
@@ -343,9 +352,9 @@ class Daemon:
                 return
         await self._cancel_handler()
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.devices.robot.stop(), timeout=2.0)
+            await _bounded(self.devices.robot.stop(), 2.0)
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.devices.laser.off(), timeout=1.0)
+            await _bounded(self.devices.laser.off(), 1.0)
         await self._enter_fault(fault, state)
 
     async def _enter_fault(self, fault: CellFault, state: State, trigger: str = "fault") -> None:

@@ -169,6 +169,8 @@ class PtuSettings(Section):
     mount_rpy_rad: Vec3 = (0.0, 0.0, 0.0)
     pan_limits_rad: tuple[float, float] = (-2.7, 2.7)
     tilt_limits_rad: tuple[float, float] = (-1.3, 0.5)
+    tilt_axis_height_m: Annotated[float, Field(ge=0, le=0.5)] = 0.06
+    grid_offset_m: Vec3 = (0.03, 0.0, -0.025)  # grid pointer exit point in the head frame
 
     @model_validator(mode="after")
     def _limits(self) -> PtuSettings:

@@ -153,6 +153,10 @@ def build_report(
             "non_motion_mean": round(float(np.mean(non_motion)), 3) if non_motion else None,
         },
         "faults": dict(Counter(str(f["code"]) for f in faults)),
+        # Nothing lost, nothing counted twice: the cell's count of delivered groups against the twin's.
+        "cell_delivered": max((d.outcome.get("groups_delivered", 0) for d in decisions if d.name == "placed"),
+                              default=0),
+        "twin_picked": int(truth.get("picked", 0)),
     }
     return {
         "scenario": scenario.scenario.name,

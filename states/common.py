@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from cellctl.context import CellContext
 from cellctl.csm.kinematics import dh_for, forward
-from cellctl.faults import CameraTimeout, CuesNotVisible
+from cellctl.faults import CuesNotVisible
 
 FloatArray = NDArray[np.float64]
 
@@ -155,11 +155,3 @@ def distance_to_samples(ctx: CellContext, xyz: FloatArray) -> float:
     if not pts:
         return float("inf")
     return float(np.min(np.linalg.norm(np.vstack(pts) - np.asarray(xyz, dtype=float), axis=1)))
-
-
-async def with_timeout(coro: Any, timeout_s: float, what: str) -> Any:
-    """Await with a limit; a timeout becomes a CameraTimeout naming `what` (used for device waits)."""
-    try:
-        return await asyncio.wait_for(coro, timeout_s)
-    except TimeoutError:
-        raise CameraTimeout(f"{what} did not finish within {timeout_s} s") from None

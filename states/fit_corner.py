@@ -24,6 +24,7 @@ def fit(ctx: CellContext) -> None:
         max_rms_m=v.max_plane_rms_m,
     )
     ctx.vision_s += time.monotonic() - t0
+    ctx.scratch["corner_group"] = ctx.group_index
 
 
 class FitCorner(StateHandler):

@@ -11,7 +11,6 @@ from typing import Any
 import numpy as np
 
 from cellctl.context import CellContext, StateHandler
-from cellctl.csm.kinematics import transform
 from cellctl.faults import LaserFailed
 from cellctl.fsm import State
 from states.common import capture_with_output
@@ -19,78 +18,95 @@ from states.common import capture_with_output
 
 @dataclass
 class ScanResult:
-    """What one scan found: per shot the spots of each camera (pixels), and the located, matched spots."""
+    """One scan: per shot the PTU angles, aim point and the spots of each camera (px); the located spots."""
 
     shots: list[dict[str, np.ndarray]] = field(default_factory=list)
     ptu_rad: list[tuple[float, float]] = field(default_factory=list)
+    aims_m: list[tuple[float, float, float]] = field(default_factory=list)
     points_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    observations: list[dict[str, Any]] = field(default_factory=list)
+    origins_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    located_per_shot: list[int] = field(default_factory=list)
 
 
-def ptu_mount(ctx: CellContext) -> np.ndarray:
-    """T_base_ptu of the pan/tilt head (nominal, from the config)."""
-    return transform(ctx.settings.ptu.mount_position_m, ctx.settings.ptu.mount_rpy_rad)
+def ptu_mount(ctx: CellContext) -> Any:
+    """The pan/tilt unit's nominal geometry from the config."""
+    from cellctl.vision.scan import PtuMount
+
+    p = ctx.settings.ptu
+    return PtuMount(
+        position_m=p.mount_position_m,
+        yaw_rad=p.mount_rpy_rad[2],
+        tilt_axis_height_m=p.tilt_axis_height_m,
+        grid_offset_m=p.grid_offset_m,
+        pan_limits_rad=p.pan_limits_rad,
+        tilt_limits_rad=p.tilt_limits_rad,
+    )
 
 
 def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
-    """Match the scan's spots across cameras and locate them with the current CSM model (pure compute)."""
+    """Match each shot's spots across cameras (CSM models + the shot's beam geometry) and locate them."""
     from cellctl.vision.matching import match_spots
+    from cellctl.vision.scan import beam_origin, grid_beams
 
+    mount = ptu_mount(ctx)
+    las = ctx.settings.laser
     t0 = time.monotonic()
     pts: list[np.ndarray] = []
-    obs: list[dict[str, Any]] = []
-    for shot in scan.shots:
-        m = match_spots(shot, ctx.csm)
-        pts.extend(m.points_m)
-        obs.extend(m.observations)
-    scan.points_m = np.asarray(pts, dtype=float).reshape(-1, 3)
-    scan.observations = obs
+    origins: list[np.ndarray] = []
+    scan.located_per_shot = []
+    for shot, (pan, tilt), aim in zip(scan.shots, scan.ptu_rad, scan.aims_m, strict=True):
+        beams = grid_beams(pan, tilt, mount, grid=las.grid, pitch_deg=las.pitch_deg)
+        m = match_spots(shot, ctx.csm, region_centre_m=np.asarray(aim), beams=beams)
+        scan.located_per_shot.append(len(m))
+        if len(m):
+            pts.append(m.xyz)
+            origins.append(np.repeat(beam_origin(pan, tilt, mount)[None], len(m), axis=0))
+    scan.points_m = np.vstack(pts) if pts else np.zeros((0, 3))
+    scan.origins_m = np.vstack(origins) if origins else np.zeros((0, 3))
     ctx.vision_s += time.monotonic() - t0
     return scan
 
 
 class LaserScan(StateHandler):
-    """Scan positions from the expected corner and gap; a rescan shifts them (`ctx.scan_shift`)."""
+    """Scan positions from the expected corner and gap; each rescan shifts them (`ctx.scan_shift`)."""
 
     state = State.LASER_SCAN
-    timeout_s = 60.0
+    timeout_s = 90.0
 
     async def run(self, ctx: CellContext) -> str:
-        from cellctl.vision.scan import plan_scan
-
         from cellctl.vision.laser import detect_spots
+        from cellctl.vision.scan import plan_scan, rescan_plan
 
         s = ctx.settings
         est = ctx.survey
-        plan = plan_scan(
-            corner_m=np.asarray(est.corner_m, dtype=float),
-            yaw_rad=est.yaw_rad,
-            recipe=ctx.recipe,
-            T_base_ptu=ptu_mount(ctx),
-            shift=ctx.scan_shift,
-        )
+        corner = np.asarray(est.corner_m, dtype=float)
+        if ctx.corner is not None and ctx.scratch.get("corner_group") == ctx.group_index:
+            corner = np.asarray(ctx.corner.point, dtype=float)  # a rescan aims at the corner found so far
+        mount = ptu_mount(ctx)
+        plan = plan_scan(corner, est.yaw_rad, ctx.recipe, mount, pitch_deg=s.laser.pitch_deg)
+        for _ in range(ctx.scan_shift):
+            plan = rescan_plan(plan, pitch_deg=s.laser.pitch_deg)
         scan = ScanResult()
         ptu = ctx.devices.ptu
-        for pan, tilt in plan:
+        for shot in plan.shots:
             t0 = time.monotonic()
-            await ptu.move_to(pan, tilt, timeout_s=s.ptu.move_timeout_s)
+            await ptu.move_to(shot.pan_rad, shot.tilt_rad, timeout_s=s.ptu.move_timeout_s)
             ctx.motion_s += time.monotonic() - t0
             on, off = await capture_with_output(ctx, s.robot.io.grid_laser_do)
             t1 = time.monotonic()
-            shot = {cam: detect_spots(on[cam].image, off[cam].image) for cam in on}
+            spots = {cam: detect_spots(on[cam].image, off[cam].image) for cam in on}
             ctx.vision_s += time.monotonic() - t1
-            scan.shots.append(shot)
-            scan.ptu_rad.append((pan, tilt))
-        if sum(len(v) for shot in scan.shots for v in shot.values()) == 0:
+            scan.shots.append(spots)
+            scan.ptu_rad.append((shot.pan_rad, shot.tilt_rad))
+            scan.aims_m.append(tuple(shot.aim_m))
+        seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}
+        if sum(seen.values()) == 0:
             raise LaserFailed("the grid laser was on but no camera saw a spot", shots=len(plan))
         ctx.scan = locate_scan(ctx, scan)
         ctx.decision(
             "laser_scan",
             {"ptu_deg": [[round(math.degrees(a), 3) for a in p] for p in scan.ptu_rad], "shift": ctx.scan_shift},
-            {
-                "spots_per_camera": {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras},
-                "located": len(ctx.scan.points_m),
-            },
+            {"spots_per_camera": seen, "located": len(ctx.scan.points_m)},
         )
         if ctx.recorder is not None and len(ctx.scan.points_m):
             ctx.recorder.points("/vision/spots", ctx.scan.points_m)

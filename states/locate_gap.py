@@ -10,7 +10,6 @@ import numpy as np
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import GapNotVerified
 from cellctl.fsm import State
-from states.laser_scan import ptu_mount
 
 
 def locate(ctx: CellContext) -> None:
@@ -22,7 +21,7 @@ def locate(ctx: CellContext) -> None:
         ctx.scan.points_m,
         ctx.corner,
         ctx.recipe,
-        beam_origins=ptu_mount(ctx)[:3, 3],
+        beam_origins=ctx.scan.origins_m,
         finger_thickness_m=ctx.settings.tool.finger_thickness_m,
         min_clearance_m=ctx.settings.vision.min_clearance_m,
     )

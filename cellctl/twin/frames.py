@@ -24,6 +24,9 @@ strictly in turn; headers longer than 1 MiB are refused. Requests:
   Extra fields a renderer supplies (`meta`) are added to the header without overwriting these.
 - `{"op": "truth"}` -> `{"ok": true, "op": "truth", "truth": {...}}`: the twin's ground truth, for the sim
   report only (the daemon never asks for it). Answers an error if the server has no truth source.
+- `{"op": "control", "action": "start" | "cycle_stop" | "reset" | "halt" | "release_halt" | "open_safety" |
+  "close_safety" | "status"}` -> `{"ok": true, ...}`: the simulated operator panel (sim only: `cellctl sim`
+  and tests press buttons with it; the daemon never does).
 - Anything wrong -> `{"ok": false, "error": "<reason>", "id": ..., "payload_bytes": 0}` and the connection
   stays usable (a header that is not valid JSON, or too long, closes it after the error reply).
 
@@ -116,6 +119,7 @@ class FrameServer:
         speed: twin time scale; exposure waits are divided by it.
         exposure_s: exposure and read-out per capture, cell seconds.
         truth: callable returning the ground truth as JSON-able data, or None.
+        control: sim-only operator channel: `control(request) -> reply fields` for `{"op": "control", ...}`.
         clock_ns: wall clock for t_acq_ns (epoch ns).
 
     Raises:
@@ -132,6 +136,7 @@ class FrameServer:
         exposure_s: float = 0.01,
         truth: Callable[[], Any] | None = None,
         clock_ns: Callable[[], int] = time.time_ns,
+        control: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
     ) -> None:
         if not renderers:
             raise ValueError("a frame server needs at least one renderer")
@@ -144,6 +149,7 @@ class FrameServer:
         self.speed = float(speed)
         self.exposure_s = float(exposure_s)
         self._truth = truth
+        self._control = control
         self._clock_ns = clock_ns
         self._seq = dict.fromkeys(self._renderers, 0)
         self._device_locks = {d: threading.Lock() for d in self._renderers}
@@ -308,6 +314,14 @@ class FrameServer:
                 return encode_message({"ok": True, **base, "truth": self._truth()})
             except Exception as exc:
                 return encode_message({"ok": False, **base, "error": f"truth failed: {exc!r}"})
+        if op == "control":
+            # Sim only: the operator's panel and status (cellctl sim, tests); the daemon never asks.
+            if self._control is None:
+                return encode_message({"ok": False, **base, "error": "no control on this server"})
+            try:
+                return encode_message({"ok": True, **base, **self._control(request)})
+            except (KeyError, ValueError) as exc:
+                return encode_message({"ok": False, **base, "error": f"control: {exc}"})
         if op == "capture":
             device = request.get("device")
             if not isinstance(device, str) or device not in self._renderers:

@@ -1,0 +1,100 @@
+"""End to end: `cellctl sim` runs the twin and the production daemon as separate processes on loopback.
+
+Every device goes over its real protocol (ur_rtde against the UR emulator, pymodbus against the PLC simulator,
+pyserial on the PTU's pty, the frame server for the cameras), so these tests exercise the product as shipped.
+The twin runs fast (`speed`), the daemon in wall time.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from cellctl.faults import fault_by_code
+from cellctl.fsm import State
+from cellctl.sim import run_pallet
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
+SPEED = 4.0
+
+pytestmark = pytest.mark.e2e
+
+
+def picked_layers(report: dict[str, Any]) -> int:
+    return sum(1 for lay in report["layers"] if lay["outcome"] == "picked")
+
+
+def test_default_pallet_every_group_without_contact(tmp_path: Path) -> None:
+    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED)
+    s = report["summary"]
+    assert s["contacts"] == 0
+    assert s["picked"] == s["groups"] == 8, json.dumps(report["layers"], indent=1)
+    for lay in report["layers"]:
+        assert lay["clearance_mm"] is not None and lay["clearance_mm"] > 0
+        assert lay["gap_error_mm"] is not None and lay["gap_error_mm"] < 5.0
+    assert (tmp_path / "report.json").exists()
+    assert report["mcap"], "the daemon recorded nothing"
+
+
+def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path) -> None:
+    pressed: dict[str, int] = {}
+
+    def operator(status: dict[str, Any], control: Any) -> None:
+        # Press CYCLE STOP while the cell is inserting into the second group.
+        if not pressed and status["groups_delivered"] == 1 and status["state_code"] == State.INSERT:
+            control.panel("cycle_stop")
+            pressed["at"] = status["groups_delivered"]
+
+    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, on_status=operator, layers=8,
+                        timeout_s=400)
+    assert pressed, "the test never saw the second insertion"
+    assert picked_layers(report) == 2  # the group in hand was finished, no further one started
+    assert report["summary"]["contacts"] == 0
+    assert any(e["event"] == "done" for e in report["operator"])
+
+
+def test_halt_mid_insert_stops_the_robot_then_resumes(tmp_path: Path) -> None:
+    seen: dict[str, Any] = {}
+
+    def operator(status: dict[str, Any], control: Any) -> None:
+        if "halted" not in seen and status["state_code"] == State.INSERT:
+            control.panel("halt")
+            seen["halted"] = status["groups_delivered"]
+        elif "halted" in seen and "released" not in seen and status["state_code"] == State.FAULT:
+            seen["fault_code"] = status["fault_code"]
+            control.panel("release_halt")
+            seen["released"] = True
+
+    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED,
+                        on_status=operator, layers=2, timeout_s=300)
+    assert seen.get("fault_code") == 4, seen  # PlcHalt
+    assert picked_layers(report) == 2
+    assert report["summary"]["contacts"] == 0
+
+
+# kind -> the fault codes the cell may report first for it (a power loss takes the PLC link and the robot)
+FAULT_CODES = {
+    "plc_drop": {1, 2},
+    "rtde_drop": {10, 12},
+    "protective_stop": {11},
+    "camera_timeout": {30},
+    "laser_fail": {42},
+    "ptu_timeout": {40},
+    "tof_fail": {32},
+    "power_loss": {1, 2, 10, 13, 17},
+}
+
+
+@pytest.mark.parametrize("kind", sorted(FAULT_CODES))
+def test_fault_scenario_reports_the_code_and_resumes_after_reset(tmp_path: Path, kind: str) -> None:
+    report = run_pallet(SCENARIOS / f"{kind}.toml", tmp_path, speed=SPEED, timeout_s=400)
+    codes = {int(c) for c in report["summary"]["faults"]}
+    assert codes & FAULT_CODES[kind], (kind, codes, [fault_by_code(c).__name__ for c in codes])
+    assert any(e["event"] == "reset" for e in report["operator"]), report["operator"]
+    # Resumed after the reset: every group delivered exactly once (the twin's count and the cell's agree).
+    assert picked_layers(report) == report["summary"]["groups"], json.dumps(report["layers"], indent=1)
+    assert report["summary"]["cell_delivered"] == report["summary"]["twin_picked"] == report["summary"]["groups"]
+    assert report["summary"]["contacts"] == 0
