@@ -221,8 +221,8 @@ def _csm_locate(inputs: dict[str, Any]) -> Any:
     if kw.get("sample_weights") is not None:
         kw["sample_weights"] = {c: _arr(w) for c, w in kw["sample_weights"].items()}
     solver = CsmSolver(samples, **kw)
-    target = {cam: (float(v[0]), float(v[1])) for cam, v in inputs["target"].items()}
-    return {"xyz": np.asarray(solver.locate(target), dtype=float).ravel()}
+    target = {str(cam): np.asarray(v, dtype=np.float64).reshape(2) for cam, v in inputs["target"].items()}
+    return {"xyz": np.asarray(solver.locate(target), dtype=np.float64).ravel()}
 
 
 def _array_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -263,7 +263,8 @@ def _locate_gap(inputs: dict[str, Any]) -> Any:
     from cellctl.vision.stack import Recipe, locate_gap
 
     names = {f.name for f in dataclasses.fields(Recipe)}  # a settings recipe may carry more fields
-    recipe = Recipe(**{k: tuple(v) if isinstance(v, list) else v for k, v in inputs["recipe"].items() if k in names})
+    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in inputs["recipe"].items()}
+    recipe = Recipe(**{k: v for k, v in fields.items() if k in names})
     gap = locate_gap(
         _arr(inputs["points"], 3), corner_from(inputs["corner"]), recipe, **_array_params(inputs.get("params"))
     )

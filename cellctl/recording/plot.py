@@ -140,7 +140,7 @@ def plot_groups(tl: Timeline, frames_paths: list[Path | None], out_dir: Path) ->
             if d.name not in SPOT_DECISIONS or not isinstance(d.inputs, dict) or not isinstance(d.outcome, dict):
                 continue
             on = d.inputs.get("on")
-            if not checks.is_ref(on):
+            if not checks.is_ref(on) or on is None:
                 continue
             xy = d.outcome.get("xy")
             pts = [] if xy is None else ([xy] if xy and not isinstance(xy[0], list) else list(xy))

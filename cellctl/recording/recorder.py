@@ -1297,7 +1297,7 @@ def _b_tf(t: int, items: list[tuple[str, str, np.ndarray]]) -> Any:
     return m
 
 
-def _rot_from_to(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+def _rot_from_to(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> np.ndarray:
     """Rotation matrix taking unit vector a onto unit vector b (Rodrigues; 180 deg handled)."""
     u = np.asarray(a, float) / np.linalg.norm(a)
     v = np.asarray(b, float) / np.linalg.norm(b)
@@ -1313,12 +1313,17 @@ def _rot_from_to(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
     return np.eye(3) + K + K @ K / (1 + c)
 
 
-def _pose(p: Sequence[float], R: np.ndarray | None = None) -> Pose:
+def _pose(p: Sequence[float] | np.ndarray, R: np.ndarray | None = None) -> Pose:
     q = _quat(np.eye(3) if R is None else R)
     return Pose(position=Vector3(x=p[0], y=p[1], z=p[2]), orientation=q)
 
 
-def _arrow(p: Sequence[float], d: Sequence[float], length: float, color: Color) -> ArrowPrimitive:
+def _arrow(
+    p: Sequence[float] | np.ndarray,
+    d: Sequence[float] | np.ndarray,
+    length: float,
+    color: Color,
+) -> ArrowPrimitive:
     return ArrowPrimitive(
         pose=_pose(p, _rot_from_to([1, 0, 0], d)),
         shaft_length=length * 0.8,
@@ -1341,9 +1346,9 @@ def _entity(t: int, eid: str, frame_id: str = tp.ROOT_FRAME, *, frame_locked: bo
 def _b_scene(t: int, spec: dict[str, Any]) -> Any:
     m = tp.SceneUpdate()
     for eid in spec["deletions"]:
-        d = SceneEntityDeletion(type=SceneEntityDeletion.Type.MATCHING_ID, id=eid)
-        d.timestamp.FromNanoseconds(t)
-        m.deletions.append(d)
+        dele = SceneEntityDeletion(type=SceneEntityDeletion.Type.MATCHING_ID, id=eid)
+        dele.timestamp.FromNanoseconds(t)
+        m.deletions.append(dele)
     for name, v in spec["planes"].items():
         point, normal = v[0], v[1]
         w, h = (v[2][0], v[2][1]) if len(v) > 2 else (0.6, 0.6)
@@ -1416,7 +1421,7 @@ def _b_scene(t: int, spec: dict[str, Any]) -> Any:
 
 
 def _b_log(t: int, level: int, msg: str, name: str, file: str, line: int) -> Any:
-    return _ts(tp.Log(level=level, message=msg, name=name, file=file, line=line), t)
+    return _ts(tp.Log(level=level, message=msg, name=name, file=file, line=line), t)  # type: ignore[arg-type]
 
 
 def _bits(v: int, n: int) -> list[bool]:

@@ -157,10 +157,16 @@ def image_of(msg: Any) -> np.ndarray:
     Raises:
         ValueError: another encoding, or a data size that does not match.
     """
-    dtype = {"mono8": np.uint8, "8UC1": np.uint8, "mono16": np.dtype("<u2"), "16UC1": np.dtype("<u2")}.get(msg.encoding)
+    dtypes: dict[str, np.dtype[Any]] = {
+        "mono8": np.dtype(np.uint8),
+        "8UC1": np.dtype(np.uint8),
+        "mono16": np.dtype("<u2"),
+        "16UC1": np.dtype("<u2"),
+    }
+    dtype = dtypes.get(msg.encoding)
     if dtype is None:
         raise ValueError(f"unsupported image encoding {msg.encoding!r}")
-    item = np.dtype(dtype).itemsize
+    item = dtype.itemsize
     step = msg.step or msg.width * item
     buf = np.frombuffer(msg.data, dtype=np.uint8)
     if buf.size < step * msg.height:
