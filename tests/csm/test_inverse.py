@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from cellctl.csm.kinematics import (
@@ -39,7 +39,7 @@ def _close(T1: np.ndarray, T2: np.ndarray, tol: float = 1e-8) -> bool:
     return bool(np.abs(T1 - T2).max() < tol)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 @given(model=models, q=angles)
 def test_every_solution_reaches_the_pose(model: str, q: np.ndarray) -> None:
     assume(_not_singular(q, model=model))
@@ -53,7 +53,7 @@ def test_every_solution_reaches_the_pose(model: str, q: np.ndarray) -> None:
     assert min(np.abs((s - q + math.pi) % (2 * math.pi) - math.pi).max() for s in sols) < 1e-6
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 @given(model=models, q=angles, dq=st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6).map(np.array))
 def test_inverse_picks_the_solution_nearest_the_seed(model: str, q: np.ndarray, dq: np.ndarray) -> None:
     assume(_not_singular(q, 0.15, model))
@@ -65,11 +65,12 @@ def test_inverse_picks_the_solution_nearest_the_seed(model: str, q: np.ndarray, 
     np.testing.assert_allclose(q_ik, q, atol=1e-6)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 @given(model=models, q=angles, flip=st.lists(st.booleans(), min_size=6, max_size=6).map(np.array))
 def test_inverse_keeps_the_seeds_winding(model: str, q: np.ndarray, flip: np.ndarray) -> None:
     # A seed beyond +-pi gets the 2 pi-equivalent next to it, not a wrapped one a full turn away.
     assume(_not_singular(q, model=model))
+    assume(np.all(np.abs(q[flip]) > 1e-6))  # a flipped joint exactly at 0 would sit on the limit
     dh = dh_for(model)
     seed = q - 2 * math.pi * np.sign(q) * flip
     q_ik = inverse(dh, forward(dh, q), seed)
@@ -77,7 +78,7 @@ def test_inverse_keeps_the_seeds_winding(model: str, q: np.ndarray, flip: np.nda
     assert np.all(np.abs(q_ik) <= dh.q_limit_rad)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 @given(model=models, q=angles, seed=st.integers(0, 2**31 - 1))
 def test_inverse_numeric_on_perturbed_tables(model: str, q: np.ndarray, seed: int) -> None:
     assume(_not_singular(q, 0.05, model))

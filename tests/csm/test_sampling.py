@@ -1,0 +1,97 @@
+"""Sampling plan and sample store."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from csm_synth import make_cameras, synth_samples
+
+from cellctl.csm import CsmSolver, SampleStore, plan_samples
+from cellctl.csm.kinematics import dh_for, forward
+from cellctl.csm.positioning import joints_for_juncture, juncture_position
+from cellctl.csm.sampling import cue_positions_nominal
+from cellctl.faults import CsmTooFewSamples
+
+DH = dh_for("ur10e")
+TARGET = np.array([0.62, -0.05, -0.10])
+APPROACH = np.array([1.0, 0.0, 0.0])
+Q_SEED = joints_for_juncture(DH, TARGET, APPROACH, np.array([0.0, -1.9, 1.9, -1.57, -1.57, 0.0]))
+
+
+def test_plan_poses_are_near_the_target_clear_of_the_stack_and_balanced() -> None:
+    plan = plan_samples(DH, TARGET, APPROACH, Q_SEED, n_poses=15, standoff_m=0.02, spread_m=0.05)
+    assert len(plan) == 15
+    for q, p in zip(plan.poses, plan.juncture_m, strict=True):
+        np.testing.assert_allclose(juncture_position(DH, q), p, atol=1e-9)
+        assert p @ APPROACH <= TARGET @ APPROACH - 0.01 + 1e-9  # never into the stack
+        assert np.linalg.norm(p - TARGET) < 0.02 + 0.05 * math.sqrt(2) + 0.01
+        # Close to the insertion posture: tool z within a few degrees of the approach.
+        assert float(forward(DH, q)[:3, 2] @ APPROACH) > math.cos(math.radians(4.0))
+    # Antithetic pairs: the mean pose is the centre pose (the first one in the design).
+    centre = joints_for_juncture(DH, TARGET - 0.02 * APPROACH, APPROACH, Q_SEED)
+    np.testing.assert_allclose(plan.poses.mean(axis=0), centre, atol=1e-9)
+
+
+def test_plan_visibility_filter_and_too_few_poses() -> None:
+    with pytest.raises(CsmTooFewSamples):
+        plan_samples(DH, TARGET, APPROACH, Q_SEED, visible=lambda q: False)
+    with pytest.raises(CsmTooFewSamples):
+        plan_samples(DH, np.array([3.0, 0.0, 0.0]), APPROACH, Q_SEED)
+    with pytest.raises(ValueError):
+        plan_samples(DH, TARGET, APPROACH, Q_SEED, spread_m=-1.0)
+
+
+def test_store_ages_trims_and_persists() -> None:
+    store = SampleStore(half_life_s=10.0, max_age_s=100.0, max_per_camera=50)
+    rng = np.random.default_rng(0)
+    xy = rng.normal(size=(30, 2))
+    xy[0] = np.nan
+    assert store.add("cam0", rng.normal(size=(30, 3)), xy, t_s=0.0) == 29
+    store.add("cam0", rng.normal(size=(30, 3)), rng.normal(size=(30, 2)), t_s=10.0)
+    assert store.count("cam0") == 50  # oldest dropped beyond max_per_camera
+    w = store.weights(now_s=10.0)["cam0"]
+    assert w.min() == pytest.approx(0.5) and w.max() == pytest.approx(1.0)
+    store.add("cam1", rng.normal(size=(5, 3)), rng.normal(size=(5, 2)), t_s=200.0)
+    assert store.count("cam1") == 5
+    restored = SampleStore.from_dict(store.to_dict(), half_life_s=10.0, max_age_s=100.0, max_per_camera=50)
+    for c in store.cameras:
+        np.testing.assert_array_equal(restored.samples()[c][0], store.samples()[c][0])
+    assert store.drop_before(5.0, "cam0") == 20
+    with pytest.raises(ValueError):
+        store.add("cam0", np.zeros((3, 3)), np.zeros((2, 2)), 0.0)
+    with pytest.raises(ValueError):
+        SampleStore.from_dict({"cameras": {"cam0": {"xyz": [[0, 0, 0]], "xy": [], "t_s": [0.0]}}})
+
+
+def test_store_detects_a_bumped_camera_and_keeps_the_others() -> None:
+    cams = make_cameras()
+    centre = np.array([0.5, -0.15, -0.1])
+    store = SampleStore()
+    for c, (xyz, xy) in synth_samples(cams, centre, 40, 0.1, 0.2, seed=1).items():
+        store.add(c, xyz, xy, t_s=0.0)
+    solver = CsmSolver(store.samples(), target_hint=centre)
+    # Bump cam1 by 0.5 degrees about its optical axis's perpendicular.
+    c1 = cams["cam1"]
+    a = math.radians(0.5)
+    Rb = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    c1.R = Rb @ c1.R
+    fresh = synth_samples(cams, centre, 40, 0.1, 0.2, seed=2)
+    moved = {c: store.check_bump(solver, c, xyz, xy, t_s=60.0) for c, (xyz, xy) in fresh.items()}
+    assert moved == {"cam0": False, "cam1": True, "cam2": False}
+    assert store.count("cam1") == 0 and store.count("cam0") == 40
+    for c, (xyz, xy) in fresh.items():
+        store.add(c, xyz, xy, t_s=60.0)
+    solver2 = CsmSolver(store.samples(), target_hint=centre, sample_weights=store.weights(60.0))
+    target = centre + np.array([0.02, 0.03, -0.01])
+    obs = {c: cam.project(target[None, :])[0] for c, cam in cams.items()}
+    assert np.linalg.norm(solver2.locate(obs) - target) < 1e-3
+
+
+def test_add_pose_uses_nominal_cue_positions() -> None:
+    cues = np.array([[0.09, 0.06, 0.04], [-0.09, 0.06, 0.04], [0.0, 0.09, 0.16]])
+    store = SampleStore()
+    px = {"cam0": np.array([[1.0, 2.0], [np.nan, np.nan], [3.0, 4.0]])}
+    assert store.add_pose(DH, Q_SEED, cues, px, t_s=1.0) == 2
+    np.testing.assert_allclose(store.samples()["cam0"][0], cue_positions_nominal(DH, Q_SEED, cues)[[0, 2]])
