@@ -599,18 +599,24 @@ class CameraRig:
             patch[rr[front], cc[front]] = np.float32(val)
             zbuf[rr[front], cc[front]] = t_unit[front]
 
-    def _stamp(self, img: NDArray[np.float32], x: float, y: float, sigma: float, peak: float) -> None:
-        r = math.ceil(3.5 * sigma)
+    def _stamp(self, img: NDArray[np.float32], x: float, y: float, cov: FloatArray, peak: float) -> None:
+        """Add a Gaussian blob with covariance `cov` (px^2) centred at (x, y), sampled at pixel centres."""
+        lam = float(np.linalg.eigvalsh(cov).max())
+        r = math.ceil(3.5 * math.sqrt(lam))
         xi, yi = round(x), round(y)
         xa, xb = max(0, xi - r), min(self.width, xi + r + 1)
         ya, yb = max(0, yi - r), min(self.height, yi + r + 1)
         if xb <= xa or yb <= ya:
             return
-        gx = np.exp(-0.5 * ((np.arange(xa, xb) - x) / sigma) ** 2)
-        gy = np.exp(-0.5 * ((np.arange(ya, yb) - y) / sigma) ** 2)
-        img[ya:yb, xa:xb] += (peak * np.outer(gy, gx)).astype(np.float32)
+        inv = np.linalg.inv(cov)
+        dx = np.arange(xa, xb) - x
+        dy = np.arange(ya, yb) - y
+        q = inv[0, 0] * dx[None, :] ** 2 + 2 * inv[0, 1] * dy[:, None] * dx[None, :] + inv[1, 1] * dy[:, None] ** 2
+        img[ya:yb, xa:xb] += (peak * np.exp(-0.5 * q)).astype(np.float32)
 
     def _draw_spots(self, i: int, img: NDArray[np.float32], seq: int, s: WorldState) -> None:
+        """Laser spots: the beam's footprint on the surface (an ellipse, longer at grazing incidence) projected
+        into the image, blurred by the optics, brightness by incidence angle, albedo and `laser.power`."""
         if not (s.do(0) or s.do(1)) or self.laser.power <= 0:
             return
         w = self.world
@@ -620,16 +626,33 @@ class CameraRig:
         if not fin.any():
             return
         pts = hits.points[fin]
-        px = self.project_true(i, pts, seq, s.picked)
         vis = self.visible(i, pts, seq, s)
-        m = self.models[i]
-        cos_inc = np.abs(np.sum(hits.normals[fin] * d[fin], axis=1))
-        alb = self.albedo(hits.surface[fin], hits.group[fin], hits.face_st[fin], pts)
-        z_cam = (pts - m.C) @ self.R_world_cam_true(i, seq, s.picked)[:, 2]
-        for k in np.nonzero(vis)[0]:
-            sigma = max(1.1, m.f_px * self.laser.beam_radius_m / max(z_cam[k], 0.1))
+        if not vis.any():
+            return
+        n = hits.normals[fin][vis]
+        b = d[fin][vis]
+        p = pts[vis]
+        cos_inc = np.abs(np.sum(n * b, axis=1))
+        # Footprint axes on the surface: along the beam's in-plane direction r / cos(incidence), across it r.
+        e_long = b - np.sum(b * n, axis=1, keepdims=True) * n
+        norm = np.linalg.norm(e_long, axis=1, keepdims=True)
+        fallback = np.cross(n, [0.0, 0.0, 1.0])
+        e_long = np.where(norm > 1e-6, e_long / np.maximum(norm, 1e-12), fallback)
+        e_long /= np.linalg.norm(e_long, axis=1, keepdims=True) + 1e-300
+        e_perp = np.cross(n, e_long)
+        r_b = self.laser.beam_radius_m
+        a_len = r_b / np.maximum(cos_inc, 0.3)
+        pp = np.concatenate([p, p + e_long * a_len[:, None], p + e_perp * r_b])
+        px_all = self.project_true(i, pp, seq, s.picked)
+        K = p.shape[0]
+        c, pa, pb = px_all[:K], px_all[K : 2 * K], px_all[2 * K :]
+        alb = self.albedo(hits.surface[fin][vis], hits.group[fin][vis], hits.face_st[fin][vis], p)
+        psf2 = 1.0  # optics and pixel blur, px^2
+        for k in range(K):
+            A, B = pa[k] - c[k], pb[k] - c[k]
+            cov = np.outer(A, A) + np.outer(B, B) + psf2 * np.eye(2)
             peak = 255.0 * 1.6 * self.laser.power * (0.25 + 0.75 * cos_inc[k]) * (0.4 + 0.6 * alb[k] / 0.6)
-            self._stamp(img, float(px[k, 0]), float(px[k, 1]), sigma, float(peak))
+            self._stamp(img, float(c[k, 0]), float(c[k, 1]), cov, float(peak))
 
     def _draw_cues(self, i: int, img: NDArray[np.float32], seq: int, s: WorldState) -> None:
         lit = [k for k in range(len(self.world.cue_positions_flange)) if s.do(DO_CUE0 + k)]

@@ -78,21 +78,25 @@ def test_single_spot_centroid_matches_true_projection(world_name: str, request: 
             if not vis[0]:
                 continue
             assert on.max() < 255, "spot saturated: the test needs headroom"
-            c = _centroid(diff, px[0])
+            c = _centroid(diff, px[0], r=14)
             assert np.linalg.norm(c - px[0]) < 0.1, (target, cam, c, px[0])
             checked += 1
     assert checked >= 9
 
 
-def test_grid_spots_match_their_true_projections(clean: World) -> None:
-    w, rig = clean, rig_for(clean)
-    w.set_ptu(*w.aim_ptu(np.array([0.6, -0.1, 0.2]), laser="grid"))
+def test_grid_spots_match_their_true_projections() -> None:
+    t = {k: dict(v) for k, v in CLEAN.items()}
+    t["laser"]["pitch_deg"] = 3.0  # spots far enough apart for a plain centroid window
+    t["laser"]["grid"] = [5, 5]
+    t["cameras"] = {**t["cameras"], "resolution": [640, 512], "focal_px": [625.0, 650.0, 600.0]}
+    w = _world(t)
+    rig = rig_for(w)
+    w.set_ptu(*w.aim_ptu(np.array([0.6, 0.0, 0.1]), laser="grid"))
     w.set_digital_outputs(0b10)
     _, px, vis = rig.laser_spot_truth(1, 3)
     diff, _ = _spot_frames(w, 1, 3, 0b10)
-    assert vis.sum() >= 30
-    errs = [np.linalg.norm(_centroid(diff, p, r=4) - p) for p in px[vis]]
-    # Neighbouring spots are about 20 px apart: a 9 px window holds one spot.
+    assert vis.sum() >= 15
+    errs = [np.linalg.norm(_centroid(diff, p, r=8) - p) for p in px[vis]]
     assert np.median(errs) < 0.1 and max(errs) < 0.2
 
 
