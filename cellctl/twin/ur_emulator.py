@@ -232,6 +232,7 @@ class UrControllerEmulator:
         self._conns: set[_Connection] = set()
         self._input_owner: dict[str, _RtdeConnection] = {}
         self.callback_error: BaseException | None = None
+        self._refuse_until = 0.0
 
         # controller state (guarded by _lock)
         self._t_s = 0.0
@@ -279,6 +280,11 @@ class UrControllerEmulator:
         self._protective_wall = 0.0
         self.last_motion_duration_s: float | None = None
         """Planned duration (controller time) of the last motion started (movej/movel)."""
+        self._motion_t0 = 0.0
+        self.last_motion_span_s: tuple[float, float] | None = None
+        """(start, end) controller time of the last motion that ended (any kind, stops included)."""
+        self.events: list[tuple[float, str]] = []
+        """(controller time, what) of program and safety changes, newest last (bounded)."""
         self.commands_seen: list[int] = []
         """Every non-zero command id the control script processed, in order (for tests)."""
         self._snapshot: dict[str, Any] = {}
@@ -295,6 +301,7 @@ class UrControllerEmulator:
         if self._threads:
             raise RuntimeError("emulator already started")
         self._stop_event.clear()
+        self.started_wall_s = time.time()
         try:
             for attr, handler in (
                 ("rtde_port", _RtdeConnection),
@@ -347,9 +354,15 @@ class UrControllerEmulator:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def drop_connections(self) -> None:
-        """Fault injection: close every client connection (listeners stay, the program keeps running)."""
+    def drop_connections(self, outage_s: float = 0.0) -> None:
+        """Fault injection: close every client connection; the program keeps running.
+
+        Args:
+            outage_s: for this long (wall time) new connections are accepted and closed at once, like a
+                controller that is unreachable; 0 lets clients reconnect immediately.
+        """
         with self._lock:
+            self._refuse_until = time.monotonic() + max(outage_s, 0.0)
             conns = list(self._conns)
         for c in conns:
             c.close()
@@ -376,6 +389,10 @@ class UrControllerEmulator:
                 continue
             except OSError:
                 return
+            if time.monotonic() < self._refuse_until:  # simulated outage
+                with contextlib.suppress(OSError):
+                    sock.close()
+                continue
             sock.settimeout(None)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conn = handler(self, sock)
@@ -499,6 +516,7 @@ class UrControllerEmulator:
                 return
             log.warning("protective stop: %s", reason or "(no reason)")
             self._safety_mode = SAFETY_PROTECTIVE_STOP
+            self._event(f"protective stop: {reason}")
             self._protective_reason = reason
             self._protective_wall = time.monotonic()
             self._motion = None
@@ -538,7 +556,13 @@ class UrControllerEmulator:
             if now - next_t > 0.2:  # starved by the OS for long: drop the backlog instead of racing
                 next_t = now
             next_t += CYCLE_S
-            snap = self._cycle()
+            try:
+                snap = self._cycle()
+            except Exception as exc:  # a bug in the emulator: keep the stream alive, report from stop()
+                log.exception("controller cycle failed")
+                if self.callback_error is None:
+                    self.callback_error = exc
+                continue
             if self.on_cycle is not None:
                 try:
                     self.on_cycle(snap)
@@ -587,6 +611,7 @@ class UrControllerEmulator:
             self._q, self._qd = m.step(self._q, self._qd, dt)
         if m.done:
             self._motion = None
+            self.last_motion_span_s = (self._motion_t0, self._t_s + CYCLE_S * self.speed)
             self._speedl_xd = None
             if m.failed:
                 log.warning("%s lost the path (IK failure): program stopped", m.kind)
@@ -752,6 +777,7 @@ class UrControllerEmulator:
                 self._write_async(-1)
                 self._out_int[self._reg_off] = 1
                 self._runtime_state = RUNTIME_PLAYING
+                self._event("control script started")
                 log.info("control script started (register offset %d)", self._reg_off)
                 return
             # sendCustomScript*: one-shot programs that write out_int[off] = 1 then 2 around the user code.
@@ -768,6 +794,7 @@ class UrControllerEmulator:
         if self._runtime_state == RUNTIME_STOPPED and not self._motion_async:
             return
         self._runtime_state = RUNTIME_STOPPED
+        self._event("program stopped")
         self._sync_pending = False
         self._speedl_xd = None
         if self._motion_async:
@@ -778,6 +805,10 @@ class UrControllerEmulator:
         elif not decel:
             self._motion = None
             self._qd = np.zeros(6)
+
+    def _event(self, what: str) -> None:
+        self.events.append((self._t_s, what))
+        del self.events[:-200]
 
     def _write_async(self, progress: int) -> None:
         self._async_cnt = (self._async_cnt + 1) % 128
@@ -840,6 +871,7 @@ class UrControllerEmulator:
         self._speedl_xd = None
         self._motion = m
         self.last_motion_duration_s = getattr(m, "duration_s", None)
+        self._motion_t0 = self._t_s
         if asynchronous:
             self._motion_async = True
             self._async_started_cycle = self._cycle_count
@@ -1066,6 +1098,7 @@ class UrControllerEmulator:
                 if self._runtime_state != RUNTIME_PLAYING:
                     return "Failed to execute: pause"
                 self._runtime_state = RUNTIME_PAUSED
+                self._event("program paused")
                 if self._motion is not None:
                     self._motion = motion.Decelerate.joint(self._qd, 4.0)
                 return "Pausing program"
@@ -1081,6 +1114,7 @@ class UrControllerEmulator:
                     if self._runtime_state == RUNTIME_STOPPED:
                         self._run_program(self._program_name, self._program_text)
                     self._runtime_state = RUNTIME_PLAYING
+                    self._event("program resumed")
                 return "Starting program"
             if low == "power on":
                 if self._robot_mode == ROBOT_MODE_POWER_OFF and self._safety_mode == SAFETY_NORMAL:
@@ -1414,3 +1448,15 @@ class _ScriptConnection(_Connection):
                 text = buf[start.start() : end.end()]
                 buf = buf[end.end() :]
                 self.emu._run_program(start.group(1), text)
+
+
+def _thread_stacks() -> str:
+    """Every thread's stack (diagnostics for a stalled emulator)."""
+    import sys
+    import traceback
+
+    names = {t.ident: t.name for t in threading.enumerate()}
+    return "\n".join(
+        f"--- {names.get(ident, ident)}\n" + "".join(traceback.format_stack(frame))
+        for ident, frame in sys._current_frames().items()
+    )

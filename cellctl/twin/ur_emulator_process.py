@@ -35,7 +35,11 @@ def _serve(conn: Connection, kwargs: dict[str, Any]) -> None:
                     emu.stop()
                     conn.send(("ok", None))
                     return
-                if msg[0] == "get":
+                if msg[0] == "stacks":
+                    from cellctl.twin.ur_emulator import _thread_stacks
+
+                    conn.send(("ok", _thread_stacks()))
+                elif msg[0] == "get":
                     conn.send(("ok", getattr(emu, msg[1])))
                 elif msg[0] == "set":
                     setattr(emu, msg[1], msg[2])
@@ -96,6 +100,10 @@ class UrEmulatorProcess:
             raise value
         return value
 
+    def thread_stacks(self) -> str:
+        """Stacks of every thread in the emulator process (diagnostics)."""
+        return str(self._request(("stacks",)))
+
     def get(self, name: str) -> Any:
         """An attribute of the emulator."""
         return self._request(("get", name))
@@ -130,9 +138,9 @@ class UrEmulatorProcess:
         """Forwarded."""
         self.call("trigger_protective_stop", reason)
 
-    def drop_connections(self) -> None:
+    def drop_connections(self, outage_s: float = 0.0) -> None:
         """Forwarded."""
-        self.call("drop_connections")
+        self.call("drop_connections", outage_s)
 
     def stop(self) -> None:
         """Stop the emulator and join the child process."""
@@ -161,3 +169,37 @@ class UrEmulatorProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+_UR_PORTS = (30004, 29999, 30003)
+
+
+def free_loopback_host(base: int = 77) -> str:
+    """A loopback address (127.<base>.x.y) on which ur_rtde's fixed ports are free right now.
+
+    ur_rtde cannot be pointed at other ports, so concurrent emulators (parallel tests, several engineers on
+    one machine) each need their own address; the second octet is fixed, the rest is drawn from the pid.
+
+    Raises:
+        OSError: no free address found.
+    """
+    import os
+    import random
+    import socket
+
+    rng = random.Random(os.getpid() * 7919 + int.from_bytes(os.urandom(2), "little"))
+    for _ in range(200):
+        host = f"127.{base}.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
+        socks = []
+        try:
+            for port in _UR_PORTS:
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind((host, port))
+            return host
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise OSError("no loopback address with free UR ports")
