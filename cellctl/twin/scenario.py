@@ -126,7 +126,7 @@ class CameraSpec(_Model):
     distortion_k1: Annotated[float, Field(ge=-0.5, le=0.5)] = -0.05
     position_m: tuple[Vec3, ...] = ((-1.00, -0.45, 1.29), (-0.62, -1.34, 1.11), (0.45, -1.80, 1.35))
     look_at_m: tuple[Vec3, ...] = ((0.66, -0.22, -0.15), (0.67, -0.21, -0.13), (0.66, -0.20, -0.16))
-    focal_px: tuple[Annotated[float, Field(ge=200.0, le=10000.0)], ...] = (1250.0, 1300.0, 1200.0)
+    focal_px: tuple[Annotated[float, Field(ge=50.0, le=10000.0)], ...] = (1250.0, 1300.0, 1200.0)
 
     @model_validator(mode="after")
     def _enough_poses(self) -> CameraSpec:

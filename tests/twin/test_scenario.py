@@ -124,3 +124,28 @@ def test_valid_values_round_trip(crunch: float, groups: int, yaw: float, sigma: 
     s = parse_scenario(data)
     assert (s.stack.crunch, s.scenario.groups, s.stack.yaw_deg) == (crunch, groups, yaw)
     assert parse_scenario(s.model_dump(mode="json")) == s
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_scenario_builds_a_working_world(path: Path) -> None:
+    """World, one camera frame, one ToF capture and the judge, at reduced resolution (the same optics)."""
+    import numpy as np
+
+    from cellctl.twin.judge import InsertionJudge
+    from cellctl.twin.render import render_camera
+    from cellctl.twin.tof import render_tof
+    from cellctl.twin.world import World
+
+    data = load_scenario(path).model_dump(mode="json")
+    cams = data["cameras"]
+    cams["resolution"] = [160, 128]
+    cams["focal_px"] = [f / 8 for f in cams["focal_px"]]
+    data["tof"].update(resolution=[80, 60], focal_px=data["tof"]["focal_px"] / 8)
+    w = World(parse_scenario(data, str(path)))
+    w.set_digital_outputs(0b11)
+    w.set_ptu(*w.aim_ptu(np.array(w.group_truth(w.n_groups).corner_m)))
+    img, _ = render_camera(w, 0, 0.0, 1)
+    assert img.shape == (128, 160) and 20 < img.mean() < 200
+    depth, ir, _, _ = render_tof(w, 1)
+    assert depth.shape == ir.shape == (60, 80)
+    assert InsertionJudge(w).check(w.joints()) > 0  # the arm at home is clear of the bags
