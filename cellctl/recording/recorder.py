@@ -866,7 +866,12 @@ class Recorder:
             seq = self._seq[topic]
             self._seq[topic] = seq + 1
         item = (topic, kind, log_ns, log_ns if t_ns is None else int(t_ns), seq, args)
-        if not self._closed and self._backend.put(item):
+        try:
+            ok = not self._closed and self._backend.put(item)
+        except Exception:  # e.g. an unpicklable value: a recording problem must never raise into the caller
+            _log.exception("recorder could not hand over a message on %s", topic)
+            ok = False
+        if ok:
             self._enqueued += 1
         else:
             self._drops[topic] += 1
@@ -1097,7 +1102,8 @@ class Recorder:
         """Record the twin's ground truth on `/sim/truth` (keys corner_m, gap_center_m, gap_height_m,
         clearance_m, contact are also typed fields; everything goes to truth_json)."""
         g = self._group_index if group_index is None else int(group_index)
-        self._put(tp.SIM_TRUTH, "truth", t_ns, (dict(truth), to_json(truth), g))
+        text = to_json(truth)
+        self._put(tp.SIM_TRUTH, "truth", t_ns, (json.loads(text), text, g))
 
     # --- stats and shutdown -----------------------------------------------------------------------------------
 

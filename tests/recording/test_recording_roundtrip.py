@@ -292,3 +292,14 @@ def test_process_backend_reports_a_dead_writer(tmp_path: Path) -> None:
     for _ in range(50):  # the notify pipe breaks or the ring fills: drops, never an exception
         rec.image("cam0", np.zeros((256, 256), np.uint8))
     assert rec.close(timeout_s=5)["dropped"] > 0
+
+
+def test_odd_values_never_raise_into_the_caller(tmp_path: Path) -> None:
+    with Recorder(tmp_path) as rec:  # the default (process) backend pickles what it hands over
+        rec.truth({"corner_m": np.zeros(3), "callback": lambda: 0, "nested": {"a": {1, 2}}})
+        rec.decision("odd", {"f": print, "p": Path("/x")}, {"nan": float("nan")})
+        ev = rec.current_files[0]  # type: ignore[index]
+    truth = next(m.decoded() for m in iter_messages(ev, topics=[tp.SIM_TRUTH]))
+    assert list(truth.corner_m) == [0.0, 0.0, 0.0] and "lambda" in truth.truth_json
+    d = next(m.decoded() for m in iter_messages(ev, topics=[tp.DECISION]))
+    assert json.loads(d.inputs_json)["p"] == "/x" and "NaN" in d.outcome_json
