@@ -245,6 +245,19 @@ class CameraRig:
                 self._noise_bank = nrng.standard_normal(n, dtype=np.float32) * np.float32(self.spec.noise_sigma)
             return self._noise_bank
 
+    def enable_background_recast(self) -> None:
+        """After each pick, re-cast the static scenes in a short-lived daemon thread instead of in the next frame.
+
+        The twin process calls this once so a capture right after a lift does not wait ~1 s for the re-cast
+        (a capture that arrives meanwhile waits on that camera's cache lock, no work is done twice).
+        """
+
+        def on_event(event: str) -> None:
+            if event == "group_removed":
+                threading.Thread(target=self.warm, name="twin-recast", daemon=True).start()
+
+        self.world.add_listener(on_event)
+
     def warm(self) -> None:
         """Cast every camera's static scene now (about a second each), so the first frames come fast."""
         for i in range(len(self.models)):

@@ -114,7 +114,13 @@ class StackSpec(_Model):
 
 
 class CameraSpec(_Model):
-    """`[cameras]`: the ceiling cameras (their poses are truth, never given to the controller)."""
+    """`[cameras]`: the ceiling cameras (their poses are truth, never given to the controller).
+
+    `jitter_deg` is the sigma per axis of each frame's random rotation of a camera about its centre.
+    `bump_deg` rotates camera `bump_camera` once `bump_after_group` groups have been lifted (0: from the start,
+    -1: never). `position_m`, `look_at_m` and `focal_px` place the cameras (defaults: the BRIEF layout, three
+    ceiling cameras in front of and left of the corner, 1.8-1.9 m from it, 30-57 degrees apart).
+    """
 
     count: Annotated[int, Field(ge=1, le=3)] = 3
     resolution: tuple[Annotated[int, Field(ge=64, le=4096)], Annotated[int, Field(ge=64, le=4096)]] = (1280, 1024)

@@ -239,3 +239,17 @@ def test_cues_are_drawn_at_their_true_projections_when_lit(clean: World) -> None
     tip = rig.project_true(0, w.cue_positions_true(q)[4:5], 4)[0]
     assert np.isfinite(tip).all()
     assert (img_tool.astype(int) != img_away.astype(int)).sum() > 500
+
+
+def test_background_recast_after_a_pick() -> None:
+    import threading
+
+    w = _world({"cameras": SMALL})
+    rig = rig_for(w)
+    rig.enable_background_recast()
+    before = render_camera(w, 0, 0.0, 1)[0]
+    w.remove_top_group()
+    for th in [t for t in threading.enumerate() if t.name == "twin-recast"]:
+        th.join(30)
+    assert all(c.version == w.version for c in rig._caches)
+    assert render_camera(w, 0, 0.0, 1)[0].tobytes() != before.tobytes()
