@@ -185,3 +185,21 @@ def test_directory_replay_checks_across_rotations(tmp_path: Path, capsys: pytest
     empty.mkdir()
     assert replay_command(empty) == 2
     assert "no *.events.mcap" in capsys.readouterr().err
+
+
+def test_recover_keeps_what_precedes_damage(fresh, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cellctl.recording.reader import ReadInfo, iter_messages
+
+    _, fr = fresh
+    total = sum(1 for _ in iter_messages(fr))
+    data = bytearray(fr.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = bytes(64)
+    bad = tmp_path / "bad.frames.mcap"
+    bad.write_bytes(bytes(data))
+    out = tmp_path / "fixed.mcap"
+    assert recover_command(bad, out) == 0
+    assert "stopped at damage" in capsys.readouterr().err
+    info = ReadInfo(out)
+    kept = sum(1 for _ in iter_messages(out, info))
+    assert info.complete and 0 < kept < total
