@@ -49,6 +49,7 @@ from cellctl.vision.workspace_common import (
     WorkspaceParams,
     box_top_vertices,
     check_intrinsics,
+    footprint_fill,
     segment_ir,
     tcp_matrix,
     unit_rays,
@@ -92,6 +93,8 @@ class WorkspaceResult:
         yaw_rad: direction of the box's first edge (vertex 0 to vertex 1) about base z.
         polygon_px: the Douglas-Peucker polygon in the IR image (K, 2), pixel (x, y).
         n_points: valid points inside the mask.
+        fill: area of the cleaned cloud's xy hull over the box footprint (1 for a fully seen rectangular top;
+            lower when a corner is hidden by the tool or outside the view).
         stage_ms: time per stage.
     """
 
@@ -100,6 +103,7 @@ class WorkspaceResult:
     yaw_rad: float
     polygon_px: NDArray[np.int32]
     n_points: int
+    fill: float
     stage_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -182,7 +186,8 @@ def survey_stack(
     tcp_pose: tuple[float, float, float, float, float, float],
     *,
     footprint_m: tuple[float, float] = (0.90, 0.60),
-    footprint_tol_m: float = 0.10,
+    footprint_tol_m: float = 0.03,
+    min_fill: float = 0.85,
     pallet_top_z_m: float | None = -0.756,
     group_height_m: float = 0.12,
     params: WorkspaceParams = WorkspaceParams(),
@@ -193,16 +198,26 @@ def survey_stack(
         ir, depth, intrinsics, tcp_pose: as `detect_workspace` (camera optical frame pose in the base frame).
         footprint_m: expected top (along the front face, depth), m.
         footprint_tol_m: largest accepted difference of each measured side from the expected one, m.
+        min_fill: smallest accepted hull-to-footprint area ratio (a lower one means part of the top is hidden
+            by the tool or out of view, which skews the box).
         pallet_top_z_m: pallet top height for the group count; None skips the count.
         group_height_m: height of one group, m.
         params: detector settings.
 
     Raises:
         FrameInvalid: as `detect_workspace`.
-        WorkspaceNotFound: as `detect_workspace`, or a footprint that does not match the expected one
-            (reason "implausible_box"; e.g. the top is only partly in view).
+        WorkspaceNotFound: as `detect_workspace`, or (reason "implausible_box") a footprint that does not
+            match the expected one, or a hull that fills less than `min_fill` of the box (part of the top
+            hidden or out of view, or too dim at the far side to pass the IR threshold).
     """
     res = detect_workspace_full(ir, depth, intrinsics, tcp_pose, params)
+    if res.fill < min_fill:
+        raise WorkspaceNotFound(
+            f"box not plausible: the top fills {res.fill:.3f} of its box (< {min_fill}); part of it is hidden "
+            "or out of view",
+            reason="implausible_box",
+            fill=res.fill,
+        )
     v = res.vertices_base
     e01 = v[1, :2] - v[0, :2]
     e12 = v[2, :2] - v[1, :2]
@@ -442,7 +457,7 @@ class _Fast:
     def run(self) -> WorkspaceResult:
         p = self.p
         t0 = time.perf_counter()
-        mask, poly = segment_ir(self.ir, p)
+        mask, poly = segment_ir(self.ir, p, self.depth)
         t1 = time.perf_counter()
         self.stage["segment"] = (t1 - t0) * 1e3
 
@@ -533,6 +548,7 @@ class _Fast:
         near = zc > z_max - 0.03
         top_z = float(np.median(zc[near])) if np.any(near) else z_max
         e = vertices[1] - vertices[0]
+        fill = footprint_fill(hull_xy, vertices)
         self.stage["total"] = (time.perf_counter() - t0) * 1e3
         return WorkspaceResult(
             vertices_base=vertices,
@@ -540,6 +556,7 @@ class _Fast:
             yaw_rad=math.atan2(e[1], e[0]),
             polygon_px=poly,
             n_points=n_valid,
+            fill=fill,
             stage_ms=self.stage,
         )
 

@@ -43,6 +43,7 @@ class WorkspaceParams:
         min_contour_area_px: smallest IR contour accepted as a workspace.
         min_points: fewest 3D points (after filtering) accepted as a workspace.
         min_side_m, max_side_m: plausible size of each side of the box footprint.
+        min_range_m: returns nearer than this are the robot's own tool, not the workspace (IR ignored there).
     """
 
     radius_m: float = 0.007
@@ -56,6 +57,7 @@ class WorkspaceParams:
     min_points: int = 500
     min_side_m: float = 0.15
     max_side_m: float = 3.0
+    min_range_m: float = 0.30
 
 
 def validate_frame(ir: NDArray, depth: NDArray) -> None:
@@ -130,8 +132,12 @@ def ir_to_u8(ir: NDArray) -> NDArray[np.uint8]:
     return out
 
 
-def segment_ir(ir: NDArray, params: WorkspaceParams) -> tuple[NDArray[np.uint8], NDArray[np.int32]]:
+def segment_ir(
+    ir: NDArray, params: WorkspaceParams, depth: NDArray | None = None
+) -> tuple[NDArray[np.uint8], NDArray[np.int32]]:
     """The paper's 2D segmentation: Otsu binarisation, border following, largest contour, Douglas-Peucker.
+
+    The largest contour is made convex before Douglas-Peucker (the top of a box images as a convex polygon).
 
     `cv2.findContours` is Suzuki and Abe's border following with topological structure analysis (the paper's
     reference [34]); `cv2.approxPolyDP` is Douglas-Peucker.
@@ -139,9 +145,18 @@ def segment_ir(ir: NDArray, params: WorkspaceParams) -> tuple[NDArray[np.uint8],
     Returns:
         (mask, polygon): mask uint8 (H, W) with 1 inside the polygon; polygon (K, 2) int pixel (x, y).
 
+    Args:
+        ir: IR image. params: settings. depth: the capture's depth (mm), to ignore the tool's near returns.
+
     Raises:
         WorkspaceNotFound: no contour, or the largest is smaller than `params.min_contour_area_px`.
     """
+    if depth is not None:
+        # Returns nearer than the workspace can be are the robot's own tool (the finger blade is in view):
+        # far brighter than the stack, they would set the IR scale and win the threshold.
+        near = (depth != 0) & (depth < round(params.min_range_m * 1000.0))
+        if np.any(near):
+            ir = np.where(near, 0, ir).astype(ir.dtype)
     ir8 = ir_to_u8(ir)
     _, binary = cv2.threshold(ir8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -155,7 +170,9 @@ def segment_ir(ir: NDArray, params: WorkspaceParams) -> tuple[NDArray[np.uint8],
             reason="no_contour",
             area_px=areas[best],
         )
-    contour = contours[best]
+    # The image of a box top is convex; printed labels darker than the threshold at the edge of the top would
+    # otherwise cut notches into the contour (and the mask), so the polygon is fitted to the contour's hull.
+    contour = cv2.convexHull(contours[best])
     poly = cv2.approxPolyDP(contour, params.poly_epsilon_frac * cv2.arcLength(contour, True), True)
     mask = np.zeros(ir.shape, np.uint8)
     cv2.fillPoly(mask, [poly], 1)
@@ -253,3 +270,11 @@ def box_top_vertices(xy: FloatArray, z_max: float, params: WorkspaceParams) -> F
             sides_m=[float(s) for s in sides],
         )
     return order_vertices(np.column_stack([corners, np.full(4, z_max)]))
+
+
+def footprint_fill(hull_xy: FloatArray, vertices: FloatArray) -> float:
+    """Area of a convex hull (K, 2) over the area of the box footprint given by its four vertices (4, 3)."""
+    hull_area = float(cv2.contourArea(np.asarray(hull_xy, dtype=np.float32).reshape(-1, 1, 2)))
+    sides = np.linalg.norm(np.roll(vertices[:, :2], -1, axis=0) - vertices[:, :2], axis=1)
+    box_area = float(sides[0] * sides[1])
+    return hull_area / box_area if box_area > 0 else 0.0

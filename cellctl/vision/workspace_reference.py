@@ -75,7 +75,7 @@ def detect_workspace_reference(
     K = check_intrinsics(intrinsics)
     T_base_cam = tcp_matrix(tcp_pose)
 
-    mask, _ = segment_ir(ir, params)
+    mask, _ = segment_ir(ir, params, depth)
     t1 = time.perf_counter()
     stage["segment"] = (t1 - t0) * 1e3
 
