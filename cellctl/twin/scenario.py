@@ -1,9 +1,14 @@
 """Scenario files for the twin: the TOML schema of DESIGN.md section 5, as frozen pydantic models.
 
 Every table forbids unknown keys and every key has a default, so an empty file is the default scenario.
-Keys beyond the DESIGN table (all optional, defaults from the BRIEF cell layout): `[cell]` (pallet, floor,
-pan/tilt mount), `cameras.position_m` / `look_at_m` / `focal_px` / `bump_camera`, `laser.beam_radius_m`,
-`tool.cue_positions_m`, `tool.press_*`, `tof.T_flange_tof` translation and `tof.focal_px`, and `layer` on faults.
+Keys beyond the DESIGN table (all optional, defaults from the BRIEF cell layout):
+- `[cell]`: `floor_z_m`, `pallet_size_m`, `pallet_center_m`, `corner_m`, `ptu_mount_m`, `ptu_tilt_axis_height_m`;
+- `cameras.position_m`, `cameras.look_at_m`, `cameras.focal_px` (one per camera), `cameras.bump_camera`;
+- `laser.beam_radius_m`;
+- `tool.finger_root_z_m`, `tool.cue_positions_m` (DO3.. in order), `tool.cue_diameter_m`,
+  `tool.press_retracted_y_m`, `tool.press_extended_y_m` (press board, flange frame);
+- `tof.focal_px`, `tof.translation_m` (T_flange_tof), `tof.min_range_m`, `tof.max_range_m`, `tof.dropout`;
+- `layer` on a fault.
 
 `load_scenario(path)` raises `ScenarioError` (a `ValueError`) whose message lists every problem, one per line,
 as `FILE: key.path: reason`.
@@ -189,7 +194,7 @@ class ToolSpec(_Model):
     cue_positions_m: tuple[Vec3, ...] = _DEFAULT_CUES
     cue_diameter_m: Annotated[float, Field(gt=0.0, le=0.05)] = 0.008
     press_retracted_y_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.20
-    press_extended_y_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.13
+    press_extended_y_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.095  # on the group above the blade
 
     @field_validator("cue_positions_m")
     @classmethod
