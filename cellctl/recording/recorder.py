@@ -158,6 +158,10 @@ class WriterConfig:
     versions: dict[str, str]
 
 
+BULKY_SHARE = 0.75
+"""Frames (images, depth, point clouds) may fill this share of the queue or ring; the rest is kept for the small
+topics, so a burst of frames never costs a decision, a state or a fault."""
+
 _DROP_REPORT_SEQ = 0x80000000  # the writer's own /log lines (drop reports) count from here
 
 
@@ -368,11 +372,15 @@ class _ThreadBackend:
         self.core = _WriterCore(cfg, drops)
         self.core.open()
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._bulky_limit = max(1, int(queue_size * BULKY_SHARE))
         self.queue_peak = 0
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
 
-    def put(self, item: tuple[Any, ...]) -> bool:
+    def put(self, item: tuple[Any, ...], bulky: bool = False) -> bool:
+        # Frames may fill only part of the queue: decisions, states and faults always find room.
+        if bulky and self._queue.qsize() >= self._bulky_limit:
+            return False
         try:
             self._queue.put_nowait(item)
             return True
@@ -636,7 +644,7 @@ class _ProcessBackend:
             self._status = pickle.loads(self._sbuf[4 : 4 + n])
             self._sbuf = self._sbuf[4 + n :]
 
-    def put(self, item: tuple[Any, ...]) -> bool:
+    def put(self, item: tuple[Any, ...], bulky: bool = False) -> bool:
         bufs: list[pickle.PickleBuffer] = []
         header = pickle.dumps(item, protocol=5, buffer_callback=bufs.append)
         raws = [b.raw() for b in bufs]
@@ -649,8 +657,8 @@ class _ProcessBackend:
             tail = int(self.ctrl[_TAIL])
             pos = self.head % cap
             start = self.head + (cap - pos if pos + total > cap else 0)  # never wrap an item
-            if start + total - tail > cap:
-                return False
+            if start + total - tail > (cap * BULKY_SHARE if bulky else cap):
+                return False  # frames may fill only part of the ring: small topics always find room
             d = self.data
             off = start % cap
             struct.pack_into("<II", d, off, len(header), len(raws))
@@ -867,7 +875,7 @@ class Recorder:
             self._seq[topic] = seq + 1
         item = (topic, kind, log_ns, log_ns if t_ns is None else int(t_ns), seq, args)
         try:
-            ok = not self._closed and self._backend.put(item)
+            ok = not self._closed and self._backend.put(item, tp.is_frames_topic(topic))
         except Exception:  # e.g. an unpicklable value: a recording problem must never raise into the caller
             _log.exception("recorder could not hand over a message on %s", topic)
             ok = False

@@ -183,6 +183,7 @@ def test_full_queue_drops_are_counted_per_topic_and_never_block(tmp_path: Path) 
     # the writer holds at most one item, the queue three: at least 11 of 15 dropped
     assert s["dropped"] >= 11
     assert set(s["dropped_by_topic"]) <= {tp.camera_image("cam1"), tp.STATE}
+    assert s["dropped_by_topic"].get(tp.STATE, 0) < 5  # images may not take the last queue slot
     assert stats["written"] + stats["dropped"] == 15 + 1  # + the drop report on /log at close
 
 
@@ -273,6 +274,7 @@ def test_process_backend_counts_drops_when_the_ring_is_full(tmp_path: Path) -> N
     rec.state("idle")
     stats = rec.close()
     assert stats["dropped"] >= 10 and stats["dropped_by_topic"].get(tp.camera_image("cam0"), 0) >= 10
+    assert tp.STATE not in stats["dropped_by_topic"]  # frames may fill 75 % of the ring: the state finds room
     assert stats["written"] >= stats["enqueued"]  # + the writer's drop report on /log
     assert stats["error"] is None
     logs = [m.decoded().message for m in iter_messages(Path(stats["files"][0]), topics=[tp.LOG])]
