@@ -7,8 +7,10 @@ import math
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from cellctl.twin.render import CameraRig, project_true, render_camera, rig_for
+from cellctl.twin.render import CameraRig, project_true, render_camera, rig_for, undistort
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 
@@ -253,3 +255,24 @@ def test_background_recast_after_a_pick() -> None:
         th.join(30)
     assert all(c.version == w.version for c in rig._caches)
     assert render_camera(w, 0, 0.0, 1)[0].tobytes() != before.tobytes()
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    x=st.floats(0.0, 1279.0),
+    y=st.floats(0.0, 1023.0),
+    t=st.floats(0.5, 4.0),
+    cam=st.integers(0, 2),
+    seq=st.integers(0, 10_000),
+)
+def test_pixel_ray_round_trip(x: float, y: float, t: float, cam: int, seq: int) -> None:
+    """A point on the true ray of pixel (x, y) of frame `seq` projects back onto that pixel."""
+    rig = _ROUND_TRIP_RIG
+    m = rig.models[cam]
+    xn, yn = undistort(np.array([(x - m.cx_px) / m.f_px]), np.array([(y - m.cy_px) / m.f_px]), m.k1)
+    d_cam = np.array([xn[0], yn[0], 1.0])
+    p = m.C + t * rig.R_world_cam_true(cam, seq) @ d_cam
+    assert rig.project_true(cam, p[None], seq)[0] == pytest.approx([x, y], abs=1e-6)
+
+
+_ROUND_TRIP_RIG = CameraRig(_world({"cameras": {"jitter_deg": 0.1, "distortion_k1": -0.12}}))

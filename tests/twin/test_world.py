@@ -245,3 +245,27 @@ def test_truth_dict_is_json() -> None:
 
     d = json.loads(json.dumps(_WORLD.truth_dict()))
     assert len(d["group_truth"]) == 8 and d["group_truth"][0]["gap_height_m"] == pytest.approx(0.04 * 0.7)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    yaw=st.floats(-15.0, 15.0),
+    ox=st.floats(-0.1, 0.1),
+    oy=st.floats(-0.1, 0.1),
+    u=st.floats(0.05, 0.55),
+    z=st.floats(-0.6, 0.3),
+    el=st.floats(-0.5, 0.5),
+)
+def test_ray_casts_are_invariant_under_the_stack_pose(
+    yaw: float, ox: float, oy: float, u: float, z: float, el: float
+) -> None:
+    """A ray fixed to the stack frame hits the same stack point whatever the stack's yaw and offset."""
+    ref = _WORLD
+    w = _world(stack={"yaw_deg": yaw, "offset_m": [ox, oy]})
+    # From beside the side face, aimed at it (side face: v = 0 in the stack frame).
+    o_s = np.array([[u, -0.8, z + 0.756]])
+    d_s = np.array([[0.0, math.cos(el), math.sin(el) * 0.3]])
+    hw = w.raycast(w.from_stack(o_s), d_s @ w.R_world_stack.T)
+    hr = ref.raycast(ref.from_stack(o_s), d_s @ ref.R_world_stack.T)
+    assert hw.distance_m[0] == pytest.approx(hr.distance_m[0], abs=1e-9)
+    assert w.to_stack(hw.points) == pytest.approx(ref.to_stack(hr.points), abs=1e-9)
