@@ -21,25 +21,31 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from cellctl.faults import CellFault  # noqa: E402
-from cellctl.vision.workspace import detect_workspace_full  # noqa: E402
-from cellctl.vision.workspace_common import order_vertices  # noqa: E402
-from cellctl.vision.workspace_reference import detect_workspace_reference  # noqa: E402
-from cellctl.vision.workspace_synth import look_at, pose_from_matrix, render_frame, stack_scene  # noqa: E402
+from cellctl.faults import CellFault
+from cellctl.vision.workspace import detect_workspace_full, survey_stack
+from cellctl.vision.workspace_common import order_vertices
+from cellctl.vision.workspace_reference import detect_workspace_reference
+from cellctl.vision.workspace_synth import look_at, pose_from_matrix, render_frame, stack_scene
 
 # (eye, target): camera above and in front of the stack, looking at the top from several distances and angles.
 POSES = [
-    ([0.40, 0.15, 1.15], [0.90, 0.15, 0.32]),
-    ([0.30, 0.15, 1.10], [0.92, 0.15, 0.32]),
-    ([0.35, 0.00, 1.15], [0.92, 0.15, 0.32]),
-    ([0.35, 0.30, 1.15], [0.92, 0.15, 0.32]),
-    ([0.45, 0.15, 1.20], [0.90, 0.15, 0.32]),
-    ([0.25, 0.15, 1.05], [0.95, 0.15, 0.32]),
+    # (eye, image-up hint): all look at the middle of the full stack's top (0.90, 0.15, 0.32).
+    ([0.35, 0.15, 1.20], (1.0, 0.0, 0.0)),
+    ([0.35, 0.15, 1.20], (1.0, 0.3, 0.0)),
+    ([0.35, -0.10, 1.20], (1.0, 0.0, 0.0)),
+    ([0.45, 0.15, 1.10], (1.0, 0.0, 0.0)),
+    ([0.45, 0.15, 1.10], (1.0, 0.3, 0.0)),
+    ([0.45, 0.15, 1.10], (1.0, -0.3, 0.0)),
+    ([0.45, -0.10, 1.10], (1.0, 0.0, 0.0)),
+    ([0.55, 0.15, 1.10], (1.0, 0.0, 0.0)),
+    ([0.55, 0.15, 1.00], (1.0, 0.3, 0.0)),
+    ([0.30, 0.15, 1.10], (1.0, 0.0, 0.0)),
 ]
+TARGET = [0.90, 0.15, 0.32]
 
 
 def _twin_frames() -> list[dict]:
-    from cellctl.csm.kinematics import forward, invert, inverse
+    from cellctl.csm.kinematics import forward, inverse, invert
     from cellctl.twin.scenario import Scenario
     from cellctl.twin.tof import render_tof
     from cellctl.twin.world import World
@@ -48,8 +54,9 @@ def _twin_frames() -> list[dict]:
     z = world.stack_top_z() - world.pallet_top_z_m
     truth = world.from_stack(np.array([[0, 0, z], [0.6, 0, z], [0.6, 0.9, z], [0, 0.9, z]]))
     out = []
-    for i, (eye, tgt) in enumerate(POSES):
-        T_cam = look_at(eye, tgt)
+    for i, (eye, up) in enumerate(POSES):
+        tgt = TARGET
+        T_cam = look_at(eye, tgt, up)
         try:
             q = inverse(world.nominal_dh, T_cam @ invert(world.T_flange_tof), world.joints())
         except CellFault:
@@ -64,8 +71,9 @@ def _twin_frames() -> list[dict]:
 def _synthetic_frames() -> list[dict]:
     scene, stack = stack_scene(8)
     out = []
-    for i, (eye, tgt) in enumerate(POSES):
-        T = look_at(eye, tgt)
+    for i, (eye, up) in enumerate(POSES):
+        tgt = TARGET
+        T = look_at(eye, tgt, up)
         ir, depth = render_frame(scene, T)
         out.append(_frame_info(i, eye, tgt, ir, depth, (525.0, 525.0, 319.5, 239.5), T, stack.top_vertices()))
     return out
@@ -90,6 +98,18 @@ def _frame_info(i: int, eye: list, tgt: list, ir, depth, K, T, truth) -> dict:
 def _stats(ms: list[float]) -> dict:
     a = np.asarray(ms)
     return {"median_ms": round(float(np.median(a)), 2), "p95_ms": round(float(np.percentile(a, 95)), 2)}
+
+
+def _spread(points: list[np.ndarray]) -> dict:
+    if len(points) < 2:
+        return {}
+    a = np.asarray(points)
+    mean = a.mean(axis=0)
+    return {
+        "mean_m": [round(float(v), 4) for v in mean],
+        "mean_dist_to_mean_mm": round(float(np.linalg.norm(a - mean, axis=1).mean()) * 1e3, 2),
+        "std_xyz_mm": [round(float(v) * 1e3, 2) for v in a.std(axis=0, ddof=1)],
+    }
 
 
 def main() -> int:
@@ -117,6 +137,8 @@ def main() -> int:
     rows = []
     err_fast_all: list[float] = []
     err_ref_all: list[float] = []
+    corners_fast: list[np.ndarray] = []
+    corners_ref: list[np.ndarray] = []
     for f in frames:
         row: dict = {"pose": f["pose"], "distance_m": f["distance_m"], "tilt_deg": f["tilt_deg"]}
         args_ = (f["ir"], f["depth"], f["K"], f["tcp"])
@@ -151,6 +173,20 @@ def main() -> int:
             row["ref_err_mm"] = {"mean": round(float(e.mean()), 2), "max": round(float(e.max()), 2)}
             eo = np.linalg.norm(ref.obb_vertices_base - f["truth"], axis=1) * 1e3
             row["ref_open3d_obb_err_mm"] = {"mean": round(float(eo.mean()), 2), "max": round(float(eo.max()), 2)}
+        if fast is not None:
+            corners_fast.append(fast.vertices_base[0])
+            try:
+                sv = survey_stack(*args_)
+                row["survey"] = {
+                    "ok": True,
+                    "yaw_deg": round(math.degrees(sv.yaw_rad), 3),
+                    "corner_err_mm": round(float(np.linalg.norm(sv.corner_m - f["truth"][0])) * 1e3, 2),
+                    "groups_left": sv.groups_left,
+                }
+            except CellFault as exc:
+                row["survey"] = {"ok": False, "fault": exc.message}
+        if ref is not None:
+            corners_ref.append(ref.vertices_base[0])
         if fast is not None and ref is not None:
             d = np.linalg.norm(fast.vertices_base - ref.vertices_base, axis=1) * 1e3
             row["fast_vs_ref_mm"] = {"mean": round(float(d.mean()), 3), "max": round(float(d.max()), 3)}
@@ -173,6 +209,8 @@ def main() -> int:
         else None,
         "target": {"fast_median_ms": 7.25, "speedup": 5.0},
         "vertex_error": {"fast": errs(err_fast_all), "reference": errs(err_ref_all)},
+        # Paper 001, table 4 style: one vertex (here the front-left corner, vertex 0) across all poses.
+        "repeatability_corner": {"fast": _spread(corners_fast), "reference": _spread(corners_ref)},
         "poses": rows,
     }
     print(json.dumps(out, indent=1))

@@ -6,31 +6,34 @@ them into the robot base frame with the camera pose (equations 4-6), drop outlie
 points in 7 mm) and a statistical filter (45 neighbours, mean + 2 sigma), keep the largest cluster, fit a
 bounding box based on the convex hull and report its four top vertices.
 
-`cellctl.vision.workspace_reference` runs those steps literally on Open3D. This module gives the same answer
-in a few milliseconds by noticing what the answer depends on: the box is the minimum-area rectangle of the
-cleaned cloud's xy hull, topped at its highest point. So only two kinds of points matter, the ones that can be
-on the hull and the ones that can be the highest; the filters are evaluated exactly for those points (their
-neighbours are found in the depth image's pixel grid, with a window proven large enough from the ray
-geometry), and every other point only has to be counted. In detail:
+`cellctl.vision.workspace_reference` runs those steps literally on Open3D (seconds per frame). This module
+gives the same answer much faster by noticing what the answer depends on: the box is the minimum-area
+rectangle of the cleaned cloud's xy convex hull (vertical box axis: base z is up, the pallet is level), topped
+at the cloud's highest point. Only the points that can be a hull vertex or the highest point matter; the
+filters are evaluated for those points alone, with their neighbours found in the depth image's pixel grid
+inside windows proven large enough from the ray geometry (a point at range r is at least r sin(theta) from any
+ray theta away). Every point outside the final hull or above the final top must be proven rejected, and it is:
 
-1. Segment the IR image (shared with the reference) and convert the masked, valid pixels to base-frame points
-   with cached unit rays (one OpenCV pass).
-2. Largest cluster: connected components of occupied voxels (`cluster_eps_m` grid, 26-connectivity) of a
-   1-in-16 pixel subsample. Voxels with fewer than two subsample points are empty (sparse flying pixels do
-   not bridge clusters, as after the reference's filters).
+1. Segment the IR image (shared with the reference) and build the point image (cached unit rays x radial
+   depth) in the optical and base frames.
+2. Largest cluster: 26-connected components of occupied `cluster_eps_m` voxels of a 1-in-16 pixel subsample
+   (voxels with a single subsample point are empty, so sparse flying pixels do not bridge clusters).
 3. Statistical threshold (mean + 2 sigma of the 45-neighbour mean distance over radial survivors) from a
-   fixed random sample of points.
-4. Highest point: candidates above a high quantile, checked in descending z until one survives both filters
-   and lies in the largest cluster; every point above it was checked and rejected, so it is the maximum.
-5. Hull: points outside a rectangle shrunk inside the subsample's box are candidates; their convex hull is
-   peeled (vertices failing a filter or outside the cluster are removed, the hull recomputed) until every
-   vertex survives. The hull of the survivors then equals that hull, provided it still contains the inner
-   rectangle (checked; otherwise the band is widened).
+   fixed random sample of pixels, with each sampled point's neighbours checked against the radial filter.
+4. Highest point: candidates in descending z, checked in batches, until one survives both filters and lies
+   in the cluster; everything above it was checked and rejected.
+5. Hull: QuickHull over the pixels of a band along the subsample's hull, with survival evaluated lazily: the
+   farthest point beyond an edge that survives becomes a vertex, everything farther was rejected, points in
+   the triangles of proven survivors are dropped unchecked. If the hull does not contain the band's inner
+   polygon, the hull is redone over all points.
 
-Approximations against the reference, all at the level of single points near a threshold: the neighbours of
-the statistical filter are taken among all valid points rather than among radial survivors only; the
-statistical threshold is estimated from a sample; the cluster is a voxel approximation of DBSCAN. The
-benchmark (`bench/workspace.py`) measures the vertex difference to the reference.
+Verdicts use certificates where they exist: a pass on a subset of the neighbours is a pass (the true mean
+can only be smaller), a lower bound of the mean at or above the threshold is a reject, and a radial count
+bounded from the range image alone (|P_i - P_j|^2 = (r_i - r_j)^2 + 4 r_i r_j sin^2(theta / 2)) rejects most
+noise spikes with one gather. What remains approximate against the reference: the statistical threshold is
+estimated from a sample (about 1 % of it, which moves vertices by up to about a millimetre), the cluster is a
+voxel approximation of DBSCAN, and the hull band assumes no valid pixel jumps more than 3 cm in xy away from
+every subsample neighbour within a few pixels. `bench/workspace.py` measures the difference to the reference.
 """
 
 from __future__ import annotations
