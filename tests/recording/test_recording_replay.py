@@ -203,3 +203,23 @@ def test_recover_keeps_what_precedes_damage(fresh, tmp_path: Path, capsys: pytes
     info = ReadInfo(out)
     kept = sum(1 for _ in iter_messages(out, info))
     assert info.complete and 0 < kept < total
+
+
+def test_cli_replay_and_recover_through_the_real_entry_point(fresh, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    ev, fr = fresh
+    repo = Path(__file__).resolve().parents[2]
+    run = [sys.executable, "-m", "cellctl"]
+    r = subprocess.run([*run, "replay", str(fr), "--check"], cwd=repo, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "0 differ" in r.stdout
+    r = subprocess.run(
+        [*run, "recover", str(ev), str(tmp_path / "r.mcap")], cwd=repo, capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0 and "was complete" in r.stdout, r.stderr
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x00" * 100)
+    r = subprocess.run([*run, "replay", str(junk)], cwd=repo, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and str(junk) in r.stderr and "not an MCAP file" in r.stderr
