@@ -190,9 +190,13 @@ class Twin:
 
     def _start_servers(self) -> None:
         from cellctl.twin.plc_sim import PlcSimulator
+        from cellctl.twin.render import rig_for
         from cellctl.twin.ur_emulator import UrControllerEmulator
 
         self.judge = _make_judge(self.world)
+        rig = rig_for(self.world)
+        if hasattr(rig, "enable_background_recast"):
+            rig.enable_background_recast()  # a capture right after a lift does not wait for the re-cast
         if self._ptu_link:
             Path(self._ptu_link).parent.mkdir(parents=True, exist_ok=True)
         self.ptu.start()
