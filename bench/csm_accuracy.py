@@ -137,9 +137,9 @@ def calibration_samples(cell: Cell, n_poses: int) -> dict[str, tuple[np.ndarray,
 
 
 def sample_near(
-    cell: Cell, store: SampleStore, target_hint: np.ndarray, approach: np.ndarray, picked: int, t_s: float, n_poses: int
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Run a sampling plan near the target; add the samples to the store; return this batch."""
+    cell: Cell, target_hint: np.ndarray, approach: np.ndarray, picked: int, n_poses: int
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Run a sampling plan near the target: {camera: (cue xyz nominal, pixels, joint angles per sample)}."""
     plan = plan_samples(
         cell.nominal,
         target_hint,
@@ -148,7 +148,7 @@ def sample_near(
         n_poses=n_poses,
         seed=int(cell.rng.integers(0, 2**31 - 1)),
     )
-    batch: dict[str, tuple[list, list]] = {c: ([], []) for c in cell.cams}
+    batch: dict[str, tuple[list, list, list]] = {c: ([], [], []) for c in cell.cams}
     for q in plan.poses:
         px = cell.observe_cues(q, picked)
         cue_xyz = cue_positions_nominal(cell.nominal, q, cell.cues)
@@ -156,8 +156,8 @@ def sample_near(
             ok = np.all(np.isfinite(px[c]), axis=1)
             batch[c][0].append(cue_xyz[ok])
             batch[c][1].append(px[c][ok])
-    out = {c: (np.vstack(a), np.vstack(b)) for c, (a, b) in batch.items()}
-    return out
+            batch[c][2].append(np.tile(q, (int(ok.sum()), 1)))
+    return {c: (np.vstack(a), np.vstack(b), np.vstack(qs)) for c, (a, b, qs) in batch.items()}
 
 
 def Q_HOME_NEAR(cell: Cell, target: np.ndarray, approach: np.ndarray) -> np.ndarray:
@@ -198,7 +198,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             store = SampleStore(half_life_s=900.0)
             for phase, picked in (("before", 0), ("after", 1)):
                 t_s = 0.0 if phase == "before" else 60.0
-                batch = sample_near(cell, store, hint, approach, picked, t_s, args.poses)
+                batch = sample_near(cell, hint, approach, picked, args.poses)
                 if phase == "after":
                     stale = None
                     # What CSM would do without re-sampling (diagnostic): keep every old sample, no checks.
@@ -209,17 +209,18 @@ def run(args: argparse.Namespace) -> dict[str, object]:
                             sample_weights=store.weights(t_s),
                             max_target_residual_px=math.inf,
                         )
-                    for c, (xyz, xy) in batch.items():
+                    for c, (xyz, xy, _) in batch.items():
                         if stale is not None:
                             bump_checks += 1
                             bump_detected += int(store.check_bump(stale, c, xyz, xy, t_s))
-                for c, (xyz, xy) in batch.items():
-                    store.add(c, xyz, xy, t_s)
+                for c, (xyz, xy, qs) in batch.items():
+                    store.add(c, xyz, xy, t_s, qs)
                 obs = cell.observe_point(target, picked)
-                q_seed = Q_HOME_NEAR(cell, hint, approach)
+                q_seed = Q_HOME_NEAR(cell, hint, approach)  # also the planned insertion pose: joint weights
+                weights = store.weights(t_s, q_ref=q_seed)
                 try:
                     t0 = time.perf_counter()
-                    solver = CsmSolver(store.samples(), target_hint=hint, sample_weights=store.weights(t_s))
+                    solver = CsmSolver(store.samples(), target_hint=hint, sample_weights=weights)
                     t1 = time.perf_counter()
                     xyz = solver.locate(obs)
                     t2 = time.perf_counter()
@@ -275,7 +276,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--targets", type=int, default=3)
-    ap.add_argument("--poses", type=int, default=21)
+    ap.add_argument("--poses", type=int, default=31)
     ap.add_argument("--calib-poses", type=int, default=30)
     ap.add_argument("--noise-px", type=float, default=0.2)
     ap.add_argument("--jitter-deg", type=float, default=0.0)

@@ -233,6 +233,7 @@ class SampleStore:
         self._xyz: dict[str, FloatArray] = {}
         self._xy: dict[str, FloatArray] = {}
         self._t: dict[str, FloatArray] = {}
+        self._q: dict[str, FloatArray] = {}
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -243,8 +244,16 @@ class SampleStore:
         """Samples held for a camera."""
         return len(self._t.get(camera_id, ()))
 
-    def add(self, camera_id: str, xyz: FloatArray, xy: FloatArray, t_s: float) -> int:
+    def add(self, camera_id: str, xyz: FloatArray, xy: FloatArray, t_s: float, q: FloatArray | None = None) -> int:
         """Add samples of one camera taken at time t_s; rows with NaN pixels (cue not seen) are skipped.
+
+        Args:
+            camera_id: the camera.
+            xyz: nominal cue positions (N, 3), m.
+            xy: their pixels (N, 2); NaN rows where the cue was not seen.
+            t_s: when the samples were taken, s.
+            q: the joint angles they were taken at, (6,) or per sample (N, 6) (for joint-space weights); None
+                if unknown.
 
         Returns:
             The number of samples added.
@@ -258,8 +267,14 @@ class SampleStore:
             raise ValueError(f"xyz must be (N, 3) and xy (N, 2), got {pts.shape} and {pix.shape}")
         if not np.all(np.isfinite(pts)) or not math.isfinite(t_s):
             raise ValueError("sample positions and time must be finite")
+        qa = np.full((len(pts), 6), np.nan) if q is None else np.asarray(q, dtype=float)
+        if qa.shape == (6,):
+            qa = np.tile(qa, (len(pts), 1))
+        if qa.shape != (len(pts), 6):
+            raise ValueError(f"q must be (6,) or (N, 6) with N={len(pts)}, got {qa.shape}")
         ok = np.all(np.isfinite(pix), axis=1)
-        pts, pix = pts[ok], pix[ok]
+        pts, pix, qa = pts[ok], pix[ok], qa[ok]
+        self._q[camera_id] = np.vstack([self._q.get(camera_id, np.zeros((0, 6))), qa])
         old_xyz = self._xyz.get(camera_id, np.zeros((0, 3)))
         old_xy = self._xy.get(camera_id, np.zeros((0, 2)))
         old_t = self._t.get(camera_id, np.zeros(0))
@@ -274,7 +289,7 @@ class SampleStore:
     ) -> int:
         """Add the cues seen at one pose: nominal cue positions from q, pixels per camera (C, 2), NaN unseen."""
         xyz = cue_positions_nominal(dh, q, cues_flange_m)
-        return sum(self.add(cam, xyz, xy, t_s) for cam, xy in pixels.items())
+        return sum(self.add(cam, xyz, xy, t_s, q) for cam, xy in pixels.items())
 
     def _trim(self, camera_id: str, now_s: float) -> None:
         t = self._t[camera_id]
@@ -284,6 +299,7 @@ class SampleStore:
             keep[idx[: len(idx) - self.max_per_camera]] = False
         self._xyz[camera_id] = self._xyz[camera_id][keep]
         self._xy[camera_id] = self._xy[camera_id][keep]
+        self._q[camera_id] = self._q[camera_id][keep]
         self._t[camera_id] = t[keep]
 
     def drop_before(self, t_s: float, camera_id: str | None = None) -> int:
@@ -299,15 +315,32 @@ class SampleStore:
             keep = self._t[cam] >= t_s
             dropped += int((~keep).sum())
             self._xyz[cam], self._xy[cam], self._t[cam] = self._xyz[cam][keep], self._xy[cam][keep], self._t[cam][keep]
+            self._q[cam] = self._q[cam][keep]
         return dropped
 
     def samples(self) -> dict[str, tuple[FloatArray, FloatArray]]:
         """{camera_id: (xyz, xy)} for `CsmSolver`."""
         return {c: (self._xyz[c].copy(), self._xy[c].copy()) for c in self.cameras}
 
-    def weights(self, now_s: float) -> dict[str, FloatArray]:
-        """Age weights 0.5 ** (age / half_life) per camera, aligned with `samples()`."""
-        return {c: 0.5 ** (np.maximum(now_s - self._t[c], 0.0) / self.half_life_s) for c in self.cameras}
+    def weights(
+        self, now_s: float, q_ref: FloatArray | None = None, joint_scale_rad: float = 0.1
+    ) -> dict[str, FloatArray]:
+        """Per-camera sample weights aligned with `samples()`: age, and closeness in joint space.
+
+        Age: 0.5 ** (age / half_life). Joint space (if `q_ref`, e.g. the planned insertion pose, is given):
+        1 / (1 + (|q - q_ref| / joint_scale)^2); the arm's kinematic error varies with the joints, so samples
+        taken in a posture like the one the tool will have at the target see the same nominal-to-true offset
+        (the paper's asymptotic-limit region "both in physical space and joint space"). Samples stored without
+        joint angles get joint weight 1.
+        """
+        out = {}
+        for c in self.cameras:
+            w = 0.5 ** (np.maximum(now_s - self._t[c], 0.0) / self.half_life_s)
+            if q_ref is not None:
+                d = np.linalg.norm(self._q[c] - np.asarray(q_ref, dtype=float).reshape(6), axis=1)
+                w = w * np.where(np.isfinite(d), 1.0 / (1.0 + (np.nan_to_num(d) / joint_scale_rad) ** 2), 1.0)
+            out[c] = w
+        return out
 
     def check_bump(self, model: object, camera_id: str, xyz: FloatArray, xy: FloatArray, t_s: float) -> bool:
         """Compare fresh samples with a camera's current model; on a large miss drop the older samples.
@@ -338,7 +371,12 @@ class SampleStore:
         return {
             "half_life_s": self.half_life_s,
             "cameras": {
-                c: {"xyz": self._xyz[c].tolist(), "xy": self._xy[c].tolist(), "t_s": self._t[c].tolist()}
+                c: {
+                    "xyz": self._xyz[c].tolist(),
+                    "xy": self._xy[c].tolist(),
+                    "t_s": self._t[c].tolist(),
+                    "q": np.where(np.isfinite(self._q[c]), self._q[c], None).tolist(),
+                }
                 for c in self.cameras
             },
         }
@@ -359,9 +397,16 @@ class SampleStore:
                 xyz = np.asarray(d["xyz"], dtype=float).reshape(-1, 3)
                 xy = np.asarray(d["xy"], dtype=float).reshape(-1, 2)
                 t = np.asarray(d["t_s"], dtype=float).reshape(-1)
+                qv = d.get("q")
+                q = (
+                    np.full((len(t), 6), np.nan)
+                    if qv is None
+                    else np.array([[np.nan if v is None else v for v in row] for row in qv], dtype=float).reshape(-1, 6)
+                )
             except (KeyError, TypeError, ValueError) as exc:
                 raise ValueError(f"camera {cam!r}: malformed samples ({exc})") from None
-            if not len(xyz) == len(xy) == len(t):
-                raise ValueError(f"camera {cam!r}: xyz, xy and t_s differ in length")
+            if not len(xyz) == len(xy) == len(t) == len(q):
+                raise ValueError(f"camera {cam!r}: xyz, xy, t_s and q differ in length")
             store._xyz[str(cam)], store._xy[str(cam)], store._t[str(cam)] = xyz, xy, t
+            store._q[str(cam)] = q
         return store

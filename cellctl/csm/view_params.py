@@ -440,12 +440,14 @@ def estimate_view_params_z0(
     pts, pix, w = _check_samples(xyz, xy, weights)
     o = np.asarray(origin, dtype=float).reshape(3)
     p = np.asarray(principal_px, dtype=float).reshape(2)
-    start = estimate_view_params_flattened(pts, pix, w, o, z0_m, p, initial)
+    z_start = z0_m
     if initial is not None and initial.z0_m is not None:
         # The same camera about another origin: its depth moves with the origin along the optical axis.
         z_init = initial.z0_m + float(initial.optical_axis @ (o - np.asarray(initial.origin_m)))
         if z0_bounds_m[0] < z_init < z0_bounds_m[1]:
-            start = estimate_view_params_flattened(pts, pix, w, o, z_init, p, initial)
+            z_start = z_init
+    # Two flatten-and-refit rounds give a start close enough for the joint fit below.
+    start = estimate_view_params_flattened(pts, pix, w, o, z_start, p, initial, rounds=2)
     used = w > 0
     d, pu, wu = pts[used] - o, pix[used], w[used] / w[used].max()
     sw = np.sqrt(wu)
