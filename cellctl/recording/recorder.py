@@ -1312,16 +1312,22 @@ def _b_tf(t: int, items: list[tuple[str, str, np.ndarray]]) -> Any:
 
 
 def _rot_from_to(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> np.ndarray:
-    """Rotation matrix taking unit vector a onto unit vector b (Rodrigues; 180 deg handled)."""
+    """Rotation matrix taking unit vector a onto unit vector b.
+
+    Rodrigues with w = a x b, c = a . b: R = I + [w]x + [w]x^2 / (1 + c). Near 180 degrees 1 + c vanishes, so
+    there a is first turned half-way round an axis perpendicular to it (onto -a), then the small remaining
+    rotation from -a to b is taken, which is well conditioned.
+    """
     u = np.asarray(a, float) / np.linalg.norm(a)
     v = np.asarray(b, float) / np.linalg.norm(b)
     c = float(u @ v)
-    if c < -1 + 1e-9:
+    if c < -0.5:
         axis = np.cross(u, [1.0, 0, 0])
-        if np.linalg.norm(axis) < 1e-6:
+        if np.linalg.norm(axis) < 0.5:
             axis = np.cross(u, [0, 1.0, 0])
         axis /= np.linalg.norm(axis)
-        return 2 * np.outer(axis, axis) - np.eye(3)
+        half_turn = 2 * np.outer(axis, axis) - np.eye(3)
+        return _rot_from_to(-u, v) @ half_turn
     w = np.cross(u, v)
     K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
     return np.eye(3) + K + K @ K / (1 + c)
