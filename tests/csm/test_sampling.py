@@ -95,3 +95,20 @@ def test_add_pose_uses_nominal_cue_positions() -> None:
     px = {"cam0": np.array([[1.0, 2.0], [np.nan, np.nan], [3.0, 4.0]])}
     assert store.add_pose(DH, Q_SEED, cues, px, t_s=1.0) == 2
     np.testing.assert_allclose(store.samples()["cam0"][0], cue_positions_nominal(DH, Q_SEED, cues)[[0, 2]])
+
+
+def test_joint_space_weights_favour_the_insertion_posture() -> None:
+    store = SampleStore(half_life_s=1e6)
+    xyz = np.zeros((3, 3))
+    xy = np.zeros((3, 2))
+    q = np.vstack([Q_SEED, Q_SEED + 0.1, Q_SEED + 1.0])
+    store.add("cam0", xyz, xy, t_s=0.0, q=q)
+    store.add("cam0", xyz[:1], xy[:1], t_s=0.0)  # no joint angles known: joint weight 1
+    w = store.weights(0.0, q_ref=Q_SEED, joint_scale_rad=0.1)["cam0"]
+    assert w[0] == pytest.approx(1.0) and w[3] == pytest.approx(1.0)
+    assert w[0] > w[1] > w[2]
+    assert w[1] == pytest.approx(1.0 / (1.0 + 6.0), rel=1e-6)  # |dq| = 0.1 * sqrt(6)
+    restored = SampleStore.from_dict(store.to_dict(), half_life_s=1e6)
+    np.testing.assert_allclose(restored.weights(0.0, q_ref=Q_SEED)["cam0"], w)
+    with pytest.raises(ValueError, match="q must be"):
+        store.add("cam0", xyz, xy, t_s=0.0, q=np.zeros((2, 6)))
