@@ -429,3 +429,24 @@ def test_a_second_twin_on_the_same_address_fails_cleanly(twin: Twin) -> None:
     with pytest.raises(OSError):
         other.start()  # the UR ports of 127.0.3.2 are taken; everything it started is closed again
     assert other.frames is None and other.plc is None and other.ur is None
+
+
+def test_operator_panel_over_the_frame_server(twin: Twin) -> None:
+    with socket.create_connection(twin.frames.address, timeout=10.0) as s:  # type: ignore[union-attr]
+        f = s.makefile("rb")
+
+        def ask(header: dict) -> dict:
+            body = json.dumps(header).encode()
+            s.sendall(struct.pack(">I", len(body)) + body)
+            (n,) = struct.unpack(">I", f.read(4))
+            return json.loads(f.read(n))
+
+        st = ask({"op": "control", "action": "status"})
+        assert st["ok"] and st["status"]["state_code"] == 0 and st["status"]["faults_pending"] == 0
+        assert ask({"op": "control", "action": "open_safety"})["ok"]
+        assert not twin.plc.status() & 1  # SAFETY_OK dropped on the simulated PLC
+        assert ask({"op": "control", "action": "close_safety"})["ok"]
+        assert twin.plc.status() & 1
+        bad = ask({"op": "control", "action": "explode"})
+        assert not bad["ok"] and "unknown action" in bad["error"]
+        f.close()
