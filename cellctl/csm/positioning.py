@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from cellctl.csm.kinematics import DhParams, forward, inverse
 
@@ -27,7 +27,7 @@ DEFAULT_Y_REFERENCE = (0.0, 0.0, 1.0)
 
 
 def tool_rotation(
-    approach: FloatArray, roll_rad: float = 0.0, y_reference: FloatArray = DEFAULT_Y_REFERENCE
+    approach: FloatArray, roll_rad: float = 0.0, y_reference: ArrayLike = DEFAULT_Y_REFERENCE
 ) -> FloatArray:
     """Flange orientation (3x3, columns = flange x, y, z in the world) for an approach direction and roll.
 
@@ -62,8 +62,8 @@ def flange_pose_for_juncture(
     approach: FloatArray,
     *,
     roll_rad: float = 0.0,
-    juncture_flange_m: FloatArray = DEFAULT_JUNCTURE_FLANGE_M,
-    y_reference: FloatArray = DEFAULT_Y_REFERENCE,
+    juncture_flange_m: ArrayLike = DEFAULT_JUNCTURE_FLANGE_M,
+    y_reference: ArrayLike = DEFAULT_Y_REFERENCE,
 ) -> FloatArray:
     """T_base_flange (4x4) that puts the juncture (flange-frame point) on the target with that orientation.
 
@@ -87,8 +87,8 @@ def joints_for_juncture(
     q_seed: FloatArray,
     *,
     roll_rad: float = 0.0,
-    juncture_flange_m: FloatArray = DEFAULT_JUNCTURE_FLANGE_M,
-    y_reference: FloatArray = DEFAULT_Y_REFERENCE,
+    juncture_flange_m: ArrayLike = DEFAULT_JUNCTURE_FLANGE_M,
+    y_reference: ArrayLike = DEFAULT_Y_REFERENCE,
 ) -> FloatArray:
     """Joint angles (6,) that put the tool juncture on a nominal-world target, nearest the seed.
 
@@ -112,7 +112,7 @@ def joints_for_juncture(
 
 
 def juncture_position(
-    dh: DhParams, q: FloatArray, juncture_flange_m: FloatArray = DEFAULT_JUNCTURE_FLANGE_M
+    dh: DhParams, q: FloatArray, juncture_flange_m: ArrayLike = DEFAULT_JUNCTURE_FLANGE_M
 ) -> FloatArray:
     """Where the juncture is (3,) for joint angles q under a DH table (nominal: what CSM sees as the world)."""
     T = forward(dh, q)

@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.stats import qmc
 
 from cellctl.csm.kinematics import DhParams, forward, rotvec_to_matrix
@@ -71,8 +71,8 @@ def plan_samples(
     spread_m: float = 0.06,
     tilt_rad: float = math.radians(3.0),
     roll_rad: float = 0.0,
-    juncture_flange_m: FloatArray = DEFAULT_JUNCTURE_FLANGE_M,
-    y_reference: FloatArray = DEFAULT_Y_REFERENCE,
+    juncture_flange_m: ArrayLike = DEFAULT_JUNCTURE_FLANGE_M,
+    y_reference: ArrayLike = DEFAULT_Y_REFERENCE,
     max_joint_step_rad: float = 1.0,
     visible: Callable[[FloatArray], bool] | None = None,
     seed: int = 0,
@@ -375,7 +375,7 @@ class SampleStore:
                     "xyz": self._xyz[c].tolist(),
                     "xy": self._xy[c].tolist(),
                     "t_s": self._t[c].tolist(),
-                    "q": np.where(np.isfinite(self._q[c]), self._q[c], None).tolist(),
+                    "q": [[float(v) if math.isfinite(v) else None for v in row] for row in self._q[c]],
                 }
                 for c in self.cameras
             },

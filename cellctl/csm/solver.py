@@ -223,14 +223,14 @@ class CsmSolver:
                         w,
                         o,
                         z0,
-                        self._pp[cam],
+                        np.asarray(self._pp[cam]),
                         prev,
                         z0_sigma_rel=self.z0_sigma_rel,
                         pixel_sigma_px=self.pixel_sigma_px,
                         principal_sigma_px=self.principal_sigma_px,
                     )
                 else:
-                    view = estimate_view_params_flattened(xyz, xy, w, o, z0, self._pp[cam], prev)
+                    view = estimate_view_params_flattened(xyz, xy, w, o, z0, np.asarray(self._pp[cam]), prev)
                 if axis_ref is None:
                     self._axis_ref[cam] = view.optical_axis
         except ValueError as exc:

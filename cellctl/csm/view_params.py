@@ -462,7 +462,7 @@ def estimate_view_params_z0(
         r = ((project_perspective(x[:6], x[6], d, pp) - pu) * sw[:, None]).ravel()
         r = np.append(r, prior_scale * (x[6] - inv_prior))
         if fit_pp:
-            r = np.append(r, (x[7:9] - p) * (pixel_sigma_px / float(principal_sigma_px)))
+            r = np.append(r, (x[7:9] - p) * (pixel_sigma_px / float(principal_sigma_px or 1.0)))
         return r
 
     x0 = np.concatenate([np.asarray(start.c), [1.0 / float(start.z0_m)]])  # type: ignore[arg-type]
