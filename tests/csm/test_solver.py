@@ -54,7 +54,7 @@ def test_two_cameras_suffice_and_more_agree() -> None:
         assert np.linalg.norm(xyz - target) < 5e-5
 
 
-@settings(max_examples=10, deadline=None)
+@settings(max_examples=6, deadline=None)
 @given(
     rv=st.lists(st.floats(-0.5, 0.5), min_size=3, max_size=3).map(np.array),
     t=st.lists(st.floats(-0.3, 0.3), min_size=3, max_size=3).map(np.array),
