@@ -37,6 +37,7 @@ from cellctl.twin.world import (
     SURF_SLOT,
     SURF_TOOL,
     SURF_TOP,
+    RayHitsDetailed,
     World,
     WorldState,
     mul3,
@@ -223,12 +224,15 @@ class CameraRig:
         self._rays: list[NDArray[np.float32] | None] = [None] * len(self.models)
         self._rays_lock = threading.Lock()
         self._grid_x, self._grid_y = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+        self._grid_xy = np.stack([self._grid_x, self._grid_y], axis=-1)
         nc = (math.ceil(W / _COARSE_PX), math.ceil(H / _COARSE_PX))
         self._coarse_size = nc
         self._coarse_rays: dict[tuple[str, int], FloatArray] = {}
         self._coarse_x = (np.arange(nc[0]) + 0.5) * W / nc[0] - 0.5
         self._coarse_y = (np.arange(nc[1]) + 0.5) * H / nc[1] - 0.5
         self._noise_bank: NDArray[np.float32] | None = None
+        self._laser_lock = threading.Lock()
+        self._laser_cache: tuple[tuple[object, ...], tuple[FloatArray, FloatArray, RayHitsDetailed]] | None = None
         self._noise_lock = threading.Lock()
         self._textures = self._make_textures()
 
@@ -502,14 +506,11 @@ class CameraRig:
             self._coarse_rays[key] = d0
         d = d0 @ R_f.T
         xs, ys = distort(d[..., 0] / d[..., 2], d[..., 1] / d[..., 2], m.k1)
-        dx = (m.f_px * xs + m.cx_px - X).astype(np.float32)
-        dy = (m.f_px * ys + m.cy_px - Y).astype(np.float32)
-        size = (self.width, self.height)
-        map_x = cv2.resize(dx, size, interpolation=cv2.INTER_LINEAR)
-        map_y = cv2.resize(dy, size, interpolation=cv2.INTER_LINEAR)
-        cv2.add(map_x, self._grid_x, dst=map_x)
-        cv2.add(map_y, self._grid_y, dst=map_y)
-        out = cv2.remap(base, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        disp = np.stack([m.f_px * xs + m.cx_px - X, m.f_px * ys + m.cy_px - Y], axis=-1).astype(np.float32)
+        # One interleaved (x, y) map: a single resize, add and remap pass.
+        maps = cv2.resize(disp, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+        cv2.add(maps, self._grid_xy, dst=maps)
+        out = cv2.remap(base, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return np.asarray(out, dtype=np.uint8)
 
     def flicker_gain(self, cam_id: int | str, seq: int) -> float:
@@ -595,11 +596,18 @@ class CameraRig:
         patch = img[Y0:Y1, X0:X1]
         rays = self._rays_cam(i)[Y0:Y1, X0:X1]
         for (P, n_w), px in zip(faces, proj, strict=True):
-            mask = np.zeros((Y1 - Y0, X1 - X0), dtype=np.uint8)
-            cv2.fillConvexPoly(mask, np.round((px - [X0, Y0]) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
+            # The face's own bounding box inside the patch: masks and their scans stay small.
+            fx0, fy0 = max(X0, math.floor(px[:, 0].min())), max(Y0, math.floor(px[:, 1].min()))
+            fx1, fy1 = min(X1, math.ceil(px[:, 0].max()) + 1), min(Y1, math.ceil(px[:, 1].max()) + 1)
+            if fx1 <= fx0 or fy1 <= fy0:
+                continue
+            mask = np.zeros((fy1 - fy0, fx1 - fx0), dtype=np.uint8)
+            cv2.fillConvexPoly(mask, np.round((px - [fx0, fy0]) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
             rr, cc = np.nonzero(mask)
             if not rr.size:
                 continue
+            rr += fy0 - Y0
+            cc += fx0 - X0
             xy = rays[rr, cc].astype(float)
             n_c = R_true.T @ n_w
             denom = n_c[0] * xy[:, 0] + n_c[1] * xy[:, 1] + n_c[2]
@@ -612,29 +620,23 @@ class CameraRig:
             patch[rr[front], cc[front]] = np.float32(val)
             zbuf[rr[front], cc[front]] = t_unit[front]
 
-    def _stamp(self, img: NDArray[np.float32], x: float, y: float, cov: FloatArray, peak: float) -> None:
-        """Add a Gaussian blob with covariance `cov` (px^2) centred at (x, y), sampled at pixel centres."""
-        lam = float(np.linalg.eigvalsh(cov).max())
-        r = math.ceil(3.5 * math.sqrt(lam))
-        xi, yi = round(x), round(y)
-        xa, xb = max(0, xi - r), min(self.width, xi + r + 1)
-        ya, yb = max(0, yi - r), min(self.height, yi + r + 1)
-        if xb <= xa or yb <= ya:
-            return
-        inv = np.linalg.inv(cov)
-        dx = np.arange(xa, xb) - x
-        dy = np.arange(ya, yb) - y
-        q = inv[0, 0] * dx[None, :] ** 2 + 2 * inv[0, 1] * dy[:, None] * dx[None, :] + inv[1, 1] * dy[:, None] ** 2
-        img[ya:yb, xa:xb] += (peak * np.exp(-0.5 * q)).astype(np.float32)
-
     def _draw_spots(self, i: int, img: NDArray[np.float32], seq: int, s: WorldState) -> None:
         """Laser spots: the beam's footprint on the surface (an ellipse, longer at grazing incidence) projected
         into the image, blurred by the optics, brightness by incidence angle, albedo and `laser.power`."""
         if not (s.do(0) or s.do(1)) or self.laser.power <= 0:
             return
         w = self.world
-        o, d = w.laser_beams(s, "on")
-        hits = w.raycast_detailed(o, d, include_tool=True, state=s)
+        # The three cameras of one moment see the same beams: cast them once per device state.
+        key = (s.q, s.pan_rad, s.tilt_rad, s.digital_outputs & 0b11, s.press_position, s.version)
+        with self._laser_lock:
+            cached = self._laser_cache
+        if cached is not None and cached[0] == key:
+            o, d, hits = cached[1]
+        else:
+            o, d = w.laser_beams(s, "on")
+            hits = w.raycast_detailed(o, d, include_tool=True, state=s)
+            with self._laser_lock:
+                self._laser_cache = (key, (o, d, hits))
         fin = np.isfinite(hits.distance_m)
         if not fin.any():
             return
@@ -658,14 +660,31 @@ class CameraRig:
         pp = np.concatenate([p, p + e_long * a_len[:, None], p + e_perp * r_b])
         px_all = self.project_true(i, pp, seq, s.picked)
         K = p.shape[0]
-        c, pa, pb = px_all[:K], px_all[K : 2 * K], px_all[2 * K :]
+        c, A, B = px_all[:K], px_all[K : 2 * K] - px_all[:K], px_all[2 * K :] - px_all[:K]
         alb = self.albedo(hits.surface[fin][vis], hits.group[fin][vis], hits.face_st[fin][vis], p)
+        peak = 255.0 * 1.6 * self.laser.power * (0.25 + 0.75 * cos_inc) * (0.4 + 0.6 * alb / 0.6)
         psf2 = 1.0  # optics and pixel blur, px^2
+        # Covariance A A^T + B B^T + psf^2 I of every spot, its inverse and largest eigenvalue, all at once.
+        sxx = A[:, 0] ** 2 + B[:, 0] ** 2 + psf2
+        syy = A[:, 1] ** 2 + B[:, 1] ** 2 + psf2
+        sxy = A[:, 0] * A[:, 1] + B[:, 0] * B[:, 1]
+        det = sxx * syy - sxy**2
+        lam = (sxx + syy) / 2 + np.sqrt(((sxx - syy) / 2) ** 2 + sxy**2)
+        r = int(min(math.ceil(3.5 * math.sqrt(float(lam.max()))), 40))
+        xi, yi = np.round(c[:, 0]).astype(int), np.round(c[:, 1]).astype(int)
+        off = np.arange(-r, r + 1)
+        dx = (xi[:, None] + off[None]) - c[:, 0:1]  # (K, 2r+1)
+        dy = (yi[:, None] + off[None]) - c[:, 1:2]
+        ia, ib, ic = (syy / det)[:, None, None], (-sxy / det)[:, None, None], (sxx / det)[:, None, None]
+        q = ia * dx[:, None, :] ** 2 + 2 * ib * dy[:, :, None] * dx[:, None, :] + ic * dy[:, :, None] ** 2
+        blobs = (peak[:, None, None] * np.exp(-0.5 * q)).astype(np.float32)
         for k in range(K):
-            A, B = pa[k] - c[k], pb[k] - c[k]
-            cov = np.outer(A, A) + np.outer(B, B) + psf2 * np.eye(2)
-            peak = 255.0 * 1.6 * self.laser.power * (0.25 + 0.75 * cos_inc[k]) * (0.4 + 0.6 * alb[k] / 0.6)
-            self._stamp(img, float(c[k, 0]), float(c[k, 1]), cov, float(peak))
+            xa, xb = xi[k] - r, xi[k] + r + 1
+            ya, yb = yi[k] - r, yi[k] + r + 1
+            cxa, cxb, cya, cyb = max(xa, 0), min(xb, self.width), max(ya, 0), min(yb, self.height)
+            if cxb <= cxa or cyb <= cya:
+                continue
+            img[cya:cyb, cxa:cxb] += blobs[k, cya - ya : cyb - ya, cxa - xa : cxb - xa]
 
     def _draw_cues(self, i: int, img: NDArray[np.float32], seq: int, s: WorldState) -> None:
         lit = [k for k in range(len(self.world.cue_positions_flange)) if s.do(DO_CUE0 + k)]

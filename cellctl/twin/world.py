@@ -162,6 +162,24 @@ def ray_boxes(
         return best_t, best_box, np.zeros((n, 3))
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / np.where(d == 0.0, 1e-300, d)
+    if n * lo.shape[0] <= 4096:
+        # Few rays (lasers, visibility checks): all boxes at once, Python overhead dominates otherwise.
+        t1 = (lo[None] - o[:, None]) * inv[:, None]
+        t2 = (hi[None] - o[:, None]) * inv[:, None]
+        tmin = np.minimum(t1, t2)
+        tn_all = np.maximum(tmin.max(axis=2), 0.0)
+        tf_all = np.maximum(t1, t2).min(axis=2)
+        ok = (tf_all >= tn_all) & (tf_all > 0.0)
+        tn_all = np.where(ok, tn_all, np.inf)
+        best_box = np.argmin(tn_all, axis=1)
+        best_t = tn_all[np.arange(n), best_box]
+        best_box = np.where(np.isfinite(best_t), best_box, -1)
+        normals = np.zeros((n, 3))
+        idx = np.nonzero(best_box >= 0)[0]
+        if idx.size:
+            axis = np.argmax(tmin[idx, best_box[idx]], axis=1)
+            normals[idx, axis] = -np.sign(d[idx, axis])
+        return best_t, best_box, normals
     # Per-axis 1-D arrays: reductions over a length-3 axis are slow in numpy.
     oc = [np.ascontiguousarray(o[:, k]) for k in range(3)]
     ic = [np.ascontiguousarray(inv[:, k]) for k in range(3)]
