@@ -5,11 +5,18 @@ corner (truth plus a ToF-like error), the twin renders every camera for the lase
 laser-on frame, spots are detected, matched among the cameras and located, the corner is fitted and the gap
 located and verified; then the top group is lifted. Errors are against the twin's ground truth.
 
-3D location: a solver with the twin's TRUE cameras (per-frame jitter included) in the same `locate`/`project`
-API as `cellctl.csm.CsmSolver` -- i.e. this bench measures the vision (spots, matching, fits), not the CSM
-model error (see bench/csm_accuracy.py for that).
+3D location (`--locate`):
+- `csm` (default): `cellctl.csm.CsmSolver` from tool-cue samples taken near the rough gap (`plan_samples`;
+  cue xyz = nominal FK, pixels = the twin's true projection of the true cue positions + 0.1 px noise). Spots,
+  corner and gap are then in the nominal world frame; the insertion target error is end to end: the juncture
+  commanded to the located gap centre with the nominal IK, error = |TRUE FK(q) @ juncture - true gap centre|.
+  Corner error compares nominal-frame corner with the true corner (includes the frames' mm-level difference).
+- `true`: the twin's TRUE cameras (per-frame jitter included) behind the same locate/project API: the vision
+  error alone, without the CSM model.
+Compute time per group = spot detection (all frames) + matching/location + corner and gap fits (wall time; the
+machine is shared, read medians). Rendering, sampling and truth bookkeeping are not counted.
 
-Usage: .venv/bin/python bench/vision_accuracy.py [--seeds 3] [--groups 8] [--scenarios default,hard]
+Usage: .venv/bin/python bench/vision_accuracy.py [--seeds 3] [--groups 8] [--scenarios default,hard] [--locate csm]
 """
 
 from __future__ import annotations
@@ -26,12 +33,16 @@ from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from cellctl.csm.kinematics import forward
+from cellctl.csm.positioning import joints_for_juncture
+from cellctl.csm.sampling import cue_positions_nominal, plan_samples
+from cellctl.csm.solver import CsmSolver
 from cellctl.faults import CellFault
 from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 from cellctl.vision.laser import detect_spots
-from cellctl.vision.matching import match_spots
+from cellctl.vision.matching import linearise, match_spots
 from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan
 from cellctl.vision.stack import Recipe, fit_corner, locate_gap
 
@@ -101,7 +112,47 @@ class TrueCameras:
         return X
 
 
-def run_group(world: World, rng: np.random.Generator, seq0: int) -> tuple[dict, int]:
+Q_HOME = np.array([0.0, -1.9, 1.9, -1.57, -1.57, 0.0])
+
+
+def csm_for_group(
+    world: World,
+    rng: np.random.Generator,
+    hint: np.ndarray,
+    approach: np.ndarray,
+    seq: int,
+    extra_hints: tuple[np.ndarray, ...] = (),
+) -> tuple[CsmSolver, np.ndarray, int]:
+    """CSM from cue samples near the hint (and the extra hints, e.g. the corner): (solver, joint seed, next seq)."""
+    rig = rig_for(world)
+    cams = [f"cam{i}" for i in range(len(rig.models))]
+    q_seed = joints_for_juncture(world.nominal_dh, hint, approach, Q_HOME)
+    poses = []
+    for h in (hint, *extra_hints):
+        qs = joints_for_juncture(world.nominal_dh, h, approach, Q_HOME)
+        poses += list(
+            plan_samples(world.nominal_dh, h, approach, qs, n_poses=14, seed=int(rng.integers(0, 2**31 - 1))).poses
+        )
+    xyz: dict[str, list] = {c: [] for c in cams}
+    xy: dict[str, list] = {c: [] for c in cams}
+    tol = world.scenario.tool.cue_diameter_m / 2 + 0.002
+    for q in poses:
+        world.set_joints(q)
+        state = world.snapshot()
+        pts = world.cue_positions_true(q)
+        nom = cue_positions_nominal(world.nominal_dh, q, world.cue_positions_flange)
+        for c in cams:
+            px = rig.project_true(c, pts, seq) + rng.normal(0, 0.1, (len(pts), 2))
+            ok = rig.visible(c, pts, seq, state, tol_m=tol) & np.all(np.isfinite(px), axis=1)
+            xyz[c].append(nom[ok])
+            xy[c].append(px[ok])
+            seq += 1
+    world.set_joints(Q_HOME)
+    samples = {c: (np.vstack(xyz[c]), np.vstack(xy[c])) for c in cams}
+    return CsmSolver(samples, target_hint=hint), q_seed, seq
+
+
+def run_group(world: World, rng: np.random.Generator, seq0: int, locate: str = "csm") -> tuple[dict, int]:
     rig = rig_for(world)
     cams = [f"cam{i}" for i in range(len(rig.models))]
     top = world.top_group
@@ -120,6 +171,20 @@ def run_group(world: World, rng: np.random.Generator, seq0: int) -> tuple[dict, 
     yaw = math.radians(st.yaw_deg) + rng.normal(0, math.radians(0.5))
     plan = plan_scan(rough, yaw, recipe, mount, pitch_deg=world.scenario.laser.pitch_deg)
     seq = seq0
+    approach = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    rough_gap = (
+        rough
+        + (recipe.gap_offset_m + recipe.gap_width_m / 2) * np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+        + np.array([0.0, 0.0, -recipe.group_size_m[2] + recipe.gap_height_m / 2])
+    )
+    csm = q_seed = None
+    if locate == "csm":
+        # Samples where the spots will be: the corner and both ends of the slot as well as its centre (the
+        # CSM model is local: it weights samples near each region's origin).
+        e_s = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+        corner_region = rough + 0.05 * e_s - np.array([0.0, 0.0, 0.04])
+        ends = tuple(rough_gap + k * 0.11 * e_s for k in (-1, 1))
+        csm, q_seed, seq = csm_for_group(world, rng, rough_gap, approach, seq, (corner_region, *ends))
     world.set_digital_outputs(0)
     off = {}
     for c in cams:
@@ -130,6 +195,12 @@ def run_group(world: World, rng: np.random.Generator, seq0: int) -> tuple[dict, 
     t_detect = t_match = 0.0
     pts: list[np.ndarray] = []
     origins: list[np.ndarray] = []
+    lin_cache: dict = {}
+    lin_rms: list[float] = []
+    gate_px = 3.0 if csm is not None else 2.0
+    # The beams are known in the PTU's (world) frame, the CSM spots in the robot's nominal frame: they differ
+    # by the arm's kinematic error field (a few mm), so the beam gate is wider with CSM.
+    beam_tol_m = 0.006
     for shot in plan.shots:
         world.set_ptu(shot.pan_rad, shot.tilt_rad)
         world.set_digital_outputs(1 << 1)
@@ -155,12 +226,29 @@ def run_group(world: World, rng: np.random.Generator, seq0: int) -> tuple[dict, 
                 n_false += int((near >= 2.0).sum())
             else:
                 n_false += len(xy)
-        solver = TrueCameras(world, seqs)
+        solver = csm if csm is not None else TrueCameras(world, seqs)
         t0 = time.perf_counter()
+        if csm is not None:
+            # One linearisation per aim point (shots aimed at the same place share it): one CSM fit each.
+            if shot.aim_m not in lin_cache:
+                lin_cache[shot.aim_m] = linearise(csm, cams, np.array(shot.aim_m), 0.15)
+                lin_rms.append(max(lin_cache[shot.aim_m].rms_px.values()))
+            views = lin_cache[shot.aim_m]
+        else:
+            views = None
         beams = grid_beams(
             shot.pan_rad, shot.tilt_rad, mount, tuple(world.scenario.laser.grid), world.scenario.laser.pitch_deg
         )
-        loc = match_spots(found, solver, region_centre_m=np.array(shot.aim_m), region_radius_m=0.25, beams=beams)
+        loc = match_spots(
+            found,
+            solver,
+            region_centre_m=np.array(shot.aim_m),
+            region_radius_m=0.25,
+            beams=beams,
+            views=views,
+            gate_px=gate_px,
+            beam_tol_m=beam_tol_m,
+        )
         t_match += time.perf_counter() - t0
         pts.append(loc.xyz)
         origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, mount)[None], len(loc), axis=0))
@@ -174,13 +262,27 @@ def run_group(world: World, rng: np.random.Generator, seq0: int) -> tuple[dict, 
         "spot_err_px": spot_err,
         "spot_recall": n_found / max(1, n_true),
         "spot_false": n_false,
+        "linearisation_rms_px": max(lin_rms) if lin_rms else None,
     }
     t0 = time.perf_counter()
     try:
         corner = fit_corner(P, weights_toward=rough, yaw_rad=yaw)
-        out["corner_err_mm"] = float(np.linalg.norm(corner.point - np.array(gt.corner_m)) * 1e3)
+        if csm is not None:
+            q_c = joints_for_juncture(world.nominal_dh, corner.point, -corner.normals[0], q_seed)
+            T_c = forward(world.true_dh, q_c)
+            corner_true_reach = T_c[:3, :3] @ world.tool_juncture_flange + T_c[:3, 3]
+        else:
+            corner_true_reach = corner.point
+        out["corner_err_mm"] = float(np.linalg.norm(corner_true_reach - np.array(gt.corner_m)) * 1e3)
         gap = locate_gap(P, corner, recipe, beam_origins=O)
-        err = gap.centre - np.array(gt.gap_centre_m)
+        if csm is not None:
+            # End to end: command the juncture to the located (nominal-frame) centre, see where it truly goes.
+            q_cmd = joints_for_juncture(world.nominal_dh, gap.centre, gap.insertion_dir, q_seed)
+            T = forward(world.true_dh, q_cmd)
+            target = T[:3, :3] @ world.tool_juncture_flange + T[:3, 3]
+        else:
+            target = gap.centre
+        err = target - np.array(gt.gap_centre_m)
         out["found"] = True
         out["target_err_mm"] = float(np.linalg.norm(err) * 1e3)
         out["target_err_vertical_mm"] = float(err[2] * 1e3)
@@ -190,7 +292,7 @@ def run_group(world: World, rng: np.random.Generator, seq0: int) -> tuple[dict, 
         z_true_bot = gt.gap_centre_m[2] - gt.gap_height_m / 2
         z_true_top = gt.gap_centre_m[2] + gt.gap_height_m / 2
         out["true_clearance_mm"] = float(
-            min(z_true_top - (gap.centre[2] + t_f / 2), (gap.centre[2] - t_f / 2) - z_true_bot) * 1e3
+            min(z_true_top - (target[2] + t_f / 2), (target[2] - t_f / 2) - z_true_bot) * 1e3
         )
         out["claimed_clearance_mm"] = float(gap.clearance_m * 1e3)
     except CellFault as e:
@@ -241,9 +343,11 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--groups", type=int, default=8)
     ap.add_argument("--scenarios", default="default,hard")
+    ap.add_argument("--locate", choices=("csm", "true"), default="csm")
+    ap.add_argument("--max-groups", type=int, default=0, help="measure at most this many groups per seed (0: all)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
-    result: dict = {"bench": "vision_accuracy", "locate": "twin true cameras (vision error only)", "scenarios": {}}
+    result: dict = {"bench": "vision_accuracy", "locate": args.locate, "scenarios": {}}
     for name in args.scenarios.split(","):
         rows: list[dict] = []
         for seed in range(args.seeds):
@@ -253,8 +357,10 @@ def main() -> int:
             world = World(parse_scenario(data, f"<{name}>"))
             rng = np.random.default_rng(seed + 1000)
             seq = 0
-            while world.top_group is not None:
-                r, seq = run_group(world, rng, seq)
+            done = 0
+            while world.top_group is not None and (args.max_groups <= 0 or done < args.max_groups):
+                done += 1
+                r, seq = run_group(world, rng, seq, args.locate)
                 r["seed"] = seed
                 rows.append(r)
                 if args.verbose:

@@ -471,7 +471,8 @@ def detect_spots_scored(
     kv = vals[k_idx].astype(np.float64)
     snr = kv / sigma_r
     c_snr = 1.0 - np.exp(-((snr / (2.0 * params.min_snr)) ** 2))
-    c_shape = np.clip((compact - 0.6) / 0.25, 0.0, 1.0) * np.clip((2.2 - aniso) / 0.8, 0.0, 1.0)
+    # A spot on an inclined face is an ellipse (axis ratio up to ~2); glints and texture edges are longer.
+    c_shape = np.clip((compact - 0.6) / 0.25, 0.0, 1.0) * np.clip((3.0 - aniso) / 1.0, 0.0, 1.0)
     c_size = np.clip((params.max_spot_sigma_px - size) / 1.0 + 1.0, 0.0, 1.0)
     # Texture under the spot: sharp print in the laser-off frame leaves residuals when the two frames do not
     # register perfectly; a candidate that is not well above what the print alone could leave is doubtful.

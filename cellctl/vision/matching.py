@@ -30,7 +30,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["LocatedSpots", "SpotLocator", "fit_dlt", "match_spots"]
+__all__ = ["LinearViews", "LocatedSpots", "SpotLocator", "fit_dlt", "linearise", "match_spots"]
 
 FloatArray = NDArray[np.float64]
 
@@ -122,19 +122,58 @@ def _triangulate(Ps: list[FloatArray], xs: list[FloatArray]) -> FloatArray:
         return Xh[:, :3] / Xh[:, 3:4]
 
 
-def _linearise(solver: object, cams: list[str], centre: FloatArray, radius: float) -> dict[str, FloatArray]:
-    g = np.linspace(-radius, radius, 4)
+@dataclass(frozen=True)
+class LinearViews:
+    """The CSM models linearised about a centre: a 3x4 projective map per camera and its fit RMS (px)."""
+
+    centre_m: FloatArray
+    P: dict[str, FloatArray]
+    rms_px: dict[str, float]
+
+
+def linearise(solver: object, cams: list[str], centre_m: FloatArray, radius_m: float = 0.2) -> LinearViews:
+    """Fit each camera's CSM model about `centre_m` by a 3x4 projective map (DLT of `project` on a 4^3 lattice).
+
+    Reuse one `LinearViews` for every shot aimed at the same place: it costs one CSM fit.
+    """
+    centre = np.asarray(centre_m, float).reshape(3)
+    g = np.linspace(-radius_m, radius_m, 4)
     lattice = centre + np.stack(np.meshgrid(g, g, g), -1).reshape(-1, 3)
     if hasattr(solver, "project_many"):
         px = solver.project_many(lattice, origin=centre)
     else:
         per = [solver.project(X) for X in lattice]  # type: ignore[attr-defined]
         px = {c: np.array([p[c] for p in per]) for c in cams}
-    out = {}
+    P: dict[str, FloatArray] = {}
+    rms: dict[str, float] = {}
     for c in cams:
-        P, _ = fit_dlt(lattice, np.asarray(px[c], float))
-        out[c] = P
-    return out
+        P[c], rms[c] = fit_dlt(lattice, np.asarray(px[c], float))
+    return LinearViews(centre_m=centre, P=P, rms_px=rms)
+
+
+def _refine_points(P: dict[str, FloatArray], pix: dict[str, FloatArray], X: FloatArray, iters: int = 3) -> FloatArray:
+    """Gauss-Newton on the reprojection error through the projective maps (NaN pixels are not used)."""
+    X = X.copy()
+    for _ in range(iters):
+        JtJ = np.zeros((len(X), 3, 3))
+        Jtr = np.zeros((len(X), 3))
+        for c, Pc in P.items():
+            x = pix[c]
+            seen = np.isfinite(x[:, 0])
+            h = np.c_[X, np.ones(len(X))] @ Pc.T
+            w = h[:, 2:3]
+            u = h[:, :2] / w
+            # d(u)/dX = (P[:2,:3] - u P[2,:3]) / w
+            J = (Pc[None, :2, :3] - u[:, :, None] * Pc[None, 2:3, :3]) / w[:, :, None]
+            r = np.where(seen[:, None], u - np.nan_to_num(x), 0.0)
+            J = np.where(seen[:, None, None], J, 0.0)
+            JtJ += np.einsum("mij,mik->mjk", J, J)
+            Jtr += np.einsum("mij,mi->mj", J, r)
+        ok = np.linalg.det(JtJ) > 1e-18
+        dX = np.zeros_like(X)
+        dX[ok] = np.linalg.solve(JtJ[ok], Jtr[ok][..., None])[..., 0]
+        X -= dX
+    return X
 
 
 def _nearest_beam(
@@ -150,7 +189,7 @@ def _nearest_beam(
     return k, perp[np.arange(len(X)), k] < tol
 
 
-def match_spots(
+def _match_once(
     spots: Mapping[str, FloatArray],
     solver: SpotLocator,
     *,
@@ -161,6 +200,8 @@ def match_spots(
     allow_pairs: bool = True,
     beams: tuple[FloatArray, FloatArray] | None = None,
     beam_tol_m: float = 0.006,
+    views: LinearViews | None = None,
+    linear_tol_px: float = 0.05,
 ) -> LocatedSpots:
     """Spots of one grid shot matched among the cameras and located in 3D (see the module docstring).
 
@@ -176,6 +217,9 @@ def match_spots(
             a match must lie within `beam_tol_m` of a beam, each beam carries at most one spot, and two-camera
             matches need only be unique among the beam-consistent candidates.
         beam_tol_m: distance from a beam line for a match to be on it, m.
+        views: the models already linearised about (near) this region (`linearise`); made here when None.
+        linear_tol_px: when every camera's linearisation fits the CSM model better than this, matches are
+            located through it (same model, no further CSM fits); otherwise by the solver's `locate_many`.
 
     Raises:
         ValueError: fewer than two cameras, or spot arrays not (N, 2).
@@ -190,7 +234,9 @@ def match_spots(
             raise ValueError(f"spots[{c!r}] must be (N, 2), got {np.shape(spots[c])}")
         pts[c] = a
     centre = np.asarray(region_centre_m, float).reshape(3)
-    P = _linearise(solver, cams, centre, min(region_radius_m, 0.25))
+    if views is None:
+        views = linearise(solver, cams, centre, min(region_radius_m, 0.25))
+    P = views.P
 
     # Hypotheses: (views, cost, {cam: index}).
     hyps: list[tuple[int, float, dict[str, int]]] = []
@@ -259,6 +305,33 @@ def match_spots(
         return LocatedSpots(np.zeros((0, 3)), pix, idx, np.zeros(0, np.int64), np.zeros(0))
 
     # 3D location by the CSM models, then the reprojection gate with the same models.
+    if max(views.rms_px[c] for c in cams) <= linear_tol_px:
+        seen2 = [c for c in cams]
+        X0 = np.zeros((M, 3))
+        # Linear start from the first two cameras that saw each match, then Gauss-Newton with all its views.
+        for r in range(M):
+            cs = [c for c in seen2 if np.isfinite(pix[c][r, 0])]
+            X0[r] = _triangulate([P[c] for c in cs], [pix[c][r : r + 1] for c in cs])[0]
+        xyz = _refine_points(P, pix, X0)
+        h = {c: _proj(P[c], xyz) for c in cams}
+        res = np.zeros(M)
+        for c in cams:
+            e = np.linalg.norm(h[c] - pix[c], axis=1)
+            res = np.fmax(res, np.where(np.isfinite(pix[c][:, 0]), e, 0.0))
+        good = np.all(np.isfinite(xyz), axis=1)
+        keep = (
+            good
+            & (res < gate_px)
+            & (np.linalg.norm(np.where(good[:, None], xyz, centre) - centre, axis=1) < region_radius_m)
+        )
+        n_views = sum(np.isfinite(pix[c][:, 0]).astype(np.int64) for c in cams)
+        return LocatedSpots(
+            xyz=xyz[keep],
+            pixels={c: pix[c][keep] for c in cams},
+            index={c: idx[c][keep] for c in cams},
+            n_views=np.asarray(n_views)[keep],
+            residual_px=res[keep],
+        )
     if hasattr(solver, "locate_many"):
         xyz = np.asarray(solver.locate_many(pix, origin=centre), float)
     else:
@@ -287,3 +360,68 @@ def match_spots(
         n_views=np.asarray(n_views)[keep],
         residual_px=res[keep],
     )
+
+
+def match_spots(
+    spots: Mapping[str, FloatArray],
+    solver: SpotLocator,
+    *,
+    region_centre_m: FloatArray,
+    region_radius_m: float = 0.4,
+    gate_px: float = 2.0,
+    ambiguity_px: float = 6.0,
+    allow_pairs: bool = True,
+    beams: tuple[FloatArray, FloatArray] | None = None,
+    beam_tol_m: float = 0.006,
+    views: LinearViews | None = None,
+    linear_tol_px: float = 0.05,
+) -> LocatedSpots:
+    """Spots of one grid shot matched among the cameras and located in 3D (see the module docstring).
+
+    Args:
+        spots: {camera: (N_c, 2)} detected spot centres (px) of the same laser shot.
+        solver: the CSM models (`locate`, `project`; `locate_many`/`project_many` are used when present).
+        region_centre_m: where the spots are expected (rough corner / gap), nominal world, m.
+        region_radius_m: matches that triangulate farther than this from the centre are rejected.
+        gate_px: epipolar and reprojection gate.
+        ambiguity_px: a two-camera match is refused when either spot has another epipolar candidate this close.
+        allow_pairs: accept unique two-camera matches (a spot occluded in the third camera).
+        beams: the shot's laser beams (origins (B, 3), unit directions (B, 3)) when known (`scan.grid_beams`):
+            a match must lie within `beam_tol_m` of a beam, each beam carries at most one spot, and two-camera
+            matches need only be unique among the beam-consistent candidates. The beams are known in the PTU's
+            frame and the spots in the CSM (nominal) frame; the offset between the two (mm, from the arm's
+            kinematic errors) is estimated from the three-camera matches first and removed.
+        beam_tol_m: distance from a beam line for a match to be on it, m.
+        views: the models already linearised about (near) this region (`linearise`); made here when None.
+        linear_tol_px: when every camera's linearisation fits the CSM model better than this, matches are
+            located through it (same model, no further CSM fits); otherwise by the solver's `locate_many`.
+
+    Raises:
+        ValueError: fewer than two cameras, or spot arrays not (N, 2).
+    """
+    cams = sorted(spots)
+    if len(cams) < 2:
+        raise ValueError(f"matching needs spots from at least two cameras, got {cams}")
+    centre = np.asarray(region_centre_m, float).reshape(3)
+    if views is None:
+        views = linearise(solver, cams, centre, min(region_radius_m, 0.25))
+    kw = {
+        "region_centre_m": centre,
+        "region_radius_m": region_radius_m,
+        "gate_px": gate_px,
+        "ambiguity_px": ambiguity_px,
+        "views": views,
+        "linear_tol_px": linear_tol_px,
+    }
+    if beams is not None and len(cams) >= 3:
+        o, d = (np.asarray(v, float) for v in beams)
+        # Pass 1: three-camera matches only, with a loose beam gate, to measure the frame offset.
+        first = _match_once(spots, solver, allow_pairs=False, beams=(o, d), beam_tol_m=4 * beam_tol_m, **kw)
+        if len(first) >= 3:
+            k, _ = _nearest_beam(first.xyz, (o, d), np.inf)
+            v = first.xyz - o[k]
+            perp = v - np.sum(v * d[k], axis=1, keepdims=True) * d[k]
+            shift = np.median(perp, axis=0)
+            o = o + shift
+        beams = (o, d)
+    return _match_once(spots, solver, allow_pairs=allow_pairs, beams=beams, beam_tol_m=beam_tol_m, **kw)

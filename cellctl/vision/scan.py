@@ -142,6 +142,7 @@ def plan_scan(
     corner_substeps: int = 2,
     gap_substeps: int = 6,
     gap_columns: int = 3,
+    side_shots: int = 2,
 ) -> ScanPlan:
     """The shots for one group: spots on top, front and side near the corner, and across the slot's mouth.
 
@@ -154,6 +155,7 @@ def plan_scan(
         corner_substeps: the corner shots form corner_substeps^2 positions, pitch / corner_substeps apart.
         gap_substeps: tilt steps of pitch / gap_substeps per slot column.
         gap_columns: columns along the slot (>= 2: both ends are covered).
+        side_shots: extra shots on the side face just behind the corner.
 
     Raises:
         ValueError: bad counts, or a target outside the PTU's travel.
@@ -172,6 +174,14 @@ def plan_scan(
             dp = (i - (k - 1) / 2) * pitch / k
             dt = (j - (k - 1) / 2) * pitch / k
             shots.append(ScanShot(pc + dp, tc + dt, "corner", tuple(float(v) for v in c)))  # type: ignore[arg-type]
+    # The side face gets the fewest spots from the corner shots (it is seen at a grazing angle from the PTU):
+    # two shots on it, just behind the corner, a third of a pitch apart. The corner's position along the front
+    # face (and so the gap's lateral target) rests on this face.
+    e_in = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
+    for j in range(side_shots):
+        X = c + 0.05 * e_in - 0.05 * up
+        ps, ts = aim_ptu(X, mount)
+        shots.append(ScanShot(ps + (j - (side_shots - 1) / 2) * pitch / 3, ts, "side", tuple(float(v) for v in X)))  # type: ignore[arg-type]
     G = float(recipe.group_size_m[2])
     h_mid = -G + recipe.gap_height_m / 2
     s0, s1 = recipe.gap_offset_m, recipe.gap_offset_m + recipe.gap_width_m

@@ -547,33 +547,39 @@ def locate_gap(
     gh_n = float(recipe.gap_height_m)
     checks: dict[str, float] = {}
 
-    # 1. Front plane near the gap: face spots of the top group around the slot (above it and beside it).
-    region = (s > s0n - 0.08) & (s < s1n + 0.08) & (h < -lip_margin_m) & (h > -G - 0.04)
-    face_top = region & (np.abs(d) < face_tol_m * 2) & (h > -G + gh_n + lip_margin_m)
-    nf = corner.normals[0]
-    if face_top.sum() >= 6:
-        n_loc, _, rms_loc = fit_plane(p[face_top])
-        n_loc = _orient(n_loc, nf)
-        if np.degrees(np.arccos(np.clip(n_loc @ nf, -1, 1))) < 5.0:
-            nf = n_loc
-        checks["front_rms_m"] = rms_loc
-    insertion_dir = -nf / np.linalg.norm(nf)
+    # 1. Front plane near the gap. Its orientation is the corner's front normal made perpendicular to the top
+    # (a plane fitted to a band a few cm high tilts by degrees with the bumps; the corner fit is constrained by
+    # three faces). Its offset is the median depth of the face spots just above the slot's mouth: that is the
+    # plane the beams cross there (the mouth plane), and every crossing height is measured on it.
+    n_top = corner.normals[2] / np.linalg.norm(corner.normals[2])
+    nf = corner.normals[0] - (corner.normals[0] @ n_top) * n_top
+    nf /= np.linalg.norm(nf)
+    h_lip_n = -G + gh_n + lip_margin_m
+    face_top = (
+        (s > s0n - 0.03)
+        & (s < s1n + 0.03)
+        & (np.abs(d) < face_tol_m * 2)
+        & (h > h_lip_n)
+        & (h < min(h_lip_n + 0.04, -lip_margin_m))
+    )
+    insertion_dir = -nf
     checks["front_spots"] = float(face_top.sum())
-    # The gap frame on the local front plane: crossing heights are measured on the plane the beams actually
-    # cross there (a face tilted by its bumps would move them by the beam slope times the offset).
     origin = corner.point
     if face_top.sum() >= 6:
-        d_loc = float(nf @ p[face_top].mean(axis=0))
+        dist = p[face_top] @ nf
+        d_loc = float(np.median(dist))
+        checks["front_offset_m"] = float(nf @ corner.point) - d_loc
+        checks["front_rms_m"] = float(np.sqrt(np.mean((dist - d_loc) ** 2)))
         origin = corner.point - (float(nf @ corner.point) - d_loc) * nf
-        ax_d = -nf / np.linalg.norm(nf)
-        ax_h = corner.normals[2] - (corner.normals[2] @ ax_d) * ax_d
-        ax_h /= np.linalg.norm(ax_h)
-        ax_s = np.cross(ax_h, ax_d)
-        if float(ax_s @ R[0]) < 0:
-            ax_s = -ax_s
-        R = np.array([ax_s, ax_h, ax_d])
-        q = (p - origin) @ R.T
-        s, h, d = q[:, 0], q[:, 1], q[:, 2]
+    ax_d = -nf
+    ax_h = n_top - (n_top @ ax_d) * ax_d
+    ax_h /= np.linalg.norm(ax_h)
+    ax_s = np.cross(ax_h, ax_d)
+    if float(ax_s @ R[0]) < 0:
+        ax_s = -ax_s
+    R = np.array([ax_s, ax_h, ax_d])
+    q = (p - origin) @ R.T
+    s, h, d = q[:, 0], q[:, 1], q[:, 2]
 
     # Beam directions in the gap frame: the crossing of the mouth plane (d = 0) is spot - d * (dir / dir_d).
     if beam_origins is not None:
@@ -660,7 +666,16 @@ def locate_gap(
     if lower.sum() >= 2:
         d_low = float(np.median(d[far_low])) if far_low.any() else float(np.median(d[lower]))
         hc_low = h - (d - d_low) * kh
-        bot_2, bot_bracket, bot_bad = _boundary(hc_low[lower], hc_low[fl])
+        # Floor beams: every spot on the floor plane from the lower face inwards -- where the lower group stands
+        # proud of the top group, the strip of its top in front of the mouth counts too.
+        fl_b = (
+            in_s
+            & valid_beam
+            & (np.abs(h - h_bot_1) < floor_tol_m)
+            & (d > d_low + 0.5 * floor_tol_m)
+            & (d < recipe.gap_depth_m + 0.01)
+        )
+        bot_2, bot_bracket, bot_bad = _boundary(hc_low[lower], hc_low[fl_b | fl])
         checks["lower_face_d_m"] = d_low
     checks["bottom_pattern_h_m"] = bot_2
     checks["bottom_bracket_m"] = bot_bracket
@@ -710,11 +725,20 @@ def locate_gap(
                 f"bottom: floor at {h_bot_1 * 1e3:.1f} mm, face pattern says {bot_2 * 1e3:.1f} mm "
                 f"(bracket {bot_bracket * 1e3:.1f} mm)"
             )
-    for name, edge, br, bad in sides:
+    # The lateral position: the corner + recipe (way 1) and the slot's sides in the spot pattern (way 2). At
+    # least one side must be resolved and every resolved side must agree; a side the scan did not resolve
+    # (beams travelling toward that end wall end on it) is recorded, and the width then falls back on the recipe.
+    resolved = [bool(np.isfinite(e) and br <= 2 * max_lateral_error_m) for _, e, br, _ in sides]
+    checks["sides_resolved"] = float(sum(resolved))
+    if not any(resolved):
+        problems.append("neither side of the slot resolved (no spots on both sides of either end)")
+    for (name, edge, br, bad), ok in zip(sides, resolved, strict=True):
         want = s0n if name == "left" else s1n
-        if not np.isfinite(edge) or br > 2 * max_lateral_error_m:
-            problems.append(f"{name} side of the slot not resolved (no spots on both sides of it)")
-        elif abs(edge - want) > max_lateral_error_m or bad > allowed(int(band.sum()) // 2):
+        if not ok:
+            continue
+        # The true side lies in the empty bracket around `edge`: the recipe's side must fall inside it (widened
+        # by a third of the lateral tolerance for the spots' noise).
+        if abs(edge - want) > 0.5 * br + max_lateral_error_m / 3 or bad > allowed(int(band.sum()) // 2):
             problems.append(
                 f"{name} side at {edge * 1e3:.1f} mm from the corner, recipe {want * 1e3:.1f} mm ({bad} misplaced)"
             )
@@ -723,7 +747,7 @@ def locate_gap(
 
     height = h_top - h_bot_1
     s_left, s_right = sides[0][1], sides[1][1]
-    width = (s_right - s_left) if np.isfinite(s_left) and np.isfinite(s_right) else float(recipe.gap_width_m)
+    width = (s_right - s_left) if all(resolved) else float(recipe.gap_width_m)
     # Lateral centre from the corner and the recipe (the slot is cut at a known offset); the sides verify it.
     s_mid = 0.5 * (s0n + s1n)
     h_mid = 0.5 * (h_top + h_bot_1)

@@ -16,10 +16,10 @@ from cellctl.vision.scan import PtuMount, beam_origin, plan_scan
 from cellctl.vision.stack import Recipe, fit_corner, locate_gap
 
 
-def _scan_points(world: World, noise_m: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def _scan_points(world: World, noise_m: float, seed: int, gap_columns: int = 3) -> tuple[np.ndarray, np.ndarray]:
     gt = world.group_truth(world.top_group)
     st_ = world.scenario.stack
-    plan = plan_scan(np.array(gt.corner_m), math.radians(st_.yaw_deg), Recipe(), PtuMount())
+    plan = plan_scan(np.array(gt.corner_m), math.radians(st_.yaw_deg), Recipe(), PtuMount(), gap_columns=gap_columns)
     world.set_digital_outputs(1 << 1)
     P, O = [], []
     for shot in plan.shots:
@@ -64,7 +64,7 @@ def test_non_perpendicular_faces_are_rejected() -> None:
     side = slice(40, 80)
     q = pts[side] - [0.6, -0.3, 0.3]
     q[:, 1] += q[:, 0] * math.tan(math.radians(10))
-    pts[side] = [*q, 0.6, -0.3, 0.3]
+    pts[side] = q + np.array([0.6, -0.3, 0.3])
     with pytest.raises(CornerFitFailed, match="perpendicular"):
         fit_corner(pts)
 
@@ -100,7 +100,8 @@ def test_crunched_bottom_gap() -> None:
         world.remove_top_group()
     gt = world.group_truth(1)
     assert gt.gap_height_m == pytest.approx(0.02)
-    P, O = _scan_points(world, 0.0002, 2)
+    # The lowest group is the farthest from the PTU: a denser plan along the slot.
+    P, O = _scan_points(world, 0.0002, 2, gap_columns=6)
     corner = fit_corner(P, weights_toward=np.array(gt.corner_m))
     gap = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.0)
     assert abs(gap.height_m - gt.gap_height_m) < 3e-3
