@@ -85,7 +85,12 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="recording time per backend (and as much baseline)")
     ap.add_argument("--block-s", type=float, default=10.0, help="length of each alternating block")
     ap.add_argument("--compression", default="none", choices=["zstd", "lz4", "none"])
-    ap.add_argument("--backend", default="both", choices=["thread", "process", "both"])
+    ap.add_argument(
+        "--backend",
+        default="both",
+        choices=["thread", "process", "both", "all"],
+        help="both: thread and process; all: also the process writer without its nice 10",
+    )
     ap.add_argument("--queue-size", type=int, default=256)
     ap.add_argument("--out", default=None, help="directory for the files (default: a temp dir, removed)")
     args = ap.parse_args()
@@ -95,7 +100,9 @@ def main() -> int:
     tof = [np.clip(rng.normal(1500, 8, (480, 640)), 0, 65535).astype(np.uint16) for _ in range(4)]
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-recorder-"))
     out.mkdir(parents=True, exist_ok=True)
-    backends = ["thread", "process"] if args.backend == "both" else [args.backend]
+    variants = {"thread": ("thread", 10), "process": ("process", 10), "process_nice0": ("process", 0)}
+    chosen = {"both": ["thread", "process"], "all": ["thread", "process", "process_nice0"]}
+    backends = chosen.get(args.backend, [args.backend])
 
     without: list[float] = []
     fresh = {"written": 0, "dropped": 0, "enqueued": 0, "rec_s": 0.0, "peak": 0}
@@ -115,7 +122,8 @@ def main() -> int:
                     queue_size=args.queue_size,
                     frames_compression=args.compression,
                     metadata={"bench": "recorder"},
-                    backend=b,
+                    backend=variants[b][0],
+                    writer_nice=variants[b][1],
                 )
                 t0 = time.monotonic()
                 r["lat"] += asyncio.run(tick_loop(block_s, rec, cams, tof, r["call"]))

@@ -156,6 +156,7 @@ class WriterConfig:
     chunk_size_bytes: int
     metadata: dict[str, str]
     versions: dict[str, str]
+    writer_nice: int = 10
 
 
 BULKY_SHARE = 0.75
@@ -471,6 +472,9 @@ def _writer_process_main(cfg: WriterConfig, ring_fd: int, cap: int, fd: int, sfd
     # or the notify pipe closing when the parent dies), and we always finish the files.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # On a busy CPU the control loop goes first; the ring absorbs the writer's delays (and counts drops).
+    with contextlib.suppress(OSError):
+        os.nice(cfg.writer_nice)
     mm = mmap.mmap(ring_fd, _CTRL_BYTES + cap)
     os.close(ring_fd)
     buf = memoryview(mm)
@@ -777,6 +781,8 @@ class Recorder:
             drops for the thread) or "thread" (a bounded queue and a writer thread in this process: cheapest
             hand-over, no extra process).
         ring_bytes: shared-memory ring of the process backend (256 MiB: ~5 s of 3 cameras + ToF).
+        writer_nice: niceness added to the writer process (process backend only: a lower-priority thread would
+            hold the GIL while descheduled and delay the loop instead).
 
     Raises:
         RecorderFailed: the directory cannot be created or the first files cannot be opened.
@@ -798,6 +804,7 @@ class Recorder:
         chunk_size_bytes: int = 4 * 1024 * 1024,
         backend: str = "process",
         ring_bytes: int = 256 * 1024 * 1024,
+        writer_nice: int = 10,
     ) -> None:
         if frames_compression not in _COMPRESSION:
             raise ValueError(f"frames_compression must be one of {sorted(_COMPRESSION)}, not {frames_compression!r}")
@@ -818,6 +825,7 @@ class Recorder:
             chunk_size_bytes=int(chunk_size_bytes),
             metadata={k: v if isinstance(v, str) else to_json(v) for k, v in (metadata or {}).items()},
             versions=versions(),
+            writer_nice=int(writer_nice),
         )
         self._lock = threading.Lock()
         self._last_log_ns = 0
