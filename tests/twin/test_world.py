@@ -268,4 +268,4 @@ def test_ray_casts_are_invariant_under_the_stack_pose(
     hw = w.raycast(w.from_stack(o_s), d_s @ w.R_world_stack.T)
     hr = ref.raycast(ref.from_stack(o_s), d_s @ ref.R_world_stack.T)
     assert hw.distance_m[0] == pytest.approx(hr.distance_m[0], abs=1e-9)
-    assert w.to_stack(hw.points) == pytest.approx(ref.to_stack(hr.points), abs=1e-9)
+    assert w.to_stack(hw.points) == pytest.approx(ref.to_stack(hr.points), abs=1e-9, nan_ok=True)  # both miss
