@@ -92,13 +92,15 @@ class Cell:
             out[cam] = px
         return out
 
-    def observe_point(self, xyz: np.ndarray, picked: int) -> dict[str, np.ndarray]:
-        self.seq += 1
-        return {
-            cam: self.rig.project_true(cam, xyz[None, :], self.seq, picked=picked)[0]
-            + self.rng.normal(0.0, self.noise_px, 2)
-            for cam in self.cams
-        }
+    def observe_point(self, xyz: np.ndarray, picked: int, frames: int = 1) -> dict[str, np.ndarray]:
+        """The target's pixels per camera, averaged over `frames` frames (each with its own jitter and noise)."""
+        out = {cam: np.zeros(2) for cam in self.cams}
+        for _ in range(frames):
+            self.seq += 1
+            for cam in self.cams:
+                px = self.rig.project_true(cam, xyz[None, :], self.seq, picked=picked)[0]
+                out[cam] += (px + self.rng.normal(0.0, self.noise_px, 2)) / frames
+        return out
 
     def error_mm(self, q_cmd: np.ndarray, target: np.ndarray) -> float:
         T = forward(self.true, q_cmd)
@@ -215,7 +217,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
                             bump_detected += int(store.check_bump(stale, c, xyz, xy, t_s))
                 for c, (xyz, xy, qs) in batch.items():
                     store.add(c, xyz, xy, t_s, qs)
-                obs = cell.observe_point(target, picked)
+                obs = cell.observe_point(target, picked, args.target_frames)
                 q_seed = Q_HOME_NEAR(cell, hint, approach)  # also the planned insertion pose: joint weights
                 weights = store.weights(t_s, q_ref=q_seed)
                 try:
@@ -252,6 +254,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             "targets_per_seed": args.targets,
             "cue_noise_px": args.noise_px,
             "jitter_deg": args.jitter_deg,
+            "target_frames": args.target_frames,
             "bump_deg": args.bump_deg,
             "sampling_poses": args.poses,
             "calibration_poses": args.calib_poses,
@@ -281,6 +284,7 @@ def main() -> int:
     ap.add_argument("--noise-px", type=float, default=0.2)
     ap.add_argument("--jitter-deg", type=float, default=0.0)
     ap.add_argument("--bump-deg", type=float, default=0.5)
+    ap.add_argument("--target-frames", type=int, default=1, help="frames averaged for the target's pixels")
     args = ap.parse_args()
     out = run(args)
     e = out["error_mm"]

@@ -64,7 +64,7 @@ def plan_samples(
     approach: FloatArray,
     q_seed: FloatArray,
     *,
-    n_poses: int = 21,
+    n_poses: int = 31,
     min_poses: int = 6,
     standoff_m: float = 0.02,
     depth_m: float = 0.0,
