@@ -57,7 +57,8 @@ def main() -> int:
     T[:3, 3] = np.array(w.group_truth(8).gap_centre_m) + np.array([0.0, 0.0, 0.06]) - R @ w.tool_juncture_flange
     q = inverse_numeric(w.true_dh, T, np.array([2.11, -1.97, 2.76, -0.79, 0.54, 0.0]))
     w.set_joints(q)
-    w.set_ptu(*w.aim_ptu(np.array([0.62, -0.2, 0.25]), laser="grid"))
+    corner = np.array(w.group_truth(8).corner_m)
+    w.set_ptu(*w.aim_ptu(corner + np.array([0.02, 0.1, -0.07]), laser="grid"))
     w.set_digital_outputs(0b10 | (0b111111 << 3))
 
     per_cam: dict[str, list[float]] = {f"cam{i}": [] for i in range(3)}

@@ -275,7 +275,8 @@ class InsertionJudge:
                 inside = (
                     depth > 0.0 and abs(lat) <= truth.gap_width_m / 2 and abs(vert) <= truth.gap_height_m / 2 + 0.01
                 )
-                if inside and not rec.held and depth > rec.max_depth_m:
+                # Deeper by more than a micrometre: the error is taken where the deepest point was first reached.
+                if inside and not rec.held and depth > rec.max_depth_m + 1e-6:
                     rec.max_depth_m = depth
                     rec.tip_error_m = (depth, lat, vert)
                     rec.tip_at_deepest_m = (float(tip[0]), float(tip[1]), float(tip[2]))

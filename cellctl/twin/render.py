@@ -314,7 +314,7 @@ class CameraRig:
         m = self.models[i]
         pts = np.atleast_2d(np.asarray(pts_world, dtype=float))
         pc = mul3(pts - m.C, self.R_world_cam_true(i, seq, picked))
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             xn, yn = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
         xd, yd = distort(xn, yn, m.k1)
         out = np.stack([m.f_px * xd + m.cx_px, m.f_px * yd + m.cy_px], axis=1)
@@ -611,7 +611,7 @@ class CameraRig:
             xy = rays[rr, cc].astype(float)
             n_c = R_true.T @ n_w
             denom = n_c[0] * xy[:, 0] + n_c[1] * xy[:, 1] + n_c[2]
-            with np.errstate(divide="ignore", invalid="ignore"):
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 t_unit = float(n_w @ (P[0] - C)) / denom * np.sqrt(xy[:, 0] ** 2 + xy[:, 1] ** 2 + 1.0)
             front = (t_unit > 0) & (t_unit < zbuf[rr, cc])
             if not front.any():

@@ -135,8 +135,8 @@ class CameraSpec(_Model):
     bump_camera: Annotated[int, Field(ge=0, le=2)] = 0
     noise_sigma: Annotated[float, Field(ge=0.0, le=20.0)] = 2.0
     distortion_k1: Annotated[float, Field(ge=-0.5, le=0.5)] = -0.05
-    position_m: tuple[Vec3, ...] = ((-1.00, -0.45, 1.29), (-0.62, -1.34, 1.11), (0.45, -1.80, 1.35))
-    look_at_m: tuple[Vec3, ...] = ((0.66, -0.22, -0.15), (0.67, -0.21, -0.13), (0.66, -0.20, -0.16))
+    position_m: tuple[Vec3, ...] = ((-0.75, -0.45, 1.29), (-0.37, -1.34, 1.11), (0.70, -1.80, 1.35))
+    look_at_m: tuple[Vec3, ...] = ((0.91, -0.22, -0.15), (0.92, -0.21, -0.13), (0.91, -0.20, -0.16))
     focal_px: tuple[Annotated[float, Field(ge=50.0, le=10000.0)], ...] = (1250.0, 1300.0, 1200.0)
 
     @model_validator(mode="after")
@@ -222,9 +222,9 @@ class CellSpec(_Model):
 
     floor_z_m: float = -0.90
     pallet_size_m: Vec3 = (0.80, 1.20, 0.144)
-    pallet_center_m: Vec2 = (0.90, 0.15)
-    corner_m: Vec2 = (0.60, -0.30)
-    ptu_mount_m: Vec3 = (0.05, -0.95, 0.95)
+    pallet_center_m: Vec2 = (1.15, 0.15)
+    corner_m: Vec2 = (0.85, -0.30)
+    ptu_mount_m: Vec3 = (0.30, -0.95, 0.95)
     ptu_tilt_axis_height_m: Annotated[float, Field(ge=0.0, le=0.3)] = 0.06
 
 

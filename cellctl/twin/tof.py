@@ -78,7 +78,7 @@ def render_tof(
     cos_inc = np.abs(np.sum(hits.normals * d, axis=1))
     albedo_vis = rig_for(world).albedo(hits.surface, hits.group, hits.face_st, np.nan_to_num(hits.points))
     albedo_ir = 0.45 + 0.4 * albedo_vis  # printing shows much less in the near infrared
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         ir = _IR_GAIN * (albedo_ir / 0.6) * cos_inc / np.maximum(r, 1e-3) ** 2
     ir[~hit] = 0.0
     ir *= 1.0 + 0.02 * rng.standard_normal(ir.shape)

@@ -1,8 +1,9 @@
 """The twin's simulated world: pallet, bag stack with gap slots, true robot and tool, lasers, device state.
 
 Geometry (BRIEF layout). The stack frame S has its origin at the stack corner on the pallet top
-(x = 0.60 + offset_x, y = -0.30 + offset_y, z = pallet top), axes u (into the stack, +x world at yaw 0),
-v (along the front face, +y world at yaw 0), w (up); yaw rotates S about the vertical through the corner.
+(x = cell.corner_m[0] + offset_x (0.85), y = cell.corner_m[1] + offset_y (-0.30), z = pallet top), axes u (into
+the stack, +x world at yaw 0), v (along the front face, +y world at yaw 0), w (up); yaw rotates S about the
+vertical through the corner.
 Group i (0 = base group, never picked; 1..N pickable) is the slab u in [du_i, du_i + depth],
 v in [dv_i, dv_i + width], w in [i h, (i + 1) h], where (du_i, dv_i) is its random lean shift. Each pickable
 group has a slot at its bottom on the front face: u in [du_i, du_i + gap_depth], v in
@@ -160,7 +161,7 @@ def ray_boxes(
     best_box = np.full(n, -1, dtype=np.intp)
     if n == 0 or lo.shape[0] == 0:
         return best_t, best_box, np.zeros((n, 3))
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inv = 1.0 / np.where(d == 0.0, 1e-300, d)
     if n * lo.shape[0] <= 4096:
         # Few rays (lasers, visibility checks): all boxes at once, Python overhead dominates otherwise.
@@ -215,7 +216,7 @@ def ray_boxes(
 
 def _slab_interval(o: FloatArray, d: FloatArray, lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Entry and exit distances (N,) of rays through one axis-aligned box (tf < tn: miss), clipped at 0."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inv = 1.0 / np.where(d == 0.0, 1e-300, d)
     tn = np.zeros(o.shape[0])
     tf = np.full(o.shape[0], np.inf)
@@ -729,7 +730,7 @@ class World:
 
         # Pallet (world axis-aligned) and floor.
         t_pal, _, n_pal = ray_boxes(o, d, self.pallet_lo[None], self.pallet_hi[None])
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             t_floor = np.where(d[:, 2] < 0, (self.floor_z_m - o[:, 2]) / d[:, 2], np.inf)
         t_floor = np.where(t_floor > 0, t_floor, np.inf)
 

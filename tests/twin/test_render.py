@@ -11,9 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cellctl.twin.render import CameraRig, project_true, render_camera, rig_for, undistort
-from cellctl.twin.scenario import parse_scenario
+from cellctl.twin.scenario import Scenario, parse_scenario
 from cellctl.twin.world import World
 
+CX = Scenario().cell.corner_m[0]  # front face plane x at yaw 0 (BRIEF layout)
+DX = CX - 0.60
 CLEAN = {
     "cameras": {"noise_sigma": 0.0, "jitter_deg": 0.0},
     "lighting": {"flicker": 0.0, "texture": "plain"},
@@ -62,7 +64,7 @@ def _spot_frames(w: World, cam: int, seq: int, bits: int) -> tuple[np.ndarray, n
     return on.astype(float) - off.astype(float), on
 
 
-TARGETS = [(0.6, 0.35, 0.1), (0.6, 0.0, -0.3), (0.8, -0.3, 0.0), (0.85, 0.1, 0.324)]
+TARGETS = [(CX, 0.35, 0.1), (CX, 0.0, -0.3), (0.8 + DX, -0.3, 0.0), (0.85 + DX, 0.1, 0.324)]
 
 
 @pytest.mark.parametrize("world_name", ["clean", "jittery"])
@@ -93,7 +95,7 @@ def test_grid_spots_match_their_true_projections() -> None:
     t["cameras"] = {**t["cameras"], "resolution": [640, 512], "focal_px": [625.0, 650.0, 600.0]}
     w = _world(t)
     rig = rig_for(w)
-    w.set_ptu(*w.aim_ptu(np.array([0.6, 0.0, 0.1]), laser="grid"))
+    w.set_ptu(*w.aim_ptu(np.array([CX, 0.0, 0.1]), laser="grid"))
     w.set_digital_outputs(0b10)
     _, px, vis = rig.laser_spot_truth(1, 3)
     diff, _ = _spot_frames(w, 1, 3, 0b10)
@@ -111,7 +113,7 @@ def test_spot_in_the_gap_is_drawn_only_where_the_camera_sees_it(clean: World) ->
         for cam in range(3):
             w.set_digital_outputs(0b01)
             pts, px, vis = rig.laser_spot_truth(cam, 0)
-            assert pts[0, 0] > 0.6  # inside the slot, behind the front face
+            assert pts[0, 0] > CX  # inside the slot, behind the front face
             diff, _ = _spot_frames(w, cam, 0, 0b01)
             x, y = round(px[0, 0]), round(px[0, 1])
             peak = diff[y - 2 : y + 3, x - 2 : x + 3].max()
@@ -122,12 +124,12 @@ def test_spot_in_the_gap_is_drawn_only_where_the_camera_sees_it(clean: World) ->
             seen.append(bool(vis[0]))
     assert not all(seen), "expected at least one camera not to see into the slot"
     # A point on the hidden back face is never visible.
-    assert not rig.visible(0, np.array([[1.2, 0.1, 0.0]]), 0).any()
+    assert not rig.visible(0, np.array([[1.2 + DX, 0.1, 0.0]]), 0).any()
 
 
 def test_projection_matches_opencv(jittery: World) -> None:
     rig = rig_for(jittery)
-    pts = np.array([[0.6, -0.3, 0.324], [0.9, 0.2, -0.5], [0.3, -0.6, 0.1], [0.6, 0.4, -0.7]])
+    pts = np.array([[CX, -0.3, 0.324], [0.9 + DX, 0.2, -0.5], [0.3 + DX, -0.6, 0.1], [CX, 0.4, -0.7]])
     for cam in range(3):
         m = rig.models[cam]
         R_wc = rig.R_world_cam_true(cam, 42)
@@ -143,13 +145,13 @@ def test_cameras_see_the_corner_region() -> None:
     """BRIEF layout: every camera sees about 0.7 m around the corner, z from -0.70 to 0.40."""
     w = _world({})
     rig = rig_for(w)
-    corner = np.array([0.6, -0.3])
+    corner = np.array([CX, -0.3])
     for cam in range(3):
         m = rig.models[cam]
-        assert m.centre_m[0] < 0.6 and m.centre_m[1] < -0.3 and m.centre_m[2] > 0.324
-        assert 1.5 <= np.linalg.norm(np.array(m.centre_m) - [0.6, -0.3, 0.324]) <= 2.5
+        assert m.centre_m[0] < CX and m.centre_m[1] < -0.3 and m.centre_m[2] > 0.324
+        assert 1.5 <= np.linalg.norm(np.array(m.centre_m) - [CX, -0.3, 0.324]) <= 2.5
         for z in (-0.7, 0.324):
-            pts = np.array([[*corner, z], [0.6, 0.4, z], [1.2, -0.3, z]])
+            pts = np.array([[*corner, z], [CX, 0.4, z], [1.2 + DX, -0.3, z]])
             px = rig.project_true(cam, pts, 0)
             assert (px[:, 0] > 0).all() and (px[:, 0] < 1280).all() and (px[:, 1] > 0).all() and (px[:, 1] < 1024).all()
     dirs = [rig.models[i].R[:, 2] for i in range(3)]
@@ -174,7 +176,7 @@ def test_same_seed_gives_byte_identical_frames() -> None:
     tables = {"cameras": SMALL}
     w1, w2 = _world(tables, seed=5), _world(tables, seed=5)
     for w in (w1, w2):
-        w.set_ptu(*w.aim_ptu(np.array([0.6, 0.0, 0.1]), laser="grid"))
+        w.set_ptu(*w.aim_ptu(np.array([CX, 0.0, 0.1]), laser="grid"))
         w.set_digital_outputs(0b11)
     for cam in range(3):
         a, ta = render_camera(w1, cam, 1.5, 7)
@@ -198,7 +200,7 @@ def test_flicker_changes_brightness_between_frames() -> None:
 def test_bump_moves_one_camera_after_the_configured_group() -> None:
     w = _world({"cameras": {**SMALL, "jitter_deg": 0.0, "bump_deg": 1.0, "bump_after_group": 1, "bump_camera": 2}})
     rig: CameraRig = rig_for(w)
-    p = np.array([[0.6, -0.3, 0.0]])
+    p = np.array([[CX, -0.3, 0.0]])
     before = [rig.project_true(c, p, 0) for c in range(3)]
     w.remove_top_group()
     after = [rig.project_true(c, p, 0) for c in range(3)]

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from cellctl.csm.kinematics import inverse_all, inverse_numeric
-from cellctl.twin.scenario import parse_scenario
+from cellctl.twin.scenario import Scenario, parse_scenario
 from cellctl.twin.tof import INVALID_NO_RETURN, INVALID_SATURATED, render_tof, tof_pose_true, tof_rays
 from cellctl.twin.world import World
 
+CX = Scenario().cell.corner_m[0]  # front face plane x at yaw 0 (BRIEF layout)
+ABOVE = [CX + 0.15, 0.1, 0.8]  # flange above the stack top, within the UR10e's reach
 DOWN = np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # flange z down, x along world x
 UP = np.column_stack([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
 
@@ -31,7 +33,7 @@ def _pose(w: World, R: np.ndarray, p: list[float]) -> None:
 
 def test_format_and_intrinsics() -> None:
     w = _world(resolution=[640, 480], focal_px=525.0)
-    _pose(w, DOWN, [0.9, 0.15, 0.9])
+    _pose(w, DOWN, ABOVE)
     depth, ir, intr, t_ns = render_tof(w, 0, t_s=2.0)
     assert depth.shape == ir.shape == (480, 640) and depth.dtype == ir.dtype == np.uint16
     assert intr == (525.0, 525.0, 319.5, 239.5) and t_ns == 2_000_000_000
@@ -41,7 +43,7 @@ def test_format_and_intrinsics() -> None:
 def test_depth_on_the_flat_top_face(noise_rel: float) -> None:
     """Radial depth against the analytic distance to the plane z = top, with the configured noise."""
     w = _world(noise_rel=noise_rel, flying_pixels=0.0)
-    _pose(w, DOWN, [0.9, 0.15, 0.9])
+    _pose(w, DOWN, ABOVE)
     depth, _, _, _ = render_tof(w, 3)
     T = tof_pose_true(w)
     d = tof_rays(w) @ T[:3, :3].T
@@ -74,10 +76,10 @@ def test_flying_pixels_on_depth_edges() -> None:
     counts = []
     for fp in (0.0, 0.5):
         w = _world(flying_pixels=fp, noise_rel=0.0)
-        _pose(w, DOWN, [0.62, -0.28, 0.9])  # above the corner: top face next to the floor far below
+        _pose(w, DOWN, [CX + 0.02, -0.28, 0.8])  # above the corner: top face next to the floor far below
         depth, _, _, _ = render_tof(w, 1)
         dm = depth.astype(float) / 1000.0
-        top = 0.9 - 0.0 - w.stack_top_z()
+        top = 0.78 - w.stack_top_z()
         valid = (depth > 0) & (depth < 65535)
         # Flying pixels float in the air: well behind the top, well in front of the pallet and floor.
         between = valid & (dm > top + 0.1) & (dm < top + 0.8)
@@ -87,7 +89,7 @@ def test_flying_pixels_on_depth_edges() -> None:
 
 def test_same_seq_same_frame() -> None:
     w = _world()
-    _pose(w, DOWN, [0.9, 0.15, 0.9])
+    _pose(w, DOWN, ABOVE)
     a = render_tof(w, 5)
     b = render_tof(w, 5)
     c = render_tof(w, 6)

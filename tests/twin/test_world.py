@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cellctl.twin.scenario import parse_scenario
+from cellctl.twin.scenario import Scenario, parse_scenario
 from cellctl.twin.world import (
     SURF_FLOOR,
     SURF_FRONT,
@@ -22,6 +22,8 @@ from cellctl.twin.world import (
     ray_boxes,
 )
 
+CX = Scenario().cell.corner_m[0]  # front face plane x at yaw 0 (BRIEF layout)
+DX = CX - 0.60  # the layout moved the cell by DX in x
 FLAT = {"stack": {"lean_m": 0.0, "roughness_m": 0.0, "edge_round_m": 0.0}}
 
 
@@ -36,9 +38,9 @@ def test_layout_numbers_of_the_brief() -> None:
     w = _world()
     assert w.stack_top_z() == pytest.approx(-0.756 + 0.12 * 9)
     t = w.group_truth(8)
-    assert t.corner_m == pytest.approx((0.60, -0.30, 0.324))
+    assert t.corner_m == pytest.approx((0.85, -0.30, 0.324))
     assert t.normals == ((-1.0, -0.0, -0.0), (0.0, -1.0, -0.0), (0.0, 0.0, 1.0))
-    assert t.gap_centre_m == pytest.approx((0.60, -0.30 + 0.10 + 0.15, 0.204 + 0.02))
+    assert t.gap_centre_m == pytest.approx((0.85, -0.30 + 0.10 + 0.15, 0.204 + 0.02))
     assert t.insertion_dir == pytest.approx((1.0, 0.0, 0.0))
 
 
@@ -62,14 +64,14 @@ def test_ray_boxes_slab_test() -> None:
     dz=st.floats(-0.3, 0.3),
 )
 def test_rays_hit_the_front_face_plane(y: float, z_frac: float, group: int, dy: float, dz: float) -> None:
-    """A ray from in front of the stack aimed at a front-face point hits the plane x = 0.6 there."""
+    """A ray from in front of the stack aimed at a front-face point hits the front face plane there."""
     w = _WORLD
     z = -0.756 + 0.12 * (group + z_frac)
     gap_top = -0.756 + 0.12 * group + (w.gap_height_m[group] if group else 0.0)
     in_slot_v = -0.2 <= y <= 0.1
     if group > 0 and in_slot_v and z <= gap_top + 1e-3:
         return  # that point is the slot mouth
-    target = np.array([0.6, y, z])
+    target = np.array([CX, y, z])
     origin = target + np.array([-1.0, dy, dz])
     if origin[2] < -0.7:
         return  # the pallet would be in the way
@@ -86,10 +88,10 @@ def test_top_side_slot_pallet_and_floor() -> None:
     w = _WORLD
     o = np.array(
         [
-            [0.9, 0.1, 2.0],  # down onto the top
-            [0.9, -1.0, 0.0],  # +y onto the side face
-            [0.0, -0.05, 0.224],  # +x into the top group's slot: back wall at x = 0.7
-            [0.55, 0.1, 0.0],  # down in front of the stack: pallet top
+            [0.9 + DX, 0.1, 2.0],  # down onto the top
+            [0.9 + DX, -1.0, 0.0],  # +y onto the side face
+            [DX, -0.05, 0.224],  # +x into the top group's slot: back wall 0.7 m ahead
+            [0.55 + DX, 0.1, 0.0],  # down in front of the stack: pallet top
             [0.0, 0.0, 0.0],  # down near the robot: floor
         ]
     )
@@ -104,7 +106,7 @@ def test_top_side_slot_pallet_and_floor() -> None:
 def test_yaw_and_offset_rotate_the_faces_about_the_corner(yaw_deg: float) -> None:
     w = _world(stack={"yaw_deg": yaw_deg, "offset_m": [0.05, -0.04]})
     a = math.radians(yaw_deg)
-    corner = np.array([0.65, -0.34, 0.324])
+    corner = np.array([CX + 0.05, -0.34, 0.324])
     assert w.group_truth(8).corner_m == pytest.approx(tuple(corner))
     n_front = np.array([-math.cos(a), -math.sin(a), 0.0])
     along = np.array([-math.sin(a), math.cos(a), 0.0])
@@ -148,14 +150,14 @@ def test_roughness_and_rounded_edges_perturb_but_stay_bounded() -> None:
     z = 0.324 - 0.06
     o = np.stack([np.full_like(ys, -0.5), ys, np.full_like(ys, z)], axis=1)
     r = w.raycast_detailed(o, np.tile([1.0, 0, 0], (len(ys), 1)))
-    dev = r.points[:, 0] - 0.6
+    dev = r.points[:, 0] - CX
     assert np.abs(dev).max() <= 0.003 + 1e-9 and dev.std() > 0.0005
     tilt = np.degrees(np.arccos(np.clip(-r.normals[:, 0], -1, 1)))
     assert tilt.max() > 1.0
     # At the group's top edge, the rounding recedes the surface.
     o2 = np.array([[-0.5, 0.3, 0.324 - 0.002]])
     r2 = w.raycast(o2, np.array([[1.0, 0, 0]]))
-    assert r2.points[0, 0] > 0.6 + 0.003
+    assert r2.points[0, 0] > CX + 0.003
 
 
 def test_remove_top_group_lowers_the_stack() -> None:
@@ -165,7 +167,7 @@ def test_remove_top_group_lowers_the_stack() -> None:
     v0 = w.version
     assert w.remove_top_group() == 2 and w.top_group == 1 and w.version == v0 + 1
     assert w.stack_top_z() == pytest.approx(-0.756 + 0.12 * 2)
-    r = w.raycast(np.array([[0.9, 0.1, 2.0]]), np.array([[0, 0, -1.0]]))
+    r = w.raycast(np.array([[0.9 + DX, 0.1, 2.0]]), np.array([[0, 0, -1.0]]))
     assert r.points[0, 2] == pytest.approx(-0.756 + 0.24)
     assert w.remove_top_group() == 1 and w.top_group is None
     with pytest.raises(ValueError, match="no pickable group"):
@@ -180,7 +182,7 @@ def _aim(w: World, target: np.ndarray) -> tuple[float, float]:
 
 def test_lasers_follow_do_bits_and_pan_tilt() -> None:
     w = _WORLD
-    pan, tilt = _aim(w, np.array([0.6, 0.3, 0.1]))
+    pan, tilt = _aim(w, np.array([CX, 0.3, 0.1]))
     w.set_ptu(pan, tilt)
     w.set_digital_outputs(0)
     assert w.laser_beams()[0].shape == (0, 3)
@@ -188,8 +190,8 @@ def test_lasers_follow_do_bits_and_pan_tilt() -> None:
     o, d = w.laser_beams()
     assert o.shape == (1, 3)
     hits = w.laser_hits()
-    assert hits.surface[0] == SURF_FRONT and hits.points[0, 0] == pytest.approx(0.6)
-    assert hits.points[0] == pytest.approx([0.6, 0.3, 0.1], abs=1e-9)
+    assert hits.surface[0] == SURF_FRONT and hits.points[0, 0] == pytest.approx(CX)
+    assert hits.points[0] == pytest.approx([CX, 0.3, 0.1], abs=1e-9)
     w.set_digital_outputs(0b10)
     o, d = w.laser_beams()
     assert o.shape == (49, 3)
@@ -206,7 +208,7 @@ def test_spots_in_the_gap_land_deeper() -> None:
     d = w.laser_beams(which="single")[1][0]
     assert d[2] < 0  # from above
     # The beam goes down into the slot: it lands on its floor or back wall, behind the front face.
-    assert hits.surface[0] == SURF_SLOT and hits.points[0, 0] > 0.6 + 0.005
+    assert hits.surface[0] == SURF_SLOT and hits.points[0, 0] > CX + 0.005
 
 
 def test_state_is_thread_safe_and_snapshots_are_consistent() -> None:
