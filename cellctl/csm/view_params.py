@@ -402,6 +402,38 @@ def project_perspective(c: FloatArray, inv_z0: float, dxyz: FloatArray, principa
     return p + (flat - p) / (1.0 + inv_z0 * (d @ rotation_of(c)[2]))[:, None]
 
 
+def _axis_and_jacobian(c: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Optical axis r3 (3,) from C1..C4 and d r3 / d(C1..C4) (3, 4).
+
+    r3 = m3 / s with m3 = (2 (C2 C4 + C1 C3), 2 (C3 C4 - C1 C2), C1^2 - C2^2 - C3^2 + C4^2) (the third row of
+    the rotation whose first two rows eqs 3-10 give), s = C1^2 + C2^2 + C3^2 + C4^2.
+    """
+    c1, c2, c3, c4 = (float(v) for v in c[:4])
+    s = c1 * c1 + c2 * c2 + c3 * c3 + c4 * c4
+    m3 = np.array([2 * (c2 * c4 + c1 * c3), 2 * (c3 * c4 - c1 * c2), c1 * c1 - c2 * c2 - c3 * c3 + c4 * c4])
+    dm = 2.0 * np.array([[c3, c4, c1, c2], [-c2, -c1, c4, c3], [c1, -c2, -c3, c4]])
+    J = dm / s - np.outer(m3, 2.0 * np.array([c1, c2, c3, c4])) / (s * s)
+    return m3 / s, J
+
+
+def jacobian_perspective(c: FloatArray, inv_z0: float, dxyz: FloatArray, principal_px: FloatArray) -> FloatArray:
+    """d(x, y)/d(C1..C6, 1/Z0) of `project_perspective`: (N, 2, 7)."""
+    d = np.atleast_2d(np.asarray(dxyz, dtype=float))
+    p = np.asarray(principal_px, dtype=float)
+    flat = project_ortho(c, d)
+    r3, dr3 = _axis_and_jacobian(c)
+    depth = d @ r3  # (N,)
+    D = 1.0 + inv_z0 * depth
+    J = np.zeros((d.shape[0], 2, 7))
+    Jf = jacobian_ortho(c, d)  # (N, 2, 6)
+    ddepth = d @ dr3  # (N, 4): d depth / d C1..C4
+    rel = (flat - p) / (D * D)[:, None]  # (N, 2)
+    J[:, :, :6] = Jf / D[:, None, None]
+    J[:, :, :4] -= rel[:, :, None] * (inv_z0 * ddepth)[:, None, :]
+    J[:, :, 6] = -rel * depth[:, None]
+    return J
+
+
 def estimate_view_params_z0(
     xyz: FloatArray,
     xy: FloatArray,
@@ -465,10 +497,27 @@ def estimate_view_params_z0(
             r = np.append(r, (x[7:9] - p) * (pixel_sigma_px / float(principal_sigma_px or 1.0)))
         return r
 
+    def jac(x: FloatArray) -> FloatArray:
+        n = 9 if fit_pp else 7
+        J = np.zeros((2 * len(d) + (3 if fit_pp else 1), n))
+        pp = x[7:9] if fit_pp else p
+        J[: 2 * len(d), :7] = (jacobian_perspective(x[:6], x[6], d, pp) * sw[:, None, None]).reshape(-1, 7)
+        if fit_pp:
+            # d x / d p = 1 - 1 / D for each image axis.
+            D = 1.0 + x[6] * (d @ rotation_of(x[:6])[2])
+            g = (1.0 - 1.0 / D) * sw
+            J[0 : 2 * len(d) : 2, 7] = g
+            J[1 : 2 * len(d) : 2, 8] = g
+            J[-2, 7] = J[-1, 8] = pixel_sigma_px / float(principal_sigma_px or 1.0)
+            J[-3, 6] = prior_scale
+        else:
+            J[-1, 6] = prior_scale
+        return J
+
     x0 = np.concatenate([np.asarray(start.c), [1.0 / float(start.z0_m)]])  # type: ignore[arg-type]
     if fit_pp:
         x0 = np.concatenate([x0, p])
-    res = least_squares(fun, x0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=600)
+    res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=600)
     inv_z0 = float(res.x[6])
     if not (1.0 / z0_bounds_m[1] < inv_z0 < 1.0 / z0_bounds_m[0]):
         return start

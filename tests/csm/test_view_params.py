@@ -186,3 +186,36 @@ def test_summary_is_plain_data() -> None:
     s = v.summary()
     assert s["scale_px_per_m"] == 30.0
     assert s["rms_px"] == 0.1235
+
+
+def test_perspective_jacobian_matches_finite_differences() -> None:
+    from cellctl.csm.view_params import jacobian_perspective, project_perspective
+
+    rng = np.random.default_rng(5)
+    c = rng.normal(size=6) * 5
+    d = rng.normal(size=(6, 3)) * 0.1
+    p = np.array([600.0, 500.0])
+    x = np.r_[c, 0.4]
+    eps = 1e-6
+
+    def f(v: np.ndarray) -> np.ndarray:
+        return project_perspective(v[:6], v[6], d, p)
+
+    Jn = np.stack([(f(x + eps * e) - f(x - eps * e)) / (2 * eps) for e in np.eye(7)], axis=-1)
+    np.testing.assert_allclose(jacobian_perspective(c, 0.4, d, p), Jn, atol=1e-6)
+
+
+def test_principal_point_can_be_estimated() -> None:
+    rng = np.random.default_rng(6)
+    origin = np.array([0.5, -0.1, 0.0])
+    centre = origin + np.array([-1.5, -1.2, 1.3])
+    R = look_at_rows(centre, origin)
+    pp = np.array([652.0, 498.0])
+    xyz = origin + rng.uniform(-0.25, 0.25, (80, 3))
+    xy = _pinhole(1200.0, pp, centre, R, xyz)
+    z0 = float((origin - centre) @ R[2])
+    v = estimate_view_params_z0(
+        xyz, xy, None, origin, 1.1 * z0, (639.5, 511.5), z0_sigma_rel=10.0, principal_sigma_px=100.0
+    )
+    assert v.rms_px < 0.05
+    np.testing.assert_allclose(v.principal_px, pp, atol=1.0)
