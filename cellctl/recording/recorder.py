@@ -776,10 +776,10 @@ class Recorder:
             noisy images). The events file is always zstd.
         chunk_size_bytes: MCAP chunk size of the frames file (4 MiB: ~3 frames, notes 1.3).
         backend: "process" (default: a writer process fed through shared memory; it shares no GIL with the
-            control loop, and if this process is killed the writer still finishes the files; in bench/recorder.py
-            on a loaded 2-core VM it added 16 ms p99 tick lateness and dropped nothing, against 61 ms and 208
-            drops for the thread) or "thread" (a bounded queue and a writer thread in this process: cheapest
-            hand-over, no extra process).
+            control loop, and if this process is killed the writer still finishes the files) or "thread" (a
+            bounded queue and a writer thread here: cheapest hand-over, no extra process). bench/recorder.py on
+            the loaded 2-core VM, added p99 tick lateness over three runs: process +16/+51/+38 ms, thread
+            +61/+56/+68 ms (machine baseline p99 31-67 ms); drops process 0/0/0, thread 208/0/0.
         ring_bytes: shared-memory ring of the process backend (256 MiB: ~5 s of 3 cameras + ToF).
         writer_nice: niceness added to the writer process (process backend only: a lower-priority thread would
             hold the GIL while descheduled and delay the loop instead).
