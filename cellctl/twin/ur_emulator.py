@@ -603,6 +603,11 @@ class UrControllerEmulator:
     def _advance_motion(self, dt: float) -> None:
         m = self._motion
         if m is None:
+            # an async op that ended within its first cycle reports its end one cycle later, so that clients
+            # see it running at least once
+            if self._motion_async and self._cycle_count > self._async_started_cycle + 1:
+                self._write_async(-1)
+                self._motion_async = False
             return
         if self._speedl_xd is not None and isinstance(m, motion.JointVelocity):
             J = motion.jacobian(self.dh, self._q, self._T_tcp)

@@ -1,0 +1,637 @@
+"""`RobotArm` over `ur_rtde` 1.6.5: receive, control, IO and dashboard interfaces of a UR e-Series controller.
+
+Threading: ur_rtde objects are not thread-safe, so every control-interface call holds `_control_lock`, and
+IO and dashboard calls hold their own locks; blocking calls run in a small thread pool so the event loop keeps
+running. Motions are sent asynchronous (`moveJ(..., asynchronous=True)` returns as soon as the controller has
+started the motion) and completion is polled from the receive stream (the control script's async progress
+register and the safety/runtime words), so the control lock is free while an arm moves and `stop()` goes out
+within milliseconds. If the control interface is busy anyway (a call stuck in its 4 s ready wait), `stop()`
+falls back to the dashboard's `stop`, which ends the program and with it the motion.
+
+Measured with the real client: the 1.6.5 bindings release the GIL in blocking calls such as `moveJ` but keep
+it in the constructors (`RTDEReceiveInterface` blocks until its first data package arrives), so a connect
+stalls the event loop for its duration (tens of ms against a healthy controller).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
+
+import numpy as np
+
+from cellctl.faults import (
+    CellFault,
+    EmergencyStop,
+    ProtectiveStop,
+    RobotLinkLost,
+    RobotMotionFailed,
+    RobotNotReady,
+)
+from drivers.robot.interface import (
+    ROBOT_MODE_RUNNING,
+    SAFETY_MODE_PROTECTIVE_STOP,
+    TOOL_DI_BIT0,
+    ArmState,
+    FloatArray,
+)
+
+T = TypeVar("T")
+
+_QUARANTINE: list[Any] = []
+"""ur_rtde objects that cannot be torn down safely after a link loss; kept alive on purpose."""
+
+
+def _retire(obj: Any) -> None:
+    """Keep a ur_rtde object alive for the life of the process (its destructor may crash after a link loss)."""
+    if obj is None:
+        return
+    import ctypes
+
+    _QUARANTINE.append(obj)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))  # survives interpreter teardown: never destroyed
+
+
+_PROTECTIVE_BIT = 1 << 2
+_ESTOP_BITS = (1 << 5) | (1 << 6) | (1 << 7)
+_RUNTIME_PLAYING = 2
+_FLAG_UPLOAD_SCRIPT = 1
+_FLAG_UPPER_RANGE_REGISTERS = 8
+
+
+def _vector(values: Any, n: int, what: str) -> list[float]:
+    arr = np.asarray(values, dtype=float).reshape(-1)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} must be {n} finite numbers, got {values!r}")
+    return [float(v) for v in arr]
+
+
+def _positive(value: float, what: str) -> float:
+    if not (value > 0 and math.isfinite(value)):
+        raise ValueError(f"{what} must be a positive number, got {value!r}")
+    return float(value)
+
+
+class RtdeRobotArm:
+    """A UR e-Series arm over ur_rtde.
+
+    Args:
+        host: controller address (the client's ports are fixed: 30004, 30003, 29999 unless `dashboard_port`).
+        frequency_hz: RTDE stream rate (500 for e-Series).
+        reconnect_attempts: connection attempts after a link loss before `RobotLinkLost`.
+        reconnect_backoff_s: wait before the second attempt; doubles for each further attempt.
+        dashboard_port: dashboard server port.
+        motion_timeout_s: longest a motion may take (wall time) before it is stopped and failed.
+        poll_period_s: how often a motion's progress is polled.
+        joint_tolerance_rad, linear_tolerance_m: how close to the target a finished motion must be.
+        io_confirm_timeout_s: how long a digital output may take to show up in the receive stream.
+        recover_timeout_s: how long unlock and program restart may take.
+        upper_range_registers: use the upper register range (registers 24-47) for the control script.
+    """
+
+    def __init__(
+        self,
+        host: str,
+        *,
+        frequency_hz: float = 500.0,
+        reconnect_attempts: int = 3,
+        reconnect_backoff_s: float = 0.5,
+        dashboard_port: int = 29999,
+        motion_timeout_s: float = 300.0,
+        poll_period_s: float = 0.004,
+        joint_tolerance_rad: float = 1e-3,
+        linear_tolerance_m: float = 1e-3,
+        io_confirm_timeout_s: float = 1.0,
+        recover_timeout_s: float = 10.0,
+        upper_range_registers: bool = False,
+    ) -> None:
+        if not 0 < frequency_hz <= 500:
+            raise ValueError(f"frequency_hz must be in (0, 500], got {frequency_hz}")
+        if reconnect_attempts < 0:
+            raise ValueError(f"reconnect_attempts must be >= 0, got {reconnect_attempts}")
+        self.host = host
+        self.frequency_hz = float(frequency_hz)
+        self.reconnect_attempts = int(reconnect_attempts)
+        self.reconnect_backoff_s = float(reconnect_backoff_s)
+        self.dashboard_port = int(dashboard_port)
+        self.motion_timeout_s = _positive(motion_timeout_s, "motion_timeout_s")
+        self.poll_period_s = _positive(poll_period_s, "poll_period_s")
+        self.joint_tolerance_rad = joint_tolerance_rad
+        self.linear_tolerance_m = linear_tolerance_m
+        self.io_confirm_timeout_s = io_confirm_timeout_s
+        self.recover_timeout_s = recover_timeout_s
+        self._reg = 24 if upper_range_registers else 0
+        self._upper = upper_range_registers
+
+        self._receive: Any = None
+        self._control: Any = None
+        self._io: Any = None
+        self._dashboard: Any = None
+        self._control_lock = threading.Lock()
+        self._io_lock = threading.Lock()
+        self._dash_lock = threading.Lock()
+        self._connect_lock = asyncio.Lock()
+        self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="rtde")
+        self._tcp = [0.0] * 6
+        self._program_stopped_by_us = False
+        self._io_closing: Any = None
+        self._link_lost = False
+        self._variables = [
+            "timestamp",
+            "actual_q",
+            "actual_qd",
+            "actual_TCP_pose",
+            "actual_TCP_force",
+            "robot_mode",
+            "safety_mode",
+            "safety_status_bits",
+            "runtime_state",
+            "robot_status_bits",
+            "actual_digital_output_bits",
+            "actual_digital_input_bits",
+        ]
+
+    # --- plumbing -----------------------------------------------------------------------------------------------
+
+    async def _run(self, fn: Callable[[], T]) -> T:
+        return await asyncio.get_running_loop().run_in_executor(self._pool, fn)
+
+    def _locked_control(self, fn: Callable[[Any], T], what: str) -> T:
+        with self._control_lock:
+            c = self._control
+            if c is None:
+                raise RobotLinkLost(f"{what}: control interface not connected", host=self.host)
+            try:
+                return fn(c)
+            except RuntimeError as exc:
+                raise RobotLinkLost(f"{what}: {exc}", host=self.host) from exc
+
+    def _dash_call(self, fn: Callable[[Any], T], what: str) -> T:
+        with self._dash_lock:
+            d = self._dashboard
+            if d is None:
+                raise RobotLinkLost(f"{what}: dashboard not connected", host=self.host)
+            try:
+                if not d.isConnected():
+                    d.connect()
+                return fn(d)
+            except RuntimeError as exc:
+                raise RobotLinkLost(f"dashboard {what}: {exc}", host=self.host) from exc
+
+    def _links_up(self) -> bool:
+        # the IO and dashboard clients do not notice a dead link; the receive stream does within 2.5 s
+        up = all(x is not None and x.isConnected() for x in (self._receive, self._control))
+        return up and self._io is not None and self._dashboard is not None
+
+    # --- connect / close ----------------------------------------------------------------------------------------
+
+    async def connect(self) -> None:
+        """Connect every interface; a no-op when connected, else a bounded reconnect with back-off.
+
+        Raises:
+            RobotLinkLost: the controller did not answer within the attempts.
+        """
+        async with self._connect_lock:
+            if self._links_up():
+                return
+            attempts = max(1, self.reconnect_attempts)
+            last: BaseException | None = None
+            for k in range(attempts):
+                if k:
+                    await asyncio.sleep(self.reconnect_backoff_s * 2 ** (k - 1))
+                try:
+                    await self._run(self._connect_blocking)
+                    return
+                except (RuntimeError, RobotLinkLost) as exc:  # ur_rtde raises RuntimeError for refused links
+                    last = exc
+            raise RobotLinkLost(f"cannot connect to the UR controller at {self.host}: {last}", host=self.host)
+
+    def _connect_blocking(self) -> None:
+        import dashboard_client
+        import rtde_control
+        import rtde_io
+        import rtde_receive
+
+        relink = self._link_lost or (self._receive is not None and not self._receive.isConnected())
+        if relink:
+            # Measured with 1.6.5: after a link loss RTDEReceiveInterface.reconnect() reports success but its
+            # receive thread stays dead (stale data), and a reused RTDEControlInterface reconnects in a loop.
+            # Build fresh ones; the old objects are retired, never destroyed (their teardown can crash).
+            self._link_lost = True
+            with self._control_lock:
+                _retire(self._receive)
+                _retire(self._control)
+                self._receive = None
+                self._control = None
+        if self._receive is None:
+            self._receive = rtde_receive.RTDEReceiveInterface(
+                self.host, self.frequency_hz, self._variables, False, self._upper
+            )
+        with self._dash_lock:
+            if self._dashboard is None:
+                self._dashboard = dashboard_client.DashboardClient(self.host, self.dashboard_port)
+            if relink or not self._dashboard.isConnected():
+                # after a link loss the dashboard client still claims to be connected: reconnect it
+                with contextlib.suppress(RuntimeError):
+                    self._dashboard.disconnect()
+                self._dashboard.connect()
+        st = self._sample()
+        # A controller in a protective stop refuses the control program: connect without uploading it, so
+        # the cell can report the stop and recover on request instead of timing out here.
+        can_run = st.robot_mode == ROBOT_MODE_RUNNING and not st.protective_stopped and not st.emergency_stopped
+        with self._control_lock:
+            if self._control is None:
+                flags = (_FLAG_UPLOAD_SCRIPT if can_run else 0) | (_FLAG_UPPER_RANGE_REGISTERS if self._upper else 0)
+                self._control = rtde_control.RTDEControlInterface(self.host, self.frequency_hz, flags)
+            elif not self._control.isConnected():
+                self._control.reconnect()
+            # ur_rtde's reconnect does not always leave the script running: re-upload (the known trap).
+            if can_run and not self._control.isProgramRunning():
+                self._control.reuploadScript()
+        with self._io_lock:
+            if self._io is None:
+                self._io = rtde_io.RTDEIOInterface(self.host, False, self._upper)
+            elif relink or not self._io.isConnected():
+                # RTDEIOInterface never notices a dead link (it only writes), and disconnecting it then aborts
+                # the process (it waits for a pause reply on a closed socket): reconnect it with the others.
+                self._io.reconnect()
+        if can_run:
+            self._wait_blocking(lambda: self._sample().program_running, 5.0, "control program did not start")
+        self._link_lost = False
+
+    async def close(self) -> None:
+        """Disconnect every interface (each ur_rtde disconnect sleeps 0.5 s; they run in parallel)."""
+        link_ok = self._receive is not None and self._receive.isConnected()
+
+        def disc(obj: Any, lock: threading.Lock) -> None:
+            if obj is None:
+                return
+            with lock:
+                if obj is self._io_closing and not link_ok:
+                    # ur_rtde 1.6.5's RTDEIOInterface aborts the process when it disconnects over a dead link
+                    # (it waits for a pause reply): bring the link back first, or keep the object forever.
+                    try:
+                        obj.reconnect()
+                    except RuntimeError:
+                        _retire(obj)
+                        return
+                with contextlib.suppress(RuntimeError):
+                    obj.disconnect()
+
+        objs = [
+            (self._control, self._control_lock),
+            (self._io, self._io_lock),
+            (self._receive, threading.Lock()),
+            (self._dashboard, self._dash_lock),
+        ]
+        self._io_closing = self._io
+        self._control = self._io = self._receive = self._dashboard = None
+        await asyncio.gather(*(self._run(lambda o=o, lk=lk: disc(o, lk)) for o, lk in objs))
+
+    # --- state ----------------------------------------------------------------------------------------------------
+
+    def _sample(self) -> ArmState:
+        r = self._receive
+        if r is None:
+            raise RobotLinkLost("receive interface not connected", host=self.host)
+        if not r.isConnected():
+            self._link_lost = True
+            raise RobotLinkLost("RTDE receive stream lost", host=self.host)
+        bits = int(r.getSafetyStatusBits())
+        safety = int(r.getSafetyMode())
+        return ArmState(
+            t_s=float(r.getTimestamp()),
+            q=np.asarray(r.getActualQ(), dtype=float),
+            qd=np.asarray(r.getActualQd(), dtype=float),
+            tcp_pose=np.asarray(r.getActualTCPPose(), dtype=float),
+            tcp_force=np.asarray(r.getActualTCPForce(), dtype=float),
+            robot_mode=int(r.getRobotMode()),
+            safety_mode=safety,
+            protective_stopped=bool(bits & _PROTECTIVE_BIT) or safety == SAFETY_MODE_PROTECTIVE_STOP,
+            emergency_stopped=bool(bits & _ESTOP_BITS) or safety in (6, 7),
+            program_running=int(r.getRuntimeState()) == _RUNTIME_PLAYING,
+            digital_out_bits=int(r.getActualDigitalOutputBits()),
+            digital_in_bits=int(r.getActualDigitalInputBits()),
+        )
+
+    def state(self) -> ArmState:
+        """The latest RTDE sample.
+
+        Raises:
+            RobotLinkLost: not connected or the stream died.
+        """
+        return self._sample()
+
+    async def _progress(self) -> int:
+        # The async progress register (output_int_register_2) is in the control interface's own recipe; the
+        # receive interface refuses to read it. Value: progress while running, else (op id % 2) - 2. A pure
+        # read of the interface's mutex-protected state cache, so it does not take the control lock (which
+        # must stay free for stop()).
+        c = self._control
+        if c is None:
+            raise RobotLinkLost("control interface not connected", host=self.host)
+        try:
+            return int(c.getAsyncOperationProgress())
+        except RuntimeError as exc:
+            raise RobotLinkLost(f"async progress: {exc}", host=self.host) from exc
+
+    def tool_digital_in(self, index: int) -> bool:
+        """Tool digital input 0 or 1 from the latest sample.
+
+        Raises:
+            ValueError: index outside 0..1.
+            RobotLinkLost: no stream.
+        """
+        if index not in (0, 1):
+            raise ValueError(f"tool digital input index must be 0 or 1, got {index}")
+        return bool((self._sample().digital_in_bits >> (TOOL_DI_BIT0 + index)) & 1)
+
+    # --- readiness and faults -------------------------------------------------------------------------------------
+
+    def _raise_for_safety(self, st: ArmState, what: str) -> None:
+        if st.emergency_stopped:
+            raise EmergencyStop(f"{what}: emergency stop active", safety_mode=st.safety_mode)
+        if st.protective_stopped:
+            raise ProtectiveStop(f"{what}: protective stop", safety_mode=st.safety_mode)
+
+    async def _ensure_ready(self, what: str) -> None:
+        if not self._links_up():
+            await self.connect()
+        st = self._sample()
+        self._raise_for_safety(st, what)
+        if st.robot_mode != ROBOT_MODE_RUNNING:
+            raise RobotNotReady(f"{what}: robot mode {st.robot_mode} (not RUNNING)", robot_mode=st.robot_mode)
+        if not st.program_running:
+            if not self._program_stopped_by_us:
+                raise RobotNotReady(f"{what}: control program not running", runtime_state="stopped")
+            # our own stop fallback ended the program: restart it (no safety event involved)
+            await self._run(lambda: self._locked_control(lambda c: c.reuploadScript(), "reupload"))
+            await self._wait(lambda: self._sample().program_running, 5.0, "control program did not restart")
+            self._program_stopped_by_us = False
+
+    def _refused(self, what: str) -> CellFault:
+        try:
+            st = self._sample()
+        except RobotLinkLost as exc:
+            return exc
+        try:
+            self._raise_for_safety(st, what)
+        except CellFault as exc:
+            return exc
+        if not st.program_running:
+            return RobotNotReady(f"{what}: refused, control program not running")
+        return RobotMotionFailed(f"{what}: refused by the controller")
+
+    def _wait_blocking(self, cond: Callable[[], bool], timeout_s: float, why: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > deadline:
+                raise RobotNotReady(why, timeout_s=timeout_s)
+            time.sleep(0.005)
+
+    async def _wait(self, cond: Callable[[], bool], timeout_s: float, why: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > deadline:
+                raise RobotNotReady(why, timeout_s=timeout_s)
+            await asyncio.sleep(0.005)
+
+    # --- motions --------------------------------------------------------------------------------------------------
+
+    async def move_joints(self, q: FloatArray, *, speed_rps: float, accel_rps2: float) -> None:
+        """Joint move to q (leading axis at speed_rps / accel_rps2); returns when the arm is there.
+
+        Raises:
+            ValueError: malformed q or non-positive speed/acceleration.
+            ProtectiveStop, EmergencyStop: the safety controller stopped the arm.
+            RobotNotReady: not running / program not running.
+            RobotMotionFailed: refused, stopped before the target, or timed out.
+            RobotLinkLost: the link died.
+        """
+        target = _vector(q, 6, "q")
+        v = _positive(speed_rps, "speed_rps")
+        a = _positive(accel_rps2, "accel_rps2")
+
+        def reached(st: ArmState) -> float:
+            return float(np.max(np.abs(st.q - np.asarray(target))))
+
+        await self._move("moveJ", lambda c: c.moveJ(target, v, a, True), reached, self.joint_tolerance_rad)
+
+    async def move_linear(self, pose: FloatArray, *, speed_mps: float, accel_mps2: float) -> None:
+        """Straight TCP move to a UR pose vector [x, y, z, rx, ry, rz]; returns when the arm is there.
+
+        Raises:
+            ValueError: malformed pose or non-positive speed/acceleration.
+            ProtectiveStop, EmergencyStop, RobotNotReady, RobotMotionFailed, RobotLinkLost: as `move_joints`.
+        """
+        target = _vector(pose, 6, "pose")
+        v = _positive(speed_mps, "speed_mps")
+        a = _positive(accel_mps2, "accel_mps2")
+
+        def reached(st: ArmState) -> float:
+            return float(np.linalg.norm(st.tcp_pose[:3] - np.asarray(target[:3])))
+
+        await self._move("moveL", lambda c: c.moveL(target, v, a, True), reached, self.linear_tolerance_m)
+
+    async def _move(
+        self, what: str, send: Callable[[Any], bool], error_of: Callable[[ArmState], float], tol: float
+    ) -> None:
+        await self._ensure_ready(what)
+        before = await self._progress()
+        ok = await self._run(lambda: self._locked_control(send, what))
+        if not ok:
+            raise self._refused(what)
+        try:
+            await self._await_motion(what, before)
+        except asyncio.CancelledError:
+            # a cancelled motion must not keep the arm moving
+            with contextlib.suppress(CellFault):
+                await asyncio.shield(self.stop())
+            raise
+        # The control interface's stream (progress register) and the receive stream are separate sockets:
+        # give the receive stream a few packets to catch up before judging where the arm ended.
+        deadline = time.monotonic() + 0.3
+        while True:
+            st = self._sample()
+            self._raise_for_safety(st, what)
+            err = error_of(st)
+            if err <= tol and float(np.max(np.abs(st.qd))) < 1e-3:
+                return
+            if time.monotonic() > deadline:
+                break
+            await asyncio.sleep(self.poll_period_s)
+        if not st.program_running:
+            raise RobotMotionFailed(f"{what}: control program stopped during the motion", error=err)
+        raise RobotMotionFailed(f"{what}: stopped {err:.4g} from the target", error=err)
+
+    async def _await_motion(self, what: str, before: int) -> None:
+        deadline = time.monotonic() + self.motion_timeout_s
+        while True:
+            try:
+                st = self._sample()
+            except RobotLinkLost:
+                with contextlib.suppress(RobotLinkLost):
+                    await self.connect()
+                    raise RobotMotionFailed(f"{what}: RTDE link dropped during the motion (reconnected)") from None
+                raise
+            self._raise_for_safety(st, what)
+            if not st.program_running:
+                raise RobotMotionFailed(f"{what}: control program stopped during the motion")
+            progress = await self._progress()
+            # done: not running, and the op id parity moved on (the controller started and ended our op)
+            if progress < 0 and (before >= 0 or progress != before):
+                return
+            if time.monotonic() > deadline:
+                with contextlib.suppress(CellFault):
+                    await self.stop()
+                raise RobotMotionFailed(f"{what}: not done after {self.motion_timeout_s} s")
+            await asyncio.sleep(self.poll_period_s)
+
+    async def stop(self, decel_rps2: float = 2.0) -> None:
+        """Decelerate to a stop (stopJ); falls back to the dashboard `stop` when the control link is busy.
+
+        Raises:
+            ValueError: non-positive deceleration.
+            RobotLinkLost: neither the control interface nor the dashboard could send the stop.
+        """
+        a = _positive(decel_rps2, "decel_rps2")
+        await self._run(lambda: self._stop_blocking(a))
+
+    def _stop_blocking(self, decel: float) -> None:
+        self._send_stop(decel)
+        # return once the arm stands still (the dashboard path ends the program; the arm still decelerates)
+        deadline = time.monotonic() + 10.0
+        with contextlib.suppress(RobotLinkLost):
+            while float(np.max(np.abs(self._sample().qd))) > 1e-4 and time.monotonic() < deadline:
+                time.sleep(0.004)
+
+    def _send_stop(self, decel: float) -> None:
+        if self._control_lock.acquire(timeout=0.2):
+            try:
+                c = self._control
+                if c is not None and c.isConnected() and c.isProgramRunning():
+                    try:
+                        c.stopJ(decel, False)
+                        return
+                    except RuntimeError:
+                        pass  # fall through to the dashboard
+                elif c is not None and c.isConnected():
+                    # program not running: the arm is not under script control; nothing moves it
+                    with contextlib.suppress(RobotLinkLost):
+                        if float(np.max(np.abs(self._sample().qd))) < 1e-4:
+                            return
+            finally:
+                self._control_lock.release()
+        reply = self._dash_call(lambda d: d.stop(), "stop")
+        self._program_stopped_by_us = True
+        del reply
+
+    # --- I/O, TCP, kinematics, recovery -----------------------------------------------------------------------
+
+    async def set_digital_out(self, index: int, value: bool) -> None:
+        """Set DO `index` (0-7 standard, 8-15 configurable, 16-17 tool) and wait until the controller reports it.
+
+        Raises:
+            ValueError: index outside 0..17.
+            RobotLinkLost: IO link down or the output did not show up in time.
+        """
+        if not 0 <= index <= 17:
+            raise ValueError(f"digital output index must be 0..17, got {index}")
+        if not self._links_up():
+            await self.connect()
+        val = bool(value)
+
+        def send() -> bool:
+            with self._io_lock:
+                io = self._io
+                if io is None:
+                    raise RobotLinkLost("IO interface not connected", host=self.host)
+                try:
+                    if index < 8:
+                        return bool(io.setStandardDigitalOut(index, val))
+                    if index < 16:
+                        return bool(io.setConfigurableDigitalOut(index - 8, val))
+                    return bool(io.setToolDigitalOut(index - 16, val))
+                except RuntimeError as exc:
+                    raise RobotLinkLost(f"set_digital_out {index}: {exc}", host=self.host) from exc
+
+        if not await self._run(send):
+            raise RobotLinkLost(f"set_digital_out {index}: refused by the IO interface", host=self.host)
+        try:
+            await self._wait(lambda: self._sample().digital_out(index) == val, self.io_confirm_timeout_s, "")
+        except RobotNotReady:
+            raise RobotLinkLost(
+                f"digital output {index} not reported {val} within {self.io_confirm_timeout_s} s", host=self.host
+            ) from None
+
+    async def set_tcp(self, pose: FloatArray) -> None:
+        """Set the controller's active TCP (flange-frame pose vector).
+
+        Raises:
+            ValueError: malformed pose.
+            RobotNotReady, ProtectiveStop, RobotLinkLost: the program cannot take the command.
+        """
+        tcp = _vector(pose, 6, "tcp pose")
+        await self._ensure_ready("setTcp")
+        if not await self._run(lambda: self._locked_control(lambda c: c.setTcp(tcp), "setTcp")):
+            raise self._refused("setTcp")
+        self._tcp = tcp
+
+    async def forward_kinematics(self, q: FloatArray) -> FloatArray:
+        """The controller's TCP pose for q (its nominal model, the active TCP).
+
+        Raises:
+            ValueError: malformed q.
+            RobotNotReady, ProtectiveStop, RobotLinkLost: the program cannot take the command.
+        """
+        qq = _vector(q, 6, "q")
+        await self._ensure_ready("getForwardKinematics")
+        # pass the TCP explicitly: without it the script reads stale argument registers (ur_rtde quirk)
+        pose = await self._run(
+            lambda: self._locked_control(lambda c: c.getForwardKinematics(qq, list(self._tcp)), "FK")
+        )
+        if len(pose) != 6:
+            raise self._refused("getForwardKinematics")
+        return np.asarray(pose, dtype=float)
+
+    async def recover_protective_stop(self) -> None:
+        """Unlock a protective stop on the dashboard, then re-upload and start the control program.
+
+        Raises:
+            EmergencyStop: an emergency stop is active (not recoverable from here).
+            RobotNotReady: the controller refused the unlock or the program did not start.
+            RobotLinkLost: no link.
+        """
+        if not self._links_up():
+            await self.connect()
+        st = self._sample()
+        if st.emergency_stopped:
+            raise EmergencyStop("cannot recover: emergency stop active", safety_mode=st.safety_mode)
+        if st.protective_stopped:
+            try:
+                await self._run(lambda: self._dash_call(lambda d: d.unlockProtectiveStop(), "unlock protective stop"))
+            except RobotLinkLost as exc:
+                if "Unlock protective stop failure" in str(exc):
+                    raise RobotNotReady(str(exc)) from exc
+                raise
+            await self._wait(
+                lambda: not self._sample().protective_stopped,
+                self.recover_timeout_s,
+                "protective stop did not clear after unlock",
+            )
+            with contextlib.suppress(RobotLinkLost):
+                await self._run(lambda: self._dash_call(lambda d: d.closeSafetyPopup(), "close safety popup"))
+        if not self._sample().program_running:
+            await self._run(lambda: self._locked_control(lambda c: c.reuploadScript(), "reuploadScript"))
+            await self._wait(
+                lambda: self._sample().program_running,
+                self.recover_timeout_s,
+                "control program did not start after recovery",
+            )
+        self._program_stopped_by_us = False

@@ -1,0 +1,225 @@
+"""Contract of `RobotArm`, run against every implementation (today: `RtdeRobotArm` on the UR emulator).
+
+The emulator runs in a child process on its own loopback address (ur_rtde's ports are fixed; its
+constructors keep the GIL). Motions are checked against the emulator's exact joint angles.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from cellctl.csm import kinematics
+from cellctl.faults import ProtectiveStop, RobotLinkLost, RobotMotionFailed
+from cellctl.twin.ur_emulator import HOME_Q
+from cellctl.twin.ur_emulator_process import UrEmulatorProcess, free_loopback_host
+from drivers.robot.interface import ArmState, RobotArm
+
+pytest.importorskip("rtde_control")
+
+SPEED = 5.0
+DH = kinematics.dh_for("ur10e")
+
+
+@dataclass
+class Rig:
+    """An arm implementation plus the world-side handle that can inspect and disturb it."""
+
+    arm: RobotArm
+    emu: UrEmulatorProcess
+
+
+@pytest.fixture(scope="module")
+def emulator() -> Iterator[UrEmulatorProcess]:
+    proc = UrEmulatorProcess(host=free_loopback_host(), speed=SPEED)
+    proc.start()
+    yield proc
+    proc.stop()
+
+
+def _make_rtde(emu: UrEmulatorProcess) -> RobotArm:
+    from drivers.robot.rtde import RtdeRobotArm
+
+    return RtdeRobotArm(emu.host, reconnect_attempts=4, reconnect_backoff_s=0.2, motion_timeout_s=30.0)
+
+
+IMPLEMENTATIONS = {"rtde": _make_rtde}
+
+
+@pytest.fixture(params=sorted(IMPLEMENTATIONS))
+async def rig(request: pytest.FixtureRequest, emulator: UrEmulatorProcess) -> AsyncIterator[Rig]:
+    if emulator.get("protective_stopped"):
+        emulator.call("unlock_protective_stop")
+    arm = IMPLEMENTATIONS[request.param](emulator)
+    await arm.connect()
+    try:
+        await arm.recover_protective_stop()  # no-op when healthy; restarts a program a previous test stopped
+        await arm.move_joints(np.asarray(HOME_Q), speed_rps=3.0, accel_rps2=10.0)
+        yield Rig(arm, emulator)
+    finally:
+        await arm.close()
+
+
+async def test_is_a_robot_arm(rig: Rig) -> None:
+    assert isinstance(rig.arm, RobotArm)
+    await rig.arm.connect()  # idempotent
+
+
+async def test_state_sample(rig: Rig) -> None:
+    st = rig.arm.state()
+    assert isinstance(st, ArmState)
+    assert st.q.shape == st.qd.shape == st.tcp_pose.shape == st.tcp_force.shape == (6,)
+    np.testing.assert_allclose(st.q, HOME_Q, atol=1e-9)
+    np.testing.assert_allclose(st.tcp_pose, kinematics.matrix_to_pose(kinematics.forward(DH, st.q)), atol=1e-9)
+    assert st.ready and not st.protective_stopped and not st.emergency_stopped
+
+
+async def test_move_joints_reaches_target(rig: Rig) -> None:
+    q1 = np.asarray(HOME_Q) + np.array([0.4, -0.2, 0.3, 0.1, 0.2, -0.5])
+    await rig.arm.move_joints(q1, speed_rps=1.0, accel_rps2=2.0)
+    np.testing.assert_allclose(rig.emu.q, q1, atol=1e-12)
+    np.testing.assert_allclose(rig.arm.state().q, q1, atol=1e-9)
+
+
+async def test_move_linear_reaches_pose(rig: Rig) -> None:
+    p0 = rig.arm.state().tcp_pose
+    p1 = p0.copy()
+    p1[:3] += [0.05, 0.08, -0.10]
+    await rig.arm.move_linear(p1, speed_mps=0.25, accel_mps2=1.0)
+    T = kinematics.forward(DH, rig.emu.q)
+    np.testing.assert_allclose(T, kinematics.pose_to_matrix(p1), atol=1e-8)
+
+
+async def test_stop_interrupts_a_move(rig: Rig) -> None:
+    q0 = np.asarray(HOME_Q)
+    q1 = q0.copy()
+    q1[0] += 2.0
+    move = asyncio.create_task(rig.arm.move_joints(q1, speed_rps=0.5, accel_rps2=1.0))
+    while abs(rig.arm.state().q[0] - q0[0]) < 0.05:
+        await asyncio.sleep(0.005)
+    await rig.arm.stop(decel_rps2=3.0)
+    with pytest.raises(RobotMotionFailed, match="from the target"):
+        await move
+    assert not rig.emu.get("moving")
+    assert 0.05 < rig.emu.q[0] - q0[0] < 2.0 - 1e-3
+    assert 34 in rig.emu.get("commands_seen")  # stopJ went through the control script
+    # the arm is usable right after a stop
+    await rig.arm.move_joints(q0, speed_rps=3.0, accel_rps2=10.0)
+
+
+async def test_cancelled_move_stops_the_arm(rig: Rig) -> None:
+    q1 = np.asarray(HOME_Q)
+    q1[0] += 2.0
+    move = asyncio.create_task(rig.arm.move_joints(q1, speed_rps=0.5, accel_rps2=1.0))
+    while not rig.emu.get("moving"):
+        await asyncio.sleep(0.005)
+    move.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await move
+    assert not rig.emu.get("moving")  # stopped (stop() returns once the arm stands still)
+    assert rig.emu.q[0] < q1[0] - 1e-3
+
+
+async def test_digital_outputs_and_tool_input(rig: Rig) -> None:
+    for index in (0, 2, 8, 16):
+        await rig.arm.set_digital_out(index, True)
+        assert rig.arm.state().digital_out(index)
+        assert rig.emu.digital_output_bits & (1 << index)
+        await rig.arm.set_digital_out(index, False)
+        assert not rig.arm.state().digital_out(index)
+    rig.emu.set_tool_digital_input(0, True)
+    deadline = time.monotonic() + 2.0
+    while not rig.arm.tool_digital_in(0):
+        assert time.monotonic() < deadline
+        await asyncio.sleep(0.005)
+    rig.emu.set_tool_digital_input(0, False)
+    while rig.arm.tool_digital_in(0):
+        assert time.monotonic() < deadline
+        await asyncio.sleep(0.005)
+
+
+async def test_tcp_and_forward_kinematics(rig: Rig) -> None:
+    tcp = np.array([0.0, 0.0, 0.25, 0.0, 0.0, 0.0])
+    await rig.arm.set_tcp(tcp)
+    try:
+        deadline = time.monotonic() + 2.0
+        expected = kinematics.forward(DH, rig.emu.q, kinematics.pose_to_matrix(tcp))
+        while not np.allclose(kinematics.pose_to_matrix(rig.arm.state().tcp_pose), expected, atol=1e-9):
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.005)
+        q = np.array([0.2, -1.3, 1.2, -1.4, -1.6, 0.3])
+        pose = await rig.arm.forward_kinematics(q)
+        np.testing.assert_allclose(
+            kinematics.pose_to_matrix(pose), kinematics.forward(DH, q, kinematics.pose_to_matrix(tcp)), atol=1e-9
+        )
+    finally:
+        await rig.arm.set_tcp(np.zeros(6))
+
+
+async def test_protective_stop_then_explicit_recovery(rig: Rig) -> None:
+    q1 = np.asarray(HOME_Q)
+    q1[0] += 1.5
+    move = asyncio.create_task(rig.arm.move_joints(q1, speed_rps=0.5, accel_rps2=1.0))
+    while not rig.emu.get("moving"):
+        await asyncio.sleep(0.005)
+    rig.emu.trigger_protective_stop("finger touched the bags")
+    with pytest.raises(ProtectiveStop):
+        await move
+    assert rig.arm.state().protective_stopped
+    with pytest.raises(ProtectiveStop):  # never recovers by itself
+        await rig.arm.move_joints(np.asarray(HOME_Q), speed_rps=1.0, accel_rps2=2.0)
+    await rig.arm.recover_protective_stop()
+    assert rig.arm.state().ready
+    await rig.arm.move_joints(np.asarray(HOME_Q), speed_rps=3.0, accel_rps2=10.0)
+    np.testing.assert_allclose(rig.emu.q, HOME_Q, atol=1e-12)
+
+
+async def test_bad_arguments_are_value_errors(rig: Rig) -> None:
+    with pytest.raises(ValueError):
+        await rig.arm.move_joints(np.zeros(5), speed_rps=1.0, accel_rps2=1.0)
+    with pytest.raises(ValueError):
+        await rig.arm.move_joints(np.full(6, np.nan), speed_rps=1.0, accel_rps2=1.0)
+    with pytest.raises(ValueError):
+        await rig.arm.move_linear(np.zeros(6), speed_mps=0.0, accel_mps2=1.0)
+    with pytest.raises(ValueError):
+        await rig.arm.set_digital_out(18, True)
+    with pytest.raises(ValueError):
+        rig.arm.tool_digital_in(2)
+
+
+async def test_link_drop_then_bounded_reconnect(rig: Rig) -> None:
+    rig.emu.drop_connections(0.6)  # the controller is unreachable for 0.6 s; its program keeps running
+    deadline = time.monotonic() + 3.0
+    while True:
+        try:
+            rig.arm.state()
+        except RobotLinkLost:
+            break
+        assert time.monotonic() < deadline
+        await asyncio.sleep(0.01)
+    await rig.arm.connect()  # bounded reconnect with back-off, re-uploads the program
+    st = rig.arm.state()
+    assert st.ready
+    t1 = st.t_s
+    while rig.arm.state().t_s <= t1:  # the stream is live again (not a stale cache)
+        await asyncio.sleep(0.005)
+    q1 = np.asarray(HOME_Q)
+    q1[5] += 0.3
+    await rig.arm.move_joints(q1, speed_rps=2.0, accel_rps2=5.0)
+    np.testing.assert_allclose(rig.emu.q, q1, atol=1e-12)
+    await rig.arm.set_digital_out(1, True)
+    await rig.arm.set_digital_out(1, False)
+
+
+async def test_connect_to_nothing_is_link_lost() -> None:
+    from drivers.robot.rtde import RtdeRobotArm
+
+    arm = RtdeRobotArm(free_loopback_host(), reconnect_attempts=2, reconnect_backoff_s=0.01)
+    with pytest.raises(RobotLinkLost):
+        await arm.connect()
+    await arm.close()
