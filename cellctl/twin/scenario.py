@@ -22,6 +22,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from cellctl.twin import layout
+
 FAULT_KINDS = (
     "plc_drop",
     "rtde_drop",
@@ -135,9 +137,9 @@ class CameraSpec(_Model):
     bump_camera: Annotated[int, Field(ge=0, le=2)] = 0
     noise_sigma: Annotated[float, Field(ge=0.0, le=20.0)] = 2.0
     distortion_k1: Annotated[float, Field(ge=-0.5, le=0.5)] = -0.05
-    position_m: tuple[Vec3, ...] = ((-0.75, -0.45, 1.29), (-0.37, -1.34, 1.11), (0.70, -1.80, 1.35))
-    look_at_m: tuple[Vec3, ...] = ((0.91, -0.22, -0.15), (0.92, -0.21, -0.13), (0.91, -0.20, -0.16))
-    focal_px: tuple[Annotated[float, Field(ge=50.0, le=10000.0)], ...] = (1250.0, 1300.0, 1200.0)
+    position_m: tuple[Vec3, ...] = layout.CAMERA_POSITIONS_M
+    look_at_m: tuple[Vec3, ...] = layout.CAMERA_LOOK_AT_M
+    focal_px: tuple[Annotated[float, Field(ge=50.0, le=10000.0)], ...] = layout.CAMERA_FOCAL_PX
 
     @model_validator(mode="after")
     def _enough_poses(self) -> CameraSpec:
@@ -174,14 +176,7 @@ class RobotSpec(_Model):
     angle_error_deg: Annotated[float, Field(ge=0.0, le=1.0)] = 0.05
 
 
-_DEFAULT_CUES: tuple[Vec3, ...] = (
-    (0.09, 0.06, 0.04),
-    (-0.09, 0.06, 0.04),
-    (0.09, -0.06, 0.04),
-    (-0.09, -0.06, 0.04),
-    (0.0, 0.09, 0.16),
-    (0.0, -0.09, 0.16),
-)
+_DEFAULT_CUES: tuple[Vec3, ...] = layout.CUE_POSITIONS_FLANGE_M
 
 
 class ToolSpec(_Model):
@@ -190,7 +185,7 @@ class ToolSpec(_Model):
     finger_thickness_m: Annotated[float, Field(ge=0.002, le=0.05)] = 0.012
     finger_width_m: Annotated[float, Field(ge=0.02, le=0.6)] = 0.20
     finger_length_m: Annotated[float, Field(ge=0.02, le=0.5)] = 0.15
-    finger_root_z_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.10
+    finger_root_z_m: Annotated[float, Field(ge=0.0, le=0.5)] = layout.FINGER_ROOT_Z_M
     cue_positions_m: tuple[Vec3, ...] = _DEFAULT_CUES
     cue_diameter_m: Annotated[float, Field(gt=0.0, le=0.05)] = 0.008
     press_retracted_y_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.20
@@ -210,8 +205,8 @@ class TofSpec(_Model):
     resolution: tuple[Annotated[int, Field(ge=32, le=2048)], Annotated[int, Field(ge=32, le=2048)]] = (640, 480)
     noise_rel: Annotated[float, Field(ge=0.0, le=0.1)] = 0.005
     flying_pixels: Annotated[float, Field(ge=0.0, le=1.0)] = 0.02
-    focal_px: Annotated[float, Field(gt=0.0, le=5000.0)] = 525.0
-    translation_m: Vec3 = (0.0, 0.075, 0.02)
+    focal_px: Annotated[float, Field(gt=0.0, le=5000.0)] = layout.TOF_FOCAL_PX
+    translation_m: Vec3 = layout.TOF_TRANSLATION_FLANGE_M
     min_range_m: Annotated[float, Field(ge=0.0, le=1.0)] = 0.15
     max_range_m: Annotated[float, Field(gt=0.5, le=20.0)] = 4.0
     dropout: Annotated[float, Field(ge=0.0, le=0.5)] = 0.002
@@ -220,12 +215,12 @@ class TofSpec(_Model):
 class CellSpec(_Model):
     """`[cell]`: fixed layout of the simulated cell (BRIEF numbers)."""
 
-    floor_z_m: float = -0.90
-    pallet_size_m: Vec3 = (0.80, 1.20, 0.144)
-    pallet_center_m: Vec2 = (1.15, 0.15)
-    corner_m: Vec2 = (0.85, -0.30)
-    ptu_mount_m: Vec3 = (0.30, -0.95, 0.95)
-    ptu_tilt_axis_height_m: Annotated[float, Field(ge=0.0, le=0.3)] = 0.06
+    floor_z_m: float = layout.FLOOR_Z_M
+    pallet_size_m: Vec3 = layout.PALLET_SIZE_M
+    pallet_center_m: Vec2 = layout.PALLET_CENTER_XY_M
+    corner_m: Vec2 = layout.CORNER_XY_M
+    ptu_mount_m: Vec3 = layout.PTU_MOUNT_M
+    ptu_tilt_axis_height_m: Annotated[float, Field(ge=0.0, le=0.3)] = layout.PTU_TILT_AXIS_HEIGHT_M
 
 
 class FaultSpec(_Model):

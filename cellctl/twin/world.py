@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.csm.kinematics import DhParams, dh_for, forward, perturbed
+from cellctl.twin import layout
 from cellctl.twin.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -46,11 +47,11 @@ SURF_SLOT = 6
 SURF_BACK = 7
 SURF_TOOL = 8
 
-# Digital outputs (BRIEF robot I/O map).
-DO_LASER_SINGLE = 0
-DO_LASER_GRID = 1
-DO_PRESS = 2
-DO_CUE0 = 3
+# Digital outputs (BRIEF robot I/O map), re-exported from the layout.
+DO_LASER_SINGLE = layout.DO_LASER_SINGLE
+DO_LASER_GRID = layout.DO_LASER_GRID
+DO_PRESS = layout.DO_PRESS
+DO_CUE0 = layout.DO_CUE0
 
 _FAR = 1e9
 

@@ -271,3 +271,18 @@ def test_ray_casts_are_invariant_under_the_stack_pose(
     hr = ref.raycast(ref.from_stack(o_s), d_s @ ref.R_world_stack.T)
     assert hw.distance_m[0] == pytest.approx(hr.distance_m[0], abs=1e-9)
     assert w.to_stack(hw.points) == pytest.approx(ref.to_stack(hr.points), abs=1e-9, nan_ok=True)  # both miss
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 9.0, -15.0])
+def test_layout_insertion_pose_puts_the_tip_on_the_target(yaw_deg: float) -> None:
+    from cellctl.twin import layout
+
+    w = _world(stack={"yaw_deg": yaw_deg})
+    t = w.group_truth(8)
+    tip = np.array(t.gap_centre_m)
+    T = layout.flange_pose_for_tip(tip, math.radians(yaw_deg))
+    R = T[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
+    assert R[:, 2] == pytest.approx(t.insertion_dir) and R[:, 1] == pytest.approx([0, 0, 1])
+    assert T[:3, :3] @ w.tool_juncture_flange + T[:3, 3] == pytest.approx(tip)
+    assert w.scenario.cell.corner_m == layout.CORNER_XY_M and layout.DO_CUE0 == 3
