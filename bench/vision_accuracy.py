@@ -42,7 +42,7 @@ from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 from cellctl.vision.laser import detect_spots
-from cellctl.vision.matching import linearise, match_spots
+from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan
 from cellctl.vision.stack import Recipe, fit_corner, locate_gap
 
@@ -152,7 +152,9 @@ def csm_for_group(
     return CsmSolver(samples, target_hint=hint), q_seed, seq
 
 
-def run_group(world: World, rng: np.random.Generator, seq0: int, locate: str = "csm") -> tuple[dict, int]:
+def run_group(
+    world: World, rng: np.random.Generator, seq0: int, locate: str = "csm", use_roi: bool = True
+) -> tuple[dict, int]:
     rig = rig_for(world)
     cams = [f"cam{i}" for i in range(len(rig.models))]
     top = world.top_group
@@ -205,17 +207,34 @@ def run_group(world: World, rng: np.random.Generator, seq0: int, locate: str = "
         world.set_ptu(shot.pan_rad, shot.tilt_rad)
         world.set_digital_outputs(1 << 1)
         found = {}
-        seqs = {}
+        seqs = {c: seq + k for k, c in enumerate(cams)}
+        solver = csm if csm is not None else TrueCameras(world, seqs)
+        # Where to look: the models about the shot's aim point (one CSM fit per aim point, shared by its shots).
+        t0 = time.perf_counter()
+        if shot.aim_m not in lin_cache:
+            lin_cache[shot.aim_m] = linearise(solver, cams, np.array(shot.aim_m), 0.15)
+            if csm is not None:
+                lin_rms.append(max(lin_cache[shot.aim_m].rms_px.values()))
+        views = lin_cache[shot.aim_m]
+        t_match += time.perf_counter() - t0
         for c in cams:
             on = rig.render(c, 0.0, seq)[0]
             _, px, vis = rig.laser_spot_truth(c, seq)
             seqs[c] = seq
             seq += 1
             t0 = time.perf_counter()
-            xy = detect_spots(on, off[c])
+            roi = region_roi(views, c, 0.14, (rig.width, rig.height)) if use_roi else None
+            xy = detect_spots(on, off[c], roi=roi) if roi is not None or not use_roi else np.zeros((0, 2))
             t_detect += time.perf_counter() - t0
             found[c] = xy
             tru = px[vis & np.isfinite(px).all(axis=1)]
+            if roi is not None:  # recall within the region the detector was asked to search
+                tru = tru[
+                    (tru[:, 0] >= roi[0] + 4)
+                    & (tru[:, 0] < roi[2] - 4)
+                    & (tru[:, 1] >= roi[1] + 4)
+                    & (tru[:, 1] < roi[3] - 4)
+                ]
             tru = tru[(tru[:, 0] > 4) & (tru[:, 0] < rig.width - 5) & (tru[:, 1] > 4) & (tru[:, 1] < rig.height - 5)]
             n_true += len(tru)
             if len(xy) and len(tru):
@@ -226,16 +245,7 @@ def run_group(world: World, rng: np.random.Generator, seq0: int, locate: str = "
                 n_false += int((near >= 2.0).sum())
             else:
                 n_false += len(xy)
-        solver = csm if csm is not None else TrueCameras(world, seqs)
         t0 = time.perf_counter()
-        if csm is not None:
-            # One linearisation per aim point (shots aimed at the same place share it): one CSM fit each.
-            if shot.aim_m not in lin_cache:
-                lin_cache[shot.aim_m] = linearise(csm, cams, np.array(shot.aim_m), 0.15)
-                lin_rms.append(max(lin_cache[shot.aim_m].rms_px.values()))
-            views = lin_cache[shot.aim_m]
-        else:
-            views = None
         beams = grid_beams(
             shot.pan_rad, shot.tilt_rad, mount, tuple(world.scenario.laser.grid), world.scenario.laser.pitch_deg
         )
@@ -266,7 +276,7 @@ def run_group(world: World, rng: np.random.Generator, seq0: int, locate: str = "
     }
     t0 = time.perf_counter()
     try:
-        corner = fit_corner(P, weights_toward=rough, yaw_rad=yaw)
+        corner = fit_corner(P, weights_toward=rough, yaw_rad=yaw, max_depth_m=recipe.group_size_m[2] - 0.01)
         if csm is not None:
             q_c = joints_for_juncture(world.nominal_dh, corner.point, -corner.normals[0], q_seed)
             T_c = forward(world.true_dh, q_c)
@@ -345,6 +355,7 @@ def main() -> int:
     ap.add_argument("--scenarios", default="default,hard")
     ap.add_argument("--locate", choices=("csm", "true"), default="csm")
     ap.add_argument("--max-groups", type=int, default=0, help="measure at most this many groups per seed (0: all)")
+    ap.add_argument("--no-roi", action="store_true", help="detect spots on whole frames (default: the shot's ROI)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
     result: dict = {"bench": "vision_accuracy", "locate": args.locate, "scenarios": {}}
@@ -360,7 +371,7 @@ def main() -> int:
             done = 0
             while world.top_group is not None and (args.max_groups <= 0 or done < args.max_groups):
                 done += 1
-                r, seq = run_group(world, rng, seq, args.locate)
+                r, seq = run_group(world, rng, seq, args.locate, not args.no_roi)
                 r["seed"] = seed
                 rows.append(r)
                 if args.verbose:

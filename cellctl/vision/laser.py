@@ -372,6 +372,21 @@ def _refine(
     safe = np.where(ok, tot, 1.0)
     mx = np.where(ok, (wts * _OX[None]).sum(axis=(1, 2)) / safe, 0.0)
     my = np.where(ok, (wts * _OY[None]).sum(axis=(1, 2)) / safe, 0.0)
+    # Second pass: the inner window re-centred on the first centroid and widened for large (saturated) spots,
+    # so that it does not cut the spot asymmetrically.
+    first_l1 = _second_moment_major(big, mx, my)
+    r2 = np.clip(np.ceil(2.0 * np.sqrt(first_l1)), r, R).astype(np.int64)
+    cxr, cyr = np.rint(mx).astype(np.int64), np.rint(my).astype(np.int64)
+    r2 = np.minimum(r2, R - np.maximum(np.abs(cxr), np.abs(cyr)))
+    inner2 = (np.abs(_OX[None] - cxr[:, None, None]) <= r2[:, None, None]) & (
+        np.abs(_OY[None] - cyr[:, None, None]) <= r2[:, None, None]
+    )
+    wts = big * inner2
+    tot = wts.sum(axis=(1, 2))
+    ok2 = tot > 0
+    safe = np.where(ok2, tot, 1.0)
+    mx = np.where(ok2, (wts * _OX[None]).sum(axis=(1, 2)) / safe, mx)
+    my = np.where(ok2, (wts * _OY[None]).sum(axis=(1, 2)) / safe, my)
     btot = big.sum(axis=(1, 2))
     bsafe = np.where(btot > 0, btot, 1.0)
     ddx = _OX[None] - mx[:, None, None]
@@ -389,6 +404,20 @@ def _refine(
     compact[~ok] = 0.0
     aniso[~ok] = 1.0
     return kx + mx, ky + my, compact, aniso, np.sqrt(np.maximum(l1, 0.0))
+
+
+def _second_moment_major(
+    big: NDArray[np.float64], mx: NDArray[np.float64], my: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Largest eigenvalue of each window's weighted second-moment matrix about (mx, my), px^2."""
+    btot = np.maximum(big.sum(axis=(1, 2)), 1e-12)
+    ddx = _OX[None] - mx[:, None, None]
+    ddy = _OY[None] - my[:, None, None]
+    sxx = (big * ddx * ddx).sum(axis=(1, 2)) / btot
+    syy = (big * ddy * ddy).sum(axis=(1, 2)) / btot
+    sxy = (big * ddx * ddy).sum(axis=(1, 2)) / btot
+    tr = sxx + syy
+    return tr / 2 + np.sqrt(np.maximum(0.0, tr * tr / 4 - (sxx * syy - sxy * sxy)))
 
 
 def _texture_and_saturation(
@@ -472,8 +501,10 @@ def detect_spots_scored(
     snr = kv / sigma_r
     c_snr = 1.0 - np.exp(-((snr / (2.0 * params.min_snr)) ** 2))
     # A spot on an inclined face is an ellipse (axis ratio up to ~2); glints and texture edges are longer.
-    c_shape = np.clip((compact - 0.6) / 0.25, 0.0, 1.0) * np.clip((3.0 - aniso) / 1.0, 0.0, 1.0)
+    c_shape = np.clip((compact - 0.45) / 0.25, 0.0, 1.0) * np.clip((3.0 - aniso) / 1.0, 0.0, 1.0)
     c_size = np.clip((params.max_spot_sigma_px - size) / 1.0 + 1.0, 0.0, 1.0)
+    # A spot saturated in the laser-on frame has a flat top that makes it look wider than it is.
+    c_size = np.where(on_c[ys[k_idx], xs[k_idx]] >= _SATURATED, 1.0, c_size)
     # Texture under the spot: sharp print in the laser-off frame leaves residuals when the two frames do not
     # register perfectly; a candidate that is not well above what the print alone could leave is doubtful.
     tex, near_sat = _texture_and_saturation(off_c, xs[k_idx], ys[k_idx])

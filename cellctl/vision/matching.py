@@ -30,7 +30,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["LinearViews", "LocatedSpots", "SpotLocator", "fit_dlt", "linearise", "match_spots"]
+__all__ = ["LinearViews", "LocatedSpots", "SpotLocator", "fit_dlt", "linearise", "match_spots", "region_roi"]
 
 FloatArray = NDArray[np.float64]
 
@@ -149,6 +149,32 @@ def linearise(solver: object, cams: list[str], centre_m: FloatArray, radius_m: f
     for c in cams:
         P[c], rms[c] = fit_dlt(lattice, np.asarray(px[c], float))
     return LinearViews(centre_m=centre, P=P, rms_px=rms)
+
+
+def region_roi(
+    views: LinearViews,
+    cam: str,
+    radius_m: float,
+    image_size: tuple[int, int] = (1280, 1024),
+    margin_px: int = 16,
+) -> tuple[int, int, int, int] | None:
+    """Pixel box (x0, y0, x1, y1) where a cube of half-size `radius_m` about the views' centre appears in a camera.
+
+    For `laser.detect_spots(..., roi=...)`: the spots of a shot aimed at that centre fall inside it. None when
+    the box misses the image.
+    """
+    g = np.array([-radius_m, radius_m])
+    cube = views.centre_m + np.stack(np.meshgrid(g, g, g), -1).reshape(-1, 3)
+    px = _proj(views.P[cam], cube)
+    if not np.all(np.isfinite(px)):
+        return None
+    W, H = image_size
+    x0, y0 = (np.floor(px.min(axis=0)) - margin_px).astype(int)
+    x1, y1 = (np.ceil(px.max(axis=0)) + margin_px + 1).astype(int)
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
 
 
 def _refine_points(P: dict[str, FloatArray], pix: dict[str, FloatArray], X: FloatArray, iters: int = 3) -> FloatArray:

@@ -39,7 +39,7 @@ class PtuMount:
         pan_limits_rad, tilt_limits_rad: the unit's travel.
     """
 
-    position_m: tuple[float, float, float] = (0.05, -0.95, 0.95)
+    position_m: tuple[float, float, float] = (0.30, -0.95, 0.95)
     yaw_rad: float = 0.0
     tilt_axis_height_m: float = 0.06
     grid_offset_m: tuple[float, float, float] = (0.03, 0.0, -0.025)

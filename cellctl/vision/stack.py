@@ -260,6 +260,7 @@ def fit_corner(
     max_perpendicularity_deg: float = 5.0,
     max_rms_m: float = 0.006,
     min_points_per_face: int = 6,
+    max_depth_m: float | None = None,
     seed: int = 0,
 ) -> Corner:
     """Three mutually perpendicular planes (front, side, top) fitted to spots near the corner, intersected.
@@ -281,6 +282,8 @@ def fit_corner(
         max_perpendicularity_deg: larger deviation from 90 degrees raises `CornerFitFailed`.
         max_rms_m: larger weighted RMS residual of any face raises `CornerFitFailed`.
         min_points_per_face: fewer spots on a face raises `CornerFitFailed`.
+        max_depth_m: front and side spots more than this below the top are not used (pass a little less than
+            the group height: the groups below lean by a few mm and are other planes).
         seed: RANSAC seed (the fit is deterministic for a given input).
 
     Raises:
@@ -379,6 +382,8 @@ def fit_corner(
             # Behind the other faces by more than the margin: away from the rounded edges, and on this face.
             inside = np.all(dist[:, others] < -edge_margin_m, axis=1)
             m = on_face & inside
+            if max_depth_m is not None and f != 2:
+                m &= dist[:, 2] > -max_depth_m
             counts[f] = int(m.sum())
             if counts[f] < min_points_per_face:
                 raise CornerFitFailed(

@@ -72,7 +72,8 @@ __all__ = [
 ]
 
 _SUB = 4  # pixel stride of the coarse subsample (1 in 16 pixels)
-_STAT_SAMPLE = 400  # points used to estimate the statistical filter's threshold
+_STAT_SAMPLE = 2000  # points used to estimate the statistical filter's threshold
+_STAT_SUBSAMPLE = 250  # of which checked with their neighbours' radial verdicts
 _Z_BATCH = 512  # highest-point candidates checked per batch
 _K0 = 6  # first pixel window half-size of the neighbour search
 _K_MAX = 12  # largest window half-size (a 25 x 25 pixel window)
@@ -352,7 +353,9 @@ class _Fast:
             v = self.radial[flat]
         return (v == 1).reshape(pflat.shape)
 
-    def _filters(self, pflat: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    def _filters(
+        self, pflat: NDArray, cascade: bool = True
+    ) -> tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]]:
         """Radial-filter verdict and 45-neighbour mean distance (among radial survivors) per pixel.
 
         The radial count is over all points (Open3D filters the whole cloud); the statistical filter runs on the
@@ -360,11 +363,17 @@ class _Fast:
         are computed and cached). Decided from a pixel window when it provably suffices: enough neighbours
         within the radius, a mean over a subset that is already below the threshold (the true mean can only be
         smaller), a lower bound of the mean at or above it, or a window holding every one of the 45 nearest.
-        Otherwise the window grows (up to `_K_MAX`).
+        Otherwise the window grows (up to `_K_MAX`; a point whose 45 nearest are not all inside the largest
+        window, e.g. in a small isolated group, is undecided there and counts as a reject).
+
+        Returns:
+            (radial verdict, mean distance for the decision (exact, or an upper bound), mean distance estimate
+            for statistics (exact, or the lower bound where the window was too small)).
         """
         n = len(pflat)
         keep = np.zeros(n, dtype=bool)
         mean_d = np.full(n, np.inf)
+        mean_lo = np.full(n, np.inf)
         r2 = self.p.radius_m**2
         need = self.p.radius_min_points
         kk = self.p.stat_neighbors - 1  # the point itself is one of its 45 neighbours (distance 0)
@@ -384,6 +393,8 @@ class _Fast:
             part0 = np.partition(d2, kk - 1, axis=1)[:, :kk]
             lower0 = np.minimum(np.sqrt(part0), d_out[:, None].astype(np.float32)).sum(axis=1) / (kk + 1)
             rows = np.flatnonzero(cand & ((lower0 < self.stat_thr) | (self.stat_thr == -np.inf)))
+            if not cascade:
+                rows = rows[:0]
             for _ in range(6):  # drop radial rejects from the nearest neighbours until the nearest all pass
                 if len(rows) == 0:
                     break
@@ -394,24 +405,24 @@ class _Fast:
                     break
                 d2[rows[bad_r], nn[bad_r, bad_c]] = np.inf
                 rows = np.unique(rows[bad_r])
-            part = np.partition(d2, kk - 1, axis=1)[:, :kk]
-            finite = np.isfinite(part)
-            dk = np.sqrt(np.where(finite, part, 0.0).max(axis=1)).astype(np.float64)
-            dk[~finite.all(axis=1)] = np.inf
+            part = np.minimum(np.partition(d2, kk - 1, axis=1)[:, :kk], np.float32(1e8))
+            dk = np.sqrt(part.max(axis=1)).astype(np.float64)
             md = np.sqrt(part).sum(axis=1) / (kk + 1)
-            need_k = self._window_for(pf, np.maximum(np.where(np.isfinite(dk), dk, 1.0), self.p.radius_m))
+            need_k = self._window_for(pf, np.maximum(dk, self.p.radius_m))
             # Anything outside the window is at least d_out away, so the true j-th nearest distance is at least
             # min(window's j-th, d_out): a mean of those at or above the threshold is a proven reject.
             lower = np.minimum(np.sqrt(part), d_out[:, None].astype(np.float32)).sum(axis=1) / (kk + 1)
-            rejected = (radial_final & ~cand) | (lower >= self.stat_thr)
+            stat_known = self.stat_thr > -np.inf  # while estimating the threshold, means must be exact
+            rejected = (radial_final & ~cand) | (stat_known & (lower >= self.stat_thr))
             exact = need_k <= k
             passed = cand & (md < self.stat_thr)
             done = rejected | exact | passed | (k >= _K_MAX)
             keep[todo[done]] = cand[done]
-            mean_d[todo[done]] = md[done]
+            mean_d[todo[done]] = np.where(exact[done], md[done], np.maximum(md[done], lower[done]))
+            mean_lo[todo[done]] = np.where(exact[done], md[done], lower[done])
             todo = todo[~done]
             k = min(_K_MAX, max(k + 2, int(need_k[~done].max(initial=0))))
-        return keep, mean_d
+        return keep, mean_d, mean_lo
 
     def _in_cluster(self, pts: FloatArray) -> NDArray[np.bool_]:
         """Whether each point's voxel, or one of its 26 neighbours, is in the largest voxel component."""
@@ -451,7 +462,7 @@ class _Fast:
         out = np.zeros(len(pflat), dtype=bool)
         live = np.flatnonzero(~self._quick_reject(pflat))
         if len(live):
-            keep, mean_d = self._filters(pflat[live])
+            keep, mean_d, _ = self._filters(pflat[live])
             out[live] = keep & (mean_d < self.stat_thr) & self._in_cluster(self._base(pflat[live]))
         return out
 
@@ -464,7 +475,9 @@ class _Fast:
         t1 = time.perf_counter()
         self.stage["segment"] = (t1 - t0) * 1e3
 
-        valid = (mask > 0) & (self.depth != 0) & (self.depth != 65535)
+        # Out-of-range values carry no range (the paper drops them); returns nearer than `min_range_m` are the
+        # robot's own tool: a handful of those would dominate the statistical filter's spread.
+        valid = (mask > 0) & (self.depth != 0) & (self.depth != 65535) & (self.depth >= p.min_range_mm)
         n_valid = int(np.count_nonzero(valid))
         if n_valid < p.min_points:
             raise WorkspaceNotFound(
@@ -478,7 +491,15 @@ class _Fast:
         padded = cv2.copyMakeBorder(pcam, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=(0.0, 0.0, 0.0))
         self.wp = self.w + 2 * _PAD
         self.pcam_flat = padded.reshape(-1, 3)
-        self.planes = [np.ascontiguousarray(padded[:, :, i]).ravel() for i in range(3)]
+        # Neighbour searches read coordinate planes in which pixels without a point lie 10 km away: never a
+        # neighbour, and a window short of real neighbours shows up as a huge k-th distance (not exact).
+        vpad_b = cv2.copyMakeBorder(valid.astype(np.uint8), _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=0)
+        far = vpad_b.ravel() == 0
+        self.planes = []
+        for i in range(3):
+            plane = np.ascontiguousarray(padded[:, :, i]).ravel()
+            plane[far] = np.float32(1e4)
+            self.planes.append(plane)
         rpad = np.where(valid, self.depth, 0).astype(np.float32) * np.float32(1e-3)
         self.range_flat = cv2.copyMakeBorder(rpad, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=0.0).ravel()
         self._disk_cache: dict[int, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
@@ -487,8 +508,7 @@ class _Fast:
         self.stat_thr = -np.inf  # no pass certificates until the threshold is known
         # Cached radial verdicts per padded pixel: 0 unknown, 1 survives, -1 rejected (or no point there).
         self.radial = np.full(self.pcam_flat.shape[0], -1, dtype=np.int8)
-        vpad = cv2.copyMakeBorder(valid.astype(np.uint8), _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=0)
-        self.radial[vpad.ravel() > 0] = 0
+        self.radial[~far] = 0
 
         def to_pad(flat: NDArray) -> NDArray[np.int64]:
             r, c = np.divmod(flat, self.w)
@@ -515,18 +535,31 @@ class _Fast:
 
         # Statistical threshold: mean + 2 sigma of the neighbour mean distance over radial survivors.
         rng = np.random.default_rng(0)
-        # A uniform sample of valid pixels: subsample pixels moved by a random offset inside their 4x4 block.
-        pick = flat_all_c[rng.choice(len(flat_all_c), size=min(2 * _STAT_SAMPLE, len(flat_all_c)), replace=False)]
-        r_s, c_s = np.divmod(pick, self.w)
-        r_s = np.minimum(r_s + rng.integers(0, _SUB, len(pick)), self.h - 1)
-        c_s = np.minimum(c_s + rng.integers(0, _SUB, len(pick)), self.w - 1)
-        sample = r_s * self.w + c_s
-        sample = sample[valid.ravel()[sample]][:_STAT_SAMPLE]
-        keep_s, md_s = self._filters(to_pad(sample))
-        md_s = md_s[keep_s & np.isfinite(md_s)]
-        if len(md_s) < 10:
+        # A uniform sample of valid pixels: uniform positions in the mask's bounding box, kept where valid.
+        vr, vc = np.nonzero(sub)
+        r0, r1, c0, c1 = max(0, vr.min() - _SUB), vr.max() + _SUB, max(0, vc.min() - _SUB), vc.max() + _SUB
+        frac = max(n_valid / float((r1 - r0 + 1) * (c1 - c0 + 1)), 0.02)
+        n_draw = int(min(2_000_000, 3 * _STAT_SAMPLE / frac))
+        rows = rng.integers(r0, min(r1, self.h - 1) + 1, n_draw)
+        cols = rng.integers(c0, min(c1, self.w - 1) + 1, n_draw)
+        sample = rows * self.w + cols
+        sample = np.unique(sample[valid.ravel()[sample]])
+        sample = sample[rng.permutation(len(sample))[:_STAT_SAMPLE]]
+        # Two-phase estimate: the neighbour mean over all points for the large sample, and its correction for
+        # neighbours that fail the radial filter (small, rarely non-zero) from a subsample.
+        ps = to_pad(sample)
+        keep_s, _, md_all = self._filters(ps, cascade=False)
+        surv = np.flatnonzero(keep_s & np.isfinite(md_all))
+        if len(surv) < 10:
             raise WorkspaceNotFound("almost no point survives the radial filter", reason="too_few_points")
-        self.stat_thr = float(md_s.mean() + p.stat_std_ratio * md_s.std(ddof=1))
+        md_all = md_all[surv]
+        sub2 = np.arange(min(_STAT_SUBSAMPLE, len(surv)))
+        _, _, md_ex = self._filters(ps[surv[sub2]])
+        mean = md_all.mean() + (md_ex - md_all[sub2]).mean()
+        second = (md_all**2).mean() + (md_ex**2 - md_all[sub2] ** 2).mean()
+        n_s = len(md_all)
+        std = math.sqrt(max(second - mean * mean, 0.0) * n_s / max(n_s - 1, 1))
+        self.stat_thr = float(mean + p.stat_std_ratio * std)
         t4 = time.perf_counter()
         self.stage["statistical"] = (t4 - t3) * 1e3
 

@@ -43,7 +43,8 @@ class WorkspaceParams:
         min_contour_area_px: smallest IR contour accepted as a workspace.
         min_points: fewest 3D points (after filtering) accepted as a workspace.
         min_side_m, max_side_m: plausible size of each side of the box footprint.
-        min_range_m: returns nearer than this are the robot's own tool, not the workspace (IR ignored there).
+        min_range_m: returns nearer than this are the robot's own tool, not the workspace (dropped from the IR
+            segmentation and from the cloud).
     """
 
     radius_m: float = 0.007
@@ -58,6 +59,11 @@ class WorkspaceParams:
     min_side_m: float = 0.15
     max_side_m: float = 3.0
     min_range_m: float = 0.30
+
+    @property
+    def min_range_mm(self) -> int:
+        """`min_range_m` in depth-image units."""
+        return round(self.min_range_m * 1000.0)
 
 
 def validate_frame(ir: NDArray, depth: NDArray) -> None:
@@ -154,7 +160,7 @@ def segment_ir(
     if depth is not None:
         # Returns nearer than the workspace can be are the robot's own tool (the finger blade is in view):
         # far brighter than the stack, they would set the IR scale and win the threshold.
-        near = (depth != 0) & (depth < round(params.min_range_m * 1000.0))
+        near = (depth != 0) & (depth < params.min_range_mm)
         if np.any(near):
             ir = np.where(near, 0, ir).astype(ir.dtype)
     ir8 = ir_to_u8(ir)

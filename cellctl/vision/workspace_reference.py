@@ -79,9 +79,10 @@ def detect_workspace_reference(
     t1 = time.perf_counter()
     stage["segment"] = (t1 - t0) * 1e3
 
-    # Mask the depth image, drop out-of-range values ("maximum or minimum" depth), deproject (eq. 1-3).
+    # Mask the depth image, drop out-of-range values ("maximum or minimum" depth) and the tool's near returns,
+    # deproject (eq. 1-3).
     masked = np.where(mask > 0, depth, 0)
-    v, u = np.nonzero((masked != 0) & (masked != 65535))
+    v, u = np.nonzero((masked != 0) & (masked != 65535) & (masked >= params.min_range_mm))
     w_m = masked[v, u].astype(np.float64) * 1e-3
     pts_cam = deproject_paper(u, v, w_m, K)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_cam))

@@ -53,7 +53,6 @@ def test_stray_reflections_get_low_confidence() -> None:
     assert conf[d_true < 1].min() >= SpotParams().min_confidence
 
 
-@pytest.mark.xfail(reason="hypothesis found a faint/edge case returning None; not yet triaged", strict=False)
 @settings(max_examples=25, deadline=None)
 @given(
     x=st.floats(10, 90),
