@@ -104,6 +104,7 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
         metadata={"config": {"recording": {"flush_period_s": 0.2}}, "scenario": "synthetic"},
         flush_period_s=kw.pop("flush_period_s", 0.2),
         queue_size=kw.pop("queue_size", 512),
+        backend=kw.pop("backend", "thread"),  # fast to start; the process backend has its own parametrized tests
         **kw,
     )
     frames: dict[tuple[str, int], np.ndarray] = {}

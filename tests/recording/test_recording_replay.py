@@ -73,7 +73,7 @@ def test_check_registry_is_extensible(tmp_path: Path, capsys: pytest.CaptureFixt
         return {"mean": float(inputs["img"].mean()) * inputs["params"]["gain"]}
 
     try:
-        with Recorder(tmp_path) as rec:
+        with Recorder(tmp_path, backend="thread") as rec:
             img = np.arange(64, dtype=np.uint8).reshape(8, 8)
             s = rec.image("cam0", img)
             ref = frame_ref(tp.camera_image("cam0"), s)
@@ -152,7 +152,7 @@ def test_decision_json_is_exact(tmp_path: Path) -> None:
     from cellctl.recording.recorder import Recorder
 
     vals = np.random.default_rng(5).normal(size=20)
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, backend="thread") as rec:
         rec.decision("x", {"v": vals}, {"v": vals[::-1]})
         ev = rec.current_files[0]  # type: ignore[index]
     d = next(m.decoded() for m in iter_messages(ev, topics=[tp.DECISION]))

@@ -91,7 +91,7 @@ def test_decoded_values_round_trip(tmp_path: Path) -> None:
 
 
 def test_cell_fault_objects_and_log_handler(tmp_path: Path) -> None:
-    rec = Recorder(tmp_path, flush_period_s=0.1)
+    rec = Recorder(tmp_path, flush_period_s=0.1, backend="thread")
     handler = RecorderLogHandler(rec)
     logger = logging.getLogger("cellctl.test.recording")
     logger.addHandler(handler)
@@ -111,7 +111,12 @@ def test_cell_fault_objects_and_log_handler(tmp_path: Path) -> None:
 
 def test_rotation_by_size_relatches_state_and_tf(tmp_path: Path) -> None:
     rec = Recorder(
-        tmp_path, max_file_bytes=200_000, chunk_size_bytes=64 * 1024, flush_period_s=5.0, frames_compression="none"
+        tmp_path,
+        max_file_bytes=200_000,
+        chunk_size_bytes=64 * 1024,
+        flush_period_s=5.0,
+        frames_compression="none",
+        backend="thread",  # its stats list every file (the process backend reports the last 8)
     )
     rec.transforms([("world", "cam0", np.eye(4))])
     rec.state("laser_scan")
@@ -129,7 +134,7 @@ def test_rotation_by_size_relatches_state_and_tf(tmp_path: Path) -> None:
 
 def test_rotation_by_time(tmp_path: Path) -> None:
     # the writer checks segment age on its flush timer; 10 periods of 20 ms against a 50 ms segment limit
-    rec = Recorder(tmp_path, max_file_s=0.05, flush_period_s=0.02)
+    rec = Recorder(tmp_path, max_file_s=0.05, flush_period_s=0.02, backend="thread")
     done = threading.Event()
     for _ in range(200):
         rec.log("info", "tick")
@@ -148,6 +153,7 @@ def test_disk_budget_deletes_oldest_whole_segments(tmp_path: Path) -> None:
         disk_budget_bytes=600_000,
         chunk_size_bytes=32 * 1024,
         frames_compression="none",
+        backend="thread",
     )
     for _ in range(40):
         rec.image("cam0", np.zeros((200, 250), np.uint8))
@@ -206,7 +212,7 @@ def test_writer_failure_is_reported_not_raised(tmp_path: Path) -> None:
 
 
 def test_bad_inputs_are_refused_at_the_call(tmp_path: Path) -> None:
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, backend="thread") as rec:
         with pytest.raises(ValueError, match="2-D uint8 or uint16"):
             rec.image("cam0", np.zeros((4, 4, 3), np.uint8))
         with pytest.raises(ValueError, match="unknown cell state"):
@@ -242,7 +248,7 @@ def test_structlog_warnings_reach_log_topic(tmp_path: Path) -> None:
     saved = (list(root.handlers), root.level)
     try:
         logs.configure("info", stream=io.StringIO())
-        rec = Recorder(tmp_path)
+        rec = Recorder(tmp_path, backend="thread")
         root.addHandler(RecorderLogHandler(rec))
         logs.get_logger("cellctl.daemon").warning("gap doubtful", group=3, clearance_mm=1.2)
         logs.get_logger("cellctl.daemon").info("not mirrored")
