@@ -370,10 +370,11 @@ def test_contact_raises_a_protective_stop_once_per_push() -> None:
 
     tw.ur = UrControllerEmulator(host="127.0.3.9")
     tw.judge = Judge(tw.world)
-    # The top group spans z 0.204..0.324 and x from 0.60; its gap slot is at y -0.2..0.1: stay clear of it.
-    free = insertion_q(tw, (0.52, 0.40, 0.28))  # 8 cm in front of the top group's face
-    inside = insertion_q(tw, (0.62, 0.40, 0.30))  # 2 cm into the bags (clearance about -18 mm)
-    deeper = insertion_q(tw, (0.66, 0.40, 0.29))  # further in (about -40 mm)
+    # The top group spans z 0.204..0.324 and x from its face; its gap slot is at y -0.2..0.1: stay clear of it.
+    x0 = tw.world.group_truth(tw.world.n_groups).corner_m[0]
+    free = insertion_q(tw, (x0 - 0.08, 0.40, 0.28))  # 8 cm in front of the top group's face
+    inside = insertion_q(tw, (x0 + 0.02, 0.40, 0.30))  # 2 cm into the bags (clearance about -18 mm)
+    deeper = insertion_q(tw, (x0 + 0.06, 0.40, 0.29))  # further in (about -40 mm)
     tw._on_cycle(snapshot(0.0, 0, free))
     assert not tw.ur.protective_stopped and tw.contacts == []
     tw._on_cycle(snapshot(0.002, 0, inside))
