@@ -287,6 +287,7 @@ class UrControllerEmulator:
         """(controller time, what) of program and safety changes, newest last (bounded)."""
         self.commands_seen: list[int] = []
         """Every non-zero command id the control script processed, in order (for tests)."""
+        self._T_prev: tuple[FloatArray, float] = (np.eye(4), -1.0)
         self._snapshot: dict[str, Any] = {}
         self._snapshot = self._build_outputs()
 
@@ -651,10 +652,16 @@ class UrControllerEmulator:
         qd = tuple(float(v) for v in self._qd)
         T = kinematics.forward(self.dh, self._q, self._T_tcp)
         pose = tuple(float(v) for v in kinematics.matrix_to_pose(T))
-        if float(np.max(np.abs(self._qd))) > 0:
-            tcp_speed = tuple(float(v) for v in motion.jacobian(self.dh, self._q, self._T_tcp) @ self._qd)
+        # TCP speed by differencing consecutive poses (one cycle of controller time): cheaper than J qd
+        T_prev, t_prev = self._T_prev
+        dt = self._t_s - t_prev
+        if dt > 0 and float(np.max(np.abs(self._qd))) > 0:
+            v = (T[:3, 3] - T_prev[:3, 3]) / dt
+            w = kinematics.matrix_to_rotvec(T[:3, :3] @ T_prev[:3, :3].T) / dt
+            tcp_speed = (*(float(x) for x in v), *(float(x) for x in w))
         else:
             tcp_speed = (0.0,) * 6
+        self._T_prev = (T, self._t_s)
         playing = self._runtime_state == RUNTIME_PLAYING
         powered = self._robot_mode in (4, 5, 6, 7)
         mass, cog, inertia = self._payload

@@ -131,15 +131,16 @@ def jacobian(dh: DhParams, q: FloatArray, T_flange_tool: FloatArray | None = Non
     """Geometric Jacobian (6, 6) of the tool point: rows vx, vy, vz, wx, wy, wz in the base frame."""
     Ts = kinematics.forward_all(dh, q)
     T_end = Ts[-1] if T_flange_tool is None else Ts[-1] @ T_flange_tool
-    p_end = T_end[:3, 3]
-    J = np.zeros((6, 6))
-    z_prev = np.array([0.0, 0.0, 1.0])
-    p_prev = np.zeros(3)
-    for i in range(6):
-        J[:3, i] = np.cross(z_prev, p_end - p_prev)
-        J[3:, i] = z_prev
-        z_prev = Ts[i][:3, 2]
-        p_prev = Ts[i][:3, 3]
+    # joint i turns about z of frame i-1 (base z for joint 1), through that frame's origin
+    z = np.empty((6, 3))
+    o = np.empty((6, 3))
+    z[0], o[0] = (0.0, 0.0, 1.0), (0.0, 0.0, 0.0)
+    for i in range(5):
+        z[i + 1] = Ts[i][:3, 2]
+        o[i + 1] = Ts[i][:3, 3]
+    J = np.empty((6, 6))
+    J[:3] = np.cross(z, T_end[:3, 3] - o).T
+    J[3:] = z.T
     return J
 
 
@@ -293,7 +294,10 @@ class LinearMove(Motion):
         """Advance along the line; fails (stops in place) when IK loses the path."""
         self.t_s += dt_s
         s = self.profile.position(self.t_s) if self.profile.duration_s > 0 else 1.0
-        q_new = ik_dls(self.dh, self._pose_at(s), q, self.T_ft, max_iter=30, tol_pos_m=1e-9, tol_rot_rad=1e-9)
+        final = self.t_s >= self.profile.duration_s
+        # on the way: 0.1 um is far below what anyone measures and takes one Newton step; the end is exact
+        tol = 1e-10 if final else 1e-7
+        q_new = ik_dls(self.dh, self._pose_at(s), q, self.T_ft, max_iter=30, tol_pos_m=tol, tol_rot_rad=tol)
         if q_new is None or float(np.max(np.abs(q_new - q))) > 0.5:
             self.failed = True
             self.done = True

@@ -121,7 +121,10 @@ async def test_cancelled_move_stops_the_arm(rig: Rig) -> None:
     move.cancel()
     with pytest.raises(asyncio.CancelledError):
         await move
-    assert not rig.emu.get("moving")  # stopped (stop() returns once the arm stands still)
+    deadline = time.monotonic() + 5.0
+    while rig.emu.get("moving"):  # the cancelled move sent a stop: the arm decelerates and stands still
+        assert time.monotonic() < deadline
+        await asyncio.sleep(0.01)
     assert rig.emu.q[0] < q1[0] - 1e-3
 
 

@@ -1,0 +1,109 @@
+"""Motion math of the UR emulator: trapezoids, synchronised joint moves, Jacobian, IK (pure functions)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cellctl.csm import kinematics
+from cellctl.twin import ur_emulator_motion as motion
+
+DH = kinematics.dh_for("ur10e")
+joint_vectors = st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6).map(np.array)
+
+
+@given(st.floats(0.0, 10.0), st.floats(0.01, 5.0), st.floats(0.01, 50.0))
+def test_trapezoid_endpoints_and_limits(distance: float, v: float, a: float) -> None:
+    p = motion.trapezoid(distance, v, a)
+    assert p.position(0.0) == 0.0 or p.duration_s == 0.0  # a zero-length profile is at its end
+    assert p.position(p.duration_s) == pytest.approx(distance, abs=1e-9)
+    assert p.v_max <= v * (1 + 1e-12)
+    ts = np.linspace(0.0, p.duration_s, 101)
+    pos = np.array([p.position(t) for t in ts])
+    vel = np.array([p.velocity(t) for t in ts])
+    assert np.all(np.diff(pos) >= -1e-12)  # monotonic
+    assert np.all(vel <= v * (1 + 1e-9))
+    if p.duration_s > 0:  # position is the integral of velocity (trapezoid rule on a fine grid)
+        fine = np.linspace(0.0, p.duration_s, 20001)
+        integral = np.trapezoid([p.velocity(t) for t in fine], fine)
+        assert integral == pytest.approx(distance, rel=1e-3, abs=1e-6)
+
+
+def test_trapezoid_known_values_and_bad_input() -> None:
+    p = motion.trapezoid(1.0, 1.05, 1.4)  # reaches cruise: 1/v + v/a
+    assert p.duration_s == pytest.approx(1 / 1.05 + 1.05 / 1.4)
+    tri = motion.trapezoid(0.1, 10.0, 1.0)  # never reaches v: 2 sqrt(d/a)
+    assert tri.duration_s == pytest.approx(2 * math.sqrt(0.1))
+    with pytest.raises(ValueError):
+        motion.trapezoid(1.0, 0.0, 1.0)
+    with pytest.raises(ValueError):
+        motion.trapezoid(-1.0, 1.0, 1.0)
+
+
+@given(joint_vectors, joint_vectors, st.floats(0.1, 3.0), st.floats(0.1, 20.0))
+@settings(max_examples=50)
+def test_joint_move_respects_every_joint_limit(q0: np.ndarray, q1: np.ndarray, v: float, a: float) -> None:
+    prof = motion.joint_move_profile(q0, q1, v, a, DH)
+    dq = np.abs(q1 - q0)
+    vmax = np.minimum(v, DH.max_speed_rps)
+    amax = np.minimum(a, DH.max_accel_rps2)
+    assert np.all(dq * prof.v_max <= vmax * (1 + 1e-9))
+    assert np.all(dq * prof.accel <= amax * (1 + 1e-9))
+    m = motion.JointMove(q0, q1, v, a, DH)
+    q, qd = q0.copy(), np.zeros(6)
+    for _ in range(int(m.duration_s / 0.01) + 2):
+        q, qd = m.step(q, qd, 0.01)
+    assert m.done
+    np.testing.assert_array_equal(q, q1)  # exact at the end
+
+
+@given(joint_vectors)
+@settings(max_examples=40)
+def test_jacobian_matches_finite_differences(q: np.ndarray) -> None:
+    T_tcp = kinematics.pose_to_matrix([0.0, 0.02, 0.25, 0.0, 0.0, 0.0])
+    J = motion.jacobian(DH, q, T_tcp)
+    h = 1e-6
+    T0 = kinematics.forward(DH, q, T_tcp)
+    for i in range(6):
+        dq = np.zeros(6)
+        dq[i] = h
+        e = motion.pose_error(T0, kinematics.forward(DH, q + dq, T_tcp)) / h
+        np.testing.assert_allclose(J[:, i], e, atol=1e-5)
+
+
+@given(joint_vectors, st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6).map(np.array))
+@settings(max_examples=40)
+def test_ik_round_trip_from_a_nearby_seed(q: np.ndarray, dq: np.ndarray) -> None:
+    T_tcp = kinematics.pose_to_matrix([0.0, 0.0, 0.25, 0.0, 0.0, 0.0])
+    J = motion.jacobian(DH, q, T_tcp)
+    if np.linalg.svd(J, compute_uv=False)[-1] < 1e-2:
+        return  # too close to a singularity for a unique nearby solution
+    target = kinematics.forward(DH, q, T_tcp)
+    sol = motion.inverse_kinematics(DH, target, q + dq, T_tcp)
+    assert sol is not None
+    np.testing.assert_allclose(kinematics.forward(DH, sol, T_tcp), target, atol=1e-9)
+
+
+def test_ik_unreachable_is_none() -> None:
+    far = kinematics.pose_to_matrix([5.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert motion.ik_dls(DH, far, np.zeros(6), max_iter=50) is None
+
+
+def test_linear_move_stays_on_the_line() -> None:
+    q0 = np.array([0.2, -1.3, 1.4, -1.6, -1.5, 0.3])
+    T0 = kinematics.forward(DH, q0)
+    p1 = kinematics.matrix_to_pose(T0)
+    p1[:3] += [0.1, -0.05, -0.1]
+    m = motion.LinearMove(q0, p1, 0.25, 1.2, DH, np.eye(4))
+    q, qd = q0, np.zeros(6)
+    d = (p1[:3] - T0[:3, 3]) / np.linalg.norm(p1[:3] - T0[:3, 3])
+    while not m.done:
+        q, qd = m.step(q, qd, 0.004)
+        off = kinematics.forward(DH, q)[:3, 3] - T0[:3, 3]
+        assert np.linalg.norm(off - d * (off @ d)) < 1e-6
+    assert not m.failed
+    np.testing.assert_allclose(kinematics.forward(DH, q), kinematics.pose_to_matrix(p1), atol=1e-9)
