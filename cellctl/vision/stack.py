@@ -695,11 +695,23 @@ def locate_gap(
     went_in = band & near_s & (d >= face_tol_m) & (d < recipe.gap_depth_m + 0.01) & (h > h_bot_1 - floor_tol_m)
     on_face = band & near_s & (d < face_tol_m) & (d > -2 * face_tol_m)
     sides: list[tuple[str, float, float, int]] = []
+    walls_seen: list[str] = []
     for name, want, face_m, in_m in (
         ("left", s0n, on_face & (s_cross < s0n + 0.03), went_in & (s_cross < s0n + 0.08)),
         ("right", s1n, on_face & (s_cross > s1n - 0.03), went_in & (s_cross > s1n - 0.08)),
     ):
-        if face_m.any() and in_m.any():
+        # The end wall the beams travel toward catches the beams that entered near it: its spots stand on one
+        # plane s = side. Where it has spots, that plane is the side (like the floor for the bottom).
+        toward = (np.median(ks[fl]) > 0) == (name == "right") if fl.any() else False
+        wall = band & (d >= face_tol_m) & (d < recipe.gap_depth_m) & (np.abs(s - want) < 0.03) & ~floor
+        if toward and wall.sum() >= 3:
+            walls_seen.append(name)
+            s_w, n_w = _densest(s[wall], 2 * floor_tol_m)
+            on_wall = wall & (np.abs(s - s_w) < floor_tol_m)
+            edge, br, bad = s_w, 4.0 * float(np.std(s[on_wall])) + 2 * floor_tol_m, int(wall.sum() - on_wall.sum())
+            bad = min(bad, 0) if n_w >= 3 else bad
+        elif not toward and face_m.any() and in_m.any():
+            # (On the wall side a face/entered boundary is biased: beams entering next to the wall end on it.)
             lo, hi = (s_cross[face_m], s_cross[in_m]) if name == "left" else (s_cross[in_m], s_cross[face_m])
             edge, br, bad = _boundary(lo, hi)
         else:
@@ -753,8 +765,14 @@ def locate_gap(
     height = h_top - h_bot_1
     s_left, s_right = sides[0][1], sides[1][1]
     width = (s_right - s_left) if all(resolved) else float(recipe.gap_width_m)
-    # Lateral centre from the corner and the recipe (the slot is cut at a known offset); the sides verify it.
+    # Lateral centre: from the end wall the beams travel toward when it was measured (its spots stand on one
+    # plane, well within a mm), else from the corner and the recipe (the side face's bumps move the corner by a
+    # mm or two along the front). Either way the other one verified it above.
     s_mid = 0.5 * (s0n + s1n)
+    for (name, edge, br, _bad), ok in zip(sides, resolved, strict=True):
+        if ok and name in walls_seen and br < 0.01:
+            s_mid = edge - recipe.gap_width_m / 2 if name == "right" else edge + recipe.gap_width_m / 2
+            checks["lateral_from"] = 1.0 if name == "right" else -1.0
     h_mid = 0.5 * (h_top + h_bot_1)
     centre = origin + s_mid * R[0] + h_mid * R[1]
     uncertainty = 0.5 * (min(top_bracket, 1.0) + 2.0 * sig_cross) + 2.0 * sig_h

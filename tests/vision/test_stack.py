@@ -78,15 +78,14 @@ def test_too_few_points_and_bad_input() -> None:
         fit_corner(np.full((30, 3), np.nan))
 
 
-@pytest.mark.parametrize(
-    "seed", [0, pytest.param(3, marks=pytest.mark.xfail(reason="gap bracket not verified on seed 3 yet", strict=False))]
-)
+@pytest.mark.parametrize("seed", [0, 1, 3, 4])
 def test_corner_and_gap_on_twin_geometry(seed: int) -> None:
     world = World(parse_scenario({"scenario": {"seed": seed}}))
     gt = world.group_truth(world.top_group)
     P, O = _scan_points(world, 0.0002, seed)
-    corner = fit_corner(P, weights_toward=np.array(gt.corner_m) + 0.01)
-    assert np.linalg.norm(corner.point - np.array(gt.corner_m)) < 2e-3
+    corner = fit_corner(P, weights_toward=np.array(gt.corner_m) + 0.01, max_depth_m=0.11)
+    # The faces are bumpy (2 mm) and the truth is the sharp box: the corner is good to a few mm.
+    assert np.linalg.norm(corner.point - np.array(gt.corner_m)) < 3e-3
     gap = locate_gap(P, corner, Recipe(), beam_origins=O)
     assert gap.verified
     assert np.linalg.norm(gap.centre - np.array(gt.gap_centre_m)) < 2e-3
