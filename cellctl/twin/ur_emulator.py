@@ -424,6 +424,12 @@ class UrControllerEmulator:
         with self._lock:
             return self._qd.copy()
 
+    def T_base_flange_true(self) -> FloatArray:
+        """Where the flange really is: the joint angles through `true_dh` (the nominal table if none given)."""
+        with self._lock:
+            q = self._q.copy()
+        return kinematics.forward(self.true_dh or self.dh, q)
+
     @property
     def t_s(self) -> float:
         """Controller time, s (cell time)."""

@@ -471,3 +471,30 @@ def test_in_process_on_cycle_and_protective_stop_from_judge() -> None:
         UrControllerEmulator(speed=0.0)
     with pytest.raises(ValueError):
         UrControllerEmulator(model="ur99")
+
+
+def test_remote_control_check_for_non_localhost_addresses() -> None:
+    """ur_rtde asks `is in remote control` for hosts other than 127.0.0.1; a local-mode robot refuses."""
+    proc = UrEmulatorProcess(host=free_loopback_host(), speed=SPEED, remote_control=False)
+    proc.start()
+    try:
+        with pytest.raises(RuntimeError, match="remote control"):
+            rtde_control.RTDEControlInterface(proc.host)
+        flags = rtde_control.RTDEControlInterface.Flags
+        c = rtde_control.RTDEControlInterface(
+            proc.host, -1.0, flags.FLAG_UPLOAD_SCRIPT | flags.FLAG_DISABLE_REMOTE_CONTROL_CHECK
+        )
+        assert c.isProgramRunning()
+        c.disconnect()
+    finally:
+        proc.stop()
+
+
+def test_true_kinematics_are_for_the_world_only() -> None:
+    rng = np.random.default_rng(3)
+    true_dh = kinematics.perturbed(DH, rng, 0.001, math.radians(0.05))
+    emu = UrControllerEmulator(host="127.0.0.1", true_dh=true_dh)  # not started: pure state
+    nominal = kinematics.forward(DH, emu.q)
+    np.testing.assert_allclose(kinematics.pose_to_matrix(emu.tcp_pose), nominal, atol=1e-12)  # reported: nominal
+    err = np.linalg.norm(emu.T_base_flange_true()[:3, 3] - nominal[:3, 3])
+    assert 1e-5 < err < 0.02  # the world's flange differs by the kinematic error
