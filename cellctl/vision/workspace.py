@@ -545,19 +545,30 @@ class _Fast:
         sample = rows * self.w + cols
         sample = np.unique(sample[valid.ravel()[sample]])
         sample = sample[rng.permutation(len(sample))[:_STAT_SAMPLE]]
-        # Two-phase estimate: the neighbour mean over all points for the large sample, and its correction for
-        # neighbours that fail the radial filter (small, rarely non-zero) from a subsample.
+        # Two-phase (regression) estimate of the mean and spread over radial survivors: a cheap proxy from a
+        # 9x9 pixel window for the large sample, corrected by the exact values (proven windows, neighbours'
+        # radial verdicts) on a subsample. Unbiased whatever the proxy; precise because the two correlate.
         ps = to_pad(sample)
-        keep_s, _, md_all = self._filters(ps, cascade=False)
-        surv = np.flatnonzero(keep_s & np.isfinite(md_all))
-        if len(surv) < 10:
+        d2 = self._window_d2(ps, 4)
+        kk = p.stat_neighbors - 1
+        s_px = (np.count_nonzero(d2 < p.radius_m**2, axis=1) >= p.radius_min_points).astype(np.float64)
+        d_out = self._outside_distance(ps, 4).astype(np.float32)[:, None]
+        y_px = np.minimum(np.sqrt(np.partition(d2, kk - 1, axis=1)[:, :kk]), d_out).sum(axis=1) / (kk + 1)
+        y_px = y_px.astype(np.float64) * s_px
+        n2 = min(_STAT_SUBSAMPLE, len(ps))
+        keep_ex, _, md_ex = self._filters(ps[:n2])
+        s_ex = keep_ex.astype(np.float64)
+        y_ex = np.where(keep_ex, md_ex, 0.0)
+        if not np.all(np.isfinite(y_ex)) or s_ex.sum() < 10:
             raise WorkspaceNotFound("almost no point survives the radial filter", reason="too_few_points")
-        md_all = md_all[surv]
-        sub2 = np.arange(min(_STAT_SUBSAMPLE, len(surv)))
-        _, _, md_ex = self._filters(ps[surv[sub2]])
-        mean = md_all.mean() + (md_ex - md_all[sub2]).mean()
-        second = (md_all**2).mean() + (md_ex**2 - md_all[sub2] ** 2).mean()
-        n_s = len(md_all)
+
+        def two_phase(proxy: NDArray, exact: NDArray) -> float:
+            return float(proxy.mean() + (exact - proxy[:n2]).mean())
+
+        frac = two_phase(s_px, s_ex)
+        mean = two_phase(y_px, y_ex) / frac
+        second = two_phase(y_px**2, y_ex**2) / frac
+        n_s = frac * n_valid
         std = math.sqrt(max(second - mean * mean, 0.0) * n_s / max(n_s - 1, 1))
         self.stat_thr = float(mean + p.stat_std_ratio * std)
         t4 = time.perf_counter()

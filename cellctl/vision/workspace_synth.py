@@ -25,6 +25,7 @@ FloatArray = NDArray[np.float64]
 FLOOR_Z_M = -0.90
 PALLET_TOP_Z_M = -0.756
 GROUP_SIZE_M = (0.90, 0.60, 0.12)  # along the front face (y), deep (x), high (z)
+CORNER_XY_M = (0.85, -0.30)  # stack corner at yaw 0, offset 0 (the shared cell layout)
 INTRINSICS_DEFAULT = (525.0, 525.0, 319.5, 239.5)
 
 
@@ -80,24 +81,24 @@ def stack_scene(
 ) -> tuple[Scene, Box]:
     """The cell's pallet with a stack of `groups` pickable groups (plus the base group), per the shared layout.
 
-    Yaw rotates the stack about the vertical axis through its corner (x=0.60, y=-0.30); the offset shifts it.
+    Yaw rotates the stack about the vertical axis through its corner (`CORNER_XY_M`); the offset shifts it.
 
     Returns:
         The scene and the stack box (whose `top_vertices()` is the truth).
     """
     sy, sx, sz = GROUP_SIZE_M
     height = sz * (groups + 1)
-    corner = np.array([0.60 + offset_m[0], -0.30 + offset_m[1]])
+    corner = np.array([CORNER_XY_M[0] + offset_m[0], CORNER_XY_M[1] + offset_m[1]])
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     centre_local = np.array([sx / 2.0, sy / 2.0])
     centre = corner + np.array([c * centre_local[0] - s * centre_local[1], s * centre_local[0] + c * centre_local[1]])
     stack = Box((float(centre[0]), float(centre[1]), PALLET_TOP_Z_M + height / 2.0), (sx, sy, height), yaw_rad, 0.8)
-    pallet = Box((0.90, 0.15, (FLOOR_Z_M + PALLET_TOP_Z_M) / 2.0), (0.80, 1.20, 0.144), 0.0, 0.45)
+    pallet = Box((CORNER_XY_M[0] + 0.30, 0.15, (FLOOR_Z_M + PALLET_TOP_Z_M) / 2.0), (0.80, 1.20, 0.144), 0.0, 0.45)
     boxes = [pallet, stack]
     if clutter:
         # Behind and beside the stack: a tall rack and a crate, dimmer and farther from the camera.
-        boxes.append(Box((1.75, 0.30, -0.40), (0.30, 1.40, 1.00), 0.0, 0.6))
-        boxes.append(Box((0.95, 1.15, -0.65), (0.50, 0.40, 0.50), 0.3, 0.7))
+        boxes.append(Box((CORNER_XY_M[0] + 1.15, 0.30, -0.40), (0.30, 1.40, 1.00), 0.0, 0.6))
+        boxes.append(Box((CORNER_XY_M[0] + 0.35, 1.15, -0.65), (0.50, 0.40, 0.50), 0.3, 0.7))
     return Scene(tuple(boxes)), stack
 
 

@@ -26,8 +26,9 @@ from cellctl.vision.workspace_synth import (
 # Full resolution: the paper's filter radii are tuned to this pixel density (at half resolution the radial
 # filter rejects most of the cloud).
 SMALL = TofModel()
-TOP_DOWN = look_at([0.9, 0.15, 1.2], [0.9, 0.15, 0.3])
-TILTED = look_at([0.35, -0.3, 1.2], [0.85, 0.12, 0.3])
+# The shared layout's stack: corner at (0.85, -0.30), top centre at (1.15, 0.15).
+TOP_DOWN = look_at([1.15, 0.15, 1.2], [1.15, 0.15, 0.3])
+TILTED = look_at([0.60, -0.3, 1.2], [1.10, 0.12, 0.3])
 
 
 def _frame(scene: Scene, T: np.ndarray, model: TofModel = SMALL) -> tuple[np.ndarray, np.ndarray]:
@@ -84,11 +85,11 @@ def test_uint16_ir_with_saturation_is_accepted(stack8: tuple[Scene, Box]) -> Non
 def test_survey_stack_yaw_corner_height(yaw_deg: float) -> None:
     groups = 5
     scene, stack = stack_scene(groups, yaw_rad=math.radians(yaw_deg), offset_m=(0.02, -0.01))
-    T = look_at([0.9, 0.15, 0.95], [0.9, 0.15, 0.0])
+    T = look_at([1.15, 0.15, 0.95], [1.15, 0.15, 0.0])
     ir, depth = _frame(scene, T)
     s = survey_stack(ir, depth, SMALL.intrinsics, pose_from_matrix(T))
     assert abs(math.degrees(s.yaw_rad) - yaw_deg) < 1.0
-    corner_true = np.array([0.60 + 0.02, -0.30 - 0.01])
+    corner_true = np.array([0.85 + 0.02, -0.30 - 0.01])
     assert np.linalg.norm(s.corner_m[:2] - corner_true) < 0.015
     assert abs(s.top_z_m - stack.top_vertices()[0, 2]) < 0.006
     assert s.groups_left == groups
@@ -97,7 +98,7 @@ def test_survey_stack_yaw_corner_height(yaw_deg: float) -> None:
 
 def test_survey_rejects_partial_view(stack8: tuple[Scene, Box]) -> None:
     scene, _ = stack8
-    T = look_at([0.6, 0.0, 0.9], [0.75, 0.0, 0.3])  # too close: the far part of the top is out of view
+    T = look_at([0.85, 0.0, 0.9], [1.0, 0.0, 0.3])  # too close: the far part of the top is out of view
     ir, depth = _frame(scene, T)
     with pytest.raises(WorkspaceNotFound) as exc:
         survey_stack(ir, depth, SMALL.intrinsics, pose_from_matrix(T))
@@ -123,8 +124,8 @@ def test_too_few_points_when_depth_missing_in_mask(stack8: tuple[Scene, Box]) ->
 
 
 def test_implausible_box_too_small() -> None:
-    scene = Scene((Box((0.9, 0.15, -0.2), (0.08, 0.10, 1.4), 0.0, 0.9),))
-    T = look_at([0.9, 0.15, 0.9], [0.9, 0.15, 0.0])
+    scene = Scene((Box((1.15, 0.15, -0.2), (0.08, 0.10, 1.4), 0.0, 0.9),))
+    T = look_at([1.15, 0.15, 0.9], [1.15, 0.15, 0.0])
     ir, depth = _frame(scene, T)
     with pytest.raises(WorkspaceNotFound) as exc:
         detect_workspace(ir, depth, SMALL.intrinsics, pose_from_matrix(T), WorkspaceParams(min_contour_area_px=200))
@@ -161,7 +162,7 @@ def test_fast_path_matches_open3d_reference(stack8: tuple[Scene, Box]) -> None:
     from cellctl.vision.workspace_reference import detect_workspace_reference
 
     scene, _ = stack8
-    T = look_at([0.3, -0.4, 1.4], [0.9, 0.15, 0.3])  # far: few points, so the reference stays quick
+    T = look_at([0.55, -0.4, 1.4], [1.15, 0.15, 0.3])  # far: few points, so the reference stays quick
     ir, depth = _frame(scene, T)
     pose = pose_from_matrix(T)
     fast = detect_workspace(ir, depth, SMALL.intrinsics, pose)
@@ -211,7 +212,10 @@ def test_twin_frame() -> None:
     world = World(Scenario())
     z = world.stack_top_z() - world.pallet_top_z_m
     truth = world.from_stack(np.array([[0, 0, z], [0.6, 0, z], [0.6, 0.9, z], [0, 0.9, z]]))
-    T_cam = look_at([0.4, 0.15, 1.15], [0.9, 0.15, 0.32])
+    # Look at the middle of the top from 0.55 m in front of it and 0.78 m above (the whole top in view, clear
+    # of the finger blade, which hides the upper image rows).
+    top = world.from_stack(np.array([[0.3, 0.45, z]]))[0]
+    T_cam = look_at(top + np.array([-0.55, 0.0, 0.78]), top)
     q = inverse(world.nominal_dh, T_cam @ invert(world.T_flange_tof), world.joints())
     world.set_joints(q)
     depth, ir, K, _ = tof.render_tof(world, 0)
