@@ -260,8 +260,8 @@ class UrControllerEmulator:
         self._analog_out = [0.0, 0.0]
         self._analog_in = [0.0, 0.0]
         self._speed_fraction = 1.0
-        self._external_ft = (0.0,) * 6
-        self._tcp_force = (0.0,) * 6
+        self._external_ft: tuple[float, ...] = (0.0,) * 6
+        self._tcp_force: tuple[float, ...] = (0.0,) * 6
         self._robot_mode = ROBOT_MODE_RUNNING
         self._safety_mode = SAFETY_NORMAL
         self._runtime_state = RUNTIME_STOPPED
@@ -272,8 +272,8 @@ class UrControllerEmulator:
         self._async_id = 0
         self._async_cnt = 0
         self._T_tcp = np.eye(4)
-        self._tcp_pose = (0.0,) * 6
-        self._payload = (0.0, (0.0, 0.0, 0.0), (0.0,) * 6)
+        self._tcp_pose: tuple[float, ...] = (0.0,) * 6
+        self._payload: tuple[float, tuple[float, ...], tuple[float, ...]] = (0.0, (0.0, 0.0, 0.0), (0.0,) * 6)
         self._wd_freq = 0.0
         self._wd_last_kick = 0.0
         self._protective_reason = ""
@@ -868,7 +868,7 @@ class UrControllerEmulator:
     def _i(self, i: int) -> int:
         return self._in_int[self._reg_off + i]
 
-    def _result(self, values: FloatArray) -> None:
+    def _result(self, values: Any) -> None:
         o = self._reg_off
         for k, v in enumerate(np.asarray(values, dtype=float).reshape(-1)[:6]):
             self._out_double[o + k] = float(v)
@@ -929,12 +929,12 @@ class UrControllerEmulator:
                     self._fail_program("servoL target has no IK solution")
                     return
                 target = q_t
-            m = self._motion if isinstance(self._motion, motion.ServoJoint) else None
-            if m is None:
-                m = motion.ServoJoint(self.dh)
-                self._start_motion(m, asynchronous=False)
+            servo = self._motion if isinstance(self._motion, motion.ServoJoint) else None
+            if servo is None:
+                servo = motion.ServoJoint(self.dh)
+                self._start_motion(servo, asynchronous=False)
                 self._sync_pending = False
-            m.retarget(target, max(float(self._d(8)[0]), CYCLE_S))
+            servo.retarget(target, max(float(self._d(8)[0]), CYCLE_S))
         elif cmd == 25:
             self._out_int[self._reg_off + 1] = 0
         elif cmd == 26:
@@ -1000,11 +1000,11 @@ class UrControllerEmulator:
             self._payload = (float(self._d(0)[0]), tuple(self._d(1, 3)), tuple(self._d(4, 6)))
             return True
         if cmd == 28:
-            m = self._motion
-            if isinstance(m, motion.JointMove):
-                self._result(self._fk_pose(m.q1))
-            elif isinstance(m, motion.LinearMove):
-                self._result(kinematics.matrix_to_pose(m.T1))
+            current = self._motion
+            if isinstance(current, motion.JointMove):
+                self._result(self._fk_pose(current.q1))
+            elif isinstance(current, motion.LinearMove):
+                self._result(kinematics.matrix_to_pose(current.T1))
             else:
                 self._result(self._fk_pose(self._q))
             return True

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
 import threading
 import time
@@ -292,7 +293,7 @@ class RtdeRobotArm:
         ]
         self._io_closing = self._io
         self._control = self._io = self._receive = self._dashboard = None
-        await asyncio.gather(*(self._run(lambda o=o, lk=lk: disc(o, lk)) for o, lk in objs))
+        await asyncio.gather(*(self._run(functools.partial(disc, o, lk)) for o, lk in objs))
 
     # --- state ----------------------------------------------------------------------------------------------------
 
