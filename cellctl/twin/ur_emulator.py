@@ -1072,7 +1072,14 @@ class UrControllerEmulator:
         return True  # everything else: accept and signal done
 
     def _start_path(self, asynchronous: bool) -> bool:
-        moves = _PATH_LINE.findall(self._program_text.split("# inject move path", 1)[-1])
+        # the client injects tab-indented lines right after the marker; the script's own code is space-indented
+        after = self._program_text.split("# inject move path", 1)[-1].split("\n")[1:]
+        block = []
+        for line in after:
+            if not line.startswith("\t"):
+                break
+            block.append(line)
+        moves = _PATH_LINE.findall("\n".join(block))
         if not moves:
             return self._fail_program("path move: no path in the uploaded script")
         segments: list[tuple[str, FloatArray, float, float]] = []

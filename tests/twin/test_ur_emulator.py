@@ -498,3 +498,14 @@ def test_true_kinematics_are_for_the_world_only() -> None:
     np.testing.assert_allclose(kinematics.pose_to_matrix(emu.tcp_pose), nominal, atol=1e-12)  # reported: nominal
     err = np.linalg.norm(emu.T_base_flange_true()[:3, 3] - nominal[:3, 3])
     assert 1e-5 < err < 0.02  # the world's flange differs by the kinematic error
+
+
+def test_path_move_runs_the_injected_path(emu: UrEmulatorProcess, ready: object) -> None:
+    p1 = list(HOME_Q)
+    p1[0] += 0.3
+    p2 = list(HOME_Q)
+    p2[0] += 0.6
+    p2[1] += 0.1
+    assert ready.moveJ([[*p1, 1.0, 1.4, 0.0], [*p2, 1.0, 1.4, 0.0]])  # type: ignore[attr-defined]
+    np.testing.assert_allclose(emu.q, p2, atol=1e-4)  # the client prints the path with 6 digits
+    assert emu.get("commands_seen")[-1] == 45
