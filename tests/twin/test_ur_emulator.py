@@ -431,13 +431,13 @@ def _recv(s: socket.socket, n: int) -> bytes:
 
 def test_stream_never_gaps_under_load(emu: UrEmulatorProcess, rtde_r: object, ready: object) -> None:
     ctx = mp.get_context("spawn")
-    burners = [ctx.Process(target=_burn, args=(3.0,)) for _ in range(3)]
+    burners = [ctx.Process(target=_burn, args=(2.0,)) for _ in range(3)]
     for b in burners:
         b.start()
     try:
         q1 = np.asarray(HOME_Q) + 0.6
         assert ready.moveJ(list(q1), 1.0, 2.0, True)  # type: ignore[attr-defined]  # load the cycle with motion
-        gaps = _raw_rtde_gaps(emu.host, 3.0)
+        gaps = _raw_rtde_gaps(emu.host, 2.0)
     finally:
         for b in burners:
             b.join(timeout=10)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+import pytest_asyncio
 
 from cellctl.csm import kinematics
 from cellctl.faults import ProtectiveStop, RobotLinkLost, RobotMotionFailed
@@ -21,6 +22,7 @@ from cellctl.twin.ur_emulator_process import UrEmulatorProcess, free_loopback_ho
 from drivers.robot.interface import ArmState, RobotArm
 
 pytest.importorskip("rtde_control")
+pytestmark = pytest.mark.asyncio(loop_scope="module")
 
 SPEED = 5.0
 DH = kinematics.dh_for("ur10e")
@@ -51,18 +53,23 @@ def _make_rtde(emu: UrEmulatorProcess) -> RobotArm:
 IMPLEMENTATIONS = {"rtde": _make_rtde}
 
 
-@pytest.fixture(params=sorted(IMPLEMENTATIONS))
-async def rig(request: pytest.FixtureRequest, emulator: UrEmulatorProcess) -> AsyncIterator[Rig]:
-    if emulator.get("protective_stopped"):
-        emulator.call("unlock_protective_stop")
-    arm = IMPLEMENTATIONS[request.param](emulator)
-    await arm.connect()
+@pytest_asyncio.fixture(scope="module", loop_scope="module", params=sorted(IMPLEMENTATIONS))
+async def arm(request: pytest.FixtureRequest, emulator: UrEmulatorProcess) -> AsyncIterator[RobotArm]:
+    """One arm per implementation for the whole module: later tests also prove it survives earlier faults."""
+    impl = IMPLEMENTATIONS[request.param](emulator)
+    await impl.connect()
     try:
-        await arm.recover_protective_stop()  # no-op when healthy; restarts a program a previous test stopped
-        await arm.move_joints(np.asarray(HOME_Q), speed_rps=3.0, accel_rps2=10.0)
-        yield Rig(arm, emulator)
+        yield impl
     finally:
-        await arm.close()
+        await impl.close()
+
+
+@pytest_asyncio.fixture(loop_scope="module")
+async def rig(arm: RobotArm, emulator: UrEmulatorProcess) -> AsyncIterator[Rig]:
+    await arm.connect()  # after a link-drop test: the bounded reconnect
+    await arm.recover_protective_stop()  # no-op when healthy; restarts a program a previous test stopped
+    await arm.move_joints(np.asarray(HOME_Q), speed_rps=3.0, accel_rps2=10.0)
+    yield Rig(arm, emulator)
 
 
 async def test_is_a_robot_arm(rig: Rig) -> None:
