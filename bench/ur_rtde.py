@@ -1,4 +1,4 @@
-"""Benchmark: the UR emulator as the real ur_rtde client sees it.
+"""Benchmark: the UR emulator as the real ur_rtde client sees it, and the RtdeRobotArm driver on top.
 
 Prints JSON: the stream rate a RTDEReceiveInterface sees over 10 s (median and min Hz of 1 s windows, counted as
 distinct controller timestamps), the exact packet rate of a raw RTDE socket client, and the round-trip time of a
@@ -9,6 +9,8 @@ address. Run: `.venv/bin/python bench/ur_rtde.py [--seconds 10] [--moves 50]`.
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
 import json
 import os
 import socket
@@ -63,6 +65,49 @@ def raw_packet_rate(host: str, seconds: float, out: dict[str, float]) -> None:
         s.close()
 
 
+async def driver_loop_stalls(host: str) -> dict[str, float]:
+    """Worst event-loop stall while RtdeRobotArm connects, moves, stops and closes (ur_rtde keeps the GIL in
+    its constructors and disconnects), and the wall time stop() takes to bring a moving arm to rest."""
+    import asyncio
+
+    import numpy as np
+
+    from drivers.robot.rtde import RtdeRobotArm
+
+    worst = {"v": 0.0}
+    running = True
+
+    async def ticker() -> None:
+        last = time.perf_counter()
+        while running:
+            await asyncio.sleep(0.001)
+            now = time.perf_counter()
+            worst["v"] = max(worst["v"], now - last)
+            last = now
+
+    async def phase(coro) -> float:  # type: ignore[no-untyped-def]
+        worst["v"] = 0.0
+        await coro
+        return 1000 * worst["v"]
+
+    task = asyncio.create_task(ticker())
+    arm = RtdeRobotArm(host)
+    out = {"connect_stall_ms": await phase(arm.connect())}
+    q1 = np.asarray(HOME_Q) + 0.5
+    out["move_stall_ms"] = await phase(arm.move_joints(q1, speed_rps=1.0, accel_rps2=2.0))
+    move = asyncio.create_task(arm.move_joints(np.asarray(HOME_Q), speed_rps=1.0, accel_rps2=2.0))
+    await asyncio.sleep(0.3)
+    t0 = time.perf_counter()
+    out["stop_stall_ms"] = await phase(arm.stop(decel_rps2=10.0))
+    out["stop_to_rest_ms"] = 1000 * (time.perf_counter() - t0)
+    with contextlib.suppress(Exception):
+        await move
+    out["close_stall_ms"] = await phase(arm.close())
+    running = False
+    await task
+    return {k: round(v, 1) for k, v in out.items()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -105,6 +150,7 @@ def main() -> int:
                 raise RuntimeError("moveJ refused")
         c.disconnect()
         r.disconnect()
+        stalls = asyncio.run(driver_loop_stalls(emu.host))
     finally:
         emu.stop()
     rtts_ms = sorted(1000 * x for x in rtts)
@@ -126,6 +172,7 @@ def main() -> int:
                     "motion_ms": round(motion_ms, 2),
                     "median_overhead_ms": round(statistics.median(rtts_ms) - motion_ms, 2),
                 },
+                "driver": stalls,
                 "load_avg_1min": os.getloadavg()[0],
                 "cpus": os.cpu_count(),
             }
