@@ -41,6 +41,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -314,27 +315,27 @@ class _Fast:
         """Smallest window half-size that holds every point within `dist_m` of each pixel's point.
 
         A point P at range |P| is at least |P| sin(theta) from any ray at angle theta from its own; rays k + 1
-        pixels away (Chebyshev) are at least (k + 1) cos^2(alpha) / f_max apart in angle, alpha = off-axis angle.
+        pixels away (Chebyshev) are at least (k + 1) cos^2(alpha') / f_max apart in angle, with alpha' the
+        off-axis angle plus the largest window's extent (`_ang_per_px`).
         """
-        pc = self.pcam_flat[pflat].astype(np.float64)
-        rng_m = np.sqrt((pc * pc).sum(axis=1))
-        cos_a = np.clip(pc[:, 2] / np.maximum(rng_m, 1e-9), 0.05, 1.0)
-        theta = np.arcsin(np.clip(dist_m / np.maximum(rng_m, 1e-6), 0.0, 1.0))
-        return np.ceil(theta * self.f_max / (cos_a * cos_a)).astype(np.int64)
+        r = self.range_flat[pflat]
+        theta = np.arcsin(np.clip(dist_m / np.maximum(r, 1e-6), 0.0, 1.0))
+        return np.ceil(theta / self.ang_flat[pflat]).astype(np.int64)
 
-    def _outside_distance(self, pflat: NDArray, k: int) -> NDArray[np.float64]:
+    def _outside_distance(self, pflat: NDArray, k: int) -> NDArray[np.float32]:
         """Lower bound on the distance from each pixel's point to any point outside its (2k+1)^2 window."""
-        pc = self.pcam_flat[pflat].astype(np.float64)
-        rng_m = np.sqrt((pc * pc).sum(axis=1))
-        cos_a = np.clip(pc[:, 2] / np.maximum(rng_m, 1e-9), 0.05, 1.0)
-        theta = np.minimum((k + 1) * cos_a * cos_a / self.f_max, math.pi / 2)
-        return rng_m * np.sin(theta)
+        theta = np.minimum((k + 1) * self.ang_flat[pflat], np.float32(math.pi / 2))
+        return self.range_flat[pflat] * np.sin(theta)
 
     def _radial_ok(self, pflat: NDArray) -> NDArray[np.bool_]:
         """Radial-filter verdict of pixels (any shape), cached; pixels without a point are rejects."""
         flat = pflat.ravel()
         v = self.radial[flat]
-        unknown = np.unique(flat[v == 0])
+        unknown = flat[v == 0]
+        if len(unknown):  # de-duplicate without sorting: keep the pixels whose stamp is their own position
+            pos = np.arange(len(unknown))
+            self._stamp[unknown] = pos
+            unknown = unknown[self._stamp[unknown] == pos]
         if len(unknown):
             r2 = self.p.radius_m**2
             need = self.p.radius_min_points
@@ -504,6 +505,10 @@ class _Fast:
         self.range_flat = cv2.copyMakeBorder(rpad, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=0.0).ravel()
         self._disk_cache: dict[int, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
         self.f_max = max(self.K[0], self.K[1])
+        # Lower bound of the angle between neighbouring pixels' rays, per pixel: cos^2 of the off-axis angle
+        # (widened by the largest window) over the focal length.
+        self.ang_flat = _ray_spacing((self.h, self.w), self.K)
+        self._stamp = np.zeros(self.pcam_flat.shape[0], dtype=np.int64)
         self._off_cache: dict[int, NDArray[np.int64]] = {}
         self.stat_thr = -np.inf  # no pass certificates until the threshold is known
         # Cached radial verdicts per padded pixel: 0 unknown, 1 survives, -1 rejected (or no point there).
@@ -753,6 +758,18 @@ class _Fast:
             # The filters ate through the margin somewhere: the band may have missed vertices. Redo on all.
             raise _BandTooNarrow
         return hull
+
+
+@lru_cache(maxsize=8)
+def _ray_spacing(shape: tuple[int, int], intrinsics: tuple[float, float, float, float]) -> NDArray[np.float32]:
+    """Per padded pixel, a lower bound of the angle (rad) between rays one pixel apart within any window."""
+    f_max = max(intrinsics[0], intrinsics[1])
+    cos_a = unit_rays(shape, intrinsics)[:, :, 2]
+    alpha = np.minimum(np.arccos(np.clip(cos_a, 0.0, 1.0)) + (_K_MAX + 1) / f_max, 1.5)
+    ang = (np.cos(alpha) ** 2 / f_max).astype(np.float32)
+    out = cv2.copyMakeBorder(ang, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_REPLICATE).ravel()
+    out.setflags(write=False)
+    return out
 
 
 def _inside_convex(xy: NDArray, poly: NDArray, strict: bool = False) -> NDArray[np.bool_]:
