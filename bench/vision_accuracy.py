@@ -43,7 +43,7 @@ from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
-from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan
+from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan
 from cellctl.vision.stack import Recipe, fit_corner, locate_gap
 
 HARD = {
@@ -153,7 +153,12 @@ def csm_for_group(
 
 
 def run_group(
-    world: World, rng: np.random.Generator, seq0: int, locate: str = "csm", use_roi: bool = True
+    world: World,
+    rng: np.random.Generator,
+    seq0: int,
+    locate: str = "csm",
+    use_roi: bool = True,
+    max_rescans: int = 2,
 ) -> tuple[dict, int]:
     rig = rig_for(world)
     cams = [f"cam{i}" for i in range(len(rig.models))]
@@ -203,112 +208,131 @@ def run_group(
     # The beams are known in the PTU's (world) frame, the CSM spots in the robot's nominal frame: they differ
     # by the arm's kinematic error field (a few mm), so the beam gate is wider with CSM.
     beam_tol_m = 0.006
-    for shot in plan.shots:
-        world.set_ptu(shot.pan_rad, shot.tilt_rad)
-        world.set_digital_outputs(1 << 1)
-        found = {}
-        seqs = {c: seq + k for k, c in enumerate(cams)}
-        solver = csm if csm is not None else TrueCameras(world, seqs)
-        # Where to look: the models about the shot's aim point (one CSM fit per aim point, shared by its shots).
-        t0 = time.perf_counter()
-        if shot.aim_m not in lin_cache:
-            lin_cache[shot.aim_m] = linearise(solver, cams, np.array(shot.aim_m), 0.15)
-            if csm is not None:
-                lin_rms.append(max(lin_cache[shot.aim_m].rms_px.values()))
-        views = lin_cache[shot.aim_m]
-        t_match += time.perf_counter() - t0
-        for c in cams:
-            on = rig.render(c, 0.0, seq)[0]
-            _, px, vis = rig.laser_spot_truth(c, seq)
-            seqs[c] = seq
-            seq += 1
+
+    def shoot(cur: ScanPlan) -> None:
+        nonlocal seq, t_detect, t_match, n_true, n_found, n_false
+        for shot in cur.shots:
+            world.set_ptu(shot.pan_rad, shot.tilt_rad)
+            world.set_digital_outputs(1 << 1)
+            found = {}
+            seqs = {c: seq + k for k, c in enumerate(cams)}
+            solver = csm if csm is not None else TrueCameras(world, seqs)
+            # Where to look: the models about the shot's aim point (one CSM fit per aim point, shared by its shots).
             t0 = time.perf_counter()
-            roi = region_roi(views, c, 0.14, (rig.width, rig.height)) if use_roi else None
-            xy = detect_spots(on, off[c], roi=roi) if roi is not None or not use_roi else np.zeros((0, 2))
-            t_detect += time.perf_counter() - t0
-            found[c] = xy
-            tru = px[vis & np.isfinite(px).all(axis=1)]
-            if roi is not None:  # recall within the region the detector was asked to search
+            if shot.aim_m not in lin_cache:
+                lin_cache[shot.aim_m] = linearise(solver, cams, np.array(shot.aim_m), 0.15)
+                if csm is not None:
+                    lin_rms.append(max(lin_cache[shot.aim_m].rms_px.values()))
+            views = lin_cache[shot.aim_m]
+            t_match += time.perf_counter() - t0
+            for c in cams:
+                on = rig.render(c, 0.0, seq)[0]
+                _, px, vis = rig.laser_spot_truth(c, seq)
+                seqs[c] = seq
+                seq += 1
+                t0 = time.perf_counter()
+                roi = region_roi(views, c, 0.14, (rig.width, rig.height)) if use_roi else None
+                xy = detect_spots(on, off[c], roi=roi) if roi is not None or not use_roi else np.zeros((0, 2))
+                t_detect += time.perf_counter() - t0
+                found[c] = xy
+                tru = px[vis & np.isfinite(px).all(axis=1)]
+                if roi is not None:  # recall within the region the detector was asked to search
+                    tru = tru[
+                        (tru[:, 0] >= roi[0] + 4)
+                        & (tru[:, 0] < roi[2] - 4)
+                        & (tru[:, 1] >= roi[1] + 4)
+                        & (tru[:, 1] < roi[3] - 4)
+                    ]
                 tru = tru[
-                    (tru[:, 0] >= roi[0] + 4)
-                    & (tru[:, 0] < roi[2] - 4)
-                    & (tru[:, 1] >= roi[1] + 4)
-                    & (tru[:, 1] < roi[3] - 4)
+                    (tru[:, 0] > 4) & (tru[:, 0] < rig.width - 5) & (tru[:, 1] > 4) & (tru[:, 1] < rig.height - 5)
                 ]
-            tru = tru[(tru[:, 0] > 4) & (tru[:, 0] < rig.width - 5) & (tru[:, 1] > 4) & (tru[:, 1] < rig.height - 5)]
-            n_true += len(tru)
-            if len(xy) and len(tru):
-                dm = np.linalg.norm(xy[:, None] - tru[None], axis=2)
-                near = dm.min(axis=1)
-                spot_err += near[near < 2.0].tolist()
-                n_found += int((dm.min(axis=0) < 2.0).sum())
-                n_false += int((near >= 2.0).sum())
-            else:
-                n_false += len(xy)
+                n_true += len(tru)
+                if len(xy) and len(tru):
+                    dm = np.linalg.norm(xy[:, None] - tru[None], axis=2)
+                    near = dm.min(axis=1)
+                    spot_err.extend(near[near < 2.0].tolist())
+                    n_found += int((dm.min(axis=0) < 2.0).sum())
+                    n_false += int((near >= 2.0).sum())
+                else:
+                    n_false += len(xy)
+            t0 = time.perf_counter()
+            beams = grid_beams(
+                shot.pan_rad, shot.tilt_rad, mount, tuple(world.scenario.laser.grid), world.scenario.laser.pitch_deg
+            )
+            loc = match_spots(
+                found,
+                solver,
+                region_centre_m=np.array(shot.aim_m),
+                region_radius_m=0.25,
+                beams=beams,
+                views=views,
+                gate_px=gate_px,
+                beam_tol_m=beam_tol_m,
+                # True cameras move with each frame (jitter): locate with the frame's own cameras, not the cached map.
+                linear_tol_px=0.05 if csm is not None else -1.0,
+            )
+            t_match += time.perf_counter() - t0
+            pts.append(loc.xyz)
+            origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, mount)[None], len(loc), axis=0))
+        world.set_digital_outputs(0)
+
+    out: dict = {"group": top}
+    cur = plan
+    t_fit = 0.0
+    for attempt in range(1 + max_rescans):
+        shoot(cur)
+        out["shots"] = out.get("shots", 0) + len(cur)
+        out["rescans"] = attempt
+        P = np.concatenate(pts)
+        O = np.concatenate(origins)
+        out.update(
+            {
+                "spots_located": len(P),
+                "spot_err_px": spot_err,
+                "spot_recall": n_found / max(1, n_true),
+                "spot_false": n_false,
+                "linearisation_rms_px": max(lin_rms) if lin_rms else None,
+            }
+        )
         t0 = time.perf_counter()
-        beams = grid_beams(
-            shot.pan_rad, shot.tilt_rad, mount, tuple(world.scenario.laser.grid), world.scenario.laser.pitch_deg
-        )
-        loc = match_spots(
-            found,
-            solver,
-            region_centre_m=np.array(shot.aim_m),
-            region_radius_m=0.25,
-            beams=beams,
-            views=views,
-            gate_px=gate_px,
-            beam_tol_m=beam_tol_m,
-        )
-        t_match += time.perf_counter() - t0
-        pts.append(loc.xyz)
-        origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, mount)[None], len(loc), axis=0))
-    world.set_digital_outputs(0)
-    P = np.concatenate(pts)
-    O = np.concatenate(origins)
-    out: dict = {
-        "group": top,
-        "shots": len(plan),
-        "spots_located": len(P),
-        "spot_err_px": spot_err,
-        "spot_recall": n_found / max(1, n_true),
-        "spot_false": n_false,
-        "linearisation_rms_px": max(lin_rms) if lin_rms else None,
-    }
-    t0 = time.perf_counter()
-    try:
-        corner = fit_corner(P, weights_toward=rough, yaw_rad=yaw, max_depth_m=recipe.group_size_m[2] - 0.01)
-        if csm is not None:
-            q_c = joints_for_juncture(world.nominal_dh, corner.point, -corner.normals[0], q_seed)
-            T_c = forward(world.true_dh, q_c)
-            corner_true_reach = T_c[:3, :3] @ world.tool_juncture_flange + T_c[:3, 3]
-        else:
-            corner_true_reach = corner.point
-        out["corner_err_mm"] = float(np.linalg.norm(corner_true_reach - np.array(gt.corner_m)) * 1e3)
-        gap = locate_gap(P, corner, recipe, beam_origins=O)
-        if csm is not None:
-            # End to end: command the juncture to the located (nominal-frame) centre, see where it truly goes.
-            q_cmd = joints_for_juncture(world.nominal_dh, gap.centre, gap.insertion_dir, q_seed)
-            T = forward(world.true_dh, q_cmd)
-            target = T[:3, :3] @ world.tool_juncture_flange + T[:3, 3]
-        else:
-            target = gap.centre
-        err = target - np.array(gt.gap_centre_m)
-        out["found"] = True
-        out["target_err_mm"] = float(np.linalg.norm(err) * 1e3)
-        out["target_err_vertical_mm"] = float(err[2] * 1e3)
-        out["height_err_mm"] = float((gap.height_m - gt.gap_height_m) * 1e3)
-        # True clearance of a finger centred on our target: the truth slot's top/bottom minus the blade.
-        t_f = world.scenario.tool.finger_thickness_m
-        z_true_bot = gt.gap_centre_m[2] - gt.gap_height_m / 2
-        z_true_top = gt.gap_centre_m[2] + gt.gap_height_m / 2
-        out["true_clearance_mm"] = float(
-            min(z_true_top - (target[2] + t_f / 2), (target[2] - t_f / 2) - z_true_bot) * 1e3
-        )
-        out["claimed_clearance_mm"] = float(gap.clearance_m * 1e3)
-    except CellFault as e:
-        out["found"] = False
-        out["fault"] = f"{type(e).__name__}: {e.message[:160]}"
-    t_fit = time.perf_counter() - t0
+        try:
+            corner = fit_corner(P, weights_toward=rough, yaw_rad=yaw, max_depth_m=recipe.group_size_m[2] - 0.01)
+            if csm is not None:
+                q_c = joints_for_juncture(world.nominal_dh, corner.point, -corner.normals[0], q_seed)
+                T_c = forward(world.true_dh, q_c)
+                corner_true_reach = T_c[:3, :3] @ world.tool_juncture_flange + T_c[:3, 3]
+            else:
+                corner_true_reach = corner.point
+            out["corner_err_mm"] = float(np.linalg.norm(corner_true_reach - np.array(gt.corner_m)) * 1e3)
+            gap = locate_gap(P, corner, recipe, beam_origins=O)
+            if csm is not None:
+                # End to end: command the juncture to the located (nominal-frame) centre, see where it truly goes.
+                q_cmd = joints_for_juncture(world.nominal_dh, gap.centre, gap.insertion_dir, q_seed)
+                T = forward(world.true_dh, q_cmd)
+                target = T[:3, :3] @ world.tool_juncture_flange + T[:3, 3]
+            else:
+                target = gap.centre
+            err = target - np.array(gt.gap_centre_m)
+            out["found"] = True
+            out.pop("fault", None)
+            out["target_err_mm"] = float(np.linalg.norm(err) * 1e3)
+            out["target_err_vertical_mm"] = float(err[2] * 1e3)
+            out["height_err_mm"] = float((gap.height_m - gt.gap_height_m) * 1e3)
+            # True clearance of a finger centred on our target: the truth slot's top/bottom minus the blade.
+            t_f = world.scenario.tool.finger_thickness_m
+            z_true_bot = gt.gap_centre_m[2] - gt.gap_height_m / 2
+            z_true_top = gt.gap_centre_m[2] + gt.gap_height_m / 2
+            out["true_clearance_mm"] = float(
+                min(z_true_top - (target[2] + t_f / 2), (target[2] - t_f / 2) - z_true_bot) * 1e3
+            )
+            out["claimed_clearance_mm"] = float(gap.clearance_m * 1e3)
+        except CellFault as e:
+            out["found"] = False
+            out["fault"] = f"{type(e).__name__}: {e.message[:160]}"
+        t_fit += time.perf_counter() - t0
+        if out["found"] or "GapTooSmall" in out.get("fault", ""):
+            break
+        cur = rescan_plan(cur, world.scenario.laser.pitch_deg)
     out["compute_ms"] = (t_detect + t_match + t_fit) * 1e3
     out["detect_ms"] = t_detect * 1e3
     out["match_ms"] = t_match * 1e3
@@ -355,6 +379,7 @@ def main() -> int:
     ap.add_argument("--scenarios", default="default,hard")
     ap.add_argument("--locate", choices=("csm", "true"), default="csm")
     ap.add_argument("--max-groups", type=int, default=0, help="measure at most this many groups per seed (0: all)")
+    ap.add_argument("--rescans", type=int, default=2, help="rescans (shifted PTU, spots accumulated) per group")
     ap.add_argument("--no-roi", action="store_true", help="detect spots on whole frames (default: the shot's ROI)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
@@ -371,7 +396,7 @@ def main() -> int:
             done = 0
             while world.top_group is not None and (args.max_groups <= 0 or done < args.max_groups):
                 done += 1
-                r, seq = run_group(world, rng, seq, args.locate, not args.no_roi)
+                r, seq = run_group(world, rng, seq, args.locate, not args.no_roi, args.rescans)
                 r["seed"] = seed
                 rows.append(r)
                 if args.verbose:

@@ -501,10 +501,14 @@ def detect_spots_scored(
     snr = kv / sigma_r
     c_snr = 1.0 - np.exp(-((snr / (2.0 * params.min_snr)) ** 2))
     # A spot on an inclined face is an ellipse (axis ratio up to ~2); glints and texture edges are longer.
-    c_shape = np.clip((compact - 0.45) / 0.25, 0.0, 1.0) * np.clip((3.0 - aniso) / 1.0, 0.0, 1.0)
+    # Partly occluded spots (cut by an edge) look elongated and less compact, and their centroids are biased:
+    # they must lose confidence, while a whole spot on an inclined face (axis ratio up to ~1.9) keeps it.
+    sat_on = on_c[ys[k_idx], xs[k_idx]] >= _SATURATED
+    c_compact = np.where(sat_on, 1.0, np.clip((compact - 0.6) / 0.25, 0.0, 1.0))
+    c_shape = c_compact * np.clip((2.6 - aniso) / 0.6, 0.0, 1.0)
     c_size = np.clip((params.max_spot_sigma_px - size) / 1.0 + 1.0, 0.0, 1.0)
     # A spot saturated in the laser-on frame has a flat top that makes it look wider than it is.
-    c_size = np.where(on_c[ys[k_idx], xs[k_idx]] >= _SATURATED, 1.0, c_size)
+    c_size = np.where(sat_on, 1.0, c_size)
     # Texture under the spot: sharp print in the laser-off frame leaves residuals when the two frames do not
     # register perfectly; a candidate that is not well above what the print alone could leave is doubtful.
     tex, near_sat = _texture_and_saturation(off_c, xs[k_idx], ys[k_idx])
