@@ -1,0 +1,154 @@
+"""Matching spots among three cameras: known cameras, known beams, missing and false spots."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cellctl.vision.matching import fit_dlt, linearise, match_spots, region_roi
+from cellctl.vision.scan import PtuMount, aim_ptu, grid_beams
+
+
+def _look_at(C: np.ndarray, target: np.ndarray) -> np.ndarray:
+    z = target - C
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)  # camera -> world
+
+
+class PinholeRig:
+    """A solver-like object (locate / project) from three known pinhole cameras, like the layout's."""
+
+    def __init__(self) -> None:
+        target = np.array([0.68, -0.15, 0.15])
+        self.cams = {}
+        for cid, C, f in (
+            ("cam0", (-1.00, -0.45, 1.29), 1180.0),
+            ("cam1", (-0.62, -1.34, 1.11), 1240.0),
+            ("cam2", (0.45, -1.80, 1.35), 1210.0),
+        ):
+            Cv = np.array(C)
+            R = _look_at(Cv, target)
+            K = np.array([[f, 0, 639.5], [0, f, 511.5], [0, 0, 1.0]])
+            self.cams[cid] = K @ np.c_[R.T, -R.T @ Cv]
+
+    def project(self, xyz: np.ndarray) -> dict[str, np.ndarray]:
+        X = np.r_[np.asarray(xyz, float), 1.0]
+        return {c: (P @ X)[:2] / (P @ X)[2] for c, P in self.cams.items()}
+
+    def locate(self, targets_px: dict[str, np.ndarray]) -> np.ndarray:
+        rows = []
+        for c, (x, y) in targets_px.items():
+            P = self.cams[c]
+            rows += [x * P[2] - P[0], y * P[2] - P[1]]
+        _, _, vt = np.linalg.svd(np.array(rows))
+        return vt[-1, :3] / vt[-1, 3]
+
+
+def _front_face_hits(beams: tuple[np.ndarray, np.ndarray], x_face: float = 0.6) -> np.ndarray:
+    o, d = beams
+    t = (x_face - o[:, 0]) / d[:, 0]
+    return o + t[:, None] * d
+
+
+@pytest.fixture
+def rig() -> PinholeRig:
+    return PinholeRig()
+
+
+def test_dlt_recovers_a_projective_camera(rig: PinholeRig) -> None:
+    rng = np.random.default_rng(0)
+    X = rng.uniform([0.4, -0.4, -0.2], [0.9, 0.1, 0.4], (30, 3))
+    x = np.array([rig.project(p)["cam1"] for p in X])
+    _, rms = fit_dlt(X, x)
+    assert rms < 1e-6
+    with pytest.raises(ValueError):
+        fit_dlt(X[:4], x[:4])
+
+
+@settings(max_examples=8, deadline=None)
+@given(dz=st.floats(-0.08, 0.08), dy=st.floats(-0.1, 0.1), drop=st.integers(0, 10))
+def test_grid_matched_and_located(dz: float, dy: float, drop: int) -> None:
+    rig = PinholeRig()
+    mount = PtuMount()
+    aim = np.array([0.6, -0.2 + dy, 0.2 + dz])
+    pan, tilt = aim_ptu(aim, mount)
+    beams = grid_beams(pan, tilt, mount)
+    pts = _front_face_hits(beams)
+    rng = np.random.default_rng(drop)
+    spots = {}
+    truth = {}
+    for c in rig.cams:
+        px = np.array([rig.project(p)[c] for p in pts]) + rng.normal(0, 0.05, (len(pts), 2))
+        keep = np.ones(len(pts), bool)
+        keep[rng.choice(len(pts), size=drop, replace=False)] = False  # missed in this camera
+        perm = rng.permutation(int(keep.sum()))  # each camera reports spots in its own order
+        spots[c] = px[keep][perm]
+        truth[c] = np.nonzero(keep)[0][perm]
+    loc = match_spots(spots, rig, region_centre_m=aim, beams=beams)
+    # Every beam seen by at least two cameras is located, to well under a millimetre; no false match.
+    assert len(loc) >= len(pts) - 3 * drop
+    for r in range(len(loc)):
+        beam_ids = {int(truth[c][loc.index[c][r]]) for c in rig.cams if loc.index[c][r] >= 0}
+        assert len(beam_ids) == 1, "a match combined spots of different beams"
+        assert np.linalg.norm(loc.xyz[r] - pts[beam_ids.pop()]) < 1e-3
+    assert np.all(loc.n_views >= 2)
+
+
+def test_spot_seen_by_one_camera_is_not_located(rig: PinholeRig) -> None:
+    X = np.array([0.6, -0.2, 0.2])
+    spots = {"cam0": np.array([rig.project(X)["cam0"]]), "cam1": np.zeros((0, 2)), "cam2": np.zeros((0, 2))}
+    loc = match_spots(spots, rig, region_centre_m=X)
+    assert len(loc) == 0
+
+
+def test_false_spots_do_not_survive(rig: PinholeRig) -> None:
+    mount = PtuMount()
+    aim = np.array([0.6, -0.2, 0.2])
+    beams = grid_beams(*aim_ptu(aim, mount), mount)
+    pts = _front_face_hits(beams)
+    rng = np.random.default_rng(3)
+    spots = {}
+    for c in rig.cams:
+        px = np.array([rig.project(p)[c] for p in pts])
+        lo, hi = px.min(axis=0), px.max(axis=0)
+        fake = rng.uniform(lo, hi, (15, 2))  # reflections and texture among the spots
+        spots[c] = np.concatenate([px, fake])
+    loc = match_spots(spots, rig, region_centre_m=aim, beams=beams)
+    for r in range(len(loc)):
+        d = np.linalg.norm(pts - loc.xyz[r], axis=1).min()
+        assert d < 1e-3, f"a match {d * 1e3:.1f} mm away from every true spot survived"
+    assert len(loc) >= len(pts) - 2
+
+
+def test_wrong_pairs_without_beams_need_the_third_camera(rig: PinholeRig) -> None:
+    # Two cameras only and no beam knowledge: ambiguous grid pairs are refused, never guessed.
+    mount = PtuMount()
+    aim = np.array([0.6, -0.2, 0.2])
+    pts = _front_face_hits(grid_beams(*aim_ptu(aim, mount), mount))
+    spots = {c: np.array([rig.project(p)[c] for p in pts]) for c in ("cam0", "cam1")}
+    loc = match_spots(spots, rig, region_centre_m=aim)
+    for r in range(len(loc)):
+        assert np.linalg.norm(pts - loc.xyz[r], axis=1).min() < 1e-3
+
+
+def test_roi_contains_the_region(rig: PinholeRig) -> None:
+    aim = np.array([0.6, -0.2, 0.2])
+    views = linearise(rig, sorted(rig.cams), aim, 0.15)
+    for c in rig.cams:
+        roi = region_roi(views, c, 0.1)
+        assert roi is not None
+        x, y = rig.project(aim + np.array([0.0, 0.05, -0.05]))[c]
+        assert roi[0] <= x < roi[2] and roi[1] <= y < roi[3]
+
+
+def test_bad_input() -> None:
+    rig = PinholeRig()
+    with pytest.raises(ValueError):
+        match_spots({"cam0": np.zeros((3, 2))}, rig, region_centre_m=np.zeros(3))
+    with pytest.raises(ValueError):
+        match_spots({"cam0": np.zeros((3, 3)), "cam1": np.zeros((3, 2))}, rig, region_centre_m=np.zeros(3))
