@@ -637,7 +637,7 @@ class _Fast:
         self.cluster_grid = grid
         self.vox_origin = lo
 
-    def _highest(self, z_flat: NDArray[np.float32], pts_c: FloatArray) -> float:
+    def _highest(self, z_flat: NDArray, pts_c: FloatArray) -> float:
         """The highest point that survives both filters and is in the cluster (exact; see module doc)."""
         # Start above the subsample's 99th percentile and go lower only if nothing there survives.
         for q in (99.0, 95.0, 80.0, 0.0):
@@ -677,7 +677,7 @@ class _Fast:
         full = np.kron(coarse, np.ones((_SUB, _SUB), np.uint8))[: self.h, : self.w].astype(bool)
         return np.flatnonzero(full & valid), inner
 
-    def _hull(self, xy: NDArray[np.float32], band: tuple[NDArray[np.int64], FloatArray]) -> FloatArray:
+    def _hull(self, xy: NDArray, band: tuple[NDArray[np.int64], FloatArray]) -> FloatArray:
         """Hull (xy) of the points that survive the filters and lie in the cluster (exact; see module doc).
 
         QuickHull over all valid points with lazily evaluated survival: an edge's farthest point is searched in
@@ -767,7 +767,7 @@ def _ray_spacing(shape: tuple[int, int], intrinsics: tuple[float, float, float, 
     cos_a = unit_rays(shape, intrinsics)[:, :, 2]
     alpha = np.minimum(np.arccos(np.clip(cos_a, 0.0, 1.0)) + (_K_MAX + 1) / f_max, 1.5)
     ang = (np.cos(alpha) ** 2 / f_max).astype(np.float32)
-    out = cv2.copyMakeBorder(ang, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_REPLICATE).ravel()
+    out = np.asarray(cv2.copyMakeBorder(ang, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_REPLICATE), dtype=np.float32).ravel()
     out.setflags(write=False)
     return out
 

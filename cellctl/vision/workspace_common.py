@@ -133,7 +133,7 @@ def ir_to_u8(ir: NDArray) -> NDArray[np.uint8]:
     top = float(np.percentile(unsat[::7], 99.9)) if unsat.size else 0.0
     if top <= 0:
         return np.zeros(ir.shape, np.uint8)
-    out = cv2.convertScaleAbs(ir, alpha=255.0 / top)
+    out = np.asarray(cv2.convertScaleAbs(ir, alpha=255.0 / top), dtype=np.uint8)
     out[ir == 65535] = 0
     return out
 
