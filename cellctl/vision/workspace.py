@@ -73,8 +73,6 @@ __all__ = [
 ]
 
 _SUB = 4  # pixel stride of the coarse subsample (1 in 16 pixels)
-_STAT_SAMPLE = 2000  # points used to estimate the statistical filter's threshold
-_STAT_SUBSAMPLE = 250  # of which checked with their neighbours' radial verdicts
 _Z_BATCH = 512  # highest-point candidates checked per batch
 _K0 = 6  # first pixel window half-size of the neighbour search
 _K_MAX = 12  # largest window half-size (a 25 x 25 pixel window)
@@ -544,12 +542,12 @@ class _Fast:
         vr, vc = np.nonzero(sub)
         r0, r1, c0, c1 = max(0, vr.min() - _SUB), vr.max() + _SUB, max(0, vc.min() - _SUB), vc.max() + _SUB
         frac = max(n_valid / float((r1 - r0 + 1) * (c1 - c0 + 1)), 0.02)
-        n_draw = int(min(2_000_000, 3 * _STAT_SAMPLE / frac))
+        n_draw = int(min(2_000_000, 3 * p.stat_sample / frac))
         rows = rng.integers(r0, min(r1, self.h - 1) + 1, n_draw)
         cols = rng.integers(c0, min(c1, self.w - 1) + 1, n_draw)
         sample = rows * self.w + cols
         sample = np.unique(sample[valid.ravel()[sample]])
-        sample = sample[rng.permutation(len(sample))[:_STAT_SAMPLE]]
+        sample = sample[rng.permutation(len(sample))[: p.stat_sample]]
         # Two-phase (regression) estimate of the mean and spread over radial survivors: a cheap proxy from a
         # 9x9 pixel window for the large sample, corrected by the exact values (proven windows, neighbours'
         # radial verdicts) on a subsample. Unbiased whatever the proxy; precise because the two correlate.
@@ -560,7 +558,7 @@ class _Fast:
         d_out = self._outside_distance(ps, 4).astype(np.float32)[:, None]
         y_px = np.minimum(np.sqrt(np.partition(d2, kk - 1, axis=1)[:, :kk]), d_out).sum(axis=1) / (kk + 1)
         y_px = y_px.astype(np.float64) * s_px
-        n2 = min(_STAT_SUBSAMPLE, len(ps))
+        n2 = min(p.stat_subsample, len(ps))
         keep_ex, _, md_ex = self._filters(ps[:n2])
         s_ex = keep_ex.astype(np.float64)
         y_ex = np.where(keep_ex, md_ex, 0.0)

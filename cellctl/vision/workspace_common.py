@@ -45,6 +45,9 @@ class WorkspaceParams:
         min_side_m, max_side_m: plausible size of each side of the box footprint.
         min_range_m: returns nearer than this are the robot's own tool, not the workspace (dropped from the IR
             segmentation and from the cloud).
+        stat_sample, stat_subsample: fast path only: points sampled to estimate the statistical threshold, and
+            how many of them are evaluated exactly (more: closer to the reference, slower; 1000 matched the
+            reference to 0.25 mm on the bench frames at about 1.4x the time).
     """
 
     radius_m: float = 0.007
@@ -59,6 +62,8 @@ class WorkspaceParams:
     min_side_m: float = 0.15
     max_side_m: float = 3.0
     min_range_m: float = 0.30
+    stat_sample: int = 2000
+    stat_subsample: int = 250
 
     @property
     def min_range_mm(self) -> int:
