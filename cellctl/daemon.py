@@ -347,6 +347,10 @@ class Daemon:
                 if state in (State.FIT_CORNER, State.LOCATE_GAP):
                     self.ctx.scan_shift += 1
                     await self._fire("rescan")
+                elif state is State.CALIBRATE_CSM:
+                    # The same samples give the same model: take fresh ones instead.
+                    self.ctx.samples = None
+                    await self._fire("resample")
                 else:
                     self._start_handler(state)
                 return

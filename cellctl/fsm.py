@@ -74,6 +74,7 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition("emptied", "survey", "home", note="no group left on the pallet (extension of the table)"),
     Transition("sampled", "sample", "calibrate_csm", note="tool cues observed near the next target"),
     Transition("calibrated", "calibrate_csm", "laser_scan", note="view parameters within limits"),
+    Transition("resample", "calibrate_csm", "sample", note="model not good enough: fresh samples (extension)"),
     Transition("scanned", "laser_scan", "fit_corner", note="spots detected, matched, located"),
     Transition("corner_found", "fit_corner", "locate_gap", note="perpendicularity check passed"),
     Transition("rescan", "fit_corner", "laser_scan", note="diagnosis failed, PTU shifted"),

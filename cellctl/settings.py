@@ -130,6 +130,7 @@ class PlcSettings(Section):
     poll_period_s: Annotated[float, Field(gt=0, le=1.0)] = 0.010
     heartbeat_timeout_s: Annotated[float, Field(gt=0, le=10.0)] = 0.5
     connect_timeout_s: PositiveFloat = 1.0
+    request_timeout_s: Annotated[float, Field(gt=0, le=10.0)] = 0.25
     reconnect_backoff_min_s: PositiveFloat = 0.1
     reconnect_backoff_max_s: PositiveFloat = 2.0
     registers: PlcRegisters = PlcRegisters()
@@ -165,7 +166,7 @@ class PtuSettings(Section):
     timeout_s: PositiveFloat = 1.0
     move_timeout_s: PositiveFloat = 5.0
     speed_rps: Annotated[float, Field(gt=0, le=6.0)] = 1.0
-    mount_position_m: Vec3 = (0.05, -0.95, 0.95)
+    mount_position_m: Vec3 = (0.30, -0.95, 0.95)
     mount_rpy_rad: Vec3 = (0.0, 0.0, 0.0)
     pan_limits_rad: tuple[float, float] = (-2.7, 2.7)
     tilt_limits_rad: tuple[float, float] = (-1.3, 0.5)
@@ -234,9 +235,9 @@ class PalletSettings(Section):
     top_z_m: float = -0.756
     base_groups: Annotated[int, Field(ge=0, le=5)] = 1
     max_groups: Annotated[int, Field(ge=1, le=30)] = 12
-    nominal_corner_xy_m: tuple[float, float] = (0.60, -0.30)
+    nominal_corner_xy_m: tuple[float, float] = (0.85, -0.30)
     nominal_yaw_deg: Annotated[float, Field(ge=-45, le=45)] = 0.0
-    survey_eye_m: Vec3 = (0.20, -0.40, 0.90)
+    survey_eye_m: Vec3 = (0.45, -0.40, 0.90)
 
 
 # --- algorithms -----------------------------------------------------------------------------------------------
@@ -245,11 +246,14 @@ class PalletSettings(Section):
 class CsmSettings(Section):
     """Camera-space manipulation: how many samples, how good the model must be."""
 
-    samples_per_target: Annotated[int, Field(ge=3, le=100)] = 12
+    samples_per_target: Annotated[int, Field(ge=3, le=100)] = 16
     min_samples_per_camera: Annotated[int, Field(ge=3)] = 8
-    sample_radius_m: Annotated[float, Field(gt=0, le=0.5)] = 0.08
+    sample_radius_m: Annotated[float, Field(gt=0, le=0.5)] = 0.06
+    sample_standoff_m: Annotated[float, Field(ge=0, le=0.3)] = 0.05
+    sample_tilt_deg: Annotated[float, Field(ge=0, le=20)] = 3.0
     weight_radius_m: Annotated[float, Field(gt=0, le=1.0)] = 0.15
     max_residual_px: Annotated[float, Field(gt=0, le=20)] = 1.5
+    outlier_px: Annotated[float, Field(gt=0, le=50)] = 4.0  # samples farther from a projective fit are dropped
     resample_distance_m: Annotated[float, Field(gt=0, le=1.0)] = 0.20
     max_sample_age_s: PositiveFloat = 3600.0
 

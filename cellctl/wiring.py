@@ -49,6 +49,7 @@ def build_devices(settings: Settings) -> Devices:
         poll_period_s=p.poll_period_s,
         heartbeat_timeout_s=p.heartbeat_timeout_s,
         connect_timeout_s=p.connect_timeout_s,
+        request_timeout_s=p.request_timeout_s,
         reconnect_backoff_s=(p.reconnect_backoff_min_s, p.reconnect_backoff_max_s),
         recipes=[rec.code for rec in settings.recipes.values()] + [0],
     )

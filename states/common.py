@@ -21,6 +21,11 @@ from cellctl.faults import CuesNotVisible
 FloatArray = NDArray[np.float64]
 
 
+async def off_loop(fn: Any, *args: Any, **kwargs: Any) -> Any:
+    """Run pure compute (vision, fits) in a worker thread, so the loop keeps polling the PLC meanwhile."""
+    return await asyncio.to_thread(fn, *args, **kwargs)
+
+
 def nominal_dh(ctx: CellContext) -> Any:
     """The robot's nominal DH table (the controller's model, CSM's nominal world)."""
     return dh_for(ctx.settings.robot.model)
@@ -95,16 +100,20 @@ async def capture_all(ctx: CellContext) -> dict[str, Any]:
     return out
 
 
+async def set_output(ctx: CellContext, do_index: int, value: bool) -> None:
+    """Switch a robot digital output (the driver returns once the controller reports it), then let it settle."""
+    await ctx.devices.robot.set_digital_out(do_index, value)
+    await asyncio.sleep(ctx.settings.laser.settle_s)
+
+
 async def capture_with_output(ctx: CellContext, do_index: int) -> tuple[dict[str, Any], dict[str, Any]]:
     """(on, off) frames of every camera around switching one robot digital output (a laser or a cue LED)."""
-    robot = ctx.devices.robot
     off = await capture_all(ctx)
-    await robot.set_digital_out(do_index, True)
+    await set_output(ctx, do_index, True)
     try:
-        await asyncio.sleep(ctx.settings.laser.settle_s)
         on = await capture_all(ctx)
     finally:
-        await robot.set_digital_out(do_index, False)
+        await set_output(ctx, do_index, False)
     return on, off
 
 
@@ -121,22 +130,20 @@ async def sample_cues(ctx: CellContext) -> int:
     """
     from cellctl.vision.laser import detect_spot
 
-    robot = ctx.devices.robot
     io = ctx.settings.robot.io
     q = current_q(ctx)
     n_cues = len(ctx.settings.tool.cue_positions_m)
     pixels = {c: np.full((n_cues, 2), np.nan) for c in ctx.devices.cameras}
     off = await capture_all(ctx)
     for k, do in enumerate(io.cue_led_do[:n_cues]):
-        await robot.set_digital_out(do, True)
+        await set_output(ctx, do, True)
         try:
-            await asyncio.sleep(ctx.settings.laser.settle_s)
             on = await capture_all(ctx)
         finally:
-            await robot.set_digital_out(do, False)
+            await set_output(ctx, do, False)
         t0 = time.monotonic()
-        for cam in ctx.devices.cameras:
-            xy = detect_spot(on[cam].image, off[cam].image)
+        found = await off_loop(lambda on=on: {c: detect_spot(on[c].image, off[c].image) for c in on})
+        for cam, xy in found.items():
             if xy is not None:
                 pixels[cam][k] = xy
         ctx.vision_s += time.monotonic() - t0

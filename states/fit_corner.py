@@ -8,6 +8,7 @@ import numpy as np
 
 from cellctl.context import CellContext, StateHandler
 from cellctl.fsm import State
+from states.common import off_loop
 
 
 def fit(ctx: CellContext) -> None:
@@ -34,6 +35,6 @@ class FitCorner(StateHandler):
     timeout_s = 10.0
 
     async def run(self, ctx: CellContext) -> str:
-        fit(ctx)
+        await off_loop(fit, ctx)
         ctx.decision("corner", {"points": len(ctx.scan.points_m)}, ctx.corner.summary(), "perpendicularity passed")
         return "corner_found"

@@ -14,7 +14,7 @@ from cellctl import faults
 from cellctl.context import CellContext, StateHandler
 from cellctl.fsm import State
 from states.calibrate_csm import build_solver
-from states.common import current_q, flange_pose, juncture_q, move_joints, move_linear, sample_cues
+from states.common import current_q, flange_pose, juncture_q, move_joints, move_linear, off_loop, sample_cues
 from states.fit_corner import fit
 from states.laser_scan import locate_scan
 from states.locate_gap import locate
@@ -53,10 +53,10 @@ class Insert(StateHandler):
         previous_gap, previous_csm = gap, ctx.csm
         try:
             await sample_cues(ctx)
-            ctx.csm = build_solver(ctx, target_hint=gap.centre)
-            locate_scan(ctx, ctx.scan)
-            fit(ctx)
-            locate(ctx)
+            ctx.csm = await off_loop(build_solver, ctx, gap.centre)
+            await off_loop(locate_scan, ctx, ctx.scan)
+            await off_loop(fit, ctx)
+            await off_loop(locate, ctx)
             gap = ctx.gap
             ctx.decision(
                 "csm_refresh",

@@ -13,7 +13,7 @@ import numpy as np
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import LaserFailed
 from cellctl.fsm import State
-from states.common import capture_with_output
+from states.common import capture_with_output, current_q, move_joints, off_loop
 
 
 @dataclass
@@ -86,6 +86,9 @@ class LaserScan(StateHandler):
         plan = plan_scan(corner, est.yaw_rad, ctx.recipe, mount, pitch_deg=s.laser.pitch_deg)
         for _ in range(ctx.scan_shift):
             plan = rescan_plan(plan, pitch_deg=s.laser.pitch_deg)
+        # The tool must not shade the stack from the lasers or the cameras: scan with the arm parked.
+        if np.max(np.abs(current_q(ctx) - np.asarray(s.robot.home_q_rad))) > 0.01:
+            await move_joints(ctx, s.robot.home_q_rad)
         scan = ScanResult()
         ptu = ctx.devices.ptu
         for shot in plan.shots:
@@ -94,7 +97,7 @@ class LaserScan(StateHandler):
             ctx.motion_s += time.monotonic() - t0
             on, off = await capture_with_output(ctx, s.robot.io.grid_laser_do)
             t1 = time.monotonic()
-            spots = {cam: detect_spots(on[cam].image, off[cam].image) for cam in on}
+            spots = await off_loop(lambda on=on, off=off: {c: detect_spots(on[c].image, off[c].image) for c in on})
             ctx.vision_s += time.monotonic() - t1
             scan.shots.append(spots)
             scan.ptu_rad.append((shot.pan_rad, shot.tilt_rad))
@@ -102,7 +105,7 @@ class LaserScan(StateHandler):
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}
         if sum(seen.values()) == 0:
             raise LaserFailed("the grid laser was on but no camera saw a spot", shots=len(plan))
-        ctx.scan = locate_scan(ctx, scan)
+        ctx.scan = await off_loop(locate_scan, ctx, scan)
         ctx.decision(
             "laser_scan",
             {"ptu_deg": [[round(math.degrees(a), 3) for a in p] for p in scan.ptu_rad], "shift": ctx.scan_shift},

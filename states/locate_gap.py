@@ -10,6 +10,7 @@ import numpy as np
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import GapNotVerified
 from cellctl.fsm import State
+from states.common import off_loop
 
 
 def locate(ctx: CellContext) -> None:
@@ -38,7 +39,7 @@ class LocateGap(StateHandler):
     timeout_s = 10.0
 
     async def run(self, ctx: CellContext) -> str:
-        locate(ctx)
+        await off_loop(locate, ctx)
         ctx.decision(
             "gap",
             {"points": len(ctx.scan.points_m), "corner_m": ctx.corner.point.tolist()},

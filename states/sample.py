@@ -9,7 +9,7 @@ import numpy as np
 from cellctl.context import CellContext, StateHandler
 from cellctl.csm.sampling import SampleStore, plan_samples
 from cellctl.fsm import State
-from states.common import current_q, move_joints, nominal_dh, sample_cues
+from states.common import move_joints, nominal_dh, sample_cues
 
 
 def target_estimate(ctx: CellContext) -> np.ndarray:
@@ -35,12 +35,12 @@ class Sample(StateHandler):
             nominal_dh(ctx),
             target,
             direction,
-            current_q(ctx) if ctx.scratch.get("sampled_once") else self._seed(ctx, target, direction),
+            self._seed(ctx, target, direction),
             n_poses=s.csm.samples_per_target,
             min_poses=max(3, s.csm.samples_per_target // 2),
-            standoff_m=0.12,
+            standoff_m=s.csm.sample_standoff_m,
             spread_m=s.csm.sample_radius_m,
-            tilt_rad=math.radians(8.0),
+            tilt_rad=math.radians(s.csm.sample_tilt_deg),
             juncture_flange_m=np.asarray(s.tool.juncture_m),
             seed=ctx.memory.cycles_total,
         )
@@ -48,7 +48,6 @@ class Sample(StateHandler):
         for q in plan.poses:
             await move_joints(ctx, q)
             added += await sample_cues(ctx)
-        ctx.scratch["sampled_once"] = True
         ctx.store.save_samples(ctx.samples.samples())
         ctx.decision(
             "sampled",
@@ -62,4 +61,5 @@ class Sample(StateHandler):
         """A joint seed in the insertion posture's IK branch, from the home pose."""
         from states.common import juncture_q
 
-        return juncture_q(ctx, target - 0.12 * direction, direction, np.asarray(ctx.settings.robot.home_q_rad))
+        standoff = ctx.settings.csm.sample_standoff_m
+        return juncture_q(ctx, target - standoff * direction, direction, np.asarray(ctx.settings.robot.home_q_rad))

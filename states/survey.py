@@ -11,7 +11,7 @@ from cellctl.context import CellContext, StateHandler
 from cellctl.csm.kinematics import forward, inverse, invert, transform
 from cellctl.fsm import State
 from cellctl.poses import StackEstimate, camera_pose_vector, face_axes, look_at, stack_from_top_vertices
-from states.common import current_q, move_joints, nominal_dh
+from states.common import current_q, move_joints, nominal_dh, off_loop
 
 
 def nominal_stack(ctx: CellContext) -> StackEstimate:
@@ -44,7 +44,7 @@ class Survey(StateHandler):
         w, d, h = ctx.recipe.group_size_m
         center = np.asarray(guess.corner_m) + along * w / 2 + into * d / 2
         center[2] = s.pallet.top_z_m + (s.pallet.base_groups + s.pallet.max_groups / 2) * h
-        T_base_tof = look_at(s.tof.survey_eye_m, center)
+        T_base_tof = look_at(s.pallet.survey_eye_m, center)
         T_flange_tof = transform(s.tof.flange_position_m, s.tof.flange_rpy_rad)
         q = inverse(nominal_dh(ctx), T_base_tof @ invert(T_flange_tof), np.asarray(s.robot.home_q_rad))
         await move_joints(ctx, q)
@@ -53,8 +53,8 @@ class Survey(StateHandler):
             ctx.recorder.tof(frame.depth_mm, frame.ir, frame.t_acq_ns)
         T_cam = forward(nominal_dh(ctx), current_q(ctx)) @ T_flange_tof
         t0 = time.monotonic()
-        vertices = detect_workspace(
-            frame.ir, frame.depth_mm, intrinsics=frame.intrinsics, tcp_pose=camera_pose_vector(T_cam)
+        vertices = await off_loop(
+            detect_workspace, frame.ir, frame.depth_mm, intrinsics=frame.intrinsics, tcp_pose=camera_pose_vector(T_cam)
         )
         ctx.vision_s += time.monotonic() - t0
 
