@@ -191,7 +191,22 @@ def run_group(
         e_s = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
         corner_region = rough + 0.05 * e_s - np.array([0.0, 0.0, 0.04])
         ends = tuple(rough_gap + k * 0.11 * e_s for k in (-1, 1))
-        csm, q_seed, seq = csm_for_group(world, rng, rough_gap, approach, seq, (corner_region, *ends))
+        try:
+            csm, q_seed, seq = csm_for_group(world, rng, rough_gap, approach, seq, (corner_region, *ends))
+        except CellFault as e:  # the CSM model itself failed (e.g. residual above its limit): no vision
+            return {
+                "group": top,
+                "found": False,
+                "fault": f"{type(e).__name__}: {e.message[:160]}",
+                "shots": 0,
+                "spot_err_px": [],
+                "spot_recall": float("nan"),
+                "spot_false": 0,
+                "compute_ms": float("nan"),
+                "detect_ms": float("nan"),
+                "match_ms": float("nan"),
+                "fit_ms": float("nan"),
+            }, seq + 1000
     world.set_digital_outputs(0)
     off = {}
     for c in cams:
@@ -354,7 +369,7 @@ def summarise(rows: list[dict]) -> dict:
         "groups": len(rows),
         "found_verified_fraction": len(found) / max(1, len(rows)),
         "spot_err_px": {"median": pct(se, 50), "p95": pct(se, 95), "n": len(se)},
-        "spot_recall": float(np.mean([r["spot_recall"] for r in rows])),
+        "spot_recall": float(np.nanmean([r["spot_recall"] for r in rows])),
         "spot_false_per_group": float(np.mean([r["spot_false"] for r in rows])),
         "corner_err_mm": {"median": pct(ce, 50), "p95": pct(ce, 95)},
         "target_err_mm": {"median": pct(te, 50), "p95": pct(te, 95), "max": max(te) if te else None},
@@ -362,11 +377,16 @@ def summarise(rows: list[dict]) -> dict:
         "min_true_clearance_mm": min((r["true_clearance_mm"] for r in found), default=None),
         "unsafe_found": sum(1 for r in found if r["true_clearance_mm"] < 0),
         "compute_ms": {
-            "median": pct([r["compute_ms"] for r in rows], 50),
-            "detect_median": pct([r["detect_ms"] for r in rows], 50),
-            "match_median": pct([r["match_ms"] for r in rows], 50),
-            "fit_median": pct([r["fit_ms"] for r in rows], 50),
+            k: pct([r[f"{k}_ms"] for r in rows if math.isfinite(r[f"{k}_ms"])], 50)
+            for k in ("compute", "detect", "match", "fit")
         },
+        "compute_ms_per_shot_median": pct(
+            [r["compute_ms"] / r["shots"] for r in rows if r["shots"] and math.isfinite(r["compute_ms"])], 50
+        ),
+        "rescans_mean": float(np.mean([r.get("rescans", 0) for r in rows])),
+        "claimed_over_true_clearance_max_mm": max(
+            (r["claimed_clearance_mm"] - r["true_clearance_mm"] for r in found), default=None
+        ),
         "shots_per_group": float(np.mean([r["shots"] for r in rows])),
         "faults": sorted({r["fault"].split(":")[0] for r in rows if "fault" in r}),
     }

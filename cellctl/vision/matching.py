@@ -290,21 +290,28 @@ def _match_once(
         cnt_a = np.bincount(ia[comp], minlength=len(xa))
         cnt_b = np.bincount(ib[comp], minlength=len(xb))
         others = [c for c in cams if c not in (a, b)]
-        for k in np.nonzero(inside & close)[0]:
+        ks = np.nonzero(inside & close)[0]
+        if ks.size == 0:
+            continue
+        # Third-camera confirmation for all candidates at once: nearest spot to each projection.
+        third: dict[str, tuple[NDArray[np.int64], FloatArray]] = {}
+        for c in others:
+            if len(pts[c]) == 0:
+                continue
+            pc = _proj(P[c], X[ks])
+            dc = np.linalg.norm(pc[:, None, :] - pts[c][None, :, :], axis=2)
+            m = np.argmin(dc, axis=1)
+            third[c] = (m, dc[np.arange(ks.size), m])
+        for n, k in enumerate(ks):
             i, j = int(ia[k]), int(ib[k])
             members = {a: i, b: j}
             if beams is not None:
                 members["__beam__"] = int(beam_of[k])
             cost = float(dist[i, j])
-            for c in others:
-                if len(pts[c]) == 0:
-                    continue
-                pc = _proj(P[c], X[k : k + 1])[0]
-                dc = np.linalg.norm(pts[c] - pc, axis=1)
-                m = int(np.argmin(dc))
-                if dc[m] < gate_px:
-                    members[c] = m
-                    cost = max(cost, float(dc[m]))
+            for c, (m, dm) in third.items():
+                if dm[n] < gate_px:
+                    members[c] = int(m[n])
+                    cost = max(cost, float(dm[n]))
             nv = sum(1 for key in members if key != "__beam__")
             if nv == 2 and not (allow_pairs and cnt_a[i] == 1 and cnt_b[j] == 1):
                 continue
@@ -332,12 +339,13 @@ def _match_once(
 
     # 3D location by the CSM models, then the reprojection gate with the same models.
     if max(views.rms_px[c] for c in cams) <= linear_tol_px:
-        seen2 = [c for c in cams]
         X0 = np.zeros((M, 3))
-        # Linear start from the first two cameras that saw each match, then Gauss-Newton with all its views.
-        for r in range(M):
-            cs = [c for c in seen2 if np.isfinite(pix[c][r, 0])]
-            X0[r] = _triangulate([P[c] for c in cs], [pix[c][r : r + 1] for c in cs])[0]
+        # Linear start per set of cameras that saw the matches (batched), then Gauss-Newton with all views.
+        seen_mask = np.stack([np.isfinite(pix[c][:, 0]) for c in cams], axis=1)
+        for pattern in {tuple(row) for row in seen_mask.tolist()}:
+            rows = np.nonzero(np.all(seen_mask == np.array(pattern), axis=1))[0]
+            cs = [c for c, on in zip(cams, pattern, strict=True) if on]
+            X0[rows] = _triangulate([P[c] for c in cs], [pix[c][rows] for c in cs])
         xyz = _refine_points(P, pix, X0)
         h = {c: _proj(P[c], xyz) for c in cams}
         res = np.zeros(M)
