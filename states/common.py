@@ -106,21 +106,11 @@ async def set_output(ctx: CellContext, do_index: int, value: bool) -> None:
     await asyncio.sleep(ctx.settings.laser.settle_s)
 
 
-async def capture_with_output(ctx: CellContext, do_index: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(on, off) frames of every camera around switching one robot digital output (a laser or a cue LED)."""
-    off = await capture_all(ctx)
-    await set_output(ctx, do_index, True)
-    try:
-        on = await capture_all(ctx)
-    finally:
-        await set_output(ctx, do_index, False)
-    return on, off
-
-
 async def sample_cues(ctx: CellContext) -> int:
     """Cue samples at the current pose into `ctx.samples`: nominal cue positions against their pixels.
 
-    Each cue LED is lit alone against one shared dark frame, so a blob's identity is certain.
+    The cue LEDs are lit in binary-coded patterns (`cellctl.vision.cues`): one dark frame and three coded
+    frames identify six cues, instead of one frame per cue.
 
     Returns:
         Samples added (one per cue per camera that saw it).
@@ -128,25 +118,39 @@ async def sample_cues(ctx: CellContext) -> int:
     Raises:
         CuesNotVisible: fewer than two cameras saw any cue.
     """
-    from cellctl.vision.laser import detect_spot
+    from cellctl.vision.cues import decode_cues, frames_needed, lit_in_frame
+    from cellctl.vision.laser import detect_spots
 
     io = ctx.settings.robot.io
     q = current_q(ctx)
     n_cues = len(ctx.settings.tool.cue_positions_m)
-    pixels = {c: np.full((n_cues, 2), np.nan) for c in ctx.devices.cameras}
+    leds = io.cue_led_do[:n_cues]
     off = await capture_all(ctx)
-    for k, do in enumerate(io.cue_led_do[:n_cues]):
-        await set_output(ctx, do, True)
-        try:
-            on = await capture_all(ctx)
-        finally:
-            await set_output(ctx, do, False)
-        t0 = time.monotonic()
-        found = await off_loop(lambda on=on: {c: detect_spot(on[c].image, off[c].image) for c in on})
-        for cam, xy in found.items():
-            if xy is not None:
-                pixels[cam][k] = xy
-        ctx.vision_s += time.monotonic() - t0
+    coded: list[dict[str, Any]] = []
+    lit: set[int] = set()
+    try:
+        for b in range(frames_needed(n_cues)):
+            want = {leds[k] for k in lit_in_frame(n_cues, b)}
+            for do in sorted(lit - want):
+                await ctx.devices.robot.set_digital_out(do, False)
+            for do in sorted(want - lit):
+                await ctx.devices.robot.set_digital_out(do, True)
+            lit = want
+            await asyncio.sleep(ctx.settings.laser.settle_s)
+            coded.append(await capture_all(ctx))
+    finally:
+        for do in sorted(lit):
+            await ctx.devices.robot.set_digital_out(do, False)
+    t0 = time.monotonic()
+
+    def decode() -> dict[str, FloatArray]:
+        return {
+            c: decode_cues([detect_spots(fr[c].image, off[c].image) for fr in coded], n_cues)
+            for c in ctx.devices.cameras
+        }
+
+    pixels = await off_loop(decode)
+    ctx.vision_s += time.monotonic() - t0
     seen = [c for c, px in pixels.items() if np.isfinite(px).all(axis=1).any()]
     if len(seen) < 2:
         raise CuesNotVisible(f"cues seen by {len(seen)} camera(s) at q={np.round(q, 3).tolist()}", cameras=seen)

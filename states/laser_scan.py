@@ -3,6 +3,7 @@ spots in every camera, match them across cameras with the CSM models, and locate
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from dataclasses import dataclass, field
@@ -13,7 +14,7 @@ import numpy as np
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import LaserFailed
 from cellctl.fsm import State
-from states.common import capture_with_output, current_q, move_joints, off_loop
+from states.common import capture_all, current_q, move_joints, off_loop, set_output
 
 
 @dataclass
@@ -91,17 +92,26 @@ class LaserScan(StateHandler):
             await move_joints(ctx, s.robot.home_q_rad)
         scan = ScanResult()
         ptu = ctx.devices.ptu
-        for shot in plan.shots:
-            t0 = time.monotonic()
-            await ptu.move_to(shot.pan_rad, shot.tilt_rad, timeout_s=s.ptu.move_timeout_s)
-            ctx.motion_s += time.monotonic() - t0
-            on, off = await capture_with_output(ctx, s.robot.io.grid_laser_do)
-            t1 = time.monotonic()
-            spots = await off_loop(lambda on=on, off=off: {c: detect_spots(on[c].image, off[c].image) for c in on})
-            ctx.vision_s += time.monotonic() - t1
-            scan.shots.append(spots)
-            scan.ptu_rad.append((shot.pan_rad, shot.tilt_rad))
-            scan.aims_m.append(tuple(shot.aim_m))
+        grid_do = s.robot.io.grid_laser_do
+        # One dark frame for the whole scan: the scene does not change while only the pan/tilt head moves,
+        # and the detector registers gain and shift between the two frames (ambient flicker, camera jitter).
+        off = await capture_all(ctx)
+        await set_output(ctx, grid_do, True)
+        try:
+            for shot in plan.shots:
+                t0 = time.monotonic()
+                await ptu.move_to(shot.pan_rad, shot.tilt_rad, timeout_s=s.ptu.move_timeout_s)
+                ctx.motion_s += time.monotonic() - t0
+                await asyncio.sleep(s.laser.settle_s)
+                on = await capture_all(ctx)
+                t1 = time.monotonic()
+                spots = await off_loop(lambda on=on: {c: detect_spots(on[c].image, off[c].image) for c in on})
+                ctx.vision_s += time.monotonic() - t1
+                scan.shots.append(spots)
+                scan.ptu_rad.append((shot.pan_rad, shot.tilt_rad))
+                scan.aims_m.append(tuple(shot.aim_m))
+        finally:
+            await set_output(ctx, grid_do, False)
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}
         if sum(seen.values()) == 0:
             raise LaserFailed("the grid laser was on but no camera saw a spot", shots=len(plan))
