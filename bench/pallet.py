@@ -22,7 +22,7 @@ import tomli_w
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cellctl.sim import run_pallet  # noqa: E402
+from cellctl.sim import run_pallet
 
 RANGES = {
     ("stack", "crunch"): (0.0, 0.5),
@@ -75,12 +75,19 @@ def main() -> int:
         path.write_text(tomli_w.dumps(sc))
         try:
             rep = run_pallet(path, args.out / f"run-{i}", speed=args.speed)
-        except Exception as exc:  # noqa: BLE001 - a failed run is a result, not the end of the benchmark
+        except Exception as exc:
             runs.append({"scenario": i, "error": repr(exc)})
             continue
         layers.extend(rep["layers"])
-        runs.append({"scenario": i, "picked": rep["summary"]["picked"], "groups": rep["summary"]["groups"],
-                     "contacts": rep["summary"]["contacts"], "faults": rep["summary"]["faults"]})
+        runs.append(
+            {
+                "scenario": i,
+                "picked": rep["summary"]["picked"],
+                "groups": rep["summary"]["groups"],
+                "contacts": rep["summary"]["contacts"],
+                "faults": rep["summary"]["faults"],
+            }
+        )
         print(json.dumps(runs[-1]), file=sys.stderr)
     picked = [lay for lay in layers if lay["outcome"] == "picked"]
     out = {
@@ -90,10 +97,14 @@ def main() -> int:
         "layers": len(layers),
         "success_rate": round(len(picked) / len(layers), 4) if layers else 0.0,
         "contacts": sum(1 for lay in layers if lay["contact"]),
-        "gap_error_mm": {"median": pct([lay["gap_error_mm"] for lay in picked], 50),
-                         "p95": pct([lay["gap_error_mm"] for lay in picked], 95)},
-        "insert_error_mm": {"median": pct([lay["insert_error_mm"] for lay in picked], 50),
-                            "p95": pct([lay["insert_error_mm"] for lay in picked], 95)},
+        "gap_error_mm": {
+            "median": pct([lay["gap_error_mm"] for lay in picked], 50),
+            "p95": pct([lay["gap_error_mm"] for lay in picked], 95),
+        },
+        "insert_error_mm": {
+            "median": pct([lay["insert_error_mm"] for lay in picked], 50),
+            "p95": pct([lay["insert_error_mm"] for lay in picked], 95),
+        },
         "cycle_s_cell": {"mean": round(float(np.mean([lay["cycle_s"] for lay in picked])), 3) if picked else None},
         "non_motion_s_cell": {
             "mean": round(float(np.mean([lay["cycle_s"] - lay["motion_s"] for lay in picked])), 3) if picked else None

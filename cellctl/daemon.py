@@ -166,7 +166,14 @@ class Daemon:
         try:
             self.ctx.memory = self.ctx.store.load()
             await self.devices.plc.start()
-            self._unsubscribe = self.devices.plc.subscribe(self._on_plc_sample)
+            unsub_sample = self.devices.plc.subscribe(self._on_plc_sample)
+            unsub_link = self.devices.plc.subscribe_link(self._on_plc_link)
+
+            def unsubscribe() -> None:
+                unsub_sample()
+                unsub_link()
+
+            self._unsubscribe = unsubscribe
             name, recipe = self.settings.cell.default_recipe, self.settings.recipes[self.settings.cell.default_recipe]
             self.ctx.recipe_name, self.ctx.recipe = name, recipe
             await self._connect_devices()
@@ -222,7 +229,12 @@ class Daemon:
             if self.model.guards.may_start():
                 self.ctx.cycle_stop_requested = False
                 self.ctx.pallet_empty = False
-                await self._fire("start")
+                try:
+                    self._select_recipe(inputs.recipe)
+                except CellFault as fault:
+                    await self._on_fault(fault)
+                else:
+                    await self._fire("start")
         elif state is State.FAULT:
             if self.devices.plc.consume_reset_edge():
                 if self.model.guards.may_reset():
@@ -257,6 +269,11 @@ class Daemon:
             self._schedule_halt(PlcHalt("PLC HALT"))
         elif not sample.safety_ok:
             self._schedule_halt(SafetyLost("SAFETY_OK lost"))
+
+    def _on_plc_link(self, fault: CellFault | None) -> None:
+        """Runs in the PLC poll task: a lost link stops the robot at once (the PLC's safety view is gone)."""
+        if fault is not None and self.state in MOTION_STATES:
+            self._schedule_halt(fault)
 
     def _schedule_halt(self, fault: CellFault) -> None:
         if self._halting is not None and not self._halting.done():
@@ -387,6 +404,18 @@ class Daemon:
             self.recorder.fault(entry)
 
     # --- PLC outputs and memory -------------------------------------------------------------------------------
+
+    def _select_recipe(self, code: int) -> None:
+        """The bag type the PLC selected (register 3; 0 = the default recipe), fixed for the run."""
+        try:
+            name, recipe = self.settings.recipe_by_code(code)
+        except KeyError as exc:
+            from cellctl.faults import PlcRegisterInvalid
+
+            raise PlcRegisterInvalid(f"recipe register: {exc.args[0]}", recipe=code) from None
+        if name != self.ctx.recipe_name:
+            self.log.info("recipe selected", recipe=name, code=code)
+            self.ctx.recipe_name, self.ctx.recipe = name, recipe
 
     def _new_pallet(self) -> None:
         self.ctx.memory = self.ctx.memory.new_pallet()

@@ -107,7 +107,7 @@ class StateStore:
             arrays[f"{cam}.xyz"] = np.asarray(xyz, dtype=float)
             arrays[f"{cam}.xy"] = np.asarray(xy, dtype=float)
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
         _atomic_write(self.dir / SAMPLES_FILE, buf.getvalue())
 
     def load_samples(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:

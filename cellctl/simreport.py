@@ -93,7 +93,7 @@ def build_report(
     for f in faults:
         faults_by_group[f["group"]].append(f)
     wanted = n if requested_layers is None else min(requested_layers, n)
-    layers = []
+    layers: list[dict[str, Any]] = []
     for k in range(wanted):
         idx = n - k
         jt, gt, dec = judge.get(idx, {}), gtruth.get(idx, {}), by_group.get(k, {})
@@ -154,8 +154,9 @@ def build_report(
         },
         "faults": dict(Counter(str(f["code"]) for f in faults)),
         # Nothing lost, nothing counted twice: the cell's count of delivered groups against the twin's.
-        "cell_delivered": max((d.outcome.get("groups_delivered", 0) for d in decisions if d.name == "placed"),
-                              default=0),
+        "cell_delivered": max(
+            (d.outcome.get("groups_delivered", 0) for d in decisions if d.name == "placed"), default=0
+        ),
         "twin_picked": int(truth.get("picked", 0)),
     }
     return {

@@ -12,13 +12,12 @@ from cellctl.settings import Settings
 
 def build_devices(settings: Settings) -> Devices:
     """The real transports for every device in the config (the twin serves the same protocols)."""
-    from drivers.robot.rtde import RtdeRobotArm
-
     from drivers.camera.frame_client import FrameServerCamera
     from drivers.laser.robot_do import RobotDoLaser
     from drivers.plc.modbus import ModbusCellPlc
     from drivers.plc.registers import RegisterMap
     from drivers.ptu.serial import FlirPanTilt
+    from drivers.robot.rtde import RtdeRobotArm
     from drivers.tof.frame_client import FrameServerTof
 
     r = settings.robot

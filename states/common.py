@@ -36,7 +36,7 @@ def current_q(ctx: CellContext) -> FloatArray:
     return np.asarray(ctx.devices.robot.state().q, dtype=float)
 
 
-async def move_joints(ctx: CellContext, q: Sequence[float], *, speed_rps: float | None = None) -> None:
+async def move_joints(ctx: CellContext, q: Sequence[float] | FloatArray, *, speed_rps: float | None = None) -> None:
     """A joint move at the configured speed; its duration counts as motion time."""
     r = ctx.settings.robot
     t0 = time.monotonic()

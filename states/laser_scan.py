@@ -109,7 +109,7 @@ class LaserScan(StateHandler):
                 ctx.vision_s += time.monotonic() - t1
                 scan.shots.append(spots)
                 scan.ptu_rad.append((shot.pan_rad, shot.tilt_rad))
-                scan.aims_m.append(tuple(shot.aim_m))
+                scan.aims_m.append(shot.aim_m)
         finally:
             await set_output(ctx, grid_do, False)
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}

@@ -44,8 +44,8 @@ class Survey(StateHandler):
         w, d, h = ctx.recipe.group_size_m
         center = np.asarray(guess.corner_m) + along * w / 2 + into * d / 2
         center[2] = s.pallet.top_z_m + (s.pallet.base_groups + s.pallet.max_groups / 2) * h
-        T_base_tof = look_at(s.pallet.survey_eye_m, center)
-        T_flange_tof = transform(s.tof.flange_position_m, s.tof.flange_rpy_rad)
+        T_base_tof = look_at(np.asarray(s.pallet.survey_eye_m), center)
+        T_flange_tof = transform(np.asarray(s.tof.flange_position_m), np.asarray(s.tof.flange_rpy_rad))
         q = inverse(nominal_dh(ctx), T_base_tof @ invert(T_flange_tof), np.asarray(s.robot.home_q_rad))
         await move_joints(ctx, q)
         frame = await ctx.devices.tof.capture(s.tof.timeout_s)

@@ -48,8 +48,7 @@ def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path) -> None:
             control.panel("cycle_stop")
             pressed["at"] = status["groups_delivered"]
 
-    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, on_status=operator, layers=8,
-                        timeout_s=400)
+    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, on_status=operator, layers=8, timeout_s=400)
     assert pressed, "the test never saw the second insertion"
     assert picked_layers(report) == 2  # the group in hand was finished, no further one started
     assert report["summary"]["contacts"] == 0
@@ -68,8 +67,7 @@ def test_halt_mid_insert_stops_the_robot_then_resumes(tmp_path: Path) -> None:
             control.panel("release_halt")
             seen["released"] = True
 
-    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED,
-                        on_status=operator, layers=2, timeout_s=300)
+    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, on_status=operator, layers=2, timeout_s=300)
     assert seen.get("fault_code") == 4, seen  # PlcHalt
     assert picked_layers(report) == 2
     assert report["summary"]["contacts"] == 0

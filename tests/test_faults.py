@@ -26,8 +26,13 @@ def test_unknown_exceptions_become_internal_errors() -> None:
     assert isinstance(f, InternalError) and f.severity is Severity.HALT and f.code == 99
     p = ProtectiveStop("contact", joint=3)
     assert as_fault(p) is p
-    assert p.to_dict() == {"code": 11, "name": "ProtectiveStop", "severity": "stop", "message": "contact",
-                           "context": {"joint": 3}}
+    assert p.to_dict() == {
+        "code": 11,
+        "name": "ProtectiveStop",
+        "severity": "stop",
+        "message": "contact",
+        "context": {"joint": 3},
+    }
 
 
 def test_fault_by_code() -> None:

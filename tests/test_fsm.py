@@ -29,8 +29,18 @@ def expected_dest(state: State, trigger: str, guards: Guards) -> str | None:
     for t in TRANSITIONS:
         if t.trigger != trigger or t.source not in ("*", state.label):
             continue
-        if all(getattr(guards, {"start_permitted": "start", "reset_permitted": "reset",
-                                "home_required": "home", "resample_required": "resample"}[c]) for c in t.conditions):
+        if all(
+            getattr(
+                guards,
+                {
+                    "start_permitted": "start",
+                    "reset_permitted": "reset",
+                    "home_required": "home",
+                    "resample_required": "resample",
+                }[c],
+            )
+            for c in t.conditions
+        ):
             return t.dest
         if t.conditions:
             continue
@@ -81,8 +91,23 @@ async def test_placed_goes_home_resamples_or_scans(home: bool, resample: bool, d
 async def test_a_whole_cycle_through_the_table() -> None:
     model = CellModel(Guards())
     build_machine(model)
-    path = ["ready", "start", "homed", "surveyed", "sampled", "calibrated", "scanned", "rescan", "scanned",
-            "corner_found", "gap_found", "inserted", "pressed", "lifted", "placed"]
+    path = [
+        "ready",
+        "start",
+        "homed",
+        "surveyed",
+        "sampled",
+        "calibrated",
+        "scanned",
+        "rescan",
+        "scanned",
+        "corner_found",
+        "gap_found",
+        "inserted",
+        "pressed",
+        "lifted",
+        "placed",
+    ]
     for trig in path:
         assert await model.fire(trig), trig
     assert model.current is State.LASER_SCAN

@@ -29,23 +29,23 @@ def test_settings_are_frozen() -> None:
 
 
 BROKEN = [
-    ('[robot]\nspeeed = 1.0\n', "robot.speeed: unknown key"),
+    ("[robot]\nspeeed = 1.0\n", "robot.speeed: unknown key"),
     ('[robot]\nmodel = "ur3"\n', "robot.model: Input should be"),
-    ('[plc]\nport = 70000\n', "plc.port: Input should be less than or equal to 65535"),
-    ('[plc]\npoll_period_s = -0.01\n', "plc.poll_period_s: Input should be greater than 0"),
-    ('[plc.registers]\nstate = 0\n', "plc.registers: Value error, register 0 used by both commands and state"),
+    ("[plc]\nport = 70000\n", "plc.port: Input should be less than or equal to 65535"),
+    ("[plc]\npoll_period_s = -0.01\n", "plc.poll_period_s: Input should be greater than 0"),
+    ("[plc.registers]\nstate = 0\n", "plc.registers: Value error, register 0 used by both commands and state"),
     ('[[cameras]]\nid = "cam0"\n', "cameras: camera-space manipulation needs at least 2 cameras, got 1"),
     ('[[cameras]]\nid = "cam0"\n[[cameras]]\nid = "cam0"\n', "cameras: camera ids must be unique"),
-    ('[robot.io]\ngrid_laser_do = 0\n', "robot.io: Value error, digital outputs must be distinct"),
-    ('[tool]\ncue_positions_m = [[0, 0, 0]]\n', "tool.cue_positions_m: at least 3 cues are needed"),
-    ('[robot]\nhome_q_rad = [0, 0, 0, 0, 0]\n', "robot.home_q_rad"),
-    ('[robot]\nhome_q_rad = [0, 0, 0, 0, 0, 9]\n', "robot.home_q_rad: joint angles must be within"),
-    ('[ptu]\ntilt_limits_rad = [0.5, -1.0]\n', "ptu: Value error, tilt_limits_rad: lower limit"),
+    ("[robot.io]\ngrid_laser_do = 0\n", "robot.io: Value error, digital outputs must be distinct"),
+    ("[tool]\ncue_positions_m = [[0, 0, 0]]\n", "tool.cue_positions_m: at least 3 cues are needed"),
+    ("[robot]\nhome_q_rad = [0, 0, 0, 0, 0]\n", "robot.home_q_rad"),
+    ("[robot]\nhome_q_rad = [0, 0, 0, 0, 0, 9]\n", "robot.home_q_rad: joint angles must be within"),
+    ("[ptu]\ntilt_limits_rad = [0.5, -1.0]\n", "ptu: Value error, tilt_limits_rad: lower limit"),
     ('[cell]\ndefault_recipe = "nope"\n', "cell.default_recipe 'nope' is not among the recipes"),
     ('[recipes.a]\ncode = 1\n[recipes.b]\ncode = 1\n[cell]\ndefault_recipe = "a"\n', "recipe codes must be unique"),
-    ('[plc]\nheartbeat_timeout_s = 0.005\n', "heartbeat_timeout_s must be longer than poll_period_s"),
-    ('robot = 3\n', "robot: Input should be a valid dictionary"),
-    ('[robot\n', "(syntax): not valid TOML"),
+    ("[plc]\nheartbeat_timeout_s = 0.005\n", "heartbeat_timeout_s must be longer than poll_period_s"),
+    ("robot = 3\n", "robot: Input should be a valid dictionary"),
+    ("[robot\n", "(syntax): not valid TOML"),
 ]
 
 
@@ -83,7 +83,7 @@ def test_recipe_dir_conflicts_with_inline(tmp_path: Path) -> None:
     (tmp_path / "recipes" / "a.toml").write_text("code = 5\n")
     f = tmp_path / "c.toml"
     f.write_text('[cell]\nrecipes_dir = "recipes"\ndefault_recipe = "a"\n[recipes.a]\ncode = 4\n')
-    with pytest.raises(ConfigInvalid, match="recipes.a: defined both inline"):
+    with pytest.raises(ConfigInvalid, match=r"recipes\.a: defined both inline"):
         load_settings(f)
 
 

@@ -44,21 +44,32 @@ def test_verify_against_staged_root(tmp_path: Path) -> None:
     # The unit's implicit dependencies must exist in the staged tree, as they do on a Debian cell PC.
     lib = tmp_path / "usr/lib/systemd/system"
     lib.mkdir(parents=True)
-    for target in ("sysinit.target", "basic.target", "shutdown.target", "network.target",
-                   "network-online.target", "multi-user.target"):
+    for target in (
+        "sysinit.target",
+        "basic.target",
+        "shutdown.target",
+        "network.target",
+        "network-online.target",
+        "multi-user.target",
+    ):
         src = Path("/usr/lib/systemd/system") / target
         if not src.exists():
             pytest.skip(f"{src} missing on this machine")
         shutil.copy(src, lib / target)
-    res = subprocess.run([ANALYZE, "verify", f"--root={tmp_path}", "/etc/systemd/system/cellctl.service"],
-                         capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [ANALYZE, "verify", f"--root={tmp_path}", "/etc/systemd/system/cellctl.service"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
 
 
 @needs_analyze
 def test_security_exposure_at_most_2() -> None:
-    res = subprocess.run([ANALYZE, "security", "--offline=yes", "--threshold=20", str(UNIT)],
-                         capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [ANALYZE, "security", "--offline=yes", "--threshold=20", str(UNIT)], capture_output=True, text=True, timeout=60
+    )
     m = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", res.stdout)
     assert m, res.stdout + res.stderr
     assert float(m.group(1)) <= 2.0

@@ -424,10 +424,29 @@ class Twin:
                     "cell_time_s": self.cell_time_s(),
                 }
             }
+        if action == "ur_events":
+            return {"ur_events": self._ur_events()}
         if action not in buttons:
-            raise ValueError(f"unknown action {action!r}; expected status or one of {sorted(buttons)}")
+            raise ValueError(f"unknown action {action!r}; expected status, ur_events or one of {sorted(buttons)}")
+        # The press time (wall epoch ns and monotonic ns, the emulator's clocks) for latency measurements: taken
+        # just before the PLC's register image changes, so a measured latency errs long, never short.
+        t_wall_ns, t_mono_ns = time.time_ns(), time.monotonic_ns()
         buttons[str(action)]()
-        return {"action": action}
+        return {"action": action, "pressed_wall_ns": t_wall_ns, "pressed_mono_ns": t_mono_ns}
+
+    def _ur_events(self) -> dict[str, Any]:
+        """The UR emulator's recent stop commands (arrival times) and whether the arm moves (sim only)."""
+        ur = self.ur
+        qd = np.asarray(ur.qd, dtype=float)
+        return {
+            "stops": [{"wall_ns": w, "mono_ns": m, "what": what} for w, m, what in list(ur.stop_commands)],
+            "moving": bool(ur.moving),
+            "qd_max_rps": float(np.max(np.abs(qd))),
+            "program_running": bool(ur.program_running),
+            "protective_stopped": bool(ur.protective_stopped),
+            "now_wall_ns": time.time_ns(),
+            "now_mono_ns": time.monotonic_ns(),
+        }
 
     def _state_label(self) -> str | None:
         plc = self.plc

@@ -114,6 +114,8 @@ _IN_DOUBLE = [f"input_double_register_{i}" for i in range(48)]
 
 # Commands the control script handles in its realtime branch: never signalled with out_int0 = 2.
 _RT_COMMANDS = frozenset({6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71})
+# stopL, stopJ, speedStop, servoStop, jogStop: their arrival is timestamped (`stop_commands`)
+_STOP_COMMANDS = {33: "stopL", 34: "stopJ", 15: "speedStop", 16: "servoStop", 42: "jogStop"}
 
 _PROGRAM_START = re.compile(r"^def (\w+)\(\):[ \t]*\r?$", re.M)
 _PROGRAM_END = re.compile(r"^end[ \t]*\r?$", re.M)
@@ -287,6 +289,9 @@ class UrControllerEmulator:
         """(controller time, what) of program and safety changes, newest last (bounded)."""
         self.commands_seen: list[int] = []
         """Every non-zero command id the control script processed, in order (for tests)."""
+        self.stop_commands: list[tuple[int, int, str]] = []
+        """(wall epoch ns, monotonic ns, what) of each stop command on arrival, newest last (bounded): an RTDE
+        stop id written to the command register (before the next cycle runs it), or the dashboard `stop`."""
         self._T_prev: tuple[FloatArray, float] = (np.eye(4), -1.0)
         self._snapshot: dict[str, Any] = {}
         self._snapshot = self._build_outputs()
@@ -739,6 +744,8 @@ class UrControllerEmulator:
             for name, v in values.items():
                 if name.startswith("input_int_register_"):
                     i = int(name.rsplit("_", 1)[1])
+                    if i == self._reg_off and int(v) in _STOP_COMMANDS and self._in_int[i] != int(v):
+                        self._stop_arrived(_STOP_COMMANDS[int(v)])
                     self._in_int[i] = int(v)
                     if i == self._reg_off:
                         self._wd_last_kick = time.monotonic()
@@ -823,6 +830,10 @@ class UrControllerEmulator:
         elif not decel:
             self._motion = None
             self._qd = np.zeros(6)
+
+    def _stop_arrived(self, what: str) -> None:
+        self.stop_commands.append((time.time_ns(), time.monotonic_ns(), what))
+        del self.stop_commands[:-200]
 
     def _event(self, what: str) -> None:
         self.events.append((self._t_s, what))
@@ -1117,6 +1128,7 @@ class UrControllerEmulator:
             if low == "running":
                 return "Program running: " + ("true" if self._runtime_state == RUNTIME_PLAYING else "false")
             if low == "stop":
+                self._stop_arrived("dashboard stop")
                 self._end_program(decel=True)
                 return "Stopped"
             if low == "pause":
