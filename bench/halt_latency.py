@@ -1,0 +1,314 @@
+"""Halt latency: PLC HALT set to robot stop command received by the controller, over many trials (issue 9).
+
+The twin (its own process: the UR emulator, the PLC simulator, ...) and the production daemon (`cellctl run`, its
+own process: ur_rtde cannot share a process with the emulator) run on a free loopback address. Each trial waits
+until the cell runs and the arm moves, presses HALT on the simulated PLC panel (the twin timestamps the press just
+before the PLC's register image changes), and reads back from the twin when the emulator received the first stop
+command after it (stopJ/stopL/... written to the RTDE command register, or the dashboard `stop`). Both stamps are
+taken in the twin process on the same monotonic clock. Then HALT is released, RESET pressed, and the next trial
+waits for motion again. Prints one JSON object: median, p95, p99, max (ms), trials without a stop, fault codes.
+
+    .venv/bin/python bench/halt_latency.py --trials 100 --speed 1 --out runs/bench-halt
+
+Target (issue 9): p99 at most 25 ms. The figure includes the PLC poll period (the daemon reads the PLC every
+`plc.poll_period_s`, 10 ms in config/sim.toml), the daemon's reaction and the ur_rtde stop call to the wire.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cellctl.daemon import MOTION_STATES
+from cellctl.fsm import State
+from cellctl.sim import REPO_CONFIG, SimError, TwinControl, _read_endpoints, _stop, derive_config
+from cellctl.twin.ur_emulator_process import free_loopback_host
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_SCENARIO = REPO / "config" / "scenarios" / "default.toml"
+TARGET_P99_MS = 25.0
+MOVING_QD_RPS = 0.02  # the arm counts as moving above this joint speed
+
+# `cellctl twin` with every port free and no shared PTU symlink, so that it runs beside other engineers' twins.
+_TWIN_MAIN = (
+    "import sys; from cellctl.twin.process import twin_command; "
+    "sys.exit(twin_command(sys.argv[1], float(sys.argv[2]), host=sys.argv[3], plc_port=0, frames_port=0, "
+    "ptu_link=None))"
+)
+
+
+class HaltRig:
+    """Twin and daemon as two processes on one loopback address, and the operator's control channel.
+
+    Args:
+        out: directory for logs, the derived config, state and recordings.
+        scenario: twin scenario TOML.
+        speed: twin time scale.
+        startup_timeout_s: bound on the twin's start-up (renderer warm-up under load).
+
+    Raises:
+        SimError: the twin or the daemon did not start.
+    """
+
+    def __init__(
+        self, out: Path, scenario: Path = DEFAULT_SCENARIO, speed: float = 1.0, startup_timeout_s: float = 120.0
+    ) -> None:
+        self.out = out
+        self.scenario = scenario
+        self.speed = speed
+        self.startup_timeout_s = startup_timeout_s
+        self.host = ""
+        self.twin: subprocess.Popen[str] | None = None
+        self.daemon: subprocess.Popen[bytes] | None = None
+        self.control: TwinControl | None = None
+        self._logs: list[Any] = []
+
+    def __enter__(self) -> HaltRig:
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+    def _start(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.host = free_loopback_host()
+        twin_log = (self.out / "twin.log").open("w")
+        daemon_log = (self.out / "daemon.log").open("w")
+        self._logs += [twin_log, daemon_log]
+        self.twin = subprocess.Popen(
+            [sys.executable, "-c", _TWIN_MAIN, str(self.scenario), str(self.speed), self.host],
+            stdout=subprocess.PIPE,
+            stderr=twin_log,
+            text=True,
+            env=env,
+            cwd=REPO,
+        )
+        endpoints = _read_endpoints(self.twin, self.startup_timeout_s)
+        (self.out / "endpoints.json").write_text(json.dumps(endpoints, indent=1))
+        cfg = derive_config(REPO_CONFIG, endpoints, self.out)
+        self.daemon = subprocess.Popen(
+            [sys.executable, "-m", "cellctl", "run", "--config", str(cfg)],
+            stdout=daemon_log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=REPO,
+        )
+        self.control = TwinControl(endpoints["frames"]["host"], int(endpoints["frames"]["port"]))
+
+    def close(self) -> None:
+        """Stop the daemon, then the twin (SIGTERM, bounded)."""
+        _stop(self.daemon)
+        if self.control is not None:
+            self.control.close()
+            self.control = None
+        _stop(self.twin)
+        for f in self._logs:
+            f.close()
+        self._logs.clear()
+
+    # --- operator -------------------------------------------------------------------------------------------
+
+    def _ctl(self) -> TwinControl:
+        if self.control is None:
+            raise SimError("the rig is not running")
+        if self.daemon is not None and self.daemon.poll() is not None:
+            raise SimError(f"the daemon exited with code {self.daemon.returncode} (see {self.out}/daemon.log)")
+        return self.control
+
+    def status(self) -> dict[str, Any]:
+        """What the simulated PLC sees of the cell."""
+        return self._ctl().status()
+
+    def ur(self) -> dict[str, Any]:
+        """The UR emulator's stop commands and motion (the twin's `ur_events` control action)."""
+        return dict(self._ctl().request({"op": "control", "action": "ur_events"})["ur_events"])
+
+    def press(self, action: str) -> dict[str, Any]:
+        """Press a panel button; the reply carries the press time (`pressed_mono_ns`, `pressed_wall_ns`)."""
+        return self._ctl().panel(action)
+
+    def wait_state(self, states: set[int], timeout_s: float, poll_s: float = 0.05) -> dict[str, Any]:
+        """Poll until the PLC's state code is one of `states`; the last status.
+
+        Raises:
+            TimeoutError: not within `timeout_s`.
+        """
+        deadline = time.monotonic() + timeout_s
+        st = self.status()
+        while int(st["state_code"]) not in states:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"cell state {st['state_code']} not in {sorted(states)} within {timeout_s} s")
+            time.sleep(poll_s)
+            st = self.status()
+        return st
+
+    def wait_moving(self, timeout_s: float, poll_s: float = 0.02) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Poll until the cell is in a motion state and the arm moves; (status, ur_events).
+
+        Raises:
+            TimeoutError: not within `timeout_s`.
+        """
+        motion = {int(s) for s in MOTION_STATES}
+        deadline = time.monotonic() + timeout_s
+        while True:
+            st = self.status()
+            if int(st["state_code"]) in motion:
+                ur = self.ur()
+                if ur["moving"] and ur["qd_max_rps"] > MOVING_QD_RPS:
+                    return st, ur
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the arm did not move within {timeout_s} s (state {st['state_code']})")
+            time.sleep(poll_s)
+
+    def wait_still(self, timeout_s: float, poll_s: float = 0.02) -> dict[str, Any]:
+        """Poll until the emulator reports no motion and zero joint speed; the last ur_events.
+
+        Raises:
+            TimeoutError: not within `timeout_s`.
+        """
+        deadline = time.monotonic() + timeout_s
+        ur = self.ur()
+        while ur["moving"] or ur["qd_max_rps"] > 1e-4:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the arm still moves after {timeout_s} s: {ur['qd_max_rps']:.4f} rad/s")
+            time.sleep(poll_s)
+            ur = self.ur()
+        return ur
+
+    def first_stop_after(self, t_mono_ns: int, timeout_s: float, poll_s: float = 0.005) -> dict[str, Any] | None:
+        """The first stop command the emulator received at or after `t_mono_ns`, or None within `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            stops = [s for s in self.ur()["stops"] if int(s["mono_ns"]) >= t_mono_ns]
+            if stops:
+                return dict(min(stops, key=lambda s: int(s["mono_ns"])))
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(poll_s)
+
+
+def _reset(rig: HaltRig, errors: list[str], trial: int, attempts: int = 3) -> None:
+    """Press RESET until the cell leaves fault (a reset may be refused while a stop is still settling)."""
+    for _ in range(attempts):
+        rig.press("reset")
+        with contextlib.suppress(TimeoutError):
+            rig.wait_state({int(s) for s in State if s is not State.FAULT}, 5.0)
+            return
+    errors.append(f"trial {trial}: the cell stayed in fault after {attempts} resets")
+
+
+def run_trials(rig: HaltRig, trials: int, seed: int = 0, move_timeout_s: float = 60.0) -> dict[str, Any]:
+    """Start the cell, then `trials` halts during motion; the JSON figure."""
+    rng = random.Random(seed)
+    rig.wait_state({int(State.IDLE)}, rig.startup_timeout_s)
+    rig.press("start")
+    latencies_ms: list[float] = []
+    no_stop = 0
+    fault_codes: Counter[int] = Counter()
+    states: Counter[str] = Counter()
+    kinds: Counter[str] = Counter()
+    errors: list[str] = []
+    for i in range(trials):
+        st, _ = rig.wait_moving(move_timeout_s)
+        # Press at a random phase of the daemon's PLC poll (and of the motion).
+        time.sleep(rng.uniform(0.0, 0.03))
+        pressed = rig.press("halt")
+        states[State(int(st["state_code"])).label] += 1
+        stop = rig.first_stop_after(int(pressed["pressed_mono_ns"]), timeout_s=2.0)
+        if stop is None:
+            no_stop += 1
+        else:
+            latencies_ms.append((int(stop["mono_ns"]) - int(pressed["pressed_mono_ns"])) / 1e6)
+            kinds[str(stop["what"])] += 1
+        try:
+            st = rig.wait_state({int(State.FAULT)}, 10.0)
+            fault_codes[int(st["fault_code"])] += 1
+        except TimeoutError as exc:
+            errors.append(f"trial {i}: {exc}")
+        rig.press("release_halt")
+        time.sleep(0.05)
+        _reset(rig, errors, i)
+    lat = np.asarray(latencies_ms, dtype=float)
+
+    def q(p: float) -> float | None:
+        return round(float(np.percentile(lat, p)), 3) if lat.size else None
+
+    return {
+        "trials": trials,
+        "stopped": int(lat.size),
+        "no_stop": no_stop,
+        "latency_ms": {
+            "median": q(50),
+            "p95": q(95),
+            "p99": q(99),
+            "max": round(float(lat.max()), 3) if lat.size else None,
+            "min": round(float(lat.min()), 3) if lat.size else None,
+            "mean": round(float(lat.mean()), 3) if lat.size else None,
+        },
+        "target_p99_ms": TARGET_P99_MS,
+        "meets_target": bool(lat.size == trials and q(99) is not None and q(99) <= TARGET_P99_MS),  # type: ignore[operator]
+        "fault_codes": {str(k): v for k, v in sorted(fault_codes.items())},
+        "state_at_halt": dict(states),
+        "stop_command": dict(kinds),
+        "errors": errors,
+        "latencies_ms": [round(x, 3) for x in latencies_ms],
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--speed", type=float, default=1.0, help="twin time scale (the latency is wall time)")
+    ap.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
+    ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench-halt")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    t0 = time.monotonic()
+    load_before = os.getloadavg()
+    with HaltRig(args.out, args.scenario, args.speed) as rig:
+        result = run_trials(rig, args.trials, args.seed)
+        result["host"] = rig.host
+    result.update(
+        command=" ".join([".venv/bin/python", "bench/halt_latency.py", *sys.argv[1:]]),
+        speed=args.speed,
+        scenario=str(args.scenario),
+        plc_poll_period_s=_plc_poll_period_s(),
+        wall_s=round(time.monotonic() - t0, 1),
+        loadavg_before=[round(x, 2) for x in load_before],
+        loadavg_after=[round(x, 2) for x in os.getloadavg()],
+        cpus=os.cpu_count(),
+    )
+    print(json.dumps(result))
+    return 0
+
+
+def _plc_poll_period_s() -> float | None:
+    import tomllib
+
+    with contextlib.suppress(Exception):
+        return float(tomllib.loads(REPO_CONFIG.read_text())["plc"]["poll_period_s"])
+    return None
+
+
+if __name__ == "__main__":
+    sys.exit(main())
