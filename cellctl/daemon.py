@@ -103,8 +103,10 @@ class Daemon:
         handlers: dict[State, StateHandler],
         recorder: Any = None,
         notifier: SdNotifier | None = None,
+        telemetry: Any = None,
     ) -> None:
         self.settings = settings
+        self.telemetry = telemetry  # cellctl.telemetry.Telemetry (or None): joints, PLC I/O, tf once per tick
         self.devices = devices
         self.handlers = handlers
         self.recorder = recorder
@@ -252,6 +254,9 @@ class Daemon:
             await self._handler_finished(self._task)
         if self.on_tick is not None:
             self.on_tick(self)
+        if self.telemetry is not None:
+            with contextlib.suppress(Exception):  # recording must never stop the loop
+                self.telemetry.tick(self)
         self._write_outputs()
 
     def _watch_plc_commands(self, inputs: Any) -> None:

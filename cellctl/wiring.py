@@ -84,6 +84,12 @@ def build_recorder(settings: Settings, config_path: Path | None = None) -> Any:
 
 def build_daemon(settings: Settings, config_path: Path | None = None) -> Daemon:
     """The daemon with real devices, the recorder and every state handler."""
+    from cellctl.telemetry import Telemetry, attach_log_handler
     from states import HANDLERS
 
-    return Daemon(settings, build_devices(settings), HANDLERS, recorder=build_recorder(settings, config_path))
+    recorder = build_recorder(settings, config_path)
+    telemetry = None
+    if recorder is not None:
+        telemetry = Telemetry.from_settings(recorder, settings)
+        attach_log_handler(recorder)  # after logs.configure (run_command), which replaces the root handlers
+    return Daemon(settings, build_devices(settings), HANDLERS, recorder=recorder, telemetry=telemetry)
