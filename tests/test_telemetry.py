@@ -399,3 +399,54 @@ def test_scene_from_refuses_bad_values() -> None:
         scene_from(corner, gap, plane_size_m=0.0)
     spec = scene_from(None, gap)  # gap alone: no planes, no corner, the recorder's default along-axis
     assert spec["planes"] is None and spec["corner"] is None and "along" not in spec["gap"]
+
+
+# --- the daemon's hook, with the real Modbus driver against the twin's PLC simulator --------------------------
+
+
+async def test_daemon_tick_records_through_the_hook(tmp_path: Path) -> None:
+    import asyncio
+
+    from cellctl.context import Devices
+    from cellctl.daemon import Daemon
+    from cellctl.settings import Settings
+    from cellctl.twin.plc_sim import PlcSimulator
+    from drivers.plc.modbus import ModbusCellPlc
+
+    class ParkedArm:
+        """The arm side only needs `state()` here: a parked arm sampled at 500 Hz."""
+
+        def state(self) -> ArmState:
+            return arm_at(0, t_s=asyncio.get_running_loop().time())
+
+    class Failing:
+        def tick(self, daemon: Any) -> None:
+            raise RuntimeError("telemetry bug")
+
+    settings = Settings.model_validate({"cell": {"state_dir": str(tmp_path / "state")}})
+    rec = Recorder(tmp_path / "rec", backend="thread", flush_period_s=0.1)
+    with PlcSimulator(pallet_present=True) as sim:
+        plc = ModbusCellPlc("127.0.0.1", sim.port, heartbeat_timeout_s=0.5, connect_timeout_s=0.5)
+        await plc.start()
+        try:
+            for _ in range(200):  # bounded wait for the first good sample
+                if plc.link_ok():
+                    break
+                await asyncio.sleep(0.01)
+            devices = Devices(robot=ParkedArm(), plc=plc, cameras={}, ptu=None, laser=None)
+            daemon = Daemon(settings, devices, {}, recorder=rec, telemetry=Failing())
+            await daemon._tick()  # a raising telemetry does not break the tick
+            assert daemon.state is State.BOOT and daemon.ticks == 1
+            daemon.telemetry = tel = Telemetry.from_settings(rec, settings)
+            for _ in range(30):
+                await daemon._tick()
+                await asyncio.sleep(0.01)
+        finally:
+            await plc.stop()
+    rec.close()
+    plc_msgs = [m.decoded() for m in read(rec, tp.PLC_IO)]
+    assert plc_msgs and all(m.safety_ok and m.pallet_present for m in plc_msgs)
+    assert all(m.state_code in (0, int(State.BOOT)) for m in plc_msgs)
+    joints = read(rec, tp.ROBOT_JOINTS)
+    assert len(joints) == tel.counts["joints"] >= 1 and read(rec, tp.TF)
+    np.testing.assert_allclose(joints[0].decoded().q_rad, arm_at(0).q)
