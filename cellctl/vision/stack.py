@@ -654,6 +654,8 @@ def locate_gap(
     sig_h = max(float(np.std(h[floor])), 2e-4)
     sig_cross = sig_h * float(np.sqrt(1.0 + np.median(kh[fl] ** 2)))
     h_top, top_bracket, top_bad = _boundary(h_cross[entered], h_cross[upper])
+    top_span = _wrong_side_span(h_cross[entered], h_cross[upper], h_top)
+    checks["top_wrong_span_m"] = top_span
     n_top = int(entered.sum() + upper.sum())
     checks["top_h_m"] = h_top
     checks["top_bracket_m"] = top_bracket
@@ -775,7 +777,9 @@ def locate_gap(
             checks["lateral_from"] = 1.0 if name == "right" else -1.0
     h_mid = 0.5 * (h_top + h_bot_1)
     centre = origin + s_mid * R[0] + h_mid * R[1]
-    uncertainty = 0.5 * (min(top_bracket, 1.0) + 2.0 * sig_cross) + 2.0 * sig_h
+    # Half the top's bracket (or how far its wrong-side spots reach, if farther) and the crossing noise, plus
+    # the floor's spread: the band in which the true edges lie.
+    uncertainty = 0.5 * max(min(top_bracket, 1.0), top_span) + sig_cross + 2.0 * sig_h
     clearance = 0.5 * (height - finger_thickness_m) - uncertainty
     gap = Gap(
         centre=centre,
@@ -824,3 +828,9 @@ def _boundary(lo: FloatArray, hi: FloatArray) -> tuple[float, float, int]:
         edge = float(upper[j]) if np.isfinite(upper[j]) else float(lower[j])
         return edge, float("inf"), best
     return float(0.5 * (lower[j] + upper[j])), float(widths[j]), best
+
+
+def _wrong_side_span(lo: FloatArray, hi: FloatArray, t: float) -> float:
+    """How far past the threshold the samples on the wrong side reach (0 when none): a bound on its error."""
+    w = np.concatenate([lo[lo > t] - t, t - hi[hi < t]])
+    return float(w.max()) if w.size else 0.0
