@@ -777,9 +777,10 @@ def locate_gap(
             checks["lateral_from"] = 1.0 if name == "right" else -1.0
     h_mid = 0.5 * (h_top + h_bot_1)
     centre = origin + s_mid * R[0] + h_mid * R[1]
-    # Half the top's bracket (or how far its wrong-side spots reach, if farther) and the crossing noise, plus
-    # the floor's spread: the band in which the true edges lie.
-    uncertainty = 0.5 * max(min(top_bracket, 1.0), top_span) + sig_cross + 2.0 * sig_h
+    # Half the top's bracket and the crossing noise, plus the floor's spread: the band in which the true edges
+    # lie. (How far wrong-side spots reach is recorded in checks; counting it here rejected good gaps in the
+    # bench without catching the one over-claimed case.)
+    uncertainty = 0.5 * (min(top_bracket, 1.0) + 2.0 * sig_cross) + 2.0 * sig_h
     clearance = 0.5 * (height - finger_thickness_m) - uncertainty
     gap = Gap(
         centre=centre,
