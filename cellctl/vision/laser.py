@@ -147,7 +147,7 @@ def _estimate_photometry(
         # Normal equations on the inliers: a 4x4 solve, far cheaper than lstsq on the full design matrix.
         Ai = A[ok]
         try:
-            sol = np.linalg.solve(Ai.T @ Ai, Ai.T @ y[ok])
+            sol = np.asarray(np.linalg.solve(Ai.T @ Ai, Ai.T @ y[ok]), dtype=np.float64)
         except np.linalg.LinAlgError:
             return 1.0, 0.0, 0.0, 0.0
         r = y - A @ sol
@@ -205,7 +205,7 @@ def mask_response(diff: NDArray[np.float32]) -> NDArray[np.float32]:
     r[-_BORDER:, :] = 0.0
     r[:, :_BORDER] = 0.0
     r[:, -_BORDER:] = 0.0
-    return r
+    return np.asarray(r, dtype=np.float32)
 
 
 def _noise_sigma(diff: NDArray[np.float32], stride: int) -> float:
@@ -403,7 +403,13 @@ def _refine(
     compact = (big * ((ddx * ddx + ddy * ddy) <= 16.0)).sum(axis=(1, 2)) / bsafe
     compact[~ok] = 0.0
     aniso[~ok] = 1.0
-    return kx + mx, ky + my, compact, aniso, np.sqrt(np.maximum(l1, 0.0))
+    return (
+        (kx + mx).astype(np.float64),
+        (ky + my).astype(np.float64),
+        compact.astype(np.float64),
+        aniso.astype(np.float64),
+        np.sqrt(np.maximum(l1, 0.0)).astype(np.float64),
+    )
 
 
 def _second_moment_major(

@@ -25,7 +25,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -255,10 +255,10 @@ def _match_once(
         raise ValueError(f"matching needs spots from at least two cameras, got {cams}")
     pts: dict[str, FloatArray] = {}
     for c in cams:
-        a = np.asarray(spots[c], float).reshape(-1, 2) if np.size(spots[c]) else np.zeros((0, 2))
-        if a.ndim != 2 or a.shape[1] != 2:
+        arr = np.asarray(spots[c], float).reshape(-1, 2) if np.size(spots[c]) else np.zeros((0, 2))
+        if arr.ndim != 2 or arr.shape[1] != 2:
             raise ValueError(f"spots[{c!r}] must be (N, 2), got {np.shape(spots[c])}")
-        pts[c] = a
+        pts[c] = arr
     centre = np.asarray(region_centre_m, float).reshape(3)
     if views is None:
         views = linearise(solver, cams, centre, min(region_radius_m, 0.25))
@@ -439,7 +439,7 @@ def match_spots(
     centre = np.asarray(region_centre_m, float).reshape(3)
     if views is None:
         views = linearise(solver, cams, centre, min(region_radius_m, 0.25))
-    kw = {
+    kw: dict[str, Any] = {
         "region_centre_m": centre,
         "region_radius_m": region_radius_m,
         "gate_px": gate_px,

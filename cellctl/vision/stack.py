@@ -233,7 +233,7 @@ def _orient(n: FloatArray, want: FloatArray) -> FloatArray:
 
 
 def _intersect3(normals: FloatArray, offsets: FloatArray) -> FloatArray:
-    return np.linalg.solve(normals, offsets)
+    return np.asarray(np.linalg.solve(normals, offsets), dtype=np.float64)
 
 
 def _perp_deg(normals: FloatArray) -> float:
