@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("twin", help="serve the simulated cell's devices")
     p.add_argument("--scenario", required=True, type=Path, help="scenario TOML file")
     p.add_argument("--speed", type=_positive_float, default=1.0, help="twin time runs X times faster")
+    p.add_argument("--host", default="127.0.0.1", help="loopback address every server binds (UR ports are fixed)")
+    p.add_argument("--plc-port", type=int, default=1502, help="Modbus TCP port of the PLC (0: a free one)")
+    p.add_argument("--frames-port", type=int, default=7100, help="frame server port (0: a free one)")
+    p.add_argument("--ptu-link", default="runs/sim/ptu", help="symlink to the pan/tilt unit's pty")
 
     p = sub.add_parser("sim", help="twin + daemon on loopback: run a simulated pallet, write report.json")
     p.add_argument("--scenario", required=True, type=Path, help="scenario TOML file")
@@ -117,7 +121,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "twin":
         from cellctl.twin.process import twin_command
 
-        return twin_command(args.scenario, args.speed)
+        return twin_command(
+            args.scenario,
+            args.speed,
+            host=args.host,
+            plc_port=args.plc_port,
+            frames_port=args.frames_port,
+            ptu_link=args.ptu_link,
+        )
     if args.command == "sim":
         from cellctl.sim import sim_command
 

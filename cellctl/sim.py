@@ -180,8 +180,30 @@ def run_pallet(
     control: TwinControl | None = None
     events: list[dict[str, Any]] = []
     try:
+        # Each run on its own loopback address with free ports: ur_rtde's ports are fixed, and several runs
+        # (parallel tests, benches) may share the machine.
+        from cellctl.twin.ur_emulator_process import free_loopback_host
+
+        host = free_loopback_host(base=88)
         twin = subprocess.Popen(
-            [sys.executable, "-m", "cellctl", "twin", "--scenario", str(scenario), "--speed", str(speed)],
+            [
+                sys.executable,
+                "-m",
+                "cellctl",
+                "twin",
+                "--scenario",
+                str(scenario),
+                "--speed",
+                str(speed),
+                "--host",
+                host,
+                "--plc-port",
+                "0",
+                "--frames-port",
+                "0",
+                "--ptu-link",
+                str((out / "ptu").resolve()),
+            ],
             stdout=subprocess.PIPE,
             stderr=twin_log,
             text=True,
@@ -206,6 +228,7 @@ def run_pallet(
         _stop(twin)
         twin_log.close()
         daemon_log.close()
+    (out / "truth.json").write_text(json.dumps(truth, indent=1))
     from cellctl.simreport import build_report
 
     report = build_report(scen, truth, out, events=events, requested_layers=layers, speed=speed)

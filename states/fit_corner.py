@@ -23,6 +23,7 @@ def fit(ctx: CellContext) -> None:
         yaw_rad=ctx.survey.yaw_rad,
         max_perpendicularity_deg=v.max_perpendicularity_deg,
         max_rms_m=v.max_plane_rms_m,
+        max_depth_m=ctx.recipe.group_size_m[2] - 0.01,  # spots of the group below are not this corner's
     )
     ctx.vision_s += time.monotonic() - t0
     ctx.scratch["corner_group"] = ctx.group_index
@@ -37,4 +38,8 @@ class FitCorner(StateHandler):
     async def run(self, ctx: CellContext) -> str:
         await off_loop(fit, ctx)
         ctx.decision("corner", {"points": len(ctx.scan.points_m)}, ctx.corner.summary(), "perpendicularity passed")
+        if ctx.recorder is not None:
+            from cellctl.telemetry import scene_from
+
+            scene_from(ctx.corner, None, ctx.recorder)
         return "corner_found"

@@ -44,6 +44,19 @@ def ptu_mount(ctx: CellContext) -> Any:
     )
 
 
+ROI_RADIUS_M = 0.14  # half-size of the cube about a shot's aim point whose image is searched for spots
+LINEARISE_RADIUS_M = 0.15
+
+
+def views_for(ctx: CellContext, aim: tuple[float, float, float], cache: dict[Any, Any]) -> Any:
+    """The CSM models linearised about a shot's aim point (one per aim point, shared by its shots)."""
+    from cellctl.vision.matching import linearise
+
+    if aim not in cache:
+        cache[aim] = linearise(ctx.csm, list(ctx.devices.cameras), np.asarray(aim), LINEARISE_RADIUS_M)
+    return cache[aim]
+
+
 def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
     """Match each shot's spots across cameras (CSM models + the shot's beam geometry) and locate them."""
     from cellctl.vision.matching import match_spots
@@ -55,9 +68,12 @@ def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
     pts: list[np.ndarray] = []
     origins: list[np.ndarray] = []
     scan.located_per_shot = []
+    cache: dict[Any, Any] = {}
     for shot, (pan, tilt), aim in zip(scan.shots, scan.ptu_rad, scan.aims_m, strict=True):
         beams = grid_beams(pan, tilt, mount, grid=las.grid, pitch_deg=las.pitch_deg)
-        m = match_spots(shot, ctx.csm, region_centre_m=np.asarray(aim), beams=beams)
+        m = match_spots(
+            shot, ctx.csm, region_centre_m=np.asarray(aim), beams=beams, gate_px=3.0, views=views_for(ctx, aim, cache)
+        )
         scan.located_per_shot.append(len(m))
         if len(m):
             pts.append(m.xyz)
@@ -76,6 +92,7 @@ class LaserScan(StateHandler):
 
     async def run(self, ctx: CellContext) -> str:
         from cellctl.vision.laser import detect_spots
+        from cellctl.vision.matching import region_roi
         from cellctl.vision.scan import plan_scan, rescan_plan
 
         s = ctx.settings
@@ -90,12 +107,27 @@ class LaserScan(StateHandler):
         # The tool must not shade the stack from the lasers or the cameras: scan with the arm parked.
         if np.max(np.abs(current_q(ctx) - np.asarray(s.robot.home_q_rad))) > 0.01:
             await move_joints(ctx, s.robot.home_q_rad)
-        scan = ScanResult()
+        # A rescan of the same group adds to the spots found so far (the paper accumulates spots by shifting the
+        # pan/tilt unit): the shifted shots fill in between the earlier ones.
+        again = ctx.scan is not None and ctx.scan_shift > 0 and ctx.scratch.get("scan_group") == ctx.group_index
+        scan = ctx.scan if again else ScanResult()
+        ctx.scratch["scan_group"] = ctx.group_index
         ptu = ctx.devices.ptu
         grid_do = s.robot.io.grid_laser_do
         # One dark frame for the whole scan: the scene does not change while only the pan/tilt head moves,
         # and the detector registers gain and shift between the two frames (ambient flicker, camera jitter).
         off = await capture_all(ctx)
+        cache: dict[Any, Any] = {}
+
+        def detect(on: dict[str, Any], aim: tuple[float, float, float]) -> dict[str, np.ndarray]:
+            # Search only where the shot's spots can appear: faster, and no stray blobs from far away.
+            views = views_for(ctx, aim, cache)
+            out = {}
+            for c in on:
+                roi = region_roi(views, c, ROI_RADIUS_M, on[c].image.shape[::-1])
+                out[c] = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
+            return out
+
         await set_output(ctx, grid_do, True)
         try:
             for shot in plan.shots:
@@ -105,7 +137,7 @@ class LaserScan(StateHandler):
                 await asyncio.sleep(s.laser.settle_s)
                 on = await capture_all(ctx)
                 t1 = time.monotonic()
-                spots = await off_loop(lambda on=on: {c: detect_spots(on[c].image, off[c].image) for c in on})
+                spots = await off_loop(detect, on, shot.aim_m)
                 ctx.vision_s += time.monotonic() - t1
                 scan.shots.append(spots)
                 scan.ptu_rad.append((shot.pan_rad, shot.tilt_rad))

@@ -46,6 +46,10 @@ class LocateGap(StateHandler):
             ctx.gap.summary(),
             "verified two ways",
         )
+        if ctx.recorder is not None:
+            from cellctl.telemetry import scene_from
+
+            scene_from(ctx.corner, ctx.gap, ctx.recorder)
         # The next layer's gap is one group lower: the best guess for the next sampling and scan.
         nxt = np.asarray(ctx.gap.centre, dtype=float).copy()
         nxt[2] -= ctx.recipe.group_size_m[2]

@@ -30,14 +30,16 @@ class Sample(StateHandler):
         if ctx.samples is None:
             ctx.samples = SampleStore(max_age_s=s.csm.max_sample_age_s)
         target = target_estimate(ctx)
+        fresh = not ctx.samples.cameras
+        n_poses = s.csm.samples_per_target if fresh else s.csm.resample_poses
         direction = ctx.survey.insertion_direction()
         plan = plan_samples(
             nominal_dh(ctx),
             target,
             direction,
             self._seed(ctx, target, direction),
-            n_poses=s.csm.samples_per_target,
-            min_poses=max(3, s.csm.samples_per_target // 2),
+            n_poses=n_poses,
+            min_poses=max(3, n_poses // 2),
             standoff_m=s.csm.sample_standoff_m,
             spread_m=s.csm.sample_radius_m,
             tilt_rad=math.radians(s.csm.sample_tilt_deg),
