@@ -17,6 +17,7 @@ Target (issue 9): p99 at most 25 ms. The figure includes the PLC poll period (th
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import json
 import os
@@ -41,6 +42,7 @@ from cellctl.twin.ur_emulator_process import free_loopback_host
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = REPO / "config" / "scenarios" / "default.toml"
 TARGET_P99_MS = 25.0
+RESET_GAP_S = 0.35  # the PLC simulator's RESET pulse (0.2 s) plus a few daemon polls
 MOVING_QD_RPS = 0.02  # the arm counts as moving above this joint speed
 
 # `cellctl twin` with every port free and no shared PTU symlink, so that it runs beside other engineers' twins.
@@ -76,6 +78,7 @@ class HaltRig:
         self.daemon: subprocess.Popen[bytes] | None = None
         self.control: TwinControl | None = None
         self._logs: list[Any] = []
+        self._last_reset_t = -1e9
 
     def __enter__(self) -> HaltRig:
         try:
@@ -144,7 +147,14 @@ class HaltRig:
         return dict(self._ctl().request({"op": "control", "action": "ur_events"})["ur_events"])
 
     def press(self, action: str) -> dict[str, Any]:
-        """Press a panel button; the reply carries the press time (`pressed_mono_ns`, `pressed_wall_ns`)."""
+        """Press a panel button; the reply carries the press time (`pressed_mono_ns`, `pressed_wall_ns`).
+
+        RESET is a pulse on the PLC: a press while the previous pulse is still high would only lengthen it (no
+        new rising edge for the daemon), so a RESET waits until the previous one has ended and been polled.
+        """
+        if action == "reset":
+            time.sleep(max(0.0, self._last_reset_t + RESET_GAP_S - time.monotonic()))
+            self._last_reset_t = time.monotonic()
         return self._ctl().panel(action)
 
     def wait_state(self, states: set[int], timeout_s: float, poll_s: float = 0.05) -> dict[str, Any]:
@@ -209,15 +219,21 @@ class HaltRig:
 
 def _reset(rig: HaltRig, errors: list[str], trial: int, attempts: int = 3) -> None:
     """Press RESET until the cell leaves fault (a reset may be refused while a stop is still settling)."""
-    for _ in range(attempts):
+    for k in range(attempts):
         rig.press("reset")
         with contextlib.suppress(TimeoutError):
             rig.wait_state({int(s) for s in State if s is not State.FAULT}, 5.0)
+            if k:
+                errors.append(f"trial {trial}: the cell left fault only after {k + 1} resets")
             return
+        # Still (or again) in fault: say which fault the cell reports before pressing again.
+        errors.append(f"trial {trial}: in fault {rig.status()['fault_code']} 5 s after reset {k + 1}")
     errors.append(f"trial {trial}: the cell stayed in fault after {attempts} resets")
 
 
-def run_trials(rig: HaltRig, trials: int, seed: int = 0, move_timeout_s: float = 60.0) -> dict[str, Any]:
+def run_trials(
+    rig: HaltRig, trials: int, seed: int = 0, move_timeout_s: float = 60.0, dwell_s: float = 6.0
+) -> dict[str, Any]:
     """Start the cell, then `trials` halts during motion; the JSON figure."""
     rng = random.Random(seed)
     rig.wait_state({int(State.IDLE)}, rig.startup_timeout_s)
@@ -229,8 +245,11 @@ def run_trials(rig: HaltRig, trials: int, seed: int = 0, move_timeout_s: float =
     kinds: Counter[str] = Counter()
     errors: list[str] = []
     for i in range(trials):
+        rig.wait_moving(move_timeout_s)
+        # Let the cell run on for a while (later states: sampling with the vision at work), then press during a
+        # motion at a random phase of the daemon's PLC poll.
+        time.sleep(rng.uniform(0.0, dwell_s))
         st, _ = rig.wait_moving(move_timeout_s)
-        # Press at a random phase of the daemon's PLC poll (and of the motion).
         time.sleep(rng.uniform(0.0, 0.03))
         pressed = rig.press("halt")
         states[State(int(st["state_code"])).label] += 1
@@ -270,8 +289,131 @@ def run_trials(rig: HaltRig, trials: int, seed: int = 0, move_timeout_s: float =
         "fault_codes": {str(k): v for k, v in sorted(fault_codes.items())},
         "state_at_halt": dict(states),
         "stop_command": dict(kinds),
+        "dwell_s": dwell_s,
         "errors": errors,
         "latencies_ms": [round(x, 3) for x in latencies_ms],
+    }
+
+
+def _stats_ms(values: list[float]) -> dict[str, float | int | None]:
+    v = np.asarray(values, dtype=float)
+    if not v.size:
+        return {"n": 0, "median": None, "p95": None, "p99": None, "max": None}
+    return {
+        "n": int(v.size),
+        "median": round(float(np.median(v)), 3),
+        "p95": round(float(np.percentile(v, 95)), 3),
+        "p99": round(float(np.percentile(v, 99)), 3),
+        "max": round(float(v.max()), 3),
+    }
+
+
+async def plc_detect_ms(trials: int, poll_period_s: float, seed: int = 0) -> list[float]:
+    """PLC HALT set to the driver's poll task handing a HALT sample to its subscribers (the daemon's entry point).
+
+    The real `ModbusCellPlc` against a `PlcSimulator` in this process, with the daemon's poll period.
+    """
+    from cellctl.twin.plc_sim import PlcSimulator
+    from drivers.plc.modbus import ModbusCellPlc
+
+    rng = random.Random(seed)
+    sim = PlcSimulator(host="127.0.0.1", port=0, pallet_present=True)
+    sim.start()
+    plc = ModbusCellPlc(
+        "127.0.0.1", sim.port, poll_period_s=poll_period_s, heartbeat_timeout_s=2.0, request_timeout_s=1.0
+    )
+    seen: dict[str, Any] = {"want": None, "t_ns": 0}
+    event = asyncio.Event()
+
+    def on_sample(sample: Any) -> None:
+        if seen["want"] is not None and bool(sample.halt) == seen["want"]:
+            seen["t_ns"] = time.monotonic_ns()
+            seen["want"] = None
+            event.set()
+
+    out: list[float] = []
+    try:
+        await plc.start()
+        plc.subscribe(on_sample)
+        await asyncio.sleep(0.5)
+        for _ in range(trials):
+            await asyncio.sleep(rng.uniform(0.02, 0.05))
+            event.clear()
+            seen["want"] = True
+            t0 = time.monotonic_ns()
+            sim.press_halt()
+            async with asyncio.timeout(2.0):
+                await event.wait()
+            out.append((seen["t_ns"] - t0) / 1e6)
+            event.clear()
+            seen["want"] = False
+            sim.release_halt()
+            async with asyncio.timeout(2.0):
+                await event.wait()
+    finally:
+        await plc.stop()
+        sim.stop()
+    return out
+
+
+async def stop_call_ms(trials: int, seed: int = 0) -> list[float]:
+    """`RtdeRobotArm.stop()` called from the event loop to the emulator receiving the stop command (ur_rtde's
+    stopJ through the driver's executor), against an emulator in its own process, the arm moving."""
+    from cellctl.twin.ur_emulator import HOME_Q
+    from cellctl.twin.ur_emulator_process import UrEmulatorProcess
+    from drivers.robot.rtde import RtdeRobotArm
+
+    rng = random.Random(seed)
+    emu = UrEmulatorProcess(host=free_loopback_host(), speed=1.0)
+    emu.start()
+    arm = RtdeRobotArm(emu.host)
+    out: list[float] = []
+    try:
+        await arm.connect()
+        home = np.asarray(HOME_Q, dtype=float)
+        for i in range(trials):
+            target = home + (0.4 if i % 2 == 0 else -0.4) * np.array([1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+            move = asyncio.create_task(arm.move_joints(target, speed_rps=0.5, accel_rps2=2.0))
+            await asyncio.sleep(0.25 + rng.uniform(0.0, 0.05))
+            t0 = time.monotonic_ns()
+            await arm.stop(decel_rps2=10.0)
+            stops = [s for s in emu.get("stop_commands") if int(s[1]) >= t0]
+            if stops:
+                out.append((int(stops[0][1]) - t0) / 1e6)
+            with contextlib.suppress(Exception):
+                await move
+    finally:
+        with contextlib.suppress(Exception):
+            await arm.close()
+        emu.stop()
+    return out
+
+
+def os_wakeup_ms(samples: int = 2000, sleep_s: float = 0.001) -> list[float]:
+    """How late a thread wakes from a 1 ms sleep on this machine (scheduling delay under the current load)."""
+    out = []
+    for _ in range(samples):
+        t0 = time.monotonic_ns()
+        time.sleep(sleep_s)
+        out.append((time.monotonic_ns() - t0) / 1e6 - sleep_s * 1e3)
+    return out
+
+
+def parts(trials: int, seed: int) -> dict[str, Any]:
+    """The two ends of the path measured apart: PLC poll detection and the stop call to the wire; and how late
+    the OS wakes a sleeping thread here (every hop of the path is such a wake-up)."""
+    period = _plc_poll_period_s() or 0.010
+    detect = asyncio.run(plc_detect_ms(trials, period, seed))
+    stop = asyncio.run(stop_call_ms(trials, seed))
+    wake = os_wakeup_ms()
+    return {
+        "plc_poll_period_s": period,
+        "plc_detect_ms": _stats_ms(detect),
+        "stop_call_ms": _stats_ms(stop),
+        "os_wakeup_late_ms": _stats_ms(wake),
+        "plc_detect_raw_ms": [round(x, 2) for x in detect],
+        "stop_call_raw_ms": [round(x, 2) for x in stop],
+        "note": "full latency minus these two is the daemon's own reaction (task scheduling, event-loop load)",
     }
 
 
@@ -282,11 +424,23 @@ def main() -> int:
     ap.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench-halt")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--dwell-s", type=float, default=6.0, help="the cell runs up to this long before each halt")
+    ap.add_argument("--parts", action="store_true", help="measure the PLC detection and the stop call apart")
     args = ap.parse_args()
     t0 = time.monotonic()
     load_before = os.getloadavg()
+    if args.parts:
+        result = parts(args.trials, args.seed)
+        result.update(
+            command=" ".join([".venv/bin/python", "bench/halt_latency.py", *sys.argv[1:]]),
+            wall_s=round(time.monotonic() - t0, 1),
+            loadavg_before=[round(x, 2) for x in load_before],
+            loadavg_after=[round(x, 2) for x in os.getloadavg()],
+        )
+        print(json.dumps(result))
+        return 0
     with HaltRig(args.out, args.scenario, args.speed) as rig:
-        result = run_trials(rig, args.trials, args.seed)
+        result = run_trials(rig, args.trials, args.seed, dwell_s=args.dwell_s)
         result["host"] = rig.host
     result.update(
         command=" ".join([".venv/bin/python", "bench/halt_latency.py", *sys.argv[1:]]),
