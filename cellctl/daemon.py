@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -286,11 +287,16 @@ class Daemon:
         self._halting = asyncio.get_running_loop().create_task(self._halt(fault))
 
     async def _halt(self, fault: CellFault) -> None:
-        # The stop goes out first; everything else can wait for it.
+        # The stop goes out first. The handler is cancelled as soon as it is on its way (not once the arm has
+        # come to rest), so the motion it was waiting for cannot fail into a second fault code meanwhile.
+        stopping = None
         if self.state in MOTION_STATES:
-            with contextlib.suppress(Exception):
-                await _bounded(self.devices.robot.stop(), 1.0)
+            stopping = asyncio.ensure_future(_bounded(self.devices.robot.stop(), 1.0))
+            await asyncio.sleep(0)
         await self._cancel_handler()
+        if stopping is not None:
+            with contextlib.suppress(Exception):
+                await stopping
         await self._enter_fault(fault, self.state, trigger="halt")
 
     # --- handlers ---------------------------------------------------------------------------------------------
@@ -463,6 +469,8 @@ def run_command(config: Path) -> int:
     from cellctl.settings import load_settings, problems_of
 
     faulthandler.enable()
+    # Vision runs in worker threads: hand the GIL back to the control loop every millisecond, not every 5.
+    sys.setswitchinterval(0.001)
     try:
         settings = load_settings(config)
     except ConfigInvalid as fault:

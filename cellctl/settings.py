@@ -247,6 +247,7 @@ class CsmSettings(Section):
     """Camera-space manipulation: how many samples, how good the model must be."""
 
     samples_per_target: Annotated[int, Field(ge=3, le=100)] = 16
+    resample_poses: Annotated[int, Field(ge=3, le=100)] = 8  # poses when re-sampling for the next layer
     min_samples_per_camera: Annotated[int, Field(ge=3)] = 8
     sample_radius_m: Annotated[float, Field(gt=0, le=0.5)] = 0.06
     sample_standoff_m: Annotated[float, Field(ge=0, le=0.3)] = 0.05
@@ -254,7 +255,7 @@ class CsmSettings(Section):
     weight_radius_m: Annotated[float, Field(gt=0, le=1.0)] = 0.15
     max_residual_px: Annotated[float, Field(gt=0, le=20)] = 1.5
     outlier_px: Annotated[float, Field(gt=0, le=50)] = 4.0  # samples farther from a projective fit are dropped
-    resample_distance_m: Annotated[float, Field(gt=0, le=1.0)] = 0.20
+    resample_distance_m: Annotated[float, Field(gt=0, le=1.0)] = 0.05
     max_sample_age_s: PositiveFloat = 3600.0
 
 
@@ -264,7 +265,7 @@ class VisionSettings(Section):
     max_rescans: Annotated[int, Field(ge=0, le=10)] = 3
     max_perpendicularity_deg: Annotated[float, Field(gt=0, le=20)] = 5.0
     max_plane_rms_m: Annotated[float, Field(gt=0, le=0.05)] = 0.006
-    min_clearance_m: Annotated[float, Field(ge=0, le=0.05)] = 0.006
+    min_clearance_m: Annotated[float, Field(ge=0, le=0.05)] = 0.003
     capture_timeout_s: PositiveFloat = 2.0
 
 
@@ -292,6 +293,7 @@ class RecordingSettings(Section):
     """MCAP recording of every frame and decision."""
 
     enabled: bool = True
+    images: bool = True  # camera and ToF frames (about 1.3 MB each); off keeps only events, spots and scene
     dir: Path = Path("/var/log/cellctl/mcap")
     max_file_mb: Annotated[float, Field(gt=0)] = 2048.0
     max_file_s: PositiveFloat = 3600.0

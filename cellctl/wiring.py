@@ -52,7 +52,7 @@ def build_devices(settings: Settings) -> Devices:
         reconnect_backoff_s=(p.reconnect_backoff_min_s, p.reconnect_backoff_max_s),
         recipes=[rec.code for rec in settings.recipes.values()] + [0],
     )
-    cameras = {c.id: FrameServerCamera(c.host, c.port, c.id) for c in settings.cameras}
+    cameras = {c.id: FrameServerCamera(c.host, c.port, c.id, resolution=c.resolution) for c in settings.cameras}
     ptu = FlirPanTilt(settings.ptu.port, baudrate=settings.ptu.baudrate, timeout_s=settings.ptu.timeout_s)
     laser = RobotDoLaser(robot.set_digital_out, single_do=r.io.single_laser_do, grid_do=r.io.grid_laser_do)
     tof = None

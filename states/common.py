@@ -94,7 +94,7 @@ async def capture_all(ctx: CellContext) -> dict[str, Any]:
     timeout = ctx.settings.vision.capture_timeout_s
     frames = await asyncio.gather(*(cam.capture(timeout) for cam in cams.values()))
     out = dict(zip(cams, frames, strict=True))
-    if ctx.recorder is not None:
+    if ctx.recorder is not None and ctx.settings.recording.images:
         for cam_id, f in out.items():
             ctx.recorder.image(cam_id, f.image, f.t_acq_ns)
     return out

@@ -49,7 +49,7 @@ class Survey(StateHandler):
         q = inverse(nominal_dh(ctx), T_base_tof @ invert(T_flange_tof), np.asarray(s.robot.home_q_rad))
         await move_joints(ctx, q)
         frame = await ctx.devices.tof.capture(s.tof.timeout_s)
-        if ctx.recorder is not None:
+        if ctx.recorder is not None and s.recording.images:
             ctx.recorder.tof(frame.depth_mm, frame.ir, frame.t_acq_ns)
         T_cam = forward(nominal_dh(ctx), current_q(ctx)) @ T_flange_tof
         t0 = time.monotonic()

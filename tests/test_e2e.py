@@ -17,18 +17,31 @@ from cellctl.faults import fault_by_code
 from cellctl.fsm import State
 from cellctl.sim import run_pallet
 
-SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "config" / "scenarios"
 SPEED = 4.0
 
 pytestmark = pytest.mark.e2e
+
+
+@pytest.fixture(scope="module")
+def config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """config/sim.toml without camera frames in the recording (1.3 MB each: gigabytes per pallet)."""
+    text = (ROOT / "config" / "sim.toml").read_text()
+    text = text.replace("images = true", "images = false")
+    text = text.replace('recipes_dir = "recipes"', f'recipes_dir = "{ROOT / "config" / "recipes"}"')
+    assert "images = false" in text
+    path = tmp_path_factory.mktemp("config") / "sim.toml"
+    path.write_text(text)
+    return path
 
 
 def picked_layers(report: dict[str, Any]) -> int:
     return sum(1 for lay in report["layers"] if lay["outcome"] == "picked")
 
 
-def test_default_pallet_every_group_without_contact(tmp_path: Path) -> None:
-    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED)
+def test_default_pallet_every_group_without_contact(tmp_path: Path, config: Path) -> None:
+    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, config=config)
     s = report["summary"]
     assert s["contacts"] == 0
     assert s["picked"] == s["groups"] == 8, json.dumps(report["layers"], indent=1)
@@ -39,7 +52,7 @@ def test_default_pallet_every_group_without_contact(tmp_path: Path) -> None:
     assert report["mcap"], "the daemon recorded nothing"
 
 
-def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path) -> None:
+def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path, config: Path) -> None:
     pressed: dict[str, int] = {}
 
     def operator(status: dict[str, Any], control: Any) -> None:
@@ -48,14 +61,16 @@ def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path) -> None:
             control.panel("cycle_stop")
             pressed["at"] = status["groups_delivered"]
 
-    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, on_status=operator, layers=8, timeout_s=400)
+    report = run_pallet(
+        SCENARIOS / "default.toml", tmp_path, speed=SPEED, on_status=operator, layers=8, timeout_s=400, config=config
+    )
     assert pressed, "the test never saw the second insertion"
     assert picked_layers(report) == 2  # the group in hand was finished, no further one started
     assert report["summary"]["contacts"] == 0
     assert any(e["event"] == "done" for e in report["operator"])
 
 
-def test_halt_mid_insert_stops_the_robot_then_resumes(tmp_path: Path) -> None:
+def test_halt_mid_insert_stops_the_robot_then_resumes(tmp_path: Path, config: Path) -> None:
     seen: dict[str, Any] = {}
 
     def operator(status: dict[str, Any], control: Any) -> None:
@@ -67,7 +82,9 @@ def test_halt_mid_insert_stops_the_robot_then_resumes(tmp_path: Path) -> None:
             control.panel("release_halt")
             seen["released"] = True
 
-    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, on_status=operator, layers=2, timeout_s=300)
+    report = run_pallet(
+        SCENARIOS / "default.toml", tmp_path, speed=SPEED, on_status=operator, layers=2, timeout_s=300, config=config
+    )
     assert seen.get("fault_code") == 4, seen  # PlcHalt
     assert picked_layers(report) == 2
     assert report["summary"]["contacts"] == 0
@@ -87,8 +104,9 @@ FAULT_CODES = {
 
 
 @pytest.mark.parametrize("kind", sorted(FAULT_CODES))
-def test_fault_scenario_reports_the_code_and_resumes_after_reset(tmp_path: Path, kind: str) -> None:
-    report = run_pallet(SCENARIOS / f"{kind}.toml", tmp_path, speed=SPEED, timeout_s=400)
+def test_fault_scenario_reports_the_code_and_resumes_after_reset(tmp_path: Path, kind: str, config: Path) -> None:
+    # Every shipped fault fires on layer 0 or 1: two layers show the fault, the reset and the resumption.
+    report = run_pallet(SCENARIOS / f"{kind}.toml", tmp_path, speed=SPEED, timeout_s=400, config=config, layers=2)
     codes = {int(c) for c in report["summary"]["faults"]}
     assert codes & FAULT_CODES[kind], (kind, codes, [fault_by_code(c).__name__ for c in codes])
     assert any(e["event"] == "reset" for e in report["operator"]), report["operator"]

@@ -190,7 +190,8 @@ def test_directory_replay_checks_across_rotations(tmp_path: Path, capsys: pytest
 def test_recover_keeps_what_precedes_damage(fresh, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from cellctl.recording.reader import ReadInfo, iter_messages
 
-    _, fr = fresh
+    # Small chunks, so the damage in the middle leaves whole chunks before it (one 4 MiB chunk would not).
+    _, fr = build_recording(tmp_path / "rec", chunk_size_bytes=128 * 1024)
     total = sum(1 for _ in iter_messages(fr))
     data = bytearray(fr.read_bytes())
     mid = len(data) // 2
