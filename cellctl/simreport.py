@@ -120,9 +120,9 @@ def build_report(
                 "gap_error_mm": None if gap_err is None else round(gap_err, 3),
                 "insert_error_mm": None if ie is None else round(ie * 1e3, 3),
                 "clearance_mm": None if cl is None else round(cl * 1e3, 3),
-            # The judge's tip error split: along the face (the slot is wide) and vertical (what eats clearance).
-            "insert_error_along_mm": None if not jt.get("tip_error_m") else round(jt["tip_error_m"][1] * 1e3, 3),
-            "insert_error_vertical_mm": None if not jt.get("tip_error_m") else round(jt["tip_error_m"][2] * 1e3, 3),
+                # The judge's tip error split: along the face (the slot is wide) and vertical (what eats clearance).
+                "insert_error_along_mm": None if not jt.get("tip_error_m") else round(jt["tip_error_m"][1] * 1e3, 3),
+                "insert_error_vertical_mm": None if not jt.get("tip_error_m") else round(jt["tip_error_m"][2] * 1e3, 3),
                 "corner_error_mm": None if corner_err is None else round(corner_err, 3),
                 "gap_height_error_mm": (
                     round(abs(dec["gap"].outcome["height_mm"] - gt["gap_height_m"] * 1e3), 3)
