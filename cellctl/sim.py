@@ -212,14 +212,21 @@ def run_pallet(
         endpoints = _read_endpoints(twin, STARTUP_TIMEOUT_S)
         (out / "endpoints.json").write_text(json.dumps(endpoints, indent=1))
         cfg = derive_config(config or REPO_CONFIG, endpoints, out)
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "cellctl", "run", "--config", str(cfg)],
-            stdout=daemon_log,
-            stderr=subprocess.STDOUT,
-            env=env,
-        )
+
+        def spawn() -> subprocess.Popen[Any]:
+            return subprocess.Popen(
+                [sys.executable, "-m", "cellctl", "run", "--config", str(cfg)],
+                stdout=daemon_log,
+                stderr=subprocess.STDOUT,
+                env=env,
+            )
+
+        procs = [spawn()]
         control = TwinControl(endpoints["frames"]["host"], int(endpoints["frames"]["port"]))
-        events = _operate(control, daemon, groups, layers is not None, max_resets, timeout_s, on_status)
+        try:
+            events = _operate(control, procs, spawn, groups, layers is not None, max_resets, timeout_s, on_status)
+        finally:
+            daemon = procs[-1]
         truth = control.truth()
     finally:
         _stop(daemon)
@@ -238,23 +245,36 @@ def run_pallet(
 
 def _operate(
     control: TwinControl,
-    daemon: subprocess.Popen[Any],
+    procs: list[subprocess.Popen[Any]],
+    spawn: Any,
     groups: int,
     limited: bool,
     max_resets: int,
     timeout_s: float,
     on_status: Any,
 ) -> list[dict[str, Any]]:
-    """Drive the panel until the pallet (or `groups` layers) is done; the operator's actions as events."""
+    """Drive the panel until the pallet (or `groups` layers) is done; the operator's actions as events.
+
+    A daemon that dies is started again, as systemd's `Restart=on-failure` does on the cell PC; it comes up in
+    boot and waits for START like after any restart (`procs[-1]` is the current process).
+    """
     events: list[dict[str, Any]] = []
     deadline = time.monotonic() + timeout_s
     started = stopped = False
-    resets = 0
+    resets = restarts = 0
     fault_since: float | None = None
     while time.monotonic() < deadline:
+        daemon = procs[-1]
         if daemon.poll() is not None:
             events.append({"t": time.time(), "event": "daemon_exited", "code": daemon.returncode})
-            break
+            if daemon.returncode == 0 or restarts >= max_resets:
+                break
+            restarts += 1
+            time.sleep(2.0)  # systemd's RestartSec
+            procs.append(spawn())
+            started = False
+            events.append({"t": time.time(), "event": "daemon_restarted", "restarts": restarts})
+            continue
         st = control.status()
         if on_status is not None:
             on_status(st, control)

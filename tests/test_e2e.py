@@ -40,6 +40,20 @@ def picked_layers(report: dict[str, Any]) -> int:
     return sum(1 for lay in report["layers"] if lay["outcome"] == "picked")
 
 
+def test_default_scenario_first_layers_without_contact(tmp_path: Path, config: Path) -> None:
+    """The CI-sized run: the first two layers of the default pallet, picked, counted, recorded."""
+    report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, config=config, layers=2)
+    s = report["summary"]
+    assert s["contacts"] == 0
+    assert s["picked"] == s["groups"] == 2, json.dumps(report["layers"], indent=1)
+    assert s["cell_delivered"] == s["twin_picked"] == 2
+    for lay in report["layers"]:
+        assert lay["clearance_mm"] is not None and lay["clearance_mm"] > 0
+        assert abs(lay["insert_error_vertical_mm"]) < 6.0  # the finger 12 mm thick in a slot of 28 mm or more
+    assert any(p.endswith(".events.mcap") for p in report["mcap"])
+
+
+@pytest.mark.slow
 def test_default_pallet_every_group_without_contact(tmp_path: Path, config: Path) -> None:
     report = run_pallet(SCENARIOS / "default.toml", tmp_path, speed=SPEED, config=config)
     s = report["summary"]
@@ -52,6 +66,7 @@ def test_default_pallet_every_group_without_contact(tmp_path: Path, config: Path
     assert report["mcap"], "the daemon recorded nothing"
 
 
+@pytest.mark.slow
 def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path, config: Path) -> None:
     pressed: dict[str, int] = {}
 
@@ -70,6 +85,7 @@ def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path, config: Path) -> 
     assert any(e["event"] == "done" for e in report["operator"])
 
 
+@pytest.mark.slow
 def test_halt_mid_insert_stops_the_robot_then_resumes(tmp_path: Path, config: Path) -> None:
     seen: dict[str, Any] = {}
 
@@ -103,6 +119,7 @@ FAULT_CODES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", sorted(FAULT_CODES))
 def test_fault_scenario_reports_the_code_and_resumes_after_reset(tmp_path: Path, kind: str, config: Path) -> None:
     # Every shipped fault fires on layer 0 or 1: two layers show the fault, the reset and the resumption.
