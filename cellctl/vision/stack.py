@@ -630,11 +630,24 @@ def locate_gap(
     # separates the two sets is the top; how many fall on the wrong side and how wide the empty bracket around
     # it is tell whether the two ways agree.
     lip_depth = 2.0 * lip_margin_m
+    # Spots at the floor's height are floor spots (or on the lower group's rounded front edge) whether or not
+    # they fell inside the floor's tolerance: on the lower layers the located spots scatter by 1.5 mm and more,
+    # and a fixed 2.5 mm band let the floor's tail (and the floor spots just behind the mouth, d < face_tol)
+    # into the face-above set, where their low crossing heights counted as face spots below the top. A face
+    # spot cannot lie within a few floor sigmas of the floor unless the slot is closed (then no verification
+    # can pass anyway: the bracket on the top widens, and its half-width is in the uncertainty).
+    # The floor's noise from a window wider than its tolerance (the std inside +-floor_tol saturates near
+    # floor_tol / sqrt(3) when the spots scatter more than that), robustly (the lip spots the edge rounding puts
+    # behind the mouth fall in the window too).
+    near_floor = deep & (np.abs(h - h_bot_1) < 3.0 * floor_tol_m)
+    sig_floor = 1.4826 * float(np.median(np.abs(h[near_floor] - np.median(h[near_floor]))))
+    floor_band = max(floor_tol_m, 4.0 * sig_floor)
+    checks["floor_band_m"] = floor_band
     upper = (
         in_s
         & valid_beam
         & ~floor
-        & (h > h_bot_1 + floor_tol_m)
+        & (h > h_bot_1 + floor_band)
         & (d < lip_depth)
         & (d > -face_tol_m)
         & (h < -G + 2 * gh_n + 0.02)
@@ -668,6 +681,10 @@ def locate_gap(
     # height; floor beams crossed it above. The lower face may stand a few mm proud or recessed (lean).
     lower = in_s & valid_beam & (h < h_bot_1 - floor_tol_m) & (h > h_bot_1 - 0.04) & (np.abs(d) < 0.015)
     far_low = lower & (h < h_bot_1 - lip_margin_m)
+    # The floor's lower tail (spots at the floor's height, behind the lower face) is not the lower face: its
+    # beams went in, and counted as face spots they put floor crossings on the wrong side of the bottom edge.
+    d_face = float(np.median(d[far_low])) if far_low.any() else 0.0
+    lower &= ~((np.abs(h - h_bot_1) < floor_band) & (d > d_face + face_tol_m))
     bot_2 = bot_bracket = float("nan")
     bot_bad = 0
     if lower.sum() >= 2:
@@ -705,7 +722,17 @@ def locate_gap(
         # The end wall the beams travel toward catches the beams that entered near it: its spots stand on one
         # plane s = side. Where it has spots, that plane is the side (like the floor for the bottom).
         toward = (np.median(ks[fl]) > 0) == (name == "right") if fl.any() else False
-        wall = band & (d >= face_tol_m) & (d < recipe.gap_depth_m) & (np.abs(s - want) < 0.03) & ~floor
+        # Spots at the floor's height are not the wall's: on the lower layers the floor's tail (see `upper`)
+        # formed a denser cluster than the wall's spots, 12-20 mm inside the true side. Without wall spots above
+        # the floor's band the side is not resolved by the wall (ambiguous evidence is no evidence).
+        wall = (
+            band
+            & (d >= face_tol_m)
+            & (d < recipe.gap_depth_m)
+            & (np.abs(s - want) < 0.03)
+            & ~floor
+            & (np.abs(h - h_bot_1) > floor_band)
+        )
         if toward and wall.sum() >= 3:
             walls_seen.append(name)
             s_w, n_w = _densest(s[wall], 2 * floor_tol_m)

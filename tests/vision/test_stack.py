@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,3 +120,46 @@ def test_missing_gap_spots_are_not_a_gap() -> None:
     # Without beam origins the top cannot be bracketed: never verified.
     with pytest.raises(GapNotVerified):
         locate_gap(P, corner, Recipe())
+
+
+def _recorded_layer5() -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The spots of the daemon's layer-5 scans (twin group 3, crunched 31.4 mm slot) from a recorded sim run.
+
+    xyz in the nominal world frame (stored as int16 in 0.05 mm about `ref_m`), the PTU angles of each shot and
+    each spot's shot (assigned by the nearest beam), the survey's corner and yaw, the twin's truth for the group.
+    The first `first_scan` spots are the first scan; the rest the first rescan's (the daemon accumulates them).
+    """
+    path = Path(__file__).parent / "data" / "layer5_gap_spots.npz"
+    z = dict(np.load(path))
+    pts = z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"]
+    origins = np.array([beam_origin(float(p), float(t), PtuMount()) for p, t in z["ptu_rad"]])[z["shot"]]
+    return pts, origins, z
+
+
+@pytest.mark.parametrize("scans", [1, 2])
+def test_recorded_crunched_layer_is_verified_and_conservative(scans: int) -> None:
+    # Regression: these spots failed with "top: 11 spots on the wrong side of the slot's top" (1 scan) and
+    # "bottom: 8 spots on the wrong side of the slot's bottom edge" (2 scans): the floor's tail (spots 2.5-4 mm
+    # from the floor height, location noise 1.4 mm on the lower layers) was counted as face above the slot and
+    # as the lower group's face, and formed a false end wall 12-20 mm inside the right side.
+    pts, origins, z = _recorded_layer5()
+    n = int(z["first_scan"]) if scans == 1 else len(pts)
+    pts, origins = pts[:n], origins[:n]
+    corner = fit_corner(pts, weights_toward=z["survey_corner_m"], yaw_rad=float(z["survey_yaw_rad"]), max_depth_m=0.11)
+    gap = locate_gap(pts, corner, Recipe(), beam_origins=origins, finger_thickness_m=0.012, min_clearance_m=0.003)
+    assert gap.verified
+    assert gap.checks["top_misplaced"] <= 2 and gap.checks["bottom_misplaced"] <= 2
+    true_h = float(z["truth_gap_height_m"])
+    # The claimed band is conservative: the measured slot, shrunk by the uncertainty on both edges, fits in the
+    # true one, and the finger with the claimed clearance fits in the true slot.
+    assert gap.height_m - 2 * gap.uncertainty_m < true_h
+    assert 0.012 + 2 * (gap.clearance_m + gap.uncertainty_m) == pytest.approx(gap.height_m)
+    # Against the twin's truth (the nominal world differs from it by the CSM's few mm; the judge measured
+    # 8.3 mm clearance on this layer in a sim run with this code): centre within 5 mm vertically, 6 mm along.
+    err = gap.centre - z["truth_gap_centre_m"]
+    assert abs(err[2]) < 5e-3 and abs(err[1]) < 6e-3
+    assert abs(gap.height_m - true_h) < 4e-3
+    # The slot's lateral sides: each resolved side within the lateral tolerance of the recipe's.
+    for side, want in (("left", 0.10), ("right", 0.40)):
+        if gap.checks[f"side_{side}_bracket_m"] <= 0.03:
+            assert abs(gap.checks[f"side_{side}_s_m"] - want) < 0.01
