@@ -287,7 +287,9 @@ def _operate(
         elif state == State.IDLE and started and (stopped or st.get("pallet_empty") or delivered >= groups):
             events.append({"t": time.time(), "event": "done", "delivered": delivered})
             break
-        if limited and delivered >= groups and not stopped and state not in (State.IDLE, State.BOOT):
+        # CYCLE STOP lets the cell finish the group in hand: press it during the last wanted group's cycle.
+        in_cycle = State.SURVEY <= state <= State.PLACE
+        if limited and delivered >= groups - 1 and not stopped and in_cycle:
             control.panel("cycle_stop")
             stopped = True
             events.append({"t": time.time(), "event": "cycle_stop", "delivered": delivered})
