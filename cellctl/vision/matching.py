@@ -280,9 +280,17 @@ def _match_once(
         X = _triangulate([P[a], P[b]], [xa[ia], xb[ib]])
         inside = np.linalg.norm(X - centre, axis=1) < region_radius_m
         beam_of = np.full(len(X), -1)
+        beam_px = np.zeros(len(X))
         if beams is not None:
             beam_of, on_beam = _nearest_beam(X, beams, beam_tol_m)
             inside &= on_beam
+            # How far off its beam a candidate lies, as a cost (1 px per mm): when each camera missed the other's
+            # true partner, a ghost pair can have a smaller epipolar distance than the true pair of the same spot
+            # and still fall within the beam tolerance; the true pair lies on the beam.
+            o_b, d_b = (np.asarray(v, float) for v in beams)
+            v_b = X - o_b[beam_of]
+            beam_px = np.linalg.norm(v_b - np.sum(v_b * d_b[beam_of], axis=1, keepdims=True) * d_b[beam_of], axis=1)
+            beam_px *= 1e3
         close = dist[ia, ib] < gate_px
         # Competitors within the ambiguity band, counted among in-region candidates only.
         # With the beams known, a ghost must also fall on a beam, so competitors are counted within the gate.
@@ -307,7 +315,7 @@ def _match_once(
             members = {a: i, b: j}
             if beams is not None:
                 members["__beam__"] = int(beam_of[k])
-            cost = float(dist[i, j])
+            cost = float(dist[i, j]) + float(beam_px[k])
             for c, (m, dm) in third.items():
                 if dm[n] < gate_px:
                     members[c] = int(m[n])

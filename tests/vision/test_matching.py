@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from cellctl.vision.matching import fit_dlt, linearise, match_spots, region_roi
@@ -72,6 +72,9 @@ def test_dlt_recovers_a_projective_camera(rig: PinholeRig) -> None:
 
 @settings(max_examples=8, deadline=None)
 @given(dz=st.floats(-0.08, 0.08), dy=st.floats(-0.1, 0.1), drop=st.integers(0, 10))
+# Found by hypothesis: cam0 missed beam 9 and cam2 beam 27; the ghost pair (cam0: 27, cam2: 9) had a smaller
+# epipolar distance than the true pair (cam0: 27, cam1: 27) and lay within the beam tolerance.
+@example(dz=-0.033203125, dy=0.0, drop=9)
 def test_grid_matched_and_located(dz: float, dy: float, drop: int) -> None:
     rig = PinholeRig()
     mount = PtuMount()
