@@ -99,11 +99,17 @@ def build_report(
         jt, gt, dec = judge.get(idx, {}), gtruth.get(idx, {}), by_group.get(k, {})
         picked = bool(jt.get("picked")) and "placed" in dec
         gap_err = corner_err = None
-        if "gap" in dec and gt:
-            c = dec["gap"].outcome.get("centre_m")
+        gap_height_mm = None
+        if "locate_gap" in dec and gt:
+            # The gap the finger went into: re-located after the model refresh at the approach pose, if any.
+            refresh = dec.get("csm_refresh")
+            if refresh is not None and refresh.outcome.get("refreshed"):
+                c, gap_height_mm = refresh.outcome["gap"]["centre_m"], refresh.outcome["gap"]["height_mm"]
+            else:
+                c, gap_height_mm = dec["locate_gap"].outcome["centre"], dec["locate_gap"].outcome["height_m"] * 1e3
             gap_err = float(np.linalg.norm(np.subtract(c, gt["gap_centre_m"]))) * 1e3
-        if "corner" in dec and gt:
-            corner_err = float(np.linalg.norm(np.subtract(dec["corner"].outcome["point_m"], gt["corner_m"]))) * 1e3
+        if "fit_corner" in dec and gt:
+            corner_err = float(np.linalg.norm(np.subtract(dec["fit_corner"].outcome["point"], gt["corner_m"]))) * 1e3
         placed = dec.get("placed")
         cycle_s = placed.inputs.get("cycle_ms", 0) / 1000.0 * speed if placed is not None else None
         vision_ms = placed.outcome.get("vision_s", 0.0) * 1000.0 if placed is not None else None
@@ -125,9 +131,7 @@ def build_report(
                 "insert_error_vertical_mm": None if not jt.get("tip_error_m") else round(jt["tip_error_m"][2] * 1e3, 3),
                 "corner_error_mm": None if corner_err is None else round(corner_err, 3),
                 "gap_height_error_mm": (
-                    round(abs(dec["gap"].outcome["height_mm"] - gt["gap_height_m"] * 1e3), 3)
-                    if "gap" in dec and gt
-                    else None
+                    round(abs(gap_height_mm - gt["gap_height_m"] * 1e3), 3) if gap_height_mm is not None else None
                 ),
                 "contact": bool(jt.get("contact", False)),
                 "retries": sum(1 for f in fl if f["retried"]),

@@ -8,6 +8,7 @@ import numpy as np
 
 from cellctl.context import CellContext, StateHandler
 from cellctl.fsm import State
+from cellctl.recording import checks
 from states.common import off_loop
 
 
@@ -16,16 +17,17 @@ def fit(ctx: CellContext) -> None:
     from cellctl.vision.stack import fit_corner
 
     v = ctx.settings.vision
+    params = {
+        "weights_toward": np.asarray(ctx.survey.corner_m, dtype=float),
+        "yaw_rad": float(ctx.survey.yaw_rad),
+        "max_perpendicularity_deg": v.max_perpendicularity_deg,
+        "max_rms_m": v.max_plane_rms_m,
+        "max_depth_m": ctx.recipe.group_size_m[2] - 0.01,  # spots of the group below are not this corner's
+    }
     t0 = time.monotonic()
-    ctx.corner = fit_corner(
-        ctx.scan.points_m,
-        weights_toward=np.asarray(ctx.survey.corner_m, dtype=float),
-        yaw_rad=ctx.survey.yaw_rad,
-        max_perpendicularity_deg=v.max_perpendicularity_deg,
-        max_rms_m=v.max_plane_rms_m,
-        max_depth_m=ctx.recipe.group_size_m[2] - 0.01,  # spots of the group below are not this corner's
-    )
+    ctx.corner = fit_corner(ctx.scan.points_m, **params)
     ctx.vision_s += time.monotonic() - t0
+    ctx.scratch["corner_params"] = params
     ctx.scratch["corner_group"] = ctx.group_index
 
 
@@ -37,7 +39,13 @@ class FitCorner(StateHandler):
 
     async def run(self, ctx: CellContext) -> str:
         await off_loop(fit, ctx)
-        ctx.decision("corner", {"points": len(ctx.scan.points_m)}, ctx.corner.summary(), "perpendicularity passed")
+        # Recorded with everything `cellctl replay --check` needs to fit it again.
+        ctx.decision(
+            "fit_corner",
+            checks.corner_inputs(ctx.scan.points_m, **ctx.scratch["corner_params"]),
+            checks.corner_outcome(ctx.corner),
+            "perpendicularity and residual passed",
+        )
         if ctx.recorder is not None:
             from cellctl.telemetry import scene_from
 

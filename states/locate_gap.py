@@ -10,6 +10,7 @@ import numpy as np
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import GapNotVerified
 from cellctl.fsm import State
+from cellctl.recording import checks
 from states.common import off_loop
 
 
@@ -17,16 +18,15 @@ def locate(ctx: CellContext) -> None:
     """Locate the gap from `ctx.scan` and `ctx.corner` into `ctx.gap` (raises the gap faults)."""
     from cellctl.vision.stack import locate_gap
 
+    params = {
+        "beam_origins": ctx.scan.origins_m,
+        "finger_thickness_m": ctx.settings.tool.finger_thickness_m,
+        "min_clearance_m": ctx.settings.vision.min_clearance_m,
+    }
     t0 = time.monotonic()
-    gap = locate_gap(
-        ctx.scan.points_m,
-        ctx.corner,
-        ctx.recipe,
-        beam_origins=ctx.scan.origins_m,
-        finger_thickness_m=ctx.settings.tool.finger_thickness_m,
-        min_clearance_m=ctx.settings.vision.min_clearance_m,
-    )
+    gap = locate_gap(ctx.scan.points_m, ctx.corner, ctx.recipe, **params)
     ctx.vision_s += time.monotonic() - t0
+    ctx.scratch["gap_params"] = params
     if not gap.verified:
         raise GapNotVerified("gap found one way only", **gap.summary())
     ctx.gap = gap
@@ -40,10 +40,11 @@ class LocateGap(StateHandler):
 
     async def run(self, ctx: CellContext) -> str:
         await off_loop(locate, ctx)
+        # Recorded with everything `cellctl replay --check` needs to locate it again.
         ctx.decision(
-            "gap",
-            {"points": len(ctx.scan.points_m), "corner_m": ctx.corner.point.tolist()},
-            ctx.gap.summary(),
+            "locate_gap",
+            checks.gap_inputs(ctx.scan.points_m, ctx.corner, ctx.recipe, **ctx.scratch["gap_params"]),
+            checks.plain(ctx.gap),
             "verified two ways",
         )
         if ctx.recorder is not None:

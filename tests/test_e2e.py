@@ -51,6 +51,10 @@ def test_default_scenario_first_layers_without_contact(tmp_path: Path, config: P
         assert lay["clearance_mm"] is not None and lay["clearance_mm"] > 0
         assert abs(lay["insert_error_vertical_mm"]) < 6.0  # the finger 12 mm thick in a slot of 28 mm or more
     assert any(p.endswith(".events.mcap") for p in report["mcap"])
+    # The post-mortem path on a real recording: the corner and gap decisions re-run to identical results.
+    from cellctl.recording.replay import replay_command
+
+    assert replay_command(tmp_path / "mcap", check=True) == 0
 
 
 @pytest.mark.slow
