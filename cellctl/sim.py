@@ -172,7 +172,9 @@ def run_pallet(
     out.mkdir(parents=True, exist_ok=True)
     groups = scen.scenario.groups if layers is None else min(layers, scen.scenario.groups)
     if timeout_s is None:
-        timeout_s = 120.0 + groups * 90.0 / min(speed, 4.0)
+        # Wall time: at speed 4 a cycle takes 25-40 s of compute and captures, a fault with rescans and an
+        # operator reset several times that.
+        timeout_s = 180.0 + groups * 150.0
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     twin_log = (out / "twin.log").open("w")
     daemon_log = (out / "daemon.log").open("w")

@@ -117,13 +117,17 @@ def aim_ptu(target_m: FloatArray, mount: PtuMount = PtuMount()) -> tuple[float, 
     t = np.asarray(target_m, float).reshape(3)
     head = mount.head_m()
     pan = tilt = 0.0
-    for _ in range(4):  # the exit point moves with the angles: a few fixed-point rounds
+    for _ in range(20):  # the exit point moves with the angles: fixed-point rounds until they settle
         o = beam_origin(pan, tilt, mount)
         v = t - o
         if np.linalg.norm(v) < 1e-6:
             raise ValueError(f"target {t} is at the PTU head {head}")
-        pan = math.atan2(v[1], v[0]) - mount.yaw_rad
-        tilt = math.atan2(v[2], math.hypot(v[0], v[1]))
+        pan_new = math.atan2(v[1], v[0]) - mount.yaw_rad
+        tilt_new = math.atan2(v[2], math.hypot(v[0], v[1]))
+        settled = abs(pan_new - pan) < 1e-12 and abs(tilt_new - tilt) < 1e-12
+        pan, tilt = pan_new, tilt_new
+        if settled:
+            break
     pan = (pan + math.pi) % (2 * math.pi) - math.pi
     lo, hi = mount.pan_limits_rad
     tlo, thi = mount.tilt_limits_rad
