@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 import time
 from collections.abc import Iterator
 
@@ -15,47 +14,8 @@ from hypothesis import strategies as st
 
 from cellctl.twin.ptu_sim import ARCSEC_PER_RAD, PtuConfig, PtuSimulator, evaluate_move, move_duration, plan_move
 
-# --- leak check: threads, TCP sockets and ptys opened by a test must be gone at its end ---------------------
-
-
-def _tcp_inodes() -> set[str]:
-    inodes: set[str] = set()
-    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            with open(name) as f:
-                inodes.update(line.split()[9] for line in list(f)[1:])
-        except OSError:
-            pass
-    return inodes
-
-
-def _resources() -> set[tuple[str, str]]:
-    tcp = _tcp_inodes()
-    out: set[tuple[str, str]] = set()
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            target = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith(("/dev/pts/", "/dev/ptmx")) or (target.startswith("socket:[") and target[8:-1] in tcp):
-            out.add((fd, target))
-    return out
-
-
-@pytest.fixture(autouse=True)
-def no_leaks() -> Iterator[None]:
-    threads = set(threading.enumerate())
-    before = _resources()
-    yield
-    deadline = time.monotonic() + 5.0
-    while True:
-        leaked_threads = [t for t in threading.enumerate() if t not in threads and t.is_alive()]
-        leaked = _resources() - before
-        if not (leaked_threads or leaked) or time.monotonic() > deadline:
-            break
-        time.sleep(0.01)
-    assert not leaked_threads, f"leaked threads: {leaked_threads}"
-    assert not leaked, f"leaked fds: {leaked}"
+# Threads, TCP sockets and ptys opened by a test must be gone at its end (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("no_leaks")
 
 
 @pytest.fixture
