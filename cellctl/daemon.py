@@ -120,14 +120,12 @@ class Daemon:
         self.model.on_change = self._on_change
         self.plc_inputs: Any = None
         self.fault: CellFault | None = None
-        self.fault_history: list[dict[str, Any]] = []
         self._task: asyncio.Task[str] | None = None
         self._task_state: State | None = None
         self._halting: asyncio.Task[None] | None = None
         self._stop = asyncio.Event()
         self._unsubscribe: Callable[[], None] | None = None
         self.ticks = 0
-        self.on_tick: Callable[[Daemon], None] | None = None  # test and sim hook
 
     # --- lifecycle --------------------------------------------------------------------------------------------
 
@@ -253,8 +251,6 @@ class Daemon:
                     )
         elif self._task is not None and self._task.done():
             await self._handler_finished(self._task)
-        if self.on_tick is not None:
-            self.on_tick(self)
         if self.telemetry is not None:
             with contextlib.suppress(Exception):  # recording must never stop the loop
                 self.telemetry.tick(self)
@@ -410,7 +406,6 @@ class Daemon:
         entry = fault.to_dict()
         entry["context"] = {**entry["context"], "retried": retried, "group": self.ctx.group_index}
         entry.update(state=state.label, retried=retried, group=self.ctx.group_index, t_s=time.time())
-        self.fault_history.append(entry)
         if self.recorder is not None:
             self.recorder.fault(entry)
 
