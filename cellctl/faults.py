@@ -290,10 +290,14 @@ class GapNotVerified(CellFault):
 
 
 class GapTooSmall(CellFault):
-    """The measured gap leaves less clearance for the finger than the recipe allows."""
+    """The measured gap leaves less clearance for the finger than the recipe allows.
+
+    A retry: more spots from a shifted scan narrow the uncertainty the clearance is computed with. Past the
+    rescan budget the cell stops; it never inserts into a gap it cannot prove wide enough.
+    """
 
     code = 53
-    severity = Severity.STOP
+    severity = Severity.RETRY
 
 
 # --- handling (60-69) -----------------------------------------------------------------------------------------
