@@ -88,7 +88,7 @@ class LaserScan(StateHandler):
     """Scan positions from the expected corner and gap; each rescan shifts them (`ctx.scan_shift`)."""
 
     state = State.LASER_SCAN
-    timeout_s = 90.0
+    timeout_s = 240.0  # about 30 shots, each a pan/tilt move, a capture and the spot search on 3 cameras
 
     async def run(self, ctx: CellContext) -> str:
         from cellctl.vision.laser import detect_spots
