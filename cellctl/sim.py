@@ -286,9 +286,14 @@ def _operate(
             control.panel("start")
             started = True
             events.append({"t": time.time(), "event": "start"})
-        elif state == State.IDLE and started and (stopped or st.get("pallet_empty") or delivered >= groups):
+        elif state == State.IDLE and started and (st.get("pallet_empty") or delivered >= groups):
             events.append({"t": time.time(), "event": "done", "delivered": delivered})
             break
+        elif state == State.IDLE and started and stopped:
+            # A fault after the CYCLE STOP parked the cell before the last wanted group: start it again.
+            control.panel("start")
+            stopped = False
+            events.append({"t": time.time(), "event": "start", "delivered": delivered})
         # CYCLE STOP lets the cell finish the group in hand: press it during the last wanted group's cycle.
         in_cycle = State.SURVEY <= state <= State.PLACE
         if limited and delivered >= groups - 1 and not stopped and in_cycle:
