@@ -21,6 +21,8 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
+from cellctl.fsm import State
+
 # --- topics ---------------------------------------------------------------------------------------------------
 
 STATE: Final = "/cell/state"
@@ -77,22 +79,7 @@ def is_cell_topic(topic: str) -> bool:
 
 # --- our own messages -----------------------------------------------------------------------------------------
 
-STATES: Final = (
-    "boot",
-    "idle",
-    "home",
-    "survey",
-    "sample",
-    "calibrate_csm",
-    "laser_scan",
-    "fit_corner",
-    "locate_gap",
-    "insert",
-    "press",
-    "lift",
-    "place",
-    "fault",
-)
+STATES: Final = tuple(s.label for s in State)
 """FSM states (DESIGN.md section 3), in the order of their enum numbers 1..14 (0 is UNKNOWN)."""
 
 _F = descriptor_pb2.FieldDescriptorProto

@@ -22,6 +22,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from cellctl.fsm import State
 from cellctl.twin import layout
 
 FAULT_KINDS = (
@@ -34,22 +35,7 @@ FAULT_KINDS = (
     "tof_fail",
     "power_loss",
 )
-FSM_STATES = (
-    "boot",
-    "idle",
-    "home",
-    "survey",
-    "sample",
-    "calibrate_csm",
-    "laser_scan",
-    "fit_corner",
-    "locate_gap",
-    "insert",
-    "press",
-    "lift",
-    "place",
-    "fault",
-)
+FSM_STATES = tuple(s.label for s in State)  # in state-code order, as the daemon writes register 100
 
 FaultKind = Literal[
     "plc_drop",
