@@ -229,27 +229,7 @@ def _match_once(
     views: LinearViews | None = None,
     linear_tol_px: float = 0.05,
 ) -> LocatedSpots:
-    """Spots of one grid shot matched among the cameras and located in 3D (see the module docstring).
-
-    Args:
-        spots: {camera: (N_c, 2)} detected spot centres (px) of the same laser shot.
-        solver: the CSM models (`locate`, `project`; `locate_many`/`project_many` are used when present).
-        region_centre_m: where the spots are expected (rough corner / gap), nominal world, m.
-        region_radius_m: matches that triangulate farther than this from the centre are rejected.
-        gate_px: epipolar and reprojection gate.
-        ambiguity_px: a two-camera match is refused when either spot has another epipolar candidate this close.
-        allow_pairs: accept unique two-camera matches (a spot occluded in the third camera).
-        beams: the shot's laser beams (origins (B, 3), unit directions (B, 3)) when known (`scan.grid_beams`):
-            a match must lie within `beam_tol_m` of a beam, each beam carries at most one spot, and two-camera
-            matches need only be unique among the beam-consistent candidates.
-        beam_tol_m: distance from a beam line for a match to be on it, m.
-        views: the models already linearised about (near) this region (`linearise`); made here when None.
-        linear_tol_px: when every camera's linearisation fits the CSM model better than this, matches are
-            located through it (same model, no further CSM fits); otherwise by the solver's `locate_many`.
-
-    Raises:
-        ValueError: fewer than two cameras, or spot arrays not (N, 2).
-    """
+    """One matching pass of `match_spots` (which documents the arguments), with the beams as given."""
     cams = sorted(spots)
     if len(cams) < 2:
         raise ValueError(f"matching needs spots from at least two cameras, got {cams}")
