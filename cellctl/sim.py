@@ -29,6 +29,10 @@ class SimError(RuntimeError):
     """The simulation could not be run (twin or daemon did not start, bad scenario)."""
 
 
+class SimConfigError(SimError):
+    """The daemon config given to the sim is invalid (exit 2, like `cellctl check-config`)."""
+
+
 def _read_endpoints(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
     """The twin's one JSON line with its endpoints."""
     import selectors
@@ -77,6 +81,21 @@ def derive_config(base: Path, endpoints: dict[str, Any], out: Path) -> Path:
     path = out / "config.toml"
     path.write_text(tomli_w.dumps(data), encoding="utf-8")
     return path
+
+
+def _check_config(path: Path) -> None:
+    """Refuse a daemon config that `cellctl run` would refuse, before the daemon is started (and restarted).
+
+    Raises:
+        SimConfigError: naming the file, key and reason of every problem.
+    """
+    from cellctl.faults import ConfigInvalid
+    from cellctl.settings import load_settings
+
+    try:
+        load_settings(path)
+    except ConfigInvalid as exc:
+        raise SimConfigError(f"the daemon config is invalid:\n{exc.message}") from None
 
 
 class TwinControl:
@@ -163,12 +182,13 @@ def run_pallet(
         on_status: optional callable(status dict, TwinControl) called on every poll (tests drive the panel).
 
     Raises:
-        SimError: the twin or the daemon did not start.
+        SimError: the twin or the daemon did not start, or the daemon config is invalid.
         ScenarioError: the scenario file is invalid.
     """
     from cellctl.twin.scenario import load_scenario
 
     scen = load_scenario(scenario)
+    _check_config(config or REPO_CONFIG)
     out.mkdir(parents=True, exist_ok=True)
     groups = scen.scenario.groups if layers is None else min(layers, scen.scenario.groups)
     if timeout_s is None:
@@ -214,6 +234,7 @@ def run_pallet(
         endpoints = _read_endpoints(twin, STARTUP_TIMEOUT_S)
         (out / "endpoints.json").write_text(json.dumps(endpoints, indent=1))
         cfg = derive_config(config or REPO_CONFIG, endpoints, out)
+        _check_config(cfg)
 
         def spawn() -> subprocess.Popen[Any]:
             return subprocess.Popen(
@@ -329,8 +350,8 @@ def sim_command(
 
     try:
         report = run_pallet(scenario, out, layers=layers, speed=speed, config=config)
-    except ScenarioError as exc:
-        print(exc, file=sys.stderr)
+    except (ScenarioError, SimConfigError) as exc:
+        print(f"cellctl sim: {exc}", file=sys.stderr)
         return 2
     except SimError as exc:
         print(f"cellctl sim: {exc} (see {out}/twin.log and {out}/daemon.log)", file=sys.stderr)
