@@ -241,6 +241,8 @@ class Daemon:
                 if self.model.guards.may_reset():
                     self.log.info("reset accepted", fault=self.fault.code if self.fault else 0)
                     self.fault = None
+                    # The operator's explicit request: `home` may unlock a protective stop or power the arm on.
+                    self.ctx.scratch["operator_reset"] = True
                     await self._fire("reset")
                 else:
                     self.log.warning(
@@ -304,11 +306,16 @@ class Daemon:
         logs.bind_context(state=state.label)
 
         async def run() -> str:
+            # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancel that races completion.
+            budget = asyncio.timeout(handler.timeout_s)
             try:
-                # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancel that races completion.
-                async with asyncio.timeout(handler.timeout_s):
+                async with budget:
                     return await handler.run(self.ctx)
             except TimeoutError:
+                # Only the state's own budget is a StateTimeout: CameraTimeout, PtuTimeout, OutfeedTimeout ...
+                # are TimeoutErrors too and must reach the catch point as themselves (with their severity).
+                if not budget.expired():
+                    raise
                 raise StateTimeout(f"{state.label} took longer than {handler.timeout_s} s", state=state.label) from None
 
         self._task = asyncio.get_running_loop().create_task(run(), name=f"state:{state.label}")

@@ -124,6 +124,7 @@ FAULT_CODES = {
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(700)  # the run's own wall-time limit is 400 s, plus twin start-up and the report
 @pytest.mark.parametrize("kind", sorted(FAULT_CODES))
 def test_fault_scenario_reports_the_code_and_resumes_after_reset(tmp_path: Path, kind: str, config: Path) -> None:
     # Every shipped fault fires on layer 0 or 1: two layers show the fault, the reset and the resumption.
