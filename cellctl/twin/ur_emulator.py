@@ -42,6 +42,7 @@ HOME_Q = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
 
 # robot_mode, safety_mode and runtime_state values (UR's enums)
 ROBOT_MODE_POWER_OFF = 3
+ROBOT_MODE_POWER_ON = 4
 ROBOT_MODE_IDLE = 5
 ROBOT_MODE_RUNNING = 7
 SAFETY_NORMAL = 1
@@ -181,6 +182,9 @@ class UrControllerEmulator:
         remote_control: what `is in remote control` answers.
         unlock_delay_s: the dashboard refuses `unlock protective stop` this long (wall time) after the stop.
         serial_number: digits reported by `get serial number`.
+        power_on_s: wall time from the dashboard's `power on` to IDLE (robot mode POWER_ON meanwhile), as the
+            joints boot on a real arm.
+        brake_release_s: wall time from `brake release` to RUNNING (the brakes click open one joint at a time).
 
     Raises:
         ValueError: unknown model, non-positive speed, malformed initial_q or version.
@@ -202,11 +206,15 @@ class UrControllerEmulator:
         remote_control: bool = True,
         unlock_delay_s: float = 0.0,
         serial_number: str = "20235500001",
+        power_on_s: float = 3.0,
+        brake_release_s: float = 1.5,
     ) -> None:
         if not (speed > 0 and math.isfinite(speed)):
             raise ValueError(f"speed must be a positive number, got {speed}")
         if len(version) != 4 or any(int(v) < 0 for v in version):
             raise ValueError(f"version must be 4 non-negative integers, got {version}")
+        if not (power_on_s >= 0 and brake_release_s >= 0):
+            raise ValueError(f"power_on_s and brake_release_s must be >= 0, got {power_on_s}, {brake_release_s}")
         if not serial_number.isdigit():
             raise ValueError(f"serial_number must be digits only (ur_rtde checks), got {serial_number!r}")
         self.host = host
@@ -222,6 +230,8 @@ class UrControllerEmulator:
         self.remote_control = remote_control
         self.unlock_delay_s = unlock_delay_s
         self.serial_number = serial_number
+        self.power_on_s = float(power_on_s)
+        self.brake_release_s = float(brake_release_s)
 
         q0 = np.array(HOME_Q if initial_q is None else initial_q, dtype=float)
         if q0.shape != (6,) or not np.all(np.isfinite(q0)):
@@ -265,6 +275,7 @@ class UrControllerEmulator:
         self._external_ft: tuple[float, ...] = (0.0,) * 6
         self._tcp_force: tuple[float, ...] = (0.0,) * 6
         self._robot_mode = ROBOT_MODE_RUNNING
+        self._power_step: tuple[int, float] | None = None  # (robot mode to reach, wall monotonic due)
         self._safety_mode = SAFETY_NORMAL
         self._runtime_state = RUNTIME_STOPPED
         self._program_name = ""
@@ -472,6 +483,12 @@ class UrControllerEmulator:
             return self._runtime_state == RUNTIME_PLAYING
 
     @property
+    def robot_mode(self) -> int:
+        """UR robot mode (3 POWER_OFF, 4 POWER_ON, 5 IDLE, 7 RUNNING)."""
+        with self._lock:
+            return self._robot_mode
+
+    @property
     def protective_stopped(self) -> bool:
         """Safety mode is PROTECTIVE_STOP."""
         with self._lock:
@@ -544,6 +561,7 @@ class UrControllerEmulator:
                 self._qd = np.zeros(6)
                 self._end_program(decel=False)
                 self._robot_mode = ROBOT_MODE_POWER_OFF
+                self._power_step = None
             elif self._safety_mode == SAFETY_ROBOT_EMERGENCY_STOP:
                 self._safety_mode = SAFETY_NORMAL
 
@@ -593,6 +611,7 @@ class UrControllerEmulator:
         with self._lock:
             self._cycle_count += 1
             self._check_watchdog()
+            self._power_sequence()
             self._script_step()
             dt = CYCLE_S * self.speed * self._speed_fraction
             self._advance_motion(dt)
@@ -611,6 +630,25 @@ class UrControllerEmulator:
                 robot_mode=self._robot_mode,
                 safety_mode=self._safety_mode,
             )
+
+    def _power_sequence(self) -> None:
+        """Finish a `power on` (POWER_ON -> IDLE) or `brake release` (IDLE -> RUNNING) once its time is up.
+
+        A safety event meanwhile (emergency or protective stop) aborts it: the arm falls back to POWER_OFF.
+        """
+        step = self._power_step
+        if step is None:
+            return
+        if self._safety_mode != SAFETY_NORMAL:
+            self._power_step = None
+            if self._robot_mode == ROBOT_MODE_POWER_ON:
+                self._robot_mode = ROBOT_MODE_POWER_OFF
+            return
+        mode, due = step
+        if time.monotonic() >= due:
+            self._power_step = None
+            self._robot_mode = mode
+            self._event(f"robot mode {_ROBOT_MODE_NAMES.get(mode)}")
 
     def _advance_motion(self, dt: float) -> None:
         m = self._motion
@@ -1154,16 +1192,24 @@ class UrControllerEmulator:
                     self._event("program resumed")
                 return "Starting program"
             if low == "power on":
+                # As on PolyScope the reply comes at once; the mode goes POWER_ON, then IDLE after power_on_s.
+                # Nothing happens while the safety system holds a stop.
                 if self._robot_mode == ROBOT_MODE_POWER_OFF and self._safety_mode == SAFETY_NORMAL:
-                    self._robot_mode = ROBOT_MODE_IDLE
+                    self._robot_mode = ROBOT_MODE_POWER_ON
+                    self._power_step = (ROBOT_MODE_IDLE, time.monotonic() + self.power_on_s)
+                    self._event("powering on")
                 return "Powering on"
             if low == "power off":
                 self._end_program(decel=False)
                 self._robot_mode = ROBOT_MODE_POWER_OFF
+                self._power_step = None
                 return "Powering off"
             if low == "brake release":
-                if self._robot_mode in (4, ROBOT_MODE_IDLE):
-                    self._robot_mode = ROBOT_MODE_RUNNING
+                # Only from IDLE (powered, brakes locked): RUNNING after brake_release_s.
+                idle = self._robot_mode == ROBOT_MODE_IDLE and self._safety_mode == SAFETY_NORMAL
+                if idle and self._power_step is None:
+                    self._power_step = (ROBOT_MODE_RUNNING, time.monotonic() + self.brake_release_s)
+                    self._event("releasing brakes")
                 return "Brake releasing"
             if low == "unlock protective stop":
                 if not self.unlock_protective_stop():

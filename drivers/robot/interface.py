@@ -11,6 +11,9 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 # UR enum values the cell looks at (robot_mode, safety_mode)
+ROBOT_MODE_POWER_OFF = 3
+ROBOT_MODE_POWER_ON = 4
+ROBOT_MODE_IDLE = 5
 ROBOT_MODE_RUNNING = 7
 SAFETY_MODE_NORMAL = 1
 SAFETY_MODE_PROTECTIVE_STOP = 3
@@ -116,6 +119,13 @@ class RobotArm(Protocol):
 
     async def recover_protective_stop(self) -> None:
         """Unlock a protective stop and restart the control program (only on an explicit request)."""
+        ...
+
+    async def power_on(self) -> None:
+        """Power the arm on, release its brakes and start the control program (only on an explicit request).
+
+        Refused (EmergencyStop / ProtectiveStop) while the safety system holds a stop: never overrides safety.
+        """
         ...
 
     async def forward_kinematics(self, q: FloatArray) -> FloatArray:

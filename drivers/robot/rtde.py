@@ -36,6 +36,9 @@ from cellctl.faults import (
     RobotNotReady,
 )
 from drivers.robot.interface import (
+    ROBOT_MODE_IDLE,
+    ROBOT_MODE_POWER_OFF,
+    ROBOT_MODE_POWER_ON,
     ROBOT_MODE_RUNNING,
     SAFETY_MODE_PROTECTIVE_STOP,
     TOOL_DI_BIT0,
@@ -93,6 +96,8 @@ class RtdeRobotArm:
         joint_tolerance_rad, linear_tolerance_m: how close to the target a finished motion must be.
         io_confirm_timeout_s: how long a digital output may take to show up in the receive stream.
         recover_timeout_s: how long unlock and program restart may take.
+        power_on_timeout_s: how long `power on` may take to reach IDLE, and `brake release` to reach RUNNING,
+            each (a real e-Series arm boots its joints in several seconds).
         upper_range_registers: use the upper register range (registers 24-47) for the control script.
     """
 
@@ -111,6 +116,7 @@ class RtdeRobotArm:
         io_confirm_timeout_s: float = 1.0,
         recover_timeout_s: float = 10.0,
         upper_range_registers: bool = False,
+        power_on_timeout_s: float = 30.0,
     ) -> None:
         if not 0 < frequency_hz <= 500:
             raise ValueError(f"frequency_hz must be in (0, 500], got {frequency_hz}")
@@ -127,6 +133,7 @@ class RtdeRobotArm:
         self.linear_tolerance_m = linear_tolerance_m
         self.io_confirm_timeout_s = io_confirm_timeout_s
         self.recover_timeout_s = recover_timeout_s
+        self.power_on_timeout_s = _positive(power_on_timeout_s, "power_on_timeout_s")
         self._reg = 24 if upper_range_registers else 0
         self._upper = upper_range_registers
 
@@ -600,6 +607,55 @@ class RtdeRobotArm:
         if len(pose) != 6:
             raise self._refused("getForwardKinematics")
         return np.asarray(pose, dtype=float)
+
+    async def power_on(self) -> None:
+        """Power the arm on and release its brakes on the dashboard, then start the control program.
+
+        Only on an explicit request (the operator's RESET): after a power loss or an emergency stop a UR arm
+        stays powered off until told otherwise. Each step is confirmed from the receive stream (the dashboard
+        answers at once, long before the joints have booted); a safety stop meanwhile aborts with its fault.
+
+        Raises:
+            EmergencyStop, ProtectiveStop: the safety system holds a stop (never overridden from here).
+            RobotNotReady: the controller did not power on or release the brakes in time, or the program did
+                not start.
+            RobotLinkLost: no link.
+        """
+        if not self._links_up():
+            await self.connect()
+        st = self._sample()
+        self._raise_for_safety(st, "power on")
+        if st.robot_mode in (ROBOT_MODE_POWER_OFF, ROBOT_MODE_POWER_ON):
+            if st.robot_mode == ROBOT_MODE_POWER_OFF:
+                await self._run(lambda: self._dash_call(lambda d: d.powerOn(), "power on"))
+            await self._wait_mode({ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING}, "power on")
+            st = self._sample()
+        if st.robot_mode == ROBOT_MODE_IDLE:
+            await self._run(lambda: self._dash_call(lambda d: d.brakeRelease(), "brake release"))
+            await self._wait_mode({ROBOT_MODE_RUNNING}, "brake release")
+        elif st.robot_mode != ROBOT_MODE_RUNNING:
+            raise RobotNotReady(f"power on: robot mode {st.robot_mode} cannot be powered on", robot_mode=st.robot_mode)
+        if not self._sample().program_running:
+            await self._run(lambda: self._locked_control(lambda c: c.reuploadScript(), "reuploadScript"))
+            await self._wait(
+                lambda: self._sample().program_running,
+                self.recover_timeout_s,
+                "control program did not start after power on",
+            )
+        self._program_stopped_by_us = False
+
+    async def _wait_mode(self, modes: set[int], what: str) -> None:
+        deadline = time.monotonic() + self.power_on_timeout_s
+        while True:
+            st = self._sample()
+            self._raise_for_safety(st, what)
+            if st.robot_mode in modes:
+                return
+            if time.monotonic() > deadline:
+                raise RobotNotReady(
+                    f"{what}: robot mode {st.robot_mode} after {self.power_on_timeout_s} s", robot_mode=st.robot_mode
+                )
+            await asyncio.sleep(0.02)
 
     async def recover_protective_stop(self) -> None:
         """Unlock a protective stop on the dashboard, then re-upload and start the control program.

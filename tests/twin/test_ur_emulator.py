@@ -334,12 +334,51 @@ def test_dashboard_replies(emu: UrEmulatorProcess, dash: object, ready: object) 
     assert not d.running()  # type: ignore[attr-defined]
     d.powerOff()  # type: ignore[attr-defined]
     assert d.robotmode() == "Robotmode: POWER_OFF"  # type: ignore[attr-defined]
+    d.brakeRelease()  # type: ignore[attr-defined]  # no brakes to release while powered off
+    assert d.robotmode() == "Robotmode: POWER_OFF"  # type: ignore[attr-defined]
+    # As on a real arm the replies come at once and the modes follow: POWER_ON while the joints boot, then
+    # IDLE; the brakes take their own time to release.
+    emu.set("power_on_s", 2.0)
+    emu.set("brake_release_s", 1.0)
     d.powerOn()  # type: ignore[attr-defined]
-    assert d.robotmode() == "Robotmode: IDLE"  # type: ignore[attr-defined]
+    assert d.robotmode() == "Robotmode: POWER_ON"  # type: ignore[attr-defined]
+    wait_until(lambda: d.robotmode() == "Robotmode: IDLE", what="powered on")  # type: ignore[attr-defined]
     d.brakeRelease()  # type: ignore[attr-defined]
-    assert d.robotmode() == "Robotmode: RUNNING"  # type: ignore[attr-defined]
+    assert d.robotmode() == "Robotmode: IDLE"  # type: ignore[attr-defined]
+    wait_until(lambda: d.robotmode() == "Robotmode: RUNNING", what="brakes released")  # type: ignore[attr-defined]
+    events = [what for _, what in emu.get("events")]
+    assert events.index("powering on") < events.index("robot mode IDLE") < events.index("releasing brakes")
+    assert events.index("releasing brakes") < events.index("robot mode RUNNING")
     d.loadURP("/programs/cell.urp")  # type: ignore[attr-defined]
     assert d.getLoadedProgram() == "Loaded program: /programs/cell.urp"  # type: ignore[attr-defined]
+
+
+def test_power_on_waits_for_the_safety_system(emu: UrEmulatorProcess, rtde_r: object, dash: object) -> None:
+    """An emergency stop powers the arm off; `power on` does nothing while it is held, and after its release
+    the arm stays off until powered on again (a UR never powers itself on)."""
+    d = dash
+    emu.set("power_on_s", 0.2)
+    emu.set("brake_release_s", 0.1)
+    emu.call("set_emergency_stop", True)
+    wait_until(lambda: rtde_r.getSafetyMode() == 7, what="emergency stop on RTDE")  # type: ignore[attr-defined]
+    assert rtde_r.getRobotMode() == 3  # type: ignore[attr-defined]
+    d.powerOn()  # type: ignore[attr-defined]
+    time.sleep(0.4)
+    assert emu.get("robot_mode") == 3
+    emu.call("set_emergency_stop", False)
+    time.sleep(0.4)
+    assert emu.get("robot_mode") == 3 and rtde_r.getSafetyMode() == 1  # type: ignore[attr-defined]
+    d.powerOn()  # type: ignore[attr-defined]
+    wait_until(lambda: emu.get("robot_mode") == 5, what="idle")
+    emu.call("set_emergency_stop", True)  # pressed again before the brakes are released
+    d.brakeRelease()  # type: ignore[attr-defined]
+    time.sleep(0.3)
+    assert emu.get("robot_mode") == 3
+    emu.call("set_emergency_stop", False)
+    d.powerOn()  # type: ignore[attr-defined]
+    wait_until(lambda: emu.get("robot_mode") == 5, what="idle")
+    d.brakeRelease()  # type: ignore[attr-defined]
+    wait_until(lambda: rtde_r.getRobotMode() == 7, what="running on RTDE")  # type: ignore[attr-defined]
 
 
 def test_watchdog_stops_the_program(emu: UrEmulatorProcess, ready: object) -> None:

@@ -16,7 +16,7 @@ import pytest
 import pytest_asyncio
 
 from cellctl.csm import kinematics
-from cellctl.faults import ProtectiveStop, RobotLinkLost, RobotMotionFailed
+from cellctl.faults import EmergencyStop, ProtectiveStop, RobotLinkLost, RobotMotionFailed, RobotNotReady
 from cellctl.twin.ur_emulator import HOME_Q
 from cellctl.twin.ur_emulator_process import UrEmulatorProcess, free_loopback_host
 from drivers.robot.interface import ArmState, RobotArm
@@ -187,6 +187,37 @@ async def test_protective_stop_then_explicit_recovery(rig: Rig) -> None:
     assert rig.arm.state().ready
     await rig.arm.move_joints(np.asarray(HOME_Q), speed_rps=3.0, accel_rps2=10.0)
     np.testing.assert_allclose(rig.emu.q, HOME_Q, atol=1e-12)
+
+
+async def test_power_loss_then_explicit_power_on(rig: Rig) -> None:
+    rig.emu.set("power_on_s", 0.5)
+    rig.emu.set("brake_release_s", 0.3)
+    rig.emu.call("set_emergency_stop", True)  # what the twin's power loss does to the arm
+    deadline = time.monotonic() + 2.0
+    while not rig.arm.state().emergency_stopped:
+        assert time.monotonic() < deadline
+        await asyncio.sleep(0.005)
+    with pytest.raises(EmergencyStop):
+        await rig.arm.power_on()  # refused while the safety system holds the stop
+    assert rig.emu.get("robot_mode") == 3
+    rig.emu.call("set_emergency_stop", False)
+    while rig.arm.state().emergency_stopped:
+        assert time.monotonic() < deadline + 2.0
+        await asyncio.sleep(0.005)
+    assert rig.arm.state().robot_mode == 3  # released, but the arm stays powered off
+    with pytest.raises(RobotNotReady):  # and never powers on by itself
+        await rig.arm.move_joints(np.asarray(HOME_Q), speed_rps=1.0, accel_rps2=2.0)
+    await rig.arm.power_on()
+    st = rig.arm.state()
+    assert st.ready and st.robot_mode == 7
+    events = [what for _, what in rig.emu.get("events")]
+    after = events[len(events) - events[::-1].index("powering on") :]  # since the last `power on`
+    assert "releasing brakes" in after and "control script started" in after[after.index("releasing brakes") :]
+    q1 = np.asarray(HOME_Q)
+    q1[0] += 0.2
+    await rig.arm.move_joints(q1, speed_rps=2.0, accel_rps2=5.0)
+    np.testing.assert_allclose(rig.emu.q, q1, atol=1e-12)
+    await rig.arm.power_on()  # a no-op when running
 
 
 async def test_bad_arguments_are_value_errors(rig: Rig) -> None:
