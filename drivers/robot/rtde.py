@@ -67,6 +67,7 @@ _ESTOP_BITS = (1 << 5) | (1 << 6) | (1 << 7)
 _RUNTIME_PLAYING = 2
 _FLAG_UPLOAD_SCRIPT = 1
 _FLAG_UPPER_RANGE_REGISTERS = 8
+_FLAG_NO_WAIT = 16
 
 
 def _vector(values: Any, n: int, what: str) -> list[float]:
@@ -255,7 +256,11 @@ class RtdeRobotArm:
         can_run = st.robot_mode == ROBOT_MODE_RUNNING and not st.protective_stopped and not st.emergency_stopped
         with self._control_lock:
             if self._control is None:
-                flags = (_FLAG_UPLOAD_SCRIPT if can_run else 0) | (_FLAG_UPPER_RANGE_REGISTERS if self._upper else 0)
+                # Without the upload flag ur_rtde 1.6.5 waits up to a minute (holding the GIL: the whole daemon
+                # freezes) for someone else's program to run, unless told not to wait: FLAG_NO_WAIT. The program
+                # is uploaded later, by the explicit recovery (`recover_protective_stop`, `power_on`).
+                flags = _FLAG_UPLOAD_SCRIPT if can_run else _FLAG_NO_WAIT
+                flags |= _FLAG_UPPER_RANGE_REGISTERS if self._upper else 0
                 self._control = rtde_control.RTDEControlInterface(self.host, self.frequency_hz, flags)
             elif not self._control.isConnected():
                 self._control.reconnect()
@@ -510,6 +515,18 @@ class RtdeRobotArm:
         """
         a = _positive(decel_rps2, "decel_rps2")
         await self._run(lambda: self._stop_blocking(a))
+
+    def stop_now(self, decel_rps2: float = 2.0) -> None:
+        """Send the stop from the calling thread and return once it is sent (no wait for the arm to stand still).
+
+        For a caller outside the event loop that must not wait for it (the PLC's HALT watch thread);
+        thread-safe. `stop()` is the awaitable form that also waits for standstill.
+
+        Raises:
+            ValueError: non-positive deceleration.
+            RobotLinkLost: neither the control interface nor the dashboard could send the stop.
+        """
+        self._send_stop(_positive(decel_rps2, "decel_rps2"))
 
     def _stop_blocking(self, decel: float) -> None:
         self._send_stop(decel)

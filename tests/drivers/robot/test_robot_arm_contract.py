@@ -257,6 +257,27 @@ async def test_link_drop_then_bounded_reconnect(rig: Rig) -> None:
     await rig.arm.set_digital_out(1, False)
 
 
+async def test_connect_to_a_powered_off_arm_then_power_on(rig: Rig) -> None:
+    """A daemon that (re)starts while the arm is powered off connects (no program to wait for) and reports it."""
+    await rig.arm.close()  # one control client at a time: this test brings its own
+    rig.emu.set("power_on_s", 0.3)
+    rig.emu.set("brake_release_s", 0.2)
+    rig.emu.call("set_emergency_stop", True)
+    rig.emu.call("set_emergency_stop", False)  # released: powered off, brakes on
+    fresh = IMPLEMENTATIONS["rtde"](rig.emu)
+    try:
+        await fresh.connect()
+        st = fresh.state()
+        assert st.robot_mode == 3 and not st.program_running and not st.ready
+        with pytest.raises(RobotNotReady):
+            await fresh.move_joints(np.asarray(HOME_Q), speed_rps=1.0, accel_rps2=2.0)
+        await fresh.power_on()
+        assert fresh.state().ready
+        await fresh.move_joints(np.asarray(HOME_Q), speed_rps=3.0, accel_rps2=10.0)
+    finally:
+        await fresh.close()
+
+
 async def test_connect_to_nothing_is_link_lost() -> None:
     from drivers.robot.rtde import RtdeRobotArm
 
