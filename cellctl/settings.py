@@ -255,7 +255,10 @@ class CsmSettings(Section):
     weight_radius_m: Annotated[float, Field(gt=0, le=1.0)] = 0.15
     max_residual_px: Annotated[float, Field(gt=0, le=20)] = 1.5
     outlier_px: Annotated[float, Field(gt=0, le=50)] = 4.0  # samples farther from a projective fit are dropped
-    resample_distance_m: Annotated[float, Field(gt=0, le=1.0)] = 0.05
+    # Re-sample before the scan when the next target is farther than this from every cue sample. The cues sit
+    # about 0.2 m behind the juncture at the approach pose, so 0.30 m lets the next layer (0.12 m lower) use
+    # the previous approach's samples: the insert state samples again at the new approach anyway.
+    resample_distance_m: Annotated[float, Field(gt=0, le=1.0)] = 0.30
     max_sample_age_s: PositiveFloat = 3600.0
 
 

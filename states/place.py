@@ -7,10 +7,14 @@ import time
 
 import numpy as np
 
+from cellctl import faults
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import OutfeedTimeout
 from cellctl.fsm import State
-from states.common import distance_to_samples, move_joints
+from states.calibrate_csm import build_solver
+from states.common import distance_to_samples, move_joints, off_loop
+
+REFIT_FAULTS = (faults.CsmFitFailed, faults.CsmTooFewSamples, faults.CsmTargetOutsideModel, faults.CsmNotEnoughCameras)
 
 
 class Place(StateHandler):
@@ -39,6 +43,8 @@ class Place(StateHandler):
             ctx.groups_left -= 1
             ctx.pallet_empty = ctx.groups_left <= 0
         self._advance_targets(ctx)
+        if not ctx.resample_needed:
+            await self._refit_for_next_target(ctx)
         ctx.decision(
             "placed",
             {"group": ctx.group_index, "cycle_ms": cycle_ms},
@@ -53,6 +59,19 @@ class Place(StateHandler):
         )
         ctx.new_cycle()
         return "placed"
+
+    @staticmethod
+    async def _refit_for_next_target(ctx: CellContext) -> None:
+        """The samples still cover the next target: weight the model toward it instead of re-sampling.
+
+        A model that cannot be fitted there sends the cell through `sample` after all (never a fault here: the
+        group is delivered).
+        """
+        try:
+            ctx.csm = await off_loop(build_solver, ctx, ctx.scratch["target_estimate"])
+        except REFIT_FAULTS as exc:
+            ctx.resample_needed = True
+            ctx.decision("csm_model", {}, {"refitted": False}, f"re-sampling: {exc}")
 
     @staticmethod
     def _advance_targets(ctx: CellContext) -> None:
