@@ -19,6 +19,7 @@ Pixel coordinates are (x, y) = (column, row), the centre of pixel (0, 0) is (0.0
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -128,19 +129,21 @@ def _estimate_photometry(
     """
     s = max(1, params.sample_stride)
     # Sample on a sparse lattice with one pixel of margin for the central differences.
-    a = off[1:-1:s, 1:-1:s].astype(np.float32)
-    o = on[1:-1:s, 1:-1:s].astype(np.float32)
-    # Both neighbour slices have the same length as the centre slice, so they line up element by element.
-    gx = 0.5 * (off[1:-1:s, 2::s].astype(np.float32) - off[1:-1:s, 0:-2:s].astype(np.float32))
-    gy = 0.5 * (off[2::s, 1:-1:s].astype(np.float32) - off[0:-2:s, 1:-1:s].astype(np.float32))
-    a, o, gx, gy = a.ravel(), o.ravel(), gx.ravel(), gy.ravel()
-    ok = (a < _SATURATED) & (o < _SATURATED) & (a > 2)
+    a8 = off[1:-1:s, 1:-1:s]
+    o8 = on[1:-1:s, 1:-1:s]
+    n = a8.size
+    use_shift = params.register
+    A = np.empty((n, 4 if use_shift else 2))
+    A[:, 0] = a8.ravel()
+    A[:, 1] = 1.0
+    if use_shift:
+        # Both neighbour slices have the same length as the centre slice, so they line up element by element.
+        A[:, 2] = 0.5 * (off[1:-1:s, 2::s].astype(np.float64) - off[1:-1:s, 0:-2:s]).ravel()
+        A[:, 3] = 0.5 * (off[2::s, 1:-1:s].astype(np.float64) - off[0:-2:s, 1:-1:s]).ravel()
+    y = o8.ravel().astype(np.float64)
+    ok = (a8.ravel() < _SATURATED) & (o8.ravel() < _SATURATED) & (a8.ravel() > 2)
     if ok.sum() < 50:
         return 1.0, 0.0, 0.0, 0.0
-    use_shift = params.register
-    cols = [a, np.ones_like(a)] + ([gx, gy] if use_shift else [])
-    A = np.stack(cols, axis=1).astype(np.float64)
-    y = o.astype(np.float64)
     sol = np.zeros(A.shape[1])
     sol[0] = 1.0
     for _ in range(3):
@@ -150,9 +153,9 @@ def _estimate_photometry(
             sol = np.asarray(np.linalg.solve(Ai.T @ Ai, Ai.T @ y[ok]), dtype=np.float64)
         except np.linalg.LinAlgError:
             return 1.0, 0.0, 0.0, 0.0
-        r = y - A @ sol
-        sig = 1.4826 * float(np.median(np.abs(r[ok]))) + 1e-3
-        ok_next = ok & (np.abs(r) < 4.0 * sig + 1.0)
+        r = np.abs(y - A @ sol)
+        sig = 1.4826 * float(np.median(r[ok])) + 1e-3
+        ok_next = ok & (r < 4.0 * sig + 1.0)
         if ok_next.sum() < 50:
             break
         ok = ok_next
@@ -167,6 +170,32 @@ def _estimate_photometry(
     return g, b, ux, uy
 
 
+_SAT_KERNEL = np.ones((5, 5), np.uint8)
+
+
+def _difference(on: NDArray[np.uint8], off: NDArray[np.uint8], params: SpotParams) -> tuple[NDArray[np.float32], bool]:
+    """`difference_image` without the input checks, and whether the laser-off frame has saturated pixels."""
+    g, b, ux, uy = _estimate_photometry(on, off, params)
+    off_f: NDArray[np.float32] = off.astype(np.float32)
+    if params.register and (abs(ux) > 0.02 or abs(uy) > 0.02):
+        M = np.array([[1.0, 0.0, ux], [0.0, 1.0, uy]], dtype=np.float64)
+        off_f = cv2.warpAffine(  # type: ignore[assignment]
+            off_f,
+            M,
+            (off.shape[1], off.shape[0]),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+    # on - (g * off + b) in one pass.
+    d = np.asarray(cv2.addWeighted(on.astype(np.float32), 1.0, off_f, -g, -b), dtype=np.float32)
+    has_sat = int(off.max()) >= _SATURATED
+    if has_sat:
+        # Dilated by 2 px: the rim of a highlight shifts with shake and clips differently in the two frames.
+        sat = cv2.dilate((off >= _SATURATED).view(np.uint8), _SAT_KERNEL).view(bool)
+        d[sat] = 0.0
+    return d, has_sat
+
+
 def difference_image(
     on: NDArray[np.uint8], off: NDArray[np.uint8], params: SpotParams = DEFAULT_PARAMS
 ) -> NDArray[np.float32]:
@@ -179,23 +208,7 @@ def difference_image(
         FrameInvalid: frames are not uint8 (H, W) of the same shape.
     """
     on, off = _check_frames(on, off)
-    g, b, ux, uy = _estimate_photometry(on, off, params)
-    if params.register and (abs(ux) > 0.02 or abs(uy) > 0.02):
-        M = np.array([[1.0, 0.0, ux], [0.0, 1.0, uy]], dtype=np.float64)
-        off_f = cv2.warpAffine(
-            off.astype(np.float32),
-            M,
-            (off.shape[1], off.shape[0]),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_REPLICATE,
-        )
-    else:
-        off_f = off.astype(np.float32)
-    d = on.astype(np.float32) - (g * off_f + b)
-    # Dilated by 2 px: the rim of a highlight shifts with shake and clips differently in the two frames.
-    sat = cv2.dilate((off >= _SATURATED).view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
-    d[sat] = 0.0
-    return d
+    return _difference(on, off, params)[0]
 
 
 def mask_response(diff: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -218,103 +231,62 @@ def _noise_sigma(diff: NDArray[np.float32], stride: int) -> float:
     return max(0.25, 1.4826 * float(np.median(np.abs(dd))) / np.sqrt(2.0))
 
 
-def _centroid(
-    diff: NDArray[np.float32],
-    x: int,
-    y: int,
-    radius: int,
-    fraction: float,
-    others: NDArray[np.int64] | None = None,
-) -> tuple[float, float, float, float, float, float]:
-    """Weighted centroid about (x, y): cx, cy, peak difference, compactness, anisotropy, major sigma (px).
+def _close_pairs(px: NDArray[np.int64], py: NDArray[np.int64], r2: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """All pairs (i, j), j < i, of points closer than sqrt(r2), ordered by i then j (in row blocks: bounded memory)."""
+    n = px.size
+    out_i: list[NDArray[np.int64]] = []
+    out_j: list[NDArray[np.int64]] = []
+    step = 256
+    for s in range(0, n, step):
+        e = min(n, s + step)
+        dx = px[s:e, None] - px[None, :e]
+        dy = py[s:e, None] - py[None, :e]
+        near = dx * dx + dy * dy < r2
+        near &= np.arange(s, e)[:, None] > np.arange(e)[None, :]
+        i, j = np.nonzero(near)
+        out_i.append(i + s)
+        out_j.append(j)
+    return np.concatenate(out_i), np.concatenate(out_j)
 
-    The centroid uses the `radius` window; the shape measures use a window of radius 7 so that an elongated
-    glint longer than the centroid window still shows as elongated. Pixels nearer to one of the `others` peaks
-    (M, 2) (x, y) than to this one belong to that neighbour and are left out.
+
+def _one_per_separation(px: NDArray[np.int64], py: NDArray[np.int64], sep: int, max_keep: int) -> NDArray[np.int64]:
+    """Greedy suppression in the given (strongest first) order: a point closer than `sep` to a kept one is dropped.
+
+    Plateaus of saturated spots give several equal maxima; one peak per spot is kept. Only the points that have
+    a stronger point within `sep` need the sequential pass; the rest are kept outright.
     """
-    h, w = diff.shape
-    # Peak of the spot: the brightest pixel in its 3x3 core (not the whole window: a neighbour may be brighter).
-    core = diff[max(0, y - 1) : y + 2, max(0, x - 1) : x + 2]
-    peak = float(core.max())
-    if peak <= 0:
-        return float(x), float(y), peak, 0.0, 1.0, 0.0
-    R = max(7, radius)
-    x0, x1 = max(0, x - R), min(w, x + R + 1)
-    y0, y1 = max(0, y - R), min(h, y + R + 1)
-    big = diff[y0:y1, x0:x1].astype(np.float64) - fraction * peak
-    big[big < 0] = 0.0
-    # Only the blob that contains the peak: the tails of a brighter neighbouring spot are not this spot's shape.
-    n, lab = cv2.connectedComponents((big > 0).astype(np.uint8), connectivity=8)
-    pk = lab[min(y, h - 1) - y0, min(x, w - 1) - x0]
-    if n > 2 and pk > 0:
-        big[lab != pk] = 0.0
-    ys, xs = np.mgrid[y0:y1, x0:x1]
-    if others is not None and len(others):
-        d_self = (xs - x) ** 2 + (ys - y) ** 2
-        for ox, oy in others:
-            big[(xs - ox) ** 2 + (ys - oy) ** 2 < d_self] = 0.0
-    inner = (np.abs(xs - x) <= radius) & (np.abs(ys - y) <= radius)
-    wts = np.where(inner, big, 0.0)
-    tot = wts.sum()
-    if tot <= 0:
-        return float(x), float(y), peak, 0.0, 1.0, 0.0
-    cx = float((wts * xs).sum() / tot)
-    cy = float((wts * ys).sum() / tot)
-    # Shape: moments of everything above the threshold in the big window.
-    btot = big.sum()
-    dx, dy = xs - cx, ys - cy
-    sxx = float((big * dx * dx).sum() / btot)
-    syy = float((big * dy * dy).sum() / btot)
-    sxy = float((big * dx * dy).sum() / btot)
-    tr = sxx + syy
-    det = sxx * syy - sxy * sxy
-    disc = max(0.0, tr * tr / 4 - det)
-    l1, l2 = tr / 2 + np.sqrt(disc), max(1e-6, tr / 2 - np.sqrt(disc))
-    aniso = float(np.sqrt(l1 / l2))
-    # Compactness: share of the above-threshold difference within 4 px of the centroid.
-    compact = float(big[(dx * dx + dy * dy) <= 16.0].sum() / btot)
-    return cx, cy, peak, compact, aniso, float(np.sqrt(l1))
-
-
-def _separate_neighbours(
-    resp: NDArray[np.float32],
-    xs: NDArray[np.int64],
-    ys: NDArray[np.int64],
-    vals: NDArray[np.float32],
-    px: int,
-    py: int,
-) -> NDArray[np.int64]:
-    """Candidate peaks within 20 px of (px, py) with a valley between: other spots, not parts of the same blob.
-
-    A valley means the mask response along the segment drops below half of the weaker peak; the peaks along one
-    elongated glint have no valley between them and so stay one shape (which the shape test then rejects).
-    """
-    near = (np.abs(xs - px) <= 20) & (np.abs(ys - py) <= 20) & ((xs != px) | (ys != py))
-    out = []
-    v0 = float(resp[py, px])
-    t = np.linspace(0.0, 1.0, 11)[1:-1]
-    for ox, oy, ov in zip(xs[near], ys[near], vals[near], strict=True):
-        sx = np.rint(px + t * (ox - px)).astype(int)
-        sy = np.rint(py + t * (oy - py)).astype(int)
-        if float(resp[sy, sx].min()) < 0.5 * min(v0, float(ov)):
-            out.append((int(ox), int(oy)))
-    return np.asarray(out, dtype=np.int64).reshape(-1, 2)
-
-
-def _texture_response(off: NDArray[np.uint8], x: int, y: int) -> float:
-    """Fig. 7 mask applied to |off - its 3x3 mean| about (x, y): how much sharp print lies under a candidate."""
-    h, w = off.shape
-    if x < 4 or y < 4 or x >= w - 4 or y >= h - 4:
-        return 0.0
-    win = off[y - 4 : y + 5, x - 4 : x + 5].astype(np.float32)
-    box = cv2.blur(win, (3, 3), borderType=cv2.BORDER_REPLICATE)
-    hp = np.abs(win - box)[1:-1, 1:-1]
-    return float((hp * _MASK_NORM).sum())
+    n = px.size
+    keep = np.ones(n, dtype=bool)
+    if n > 1:
+        i, j = _close_pairs(px, py, sep * sep)
+        if i.size:
+            starts = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
+            ends = np.r_[starts[1:], i.size]
+            for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+                if keep[j[a:b]].any():
+                    keep[i[a]] = False
+    return np.flatnonzero(keep)[:max_keep]
 
 
 _R_SHAPE = 7
 _OY, _OX = np.mgrid[-_R_SHAPE : _R_SHAPE + 1, -_R_SHAPE : _R_SHAPE + 1]
 _T_VALLEY = np.linspace(0.0, 1.0, 11)[1:-1]
+_WIN = (2 * _R_SHAPE + 1) ** 2
+# Moment basis of the window: sum(w * basis) gives the raw moments [1, x, y, x^2, y^2, x y] in one product.
+_BASIS = np.stack(
+    [np.ones(_WIN), _OX.ravel(), _OY.ravel(), _OX.ravel() ** 2.0, _OY.ravel() ** 2.0, (_OX * _OY).ravel()], axis=1
+).astype(np.float64)
+_R2_WIN = (_OX**2 + _OY**2)[None]
+
+
+def _gather(
+    img: NDArray[Any], x: NDArray[np.int64], y: NDArray[np.int64], oy: NDArray[np.int64], ox: NDArray[np.int64]
+) -> NDArray[Any]:
+    """Windows img[y + oy, x + ox] per point (K, h, w), indices clipped to the image (edge pixels replicated)."""
+    h, w = img.shape
+    yy = np.clip(y[:, None, None] + oy[None], 0, h - 1)
+    xx = np.clip(x[:, None, None] + ox[None], 0, w - 1)
+    return np.asarray(img[yy, xx])
 
 
 def _refine(
@@ -334,73 +306,77 @@ def _refine(
     along one elongated glint have no valley between them and stay one shape, which the shape test rejects.
     The centroid uses the inner (2 r + 1)^2 window; compactness (share within 4 px of the centroid),
     anisotropy (sqrt of the second-moment eigenvalue ratio) and size (major sigma) the whole window.
+    Moments are raw sums of the window against `_BASIS` (one matrix product per pass).
     """
     K = k_idx.size
     if K == 0:
         z = np.zeros(0)
         return z, z, z, z, z
     R = _R_SHAPE
-    pad = R + 1
-    dp = cv2.copyMakeBorder(diff, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+    h, w = diff.shape
     kx, ky = xs[k_idx], ys[k_idx]
-    W = dp[(ky + pad)[:, None, None] + _OY[None], (kx + pad)[:, None, None] + _OX[None]].astype(np.float64)
+    W = _gather(diff, kx, ky, _OY, _OX).astype(np.float64)
+    # Outside the frame counts as zero difference (not a replicated edge).
+    inb = ((ky[:, None, None] + _OY[None]) >= 0) & ((ky[:, None, None] + _OY[None]) < h)
+    inb &= ((kx[:, None, None] + _OX[None]) >= 0) & ((kx[:, None, None] + _OX[None]) < w)
+    W *= inb
     peak = W[:, R - 1 : R + 2, R - 1 : R + 2].max(axis=(1, 2))
-    big = W - params.centroid_fraction * np.maximum(peak, 0.0)[:, None, None]
-    big[big < 0] = 0.0
+    big = np.maximum(W - params.centroid_fraction * np.maximum(peak, 0.0)[:, None, None], 0.0)
     # Separated neighbours (all candidate maxima within 20 px, not only the kept ones).
     dxn = xs[None, :] - kx[:, None]
     dyn = ys[None, :] - ky[:, None]
     ki, nj = np.nonzero((np.abs(dxn) <= 20) & (np.abs(dyn) <= 20) & ((dxn != 0) | (dyn != 0)))
     if ki.size:
-        sx = np.rint(kx[ki, None] + _T_VALLEY[None] * dxn[ki, nj][:, None]).astype(np.int64)
-        sy = np.rint(ky[ki, None] + _T_VALLEY[None] * dyn[ki, nj][:, None]).astype(np.int64)
+        ddx_n, ddy_n = dxn[ki, nj], dyn[ki, nj]
+        sx = np.rint(kx[ki, None] + _T_VALLEY[None] * ddx_n[:, None]).astype(np.int64)
+        sy = np.rint(ky[ki, None] + _T_VALLEY[None] * ddy_n[:, None]).astype(np.int64)
         valley = resp[sy, sx].min(axis=1)
         sep_ok = valley < 0.5 * np.minimum(vals[k_idx][ki], vals[nj])
-        ki, nj = ki[sep_ok], nj[sep_ok]
+        ki, ddx_n, ddy_n = ki[sep_ok], ddx_n[sep_ok], ddy_n[sep_ok]
         if ki.size:
-            ox = dxn[ki, nj][:, None, None]
-            oy = dyn[ki, nj][:, None, None]
-            closer = (_OX[None] - ox) ** 2 + (_OY[None] - oy) ** 2 < (_OX**2 + _OY**2)[None]
+            closer = (_OX[None] - ddx_n[:, None, None]) ** 2 + (_OY[None] - ddy_n[:, None, None]) ** 2 < _R2_WIN
+            # ki is sorted (row-major nonzero): OR the masks of each candidate's neighbours in one reduction.
+            starts = np.flatnonzero(np.r_[True, ki[1:] != ki[:-1]])
             mask = np.zeros(big.shape, dtype=bool)
-            np.logical_or.at(mask, ki, closer)
+            mask[ki[starts]] = np.logical_or.reduceat(closer, starts, axis=0)
             big[mask] = 0.0
+    bigf = big.reshape(K, _WIN)
     r = params.centroid_radius_px
-    inner = (np.abs(_OX) <= r) & (np.abs(_OY) <= r)
-    wts = big * inner[None]
-    tot = wts.sum(axis=(1, 2))
+    inner = ((np.abs(_OX) <= r) & (np.abs(_OY) <= r)).ravel()
+    m1 = (bigf * inner) @ _BASIS[:, :3]
+    tot = m1[:, 0]
     ok = tot > 0
     safe = np.where(ok, tot, 1.0)
-    mx = np.where(ok, (wts * _OX[None]).sum(axis=(1, 2)) / safe, 0.0)
-    my = np.where(ok, (wts * _OY[None]).sum(axis=(1, 2)) / safe, 0.0)
+    mx = np.where(ok, m1[:, 1] / safe, 0.0)
+    my = np.where(ok, m1[:, 2] / safe, 0.0)
+    mb = bigf @ _BASIS  # raw moments of the whole window
     # Second pass: the inner window re-centred on the first centroid and widened for large (saturated) spots,
     # so that it does not cut the spot asymmetrically.
-    first_l1 = _second_moment_major(big, mx, my)
+    first_l1 = _major(mb, mx, my, np.maximum(mb[:, 0], 1e-12))
     r2 = np.clip(np.ceil(2.0 * np.sqrt(first_l1)), r, R).astype(np.int64)
     cxr, cyr = np.rint(mx).astype(np.int64), np.rint(my).astype(np.int64)
     r2 = np.minimum(r2, R - np.maximum(np.abs(cxr), np.abs(cyr)))
-    inner2 = (np.abs(_OX[None] - cxr[:, None, None]) <= r2[:, None, None]) & (
-        np.abs(_OY[None] - cyr[:, None, None]) <= r2[:, None, None]
+    inner2 = (np.abs(_OX.ravel()[None] - cxr[:, None]) <= r2[:, None]) & (
+        np.abs(_OY.ravel()[None] - cyr[:, None]) <= r2[:, None]
     )
-    wts = big * inner2
-    tot = wts.sum(axis=(1, 2))
+    m2 = np.einsum("kw,kw,wj->kj", bigf, inner2, _BASIS[:, :3])
+    tot = m2[:, 0]
     ok2 = tot > 0
     safe = np.where(ok2, tot, 1.0)
-    mx = np.where(ok2, (wts * _OX[None]).sum(axis=(1, 2)) / safe, mx)
-    my = np.where(ok2, (wts * _OY[None]).sum(axis=(1, 2)) / safe, my)
-    btot = big.sum(axis=(1, 2))
+    mx = np.where(ok2, m2[:, 1] / safe, mx)
+    my = np.where(ok2, m2[:, 2] / safe, my)
+    btot = mb[:, 0]
     bsafe = np.where(btot > 0, btot, 1.0)
-    ddx = _OX[None] - mx[:, None, None]
-    ddy = _OY[None] - my[:, None, None]
-    sxx = (big * ddx * ddx).sum(axis=(1, 2)) / bsafe
-    syy = (big * ddy * ddy).sum(axis=(1, 2)) / bsafe
-    sxy = (big * ddx * ddy).sum(axis=(1, 2)) / bsafe
+    sxx, syy, sxy = _central(mb, mx, my, bsafe)
     tr = sxx + syy
     det = sxx * syy - sxy * sxy
     disc = np.sqrt(np.maximum(0.0, tr * tr / 4 - det))
     l1 = tr / 2 + disc
     l2 = np.maximum(1e-6, tr / 2 - disc)
     aniso = np.sqrt(l1 / l2)
-    compact = (big * ((ddx * ddx + ddy * ddy) <= 16.0)).sum(axis=(1, 2)) / bsafe
+    ddx = _OX.ravel()[None] - mx[:, None]
+    ddy = _OY.ravel()[None] - my[:, None]
+    compact = np.einsum("kw,kw->k", bigf, (ddx * ddx + ddy * ddy) <= 16.0) / bsafe
     compact[~ok] = 0.0
     aniso[~ok] = 1.0
     return (
@@ -412,35 +388,47 @@ def _refine(
     )
 
 
-def _second_moment_major(
-    big: NDArray[np.float64], mx: NDArray[np.float64], my: NDArray[np.float64]
+def _central(
+    m: NDArray[np.float64], mx: NDArray[np.float64], my: NDArray[np.float64], norm: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Second central moments (sxx, syy, sxy) about (mx, my) from raw moments [1, x, y, x^2, y^2, x y] / norm."""
+    s0, sx, sy, sxx, syy, sxy = m.T
+    cxx = (sxx - 2.0 * mx * sx + mx * mx * s0) / norm
+    cyy = (syy - 2.0 * my * sy + my * my * s0) / norm
+    cxy = (sxy - mx * sy - my * sx + mx * my * s0) / norm
+    return cxx, cyy, cxy
+
+
+def _major(
+    m: NDArray[np.float64], mx: NDArray[np.float64], my: NDArray[np.float64], norm: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """Largest eigenvalue of each window's weighted second-moment matrix about (mx, my), px^2."""
-    btot = np.maximum(big.sum(axis=(1, 2)), 1e-12)
-    ddx = _OX[None] - mx[:, None, None]
-    ddy = _OY[None] - my[:, None, None]
-    sxx = (big * ddx * ddx).sum(axis=(1, 2)) / btot
-    syy = (big * ddy * ddy).sum(axis=(1, 2)) / btot
-    sxy = (big * ddx * ddy).sum(axis=(1, 2)) / btot
+    """Largest eigenvalue of the weighted second-moment matrix about (mx, my), px^2 (from raw moments)."""
+    sxx, syy, sxy = _central(m, mx, my, norm)
     tr = sxx + syy
     return tr / 2 + np.sqrt(np.maximum(0.0, tr * tr / 4 - (sxx * syy - sxy * sxy)))
 
 
+_O9Y, _O9X = np.mgrid[-4:5, -4:5]
+_O13Y, _O13X = np.mgrid[-6:7, -6:7]
+
+
 def _texture_and_saturation(
-    off: NDArray[np.uint8], xs: NDArray[np.int64], ys: NDArray[np.int64]
+    off: NDArray[np.uint8], xs: NDArray[np.int64], ys: NDArray[np.int64], has_sat: bool = True
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Per candidate: Fig. 7 mask on |off - its 3x3 mean| (print under it), and a highlight within 6 px."""
+    """Per candidate: Fig. 7 mask on |off - its 3x3 mean| (print under it), and a highlight within 6 px.
+
+    The frame's edge pixels are replicated beyond it. `has_sat` False (no saturated pixel in `off`) skips the
+    highlight search.
+    """
     if xs.size == 0:
         return np.zeros(0), np.zeros(0, bool)
-    pad = 7
-    op = cv2.copyMakeBorder(off, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
-    o9y, o9x = np.mgrid[-4:5, -4:5]
-    win = op[(ys + pad)[:, None, None] + o9y[None], (xs + pad)[:, None, None] + o9x[None]].astype(np.float32)
+    win = _gather(off, xs, ys, _O9Y, _O9X).astype(np.float32)
     box = sum(win[:, a : a + 7, b : b + 7] for a in range(3) for b in range(3)) / 9.0
     hp = np.abs(win[:, 1:8, 1:8] - box)
-    tex = (hp * _MASK_NORM[None]).sum(axis=(1, 2)).astype(np.float64)
-    o13y, o13x = np.mgrid[-6:7, -6:7]
-    sat = op[(ys + pad)[:, None, None] + o13y[None], (xs + pad)[:, None, None] + o13x[None]].max(axis=(1, 2))
+    tex = np.einsum("kij,ij->k", hp, _MASK_NORM).astype(np.float64)
+    if not has_sat:
+        return tex, np.zeros(xs.size, bool)
+    sat = _gather(off, xs, ys, _O13Y, _O13X).max(axis=(1, 2))
     return tex, sat >= _SATURATED
 
 
@@ -473,35 +461,24 @@ def detect_spots_scored(
     on, off = _check_frames(on, off)
     x0, y0, x1, y1 = _check_roi(roi, on.shape)
     on_c, off_c = on[y0:y1, x0:x1], off[y0:y1, x0:x1]
-    diff = difference_image(on_c, off_c, params)
+    diff, has_sat = _difference(on_c, off_c, params)
     resp = mask_response(diff)
     sigma_d = _noise_sigma(diff, params.sample_stride)
     sigma_r = sigma_d * _MASK_NOISE_GAIN
     thr = max(params.min_peak_dn, params.min_snr * sigma_r)
-    k = max(3, int(params.min_separation_px) | 1)
-    dil = cv2.dilate(resp, np.ones((k, k), np.uint8))
-    cand = (resp >= dil) & (resp > thr)
-    ys, xs = np.nonzero(cand)
+    # Local maxima of the response above the threshold (the dilation is compared only where it can matter).
+    ys, xs = np.nonzero(resp > thr)
     if ys.size == 0:
         return np.zeros((0, 2)), np.zeros(0)
+    k = max(3, int(params.min_separation_px) | 1)
+    dil = cv2.dilate(resp, np.ones((k, k), np.uint8))
     vals = resp[ys, xs]
+    is_max = vals >= dil[ys, xs]
+    ys, xs, vals = ys[is_max].astype(np.int64), xs[is_max].astype(np.int64), vals[is_max]
     order = np.argsort(-vals, kind="stable")[: 4 * params.max_spots]
-    # Keep one peak per min_separation (plateaus of saturated spots give several equal maxima), strongest
-    # first, on a coarse occupancy grid.
+    # Keep one peak per min_separation (plateaus of saturated spots give several equal maxima), strongest first.
     sep = max(1, int(params.min_separation_px))
-    taken: dict[tuple[int, int], list[tuple[int, int]]] = {}
-    keep: list[int] = []
-    for i in order:
-        if len(keep) >= params.max_spots:
-            break
-        px, py = int(xs[i]), int(ys[i])
-        cell = (px // sep, py // sep)
-        near = [p for dx in (-1, 0, 1) for dy in (-1, 0, 1) for p in taken.get((cell[0] + dx, cell[1] + dy), [])]
-        if any((px - tx) ** 2 + (py - ty) ** 2 < sep * sep for tx, ty in near):
-            continue
-        taken.setdefault(cell, []).append((px, py))
-        keep.append(int(i))
-    k_idx = np.asarray(keep, dtype=np.int64)
+    k_idx = order[_one_per_separation(xs[order], ys[order], sep, params.max_spots)]
     cx, cy, compact, aniso, size = _refine(diff, resp, xs, ys, vals, k_idx, params)
     kv = vals[k_idx].astype(np.float64)
     snr = kv / sigma_r
@@ -517,7 +494,7 @@ def detect_spots_scored(
     c_size = np.where(sat_on, 1.0, c_size)
     # Texture under the spot: sharp print in the laser-off frame leaves residuals when the two frames do not
     # register perfectly; a candidate that is not well above what the print alone could leave is doubtful.
-    tex, near_sat = _texture_and_saturation(off_c, xs[k_idx], ys[k_idx])
+    tex, near_sat = _texture_and_saturation(off_c, xs[k_idx], ys[k_idx], has_sat)
     q = kv / (tex + sigma_r)
     c_tex = np.clip((q - 0.5) / 1.5, 0.0, 1.0)
     # A highlight next to the candidate hides part of it (masked out): its shape cannot be checked.

@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any, Protocol
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -87,7 +87,8 @@ def fit_dlt(xyz: FloatArray, xy: FloatArray) -> tuple[FloatArray, float]:
     A[0::2, 8:12] = -xn[:, :1] * Xn
     A[1::2, 4:8] = Xn
     A[1::2, 8:12] = -xn[:, 1:2] * Xn
-    _, _, vt = np.linalg.svd(A)
+    # Thin SVD: the full one builds a (2N, 2N) U for nothing (and is slow with BLAS threads under load).
+    _, _, vt = np.linalg.svd(A, full_matrices=False)
     Pn = vt[-1].reshape(3, 4)
     P = np.linalg.inv(T2) @ Pn @ T3
     P /= np.linalg.norm(P[2, :3])
@@ -96,30 +97,65 @@ def fit_dlt(xyz: FloatArray, xy: FloatArray) -> tuple[FloatArray, float]:
 
 
 def _proj(P: FloatArray, X: FloatArray) -> FloatArray:
-    h = np.c_[X, np.ones(len(X))] @ P.T
+    h = X @ P[:, :3].T + P[:, 3]
     return h[:, :2] / h[:, 2:3]
+
+
+def _solve3(A: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Batched 3x3 solves A x = b by the adjugate: (x (M, 3), det (M,)); NaN rows where A is singular.
+
+    Elementwise numpy instead of LAPACK: for thousands of tiny systems this is faster, and it does not pay for
+    BLAS threads on a loaded machine.
+    """
+    a, b_, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 0], A[:, 1, 1], A[:, 1, 2]
+    g, h, i = A[:, 2, 0], A[:, 2, 1], A[:, 2, 2]
+    # Cofactors (the adjugate's entries), then Cramer's rule.
+    k00, k01, k02 = e * i - f * h, c * h - b_ * i, b_ * f - c * e
+    k10, k11, k12 = f * g - d * i, a * i - c * g, c * d - a * f
+    k20, k21, k22 = d * h - e * g, b_ * g - a * h, a * e - b_ * d
+    det = a * k00 + b_ * k10 + c * k20
+    r0, r1, r2 = b[:, 0], b[:, 1], b[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        x = np.stack(
+            [
+                (k00 * r0 + k01 * r1 + k02 * r2) * inv,
+                (k10 * r0 + k11 * r1 + k12 * r2) * inv,
+                (k20 * r0 + k21 * r1 + k22 * r2) * inv,
+            ],
+            axis=1,
+        )
+    return x, det
 
 
 def _fundamental(Pa: FloatArray, Pb: FloatArray) -> FloatArray:
     """F with x_b^T F x_a = 0 (from the two projective maps)."""
-    _, _, vt = np.linalg.svd(Pa)
-    C = vt[-1]  # camera centre of a (homogeneous)
+    M = Pa[:, :3]
+    C = np.r_[np.linalg.solve(M, -Pa[:, 3]), 1.0]  # camera centre of a (homogeneous)
     e = Pb @ C
     ex = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
-    return ex @ Pb @ np.linalg.pinv(Pa)
+    # Pa has full row rank: its pseudo-inverse is Pa^T (Pa Pa^T)^-1.
+    return ex @ Pb @ (Pa.T @ np.linalg.inv(Pa @ Pa.T))
 
 
 def _triangulate(Ps: list[FloatArray], xs: list[FloatArray]) -> FloatArray:
-    """Linear triangulation of M points seen by every camera in `Ps`: (M, 3)."""
+    """Linear triangulation of M points seen by every camera in `Ps`: (M, 3), NaN where degenerate.
+
+    Least squares of the DLT equations with the point's fourth coordinate fixed at one (normal equations,
+    batched 3x3): the same algebraic estimate as the SVD solution for any point at a finite distance.
+    """
     M = xs[0].shape[0]
-    A = np.zeros((M, 2 * len(Ps), 4))
-    for k, (P, x) in enumerate(zip(Ps, xs, strict=True)):
-        A[:, 2 * k] = x[:, :1] * P[2] - P[0]
-        A[:, 2 * k + 1] = x[:, 1:2] * P[2] - P[1]
-    _, _, vt = np.linalg.svd(A)
-    Xh = vt[:, -1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return Xh[:, :3] / Xh[:, 3:4]
+    N = np.zeros((M, 3, 3))
+    r = np.zeros((M, 3))
+    for P, x in zip(Ps, xs, strict=True):
+        for k in (0, 1):
+            a = x[:, k : k + 1] * P[2] - P[k]  # (M, 4)
+            N += a[:, :3, None] * a[:, None, :3]
+            r -= a[:, :3] * a[:, 3:4]
+    X, det = _solve3(N, r)
+    X[~(np.abs(det) > 0)] = np.nan
+    return X
 
 
 @dataclass(frozen=True)
@@ -129,6 +165,14 @@ class LinearViews:
     centre_m: FloatArray
     P: dict[str, FloatArray]
     rms_px: dict[str, float]
+    # Fundamental matrices per camera pair, filled on first use (every shot aimed at the centre shares them).
+    _F: dict[tuple[str, str], FloatArray] = field(default_factory=dict, compare=False, repr=False)
+
+    def fundamental(self, a: str, b: str) -> FloatArray:
+        """F with x_b^T F x_a = 0 between cameras a and b."""
+        if (a, b) not in self._F:
+            self._F[(a, b)] = _fundamental(self.P[a], self.P[b])
+        return self._F[(a, b)]
 
 
 def linearise(solver: object, cams: list[str], centre_m: FloatArray, radius_m: float = 0.2) -> LinearViews:
@@ -163,43 +207,61 @@ def region_roi(
     For `laser.detect_spots(..., roi=...)`: the spots of a shot aimed at that centre fall inside it. None when
     the box misses the image.
     """
-    g = np.array([-radius_m, radius_m])
-    cube = views.centre_m + np.stack(np.meshgrid(g, g, g), -1).reshape(-1, 3)
+    cube = views.centre_m + _CUBE_CORNERS * radius_m
     px = _proj(views.P[cam], cube)
     if not np.all(np.isfinite(px)):
         return None
     W, H = image_size
-    x0, y0 = (np.floor(px.min(axis=0)) - margin_px).astype(int)
-    x1, y1 = (np.ceil(px.max(axis=0)) + margin_px + 1).astype(int)
-    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+    lo = np.floor(px.min(axis=0)) - margin_px
+    hi = np.ceil(px.max(axis=0)) + margin_px + 1
+    x0, y0 = max(0, int(lo[0])), max(0, int(lo[1]))
+    x1, y1 = min(W, int(hi[0])), min(H, int(hi[1]))
     if x1 - x0 < 8 or y1 - y0 < 8:
         return None
-    return int(x0), int(y0), int(x1), int(y1)
+    return x0, y0, x1, y1
+
+
+_CUBE_CORNERS = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) for k in (-1.0, 1.0)])
 
 
 def _refine_points(P: dict[str, FloatArray], pix: dict[str, FloatArray], X: FloatArray, iters: int = 3) -> FloatArray:
     """Gauss-Newton on the reprojection error through the projective maps (NaN pixels are not used)."""
     X = X.copy()
+    seen = {c: np.isfinite(pix[c][:, 0]) for c in P}
+    target = {c: np.nan_to_num(pix[c]) for c in P}
     for _ in range(iters):
         JtJ = np.zeros((len(X), 3, 3))
         Jtr = np.zeros((len(X), 3))
         for c, Pc in P.items():
-            x = pix[c]
-            seen = np.isfinite(x[:, 0])
-            h = np.c_[X, np.ones(len(X))] @ Pc.T
+            h = X @ Pc[:, :3].T + Pc[:, 3]
             w = h[:, 2:3]
             u = h[:, :2] / w
             # d(u)/dX = (P[:2,:3] - u P[2,:3]) / w
             J = (Pc[None, :2, :3] - u[:, :, None] * Pc[None, 2:3, :3]) / w[:, :, None]
-            r = np.where(seen[:, None], u - np.nan_to_num(x), 0.0)
-            J = np.where(seen[:, None, None], J, 0.0)
+            s = seen[c][:, None]
+            r = np.where(s, u - target[c], 0.0)
+            J = J * s[:, :, None]
             JtJ += np.einsum("mij,mik->mjk", J, J)
             Jtr += np.einsum("mij,mi->mj", J, r)
-        ok = np.linalg.det(JtJ) > 1e-18
-        dX = np.zeros_like(X)
-        dX[ok] = np.linalg.solve(JtJ[ok], Jtr[ok][..., None])[..., 0]
-        X -= dX
+        dX, det = _solve3(JtJ, Jtr)
+        ok = det > 1e-18
+        X[ok] -= dX[ok]
     return X
+
+
+def _beam_distance(X: FloatArray, beams: tuple[FloatArray, FloatArray]) -> tuple[NDArray[np.int64], FloatArray]:
+    """Nearest beam line (in front of its origin) of each point and the distance to it, m (inf: none in front).
+
+    |v|^2 - (v.d)^2 with v = X - o, expanded into matrix products: no (M, B, 3) temporaries.
+    """
+    o, d = beams
+    od = np.einsum("bk,bk->b", o, d)
+    t = X @ d.T - od[None]  # (M, B) distance along each beam
+    v2 = np.einsum("mk,mk->m", X, X)[:, None] - 2.0 * (X @ o.T) + np.einsum("bk,bk->b", o, o)[None]
+    perp2 = np.maximum(v2 - t * t, 0.0)
+    perp2[t <= 0] = np.inf
+    k = np.argmin(perp2, axis=1) if X.shape[0] else np.zeros(0, np.int64)
+    return k, np.sqrt(perp2[np.arange(len(X)), k])
 
 
 def _nearest_beam(
@@ -207,164 +269,211 @@ def _nearest_beam(
 ) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
     """Index of the nearest beam line (in front of its origin) for each point, and whether it is within tol."""
     o, d = (np.asarray(v, float) for v in beams)
-    v = X[:, None, :] - o[None]  # (M, B, 3)
-    t = np.einsum("mbk,bk->mb", v, d)
-    perp = np.linalg.norm(v - t[..., None] * d[None], axis=2)
-    perp[t <= 0] = np.inf
-    k = np.argmin(perp, axis=1)
-    return k, perp[np.arange(len(X)), k] < tol
+    k, perp = _beam_distance(X, (o, d))
+    return k, perp < tol
 
 
-def _match_once(
-    spots: Mapping[str, FloatArray],
-    solver: SpotLocator,
-    *,
-    region_centre_m: FloatArray,
-    region_radius_m: float = 0.4,
-    gate_px: float = 2.0,
-    ambiguity_px: float = 6.0,
-    allow_pairs: bool = True,
-    beams: tuple[FloatArray, FloatArray] | None = None,
-    beam_tol_m: float = 0.006,
-    views: LinearViews | None = None,
-    linear_tol_px: float = 0.05,
-) -> LocatedSpots:
-    """One matching pass of `match_spots` (which documents the arguments), with the beams as given."""
-    cams = sorted(spots)
-    if len(cams) < 2:
-        raise ValueError(f"matching needs spots from at least two cameras, got {cams}")
-    pts: dict[str, FloatArray] = {}
-    for c in cams:
-        arr = np.asarray(spots[c], float).reshape(-1, 2) if np.size(spots[c]) else np.zeros((0, 2))
-        if arr.ndim != 2 or arr.shape[1] != 2:
-            raise ValueError(f"spots[{c!r}] must be (N, 2), got {np.shape(spots[c])}")
-        pts[c] = arr
-    centre = np.asarray(region_centre_m, float).reshape(3)
-    if views is None:
-        views = linearise(solver, cams, centre, min(region_radius_m, 0.25))
+@dataclass(frozen=True)
+class _PairCandidates:
+    """The beam-independent part of matching for one camera pair: epipolar candidates inside the region.
+
+    ia/ib index the spots of cameras a/b, dist is the epipolar distance (px), X the linear triangulation, and
+    third[c] = (nearest spot of camera c to the candidate's projection, its distance px); n_a/n_b spot counts.
+    """
+
+    a: int
+    b: int
+    n_a: int
+    n_b: int
+    ia: NDArray[np.int64]
+    ib: NDArray[np.int64]
+    dist: FloatArray
+    X: FloatArray
+    third: dict[int, tuple[NDArray[np.int64], FloatArray]]
+
+
+def _pair_candidates(
+    pts: list[FloatArray],
+    cams: list[str],
+    views: LinearViews,
+    centre: FloatArray,
+    region_radius_m: float,
+    gate_px: float,
+    ambiguity_px: float,
+) -> list[_PairCandidates]:
+    """Every pair of spots within `ambiguity_px` of each other's epipolar line that triangulates in the region.
+
+    Shared by both passes of `match_spots`: only the beam tests differ between them.
+    """
+    out: list[_PairCandidates] = []
     P = views.P
-
-    # Hypotheses: (views, cost, {cam: index}).
-    hyps: list[tuple[int, float, dict[str, int]]] = []
-    for a, b in itertools.combinations(cams, 2):
+    for a, b in itertools.combinations(range(len(cams)), 2):
         xa, xb = pts[a], pts[b]
         if len(xa) == 0 or len(xb) == 0:
             continue
-        F = _fundamental(P[a], P[b])
-        la = np.c_[xa, np.ones(len(xa))] @ F.T  # epipolar lines in b of the spots in a, (Na, 3)
-        nrm = np.linalg.norm(la[:, :2], axis=1, keepdims=True)
-        dist = np.abs(la @ np.c_[xb, np.ones(len(xb))].T) / nrm  # (Na, Nb)
+        F = views.fundamental(cams[a], cams[b])
+        la = xa @ F[:, :2].T + F[:, 2]  # epipolar lines in b of the spots in a, (Na, 3)
+        nrm = np.sqrt(la[:, 0] ** 2 + la[:, 1] ** 2)[:, None]
+        dist = np.abs(la[:, :2] @ xb.T + la[:, 2:3]) / nrm  # (Na, Nb)
         ia, ib = np.nonzero(dist < ambiguity_px)
         if ia.size == 0:
             continue
-        X = _triangulate([P[a], P[b]], [xa[ia], xb[ib]])
-        inside = np.linalg.norm(X - centre, axis=1) < region_radius_m
-        beam_of = np.full(len(X), -1)
-        beam_px = np.zeros(len(X))
+        X = _triangulate([P[cams[a]], P[cams[b]]], [xa[ia], xb[ib]])
+        dv = X - centre
+        inside = np.einsum("mk,mk->m", dv, dv) < region_radius_m**2  # NaN compares False
+        ia, ib, X = ia[inside], ib[inside], X[inside]
+        dab = dist[ia, ib]
+        third: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
+        close = dab < gate_px
+        for c in range(len(cams)):
+            if c in (a, b) or len(pts[c]) == 0:
+                continue
+            m = np.zeros(len(X), np.int64)
+            dm = np.full(len(X), np.inf)
+            if close.any():
+                # Only candidates within the gate can become hypotheses; the others keep dm = inf.
+                pc = _proj(P[cams[c]], X[close])
+                diff = pc[:, None, :] - pts[c][None, :, :]
+                dc = np.sqrt(np.einsum("mnk,mnk->mn", diff, diff))
+                mm = np.argmin(dc, axis=1)
+                m[close] = mm
+                dm[close] = dc[np.arange(mm.size), mm]
+            third[c] = (m, dm)
+        out.append(_PairCandidates(a, b, len(xa), len(xb), ia, ib, dab, X, third))
+    return out
+
+
+def _select(
+    cands: list[_PairCandidates],
+    n_spots: list[int],
+    *,
+    gate_px: float,
+    allow_pairs: bool,
+    beams: tuple[FloatArray, FloatArray] | None,
+    beam_tol_m: float,
+) -> NDArray[np.int64]:
+    """Hypotheses from the candidates, accepted best first with every spot (and beam) used at most once.
+
+    Returns (M, C) spot index per camera of each accepted match, -1 where a camera has none.
+    """
+    C = len(n_spots)
+    mems: list[NDArray[np.int64]] = []
+    beam_ids: list[NDArray[np.int64]] = []
+    nvs: list[NDArray[np.int64]] = []
+    costs: list[FloatArray] = []
+    for pc in cands:
+        K = pc.ia.size
+        close = pc.dist < gate_px
         if beams is not None:
-            beam_of, on_beam = _nearest_beam(X, beams, beam_tol_m)
-            inside &= on_beam
+            beam_of, perp = _beam_distance(pc.X, beams)
+            ok = perp < beam_tol_m
             # How far off its beam a candidate lies, as a cost (1 px per mm): when each camera missed the other's
             # true partner, a ghost pair can have a smaller epipolar distance than the true pair of the same spot
             # and still fall within the beam tolerance; the true pair lies on the beam.
-            o_b, d_b = (np.asarray(v, float) for v in beams)
-            v_b = X - o_b[beam_of]
-            beam_px = np.linalg.norm(v_b - np.sum(v_b * d_b[beam_of], axis=1, keepdims=True) * d_b[beam_of], axis=1)
-            beam_px *= 1e3
-        close = dist[ia, ib] < gate_px
+            cost = pc.dist + perp * 1e3
+            # With the beams known, a ghost must also fall on a beam, so competitors are counted within the gate.
+            comp = ok & close
+        else:
+            beam_of = np.full(K, -1, np.int64)
+            ok = np.ones(K, bool)
+            cost = pc.dist.copy()
+            comp = ok
         # Competitors within the ambiguity band, counted among in-region candidates only.
-        # With the beams known, a ghost must also fall on a beam, so competitors are counted within the gate.
-        comp = inside & (close if beams is not None else True)
-        cnt_a = np.bincount(ia[comp], minlength=len(xa))
-        cnt_b = np.bincount(ib[comp], minlength=len(xb))
-        others = [c for c in cams if c not in (a, b)]
-        ks = np.nonzero(inside & close)[0]
-        if ks.size == 0:
+        cnt_a = np.bincount(pc.ia[comp], minlength=pc.n_a)
+        cnt_b = np.bincount(pc.ib[comp], minlength=pc.n_b)
+        sel = ok & close
+        mem = np.full((K, C), -1, np.int64)
+        mem[:, pc.a] = pc.ia
+        mem[:, pc.b] = pc.ib
+        nv = np.full(K, 2, np.int64)
+        for c, (m, dm) in pc.third.items():
+            hit = dm < gate_px
+            mem[hit, c] = m[hit]
+            cost = np.where(hit, np.maximum(cost, dm), cost)
+            nv += hit
+        unique_pair = allow_pairs & (cnt_a[pc.ia] == 1) & (cnt_b[pc.ib] == 1)
+        sel &= (nv > 2) | unique_pair
+        mems.append(mem[sel])
+        beam_ids.append(beam_of[sel])
+        nvs.append(nv[sel])
+        costs.append(cost[sel])
+    if not mems:
+        return np.zeros((0, C), np.int64)
+    mem_all = np.concatenate(mems)
+    beam_all = np.concatenate(beam_ids)
+    nv_all = np.concatenate(nvs)
+    cost_all = np.concatenate(costs)
+    # Best first (more views, then lower cost; ties keep the candidates' order); every spot at most once.
+    # Identical triples found from different pairs collapse.
+    order = np.argsort(cost_all, kind="stable")
+    order = order[np.argsort(-nv_all[order], kind="stable")]
+    used = [bytearray(n) for n in n_spots]
+    used_beam: set[int] = set()
+    chosen: list[int] = []
+    for r, row, bm in zip(order.tolist(), mem_all[order].tolist(), beam_all[order].tolist(), strict=True):
+        if bm >= 0 and bm in used_beam:
             continue
-        # Third-camera confirmation for all candidates at once: nearest spot to each projection.
-        third: dict[str, tuple[NDArray[np.int64], FloatArray]] = {}
-        for c in others:
-            if len(pts[c]) == 0:
-                continue
-            pc = _proj(P[c], X[ks])
-            dc = np.linalg.norm(pc[:, None, :] - pts[c][None, :, :], axis=2)
-            m = np.argmin(dc, axis=1)
-            third[c] = (m, dc[np.arange(ks.size), m])
-        for n, k in enumerate(ks):
-            i, j = int(ia[k]), int(ib[k])
-            members = {a: i, b: j}
-            if beams is not None:
-                members["__beam__"] = int(beam_of[k])
-            cost = float(dist[i, j]) + float(beam_px[k])
-            for c, (m, dm) in third.items():
-                if dm[n] < gate_px:
-                    members[c] = int(m[n])
-                    cost = max(cost, float(dm[n]))
-            nv = sum(1 for key in members if key != "__beam__")
-            if nv == 2 and not (allow_pairs and cnt_a[i] == 1 and cnt_b[j] == 1):
-                continue
-            hyps.append((nv, cost, members))
+        if any(i >= 0 and used[c][i] for c, i in enumerate(row)):
+            continue
+        for c, i in enumerate(row):
+            if i >= 0:
+                used[c][i] = 1
+        if bm >= 0:
+            used_beam.add(bm)
+        chosen.append(r)
+    return mem_all[np.asarray(chosen, np.int64)].reshape(-1, C)
 
-    # Best first; every spot at most once. Identical triples found from different pairs collapse.
-    hyps.sort(key=lambda t: (-t[0], t[1]))
-    used: dict[str, set[int]] = {c: set() for c in [*cams, "__beam__"]}
-    chosen: list[dict[str, int]] = []
-    for _, _, mem in hyps:
-        if any(i in used[c] for c, i in mem.items()):
-            continue
-        for c, i in mem.items():
-            used[c].add(i)
-        chosen.append({c: i for c, i in mem.items() if c != "__beam__"})
-    M = len(chosen)
-    pix = {c: np.full((M, 2), np.nan) for c in cams}
-    idx = {c: np.full(M, -1, dtype=np.int64) for c in cams}
-    for r, mem in enumerate(chosen):
-        for c, i in mem.items():
-            pix[c][r] = pts[c][i]
-            idx[c][r] = i
+
+def _locate(
+    chosen: NDArray[np.int64],
+    pts: list[FloatArray],
+    cams: list[str],
+    solver: SpotLocator,
+    views: LinearViews,
+    centre: FloatArray,
+    *,
+    region_radius_m: float,
+    gate_px: float,
+    linear_tol_px: float,
+) -> LocatedSpots:
+    """3D location of the accepted matches by the CSM models, then the reprojection gate with the same models."""
+    M = chosen.shape[0]
+    pix: dict[str, FloatArray] = {}
+    idx: dict[str, NDArray[np.int64]] = {}
+    for ci, c in enumerate(cams):
+        i = chosen[:, ci]
+        p = np.full((M, 2), np.nan)
+        if len(pts[ci]):
+            p[i >= 0] = pts[ci][i[i >= 0]]
+        pix[c], idx[c] = p, i.copy()
     if M == 0:
         return LocatedSpots(np.zeros((0, 3)), pix, idx, np.zeros(0, np.int64), np.zeros(0))
-
-    # 3D location by the CSM models, then the reprojection gate with the same models.
+    seen_mask = chosen >= 0
     if max(views.rms_px[c] for c in cams) <= linear_tol_px:
+        # Through the linearised models (the same model to well below the gate; no further CSM fits): a linear
+        # start per set of cameras that saw the matches (batched), then Gauss-Newton with all views.
+        P = views.P
         X0 = np.zeros((M, 3))
-        # Linear start per set of cameras that saw the matches (batched), then Gauss-Newton with all views.
-        seen_mask = np.stack([np.isfinite(pix[c][:, 0]) for c in cams], axis=1)
         for pattern in {tuple(row) for row in seen_mask.tolist()}:
             rows = np.nonzero(np.all(seen_mask == np.array(pattern), axis=1))[0]
             cs = [c for c, on in zip(cams, pattern, strict=True) if on]
             X0[rows] = _triangulate([P[c] for c in cs], [pix[c][rows] for c in cs])
         xyz = _refine_points(P, pix, X0)
-        h = {c: _proj(P[c], xyz) for c in cams}
-        res = np.zeros(M)
-        for c in cams:
-            e = np.linalg.norm(h[c] - pix[c], axis=1)
-            res = np.fmax(res, np.where(np.isfinite(pix[c][:, 0]), e, 0.0))
         good = np.all(np.isfinite(xyz), axis=1)
-        keep = (
-            good
-            & (res < gate_px)
-            & (np.linalg.norm(np.where(good[:, None], xyz, centre) - centre, axis=1) < region_radius_m)
-        )
-        n_views = sum(np.isfinite(pix[c][:, 0]).astype(np.int64) for c in cams)
-        return LocatedSpots(
-            xyz=xyz[keep],
-            pixels={c: pix[c][keep] for c in cams},
-            index={c: idx[c][keep] for c in cams},
-            n_views=np.asarray(n_views)[keep],
-            residual_px=res[keep],
-        )
-    if hasattr(solver, "locate_many"):
-        xyz = np.asarray(solver.locate_many(pix, origin=centre), float)
+        proj = {c: _proj(P[c], np.where(good[:, None], xyz, centre)) for c in cams}
     else:
-        xyz = np.array([solver.locate({c: pix[c][r] for c in cams if np.isfinite(pix[c][r, 0])}) for r in range(M)])
-    good = np.all(np.isfinite(xyz), axis=1)
-    if hasattr(solver, "project_many") and good.any():
-        o = np.median(xyz[good], axis=0)
-        proj = solver.project_many(np.where(good[:, None], xyz, o), origin=o)
-    else:
-        proj_l = [solver.project(xyz[r]) if good[r] else {c: np.full(2, np.nan) for c in cams} for r in range(M)]
-        proj = {c: np.array([p[c] for p in proj_l]) for c in cams}
+        # One batched call into the nonlinear CSM solver for all matches of the shot.
+        if hasattr(solver, "locate_many"):
+            xyz = np.asarray(solver.locate_many(pix, origin=centre), float)
+        else:
+            xyz = np.array([solver.locate({c: pix[c][r] for c in cams if np.isfinite(pix[c][r, 0])}) for r in range(M)])
+        good = np.all(np.isfinite(xyz), axis=1)
+        if hasattr(solver, "project_many") and good.any():
+            o = np.median(xyz[good], axis=0)
+            proj = solver.project_many(np.where(good[:, None], xyz, o), origin=o)
+        else:
+            proj_l = [solver.project(xyz[r]) if good[r] else {c: np.full(2, np.nan) for c in cams} for r in range(M)]
+            proj = {c: np.array([p[c] for p in proj_l]) for c in cams}
     res = np.zeros(M)
     for c in cams:
         e = np.linalg.norm(np.asarray(proj[c], float) - pix[c], axis=1)
@@ -374,12 +483,12 @@ def _match_once(
         & (res < gate_px)
         & (np.linalg.norm(np.where(good[:, None], xyz, centre) - centre, axis=1) < region_radius_m)
     )
-    n_views = sum(np.isfinite(pix[c][:, 0]).astype(np.int64) for c in cams)
+    n_views = seen_mask.sum(axis=1).astype(np.int64)
     return LocatedSpots(
         xyz=xyz[keep],
         pixels={c: pix[c][keep] for c in cams},
         index={c: idx[c][keep] for c in cams},
-        n_views=np.asarray(n_views)[keep],
+        n_views=n_views[keep],
         residual_px=res[keep],
     )
 
@@ -424,26 +533,41 @@ def match_spots(
     cams = sorted(spots)
     if len(cams) < 2:
         raise ValueError(f"matching needs spots from at least two cameras, got {cams}")
+    pts: list[FloatArray] = []
+    for c in cams:
+        arr = np.asarray(spots[c], float).reshape(-1, 2) if np.size(spots[c]) else np.zeros((0, 2))
+        if arr.ndim != 2 or arr.shape[1] != 2:
+            raise ValueError(f"spots[{c!r}] must be (N, 2), got {np.shape(spots[c])}")
+        pts.append(arr)
     centre = np.asarray(region_centre_m, float).reshape(3)
     if views is None:
         views = linearise(solver, cams, centre, min(region_radius_m, 0.25))
-    kw: dict[str, Any] = {
-        "region_centre_m": centre,
-        "region_radius_m": region_radius_m,
-        "gate_px": gate_px,
-        "ambiguity_px": ambiguity_px,
-        "views": views,
-        "linear_tol_px": linear_tol_px,
-    }
-    if beams is not None and len(cams) >= 3:
+    n_spots = [len(p) for p in pts]
+    cands = _pair_candidates(pts, cams, views, centre, region_radius_m, gate_px, ambiguity_px)
+
+    def once(allow: bool, bm: tuple[FloatArray, FloatArray] | None, tol: float) -> LocatedSpots:
+        chosen = _select(cands, n_spots, gate_px=gate_px, allow_pairs=allow, beams=bm, beam_tol_m=tol)
+        return _locate(
+            chosen,
+            pts,
+            cams,
+            solver,
+            views,
+            centre,
+            region_radius_m=region_radius_m,
+            gate_px=gate_px,
+            linear_tol_px=linear_tol_px,
+        )
+
+    if beams is not None:
         o, d = (np.asarray(v, float) for v in beams)
-        # Pass 1: three-camera matches only, with a loose beam gate, to measure the frame offset.
-        first = _match_once(spots, solver, allow_pairs=False, beams=(o, d), beam_tol_m=4 * beam_tol_m, **kw)
-        if len(first) >= 3:
-            k, _ = _nearest_beam(first.xyz, (o, d), np.inf)
-            v = first.xyz - o[k]
-            perp = v - np.sum(v * d[k], axis=1, keepdims=True) * d[k]
-            shift = np.median(perp, axis=0)
-            o = o + shift
+        if len(cams) >= 3:
+            # Pass 1: three-camera matches only, with a loose beam gate, to measure the frame offset.
+            first = once(False, (o, d), 4 * beam_tol_m)
+            if len(first) >= 3:
+                k, _ = _beam_distance(first.xyz, (o, d))
+                v = first.xyz - o[k]
+                perp = v - np.sum(v * d[k], axis=1, keepdims=True) * d[k]
+                o = o + np.median(perp, axis=0)
         beams = (o, d)
-    return _match_once(spots, solver, allow_pairs=allow_pairs, beams=beams, beam_tol_m=beam_tol_m, **kw)
+    return once(allow_pairs, beams, beam_tol_m)

@@ -1,0 +1,383 @@
+"""Vision compute time per group on twin frames, stage by stage, with the accuracy it must keep. Prints JSON.
+
+The frames, CSM models and beams are produced exactly as in `bench/vision_accuracy.py` (same scenarios, same
+CSM sampling), once per group; then the compute of one scan is repeated `--repeats` times on those inputs:
+spot detection in every frame of every shot (in the shot's region ROI), linearisation of the CSM models per aim
+point, matching and location per shot, and the corner and gap fits. Rendering and sampling are not timed.
+
+Besides time, the figures that the speed must not cost:
+- spot error (px) and recall of detected spots against the twin's true spot pixels,
+- false spots (detections more than 2 px from every true spot),
+- wrong matches: a located match whose pixels belong to different beams (or to no true spot) in its cameras,
+- located spots per group, and whether the corner and gap fits succeed (the accuracy bench has their errors).
+
+Usage: .venv/bin/python bench/vision_speed.py [--seeds 2] [--scenarios default,hard] [--repeats 5]
+    [--groups-per-seed 1] [--rescans 0] [--cache DIR] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import math
+import pickle
+import pstats
+import sys
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import vision_accuracy
+from vision_accuracy import HARD, csm_for_group
+
+from cellctl.csm.solver import CsmSolver
+from cellctl.faults import CellFault, CsmFitFailed
+from cellctl.twin.render import rig_for
+from cellctl.twin.scenario import parse_scenario
+from cellctl.twin.world import World
+from cellctl.vision.laser import detect_spots
+from cellctl.vision.matching import linearise, match_spots, region_roi
+from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan, rescan_plan
+from cellctl.vision.stack import Recipe, fit_corner, locate_gap
+
+
+@dataclass
+class Shot:
+    aim_m: tuple[float, float, float]
+    pan_rad: float
+    tilt_rad: float
+    on: dict[str, np.ndarray]
+    truth_px: dict[str, np.ndarray]  # (B, 2) true pixel per beam, NaN where not visible
+
+
+@dataclass
+class Capture:
+    name: str
+    seed: int
+    group: int
+    cams: list[str]
+    image_size: tuple[int, int]
+    off: dict[str, np.ndarray]
+    shots: list[Shot]
+    solver: Any
+    rough: np.ndarray
+    yaw: float
+    recipe: Recipe
+    mount: PtuMount
+    grid: tuple[int, int]
+    pitch_deg: float
+
+
+def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
+    """Render the first `groups` groups of one twin seed as the accuracy bench does (plan + `rescans`)."""
+    data: dict = {"scenario": {"name": name, "seed": seed, "groups": 8}}
+    if name == "hard":
+        data.update(HARD)
+    world = World(parse_scenario(data, f"<{name}>"))
+    rng = np.random.default_rng(seed + 1000)
+    rig = rig_for(world)
+    cams = [f"cam{i}" for i in range(len(rig.models))]
+    out: list[Capture] = []
+    seq = 0
+    # Groups whose CSM model fails (a fault the accuracy bench reports without vision) are skipped.
+    for _ in range(groups + 4):
+        top = world.top_group
+        if len(out) >= groups:
+            break
+        if top is None:
+            break
+        gt = world.group_truth(top)
+        st = world.scenario.stack
+        recipe = Recipe(
+            group_size_m=tuple(st.group_size_m),  # type: ignore[arg-type]
+            gap_height_m=st.gap_height_m,
+            gap_depth_m=st.gap_depth_m,
+            gap_width_m=st.gap_width_m,
+            gap_offset_m=st.gap_offset_m,
+        )
+        mount = PtuMount(position_m=tuple(world.scenario.cell.ptu_mount_m))  # type: ignore[arg-type]
+        rough = np.array(gt.corner_m) + rng.normal(0, 0.01, 3)
+        yaw = math.radians(st.yaw_deg) + rng.normal(0, math.radians(0.5))
+        plan = plan_scan(rough, yaw, recipe, mount, pitch_deg=world.scenario.laser.pitch_deg)
+        approach = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        e_s = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+        rough_gap = (
+            rough
+            + (recipe.gap_offset_m + recipe.gap_width_m / 2) * e_s
+            + np.array([0.0, 0.0, -recipe.group_size_m[2] + recipe.gap_height_m / 2])
+        )
+        corner_region = rough + 0.05 * e_s - np.array([0.0, 0.0, 0.04])
+        ends = tuple(rough_gap + k * 0.11 * e_s for k in (-1, 1))
+        state = rng.bit_generator.state
+        try:
+            solver, _, seq = csm_for_group(world, rng, rough_gap, approach, seq, (corner_region, *ends))
+        except CsmFitFailed:
+            # The hard scenario's camera jitter puts the CSM fit above its 1.5 px residual limit (the accuracy
+            # bench reports CsmFitFailed and no vision). To time detection and matching on its frames anyway,
+            # the same samples are fitted with a 10 px limit.
+            rng.bit_generator.state = state
+            vision_accuracy.CsmSolver = partial(CsmSolver, max_residual_px=10.0)  # type: ignore[assignment,misc]
+            try:
+                solver, _, seq = csm_for_group(world, rng, rough_gap, approach, seq, (corner_region, *ends))
+            except CellFault:
+                world.remove_top_group()
+                continue
+            finally:
+                vision_accuracy.CsmSolver = CsmSolver  # type: ignore[misc]
+        except CellFault:
+            world.remove_top_group()
+            continue
+        world.set_digital_outputs(0)
+        off = {}
+        for c in cams:
+            off[c] = rig.render(c, 0.0, seq)[0]
+            seq += 1
+        shots: list[Shot] = []
+        cur = plan
+        for attempt in range(1 + rescans):
+            if attempt:
+                cur = rescan_plan(cur, world.scenario.laser.pitch_deg)
+            for shot in cur.shots:
+                world.set_ptu(shot.pan_rad, shot.tilt_rad)
+                world.set_digital_outputs(1 << 1)
+                on, truth = {}, {}
+                for c in cams:
+                    on[c] = rig.render(c, 0.0, seq)[0]
+                    _, px, vis = rig.laser_spot_truth(c, seq)
+                    px = np.asarray(px, float).copy()
+                    px[~(vis & np.isfinite(px).all(axis=1))] = np.nan
+                    truth[c] = px
+                    seq += 1
+                shots.append(Shot(tuple(shot.aim_m), shot.pan_rad, shot.tilt_rad, on, truth))  # type: ignore[arg-type]
+            world.set_digital_outputs(0)
+        out.append(
+            Capture(
+                name,
+                seed,
+                top,
+                cams,
+                (rig.width, rig.height),
+                off,
+                shots,
+                solver,
+                rough,
+                yaw,
+                recipe,
+                mount,
+                tuple(world.scenario.laser.grid),  # type: ignore[arg-type]
+                world.scenario.laser.pitch_deg,
+            )
+        )
+        world.remove_top_group()
+    return out
+
+
+def compute_group(cap: Capture) -> dict[str, Any]:
+    """One group's compute, timed by stage (detect, linearise, match, fit), with everything needed to score it."""
+    t_det = t_lin = t_match = 0.0
+    lin: dict = {}
+    found_all: list[dict[str, np.ndarray]] = []
+    rois: list[dict[str, tuple[int, int, int, int] | None]] = []
+    located = []
+    pts, origins = [], []
+    for shot in cap.shots:
+        t0 = time.perf_counter()
+        if shot.aim_m not in lin:
+            lin[shot.aim_m] = linearise(cap.solver, cap.cams, np.array(shot.aim_m), 0.15)
+        views = lin[shot.aim_m]
+        t1 = time.perf_counter()
+        found: dict[str, np.ndarray] = {}
+        rr: dict[str, tuple[int, int, int, int] | None] = {}
+        for c in cap.cams:
+            roi = region_roi(views, c, 0.14, cap.image_size)
+            found[c] = detect_spots(shot.on[c], cap.off[c], roi=roi) if roi is not None else np.zeros((0, 2))
+            rr[c] = roi
+        t2 = time.perf_counter()
+        beams = grid_beams(shot.pan_rad, shot.tilt_rad, cap.mount, cap.grid, cap.pitch_deg)
+        loc = match_spots(
+            found,
+            cap.solver,
+            region_centre_m=np.array(shot.aim_m),
+            region_radius_m=0.25,
+            beams=beams,
+            views=views,
+            gate_px=3.0,
+            beam_tol_m=0.006,
+            linear_tol_px=0.05,
+        )
+        t3 = time.perf_counter()
+        t_lin += t1 - t0
+        t_det += t2 - t1
+        t_match += t3 - t2
+        found_all.append(found)
+        rois.append(rr)
+        located.append(loc)
+        pts.append(loc.xyz)
+        origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, cap.mount)[None], len(loc), axis=0))
+    t0 = time.perf_counter()
+    fit: dict[str, Any] = {}
+    try:
+        P = np.concatenate(pts)
+        corner = fit_corner(P, weights_toward=cap.rough, yaw_rad=cap.yaw, max_depth_m=cap.recipe.group_size_m[2] - 0.01)
+        fit["corner_m"] = corner.point.tolist()
+        gap = locate_gap(P, corner, cap.recipe, beam_origins=np.concatenate(origins))
+        fit["gap_centre_m"] = gap.centre.tolist()
+        fit["gap_height_m"] = float(gap.height_m)
+    except CellFault as e:
+        fit["fault"] = type(e).__name__
+    t_fit = time.perf_counter() - t0
+    return {
+        "t": {"detect": t_det, "linearise": t_lin, "match": t_match, "fit": t_fit},
+        "found": found_all,
+        "rois": rois,
+        "located": located,
+        "fit": fit,
+    }
+
+
+def score(cap: Capture, res: dict[str, Any]) -> dict[str, Any]:
+    """Spot error/recall/false spots and wrong matches against the twin's truth."""
+    err: list[float] = []
+    n_true = n_hit = n_false = 0
+    wrong = 0
+    n_loc = 0
+    for shot, found, rois, loc in zip(cap.shots, res["found"], res["rois"], res["located"], strict=True):
+        beam_of: dict[str, np.ndarray] = {}
+        for c in cap.cams:
+            tru = shot.truth_px[c]
+            xy = found[c]
+            roi = rois[c]
+            ok = np.isfinite(tru).all(axis=1)
+            if roi is not None:
+                ok &= (tru[:, 0] >= roi[0] + 4) & (tru[:, 0] < roi[2] - 4) & (tru[:, 1] >= roi[1] + 4)
+                ok &= tru[:, 1] < roi[3] - 4
+            else:
+                ok[:] = False
+            n_true += int(ok.sum())
+            if len(xy):
+                d = np.linalg.norm(xy[:, None] - np.nan_to_num(tru, nan=1e9)[None], axis=2)
+                near = d.min(axis=1)
+                err.extend(near[near < 2.0].tolist())
+                n_false += int((near >= 2.0).sum())
+                n_hit += int((d[:, ok].min(axis=0) < 2.0).sum()) if ok.any() else 0
+                b = np.argmin(d, axis=1)
+                b[near >= 2.0] = -1
+                beam_of[c] = b
+            else:
+                beam_of[c] = np.zeros(0, np.int64)
+        n_loc += len(loc)
+        for r in range(len(loc)):
+            ids = {int(beam_of[c][loc.index[c][r]]) for c in cap.cams if loc.index[c][r] >= 0}
+            if len(ids) != 1 or -1 in ids:
+                wrong += 1
+    return {
+        "spot_err_px": err,
+        "recall": n_hit / max(1, n_true),
+        "false_spots": n_false,
+        "located": n_loc,
+        "wrong_matches": wrong,
+        "fit_ok": "fault" not in res["fit"],
+        "fault": res["fit"].get("fault"),
+    }
+
+
+def pct(v: list[float], q: float) -> float | None:
+    return float(np.percentile(v, q)) if len(v) else None
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--scenarios", default="default,hard")
+    ap.add_argument("--groups-per-seed", type=int, default=1)
+    ap.add_argument("--rescans", type=int, default=0, help="rescan plans appended to each group's shots")
+    ap.add_argument("--repeats", type=int, default=5, help="timed repetitions of each group's compute")
+    ap.add_argument("--cache", type=Path, default=None, help="directory to keep rendered inputs between runs")
+    ap.add_argument("--profile", action="store_true", help="cProfile one repetition; top functions to stderr")
+    args = ap.parse_args()
+    caps: list[Capture] = []
+    for name in args.scenarios.split(","):
+        for seed in range(args.seeds):
+            f = None
+            if args.cache is not None:
+                args.cache.mkdir(parents=True, exist_ok=True)
+                f = args.cache / f"{name}_s{seed}_g{args.groups_per_seed}_r{args.rescans}.pkl"
+            if f is not None and f.exists():
+                caps += pickle.loads(f.read_bytes())
+                continue
+            got = capture(name, seed, args.groups_per_seed, args.rescans)
+            if f is not None:
+                f.write_bytes(pickle.dumps(got))
+            caps += got
+    rows = []
+    per_group_ms: list[float] = []
+    stage_ms: dict[str, list[float]] = {k: [] for k in ("detect", "linearise", "match", "fit")}
+    for cap in caps:
+        totals = []
+        res: dict[str, Any] = {}
+        for rep in range(max(1, args.repeats)):
+            if args.profile and rep == 0:
+                pr = cProfile.Profile()
+                pr.enable()
+                res = compute_group(cap)
+                pr.disable()
+                s = io.StringIO()
+                pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(25)
+                print(f"--- {cap.name} seed {cap.seed} group {cap.group}\n{s.getvalue()}", file=sys.stderr)
+                continue
+            res = compute_group(cap)
+            totals.append(res["t"])
+        if not totals:
+            totals.append(res["t"])
+        # Median over repetitions (the machine is shared: the median is the honest figure).
+        med = {k: float(np.median([t[k] for t in totals])) * 1e3 for k in totals[0]}
+        sc = score(cap, res)
+        total = sum(med.values())
+        per_group_ms.append(total)
+        for k in stage_ms:
+            stage_ms[k].append(med[k])
+        rows.append(
+            {
+                "scenario": cap.name,
+                "seed": cap.seed,
+                "group": cap.group,
+                "shots": len(cap.shots),
+                "compute_ms": total,
+                **{f"{k}_ms": v for k, v in med.items()},
+                **{k: v for k, v in sc.items() if k != "spot_err_px"},
+                "spot_err_px_median": pct(sc["spot_err_px"], 50),
+                "spot_err_px_p95": pct(sc["spot_err_px"], 95),
+                "_err": sc["spot_err_px"],
+            }
+        )
+    errs = [e for r in rows for e in r.pop("_err")]
+    result = {
+        "bench": "vision_speed",
+        "groups": len(rows),
+        "repeats": args.repeats,
+        "compute_ms_per_group": {"median": pct(per_group_ms, 50), "max": max(per_group_ms, default=None)},
+        "stage_ms_median": {k: pct(v, 50) for k, v in stage_ms.items()},
+        "compute_ms_per_shot_median": pct([r["compute_ms"] / r["shots"] for r in rows], 50),
+        "spot_err_px": {"median": pct(errs, 50), "p95": pct(errs, 95), "n": len(errs)},
+        "spot_recall_mean": float(np.mean([r["recall"] for r in rows])) if rows else None,
+        "false_spots_total": int(sum(r["false_spots"] for r in rows)),
+        "wrong_matches_total": int(sum(r["wrong_matches"] for r in rows)),
+        "located_total": int(sum(r["located"] for r in rows)),
+        "fits_ok": int(sum(r["fit_ok"] for r in rows)),
+        "rows": rows,
+    }
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
