@@ -231,6 +231,26 @@ def _reset(rig: HaltRig, errors: list[str], trial: int, attempts: int = 3) -> No
     errors.append(f"trial {trial}: the cell stayed in fault after {attempts} resets")
 
 
+def _wait_motion(rig: HaltRig, errors: list[str], trial: int, timeout_s: float) -> dict[str, Any]:
+    """Wait until the arm moves in a motion state; a fault of the cell's own on the way (not our HALT) is
+    recorded and reset, as the operator would, instead of ending the bench."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            st, _ = rig.wait_moving(min(5.0, max(0.1, deadline - time.monotonic())))
+            return st
+        except TimeoutError:
+            st = rig.status()
+            if time.monotonic() > deadline:
+                raise
+            if int(st["state_code"]) == State.FAULT:
+                errors.append(f"trial {trial}: fault {st['fault_code']} before the halt (reset)")
+                _reset(rig, errors, trial)
+            elif int(st["state_code"]) == State.IDLE:
+                errors.append(f"trial {trial}: cell idle before the halt (start)")
+                rig.press("start")
+
+
 def run_trials(
     rig: HaltRig, trials: int, seed: int = 0, move_timeout_s: float = 60.0, dwell_s: float = 6.0
 ) -> dict[str, Any]:
@@ -245,11 +265,11 @@ def run_trials(
     kinds: Counter[str] = Counter()
     errors: list[str] = []
     for i in range(trials):
-        rig.wait_moving(move_timeout_s)
+        _wait_motion(rig, errors, i, move_timeout_s)
         # Let the cell run on for a while (later states: sampling with the vision at work), then press during a
         # motion at a random phase of the daemon's PLC poll.
         time.sleep(rng.uniform(0.0, dwell_s))
-        st, _ = rig.wait_moving(move_timeout_s)
+        st = _wait_motion(rig, errors, i, move_timeout_s)
         time.sleep(rng.uniform(0.0, 0.03))
         pressed = rig.press("halt")
         states[State(int(st["state_code"])).label] += 1

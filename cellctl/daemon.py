@@ -55,6 +55,7 @@ MOTION_STATES = frozenset(
     }
 )
 RETRY_BUDGET = 2  # re-runs of a state after a RETRY fault before it counts as a stop
+HALT_WATCH_PERIOD_S = 0.002  # HALT / SAFETY_OK on their own poll (a thread in the PLC driver), see _on_halt_line
 
 
 async def _bounded(coro: Any, timeout_s: float) -> Any:
@@ -126,6 +127,7 @@ class Daemon:
         self._stop = asyncio.Event()
         self._unsubscribe: Callable[[], None] | None = None
         self.ticks = 0
+        self.thread_stops = 0  # stops sent by the HALT watch thread
 
     # --- lifecycle --------------------------------------------------------------------------------------------
 
@@ -170,9 +172,16 @@ class Daemon:
             unsub_sample = self.devices.plc.subscribe(self._on_plc_sample)
             unsub_link = self.devices.plc.subscribe_link(self._on_plc_link)
 
+            # HALT and SAFETY_OK also on a short poll of their own whose thread sends the robot stop itself:
+            # the event loop can be busy (a handler, the GIL behind vision threads) when the main poll reads it.
+            watch = getattr(self.devices.plc, "watch_halt", None)
+            unwatch = watch(self._on_halt_line, HALT_WATCH_PERIOD_S) if watch is not None else None
+
             def unsubscribe() -> None:
                 unsub_sample()
                 unsub_link()
+                if unwatch is not None:
+                    unwatch()
 
             self._unsubscribe = unsubscribe
             name, recipe = self.settings.cell.default_recipe, self.settings.recipes[self.settings.cell.default_recipe]
@@ -273,6 +282,25 @@ class Daemon:
             self._schedule_halt(PlcHalt("PLC HALT"))
         elif not sample.safety_ok:
             self._schedule_halt(SafetyLost("SAFETY_OK lost"))
+
+    def _on_halt_line(self, reason: str) -> None:
+        """Runs in the PLC driver's HALT watch thread: HALT rose or SAFETY_OK fell, so the stop goes out now.
+
+        Only the stop is sent from here; the fault (cancel the handler, code to the PLC) follows on the loop
+        when the main poll delivers the same sample (`_on_plc_sample`), which sends the stop a second time.
+        """
+        if self.state not in MOTION_STATES:
+            return
+        stop_now = getattr(self.devices.robot, "stop_now", None)
+        if stop_now is None:
+            return
+        self.thread_stops += 1
+        try:
+            stop_now()
+        except Exception as exc:  # the loop's own stop follows; a failure here must not end the watch
+            self.log.warning("stop from the HALT watch failed", reason=reason, error=repr(exc))
+        else:
+            self.log.info("stop sent from the HALT watch", reason=reason, state=self.state.label)
 
     def _on_plc_link(self, fault: CellFault | None) -> None:
         """Runs in the PLC poll task: a lost link stops the robot at once (the PLC's safety view is gone)."""

@@ -36,6 +36,8 @@ def test_halt_during_motion_stops_the_robot_and_faults_the_cell(tmp_path: Path) 
         assert not still["moving"] and still["qd_max_rps"] <= 1e-4
         st = rig.wait_state({int(State.FAULT)}, 10.0)
         assert int(st["fault_code"]) == PlcHalt.code == 4
+        # The first stop went out from the PLC driver's HALT watch thread, not behind the event loop.
+        assert "stop sent from the HALT watch" in (tmp_path / "daemon.log").read_text()
 
         # HALT held: the arm stays still and a RESET is refused.
         rig.press("reset")

@@ -23,6 +23,7 @@ import functools
 import time
 from collections.abc import Awaitable, Callable, Collection
 from dataclasses import dataclass
+from typing import Any
 
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
@@ -131,6 +132,7 @@ class ModbusCellPlc:
         self._link_subs: list[LinkCallback] = []
         self._waiters: set[asyncio.Future[None]] = set()
         self._stats = PollStats()
+        self._watches: list[Any] = []
 
     # --- lifecycle ------------------------------------------------------------------------------------------
 
@@ -159,6 +161,9 @@ class ModbusCellPlc:
         Raises:
             BaseException: whatever ended the poll task abnormally (an exception from a subscriber).
         """
+        for watch in list(self._watches):
+            watch.stop()
+        self._watches.clear()
         task, self._task = self._task, None
         self._stopping = True
         if task is not None:
@@ -283,6 +288,26 @@ class ModbusCellPlc:
                 raise TimeoutError(f"PLC condition not met within {timeout_s} s") from None
             finally:
                 self._waiters.discard(fut)
+
+    def watch_halt(self, on_trip: Callable[[str], None], period_s: float = 0.002) -> Callable[[], None]:
+        """Watch HALT and SAFETY_OK on a short poll of their own (`HaltWatch`: a thread, a second connection).
+
+        `on_trip("halt" | "safety_lost")` is called from that thread when HALT rises or SAFETY_OK falls, without
+        waiting for the event loop; the main poll still reports both as samples. Returns the function that
+        stops the watch (also stopped by `stop()`).
+        """
+        from .halt_watch import HaltWatch
+
+        watch = HaltWatch(self.host, self.port, self.unit_id, self.registers, on_trip, period_s=period_s)
+        watch.start()
+        self._watches.append(watch)
+
+        def stop() -> None:
+            watch.stop()
+            if watch in self._watches:
+                self._watches.remove(watch)
+
+        return stop
 
     def consume_reset_edge(self) -> bool:
         """True once per RESET rising edge seen since the last call."""

@@ -526,7 +526,10 @@ class RtdeRobotArm:
             ValueError: non-positive deceleration.
             RobotLinkLost: neither the control interface nor the dashboard could send the stop.
         """
-        self._send_stop(_positive(decel_rps2, "decel_rps2"))
+        # Asynchronous stopJ: the control lock is free again as soon as the controller has the command (a
+        # synchronous one holds it for the whole deceleration, and the daemon's own stop() right behind this
+        # one would fall back to the dashboard's `stop`, which ends the program).
+        self._send_stop(_positive(decel_rps2, "decel_rps2"), asynchronous=True)
 
     def _stop_blocking(self, decel: float) -> None:
         self._send_stop(decel)
@@ -536,13 +539,13 @@ class RtdeRobotArm:
             while float(np.max(np.abs(self._sample().qd))) > 1e-4 and time.monotonic() < deadline:
                 time.sleep(0.004)
 
-    def _send_stop(self, decel: float) -> None:
+    def _send_stop(self, decel: float, asynchronous: bool = False) -> None:
         if self._control_lock.acquire(timeout=0.2):
             try:
                 c = self._control
                 if c is not None and c.isConnected() and c.isProgramRunning():
                     try:
-                        c.stopJ(decel, False)
+                        c.stopJ(decel, asynchronous)
                         return
                     except RuntimeError:
                         pass  # fall through to the dashboard
