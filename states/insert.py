@@ -20,6 +20,9 @@ from states.laser_scan import locate_scan
 from states.locate_gap import locate
 
 APPROACH_STANDOFF_M = 0.10
+# The finger closes in on the face at the linear speed up to this distance, then goes in at the insertion speed:
+# several times the face's location error, so the slow part still starts in free air.
+ENTRY_STANDOFF_M = 0.02
 # What a failed model refresh may raise without stopping the insertion (robot and PLC faults still do).
 REFRESH_FAULTS = (
     faults.CsmFitFailed,
@@ -36,7 +39,7 @@ REFRESH_FAULTS = (
 
 
 class Insert(StateHandler):
-    """Approach, re-sample, re-locate, then a slow straight move to the insertion depth."""
+    """Approach, re-sample, re-locate, then straight in: briskly to just off the face, slowly into the slot."""
 
     state = State.INSERT
     timeout_s = 60.0
@@ -72,9 +75,11 @@ class Insert(StateHandler):
         approach = np.asarray(gap.centre, dtype=float) - direction * APPROACH_STANDOFF_M
         q_app2 = juncture_q(ctx, approach, direction, current_q(ctx))
         q_in = juncture_q(ctx, target, direction, q_app2)
+        entry = np.asarray(gap.centre, dtype=float) - direction * ENTRY_STANDOFF_M
         ctx.insert_plan = {
             "target_m": target.tolist(),
             "approach_m": approach.tolist(),
+            "entry_m": entry.tolist(),
             "direction": direction.tolist(),
             "q_insert": q_in.tolist(),
         }
@@ -84,7 +89,9 @@ class Insert(StateHandler):
             ctx.insert_plan,
             "CSM-located gap, nominal IK",
         )
+        q_entry = juncture_q(ctx, entry, direction, q_app2)
         if np.max(np.abs(q_app2 - current_q(ctx))) > 1e-4:
             await move_joints(ctx, q_app2)
+        await move_linear(ctx, flange_pose(ctx, q_entry))
         await move_linear(ctx, flange_pose(ctx, q_in), speed_mps=ctx.settings.robot.insert_speed_mps)
         return "inserted"
