@@ -6,6 +6,9 @@ object. Cycle times are in cell time (wall x speed): run with `--speed 1` for th
 the daemon's compute runs in wall time, so at a higher speed it counts `speed` times over.
 
     .venv/bin/python bench/pallet.py --scenarios 30 --groups 4 --speed 1 --out runs/bench-pallet
+
+`--jobs 2` runs two scenarios side by side (the daemon's compute then competes for the 2 cores: its share of the
+cycle grows); a bench that was interrupted resumes, reading back the runs that finished.
 """
 
 from __future__ import annotations
@@ -56,44 +59,74 @@ def pct(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(v, q)), 3) if v else None
 
 
+def bench_config(out: Path, images: bool) -> Path:
+    """The sim config for the bench: `config/sim.toml`, without camera frames in MCAP unless asked (1.3 MB each,
+    about 3 GB per pallet; they do not change what the cell decides)."""
+    import tomllib
+
+    base = Path(__file__).resolve().parents[1] / "config" / "sim.toml"
+    data = tomllib.loads(base.read_text(encoding="utf-8"))
+    data["cell"]["recipes_dir"] = str((base.parent / data["cell"]["recipes_dir"]).resolve())
+    data.setdefault("recording", {})["images"] = images
+    path = out / "sim.toml"
+    path.write_text(tomli_w.dumps(data), encoding="utf-8")
+    return path
+
+
+def run_one(i: int, sc: dict[str, Any], out: Path, speed: float, config: Path) -> dict[str, Any]:
+    """One scenario; a finished run (its report.json exists) is read back, so an interrupted bench resumes."""
+    path = out / f"scenario-{i}.toml"
+    path.write_text(tomli_w.dumps(sc))
+    run_dir = out / f"run-{i}"
+    done = run_dir / "report.json"
+    if done.exists() and json.loads(done.read_text()).get("scenario") == sc["scenario"]["name"]:
+        rep = json.loads(done.read_text())
+    else:
+        try:
+            rep = run_pallet(path, run_dir, speed=speed, config=config)
+        except Exception as exc:  # a run that cannot start is a result too, not the end of the bench
+            return {"scenario": i, "error": repr(exc), "layers": []}
+    return {
+        "scenario": i,
+        "picked": rep["summary"]["picked"],
+        "groups": rep["summary"]["groups"],
+        "contacts": rep["summary"]["contacts"],
+        "faults": rep["summary"]["faults"],
+        "layers": rep["layers"],
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", type=int, default=30)
     ap.add_argument("--groups", type=int, default=4)
     ap.add_argument("--speed", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument("--jobs", type=int, default=1, help="scenarios run side by side (each is a twin and a daemon)")
+    ap.add_argument("--images", action="store_true", help="record camera frames (GBs per run)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench-pallet"))
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
-    layers: list[dict[str, Any]] = []
-    runs = []
+    config = bench_config(args.out, args.images)
+    scenarios = [random_scenario(i, rng, args.groups) for i in range(args.scenarios)]
     t0 = time.monotonic()
-    for i in range(args.scenarios):
-        sc = random_scenario(i, rng, args.groups)
-        path = args.out / f"scenario-{i}.toml"
-        path.write_text(tomli_w.dumps(sc))
-        try:
-            rep = run_pallet(path, args.out / f"run-{i}", speed=args.speed)
-        except Exception as exc:
-            runs.append({"scenario": i, "error": repr(exc)})
-            continue
-        layers.extend(rep["layers"])
-        runs.append(
-            {
-                "scenario": i,
-                "picked": rep["summary"]["picked"],
-                "groups": rep["summary"]["groups"],
-                "contacts": rep["summary"]["contacts"],
-                "faults": rep["summary"]["faults"],
-            }
-        )
-        print(json.dumps(runs[-1]), file=sys.stderr)
+    from concurrent.futures import ThreadPoolExecutor
+
+    runs: list[dict[str, Any]] = []
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        futures = [pool.submit(run_one, i, sc, args.out, args.speed, config) for i, sc in enumerate(scenarios)]
+        for fut in futures:
+            run = fut.result()
+            runs.append(run)
+            print(json.dumps({k: v for k, v in run.items() if k != "layers"}), file=sys.stderr, flush=True)
+    layers = [lay for run in runs for lay in run.pop("layers")]
     picked = [lay for lay in layers if lay["outcome"] == "picked"]
     out = {
         "scenarios": args.scenarios,
         "groups_per_scenario": args.groups,
         "speed": args.speed,
+        "jobs": args.jobs,
         "layers": len(layers),
         "success_rate": round(len(picked) / len(layers), 4) if layers else 0.0,
         "contacts": sum(1 for lay in layers if lay["contact"]),
