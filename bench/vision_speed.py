@@ -181,9 +181,10 @@ def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
     return out
 
 
-def compute_group(cap: Capture) -> dict[str, Any]:
+def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
     """One group's compute, timed by stage (detect, linearise, match, fit), with everything needed to score it."""
     t_det = t_lin = t_match = 0.0
+    cpu0 = time.process_time()
     lin: dict = {}
     found_all: list[dict[str, np.ndarray]] = []
     rois: list[dict[str, tuple[int, int, int, int] | None]] = []
@@ -195,14 +196,14 @@ def compute_group(cap: Capture) -> dict[str, Any]:
             lin[shot.aim_m] = linearise(cap.solver, cap.cams, np.array(shot.aim_m), 0.15)
         views = lin[shot.aim_m]
         t1 = time.perf_counter()
+        beams = grid_beams(shot.pan_rad, shot.tilt_rad, cap.mount, cap.grid, cap.pitch_deg)
         found: dict[str, np.ndarray] = {}
         rr: dict[str, tuple[int, int, int, int] | None] = {}
         for c in cap.cams:
-            roi = region_roi(views, c, 0.14, cap.image_size)
+            roi = region_roi(views, c, 0.14, cap.image_size, beams=beams if roi_mode == "beams" else None)
             found[c] = detect_spots(shot.on[c], cap.off[c], roi=roi) if roi is not None else np.zeros((0, 2))
             rr[c] = roi
         t2 = time.perf_counter()
-        beams = grid_beams(shot.pan_rad, shot.tilt_rad, cap.mount, cap.grid, cap.pitch_deg)
         loc = match_spots(
             found,
             cap.solver,
@@ -237,6 +238,7 @@ def compute_group(cap: Capture) -> dict[str, Any]:
     t_fit = time.perf_counter() - t0
     return {
         "t": {"detect": t_det, "linearise": t_lin, "match": t_match, "fit": t_fit},
+        "cpu_s": time.process_time() - cpu0,
         "found": found_all,
         "rois": rois,
         "located": located,
@@ -303,6 +305,12 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5, help="timed repetitions of each group's compute")
     ap.add_argument("--cache", type=Path, default=None, help="directory to keep rendered inputs between runs")
     ap.add_argument("--profile", action="store_true", help="cProfile one repetition; top functions to stderr")
+    ap.add_argument(
+        "--roi",
+        choices=("beams", "cube"),
+        default="beams",
+        help="detection box: the shot's beam segments inside the region (default) or the whole region cube",
+    )
     args = ap.parse_args()
     caps: list[Capture] = []
     for name in args.scenarios.split(","):
@@ -320,29 +328,34 @@ def main() -> int:
             caps += got
     rows = []
     per_group_ms: list[float] = []
+    per_group_cpu_ms: list[float] = []
     stage_ms: dict[str, list[float]] = {k: [] for k in ("detect", "linearise", "match", "fit")}
     for cap in caps:
         totals = []
+        cpus: list[float] = []
         res: dict[str, Any] = {}
         for rep in range(max(1, args.repeats)):
             if args.profile and rep == 0:
                 pr = cProfile.Profile()
                 pr.enable()
-                res = compute_group(cap)
+                res = compute_group(cap, args.roi)
                 pr.disable()
                 s = io.StringIO()
                 pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(25)
                 print(f"--- {cap.name} seed {cap.seed} group {cap.group}\n{s.getvalue()}", file=sys.stderr)
                 continue
-            res = compute_group(cap)
+            res = compute_group(cap, args.roi)
             totals.append(res["t"])
+            cpus.append(res["cpu_s"])
         if not totals:
             totals.append(res["t"])
+            cpus.append(res["cpu_s"])
         # Median over repetitions (the machine is shared: the median is the honest figure).
         med = {k: float(np.median([t[k] for t in totals])) * 1e3 for k in totals[0]}
         sc = score(cap, res)
         total = sum(med.values())
         per_group_ms.append(total)
+        per_group_cpu_ms.append(float(np.median(cpus)) * 1e3)
         for k in stage_ms:
             stage_ms[k].append(med[k])
         rows.append(
@@ -364,7 +377,10 @@ def main() -> int:
         "bench": "vision_speed",
         "groups": len(rows),
         "repeats": args.repeats,
+        "roi": args.roi,
         "compute_ms_per_group": {"median": pct(per_group_ms, 50), "max": max(per_group_ms, default=None)},
+        # Process CPU time of the same work: on a shared machine the wall time includes waiting for a core.
+        "cpu_ms_per_group": {"median": pct(per_group_cpu_ms, 50), "max": max(per_group_cpu_ms, default=None)},
         "stage_ms_median": {k: pct(v, 50) for k, v in stage_ms.items()},
         "compute_ms_per_shot_median": pct([r["compute_ms"] / r["shots"] for r in rows], 50),
         "spot_err_px": {"median": pct(errs, 50), "p95": pct(errs, 95), "n": len(errs)},

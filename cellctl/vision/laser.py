@@ -276,7 +276,10 @@ _WIN = (2 * _R_SHAPE + 1) ** 2
 _BASIS = np.stack(
     [np.ones(_WIN), _OX.ravel(), _OY.ravel(), _OX.ravel() ** 2.0, _OY.ravel() ** 2.0, (_OX * _OY).ravel()], axis=1
 ).astype(np.float64)
-_R2_WIN = (_OX**2 + _OY**2)[None]
+_OXF, _OYF = _OX.ravel(), _OY.ravel()
+_R2F = _OXF**2 + _OYF**2
+_QXY = np.stack([_OXF, _OYF]).astype(np.float64)  # (2, 225) window pixel offsets
+_CORE = np.flatnonzero((np.abs(_OXF) <= 1) & (np.abs(_OYF) <= 1))
 
 
 def _gather(
@@ -306,22 +309,22 @@ def _refine(
     along one elongated glint have no valley between them and stay one shape, which the shape test rejects.
     The centroid uses the inner (2 r + 1)^2 window; compactness (share within 4 px of the centroid),
     anisotropy (sqrt of the second-moment eigenvalue ratio) and size (major sigma) the whole window.
-    Moments are raw sums of the window against `_BASIS` (one matrix product per pass).
+    Windows are flat (K, 225) gathers from a zero-padded copy; moments are raw sums against `_BASIS` (one
+    matrix product per pass).
     """
     K = k_idx.size
     if K == 0:
         z = np.zeros(0)
         return z, z, z, z, z
     R = _R_SHAPE
-    h, w = diff.shape
+    pad = R + 1
+    dp = cv2.copyMakeBorder(diff, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+    wp = dp.shape[1]
     kx, ky = xs[k_idx], ys[k_idx]
-    W = _gather(diff, kx, ky, _OY, _OX).astype(np.float64)
-    # Outside the frame counts as zero difference (not a replicated edge).
-    inb = ((ky[:, None, None] + _OY[None]) >= 0) & ((ky[:, None, None] + _OY[None]) < h)
-    inb &= ((kx[:, None, None] + _OX[None]) >= 0) & ((kx[:, None, None] + _OX[None]) < w)
-    W *= inb
-    peak = W[:, R - 1 : R + 2, R - 1 : R + 2].max(axis=(1, 2))
-    big = np.maximum(W - params.centroid_fraction * np.maximum(peak, 0.0)[:, None, None], 0.0)
+    base = (ky + pad) * wp + (kx + pad)
+    W = dp.ravel()[base[:, None] + (_OYF * wp + _OXF)[None]].astype(np.float64)  # (K, 225)
+    peak = W[:, _CORE].max(axis=1)
+    big = np.maximum(W - params.centroid_fraction * np.maximum(peak, 0.0)[:, None], 0.0)
     # Separated neighbours (all candidate maxima within 20 px, not only the kept ones).
     dxn = xs[None, :] - kx[:, None]
     dyn = ys[None, :] - ky[:, None]
@@ -330,36 +333,38 @@ def _refine(
         ddx_n, ddy_n = dxn[ki, nj], dyn[ki, nj]
         sx = np.rint(kx[ki, None] + _T_VALLEY[None] * ddx_n[:, None]).astype(np.int64)
         sy = np.rint(ky[ki, None] + _T_VALLEY[None] * ddy_n[:, None]).astype(np.int64)
-        valley = resp[sy, sx].min(axis=1)
+        valley = resp.ravel()[sy * resp.shape[1] + sx].min(axis=1)
         sep_ok = valley < 0.5 * np.minimum(vals[k_idx][ki], vals[nj])
         ki, ddx_n, ddy_n = ki[sep_ok], ddx_n[sep_ok], ddy_n[sep_ok]
         if ki.size:
-            closer = (_OX[None] - ddx_n[:, None, None]) ** 2 + (_OY[None] - ddy_n[:, None, None]) ** 2 < _R2_WIN
-            # ki is sorted (row-major nonzero): OR the masks of each candidate's neighbours in one reduction.
+            # Window pixel q is nearer to the neighbour n than to the centre when |q - n|^2 < |q|^2, i.e.
+            # 2 q.n > |n|^2: linear in q, one matrix product for all pairs.
+            nbr = np.stack([ddx_n, ddy_n], axis=1).astype(np.float64)
+            twice_qn = 2.0 * (_QXY.T @ nbr.T)  # (225, pairs)
+            closer = twice_qn > (nbr * nbr).sum(axis=1)[None]
+            # ki is sorted (row-major nonzero): OR over each candidate's neighbours in one segmented reduction
+            # (along the contiguous axis).
             starts = np.flatnonzero(np.r_[True, ki[1:] != ki[:-1]])
             mask = np.zeros(big.shape, dtype=bool)
-            mask[ki[starts]] = np.logical_or.reduceat(closer, starts, axis=0)
+            mask[ki[starts]] = np.logical_or.reduceat(closer, starts, axis=1).T
             big[mask] = 0.0
-    bigf = big.reshape(K, _WIN)
     r = params.centroid_radius_px
-    inner = ((np.abs(_OX) <= r) & (np.abs(_OY) <= r)).ravel()
-    m1 = (bigf * inner) @ _BASIS[:, :3]
+    inner = (np.abs(_OXF) <= r) & (np.abs(_OYF) <= r)
+    m1 = big[:, inner] @ _BASIS[inner, :3]
     tot = m1[:, 0]
     ok = tot > 0
     safe = np.where(ok, tot, 1.0)
     mx = np.where(ok, m1[:, 1] / safe, 0.0)
     my = np.where(ok, m1[:, 2] / safe, 0.0)
-    mb = bigf @ _BASIS  # raw moments of the whole window
+    mb = big @ _BASIS  # raw moments of the whole window
     # Second pass: the inner window re-centred on the first centroid and widened for large (saturated) spots,
     # so that it does not cut the spot asymmetrically.
     first_l1 = _major(mb, mx, my, np.maximum(mb[:, 0], 1e-12))
     r2 = np.clip(np.ceil(2.0 * np.sqrt(first_l1)), r, R).astype(np.int64)
     cxr, cyr = np.rint(mx).astype(np.int64), np.rint(my).astype(np.int64)
     r2 = np.minimum(r2, R - np.maximum(np.abs(cxr), np.abs(cyr)))
-    inner2 = (np.abs(_OX.ravel()[None] - cxr[:, None]) <= r2[:, None]) & (
-        np.abs(_OY.ravel()[None] - cyr[:, None]) <= r2[:, None]
-    )
-    m2 = np.einsum("kw,kw,wj->kj", bigf, inner2, _BASIS[:, :3])
+    inner2 = (np.abs(_OXF[None] - cxr[:, None]) <= r2[:, None]) & (np.abs(_OYF[None] - cyr[:, None]) <= r2[:, None])
+    m2 = (big * inner2) @ _BASIS[:, :3]
     tot = m2[:, 0]
     ok2 = tot > 0
     safe = np.where(ok2, tot, 1.0)
@@ -374,9 +379,9 @@ def _refine(
     l1 = tr / 2 + disc
     l2 = np.maximum(1e-6, tr / 2 - disc)
     aniso = np.sqrt(l1 / l2)
-    ddx = _OX.ravel()[None] - mx[:, None]
-    ddy = _OY.ravel()[None] - my[:, None]
-    compact = np.einsum("kw,kw->k", bigf, (ddx * ddx + ddy * ddy) <= 16.0) / bsafe
+    ddx = _OXF[None] - mx[:, None]
+    ddy = _OYF[None] - my[:, None]
+    compact = np.einsum("kw,kw->k", big, (ddx * ddx + ddy * ddy) <= 16.0) / bsafe
     compact[~ok] = 0.0
     aniso[~ok] = 1.0
     return (

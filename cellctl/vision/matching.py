@@ -201,27 +201,57 @@ def region_roi(
     radius_m: float,
     image_size: tuple[int, int] = (1280, 1024),
     margin_px: int = 16,
+    beams: tuple[FloatArray, FloatArray] | None = None,
+    beam_margin_m: float = 0.01,
 ) -> tuple[int, int, int, int] | None:
     """Pixel box (x0, y0, x1, y1) where a cube of half-size `radius_m` about the views' centre appears in a camera.
 
     For `laser.detect_spots(..., roi=...)`: the spots of a shot aimed at that centre fall inside it. None when
     the box misses the image.
+
+    Args:
+        views: the linearised models (`linearise`).
+        cam: camera id.
+        radius_m: half-size of the cube about `views.centre_m`, m.
+        image_size: (width, height) px.
+        margin_px: added on every side, px.
+        beams: the shot's beams (origins (B, 3), unit directions (B, 3)): the box then only covers the beams'
+            segments inside the cube, each widened by `beam_margin_m` (the PTU frame and the CSM frame differ by
+            mm) - a spot can only be there, and the box is about a third of the cube's. None when no beam
+            crosses the cube.
+        beam_margin_m: widening of the beam segments, m.
     """
-    cube = views.centre_m + _CUBE_CORNERS * radius_m
-    px = _proj(views.P[cam], cube)
+    if beams is None:
+        pts = views.centre_m + _CUBE_CORNERS * radius_m
+    else:
+        o, d = (np.asarray(v, float).reshape(-1, 3) for v in beams)
+        lo, hi = views.centre_m - radius_m, views.centre_m + radius_m
+        # Slab test: the parameter interval of each beam inside the cube (axis-parallel beams never leave a slab
+        # they start in; the tiny divisor keeps them finite).
+        dd = np.where(np.abs(d) < 1e-12, 1e-12, d)
+        t1, t2 = (lo - o) / dd, (hi - o) / dd
+        t0 = np.maximum(np.max(np.minimum(t1, t2), axis=1), 0.0)
+        t3 = np.min(np.maximum(t1, t2), axis=1)
+        hit = t3 > t0
+        if not hit.any():
+            return None
+        ends = np.concatenate([o[hit] + t0[hit, None] * d[hit], o[hit] + t3[hit, None] * d[hit]])
+        pts = (ends[:, None, :] + _BOX_OFFSETS[None] * beam_margin_m).reshape(-1, 3)
+    px = _proj(views.P[cam], pts)
     if not np.all(np.isfinite(px)):
         return None
     W, H = image_size
-    lo = np.floor(px.min(axis=0)) - margin_px
-    hi = np.ceil(px.max(axis=0)) + margin_px + 1
-    x0, y0 = max(0, int(lo[0])), max(0, int(lo[1]))
-    x1, y1 = min(W, int(hi[0])), min(H, int(hi[1]))
+    lo_px = np.floor(px.min(axis=0)) - margin_px
+    hi_px = np.ceil(px.max(axis=0)) + margin_px + 1
+    x0, y0 = max(0, int(lo_px[0])), max(0, int(lo_px[1]))
+    x1, y1 = min(W, int(hi_px[0])), min(H, int(hi_px[1]))
     if x1 - x0 < 8 or y1 - y0 < 8:
         return None
     return x0, y0, x1, y1
 
 
 _CUBE_CORNERS = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) for k in (-1.0, 1.0)])
+_BOX_OFFSETS = np.r_[np.zeros((1, 3)), _CUBE_CORNERS]  # a segment end and the corners of a cube about it
 
 
 def _refine_points(P: dict[str, FloatArray], pix: dict[str, FloatArray], X: FloatArray, iters: int = 3) -> FloatArray:

@@ -107,3 +107,42 @@ def test_bad_frames_raise(on: object, off: object) -> None:
         detect_spots(on, off)  # type: ignore[arg-type]
     with pytest.raises(ValueError):  # FrameInvalid is a ValueError too
         detect_spot(on, off)  # type: ignore[arg-type]
+
+
+def _greedy_reference(px: np.ndarray, py: np.ndarray, sep: int, max_keep: int) -> list[int]:
+    """The plain sequential rule: keep a point unless a kept (stronger, earlier) point is closer than sep."""
+    kept: list[int] = []
+    for i in range(px.size):
+        if len(kept) >= max_keep:
+            break
+        if all((px[i] - px[j]) ** 2 + (py[i] - py[j]) ** 2 >= sep * sep for j in kept):
+            kept.append(i)
+    return kept
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    pts=st.lists(st.tuples(st.integers(0, 60), st.integers(0, 60)), min_size=0, max_size=300),
+    sep=st.integers(1, 9),
+    max_keep=st.integers(1, 400),
+)
+def test_one_peak_per_separation_matches_the_sequential_rule(
+    pts: list[tuple[int, int]], sep: int, max_keep: int
+) -> None:
+    from cellctl.vision.laser import _one_per_separation
+
+    p = np.asarray(pts, dtype=np.int64).reshape(-1, 2)
+    got = _one_per_separation(p[:, 0], p[:, 1], sep, max_keep).tolist()
+    assert got == _greedy_reference(p[:, 0], p[:, 1], sep, max_keep)
+
+
+def test_detection_in_a_roi_equals_detection_in_the_crop() -> None:
+    # The roi is a view into the frame: same spots (shifted) as detecting on the cropped frames themselves.
+    sc = make_scene(1, flicker=0.1, shake_px=0.3, texture="printed", highlights=2, stray=2)
+    roi = (100, 80, 420, 360)
+    xy_roi, c_roi = detect_spots_scored(sc.on, sc.off, roi=roi)
+    crop_on = np.ascontiguousarray(sc.on[80:360, 100:420])
+    crop_off = np.ascontiguousarray(sc.off[80:360, 100:420])
+    xy_crop, c_crop = detect_spots_scored(crop_on, crop_off)
+    np.testing.assert_allclose(xy_roi, xy_crop + np.array([100.0, 80.0]), atol=1e-9)
+    np.testing.assert_allclose(c_roi, c_crop, atol=1e-12)

@@ -155,3 +155,44 @@ def test_bad_input() -> None:
         match_spots({"cam0": np.zeros((3, 2))}, rig, region_centre_m=np.zeros(3))
     with pytest.raises(ValueError):
         match_spots({"cam0": np.zeros((3, 3)), "cam1": np.zeros((3, 2))}, rig, region_centre_m=np.zeros(3))
+
+
+def test_roi_from_the_beams_holds_their_spots_and_is_smaller(rig: PinholeRig) -> None:
+    mount = PtuMount()
+    aim = np.array([0.6, -0.2, 0.2])
+    beams = grid_beams(*aim_ptu(aim, mount), mount)
+    pts = _front_face_hits(beams)
+    views = linearise(rig, sorted(rig.cams), aim, 0.15)
+    for c in rig.cams:
+        cube = region_roi(views, c, 0.14)
+        tight = region_roi(views, c, 0.14, beams=beams)
+        assert cube is not None and tight is not None
+        px = np.array([rig.project(p)[c] for p in pts if np.all(np.abs(p - aim) < 0.14)])
+        assert len(px) > 20
+        assert np.all((px[:, 0] >= tight[0] + 8) & (px[:, 0] < tight[2] - 8))
+        assert np.all((px[:, 1] >= tight[1] + 8) & (px[:, 1] < tight[3] - 8))
+        area = lambda b: (b[2] - b[0]) * (b[3] - b[1])  # noqa: E731
+        assert area(tight) < 0.8 * area(cube)
+    # Beams that never cross the cube: nothing to search.
+    away = (beams[0], -beams[1])
+    assert region_roi(views, "cam0", 0.14, beams=away) is None
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    xyz=st.lists(st.tuples(st.floats(0.4, 0.9), st.floats(-0.45, 0.1), st.floats(-0.2, 0.45)), min_size=1, max_size=20),
+    two=st.booleans(),
+)
+def test_linear_triangulation_recovers_exact_points(xyz: list[tuple[float, float, float]], two: bool) -> None:
+    from cellctl.vision.matching import _refine_points, _triangulate
+
+    rig = PinholeRig()
+    X = np.asarray(xyz, float)
+    cams = ["cam0", "cam2"] if two else sorted(rig.cams)
+    Ps = [rig.cams[c] / np.linalg.norm(rig.cams[c][2, :3]) for c in cams]
+    xs = [np.array([rig.project(p)[c] for p in X]) for c in cams]
+    np.testing.assert_allclose(_triangulate(Ps, xs), X, atol=1e-7)
+    # Gauss-Newton from a start a few mm off converges to the same points.
+    pix = dict(zip(cams, xs, strict=True))
+    got = _refine_points(dict(zip(cams, Ps, strict=True)), pix, X + 0.003)
+    np.testing.assert_allclose(got, X, atol=1e-7)
