@@ -304,7 +304,10 @@ def main() -> int:
     ap.add_argument("--rescans", type=int, default=0, help="rescan plans appended to each group's shots")
     ap.add_argument("--repeats", type=int, default=5, help="timed repetitions of each group's compute")
     ap.add_argument("--cache", type=Path, default=None, help="directory to keep rendered inputs between runs")
-    ap.add_argument("--profile", action="store_true", help="cProfile one repetition; top functions to stderr")
+    ap.add_argument(
+        "--profile", action="store_true", help="cProfile one repetition (CPU time), top functions to stderr"
+    )
+    ap.add_argument("--sort", default="tottime", help="pstats sort key for --profile (tottime, cumulative)")
     ap.add_argument(
         "--roi",
         choices=("beams", "cube"),
@@ -336,12 +339,12 @@ def main() -> int:
         res: dict[str, Any] = {}
         for rep in range(max(1, args.repeats)):
             if args.profile and rep == 0:
-                pr = cProfile.Profile()
+                pr = cProfile.Profile(time.process_time)  # CPU time: the machine is shared
                 pr.enable()
                 res = compute_group(cap, args.roi)
                 pr.disable()
                 s = io.StringIO()
-                pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(25)
+                pstats.Stats(pr, stream=s).sort_stats(args.sort).print_stats(25)
                 print(f"--- {cap.name} seed {cap.seed} group {cap.group}\n{s.getvalue()}", file=sys.stderr)
                 continue
             res = compute_group(cap, args.roi)

@@ -119,6 +119,16 @@ def _check_roi(roi: tuple[int, int, int, int] | None, shape: tuple[int, ...]) ->
     return x0, y0, x1, y1
 
 
+def _median(v: NDArray[Any]) -> float:
+    """np.median of a 1-D array without NaNs, by one partition (np.median's generic path costs more here)."""
+    n = v.size
+    h = n // 2
+    if n % 2:
+        return float(np.partition(v, h)[h])
+    p = np.partition(v, (h - 1, h))
+    return float(0.5 * (p[h - 1] + p[h]))
+
+
 def _estimate_photometry(
     on: NDArray[np.uint8], off: NDArray[np.uint8], params: SpotParams
 ) -> tuple[float, float, float, float]:
@@ -154,7 +164,7 @@ def _estimate_photometry(
         except np.linalg.LinAlgError:
             return 1.0, 0.0, 0.0, 0.0
         r = np.abs(y - A @ sol)
-        sig = 1.4826 * float(np.median(r[ok])) + 1e-3
+        sig = 1.4826 * _median(r[ok]) + 1e-3
         ok_next = ok & (r < 4.0 * sig + 1.0)
         if ok_next.sum() < 50:
             break
@@ -228,7 +238,7 @@ def _noise_sigma(diff: NDArray[np.float32], stride: int) -> float:
     dd = (sub[:, 1::s][:, :-1] - sub[:, 0::s][:, : sub[:, 1::s].shape[1] - 1]).ravel()
     if dd.size < 10:
         return 1.0
-    return max(0.25, 1.4826 * float(np.median(np.abs(dd))) / np.sqrt(2.0))
+    return max(0.25, 1.4826 * _median(np.abs(dd)) / np.sqrt(2.0))
 
 
 def _close_pairs(px: NDArray[np.int64], py: NDArray[np.int64], r2: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -325,10 +335,12 @@ def _refine(
     W = dp.ravel()[base[:, None] + (_OYF * wp + _OXF)[None]].astype(np.float64)  # (K, 225)
     peak = W[:, _CORE].max(axis=1)
     big = np.maximum(W - params.centroid_fraction * np.maximum(peak, 0.0)[:, None], 0.0)
-    # Separated neighbours (all candidate maxima within 20 px, not only the kept ones).
+    # Separated neighbours (all candidate maxima, not only the kept ones). Only a neighbour n whose bisector
+    # crosses the window can take pixels from it: max over the window of 2 q.n is 2 R (|nx| + |ny|), so
+    # 2 R (|nx| + |ny|) > |n|^2 (this excludes the candidate itself, and everything beyond 2 R px).
     dxn = xs[None, :] - kx[:, None]
     dyn = ys[None, :] - ky[:, None]
-    ki, nj = np.nonzero((np.abs(dxn) <= 20) & (np.abs(dyn) <= 20) & ((dxn != 0) | (dyn != 0)))
+    ki, nj = np.nonzero(2 * R * (np.abs(dxn) + np.abs(dyn)) > dxn * dxn + dyn * dyn)
     if ki.size:
         ddx_n, ddy_n = dxn[ki, nj], dyn[ki, nj]
         sx = np.rint(kx[ki, None] + _T_VALLEY[None] * ddx_n[:, None]).astype(np.int64)
@@ -349,8 +361,8 @@ def _refine(
             mask[ki[starts]] = np.logical_or.reduceat(closer, starts, axis=1).T
             big[mask] = 0.0
     r = params.centroid_radius_px
-    inner = (np.abs(_OXF) <= r) & (np.abs(_OYF) <= r)
-    m1 = big[:, inner] @ _BASIS[inner, :3]
+    inner = ((np.abs(_OXF) <= r) & (np.abs(_OYF) <= r)).astype(np.float64)
+    m1 = big @ (_BASIS[:, :3] * inner[:, None])
     tot = m1[:, 0]
     ok = tot > 0
     safe = np.where(ok, tot, 1.0)
@@ -363,8 +375,20 @@ def _refine(
     r2 = np.clip(np.ceil(2.0 * np.sqrt(first_l1)), r, R).astype(np.int64)
     cxr, cyr = np.rint(mx).astype(np.int64), np.rint(my).astype(np.int64)
     r2 = np.minimum(r2, R - np.maximum(np.abs(cxr), np.abs(cyr)))
-    inner2 = (np.abs(_OXF[None] - cxr[:, None]) <= r2[:, None]) & (np.abs(_OYF[None] - cyr[:, None]) <= r2[:, None])
-    m2 = (big * inner2) @ _BASIS[:, :3]
+    # The re-centred box is separable: rows and columns inside it (K, 15) each, sums by rows then columns.
+    ax = np.arange(-R, R + 1)
+    cols = (np.abs(ax[None] - cxr[:, None]) <= r2[:, None]).astype(np.float64)
+    rows = (np.abs(ax[None] - cyr[:, None]) <= r2[:, None]).astype(np.float64)
+    in_rows = np.einsum("kij,ki->kj", big.reshape(K, 2 * R + 1, 2 * R + 1), rows)  # (K, 15) column sums
+    in_cols = np.einsum("kij,kj->ki", big.reshape(K, 2 * R + 1, 2 * R + 1), cols)  # (K, 15) row sums
+    m2 = np.stack(
+        [
+            (in_rows * cols).sum(axis=1),
+            (in_rows * cols) @ ax.astype(np.float64),
+            (in_cols * rows) @ ax.astype(np.float64),
+        ],
+        axis=1,
+    )
     tot = m2[:, 0]
     ok2 = tot > 0
     safe = np.where(ok2, tot, 1.0)
@@ -379,9 +403,9 @@ def _refine(
     l1 = tr / 2 + disc
     l2 = np.maximum(1e-6, tr / 2 - disc)
     aniso = np.sqrt(l1 / l2)
-    ddx = _OXF[None] - mx[:, None]
-    ddy = _OYF[None] - my[:, None]
-    compact = np.einsum("kw,kw->k", big, (ddx * ddx + ddy * ddy) <= 16.0) / bsafe
+    # Squared distance from the centroid, separable as well: (y - my)^2 + (x - mx)^2 over the (15, 15) window.
+    d2 = ((ax[None] - my[:, None]) ** 2)[:, :, None] + ((ax[None] - mx[:, None]) ** 2)[:, None, :]
+    compact = np.einsum("kw,kw->k", big, d2.reshape(K, -1) <= 16.0) / bsafe
     compact[~ok] = 0.0
     aniso[~ok] = 1.0
     return (
