@@ -139,20 +139,24 @@ def _fundamental(Pa: FloatArray, Pb: FloatArray) -> FloatArray:
     return ex @ Pb @ (Pa.T @ np.linalg.inv(Pa @ Pa.T))
 
 
-def _triangulate(Ps: list[FloatArray], xs: list[FloatArray]) -> FloatArray:
-    """Linear triangulation of M points seen by every camera in `Ps`: (M, 3), NaN where degenerate.
+def _triangulate(Ps: list[FloatArray], xs: list[FloatArray], seen: NDArray[np.bool_] | None = None) -> FloatArray:
+    """Linear triangulation of M points from the cameras in `Ps`: (M, 3), NaN where degenerate.
 
     Least squares of the DLT equations with the point's fourth coordinate fixed at one (normal equations,
     batched 3x3): the same algebraic estimate as the SVD solution for any point at a finite distance.
+    `seen` (M, len(Ps)) says which cameras saw each point (default: all); the others add no equations, so
+    points seen by different sets of cameras are solved in one batch.
     """
-    M = xs[0].shape[0]
-    N = np.zeros((M, 3, 3))
-    r = np.zeros((M, 3))
-    for P, x in zip(Ps, xs, strict=True):
-        for k in (0, 1):
-            a = x[:, k : k + 1] * P[2] - P[k]  # (M, 4)
-            N += a[:, :3, None] * a[:, None, :3]
-            r -= a[:, :3] * a[:, 3:4]
+    Pa = np.stack(Ps)  # (C, 3, 4)
+    x = np.stack(xs)  # (C, M, 2)
+    if seen is not None:
+        x = np.where(seen.T[:, :, None], x, 0.0)
+    # Rows x_k P[2] - P[k] (k = 0, 1) per camera: (C, 2, M, 4); unseen cameras' rows are zeroed.
+    A = x.transpose(0, 2, 1)[..., None] * Pa[:, None, None, 2, :] - Pa[:, :2, None, :]
+    if seen is not None:
+        A = A * seen.T[:, None, :, None]
+    N = np.einsum("ckmi,ckmj->mij", A[..., :3], A[..., :3])
+    r = -np.einsum("ckmi,ckm->mi", A[..., :3], A[..., 3])
     X, det = _solve3(N, r)
     X[~(np.abs(det) > 0)] = np.nan
     return X
@@ -255,24 +259,25 @@ _BOX_OFFSETS = np.r_[np.zeros((1, 3)), _CUBE_CORNERS]  # a segment end and the c
 
 
 def _refine_points(P: dict[str, FloatArray], pix: dict[str, FloatArray], X: FloatArray, iters: int = 3) -> FloatArray:
-    """Gauss-Newton on the reprojection error through the projective maps (NaN pixels are not used)."""
+    """Gauss-Newton on the reprojection error through the projective maps (NaN pixels are not used).
+
+    All cameras at once: maps (C, 3, 4), pixels (C, M, 2).
+    """
     X = X.copy()
-    seen = {c: np.isfinite(pix[c][:, 0]) for c in P}
-    target = {c: np.nan_to_num(pix[c]) for c in P}
+    cams = list(P)
+    Pa = np.stack([P[c] for c in cams])
+    px = np.stack([pix[c] for c in cams])
+    seen = np.isfinite(px[:, :, 0])[:, :, None]  # (C, M, 1)
+    target = np.nan_to_num(px)
     for _ in range(iters):
-        JtJ = np.zeros((len(X), 3, 3))
-        Jtr = np.zeros((len(X), 3))
-        for c, Pc in P.items():
-            h = X @ Pc[:, :3].T + Pc[:, 3]
-            w = h[:, 2:3]
-            u = h[:, :2] / w
-            # d(u)/dX = (P[:2,:3] - u P[2,:3]) / w
-            J = (Pc[None, :2, :3] - u[:, :, None] * Pc[None, 2:3, :3]) / w[:, :, None]
-            s = seen[c][:, None]
-            r = np.where(s, u - target[c], 0.0)
-            J = J * s[:, :, None]
-            JtJ += np.einsum("mij,mik->mjk", J, J)
-            Jtr += np.einsum("mij,mi->mj", J, r)
+        h = X @ Pa[:, :, :3].transpose(0, 2, 1) + Pa[:, None, :, 3]  # (C, M, 3)
+        w = h[:, :, 2:3]
+        u = h[:, :, :2] / w
+        # d(u)/dX = (P[:2,:3] - u P[2,:3]) / w, zero for cameras that did not see the point.
+        J = (Pa[:, None, :2, :3] - u[..., None] * Pa[:, None, 2:3, :3]) * (seen / w)[..., None]
+        r = np.where(seen, u - target, 0.0)
+        JtJ = np.einsum("cmij,cmik->mjk", J, J)
+        Jtr = np.einsum("cmij,cmi->mj", J, r)
         dX, det = _solve3(JtJ, Jtr)
         ok = det > 1e-18
         X[ok] -= dX[ok]
@@ -304,22 +309,23 @@ def _nearest_beam(
 
 
 @dataclass(frozen=True)
-class _PairCandidates:
-    """The beam-independent part of matching for one camera pair: epipolar candidates inside the region.
+class _Candidates:
+    """The beam-independent part of matching: epipolar pair candidates inside the region, all camera pairs.
 
-    ia/ib index the spots of cameras a/b, dist is the epipolar distance (px), X the linear triangulation, and
-    third[c] = (nearest spot of camera c to the candidate's projection, its distance px); n_a/n_b spot counts.
+    Per candidate: mem (K, C) its spot in each camera (the pair's two, plus the third cameras' nearest spot to
+    its projection when within the gate; -1 otherwise), n_views, the epipolar distance (px), the largest
+    third-camera distance among the hits (px; -inf without), its linear triangulation X (K, 3), and the keys of
+    its two pair spots (pair offset + spot index) for counting competitors within each camera pair.
     """
 
-    a: int
-    b: int
-    n_a: int
-    n_b: int
-    ia: NDArray[np.int64]
-    ib: NDArray[np.int64]
+    mem: NDArray[np.int64]
+    n_views: NDArray[np.int64]
     dist: FloatArray
+    third_px: FloatArray
     X: FloatArray
-    third: dict[int, tuple[NDArray[np.int64], FloatArray]]
+    key_a: NDArray[np.int64]
+    key_b: NDArray[np.int64]
+    n_keys: int
 
 
 def _pair_candidates(
@@ -330,14 +336,16 @@ def _pair_candidates(
     region_radius_m: float,
     gate_px: float,
     ambiguity_px: float,
-) -> list[_PairCandidates]:
+) -> _Candidates:
     """Every pair of spots within `ambiguity_px` of each other's epipolar line that triangulates in the region.
 
     Shared by both passes of `match_spots`: only the beam tests differ between them.
     """
-    out: list[_PairCandidates] = []
     P = views.P
-    for a, b in itertools.combinations(range(len(cams)), 2):
+    C = len(cams)
+    mems, dists, thirds, Xs, kas, kbs = [], [], [], [], [], []
+    offset = 0
+    for a, b in itertools.combinations(range(C), 2):
         xa, xb = pts[a], pts[b]
         if len(xa) == 0 or len(xb) == 0:
             continue
@@ -346,35 +354,56 @@ def _pair_candidates(
         nrm = np.sqrt(la[:, 0] ** 2 + la[:, 1] ** 2)[:, None]
         dist = np.abs(la[:, :2] @ xb.T + la[:, 2:3]) / nrm  # (Na, Nb)
         ia, ib = np.nonzero(dist < ambiguity_px)
-        if ia.size == 0:
-            continue
-        X = _triangulate([P[cams[a]], P[cams[b]]], [xa[ia], xb[ib]])
-        dv = X - centre
-        inside = np.einsum("mk,mk->m", dv, dv) < region_radius_m**2  # NaN compares False
-        ia, ib, X = ia[inside], ib[inside], X[inside]
-        dab = dist[ia, ib]
-        third: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
-        close = dab < gate_px
-        for c in range(len(cams)):
-            if c in (a, b) or len(pts[c]) == 0:
-                continue
-            m = np.zeros(len(X), np.int64)
-            dm = np.full(len(X), np.inf)
-            if close.any():
-                # Only candidates within the gate can become hypotheses; the others keep dm = inf.
+        if ia.size:
+            X = _triangulate([P[cams[a]], P[cams[b]]], [xa[ia], xb[ib]])
+            dv = X - centre
+            inside = np.einsum("mk,mk->m", dv, dv) < region_radius_m**2  # NaN compares False
+            ia, ib, X = ia[inside], ib[inside], X[inside]
+            dab = dist[ia, ib]
+            mem = np.full((ia.size, C), -1, np.int64)
+            mem[:, a] = ia
+            mem[:, b] = ib
+            third = np.full(ia.size, -np.inf)
+            close = dab < gate_px
+            for c in range(C):
+                if c in (a, b) or len(pts[c]) == 0 or not close.any():
+                    continue
+                # Only candidates within the gate can become hypotheses: the others need no third camera.
                 pc = _proj(P[cams[c]], X[close])
                 diff = pc[:, None, :] - pts[c][None, :, :]
                 dc = np.sqrt(np.einsum("mnk,mnk->mn", diff, diff))
                 mm = np.argmin(dc, axis=1)
-                m[close] = mm
-                dm[close] = dc[np.arange(mm.size), mm]
-            third[c] = (m, dm)
-        out.append(_PairCandidates(a, b, len(xa), len(xb), ia, ib, dab, X, third))
-    return out
+                dm = dc[np.arange(mm.size), mm]
+                hit = np.zeros(ia.size, bool)
+                hit[close] = dm < gate_px
+                mem[hit, c] = mm[dm < gate_px]
+                third[hit] = np.maximum(third[hit], dm[dm < gate_px])
+            mems.append(mem)
+            dists.append(dab)
+            thirds.append(third)
+            Xs.append(X)
+            kas.append(offset + ia)
+            kbs.append(offset + len(xa) + ib)
+        offset += len(xa) + len(xb)
+    if not mems:
+        z = np.zeros(0)
+        zi = np.zeros(0, np.int64)
+        return _Candidates(np.zeros((0, C), np.int64), zi, z, z, np.zeros((0, 3)), zi, zi, offset)
+    mem_all = np.concatenate(mems)
+    return _Candidates(
+        mem=mem_all,
+        n_views=(mem_all >= 0).sum(axis=1).astype(np.int64),
+        dist=np.concatenate(dists),
+        third_px=np.concatenate(thirds),
+        X=np.concatenate(Xs),
+        key_a=np.concatenate(kas),
+        key_b=np.concatenate(kbs),
+        n_keys=offset,
+    )
 
 
 def _select(
-    cands: list[_PairCandidates],
+    cands: _Candidates,
     n_spots: list[int],
     *,
     gate_px: float,
@@ -387,71 +416,57 @@ def _select(
     Returns (M, C) spot index per camera of each accepted match, -1 where a camera has none.
     """
     C = len(n_spots)
-    mems: list[NDArray[np.int64]] = []
-    beam_ids: list[NDArray[np.int64]] = []
-    nvs: list[NDArray[np.int64]] = []
-    costs: list[FloatArray] = []
-    for pc in cands:
-        K = pc.ia.size
-        close = pc.dist < gate_px
-        if beams is not None:
-            beam_of, perp = _beam_distance(pc.X, beams)
-            ok = perp < beam_tol_m
-            # How far off its beam a candidate lies, as a cost (1 px per mm): when each camera missed the other's
-            # true partner, a ghost pair can have a smaller epipolar distance than the true pair of the same spot
-            # and still fall within the beam tolerance; the true pair lies on the beam.
-            cost = pc.dist + perp * 1e3
-            # With the beams known, a ghost must also fall on a beam, so competitors are counted within the gate.
-            comp = ok & close
-        else:
-            beam_of = np.full(K, -1, np.int64)
-            ok = np.ones(K, bool)
-            cost = pc.dist.copy()
-            comp = ok
-        # Competitors within the ambiguity band, counted among in-region candidates only.
-        cnt_a = np.bincount(pc.ia[comp], minlength=pc.n_a)
-        cnt_b = np.bincount(pc.ib[comp], minlength=pc.n_b)
-        sel = ok & close
-        mem = np.full((K, C), -1, np.int64)
-        mem[:, pc.a] = pc.ia
-        mem[:, pc.b] = pc.ib
-        nv = np.full(K, 2, np.int64)
-        for c, (m, dm) in pc.third.items():
-            hit = dm < gate_px
-            mem[hit, c] = m[hit]
-            cost = np.where(hit, np.maximum(cost, dm), cost)
-            nv += hit
-        unique_pair = allow_pairs & (cnt_a[pc.ia] == 1) & (cnt_b[pc.ib] == 1)
-        sel &= (nv > 2) | unique_pair
-        mems.append(mem[sel])
-        beam_ids.append(beam_of[sel])
-        nvs.append(nv[sel])
-        costs.append(cost[sel])
-    if not mems:
+    K = cands.dist.size
+    if K == 0:
         return np.zeros((0, C), np.int64)
-    mem_all = np.concatenate(mems)
-    beam_all = np.concatenate(beam_ids)
-    nv_all = np.concatenate(nvs)
-    cost_all = np.concatenate(costs)
+    close = cands.dist < gate_px
+    if beams is not None:
+        beam_of, perp = _beam_distance(cands.X, beams)
+        ok = perp < beam_tol_m
+        # How far off its beam a candidate lies, as a cost (1 px per mm): when each camera missed the other's
+        # true partner, a ghost pair can have a smaller epipolar distance than the true pair of the same spot
+        # and still fall within the beam tolerance; the true pair lies on the beam.
+        cost = cands.dist + perp * 1e3
+        # With the beams known, a ghost must also fall on a beam, so competitors are counted within the gate.
+        comp = ok & close
+    else:
+        beam_of = np.full(K, -1, np.int64)
+        ok = np.ones(K, bool)
+        cost = cands.dist.copy()
+        comp = ok
+    cost = np.maximum(cost, cands.third_px)
+    # Competitors within the ambiguity band, counted among in-region candidates of the same camera pair.
+    cnt_a = np.bincount(cands.key_a[comp], minlength=cands.n_keys)
+    cnt_b = np.bincount(cands.key_b[comp], minlength=cands.n_keys)
+    unique_pair = allow_pairs & (cnt_a[cands.key_a] == 1) & (cnt_b[cands.key_b] == 1)
+    sel = np.flatnonzero(ok & close & ((cands.n_views > 2) | unique_pair))
+    mem, beam_sel, nv, cost = cands.mem[sel], beam_of[sel], cands.n_views[sel], cost[sel]
     # Best first (more views, then lower cost; ties keep the candidates' order); every spot at most once.
     # Identical triples found from different pairs collapse.
-    order = np.argsort(cost_all, kind="stable")
-    order = order[np.argsort(-nv_all[order], kind="stable")]
+    order = np.argsort(cost, kind="stable")
+    order = order[np.argsort(-nv[order], kind="stable")]
     used = [bytearray(n) for n in n_spots]
     used_beam: set[int] = set()
     chosen: list[int] = []
-    for r, row, bm in zip(order.tolist(), mem_all[order].tolist(), beam_all[order].tolist(), strict=True):
+    for r, row, bm in zip(order.tolist(), mem[order].tolist(), beam_sel[order].tolist(), strict=True):
         if bm >= 0 and bm in used_beam:
             continue
-        if any(i >= 0 and used[c][i] for c, i in enumerate(row)):
+        clash = False
+        for c in range(C):
+            i = row[c]
+            if i >= 0 and used[c][i]:
+                clash = True
+                break
+        if clash:
             continue
-        for c, i in enumerate(row):
+        for c in range(C):
+            i = row[c]
             if i >= 0:
                 used[c][i] = 1
         if bm >= 0:
             used_beam.add(bm)
         chosen.append(r)
-    return mem_all[np.asarray(chosen, np.int64)].reshape(-1, C)
+    return mem[np.asarray(chosen, np.int64)].reshape(-1, C)
 
 
 def _locate(
@@ -481,14 +496,10 @@ def _locate(
     seen_mask = chosen >= 0
     if max(views.rms_px[c] for c in cams) <= linear_tol_px:
         # Through the linearised models (the same model to well below the gate; no further CSM fits): a linear
-        # start per set of cameras that saw the matches (batched), then Gauss-Newton with all views.
+        # start from the cameras that saw each match (one batch), then Gauss-Newton with all views.
         P = views.P
-        X0 = np.zeros((M, 3))
-        for pattern in {tuple(row) for row in seen_mask.tolist()}:
-            rows = np.nonzero(np.all(seen_mask == np.array(pattern), axis=1))[0]
-            cs = [c for c, on in zip(cams, pattern, strict=True) if on]
-            X0[rows] = _triangulate([P[c] for c in cs], [pix[c][rows] for c in cs])
-        xyz = _refine_points(P, pix, X0)
+        X0 = _triangulate([P[c] for c in cams], [pix[c] for c in cams], seen_mask)
+        xyz = _refine_points({c: P[c] for c in cams}, pix, X0)
         good = np.all(np.isfinite(xyz), axis=1)
         proj = {c: _proj(P[c], np.where(good[:, None], xyz, centre)) for c in cams}
     else:
