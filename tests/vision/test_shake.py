@@ -1,0 +1,93 @@
+"""Camera shake: the image shift of a frame against a reference, the mean pose, spots moved into it."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
+
+H, W = 240, 320
+
+
+def _scene(seed: int = 0) -> np.ndarray:
+    """A printed-bag-like texture (float32, 0..255): smoothed noise with some sharp edges."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (H, W)).astype(np.float32), (0, 0), 2.5)
+    img = (img - img.min()) / (img.max() - img.min()) * 160 + 40
+    img[60:120, 100:180] *= 0.6  # a printed block (its edges a little soft, as a lens leaves them)
+    return cv2.GaussianBlur(img, (0, 0), 0.8).astype(np.float32)
+
+
+def _shaken(scene: np.ndarray, shake: tuple[float, float], noise: float, seed: int, gain: float = 1.0) -> np.ndarray:
+    """The scene seen through a camera shaken by `shake` px: a scene point at x appears at x + shake."""
+    # An exact (band-limited) shift: resampling with an interpolation kernel would itself smooth by an amount
+    # that depends on the sub-pixel phase, and the test would measure that instead of the registration.
+    img = np.fft.ifft2(ndimage.fourier_shift(np.fft.fft2(scene), (shake[1], shake[0]))).real
+    rng = np.random.default_rng(seed)
+    img = gain * img + rng.normal(0, noise, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    jx=st.floats(-3.0, 3.0),
+    jy=st.floats(-3.0, 3.0),
+    kx=st.floats(-1.0, 1.0),
+    ky=st.floats(-1.0, 1.0),
+    gain=st.floats(0.8, 1.2),
+)
+def test_shift_between_two_shaken_frames(jx: float, jy: float, kx: float, ky: float, gain: float) -> None:
+    scene = _scene()
+    ref = _shaken(scene, (kx, ky), 2.0, 1)
+    frame = _shaken(scene, (jx, jy), 2.0, 2, gain=gain)
+    u = frame_shift(frame, ref, roi=(20, 20, W - 20, H - 20))
+    # frame(x) ~ ref(x + u): u = shake_ref - shake_frame. (The shake being corrected is 0.4-1.1 px per axis.)
+    assert abs(u[0] - (kx - jx)) < 0.04
+    assert abs(u[1] - (ky - jy)) < 0.04
+
+
+def test_laser_spots_and_highlights_do_not_pull_the_shift() -> None:
+    scene = _scene(3)
+    ref = _shaken(scene, (0.0, 0.0), 2.0, 4)
+    frame = _shaken(scene, (1.3, -0.7), 2.0, 5).astype(np.float32)
+    rng = np.random.default_rng(6)
+    yy, xx = np.mgrid[0:H, 0:W]
+    for cx, cy in rng.uniform([30, 30], [W - 30, H - 30], (40, 2)):  # a grid laser's spots, saturated cores
+        frame += 255 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 1.5**2))
+    frame[100:110, 200:215] = 255  # a highlight
+    u = frame_shift(np.clip(frame, 0, 255).astype(np.uint8), ref)
+    assert u == pytest.approx((-1.3, 0.7), abs=0.06)
+
+
+def test_mean_pose_of_dark_frames_and_spots_moved_into_it() -> None:
+    scene = _scene(7)
+    shakes = np.array([[0.6, -0.4], [-0.2, 0.3], [0.1, 0.5], [-0.5, -0.1], [0.3, 0.2], [-0.3, -0.5]])
+    darks = [_shaken(scene, tuple(j), 1.5, 10 + k) for k, j in enumerate(shakes)]
+    to_mean = mean_pose_shift(darks)
+    want = shakes[0] - shakes.mean(axis=0)  # the first frame's shake about the mean
+    np.testing.assert_allclose(to_mean, want, atol=0.04)
+    # A spot at scene point p appears at p + shake_on in a laser-on frame; moved into the mean pose it is at
+    # p + mean shake.
+    on_shake = np.array([1.1, -0.9])
+    on = _shaken(scene, tuple(on_shake), 1.5, 99)
+    p = np.array([[150.0, 120.0], [40.5, 200.25]])
+    xy = to_mean_pose(p + on_shake, frame_shift(on, darks[0]), to_mean)
+    np.testing.assert_allclose(xy, p + shakes.mean(axis=0), atol=0.06)
+
+
+def test_bad_input_is_named() -> None:
+    scene = _shaken(_scene(), (0, 0), 0.0, 0)
+    with pytest.raises(ValueError, match="same shape"):
+        frame_shift(scene, scene[:-1])
+    with pytest.raises(ValueError, match="too small"):
+        frame_shift(scene, scene, roi=(0, 0, 12, 12))
+    flat = np.full((H, W), 90, np.uint8)
+    with pytest.raises(ValueError, match=r"texture|usable"):
+        frame_shift(flat, flat)
+    with pytest.raises(ValueError, match="at least one"):
+        mean_pose_shift([])
