@@ -8,7 +8,9 @@ point, matching and location per shot, and the corner and gap fits. Rendering an
 Besides time, the figures that the speed must not cost:
 - spot error (px) and recall of detected spots against the twin's true spot pixels,
 - false spots (detections more than 2 px from every true spot),
-- wrong matches: a located match whose pixels belong to different beams (or to no true spot) in its cameras,
+- wrong matches: a located match that no single beam explains (some pixel more than 2 px from that beam's true
+  pixel in its camera, hidden or not); mixed matches: its pixels are nearest to different visible true spots
+  (includes the harmless case of two beams' spots coinciding in one camera),
 - located spots per group, and whether the corner and gap fits succeed (the accuracy bench has their errors).
 
 Usage: .venv/bin/python bench/vision_speed.py [--seeds 2] [--scenarios default,hard] [--repeats 5]
@@ -57,6 +59,7 @@ class Shot:
     tilt_rad: float
     on: dict[str, np.ndarray]
     truth_px: dict[str, np.ndarray]  # (B, 2) true pixel per beam, NaN where not visible
+    beam_px: dict[str, np.ndarray]  # (B, 2) true pixel per beam whether visible or not (NaN: no hit)
 
 
 @dataclass
@@ -149,15 +152,16 @@ def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
             for shot in cur.shots:
                 world.set_ptu(shot.pan_rad, shot.tilt_rad)
                 world.set_digital_outputs(1 << 1)
-                on, truth = {}, {}
+                on, truth, every = {}, {}, {}
                 for c in cams:
                     on[c] = rig.render(c, 0.0, seq)[0]
                     _, px, vis = rig.laser_spot_truth(c, seq)
-                    px = np.asarray(px, float).copy()
+                    every[c] = np.asarray(px, float).copy()
+                    px = every[c].copy()
                     px[~(vis & np.isfinite(px).all(axis=1))] = np.nan
                     truth[c] = px
                     seq += 1
-                shots.append(Shot(tuple(shot.aim_m), shot.pan_rad, shot.tilt_rad, on, truth))  # type: ignore[arg-type]
+                shots.append(Shot(tuple(shot.aim_m), shot.pan_rad, shot.tilt_rad, on, truth, every))  # type: ignore[arg-type]
             world.set_digital_outputs(0)
         out.append(
             Capture(
@@ -250,7 +254,7 @@ def score(cap: Capture, res: dict[str, Any]) -> dict[str, Any]:
     """Spot error/recall/false spots and wrong matches against the twin's truth."""
     err: list[float] = []
     n_true = n_hit = n_false = 0
-    wrong = 0
+    wrong = mixed = 0
     n_loc = 0
     for shot, found, rois, loc in zip(cap.shots, res["found"], res["rois"], res["located"], strict=True):
         beam_of: dict[str, np.ndarray] = {}
@@ -279,7 +283,17 @@ def score(cap: Capture, res: dict[str, Any]) -> dict[str, Any]:
         n_loc += len(loc)
         for r in range(len(loc)):
             ids = {int(beam_of[c][loc.index[c][r]]) for c in cap.cams if loc.index[c][r] >= 0}
-            if len(ids) != 1 or -1 in ids:
+            if len(ids) == 1 and -1 not in ids:
+                continue
+            mixed += 1
+            # Correct after all when one beam explains every pixel of the match: where two beams' spots
+            # coincide in one camera (an edge seen end-on, one of them hidden) the pixel is both.
+            fits = np.ones(len(shot.beam_px[cap.cams[0]]), bool)
+            for c in cap.cams:
+                if loc.index[c][r] >= 0:
+                    e = np.linalg.norm(shot.beam_px[c] - loc.pixels[c][r], axis=1)
+                    fits &= np.nan_to_num(e, nan=np.inf) < 2.0
+            if not fits.any():
                 wrong += 1
     return {
         "spot_err_px": err,
@@ -287,6 +301,7 @@ def score(cap: Capture, res: dict[str, Any]) -> dict[str, Any]:
         "false_spots": n_false,
         "located": n_loc,
         "wrong_matches": wrong,
+        "mixed_matches": mixed,
         "fit_ok": "fault" not in res["fit"],
         "fault": res["fit"].get("fault"),
     }
@@ -390,6 +405,7 @@ def main() -> int:
         "spot_recall_mean": float(np.mean([r["recall"] for r in rows])) if rows else None,
         "false_spots_total": int(sum(r["false_spots"] for r in rows)),
         "wrong_matches_total": int(sum(r["wrong_matches"] for r in rows)),
+        "mixed_matches_total": int(sum(r["mixed_matches"] for r in rows)),
         "located_total": int(sum(r["located"] for r in rows)),
         "fits_ok": int(sum(r["fit_ok"] for r in rows)),
         "rows": rows,

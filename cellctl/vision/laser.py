@@ -55,6 +55,7 @@ _MASK_NORM = MASK_FIG7 / MASK_FIG7.sum()
 # Noise gain of the normalised mask: sigma(response) = sigma(difference) * sqrt(sum w^2).
 _MASK_NOISE_GAIN = float(np.sqrt((_MASK_NORM**2).sum()))
 _BORDER = 3  # the paper leaves the outer 3 rows/columns out of the mask pass
+_CONTEXT_PX = 8  # rim around a roi: the refinement window's radius (7) plus one
 _SATURATED = 250
 
 
@@ -489,7 +490,12 @@ def detect_spots_scored(
     """
     on, off = _check_frames(on, off)
     x0, y0, x1, y1 = _check_roi(roi, on.shape)
-    on_c, off_c = on[y0:y1, x0:x1], off[y0:y1, x0:x1]
+    # The roi with a rim of context (as far as the frame goes): a spot straddling the roi's edge is then seen
+    # whole - its centroid and shape are not cut by the edge, and its peak decides whether it is in the roi.
+    h, w = on.shape
+    bx0, by0 = max(0, x0 - _CONTEXT_PX), max(0, y0 - _CONTEXT_PX)
+    bx1, by1 = min(w, x1 + _CONTEXT_PX), min(h, y1 + _CONTEXT_PX)
+    on_c, off_c = on[by0:by1, bx0:bx1], off[by0:by1, bx0:bx1]
     diff, has_sat = _difference(on_c, off_c, params)
     resp = mask_response(diff)
     sigma_d = _noise_sigma(diff, params.sample_stride)
@@ -508,6 +514,9 @@ def detect_spots_scored(
     # Keep one peak per min_separation (plateaus of saturated spots give several equal maxima), strongest first.
     sep = max(1, int(params.min_separation_px))
     k_idx = order[_one_per_separation(xs[order], ys[order], sep, params.max_spots)]
+    # Peaks in the context rim are other spots (they still claim their pixels in the refinement), not results.
+    in_roi = (xs[k_idx] >= x0 - bx0) & (xs[k_idx] < x1 - bx0) & (ys[k_idx] >= y0 - by0) & (ys[k_idx] < y1 - by0)
+    k_idx = k_idx[in_roi]
     cx, cy, compact, aniso, size = _refine(diff, resp, xs, ys, vals, k_idx, params)
     kv = vals[k_idx].astype(np.float64)
     snr = kv / sigma_r
@@ -529,7 +538,7 @@ def detect_spots_scored(
     # A highlight next to the candidate hides part of it (masked out): its shape cannot be checked.
     c_sat = np.where(near_sat, 0.3, 1.0)
     conf = c_snr * c_shape * c_size * c_tex * c_sat
-    xy = np.stack([cx + x0, cy + y0], axis=1).astype(np.float64).reshape(-1, 2)
+    xy = np.stack([cx + bx0, cy + by0], axis=1).astype(np.float64).reshape(-1, 2)
     o = np.argsort(-conf, kind="stable")
     return xy[o], conf[o]
 

@@ -136,13 +136,27 @@ def test_one_peak_per_separation_matches_the_sequential_rule(
     assert got == _greedy_reference(p[:, 0], p[:, 1], sep, max_keep)
 
 
-def test_detection_in_a_roi_equals_detection_in_the_crop() -> None:
-    # The roi is a view into the frame: same spots (shifted) as detecting on the cropped frames themselves.
+def test_roi_of_the_whole_frame_is_no_roi() -> None:
     sc = make_scene(1, flicker=0.1, shake_px=0.3, texture="printed", highlights=2, stray=2)
-    roi = (100, 80, 420, 360)
-    xy_roi, c_roi = detect_spots_scored(sc.on, sc.off, roi=roi)
-    crop_on = np.ascontiguousarray(sc.on[80:360, 100:420])
-    crop_off = np.ascontiguousarray(sc.off[80:360, 100:420])
-    xy_crop, c_crop = detect_spots_scored(crop_on, crop_off)
-    np.testing.assert_allclose(xy_roi, xy_crop + np.array([100.0, 80.0]), atol=1e-9)
-    np.testing.assert_allclose(c_roi, c_crop, atol=1e-12)
+    xy_all, c_all = detect_spots_scored(sc.on, sc.off)
+    xy_roi, c_roi = detect_spots_scored(sc.on, sc.off, roi=(0, 0, sc.on.shape[1], sc.on.shape[0]))
+    np.testing.assert_array_equal(xy_roi, xy_all)
+    np.testing.assert_array_equal(c_roi, c_all)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_spots_on_the_roi_edge_are_whole_or_absent(seed: int) -> None:
+    # A roi whose edges run through spots: a spot is reported (with its true centre, not one cut by the edge)
+    # when its peak is inside, never with a centroid pulled toward the edge.
+    sc = make_scene(seed, flicker=0.1, shake_px=0.3, texture="printed", highlights=0, stray=0)
+    inner = sc.spots_xy[(sc.spots_xy[:, 0] > 200) & (sc.spots_xy[:, 1] > 200)]
+    left, top = inner[np.argmin(inner[:, 0])], inner[np.argmin(inner[:, 1])]
+    roi = (round(float(left[0])), round(float(top[1])), sc.on.shape[1] - 100, sc.on.shape[0] - 100)
+    found = detect_spots(sc.on, sc.off, roi=roi)
+    errs, fp, _ = match_points(found, sc.spots_xy, gate=3.0)
+    assert fp == 0
+    assert max(errs) < 0.3, f"a spot on the roi edge was reported {max(errs):.2f} px off"
+    # The spots the edges run through have their centres within half a pixel of it: whole or absent.
+    for s in (left, top):
+        d = np.linalg.norm(found - s, axis=1)
+        assert d.size == 0 or d.min() > 3.0 or d.min() < 0.3
