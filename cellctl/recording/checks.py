@@ -7,9 +7,20 @@ compares its result with the recorded outcome, number by number.
 
 Decision conventions (what the states record, name -> inputs -> outcome):
 
+A frame reference is `{"topic": ..., "seq": n}` (the recorder's per-topic sequence) or `{"topic": ..., "t_ns": t}`
+(the frame's acquisition stamp, its MCAP publish time: what a state knows of a frame it captured, `frame_at`).
+
 - `laser_spot`:  {camera, on: ref, off: ref, params?: SpotParams fields, roi?}  -> {xy: [x, y] | null}
 - `laser_spots`: {camera, on: ref, off: ref, params?, roi?}                     -> {xy: [[x, y], ...]}
 - `csm_locate`:  {samples: {cam: {xyz: (N,3), xy: (N,2)}}, target: {cam: [x, y]}, params?} -> {xyz: [x, y, z]}
+- `scan_spots`:  one laser scan pass (`scan_spots_inputs`): {dark: {cam: {frames: [ref, ...], roi}}, shake,
+                  params: SpotParams fields, shots: [{cameras: {cam: {on: ref, roi}}, aim_m, ptu_rad}]}
+                  -> {to_mean_px: {cam: [dx, dy]}, shots: [{cam: [[x, y], ...]}]}: every shot's spots, as
+                  states/laser_scan.py found them (on/off difference in the shot's ROI, then into the cameras'
+                  mean pose by the frame's shift against the first dark frame and the dark frame's about the
+                  mean of all dark frames)
+- `csm_model`:   the CSM fit (`csm_fit_inputs`): {samples: {cam: {xyz, xy, w}}, target_m, outlier_px, params:
+                  CsmSolver keywords} -> `CsmSolver.summary()` plus {rejected_samples: {cam: n}}
 - `fit_corner`:  {points: (N,3), params?: fit_corner keywords}  -> every field of `Corner` (`corner_outcome`)
 - `locate_gap`:  {points: (N,3), corner: a fit_corner outcome, recipe: `Recipe` fields, params?: keywords
                   (beam_origins as a list)}                     -> every field of `Gap`
@@ -22,16 +33,19 @@ modules are imported inside the functions, so a check whose module is not there 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 CheckFn = Callable[[dict[str, Any]], Any]
+FrameKey = tuple[str, str, int]
+"""A referenced frame: (topic, "seq", sequence) or (topic, "t", publish time ns)."""
 
 
 @dataclass(frozen=True)
@@ -68,15 +82,29 @@ class Skip(Exception):
 # --- frame references -----------------------------------------------------------------------------------------
 
 
+def frame_at(topic: str, t_ns: int) -> dict[str, Any]:
+    """A reference to the frame recorded on `topic` with acquisition stamp (publish time) `t_ns`."""
+    return {"topic": topic, "t_ns": int(t_ns)}
+
+
 def is_ref(v: Any) -> bool:
-    """True for a frame reference dict `{"topic": str, "seq": int}`."""
-    return isinstance(v, dict) and set(v) == {"topic", "seq"} and isinstance(v["topic"], str)
+    """True for a frame reference dict `{"topic": str, "seq": int}` or `{"topic": str, "t_ns": int}`."""
+    return (
+        isinstance(v, dict)
+        and (set(v) == {"topic", "seq"} or set(v) == {"topic", "t_ns"})
+        and isinstance(v["topic"], str)
+    )
 
 
-def iter_refs(v: Any) -> Iterator[tuple[str, int]]:
-    """Every (topic, seq) referenced anywhere in decision inputs."""
+def ref_key(v: Mapping[str, Any]) -> FrameKey:
+    """The key of a frame reference in a frames mapping."""
+    return (v["topic"], "seq", int(v["seq"])) if "seq" in v else (v["topic"], "t", int(v["t_ns"]))
+
+
+def iter_refs(v: Any) -> Iterator[FrameKey]:
+    """Every frame referenced anywhere in decision inputs, as `ref_key`s."""
     if is_ref(v):
-        yield v["topic"], int(v["seq"])
+        yield ref_key(v)
     elif isinstance(v, dict):
         for x in v.values():
             yield from iter_refs(x)
@@ -85,16 +113,17 @@ def iter_refs(v: Any) -> Iterator[tuple[str, int]]:
             yield from iter_refs(x)
 
 
-def resolve(v: Any, frames: Mapping[tuple[str, int], np.ndarray]) -> Any:
+def resolve(v: Any, frames: Mapping[FrameKey, np.ndarray]) -> Any:
     """Inputs with each frame reference replaced by the recorded image.
 
     Raises:
-        Skip: a referenced frame is not in the recording (dropped, or lost in a crash).
+        Skip: a referenced frame is not in the recording (images off, dropped, or lost in a crash).
     """
     if is_ref(v):
-        key = (v["topic"], int(v["seq"]))
+        key = ref_key(v)
         if key not in frames:
-            raise Skip(f"frame {key[0]} #{key[1]} not in the recording")
+            what = f"#{key[2]}" if key[1] == "seq" else f"stamped {key[2]} ns"
+            raise Skip(f"frame {key[0]} {what} not in the recording")
         return frames[key]
     if isinstance(v, dict):
         return {k: resolve(x, frames) for k, x in v.items()}
@@ -149,7 +178,7 @@ def error_outcome(exc: BaseException) -> dict[str, str]:
     return {"error": f"{type(exc).__name__}: {exc}"}
 
 
-def run_check(name: str, inputs: Any, outcome: Any, frames: Mapping[tuple[str, int], np.ndarray]) -> list[str]:
+def run_check(name: str, inputs: Any, outcome: Any, frames: Mapping[FrameKey, np.ndarray]) -> list[str]:
     """Re-run one recorded decision; returns the differences (empty: identical).
 
     Raises:
@@ -163,6 +192,8 @@ def run_check(name: str, inputs: Any, outcome: Any, frames: Mapping[tuple[str, i
         recomputed = plain(check.fn(resolved))
     except ImportError as e:
         raise Skip(f"{name}: math not available ({e})") from e
+    except Skip:
+        raise
     except Exception as e:  # a re-run that raises is compared like any outcome (see `error_outcome`)
         recomputed = error_outcome(e)
     return diff(outcome, recomputed, rtol=check.rtol, atol=check.atol)
@@ -271,6 +302,63 @@ def _locate_gap(inputs: dict[str, Any]) -> Any:
     return plain(gap)
 
 
+def _roi(v: Any) -> tuple[int, int, int, int] | None:
+    return None if v is None else tuple(int(x) for x in v)  # type: ignore[return-value]
+
+
+@register("scan_spots", rtol=1e-9, atol=1e-9)
+def _scan_spots(inputs: dict[str, Any]) -> Any:
+    """The spots of every shot of a laser scan pass, as states/laser_scan.py finds them (keep the two alike)."""
+    from cellctl.vision.laser import SpotParams, detect_spots
+    from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
+
+    params = _dataclass_kwargs(SpotParams, inputs.get("params"))
+    shake = bool(inputs.get("shake", False))
+    dark = inputs["dark"]
+    to_mean: dict[str, tuple[float, float]] = {}
+    for cam, d in dark.items():
+        roi = _roi(d.get("roi"))
+        to_mean[cam] = (0.0, 0.0)
+        if shake and roi is not None:
+            with contextlib.suppress(ValueError):  # too little texture: no correction, as in the state
+                to_mean[cam] = mean_pose_shift(d["frames"], roi=roi)
+    shots = []
+    for shot in inputs["shots"]:
+        found: dict[str, np.ndarray] = {}
+        for cam, c in shot["cameras"].items():
+            off = dark[cam]["frames"][0]
+            roi = _roi(c.get("roi"))
+            xy = detect_spots(c["on"], off, roi=roi, params=params) if roi is not None else np.zeros((0, 2))
+            if shake and len(xy) and roi is not None:
+                with contextlib.suppress(ValueError):
+                    xy = to_mean_pose(xy, frame_shift(c["on"], off, roi=roi), to_mean[cam])
+            found[cam] = np.asarray(xy, dtype=float).reshape(-1, 2)
+        shots.append(found)
+    return scan_spots_outcome(to_mean, shots)
+
+
+@register("csm_model", rtol=1e-7, atol=1e-9)
+def _csm_model(inputs: dict[str, Any]) -> Any:
+    """The CSM fit of states/calibrate_csm.py: outlier rejection per camera, then the weighted solver."""
+    from cellctl.csm import CsmSolver
+    from cellctl.csm.outliers import consistent_samples
+
+    if "samples" not in inputs:
+        raise Skip("csm_model recorded without its samples (recorded by an older version)")
+    samples: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    weights: dict[str, np.ndarray] = {}
+    rejected: dict[str, int] = {}
+    for cam, smp in inputs["samples"].items():
+        xyz, xy, w = _arr(smp["xyz"], 3), _arr(smp["xy"], 2), _arr(smp["w"])
+        keep = consistent_samples(xyz, xy, threshold_px=float(inputs["outlier_px"]))
+        rejected[cam] = int((~keep).sum())
+        samples[cam], weights[cam] = (xyz[keep], xy[keep]), w[keep]
+    solver = CsmSolver(
+        samples, target_hint=_arr(inputs["target_m"]), sample_weights=weights, **dict(inputs.get("params") or {})
+    )
+    return {**solver.summary(), "rejected_samples": rejected}
+
+
 # --- inputs builders: what a state records so that its decision can be re-run ------------------------------
 
 
@@ -315,4 +403,81 @@ def csm_locate_inputs(samples: Mapping[str, Any], target_px: Mapping[str, Any], 
         "samples": {c: {"xyz": np.asarray(v[0], float), "xy": np.asarray(v[1], float)} for c, v in samples.items()},
         "target": {c: [float(v[0]), float(v[1])] for c, v in target_px.items()},
         "params": params,
+    }
+
+
+def scan_spots_inputs(
+    dark_t_ns: Mapping[str, Sequence[int]],
+    dark_roi: Mapping[str, Any],
+    shots_t_ns: Sequence[Mapping[str, int]],
+    shots_roi: Sequence[Mapping[str, Any]],
+    *,
+    params: Any,
+    shake: bool,
+    aims_m: Sequence[Any] = (),
+    ptu_rad: Sequence[Any] = (),
+) -> dict[str, Any]:
+    """Inputs of a `scan_spots` decision: every frame by topic and acquisition stamp (`frame_at`).
+
+    Args:
+        dark_t_ns: per camera, the stamps of the laser-off frames; the first is the one every shot is
+            differenced against.
+        dark_roi: per camera, the region the dark frames were registered over (None: not registered).
+        shots_t_ns: per shot, per camera, the stamp of the laser-on frame.
+        shots_roi: per shot, per camera, the region searched for spots (None: the shot was not searched there).
+        params: the `SpotParams` used (recorded field by field, so a later default does not change the re-run).
+        shake: whether the spots were moved into the cameras' mean pose (`cellctl.vision.shake`).
+        aims_m, ptu_rad: per shot, the aim point and pan/tilt angles (context for the timeline and plots).
+    """
+    from cellctl.recording import topics as tp
+
+    dark = {
+        str(c): {"frames": [frame_at(tp.camera_image(c), t) for t in ts], "roi": _roi(dark_roi.get(c))}
+        for c, ts in dark_t_ns.items()
+    }
+    shots = []
+    for i, (ts, rois) in enumerate(zip(shots_t_ns, shots_roi, strict=True)):
+        cams = {str(c): {"on": frame_at(tp.camera_image(c), t), "roi": _roi(rois.get(c))} for c, t in ts.items()}
+        shot: dict[str, Any] = {"cameras": cams}
+        if i < len(aims_m):
+            shot["aim_m"] = [float(x) for x in aims_m[i]]
+        if i < len(ptu_rad):
+            shot["ptu_rad"] = [float(x) for x in ptu_rad[i]]
+        shots.append(shot)
+    return {"dark": dark, "shake": bool(shake), "params": plain(params), "shots": shots}
+
+
+def scan_spots_outcome(to_mean_px: Mapping[str, Any], shots: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Outcome of a `scan_spots` decision: per camera the dark frame's shift to the mean pose, per shot the spots."""
+    return {
+        "to_mean_px": {str(c): [float(v[0]), float(v[1])] for c, v in to_mean_px.items()},
+        "shots": [{str(c): np.asarray(xy, dtype=float).reshape(-1, 2) for c, xy in sh.items()} for sh in shots],
+    }
+
+
+def csm_fit_inputs(
+    samples: Mapping[str, Any],
+    weights: Mapping[str, Any],
+    target_m: Any,
+    *,
+    outlier_px: float,
+    **solver_params: Any,
+) -> dict[str, Any]:
+    """Inputs of a `csm_model` decision: the samples before outlier rejection with their weights at fit time.
+
+    Args:
+        samples: {cam: (xyz (N, 3), xy (N, 2))} as the sample store gave them.
+        weights: {cam: (N,)} the weights the fit used (they depend on the time of the fit).
+        target_m: the target hint (first local origin), m.
+        outlier_px: `consistent_samples` threshold.
+        **solver_params: the other `CsmSolver` keywords.
+    """
+    return {
+        "samples": {
+            str(c): {"xyz": np.asarray(v[0], float), "xy": np.asarray(v[1], float), "w": np.asarray(weights[c], float)}
+            for c, v in samples.items()
+        },
+        "target_m": [float(x) for x in np.asarray(target_m, dtype=float).ravel()],
+        "outlier_px": float(outlier_px),
+        "params": plain(solver_params),
     }

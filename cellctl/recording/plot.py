@@ -1,6 +1,7 @@
 """`cellctl replay --plot DIR`: PNGs per group from a recording (cv2 drawing, no matplotlib).
 
-- `group<NN>_<cam>.png`: the laser-on frame of that camera with every spot the group's spot decisions found.
+- `group<NN>_<cam>.png`: the laser-on frame of that camera with every spot the group's spot decisions found
+  (for a `scan_spots` decision: the scan's first laser-off frame with the spots of all its shots).
 - `group<NN>_scene.png`: top view (x, y) and front view (y, z) of the spots fed to `fit_corner`, the fitted
   planes, the corner with its normals and the gap, from `/vision/scene` and the decisions.
 """
@@ -8,6 +9,7 @@
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -19,7 +21,32 @@ from cellctl.recording import checks
 if TYPE_CHECKING:
     from cellctl.recording.replay import Timeline
 
-SPOT_DECISIONS = ("laser_spot", "laser_spots")
+SPOT_DECISIONS = ("laser_spot", "laser_spots", "scan_spots")
+
+
+def _plot_refs(d: Any) -> Iterator[checks.FrameKey]:
+    """The frames a picture needs: a scan's first dark frame per camera (not its 30 laser-on frames)."""
+    if d.name == "scan_spots":
+        for dk in (d.inputs.get("dark") or {}).values() if isinstance(d.inputs, dict) else ():
+            first = (dk.get("frames") or [None])[0]
+            if checks.is_ref(first):
+                yield checks.ref_key(first)
+    else:
+        yield from checks.iter_refs(d.inputs)
+
+
+def _scan_spots(d: Any) -> Iterator[tuple[str, checks.FrameKey, list[list[float]]]]:
+    """(camera, first dark frame, every shot's spots) of a `scan_spots` decision."""
+    if not isinstance(d.inputs, dict) or not isinstance(d.outcome, dict):
+        return
+    shots = d.outcome.get("shots") or []
+    for cam, dk in (d.inputs.get("dark") or {}).items():
+        first = (dk.get("frames") or [None])[0]
+        if checks.is_ref(first):
+            pts = [list(p) for sh in shots if isinstance(sh, dict) for p in sh.get(cam) or []]
+            yield cam, checks.ref_key(first), pts
+
+
 _PANEL = 520
 _COLORS = {"front": (255, 128, 50), "side": (80, 220, 80), "top": (40, 200, 255)}  # BGR
 
@@ -130,14 +157,19 @@ def plot_groups(tl: Timeline, frames_paths: list[Path | None], out_dir: Path) ->
     by_group: dict[int, list[Any]] = defaultdict(list)
     for d in tl.decisions:
         by_group[d.group_index].append(d)
-    seg_frames = SegmentFrames(frames_paths, tl.decisions, SPOT_DECISIONS)
+    seg_frames = SegmentFrames(frames_paths, tl.decisions, SPOT_DECISIONS, refs_of=_plot_refs)
     written: list[Path] = []
     for g in sorted(set(by_group) | set(tl.scenes)):
         tag = f"group{g:02d}" if g >= 0 else "nogroup"
-        spots: dict[str, tuple[tuple[str, int], list[list[float]]]] = {}
-        frames: dict[tuple[str, int], np.ndarray] = {}
+        spots: dict[str, tuple[checks.FrameKey, list[list[float]]]] = {}
+        frames: dict[checks.FrameKey, np.ndarray] = {}
         for d in by_group.get(g, []):
             if d.name not in SPOT_DECISIONS or not isinstance(d.inputs, dict) or not isinstance(d.outcome, dict):
+                continue
+            if d.name == "scan_spots":
+                frames.update(seg_frames.for_decision(d))
+                for cam, key, pts in _scan_spots(d):
+                    spots[cam] = (spots.get(cam, (key, []))[0], spots.get(cam, (key, []))[1] + pts)
                 continue
             on = d.inputs.get("on")
             if not checks.is_ref(on) or on is None:
@@ -146,8 +178,8 @@ def plot_groups(tl: Timeline, frames_paths: list[Path | None], out_dir: Path) ->
             pts = [] if xy is None else ([xy] if xy and not isinstance(xy[0], list) else list(xy))
             cam = str(d.inputs.get("camera", on["topic"]))
             frames.update(seg_frames.for_decision(d))
-            prev = spots.get(cam, ((on["topic"], int(on["seq"])), []))[1]
-            spots[cam] = ((on["topic"], int(on["seq"])), prev + pts)
+            prev = spots.get(cam, (checks.ref_key(on), []))[1]
+            spots[cam] = (checks.ref_key(on), prev + pts)
         for cam, (key, pts) in spots.items():
             if key not in frames:
                 continue

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import sys
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -176,25 +176,30 @@ def image_of(msg: Any) -> np.ndarray:
 
 
 def load_frames(
-    path: Path | None, wanted: Iterable[tuple[str, int]], *, progress: bool = True
-) -> dict[tuple[str, int], np.ndarray]:
-    """The referenced frames (topic, seq) from a frames file; others are skipped without decoding.
+    path: Path | None, wanted: Iterable[checks.FrameKey], *, progress: bool = True
+) -> dict[checks.FrameKey, np.ndarray]:
+    """The referenced frames (`checks.ref_key`s: by sequence or by publish time) from a frames file; others are
+    skipped without decoding.
 
     Raises:
         RecordingError: the frames file is damaged.
     """
-    want = {(t, s & 0xFFFFFFFF): (t, s) for t, s in wanted}
-    if path is None or not want:
+    by_seq = {(t, v & 0xFFFFFFFF): (t, k, v) for t, k, v in wanted if k == "seq"}
+    by_time = {(t, v): (t, k, v) for t, k, v in wanted if k == "t"}
+    if path is None or not (by_seq or by_time):
         return {}
-    topics = {t for t, _ in want}
-    out: dict[tuple[str, int], np.ndarray] = {}
+    topics = {t for t, _ in by_seq} | {t for t, _ in by_time}
+    out: dict[checks.FrameKey, np.ndarray] = {}
     for m in iter_messages(path, ReadInfo(path), topics=topics, progress=progress):
-        key = want.get((m.topic, m.sequence))
-        if key is not None and key not in out:
+        keys = [k for k in (by_seq.get((m.topic, m.sequence)), by_time.get((m.topic, m.publish_time_ns))) if k]
+        keys = [k for k in keys if k not in out]
+        if keys:
             try:
-                out[key] = image_of(m.decoded())
+                img = image_of(m.decoded())
             except ValueError as e:
                 raise RecordingError(f"{path}: frame {m.topic} #{m.sequence}: {e}") from e
+            for k in keys:
+                out[k] = img
     return out
 
 
@@ -203,19 +208,25 @@ class SegmentFrames:
     straddle a rotation)."""
 
     def __init__(
-        self, frames_paths: list[Path | None], decisions: list[Decision], names: Iterable[str], *, progress: bool = True
+        self,
+        frames_paths: list[Path | None],
+        decisions: list[Decision],
+        names: Iterable[str],
+        *,
+        progress: bool = True,
+        refs_of: Callable[[Decision], Iterable[checks.FrameKey]] | None = None,
     ) -> None:
-        wanted: dict[int, set[tuple[str, int]]] = {}
+        wanted: dict[int, set[checks.FrameKey]] = {}
         keep = set(names)
         for d in decisions:
             if d.name in keep:
-                refs = set(checks.iter_refs(d.inputs))
+                refs = set(refs_of(d) if refs_of is not None else checks.iter_refs(d.inputs))
                 for seg in (d.segment, d.segment - 1):
                     if 0 <= seg < len(frames_paths):
                         wanted.setdefault(seg, set()).update(refs)
         self._by_seg = {seg: load_frames(frames_paths[seg], refs, progress=progress) for seg, refs in wanted.items()}
 
-    def for_decision(self, d: Decision) -> dict[tuple[str, int], np.ndarray]:
+    def for_decision(self, d: Decision) -> dict[checks.FrameKey, np.ndarray]:
         """The frames visible to one decision (its segment's win over the previous one's)."""
         return {**self._by_seg.get(d.segment - 1, {}), **self._by_seg.get(d.segment, {})}
 

@@ -10,12 +10,16 @@ import numpy as np
 
 from cellctl.recording import topics as tp
 from cellctl.recording.checks import (
+    REGISTRY,
     corner_from,
     corner_inputs,
     corner_outcome,
+    csm_fit_inputs,
     csm_locate_inputs,
     error_outcome,
     gap_inputs,
+    resolve,
+    scan_spots_inputs,
     spot_inputs,
 )
 from cellctl.recording.recorder import Recorder, frame_ref
@@ -89,6 +93,81 @@ def gap_points(rng: np.random.Generator, corner: Any) -> np.ndarray:
     return corner.point + np.vstack([floor, face]) @ R
 
 
+def shake_available() -> bool:
+    try:
+        import cellctl.vision.shake  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def record_scan(rec: Recorder, rng: np.random.Generator, g: int, *, alter: bool) -> None:
+    """A `scan_spots` decision as states/laser_scan.py records it: 3 dark frames and 2 shots per camera, frames
+    referenced by acquisition stamp; the outcome is what the detector finds (one spot falsified if `alter`)."""
+    from cellctl.vision.laser import SpotParams
+
+    h, w = SHAPE
+    yy, xx = np.mgrid[0:h, 0:w]
+    t = time.time_ns() + 10**9 * g
+    frames: dict[Any, np.ndarray] = {}
+    dark_t: dict[str, list[int]] = {}
+    dark_roi: dict[str, Any] = {}
+    shots_t: list[dict[str, int]] = [{}, {}]
+    shots_roi: list[dict[str, Any]] = [{}, {}]
+    for i, cam in enumerate(CAMS):
+        base = 70 + 25 * np.sin(xx / (9.0 + i)) * np.cos(yy / 13.0)
+        dark_t[cam] = []
+        for _ in range(3):
+            t += 1000
+            img = np.clip(base + rng.normal(0, 2.0, SHAPE), 0, 255).astype(np.uint8)
+            rec.image(cam, img, t)
+            dark_t[cam].append(t)
+            frames[(tp.camera_image(cam), "t", t)] = img
+        dark_roi[cam] = (40, 30, 280, 220)
+        for k in range(2):
+            blob = np.zeros(SHAPE)
+            for x0, y0 in ((90.0 + 40 * k + 7 * i, 90.0 + 0.3 * g), (150.0 + 9 * i, 130.0 + 20 * k)):
+                blob += 160 * np.exp(-((xx - x0) ** 2 + (yy - y0) ** 2) / (2 * 1.6**2))
+            t += 1000
+            on = np.clip(base + blob + rng.normal(0, 2.0, SHAPE), 0, 255).astype(np.uint8)
+            rec.image(cam, on, t)
+            frames[(tp.camera_image(cam), "t", t)] = on
+            shots_t[k][cam] = t
+            shots_roi[k][cam] = (60, 60, 200, 170) if not (k == 1 and i == 2) else None  # one camera not searched
+    inputs = scan_spots_inputs(
+        dark_t,
+        dark_roi,
+        shots_t,
+        shots_roi,
+        params=SpotParams(),
+        shake=shake_available(),
+        aims_m=[(0.85, -0.2, 0.2), (0.85, -0.1, 0.2)],
+        ptu_rad=[(0.1, -0.2), (0.12, -0.2)],
+    )
+    from cellctl.recording.checks import plain
+
+    outcome = plain(REGISTRY["scan_spots"].fn(resolve(inputs, frames)))
+    assert len(outcome["shots"][0]["cam0"]) == 2, outcome
+    if alter:
+        outcome["shots"][1]["cam1"][0][1] += 0.25
+    rec.decision("scan_spots", inputs, outcome, "on/off difference in each shot's region")
+
+
+def record_csm_fit(rec: Recorder, rng: np.random.Generator, target: np.ndarray, *, alter: bool) -> None:
+    """A `csm_model` decision as states/calibrate_csm.py records it (samples, weights, solver keywords)."""
+    samples, _ = pinhole_samples(rng, target)
+    pairs = {c: (v["xyz"], v["xy"]) for c, v in samples.items()}
+    pairs["cam1"][1][3] += 25.0  # an outlier the consensus rejects
+    weights = {c: np.linspace(1.0, 0.5, len(v[0])) for c, v in pairs.items()}
+    inputs = csm_fit_inputs(pairs, weights, target, outlier_px=4.0, weight_scale_m=0.1, min_samples=8)
+    from cellctl.recording.checks import plain
+
+    outcome = plain(_direct(REGISTRY["csm_model"].fn, plain(inputs)))
+    if alter and "cameras" in outcome:
+        outcome["cameras"]["cam2"]["c"][1] += 1e-3
+    rec.decision("csm_model", inputs, outcome, "weighted toward the next target")
+
+
 def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2, **kw: Any) -> tuple[Path, Path]:
     """Record `groups` synthetic cycles with every topic; returns (events, frames) paths.
 
@@ -135,7 +214,9 @@ def build_recording(out_dir: Path, *, alter: str | None = None, groups: int = 2,
                 rec.csm_model({c: [1.0, 0.1, 0.2, 0.3, 100.0, 200.0] for c in CAMS})
         else:
             rec.csm_model({c: [1.0, 0.1, 0.2, 0.3, 100.0 + g, 200.0] for c in CAMS}, residual_px={c: 0.3 for c in CAMS})
+        record_csm_fit(rec, rng, target, alter=alter == "csm_model" and g == groups - 1)
         rec.state("laser_scan")
+        record_scan(rec, rng, g, alter=alter == "scan_spots" and g == groups - 1)
         spots = []
         for i, cam in enumerate(CAMS):
             xy = (60.0 + 30 * i + 11.3 * g, 80.0 + 20 * g + 0.37 * i)
@@ -231,4 +312,12 @@ def fit_corner_available() -> bool:
     return True
 
 
-__all__ = ["CAMS", "build_recording", "corner_outcome", "corner_points", "fit_corner_available", "spot_pair"]
+__all__ = [
+    "CAMS",
+    "build_recording",
+    "corner_outcome",
+    "corner_points",
+    "fit_corner_available",
+    "shake_available",
+    "spot_pair",
+]

@@ -32,7 +32,7 @@ def test_timeline_lists_states_faults_decisions_in_order(fresh, capsys: pytest.C
     kinds = [ln.split()[2] for ln in lines]
     assert kinds[:4] == ["state"] * 4 and "FAULT" in kinds and "decision" in kinds
     assert "62 RetriesExhausted (stop) in place: synthetic" in out
-    assert "csm_locate #0 [group 0]" in out and "laser_spot #1 [group 0]" in out
+    assert "csm_locate #0 [group 0]" in out and "laser_spot #3 [group 0]" in out
     times = [float(ln.split()[1].rstrip("s")) for ln in lines]
     assert times == sorted(times)
 
@@ -55,6 +55,50 @@ def test_check_fails_when_a_spot_decision_was_altered(tmp_path: Path, capsys: py
     assert re.search(r"check laser_spot #\d+ \[group 1\]: DIFFERS", out)
     assert "outcome.xy[0]: recorded" in out and "delta -0.5" in out
     assert "1 differ" in out
+
+
+def test_check_reruns_scan_spots_and_the_csm_fit(fresh, capsys: pytest.CaptureFixture[str]) -> None:
+    ev, _ = fresh
+    assert replay_command(ev, check=True) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"check scan_spots #\d+ \[group 0\]: identical", out)
+    assert re.search(r"check scan_spots #\d+ \[group 1\]: identical", out)
+    assert re.search(r"check csm_model #\d+ \[group 1\]: identical", out)
+
+
+def test_check_fails_when_a_scan_spot_was_altered(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ev, _ = build_recording(tmp_path, alter="scan_spots", groups=1)
+    assert replay_command(ev, check=True) == 1
+    out = capsys.readouterr().out
+    assert re.search(r"check scan_spots #\d+ \[group 0\]: DIFFERS", out)
+    assert "outcome.shots[1].cam1[0][1]: recorded" in out and "delta -0.25" in out
+
+
+def test_check_fails_when_the_csm_fit_was_altered(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ev, _ = build_recording(tmp_path, alter="csm_model", groups=1)
+    assert replay_command(ev, check=True) == 1
+    out = capsys.readouterr().out
+    assert re.search(r"check csm_model #\d+ \[group 0\]: DIFFERS", out)
+    assert "outcome.cameras.cam2.c[1]: recorded" in out
+
+
+def test_scan_spots_skipped_when_its_frames_were_not_recorded(tmp_path: Path) -> None:
+    """Images off: the decision is there, its frames are not; --check says so instead of failing."""
+    from io import StringIO
+
+    from cellctl.recording.replay import check_decisions, read_timeline
+
+    ev, _ = build_recording(tmp_path, groups=1)
+    tl = read_timeline(ev, progress=False)
+    out = StringIO()
+    assert check_decisions(tl, [None], out, progress=False) == 0
+    skipped = r"check scan_spots #\d+ \[group 0\]: skipped \(frame /camera/cam0/image stamped \d+ ns not in"
+    assert re.search(skipped, out.getvalue())
+
+
+def test_a_csm_decision_without_samples_is_skipped() -> None:
+    with pytest.raises(checks.Skip, match="without its samples"):
+        checks.run_check("csm_model", {}, {"refitted": False}, {})
 
 
 @pytest.mark.skipif(not fit_corner_available(), reason="cellctl.vision.stack.fit_corner not written yet")
