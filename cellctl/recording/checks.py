@@ -310,10 +310,11 @@ def _roi(v: Any) -> tuple[int, int, int, int] | None:
 def _scan_spots(inputs: dict[str, Any]) -> Any:
     """The spots of every shot of a laser scan pass, as states/laser_scan.py finds them (keep the two alike)."""
     from cellctl.vision.laser import SpotParams, detect_spots
-    from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
 
     params = _dataclass_kwargs(SpotParams, inputs.get("params"))
     shake = bool(inputs.get("shake", False))
+    if shake:
+        from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
     dark = inputs["dark"]
     to_mean: dict[str, tuple[float, float]] = {}
     for cam, d in dark.items():
