@@ -259,6 +259,7 @@ def run_trials(
     rig.wait_state({int(State.IDLE)}, rig.startup_timeout_s)
     rig.press("start")
     latencies_ms: list[float] = []
+    pairs: list[tuple[int, int]] = []  # (pressed, stop arrived) monotonic ns, for the split below
     no_stop = 0
     fault_codes: Counter[int] = Counter()
     states: Counter[str] = Counter()
@@ -278,6 +279,7 @@ def run_trials(
             no_stop += 1
         else:
             latencies_ms.append((int(stop["mono_ns"]) - int(pressed["pressed_mono_ns"])) / 1e6)
+            pairs.append((int(pressed["pressed_mono_ns"]), int(stop["mono_ns"])))
             kinds[str(stop["what"])] += 1
         try:
             st = rig.wait_state({int(State.FAULT)}, 10.0)
@@ -311,7 +313,46 @@ def run_trials(
         "stop_command": dict(kinds),
         "dwell_s": dwell_s,
         "errors": errors,
+        "split": _split(rig.out / "daemon.log", pairs),
         "latencies_ms": [round(x, 3) for x in latencies_ms],
+    }
+
+
+def _split(daemon_log: Path, pairs: list[tuple[int, int]]) -> dict[str, Any]:
+    """Where the time goes, from the daemon's HALT-watch log lines (CLOCK_MONOTONIC is system-wide, so the twin's
+    and the daemon's stamps compare): press -> the watch thread has the sample (PLC side, poll phase, thread
+    wake-up), and watch -> stop arrived at the controller (GIL, ur_rtde, the emulator's receive thread)."""
+    seen: list[dict[str, Any]] = []
+    with contextlib.suppress(OSError):
+        for line in daemon_log.read_text().splitlines():
+            if "stop sent from the HALT watch" in line:
+                with contextlib.suppress(ValueError, KeyError):
+                    seen.append(json.loads(line[line.index("{") :]))
+    detect: list[float] = []
+    send: list[float] = []
+    to_request: list[float] = []  # press -> the watch sent the read that saw it: poll phase + thread stalls
+    rtt: list[float] = []  # that read's round trip: the twin's PLC server, then the thread getting the GIL back
+    gap: list[float] = []  # that read's distance from the previous one (2 ms unless the thread was held up)
+    for pressed, arrived in pairs:
+        mine = [e for e in seen if pressed <= int(e["seen_mono_ns"]) <= pressed + 2_000_000_000]
+        if not mine:
+            continue
+        e = mine[0]
+        detect.append((int(e["seen_mono_ns"]) - pressed) / 1e6)
+        send.append((arrived - int(e["seen_mono_ns"])) / 1e6)
+        poll = e.get("poll_mono_ns") or {}
+        if poll:
+            to_request.append((int(poll["request"]) - pressed) / 1e6)
+            rtt.append((int(poll["reply"]) - int(poll["request"])) / 1e6)
+            if int(poll["previous_request"]):
+                gap.append((int(poll["request"]) - int(poll["previous_request"])) / 1e6)
+    return {
+        "stops_from_watch": len(detect),
+        "press_to_watch_ms": _stats_ms(detect),
+        "watch_to_arrival_ms": _stats_ms(send),
+        "press_to_request_ms": _stats_ms(to_request),
+        "request_rtt_ms": _stats_ms(rtt),
+        "poll_gap_ms": _stats_ms(gap),
     }
 
 

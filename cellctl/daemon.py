@@ -283,12 +283,13 @@ class Daemon:
         elif not sample.safety_ok:
             self._schedule_halt(SafetyLost("SAFETY_OK lost"))
 
-    def _on_halt_line(self, reason: str) -> None:
+    def _on_halt_line(self, reason: str, timing: dict[str, int] | None = None) -> None:
         """Runs in the PLC driver's HALT watch thread: HALT rose or SAFETY_OK fell, so the stop goes out now.
 
         Only the stop is sent from here; the fault (cancel the handler, code to the PLC) follows on the loop
         when the main poll delivers the same sample (`_on_plc_sample`), which sends the stop a second time.
         """
+        t_seen_ns = time.monotonic_ns()
         if self.state not in MOTION_STATES:
             return
         stop_now = getattr(self.devices.robot, "stop_now", None)
@@ -300,7 +301,15 @@ class Daemon:
         except Exception as exc:  # the loop's own stop follows; a failure here must not end the watch
             self.log.warning("stop from the HALT watch failed", reason=reason, error=repr(exc))
         else:
-            self.log.info("stop sent from the HALT watch", reason=reason, state=self.state.label)
+            # monotonic stamps (system-wide clock): bench/halt_latency.py splits the latency with them
+            self.log.info(
+                "stop sent from the HALT watch",
+                reason=reason,
+                state=self.state.label,
+                seen_mono_ns=t_seen_ns,
+                sent_mono_ns=time.monotonic_ns(),
+                poll_mono_ns=timing or {},
+            )
 
     def _on_plc_link(self, fault: CellFault | None) -> None:
         """Runs in the PLC poll task: a lost link stops the robot at once (the PLC's safety view is gone)."""

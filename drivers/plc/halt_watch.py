@@ -23,8 +23,9 @@ from collections.abc import Callable
 
 from .registers import PlcCommand, PlcStatus, RegisterMap
 
-TripCallback = Callable[[str], None]
-"""Called from the watcher thread with "halt" or "safety_lost"; must be quick and thread-safe."""
+TripCallback = Callable[[str, dict[str, int]], None]
+"""Called from the watcher thread with "halt" or "safety_lost" and the poll's timing (monotonic ns: `request`
+sent, `reply` received, `previous_request`); must be quick and thread-safe."""
 
 _FC_READ_HOLDING = 3
 
@@ -135,10 +136,13 @@ class HaltWatch:
         tripped = {"halt": False, "safety_lost": False}
         retry_s = max(0.1, 50 * self.period_s)
         next_t = time.monotonic()
+        t_prev = 0
         while not self._stop.is_set():
             try:
                 s = self._sock or self._connect()
+                t_req = time.monotonic_ns()
                 cmd, status = self._read(s)
+                t_rep = time.monotonic_ns()
             except OSError:
                 self.link_errors += 1
                 self._close()
@@ -151,10 +155,11 @@ class HaltWatch:
                 if level and not tripped[reason]:
                     self.trips += 1
                     try:
-                        self.on_trip(reason)
+                        self.on_trip(reason, {"request": t_req, "reply": t_rep, "previous_request": t_prev})
                     except Exception:  # the caller's bug must not end the watch; counted for diagnostics
                         self.callback_errors += 1
             tripped = now_tripped
+            t_prev = t_req
             next_t += self.period_s
             delay = next_t - time.monotonic()
             if delay <= 0:

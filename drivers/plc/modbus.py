@@ -289,10 +289,10 @@ class ModbusCellPlc:
             finally:
                 self._waiters.discard(fut)
 
-    def watch_halt(self, on_trip: Callable[[str], None], period_s: float = 0.002) -> Callable[[], None]:
+    def watch_halt(self, on_trip: Callable[[str, dict[str, int]], None], period_s: float = 0.002) -> Callable[[], None]:
         """Watch HALT and SAFETY_OK on a short poll of their own (`HaltWatch`: a thread, a second connection).
 
-        `on_trip("halt" | "safety_lost")` is called from that thread when HALT rises or SAFETY_OK falls, without
+        `on_trip("halt" | "safety_lost", timing)` is called from that thread when HALT rises or SAFETY_OK falls, without
         waiting for the event loop; the main poll still reports both as samples. Returns the function that
         stops the watch (also stopped by `stop()`).
         """

@@ -30,7 +30,8 @@ class Trips:
         self.seen: list[tuple[str, str]] = []
         self.lock = threading.Lock()
 
-    def __call__(self, reason: str) -> None:
+    def __call__(self, reason: str, timing: dict[str, int]) -> None:
+        assert timing["previous_request"] <= timing["request"] <= timing["reply"]
         with self.lock:
             self.seen.append((reason, threading.current_thread().name))
 
@@ -66,7 +67,7 @@ def test_halt_and_safety_trip_once_per_edge_from_the_watch_thread() -> None:
 def test_watch_survives_a_dropped_link_and_a_raising_callback() -> None:
     calls: list[str] = []
 
-    def on_trip(reason: str) -> None:
+    def on_trip(reason: str, timing: dict[str, int]) -> None:
         calls.append(reason)
         raise RuntimeError("caller bug")
 
@@ -88,4 +89,4 @@ def test_watch_survives_a_dropped_link_and_a_raising_callback() -> None:
 
 def test_bad_arguments() -> None:
     with pytest.raises(ValueError):
-        HaltWatch("127.0.0.1", 502, 1, RegisterMap(), lambda r: None, period_s=0.0)
+        HaltWatch("127.0.0.1", 502, 1, RegisterMap(), lambda r, t: None, period_s=0.0)
