@@ -7,33 +7,45 @@ points in 7 mm) and a statistical filter (45 neighbours, mean + 2 sigma), keep t
 bounding box based on the convex hull and report its four top vertices.
 
 `cellctl.vision.workspace_reference` runs those steps literally on Open3D (seconds per frame). This module
-gives the same answer much faster by noticing what the answer depends on: the box is the minimum-area
-rectangle of the cleaned cloud's xy convex hull (vertical box axis: base z is up, the pallet is level), topped
-at the cloud's highest point. Only the points that can be a hull vertex or the highest point matter; the
-filters are evaluated for those points alone, with their neighbours found in the depth image's pixel grid
-inside windows proven large enough from the ray geometry (a point at range r is at least r sin(theta) from any
-ray theta away). Every point outside the final hull or above the final top must be proven rejected, and it is:
+runs the same steps on the ORGANIZED cloud: the subject comes from a depth image, so a point's 3D neighbours are
+its pixel neighbours, and each filter is evaluated with fixed pixel windows (as PCL's organized neighbour
+search does) instead of k-d trees. And it evaluates only what the answer depends on: the box is the
+minimum-area rectangle of the cleaned cloud's xy convex hull (vertical box axis: base z is up, the pallet is
+level), topped at the cloud's highest point, so only points that can be a hull vertex or the highest point
+need a verdict:
 
-1. Segment the IR image (shared with the reference) and build the point image (cached unit rays x radial
-   depth) in the optical and base frames.
-2. Largest cluster: 26-connected components of occupied `cluster_eps_m` voxels of a 1-in-16 pixel subsample
-   (voxels with a single subsample point are empty, so sparse flying pixels do not bridge clusters).
-3. Statistical threshold (mean + 2 sigma of the 45-neighbour mean distance over radial survivors) from a
-   fixed random sample of pixels, with each sampled point's neighbours checked against the radial filter.
-4. Highest point: candidates in descending z, checked in batches, until one survives both filters and lies
-   in the cluster; everything above it was checked and rejected.
-5. Hull: QuickHull over the pixels of a band along the subsample's hull, with survival evaluated lazily: the
-   farthest point beyond an edge that survives becomes a vertex, everything farther was rejected, points in
-   the triangles of proven survivors are dropped unchecked. If the hull does not contain the band's inner
-   polygon, the hull is redone over all points.
+1. segment: `workspace_common.segment_ir` (shared with the reference: cv2.findContours is Suzuki-Abe border
+   following, cv2.approxPolyDP is Douglas-Peucker, cv2.fillPoly the mask).
+2. deproject: equations 1-3 as cached unit rays x radial depth, for the subject pixels only (the rest of the
+   padded point image sits 10 km away, never anyone's neighbour); base-frame coordinates only where used.
+3. cluster: connected components (cv2.connectedComponents) of a 1-in-4 pixel grid of the subject whose grid
+   edges join 4-neighbours closer than `cluster_eps_m` in 3D; the largest component by node count.
+4. statistical: the threshold mean + 2 sigma of the 45-neighbour mean distance over the radial survivors,
+   estimated from a random sample (two-phase: a window proxy on `stat_sample` pixels, corrected by the exact
+   value on `stat_subsample` of them).
+5. top: candidates in descending base z, checked in batches, until one survives both filters and lies in the
+   cluster; everything above it was checked and rejected.
+6. hull_box: QuickHull over the pixels of a band along the subject's image boundary with survival evaluated
+   lazily (the farthest surviving point beyond an edge becomes a vertex, everything farther was rejected),
+   then the minimum-area rectangle and its top four vertices.
 
-Verdicts use certificates where they exist: a pass on a subset of the neighbours is a pass (the true mean
-can only be smaller), a lower bound of the mean at or above the threshold is a reject, and a radial count
-bounded from the range image alone (|P_i - P_j|^2 = (r_i - r_j)^2 + 4 r_i r_j sin^2(theta / 2)) rejects most
-noise spikes with one gather. What remains approximate against the reference: the statistical threshold is
-estimated from a sample (about 1 % of it, which moves vertices by up to about a millimetre), the cluster is a
-voxel approximation of DBSCAN, and the hull band assumes no valid pixel jumps more than 3 cm in xy away from
-every subsample neighbour within a few pixels. `bench/workspace.py` measures the difference to the reference.
+Where the fast path is EXACT against the reference (given the same threshold):
+- deprojection, base transform, the box rule and the plausibility checks are the same code;
+- the radial count uses a pixel window proven to hold every point within 7 mm (a point at range r is at least
+  r sin(theta) from any ray theta away; ray spacing is bounded per pixel, `_ray_spacing`), so it is the true
+  count, up to `_K_MAX` (a 21 x 21 window: exact for ranges above about 0.6 m everywhere in the image);
+- the 45-neighbour mean is the true one among radial survivors whenever the 45th nearest lies within the
+  window's proven radius (the window grows up to `_K_MAX`; beyond, the window's mean is used: an upper bound);
+- every point above the reported top and beyond the reported hull (within the band) was proven rejected.
+Where it APPROXIMATES the reference:
+- the statistical threshold is sampled (its relative spread is about 0.5 %; a point near the threshold can
+  then flip, which moves a vertex by about a millimetre, rarely 3 mm: `bench/workspace.py` reports
+  fast_vs_ref_mm per pose);
+- the largest cluster is grid connectivity at `cluster_eps_m` on the unfiltered 1-in-4 grid, not DBSCAN on
+  the filtered cloud (the same split wherever surfaces are separated by more than eps in depth);
+- hull vertices are searched in a band `_BAND_PX` pixels wide along the subject's boundary (image border,
+  mask edge, holes, depth jumps): a point deeper inside would need a range error of several centimetres and
+  still pass both filters; a check on the 1-in-4 grid redoes the hull over every point if one does.
 """
 
 from __future__ import annotations
@@ -45,8 +57,8 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from cellctl.faults import WorkspaceNotFound
 from cellctl.vision.workspace_common import (
@@ -71,17 +83,6 @@ __all__ = [
     "groups_left",
     "survey_stack",
 ]
-
-_SUB = 4  # pixel stride of the coarse subsample (1 in 16 pixels)
-_Z_BATCH = 512  # highest-point candidates checked per batch
-_K0 = 6  # first pixel window half-size of the neighbour search
-_K_MAX = 12  # largest window half-size (a 25 x 25 pixel window)
-_PAD = _K_MAX
-_BAND_M = 0.03  # margin of the hull band inside the subsample's hull, m
-
-
-class _BandTooNarrow(Exception):
-    """Internal: the hull band was too narrow for this frame; the hull is recomputed over all points."""
 
 
 @dataclass(frozen=True)
@@ -262,6 +263,20 @@ def survey_stack(
 
 # --- the fast path --------------------------------------------------------------------------------------------
 
+_K_MAX = 10  # largest pixel window half-size (21 x 21)
+_PAD = _K_MAX  # padding of the point image: windows never leave the array
+_K_STAT = 6  # first window half-size of the 45-neighbour search (then `_K_MAX`)
+_GRID = 4  # pixel stride of the cluster grid
+_BAND_PX = 12  # width of the hull band along the subject's boundary, px
+_JUMP_MM = 30  # range step between 4-neighbours that counts as a depth edge (flying pixels), mm
+_Z_BATCH = 256  # highest-point candidates checked per batch
+_FAR_M = 1.0e4  # range of the pixels without a point
+_SEED = 0  # of the statistical sample (fixed: the same frame gives the same answer)
+
+
+class _BandTooNarrow(Exception):
+    """Internal: a surviving point inside the band's interior lies outside the hull; redo over all points."""
+
 
 class _Fast:
     """One run of the fast detector (scratch state for one frame; not reused)."""
@@ -277,193 +292,146 @@ class _Fast:
         validate_frame(ir, depth)
         self.K = check_intrinsics(intrinsics)
         self.T = tcp_matrix(tcp_pose)
+        self.R32 = self.T[:3, :3].astype(np.float32)
         self.ir = ir
         self.depth = depth
         self.p = params
         self.h, self.w = depth.shape
+        self.hp, self.wp = self.h + 2 * _PAD, self.w + 2 * _PAD
         self.stage: dict[str, float] = {}
+        self.stat_thr = math.inf
+        self._views: dict[tuple[int, int], NDArray[np.float32]] = {}
 
-    # -- helpers on pixel indices (flat indices into the padded point image) --
+    # -- pixel-window kernels (padded flat pixel indices) --
 
-    def _base(self, pflat: NDArray) -> FloatArray:
-        return self.pcam_flat[pflat].astype(np.float64) @ self.T[:3, :3].T + self.T[:3, 3]
+    def _d2(self, pf: NDArray[np.int64], k: int) -> NDArray[np.float32]:
+        """Squared distances (N, (2k+1)^2) from each pixel's point to every point of its pixel window (self: 0)."""
+        rows, cols = np.divmod(pf, self.wp)
+        rows -= k
+        cols -= k
+        n = (2 * k + 1) ** 2
+        out: NDArray[np.float32] | None = None
+        for c, plane in enumerate(self.planes):
+            view = self._views.get((c, k))
+            if view is None:
+                view = self._views[(c, k)] = sliding_window_view(plane, (2 * k + 1, 2 * k + 1))
+            diff = view[rows, cols].reshape(-1, n)  # a copy: fancy indexing
+            diff -= plane.ravel()[pf][:, None]
+            diff *= diff
+            if out is None:
+                out = diff
+            else:
+                out += diff
+        assert out is not None
+        return out
 
     def _offsets(self, k: int) -> NDArray[np.int64]:
-        if k not in self._off_cache:
-            r = np.arange(-k, k + 1)
-            dr, dc = np.meshgrid(r, r, indexing="ij")
-            off = (dr * self.wp + dc).ravel()
-            self._off_cache[k] = off[off != 0]
-        return self._off_cache[k]
+        r = np.arange(-k, k + 1)
+        return (r[:, None] * self.wp + r[None, :]).ravel()
 
-    def _window_d2(self, pflat: NDArray, k: int) -> NDArray[np.float32]:
-        """Squared distances (M, (2k+1)^2 - 1) from each pixel's point to the points of its pixel window.
+    def _k_needed(self, pf: NDArray[np.int64], dist_m: NDArray | float) -> NDArray[np.int64]:
+        """Smallest window half-size proven to hold every point within `dist_m` of each pixel's point."""
+        s = np.clip(dist_m / self.range_flat[pf], 0.0, 1.0)
+        return np.ceil(np.arcsin(s) / self.ang_flat[pf]).astype(np.int64)
 
-        Pixels outside the mask, invalid or in the padding hold the camera origin, at least the minimum range
-        away from every real point: they never count as neighbours.
-        """
-        nb = pflat[:, None] + self._offsets(k)
-        d2 = np.zeros(nb.shape, dtype=np.float32)
-        for plane in self.planes:  # three scalar gathers are much faster than one gather of 3-vectors
-            diff = plane.take(nb) - plane.take(pflat)[:, None]
-            d2 += diff * diff
-        return d2
+    def _outside(self, pf: NDArray[np.int64], k: int) -> NDArray[np.float32]:
+        """Lower bound of the distance from each pixel's point to any point outside its (2k+1)^2 window."""
+        return self.range_flat[pf] * np.sin(np.minimum((k + 1) * self.ang_flat[pf], np.float32(1.5)))
 
-    def _window_for(self, pflat: NDArray, dist_m: NDArray) -> NDArray[np.int64]:
-        """Smallest window half-size that holds every point within `dist_m` of each pixel's point.
-
-        A point P at range |P| is at least |P| sin(theta) from any ray at angle theta from its own; rays k + 1
-        pixels away (Chebyshev) are at least (k + 1) cos^2(alpha') / f_max apart in angle, with alpha' the
-        off-axis angle plus the largest window's extent (`_ang_per_px`).
-        """
-        r = self.range_flat[pflat]
-        theta = np.arcsin(np.clip(dist_m / np.maximum(r, 1e-6), 0.0, 1.0))
-        return np.ceil(theta / self.ang_flat[pflat]).astype(np.int64)
-
-    def _outside_distance(self, pflat: NDArray, k: int) -> NDArray[np.float32]:
-        """Lower bound on the distance from each pixel's point to any point outside its (2k+1)^2 window."""
-        theta = np.minimum((k + 1) * self.ang_flat[pflat], np.float32(math.pi / 2))
-        return self.range_flat[pflat] * np.sin(theta)
-
-    def _radial_ok(self, pflat: NDArray) -> NDArray[np.bool_]:
-        """Radial-filter verdict of pixels (any shape), cached; pixels without a point are rejects."""
-        flat = pflat.ravel()
-        v = self.radial[flat]
-        unknown = flat[v == 0]
+    def _radial(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Radial-filter verdicts (any shape), exact in a proven window, cached per pixel."""
+        flat = pf.ravel()
+        unknown = flat[self.radial[flat] == 0]
         if len(unknown):  # de-duplicate without sorting: keep the pixels whose stamp is their own position
-            pos = np.arange(len(unknown))
+            pos = np.arange(len(unknown), dtype=np.int32)
             self._stamp[unknown] = pos
             unknown = unknown[self._stamp[unknown] == pos]
-        if len(unknown):
-            r2 = self.p.radius_m**2
-            need = self.p.radius_min_points
-            # Enough neighbours in the 5x5 window already prove a pass; otherwise count in a window proven to
-            # hold every point within the radius.
-            cnt = np.count_nonzero(self._window_d2(unknown, 2) < r2, axis=1)
-            verdict = np.where(cnt >= need, 1, 0).astype(np.int8)
+            r2 = np.float32(self.p.radius_m**2)
+            need = self.p.radius_min_points + 1  # the window holds the point itself
+            # Enough neighbours in the 3 x 3 window prove a pass; the rest are counted in one window proven to
+            # hold every point within the radius for all of them (few calls: their overhead is the cost here).
+            verdict = np.zeros(len(unknown), np.int8)
+            verdict[np.count_nonzero(self._d2(unknown, 1) < r2, axis=1) >= need] = 1
             rest = np.flatnonzero(verdict == 0)
             if len(rest):
-                k_r = self._window_for(unknown[rest], np.full(len(rest), self.p.radius_m))
-                for k in np.unique(np.clip(k_r, 2, _K_MAX)):
-                    sel = rest[np.clip(k_r, 2, _K_MAX) == k]
-                    c = np.count_nonzero(self._window_d2(unknown[sel], int(k)) < r2, axis=1)
-                    verdict[sel] = np.where(c >= need, 1, -1)
+                k = int(np.clip(self._k_needed(unknown[rest], self.p.radius_m).max(), 1, _K_MAX))
+                c = np.count_nonzero(self._d2(unknown[rest], k) < r2, axis=1)
+                verdict[rest] = np.where(c >= need, 1, -1)
             self.radial[unknown] = verdict
-            v = self.radial[flat]
-        return (v == 1).reshape(pflat.shape)
+        return (self.radial[flat] == 1).reshape(pf.shape)
 
-    def _filters(
-        self, pflat: NDArray, cascade: bool = True
-    ) -> tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]]:
-        """Radial-filter verdict and 45-neighbour mean distance (among radial survivors) per pixel.
+    def _mean_dist(self, pf: NDArray[np.int64], thr: float, cascade: bool = True) -> NDArray[np.float64]:
+        """45-neighbour mean distance among radial survivors for radial survivors `pf` (see module doc).
 
-        The radial count is over all points (Open3D filters the whole cloud); the statistical filter runs on the
-        radial survivors, so neighbours that fail the radial filter are dropped from the 45 (their own verdicts
-        are computed and cached). Decided from a pixel window when it provably suffices: enough neighbours
-        within the radius, a mean over a subset that is already below the threshold (the true mean can only be
-        smaller), a lower bound of the mean at or above it, or a window holding every one of the 45 nearest.
-        Otherwise the window grows (up to `_K_MAX`; a point whose 45 nearest are not all inside the largest
-        window, e.g. in a small isolated group, is undecided there and counts as a reject).
-
-        Returns:
-            (radial verdict, mean distance for the decision (exact, or an upper bound), mean distance estimate
-            for statistics (exact, or the lower bound where the window was too small)).
+        Points whose mean is proven at or above `thr` by a lower bound get that bound (enough to reject them):
+        the 45 nearest of all points, with anything outside the window counted at the window's proven radius.
+        Without `cascade` the neighbours' radial verdicts are not looked at (the mean over all points).
         """
-        n = len(pflat)
-        keep = np.zeros(n, dtype=bool)
-        mean_d = np.full(n, np.inf)
-        mean_lo = np.full(n, np.inf)
-        r2 = self.p.radius_m**2
-        need = self.p.radius_min_points
-        kk = self.p.stat_neighbors - 1  # the point itself is one of its 45 neighbours (distance 0)
-        todo = np.arange(n)
-        k = _K0
+        kk = self.p.stat_neighbors  # the point itself is one of its neighbours (Open3D's KNN includes it)
+        out = np.full(len(pf), np.inf)
+        todo = np.arange(len(pf))
+        k = _K_STAT
         while len(todo):
-            pf = pflat[todo]
-            d2 = self._window_d2(pf, k)
-            cnt = np.count_nonzero(d2 < r2, axis=1)
-            k_radius = self._window_for(pf, np.full(len(todo), self.p.radius_m))
-            radial_final = k_radius <= k
-            cand = cnt >= need  # may survive the radial filter: its statistics matter
+            p = pf[todo]
+            d2 = self._d2(p, k)
+            d_out = self._outside(p, k)[:, None]
             off = self._offsets(k)
-            # Dropping neighbours only raises the mean: a point already rejected on all neighbours needs no
-            # neighbour verdicts.
-            d_out = self._outside_distance(pf, k)
-            part0 = np.partition(d2, kk - 1, axis=1)[:, :kk]
-            lower0 = np.minimum(np.sqrt(part0), d_out[:, None].astype(np.float32)).sum(axis=1) / (kk + 1)
-            rows = np.flatnonzero(cand & ((lower0 < self.stat_thr) | (self.stat_thr == -np.inf)))
-            if not cascade:
-                rows = rows[:0]
-            for _ in range(6):  # drop radial rejects from the nearest neighbours until the nearest all pass
+            lower = np.minimum(np.sqrt(np.partition(d2, kk - 1, axis=1)[:, :kk]), d_out).sum(axis=1) / kk
+            rejected = lower >= thr
+            rows = np.flatnonzero(~rejected) if cascade else np.empty(0, np.int64)
+            for _ in range(8):  # drop radial rejects from the nearest until the nearest all pass
                 if len(rows) == 0:
                     break
                 nn = np.argpartition(d2[rows], kk - 1, axis=1)[:, :kk]
-                ok = self._radial_ok(pf[rows][:, None] + off[nn]) | ~np.isfinite(np.take_along_axis(d2[rows], nn, 1))
+                ok = self._radial(p[rows][:, None] + off[nn])
                 bad_r, bad_c = np.nonzero(~ok)
                 if len(bad_r) == 0:
                     break
                 d2[rows[bad_r], nn[bad_r, bad_c]] = np.inf
                 rows = np.unique(rows[bad_r])
-            part = np.minimum(np.partition(d2, kk - 1, axis=1)[:, :kk], np.float32(1e8))
-            dk = np.sqrt(part.max(axis=1)).astype(np.float64)
-            md = np.sqrt(part).sum(axis=1) / (kk + 1)
-            need_k = self._window_for(pf, np.maximum(dk, self.p.radius_m))
-            # Anything outside the window is at least d_out away, so the true j-th nearest distance is at least
-            # min(window's j-th, d_out): a mean of those at or above the threshold is a proven reject.
-            lower = np.minimum(np.sqrt(part), d_out[:, None].astype(np.float32)).sum(axis=1) / (kk + 1)
-            stat_known = self.stat_thr > -np.inf  # while estimating the threshold, means must be exact
-            rejected = (radial_final & ~cand) | (stat_known & (lower >= self.stat_thr))
-            exact = need_k <= k
-            passed = cand & (md < self.stat_thr)
-            done = rejected | exact | passed | (k >= _K_MAX)
-            keep[todo[done]] = cand[done]
-            mean_d[todo[done]] = np.where(exact[done], md[done], np.maximum(md[done], lower[done]))
-            mean_lo[todo[done]] = np.where(exact[done], md[done], lower[done])
+            part = np.partition(d2, kk - 1, axis=1)[:, :kk]
+            d_k = np.sqrt(part.max(axis=1))
+            md = np.sqrt(part).sum(axis=1, dtype=np.float64) / kk
+            exact = d_k <= d_out[:, 0]
+            done = rejected | exact | (k >= _K_MAX)
+            out[todo[done]] = np.where(rejected[done], lower[done], md[done])
             todo = todo[~done]
-            k = min(_K_MAX, max(k + 2, int(need_k[~done].max(initial=0))))
-        return keep, mean_d, mean_lo
-
-    def _in_cluster(self, pts: FloatArray) -> NDArray[np.bool_]:
-        """Whether each point's voxel, or one of its 26 neighbours, is in the largest voxel component."""
-        key = np.floor((pts - self.vox_origin) / self.p.cluster_eps_m).astype(np.int64)
-        inside = np.all((key >= 0) & (key < np.array(self.cluster_grid.shape)), axis=1)
-        out = np.zeros(len(pts), dtype=bool)
-        k = key[inside]
-        out[inside] = self.cluster_grid[k[:, 0], k[:, 1], k[:, 2]]
+            k = _K_MAX
         return out
 
-    def _quick_reject(self, pflat: NDArray) -> NDArray[np.bool_]:
-        """Radial rejects proven from the range image alone (one gather per neighbour instead of three).
+    def _in_cluster(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Whether a grid node of the largest cluster within two grid steps lies within eps of each point."""
+        rows, cols = np.divmod(pf, self.wp)
+        gh, gw = self.grid_label.shape
+        gr = (rows - _PAD) // _GRID
+        gc = (cols - _PAD) // _GRID
+        pts = np.column_stack([plane.ravel()[pf] for plane in self.planes])
+        eps2 = np.float32(self.p.cluster_eps_m**2)
+        out = np.zeros(len(pf), dtype=bool)
+        for dr in (0, 1, -1, 2, -2):
+            r = np.clip(gr + dr, 0, gh - 1)
+            for dc in (0, 1, -1, 2, -2):
+                todo = np.flatnonzero(~out)
+                if len(todo) == 0:
+                    return out
+                c = np.clip(gc[todo] + dc, 0, gw - 1)
+                rt = r[todo]
+                near = ((self.grid_pts[rt, c] - pts[todo]) ** 2).sum(axis=1) < eps2
+                out[todo] = near & self.grid_in[rt, c]
+        return out
 
-        For points at ranges r_i, r_j on rays theta apart, |P_i - P_j|^2 = (r_i - r_j)^2 + 4 r_i r_j
-        sin^2(theta / 2) exactly; with theta bounded from below by the pixel distance this bounds every distance
-        from below, so fewer than `radius_min_points` pixels passing the bound is a proven reject.
-        """
-        pc = self.pcam_flat[pflat].astype(np.float64)
-        r_i = np.sqrt((pc * pc).sum(axis=1))
-        k = int(np.clip(self._window_for(pflat, np.full(len(pflat), self.p.radius_m)).max(initial=1), 1, _K_MAX))
-        if k not in self._disk_cache:
-            rr = np.arange(-k, k + 1)
-            dr, dc = np.meshgrid(rr, rr, indexing="ij")
-            rho = np.hypot(dr, dc).ravel()
-            sel = (rho > 0) & (rho <= k + 1)
-            self._disk_cache[k] = ((dr.ravel() * self.wp + dc.ravel())[sel], rho[sel])
-        off, rho = self._disk_cache[k]
-        alpha = np.arccos(np.clip(pc[:, 2] / np.maximum(r_i, 1e-9), 0.0, 1.0)) + (k + 1) / self.f_max
-        scale = np.cos(np.minimum(alpha, math.pi / 2 - 1e-3)) ** 2 / self.f_max  # rad per pixel, lower bound
-        s2 = np.sin(np.outer(scale, rho) / 2.0) ** 2
-        r_j = self.range_flat.take(pflat[:, None] + off)
-        r_i32 = r_i.astype(np.float32)[:, None]
-        d2_lb = (r_i32 - r_j) ** 2 + 4.0 * r_i32 * r_j * s2.astype(np.float32)
-        return np.count_nonzero(d2_lb < self.p.radius_m**2, axis=1) < self.p.radius_min_points
-
-    def _survives(self, pflat: NDArray) -> NDArray[np.bool_]:
-        out = np.zeros(len(pflat), dtype=bool)
-        live = np.flatnonzero(~self._quick_reject(pflat))
+    def _survives(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Whether each pixel's point survives both filters and lies in the largest cluster."""
+        out = self._radial(pf)
+        live = np.flatnonzero(out)
         if len(live):
-            keep, mean_d, _ = self._filters(pflat[live])
-            out[live] = keep & (mean_d < self.stat_thr) & self._in_cluster(self._base(pflat[live]))
+            md = self._mean_dist(pf[live], self.stat_thr)
+            out[live] = (md < self.stat_thr) & self._in_cluster(pf[live])
         return out
+
+    def _base(self, pf: NDArray[np.int64]) -> NDArray[np.float64]:
+        pc = np.column_stack([plane.ravel()[pf] for plane in self.planes]).astype(np.float64)
+        return pc @ self.T[:3, :3].T + self.T[:3, 3]
 
     # -- the pipeline --
 
@@ -476,127 +444,54 @@ class _Fast:
 
         # Out-of-range values carry no range (the paper drops them); returns nearer than `min_range_m` are the
         # robot's own tool: a handful of those would dominate the statistical filter's spread.
-        valid = (mask > 0) & (self.depth != 0) & (self.depth != 65535) & (self.depth >= p.min_range_mm)
-        n_valid = int(np.count_nonzero(valid))
+        in_range = cv2.inRange(self.depth, p.min_range_mm, 65534)
+        valid8 = np.asarray(cv2.bitwise_and(in_range, in_range, mask=mask), dtype=np.uint8)
+        n_valid = cv2.countNonZero(valid8)
         if n_valid < p.min_points:
             raise WorkspaceNotFound(
                 f"{n_valid} valid depth points in the mask < {p.min_points}", reason="too_few_points"
             )
-        # Point image in the optical frame (radial depth times unit ray), zero where there is no cloud point,
-        # padded so that pixel windows never leave the array; and the same points in the base frame.
-        w_m = np.where(valid, self.depth, 0).astype(np.float32) * np.float32(1e-3)
-        pcam = cv2.multiply(unit_rays((self.h, self.w), self.K), cv2.merge([w_m, w_m, w_m]))
-        pbase = cv2.transform(pcam, self.T[:3, :].astype(np.float32))
-        padded = cv2.copyMakeBorder(pcam, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=(0.0, 0.0, 0.0))
-        self.wp = self.w + 2 * _PAD
-        self.pcam_flat = padded.reshape(-1, 3)
-        # Neighbour searches read coordinate planes in which pixels without a point lie 10 km away: never a
-        # neighbour, and a window short of real neighbours shows up as a huge k-th distance (not exact).
-        vpad_b = cv2.copyMakeBorder(valid.astype(np.uint8), _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=0)
-        far = vpad_b.ravel() == 0
-        self.planes = []
-        for i in range(3):
-            plane = np.ascontiguousarray(padded[:, :, i]).ravel()
-            plane[far] = np.float32(1e4)
-            self.planes.append(plane)
-        rpad = np.where(valid, self.depth, 0).astype(np.float32) * np.float32(1e-3)
-        self.range_flat = cv2.copyMakeBorder(rpad, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_CONSTANT, value=0.0).ravel()
-        self._disk_cache: dict[int, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
-        self.f_max = max(self.K[0], self.K[1])
-        # Lower bound of the angle between neighbouring pixels' rays, per pixel: cos^2 of the off-axis angle
-        # (widened by the largest window) over the focal length.
+        # Equations 1-3 for the subject only: cached unit rays times radial depth; every other pixel of the
+        # padded point image gets a range of 10 km (no neighbour of anything).
+        rays = _padded_rays((self.h, self.w), self.K)
+        r_pad = np.full((self.hp, self.wp), _FAR_M, np.float32)
+        r_m = self.depth.astype(np.float32)
+        r_m *= np.float32(1e-3)
+        np.copyto(r_pad[_PAD:-_PAD, _PAD:-_PAD], r_m, where=valid8 > 0)
+        self.range_flat = r_pad.ravel()
+        self.planes = [cv2.multiply(ray, r_pad) for ray in rays]
         self.ang_flat = _ray_spacing((self.h, self.w), self.K)
-        self._stamp = np.zeros(self.pcam_flat.shape[0], dtype=np.int64)
-        self._off_cache: dict[int, NDArray[np.int64]] = {}
-        self.stat_thr = -np.inf  # no pass certificates until the threshold is known
-        # Cached radial verdicts per padded pixel: 0 unknown, 1 survives, -1 rejected (or no point there).
-        self.radial = np.full(self.pcam_flat.shape[0], -1, dtype=np.int8)
-        self.radial[~far] = 0
-
-        def to_pad(flat: NDArray) -> NDArray[np.int64]:
-            r, c = np.divmod(flat, self.w)
-            return (r + _PAD) * self.wp + (c + _PAD)
-
-        self.to_pad = to_pad
-        # Coarse subsample: 1 in 16 pixels, for the cluster, the rough box and the candidate thresholds.
-        sub = np.zeros_like(valid)
-        sub[::_SUB, ::_SUB] = valid[::_SUB, ::_SUB]
-        flat_c = np.flatnonzero(sub)
-        flat_all_c = flat_c
-        pts_c = pbase.reshape(-1, 3)[flat_c].astype(np.float64)
-        pts_all_c = pts_c
+        self.radial = np.zeros(self.hp * self.wp, np.int8)
+        self._stamp = np.empty(self.hp * self.wp, np.int32)
+        self.radial[self.range_flat >= _FAR_M] = -1
         t2 = time.perf_counter()
         self.stage["deproject"] = (t2 - t1) * 1e3
 
-        self._cluster_coarse(pts_c)
-        in_c = self._in_cluster(pts_c)
-        pts_c = pts_c[in_c]
-        if len(pts_c) * _SUB * _SUB < p.min_points:
-            raise WorkspaceNotFound("largest cluster too small", reason="too_few_points", points=len(pts_c) * 16)
+        grid_z = self._cluster(valid8)
         t3 = time.perf_counter()
         self.stage["cluster"] = (t3 - t2) * 1e3
 
-        # Statistical threshold: mean + 2 sigma of the neighbour mean distance over radial survivors.
-        rng = np.random.default_rng(0)
-        # A uniform sample of valid pixels: uniform positions in the mask's bounding box, kept where valid.
-        vr, vc = np.nonzero(sub)
-        r0, r1, c0, c1 = max(0, vr.min() - _SUB), vr.max() + _SUB, max(0, vc.min() - _SUB), vc.max() + _SUB
-        frac = max(n_valid / float((r1 - r0 + 1) * (c1 - c0 + 1)), 0.02)
-        n_draw = int(min(2_000_000, 3 * p.stat_sample / frac))
-        rows = rng.integers(r0, min(r1, self.h - 1) + 1, n_draw)
-        cols = rng.integers(c0, min(c1, self.w - 1) + 1, n_draw)
-        sample = rows * self.w + cols
-        sample = np.unique(sample[valid.ravel()[sample]])
-        sample = sample[rng.permutation(len(sample))[: p.stat_sample]]
-        # Two-phase (regression) estimate of the mean and spread over radial survivors: a cheap proxy from a
-        # 9x9 pixel window for the large sample, corrected by the exact values (proven windows, neighbours'
-        # radial verdicts) on a subsample. Unbiased whatever the proxy; precise because the two correlate.
-        ps = to_pad(sample)
-        d2 = self._window_d2(ps, 4)
-        kk = p.stat_neighbors - 1
-        s_px = (np.count_nonzero(d2 < p.radius_m**2, axis=1) >= p.radius_min_points).astype(np.float64)
-        d_out = self._outside_distance(ps, 4).astype(np.float32)[:, None]
-        y_px = np.minimum(np.sqrt(np.partition(d2, kk - 1, axis=1)[:, :kk]), d_out).sum(axis=1) / (kk + 1)
-        y_px = y_px.astype(np.float64) * s_px
-        n2 = min(p.stat_subsample, len(ps))
-        keep_ex, _, md_ex = self._filters(ps[:n2])
-        s_ex = keep_ex.astype(np.float64)
-        y_ex = np.where(keep_ex, md_ex, 0.0)
-        if not np.all(np.isfinite(y_ex)) or s_ex.sum() < 10:
-            raise WorkspaceNotFound("almost no point survives the radial filter", reason="too_few_points")
-
-        def two_phase(proxy: NDArray, exact: NDArray) -> float:
-            return float(proxy.mean() + (exact - proxy[:n2]).mean())
-
-        frac = two_phase(s_px, s_ex)
-        mean = two_phase(y_px, y_ex) / frac
-        second = two_phase(y_px**2, y_ex**2) / frac
-        n_s = frac * n_valid
-        std = math.sqrt(max(second - mean * mean, 0.0) * n_s / max(n_s - 1, 1))
-        self.stat_thr = float(mean + p.stat_std_ratio * std)
+        self.stat_thr = self._threshold(valid8, n_valid)
         t4 = time.perf_counter()
         self.stage["statistical"] = (t4 - t3) * 1e3
 
-        z_flat = pbase[:, :, 2].ravel().copy()
-        z_flat[~valid.ravel()] = -np.inf
-        z_max = self._highest(z_flat, pts_c)
+        z_max = self._highest(valid8, grid_z)
         t5 = time.perf_counter()
         self.stage["top"] = (t5 - t4) * 1e3
 
-        xy_img = pbase[:, :, :2].reshape(-1, 2)
-        band = self._band(valid, sub, flat_all_c, pts_all_c, pts_c)
+        band = self._band(valid8)
         try:
-            hull_xy = self._hull(xy_img, band)
+            hull_xy = self._hull(band)
         except _BandTooNarrow:
-            hull_xy = self._hull(xy_img, (np.flatnonzero(valid), np.empty((0, 2))))
+            every = cv2.findNonZero(valid8).reshape(-1, 2).astype(np.int64)
+            hull_xy = self._hull((every[:, 1] + _PAD) * self.wp + every[:, 0] + _PAD, check=False)
         vertices = box_top_vertices(hull_xy, z_max, p)
         t6 = time.perf_counter()
         self.stage["hull_box"] = (t6 - t5) * 1e3
 
-        # The plane of the top: median height of the subsample's cluster points near the box top.
-        zc = pts_c[:, 2]
-        near = zc > z_max - 0.03
-        top_z = float(np.median(zc[near])) if np.any(near) else z_max
+        # The plane of the top: median height of the cluster's grid nodes near the box top.
+        near = grid_z[grid_z > z_max - 0.03]
+        top_z = float(np.median(near)) if len(near) else z_max
         e = vertices[1] - vertices[0]
         fill = footprint_fill(hull_xy, vertices)
         self.stage["total"] = (time.perf_counter() - t0) * 1e3
@@ -610,80 +505,147 @@ class _Fast:
             stage_ms=self.stage,
         )
 
-    def _cluster_coarse(self, pts_c: FloatArray) -> None:
-        eps = self.p.cluster_eps_m
-        lo = pts_c.min(axis=0) - eps
-        key = np.floor((pts_c - lo) / eps).astype(np.int64)
-        shape = tuple(int(s) for s in key.max(axis=0) + 2)
-        if math.prod(shape) > 20_000_000:
-            raise WorkspaceNotFound("cloud spans an implausible volume", reason="implausible_box", shape=shape)
-        lin = np.ravel_multi_index((key[:, 0], key[:, 1], key[:, 2]), shape)
-        count = np.bincount(lin, minlength=math.prod(shape)).reshape(shape)
-        occupied = count >= 2
-        labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3), dtype=bool))
-        if n == 0:
-            raise WorkspaceNotFound("no cluster in the cloud", reason="too_few_points")
-        sizes = np.bincount(labels.ravel(), weights=count.ravel(), minlength=n + 1)[1:]
-        best = int(np.argmax(sizes)) + 1
-        sl = ndimage.find_objects(labels, max_label=best)[best - 1]
-        # Dilate only around the largest component (the grid can be large when clutter spans the view).
-        lo_i = [max(0, x.start - 1) for x in sl]
-        hi_i = [min(n_, x.stop + 1) for x, n_ in zip(sl, shape, strict=True)]
-        crop = tuple(slice(a, b) for a, b in zip(lo_i, hi_i, strict=True))
-        grid = np.zeros(shape, dtype=bool)
-        grid[crop] = ndimage.binary_dilation(labels[crop] == best, structure=np.ones((3, 3, 3), dtype=bool))
-        self.cluster_grid = grid
-        self.vox_origin = lo
+    def _cluster(self, valid8: NDArray[np.uint8]) -> NDArray[np.float64]:
+        """Largest cluster on the 1-in-`_GRID` pixel grid; returns the base z of its nodes.
 
-    def _highest(self, z_flat: NDArray, pts_c: FloatArray) -> float:
+        Nodes are grid pixels with a point; an edge joins 4-neighbouring nodes closer than `cluster_eps_m`. The
+        graph is drawn into an image of twice the grid's resolution (nodes at even, edges at odd positions) so
+        that cv2.connectedComponents (4-connectivity) labels its components.
+        """
+        g = _GRID
+        sl = (slice(_PAD, _PAD + self.h, g), slice(_PAD, _PAD + self.w, g))
+        pts = np.stack([plane[sl] for plane in self.planes], axis=-1)  # (gh, gw, 3)
+        node = valid8[::g, ::g] > 0
+        eps2 = np.float32(self.p.cluster_eps_m**2)
+        right = (((pts[:, 1:] - pts[:, :-1]) ** 2).sum(axis=-1) < eps2) & node[:, 1:] & node[:, :-1]
+        down = (((pts[1:] - pts[:-1]) ** 2).sum(axis=-1) < eps2) & node[1:] & node[:-1]
+        gh, gw = node.shape
+        img = np.zeros((2 * gh - 1, 2 * gw - 1), np.uint8)
+        img[::2, ::2] = node
+        img[::2, 1::2] = right
+        img[1::2, ::2] = down
+        n_lab, labels = cv2.connectedComponents(img, connectivity=4, ltype=cv2.CV_32S)
+        node_lab = labels[::2, ::2]
+        if n_lab < 2:
+            raise WorkspaceNotFound("no cluster in the cloud", reason="too_few_points")
+        sizes = np.bincount(node_lab[node], minlength=n_lab)
+        sizes[0] = 0
+        best = int(np.argmax(sizes))
+        if sizes[best] * g * g < self.p.min_points:
+            raise WorkspaceNotFound(
+                "largest cluster too small", reason="too_few_points", points=int(sizes[best]) * g * g
+            )
+        self.grid_label = node_lab
+        self.best_label = best
+        self.grid_pts = pts
+        in_best = node_lab == best
+        self.grid_in = in_best
+        zb = pts[in_best].astype(np.float64) @ self.T[2, :3] + self.T[2, 3]
+        return zb
+
+    def _threshold(self, valid8: NDArray[np.uint8], n_valid: int) -> float:
+        """Statistical threshold mean + 2 sigma of the 45-neighbour mean distance over radial survivors.
+
+        Two-phase (regression) estimate from a random sample: a cheap proxy (the window's 45 nearest among all
+        points, radial count in the window) on `stat_sample` pixels, corrected by the exact values on the first
+        `stat_subsample` of them. Unbiased whatever the proxy; precise because the two correlate closely.
+        """
+        p = self.p
+        rng = np.random.default_rng(_SEED)
+        x, y, bw, bh = cv2.boundingRect(valid8)
+        frac = max(n_valid / float(bw * bh), 0.02)
+        n_draw = int(min(2_000_000, 2 * p.stat_sample / frac))
+        flat = rng.integers(y, y + bh, n_draw) * self.w + rng.integers(x, x + bw, n_draw)
+        flat = flat[valid8.ravel()[flat] > 0]
+        _, first = np.unique(flat, return_index=True)
+        flat = flat[np.sort(first)][: p.stat_sample]  # distinct, in random order
+        pf = (flat // self.w + _PAD) * self.wp + flat % self.w + _PAD
+        # Proxy: the exact radial verdict (cached, cheap), and the mean over the window's 45 nearest of ALL
+        # points (radial rejects not dropped; anything outside the window counted at its proven radius).
+        s_all = self._radial(pf)
+        live = np.flatnonzero(s_all)
+        y_px = np.zeros(len(pf))
+        y_px[live] = self._mean_dist(pf[live], math.inf, cascade=False)
+        s_px = s_all.astype(np.float64)
+        n2 = min(p.stat_subsample, len(pf))
+        s_ex = s_all[:n2]
+        y_ex = np.zeros(n2)
+        md = self._mean_dist(pf[:n2][s_ex], math.inf)
+        y_ex[s_ex] = np.where(np.isfinite(md), md, y_px[:n2][s_ex])
+        s_ex = s_ex.astype(np.float64)
+        if s_px.sum() < 10:
+            raise WorkspaceNotFound("almost no point survives the radial filter", reason="too_few_points")
+
+        def two_phase(proxy: NDArray, exact: NDArray) -> float:
+            return float(proxy.mean() + (exact - proxy[:n2]).mean())
+
+        surv = two_phase(s_px, s_ex)
+        mean = two_phase(y_px, y_ex) / surv
+        second = two_phase(y_px**2, y_ex**2) / surv
+        n_s = surv * n_valid
+        std = math.sqrt(max(second - mean * mean, 0.0) * n_s / max(n_s - 1, 1))
+        return float(mean + p.stat_std_ratio * std)
+
+    def _highest(self, valid8: NDArray[np.uint8], grid_z: NDArray[np.float64]) -> float:
         """The highest point that survives both filters and is in the cluster (exact; see module doc)."""
-        # Start above the subsample's 99th percentile and go lower only if nothing there survives.
-        for q in (99.0, 95.0, 80.0, 0.0):
-            thr = float(np.percentile(pts_c[:, 2], q)) if q > 0 else -np.inf
-            cand = np.flatnonzero(z_flat > thr)
-            cand = cand[np.argsort(-z_flat[cand], kind="stable")]
-            for s in range(0, len(cand), _Z_BATCH):
-                batch = cand[s : s + _Z_BATCH]
-                ok = self._survives(self.to_pad(batch))
-                if np.any(ok):
-                    return float(z_flat[batch[int(np.argmax(ok))]])
-            z_flat[cand] = -np.inf  # all checked and rejected
+        # Base z of every pixel is its range times the z component of its base-frame ray, plus the camera's z.
+        rays = _padded_rays((self.h, self.w), self.K)
+        inner = (slice(_PAD, -_PAD), slice(_PAD, -_PAD))
+        zr = rays[0][inner] * np.float32(self.T[2, 0])
+        zr += rays[1][inner] * np.float32(self.T[2, 1])
+        zr += rays[2][inner] * np.float32(self.T[2, 2])
+        z_img = zr * self.range_flat.reshape(self.hp, self.wp)[inner]
+        z_img += np.float32(self.T[2, 3])
+        done = -math.inf
+        for q in (99.5, 97.0, 85.0, 0.0):
+            lo = float(np.percentile(grid_z, q)) - 1e-6 if q > 0 else -math.inf
+            sel = (z_img > lo) & (z_img <= done) if math.isfinite(done) else z_img > lo
+            pts = cv2.findNonZero(cv2.bitwise_and(valid8, valid8, mask=sel.view(np.uint8)))
+            if pts is not None:
+                xy = pts.reshape(-1, 2).astype(np.int64)
+                zc = z_img[xy[:, 1], xy[:, 0]]
+                order = np.argsort(-zc, kind="stable")
+                pf = ((xy[:, 1] + _PAD) * self.wp + xy[:, 0] + _PAD)[order]
+                for s in range(0, len(pf), _Z_BATCH):
+                    ok = self._survives(pf[s : s + _Z_BATCH])
+                    if np.any(ok):
+                        return float(self._base(pf[s : s + _Z_BATCH][np.argmax(ok)][None])[0, 2])
+            done = lo
         raise WorkspaceNotFound("no point survives the filters", reason="too_few_points")
 
-    def _band(
-        self, valid: NDArray[np.bool_], sub: NDArray[np.bool_], flat_c: NDArray, pts_c: FloatArray, pts_cl: FloatArray
-    ) -> tuple[NDArray[np.int64], FloatArray]:
-        """Pixels that can hold hull vertices, and the inner polygon the final hull must contain.
+    def _band(self, valid8: NDArray[np.uint8]) -> NDArray[np.int64]:
+        """Padded indices of the subject's pixels within `_BAND_PX` of its boundary (hull vertex candidates).
 
-        Inner polygon: the cluster subsample's hull, simplified and shrunk by `_BAND_M`. Band: every valid pixel
-        of a 4x4 block whose subsample point lies outside the inner polygon or is missing, grown by one block
-        (a pixel away from the band would have to jump more than the margin from all its subsample neighbours).
+        The boundary: the image border, the mask edge, holes larger than a pixel and depth jumps (flying pixels
+        sit there). Single missing pixels (dropouts) are closed first: they are not edges.
         """
-        hull_c = cv2.convexHull(pts_cl[:, :2].astype(np.float32))
-        simple = cv2.convexHull(cv2.approxPolyDP(hull_c, 0.01, True)).reshape(-1, 2).astype(np.float64)
-        centre = simple.mean(axis=0)
-        half = np.linalg.norm(simple - centre, axis=1)
-        inner = centre + (simple - centre) * np.maximum(0.0, 1.0 - _BAND_M / np.maximum(half, 1e-9))[:, None]
-        hc, wc = (self.h + _SUB - 1) // _SUB, (self.w + _SUB - 1) // _SUB
-        outside = np.zeros(self.h * self.w, dtype=np.uint8)
-        outside[flat_c] = ~_inside_convex(pts_c[:, :2], inner)
-        coarse = np.ascontiguousarray(outside.reshape(self.h, self.w)[::_SUB, ::_SUB])
-        # Blocks whose subsample pixel is not a valid point but which hold valid pixels are band too.
-        has_valid = cv2.resize(valid.astype(np.uint8), (wc, hc), interpolation=cv2.INTER_AREA) > 0
-        coarse |= (has_valid & ~sub[::_SUB, ::_SUB]).astype(np.uint8)
-        coarse = cv2.dilate(coarse, np.ones((3, 3), np.uint8))
-        full = np.kron(coarse, np.ones((_SUB, _SUB), np.uint8))[: self.h, : self.w].astype(bool)
-        return np.flatnonzero(full & valid), inner
+        region = cv2.morphologyEx(valid8, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        # Depth jumps between two subject pixels (flying pixels sit there) are boundaries too.
+        d = self.depth
+        vb = valid8 > 0
+        jump_h = (cv2.absdiff(d[:, 1:], d[:, :-1]) > _JUMP_MM) & vb[:, 1:] & vb[:, :-1]
+        jump_v = (cv2.absdiff(d[1:, :], d[:-1, :]) > _JUMP_MM) & vb[1:, :] & vb[:-1, :]
+        region[:, 1:][jump_h] = 0
+        region[:, :-1][jump_h] = 0
+        region[1:, :][jump_v] = 0
+        region[:-1, :][jump_v] = 0
+        size = 2 * _BAND_PX + 1
+        interior = cv2.erode(region, np.ones((size, size), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        self.interior = interior
+        band = cv2.bitwise_and(valid8, cv2.bitwise_not(interior))
+        xy = cv2.findNonZero(band)
+        if xy is None:
+            raise WorkspaceNotFound("no boundary points", reason="too_few_points")
+        xy = xy.reshape(-1, 2).astype(np.int64)
+        return (xy[:, 1] + _PAD) * self.wp + xy[:, 0] + _PAD
 
-    def _hull(self, xy: NDArray, band: tuple[NDArray[np.int64], FloatArray]) -> FloatArray:
-        """Hull (xy) of the points that survive the filters and lie in the cluster (exact; see module doc).
+    def _hull(self, idx: NDArray[np.int64], check: bool = True) -> NDArray[np.float64]:
+        """Hull (xy) of the candidates that survive the filters and lie in the cluster (exact; see module doc).
 
-        QuickHull over all valid points with lazily evaluated survival: an edge's farthest point is searched in
-        order of distance and the first that survives becomes a hull vertex; everything farther was checked
-        and rejected, and points inside the triangles of proven survivors are dropped unchecked.
+        QuickHull with lazily evaluated survival: an edge's farthest point is searched in order of distance and
+        the first that survives becomes a hull vertex; everything farther was checked and rejected.
         """
-        idx, inner = band
-        P = xy[idx].astype(np.float64)
+        P = self._base(idx)[:, :2]
         verdict = np.zeros(len(idx), dtype=np.int8)  # 0 unknown, 1 survives, -1 rejected
 
         def beyond(a: int, b: int, cand: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
@@ -708,7 +670,7 @@ class _Fast:
             unknown = np.unique(np.concatenate([srch[1][t] for srch, t in zip(searches, tops, strict=True)]))
             unknown = unknown[verdict[unknown] == 0]
             if len(unknown):
-                verdict[unknown] = np.where(self._survives(self.to_pad(idx[unknown])), 1, -1)
+                verdict[unknown] = np.where(self._survives(idx[unknown]), 1, -1)
             pending: list[list] = []
             for srch, top in zip(searches, tops, strict=True):
                 key, cand, score, m = srch
@@ -750,12 +712,39 @@ class _Fast:
 
         a, b = found[("x-", None)], found[("x+", None)]
         assert a is not None and b is not None
-        order = [a, *chain(a, b), b, *chain(b, a)]
-        hull = P[order]
-        if not np.all(_inside_convex(inner, hull)):
-            # The filters ate through the margin somewhere: the band may have missed vertices. Redo on all.
-            raise _BandTooNarrow
+        hull = P[[a, *chain(a, b), b, *chain(b, a)]]
+        if check:
+            self._check_interior(hull)
         return hull
+
+    def _check_interior(self, hull: NDArray[np.float64]) -> None:
+        """Raise `_BandTooNarrow` if a surviving grid node of the band's interior lies outside the hull."""
+        g = _GRID
+        inner = (self.interior[::g, ::g] > 0) & self.grid_in
+        if not np.any(inner):
+            return
+        pts = self.grid_pts[inner].astype(np.float64) @ self.T[:2, :3].T + self.T[:2, 3]
+        out = ~_inside_convex(pts, hull)
+        if np.any(out):
+            rr, cc = np.nonzero(inner)
+            pf = (rr[out] * g + _PAD) * self.wp + cc[out] * g + _PAD
+            if np.any(self._survives(pf)):
+                raise _BandTooNarrow
+
+
+@lru_cache(maxsize=8)
+def _padded_rays(
+    shape: tuple[int, int], intrinsics: tuple[float, float, float, float]
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """The unit rays (eq. 1-3 with w = 1) as three padded planes x, y, z (padding replicates the border)."""
+    rays = unit_rays(shape, intrinsics)
+    out = []
+    for i in range(3):
+        plane = np.ascontiguousarray(rays[:, :, i])
+        padded = np.asarray(cv2.copyMakeBorder(plane, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_REPLICATE), np.float32)
+        padded.setflags(write=False)
+        out.append(padded)
+    return out[0], out[1], out[2]
 
 
 @lru_cache(maxsize=8)

@@ -62,8 +62,8 @@ class WorkspaceParams:
     min_side_m: float = 0.15
     max_side_m: float = 3.0
     min_range_m: float = 0.30
-    stat_sample: int = 2000
-    stat_subsample: int = 250
+    stat_sample: int = 1000
+    stat_subsample: int = 64
 
     @property
     def min_range_mm(self) -> int:
