@@ -2,9 +2,16 @@
 
 3 cameras at 1280x1024 mono8 and 10 Hz, ToF 640x480 (depth + IR, uint16) at 10 Hz, joints and PLC I/O every
 10 ms tick, a state and a decision per second. Blocks alternate without / with the recorder (a fresh recorder
-per block) so machine-load drift hits both sides alike. Prints one JSON object.
+per block) so machine-load drift hits both sides alike; the order of the arms rotates from block to block. A
+second arm without the recorder ("without_b", an A/A control) shows how far two identical arms differ on this
+machine: an added lateness smaller than that is not resolved by the run. Prints one JSON object.
 
     .venv/bin/python bench/recorder.py [--seconds 60] [--block-s 10] [--compression zstd|lz4|none]
+        [--backend process|thread|both|all] [--loop-priority normal|fifo]
+
+`--loop-priority fifo` runs the tick loop (in every arm alike) at SCHED_FIFO 10, as a control loop on a cell PC
+that is not shared with other people's test suites: it takes the other sessions' load on the shared VM out of
+the comparison. The writer process does not inherit it (SCHED_RESET_ON_FORK). Needs root or CAP_SYS_NICE.
 """
 
 from __future__ import annotations
@@ -76,6 +83,16 @@ async def tick_loop(
     return lateness_ms
 
 
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used so far (0 if it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def pct(v: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(v), q)) if v else float("nan")
 
@@ -89,9 +106,11 @@ def main() -> int:
         "--backend",
         default="both",
         choices=["thread", "process", "both", "all"],
-        help="both: thread and process; all: also the process writer without its nice 10",
+        help="both: thread and process; all: also the process writer with its scheduling group at nice +10",
     )
     ap.add_argument("--queue-size", type=int, default=256)
+    ap.add_argument("--loop-priority", default="normal", choices=["normal", "fifo"])
+    ap.add_argument("--no-aa", action="store_true", help="leave out the second arm without the recorder")
     ap.add_argument("--out", default=None, help="directory for the files (default: a temp dir, removed)")
     args = ap.parse_args()
 
@@ -100,19 +119,29 @@ def main() -> int:
     tof = [np.clip(rng.normal(1500, 8, (480, 640)), 0, 65535).astype(np.uint16) for _ in range(4)]
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-recorder-"))
     out.mkdir(parents=True, exist_ok=True)
-    variants = {"thread": ("thread", 10), "process": ("process", 10), "process_nice0": ("process", 0)}
-    chosen = {"both": ["thread", "process"], "all": ["thread", "process", "process_nice0"]}
+    variants = {"thread": ("thread", 0), "process": ("process", 0), "process_nice10": ("process", 10)}
+    chosen = {"both": ["thread", "process"], "all": ["thread", "process", "process_nice10"]}
     backends = chosen.get(args.backend, [args.backend])
 
+    if args.loop_priority == "fifo":
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(10))
+    load_start = os.getloadavg()
     without: list[float] = []
-    fresh = {"written": 0, "dropped": 0, "enqueued": 0, "rec_s": 0.0, "peak": 0}
+    without_b: list[float] = []
+    fresh = {"written": 0, "dropped": 0, "enqueued": 0, "rec_s": 0.0, "peak": 0, "cpu_s": 0.0}
     res_b: dict[str, dict[str, Any]] = {b: {**fresh, "lat": [], "lag": [], "call": []} for b in backends}
     blocks = max(1, round(args.seconds / args.block_s))
     block_s = args.seconds / blocks
+    arms = ["without", *([] if args.no_aa else ["without_b"]), *backends]
     try:
-        for _ in range(blocks):
-            without += asyncio.run(tick_loop(block_s, None, cams, tof))
-            for b in backends:
+        for k in range(blocks):
+            for b in arms[k % len(arms) :] + arms[: k % len(arms)]:
+                if b == "without":
+                    without += asyncio.run(tick_loop(block_s, None, cams, tof))
+                    continue
+                if b == "without_b":
+                    without_b += asyncio.run(tick_loop(block_s, None, cams, tof))
+                    continue
                 r = res_b[b]
                 rec = Recorder(
                     out / b,
@@ -125,8 +154,12 @@ def main() -> int:
                     backend=variants[b][0],
                     writer_nice=variants[b][1],
                 )
+                proc = getattr(rec._backend, "proc", None)
+                c0 = cpu_s(proc.pid) if proc is not None else time.process_time()
                 t0 = time.monotonic()
                 r["lat"] += asyncio.run(tick_loop(block_s, rec, cams, tof, r["call"]))
+                # writer CPU while recording (the thread backend's is this whole process's: loop included)
+                r["cpu_s"] += (cpu_s(proc.pid) if proc is not None else time.process_time()) - c0
                 mid = rec.stats()
                 if mid["durable_log_time_ns"]:
                     r["lag"].append(round((time.time_ns() - mid["durable_log_time_ns"]) / 1e6, 1))
@@ -141,22 +174,15 @@ def main() -> int:
         if not args.out:
             shutil.rmtree(out, ignore_errors=True)
 
-    lat = {
-        "without": {
-            "p50": round(pct(without, 50), 3),
-            "p99": round(pct(without, 99), 3),
-            "max": round(max(without), 3),
-            "ticks": len(without),
-        }
-    }
+    def summary(v: list[float]) -> dict[str, float]:
+        return {"p50": round(pct(v, 50), 3), "p99": round(pct(v, 99), 3), "max": round(max(v), 3), "ticks": len(v)}
+
+    lat = {"without": summary(without)}
+    if without_b:
+        lat["without_b"] = summary(without_b)
     per: dict[str, dict[str, object]] = {}
     for b, r in res_b.items():
-        lat[b] = {
-            "p50": round(pct(r["lat"], 50), 3),
-            "p99": round(pct(r["lat"], 99), 3),
-            "max": round(max(r["lat"]), 3),
-            "ticks": len(r["lat"]),
-        }
+        lat[b] = summary(r["lat"])
         per[b] = {
             "written_MB": round(r["written"] / 1e6, 1),
             "written_MB_per_s": round(r["written"] / 1e6 / r["rec_s"], 2),
@@ -167,6 +193,7 @@ def main() -> int:
             "added_p99_ms": round(pct(r["lat"], 99) - pct(without, 99), 3),
             "added_p50_ms": round(pct(r["lat"], 50) - pct(without, 50), 3),
             "caller_ms_per_frame_tick": {"p50": round(pct(r["call"], 50), 3), "p99": round(pct(r["call"], 99), 3)},
+            "writer_cpu_cores": round(r["cpu_s"] / (len(r["lat"]) * TICK_S), 3),
         }
     res = {
         "bench": "recorder",
@@ -175,9 +202,12 @@ def main() -> int:
         "compression": args.compression,
         "load": "3 x 1280x1024 mono8 @ 10 Hz, ToF 640x480 depth+IR @ 10 Hz, joints+plc @ 100 Hz",
         "raw_input_MB_per_s": round((3 * 1280 * 1024 + 2 * 640 * 480 * 2) * 10 / 1e6, 2),
+        "loop_priority": args.loop_priority,
         "tick_lateness_ms": lat,
+        "aa_p99_difference_ms": round(pct(without_b, 99) - pct(without, 99), 3) if without_b else None,
         "backends": per,
         "target": {"added_p99_ms": 5.0, "dropped": 0},
+        "loadavg_at_start": load_start,
         "loadavg_at_end": os.getloadavg(),
         "note": "shared 2-core VM loaded by other sessions; compare columns within this run only",
     }

@@ -156,7 +156,8 @@ class WriterConfig:
     chunk_size_bytes: int
     metadata: dict[str, str]
     versions: dict[str, str]
-    writer_nice: int = 10
+    writer_nice: int = 0
+    poll_s: float = 0.02
 
 
 BULKY_SHARE = 0.75
@@ -462,10 +463,39 @@ def _send_status(fd: int, status: dict[str, Any]) -> bool:
         return False
 
 
+def _lower_priority(nice: int) -> str:
+    """Make the writer yield to the control loop; returns how ("autogroup", "nice" or "none").
+
+    The writer runs in its own session (see `_ProcessBackend`), so with the kernel's session autogroups
+    (`kernel.sched_autogroup_enabled`, on in Debian kernels) it is its own scheduling group: its CPU time is not
+    charged to the controller's group, and the group's nice (/proc/self/autogroup) is what ranks it. A task
+    nice (setpriority) would only rank it inside its own group, so it is the fallback without autogroups.
+    Writing the autogroup file is not a system call that systemd's `SystemCallFilter=~@resources` kills for.
+    """
+    if nice <= 0:
+        return "none"
+    # Only our own session's group: the caller's would slow the control loop down with us.
+    if os.getsid(0) == os.getpid():
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(int(nice)))
+            return "autogroup"
+        except OSError:
+            pass
+    try:
+        os.nice(nice)
+        return "nice"
+    except OSError:
+        return "none"
+
+
 def _writer_process_main(cfg: WriterConfig, ring_fd: int, cap: int, fd: int, sfd: int) -> None:
-    """The writer process: items arrive in the shared ring, their positions through the notify pipe `fd`."""
+    """The writer process: items arrive in the shared ring, their positions through the notify pipe `fd`.
+
+    The pipe is drained on a timer (`cfg.poll_s`) instead of waking on every note: the control loop's writes
+    then wake nobody (no context switch per joint sample), and the writer handles its backlog in batches.
+    """
     import mmap
-    import select
     import signal
 
     # Ctrl-C and systemd's SIGTERM reach the whole process group: the parent decides when we stop (STOP record,
@@ -473,8 +503,7 @@ def _writer_process_main(cfg: WriterConfig, ring_fd: int, cap: int, fd: int, sfd
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # On a busy CPU the control loop goes first; the ring absorbs the writer's delays (and counts drops).
-    with contextlib.suppress(OSError):
-        os.nice(cfg.writer_nice)
+    _lower_priority(cfg.writer_nice)
     mm = mmap.mmap(ring_fd, _CTRL_BYTES + cap)
     os.close(ring_fd)
     buf = memoryview(mm)
@@ -503,14 +532,16 @@ def _writer_process_main(cfg: WriterConfig, ring_fd: int, cap: int, fd: int, sfd
             last = st
 
     publish()
+    os.set_blocking(fd, False)
     stop = False
     while not stop:
-        ready, _, _ = select.select([fd], [], [], core.timeout())
-        if not ready:
+        try:
+            chunk = os.read(fd, 1 << 16)
+        except BlockingIOError:  # nothing new: flush timer, then sleep (the parent's notes wake nobody)
             core.tick()
             publish()
+            time.sleep(max(0.001, min(cfg.poll_s, core.timeout())))
             continue
-        chunk = os.read(fd, 1 << 16)
         if not chunk:
             break  # the parent is gone (crash, kill -9): finish what arrived
         pending += chunk
@@ -594,11 +625,15 @@ class _ProcessBackend:
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
         code = "from cellctl.recording.recorder import _writer_child_entry; _writer_child_entry()"
         try:
+            # Its own session: with session autogroups its CPU time is not charged to the control loop's group
+            # (`_lower_priority`). It still lives in the service's cgroup (systemd stops it with the daemon), and
+            # it stops by itself when the notify pipe closes (the parent exited or was killed).
             self.proc = subprocess.Popen(
                 [sys.executable, "-c", code, str(ring_fd), str(self.cap), str(notify_r), str(status_w)],
                 stdin=subprocess.PIPE,
                 pass_fds=(ring_fd, notify_r, status_w),
                 env=env,
+                start_new_session=True,
             )
             assert self.proc.stdin is not None
             self.proc.stdin.write(pickle.dumps(cfg))
@@ -608,6 +643,10 @@ class _ProcessBackend:
                 os.close(f)
         os.set_blocking(self._fd, False)
         os.set_blocking(self._sfd, False)
+        with contextlib.suppress(OSError, AttributeError):  # room for ~65k notes (~4 min of our topics) if allowed
+            import fcntl
+
+            fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, 1 << 20)
         # Touch every page now, so the first lap of the ring does not page-fault in the control loop's copies.
         np.frombuffer(self.data, dtype=np.uint8)[:] = 0
         self._closing = False
@@ -776,13 +815,13 @@ class Recorder:
             noisy images). The events file is always zstd.
         chunk_size_bytes: MCAP chunk size of the frames file (4 MiB: ~3 frames, notes 1.3).
         backend: "process" (default: a writer process fed through shared memory; it shares no GIL with the
-            control loop, and if this process is killed the writer still finishes the files) or "thread" (a
-            bounded queue and a writer thread here: cheapest hand-over, no extra process). bench/recorder.py on
-            the loaded 2-core VM, added p99 tick lateness over three runs: process +16/+51/+38 ms, thread
-            +61/+56/+68 ms (machine baseline p99 31-67 ms); drops process 0/0/0, thread 208/0/0.
+            control loop, runs in its own session, hence its own scheduling group, and if this process is killed
+            it still finishes the files) or "thread" (a bounded queue and a writer thread here: cheapest
+            hand-over, no extra process). See docs/recording.md for the measured lateness.
         ring_bytes: shared-memory ring of the process backend (256 MiB: ~5 s of 3 cameras + ToF).
-        writer_nice: niceness added to the writer process (process backend only: a lower-priority thread would
-            hold the GIL while descheduled and delay the loop instead).
+        writer_nice: lower the writer process's scheduling group by this much (its session autogroup's nice,
+            `_lower_priority`). 0 (default) leaves it an equal share: on the loaded 2-core VM (load 12-23) a
+            writer at +10 got 0.04 core for the 0.2 it needs and dropped 153 messages in 30 s of recording.
 
     Raises:
         RecorderFailed: the directory cannot be created or the first files cannot be opened.
@@ -804,7 +843,7 @@ class Recorder:
         chunk_size_bytes: int = 4 * 1024 * 1024,
         backend: str = "process",
         ring_bytes: int = 256 * 1024 * 1024,
-        writer_nice: int = 10,
+        writer_nice: int = 0,
     ) -> None:
         if frames_compression not in _COMPRESSION:
             raise ValueError(f"frames_compression must be one of {sorted(_COMPRESSION)}, not {frames_compression!r}")

@@ -63,7 +63,7 @@ def test_every_topic_is_written_split_and_decodable(tmp_path: Path, backend: str
     assert all(tp.is_frames_topic(t) for t in fr_schemas)
     assert not any(tp.is_frames_topic(t) for t in ev_schemas)
     assert ev_counts[tp.camera_annotations("cam1")] == 2
-    assert fr_counts[tp.camera_image("cam0")] == 4  # on + off per group
+    assert fr_counts[tp.camera_image("cam0")] == 14  # per group: on + off, and a scan of 3 dark + 2 shot frames
     for meta, role in ((ev_meta, "events"), (fr_meta, "frames")):
         assert meta["cellctl"]["file_role"] == role
         assert json.loads(meta["cellctl"]["config"]) == {"recording": {"flush_period_s": 0.2}}
@@ -311,3 +311,24 @@ def test_odd_values_never_raise_into_the_caller(tmp_path: Path) -> None:
     assert list(truth.corner_m) == [0.0, 0.0, 0.0] and "lambda" in truth.truth_json
     d = next(m.decoded() for m in iter_messages(ev, topics=[tp.DECISION]))
     assert json.loads(d.inputs_json)["p"] == "/x" and "NaN" in d.outcome_json
+
+
+def test_writer_process_has_its_own_session_and_leaves_ours_alone(tmp_path: Path) -> None:
+    """Its own session (so its own scheduling group with autogroups): our group's nice is never touched."""
+    import os
+    import subprocess
+    import sys
+
+    ours = Path("/proc/self/autogroup").read_text() if Path("/proc/self/autogroup").exists() else None
+    with Recorder(tmp_path, backend="process", ring_bytes=4 * 1024 * 1024, writer_nice=5) as rec:
+        pid = rec._backend.proc.pid
+        assert os.getsid(pid) == pid != os.getsid(0)
+        rec.state("idle")
+    if ours is not None:
+        assert Path("/proc/self/autogroup").read_text() == ours
+    # Not a session leader: only the task nice may change, never the autogroup it shares with its parent.
+    code = "from cellctl.recording.recorder import _lower_priority as f; import os; print(f(3), os.nice(0))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split()[0] in ("nice", "none")
+    if ours is not None:
+        assert Path("/proc/self/autogroup").read_text() == ours
