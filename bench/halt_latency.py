@@ -333,6 +333,7 @@ def _split(daemon_log: Path, pairs: list[tuple[int, int]]) -> dict[str, Any]:
     to_request: list[float] = []  # press -> the watch sent the read that saw it: poll phase + thread stalls
     rtt: list[float] = []  # that read's round trip: the twin's PLC server, then the thread getting the GIL back
     gap: list[float] = []  # that read's distance from the previous one (2 ms unless the thread was held up)
+    waited: list[float] = []  # the reply in the kernel's buffer before the thread ran: the cell's own stall
     for pressed, arrived in pairs:
         mine = [e for e in seen if pressed <= int(e["seen_mono_ns"]) <= pressed + 2_000_000_000]
         if not mine:
@@ -346,6 +347,8 @@ def _split(daemon_log: Path, pairs: list[tuple[int, int]]) -> dict[str, Any]:
             rtt.append((int(poll["reply"]) - int(poll["request"])) / 1e6)
             if int(poll["previous_request"]):
                 gap.append((int(poll["request"]) - int(poll["previous_request"])) / 1e6)
+            if int(poll.get("kernel_wait", -1)) >= 0:
+                waited.append(int(poll["kernel_wait"]) / 1e6)
     return {
         "stops_from_watch": len(detect),
         "press_to_watch_ms": _stats_ms(detect),
@@ -353,6 +356,7 @@ def _split(daemon_log: Path, pairs: list[tuple[int, int]]) -> dict[str, Any]:
         "press_to_request_ms": _stats_ms(to_request),
         "request_rtt_ms": _stats_ms(rtt),
         "poll_gap_ms": _stats_ms(gap),
+        "reply_waited_in_kernel_ms": _stats_ms(waited),
     }
 
 

@@ -25,9 +25,12 @@ from .registers import PlcCommand, PlcStatus, RegisterMap
 
 TripCallback = Callable[[str, dict[str, int]], None]
 """Called from the watcher thread with "halt" or "safety_lost" and the poll's timing (monotonic ns: `request`
-sent, `reply` received, `previous_request`); must be quick and thread-safe."""
+sent, `reply` received, `previous_request`; `kernel_wait`: ns the reply sat in the socket buffer before the thread
+read it, -1 if unknown); must be quick and thread-safe."""
 
 _FC_READ_HOLDING = 3
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux
+_TIMESPEC = struct.Struct("@qq")
 
 
 class HaltWatch:
@@ -75,6 +78,7 @@ class HaltWatch:
         self.trips = 0
         self.link_errors = 0
         self.callback_errors = 0
+        self.kernel_wait_ns = -1  # the last reply's time in the socket buffer before the thread read it
 
     def start(self) -> None:
         """Start the thread (it connects by itself)."""
@@ -104,6 +108,8 @@ class HaltWatch:
         s = socket.create_connection((self.host, self.port), timeout=self.timeout_s)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         s.settimeout(self.timeout_s)
+        with contextlib.suppress(OSError, AttributeError):  # kernel receive stamps: diagnostics only
+            s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         self._sock = s
         return s
 
@@ -112,7 +118,7 @@ class HaltWatch:
         s.sendall(
             struct.pack(">HHHBBHH", self._tid, 0, 6, self.unit_id, _FC_READ_HOLDING, self._start_addr, self._count)
         )
-        head = self._recv(s, 7)
+        head = self._recv_first(s, 7)
         tid, proto, length, _unit = struct.unpack(">HHHB", head)
         body = self._recv(s, length - 1)
         if proto != 0 or tid != self._tid or length < 2:
@@ -121,6 +127,19 @@ class HaltWatch:
             raise OSError(f"Modbus exception or short reply: {body[:3].hex()}")
         words = struct.unpack(f">{self._count}H", body[2 : 2 + 2 * self._count])
         return words[self._cmd_index], words[self._status_index]
+
+    def _recv_first(self, s: socket.socket, n: int) -> bytes:
+        """The reply's first bytes, noting how long the reply waited in the kernel before this thread ran."""
+        data, anc, _flags, _addr = s.recvmsg(n, socket.CMSG_SPACE(_TIMESPEC.size))
+        now = time.time_ns()
+        if not data:
+            raise OSError("connection closed by the PLC")
+        self.kernel_wait_ns = -1
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack(raw[: _TIMESPEC.size])
+                self.kernel_wait_ns = now - (sec * 1_000_000_000 + nsec)
+        return data + self._recv(s, n - len(data)) if len(data) < n else data
 
     @staticmethod
     def _recv(s: socket.socket, n: int) -> bytes:
@@ -155,7 +174,8 @@ class HaltWatch:
                 if level and not tripped[reason]:
                     self.trips += 1
                     try:
-                        self.on_trip(reason, {"request": t_req, "reply": t_rep, "previous_request": t_prev})
+                        timing = {"request": t_req, "reply": t_rep, "previous_request": t_prev}
+                        self.on_trip(reason, {**timing, "kernel_wait": self.kernel_wait_ns})
                     except Exception:  # the caller's bug must not end the watch; counted for diagnostics
                         self.callback_errors += 1
             tripped = now_tripped
