@@ -18,11 +18,11 @@ need a verdict:
    following, cv2.approxPolyDP is Douglas-Peucker, cv2.fillPoly the mask).
 2. deproject: equations 1-3 as cached unit rays x radial depth, for the subject pixels only (the rest of the
    padded point image sits 10 km away, never anyone's neighbour); base-frame coordinates only where used.
-3. cluster: connected components (cv2.connectedComponents) of a 1-in-4 pixel grid of the subject whose grid
+3. cluster: connected components (cv2.connectedComponents) of a grid of every 4th pixel of the subject whose
    edges join 4-neighbours closer than `cluster_eps_m` in 3D; the largest component by node count.
 4. statistical: the threshold mean + 2 sigma of the 45-neighbour mean distance over the radial survivors,
-   estimated from a random sample (two-phase: a window proxy on `stat_sample` pixels, corrected by the exact
-   value on `stat_subsample` of them).
+   estimated from a random sample (two-phase: on `stat_sample` pixels the exact radial verdict and the mean
+   over all points, radial rejects not dropped; corrected by the exact value on `stat_subsample` of them).
 5. top: candidates in descending base z, checked in batches, until one survives both filters and lies in the
    cluster; everything above it was checked and rejected.
 6. hull_box: QuickHull over the pixels of a band along the subject's image boundary with survival evaluated
@@ -38,14 +38,16 @@ Where the fast path is EXACT against the reference (given the same threshold):
   window's proven radius (the window grows up to `_K_MAX`; beyond, the window's mean is used: an upper bound);
 - every point above the reported top and beyond the reported hull (within the band) was proven rejected.
 Where it APPROXIMATES the reference:
-- the statistical threshold is sampled (its relative spread is about 0.5 %; a point near the threshold can
-  then flip, which moves a vertex by about a millimetre, rarely 3 mm: `bench/workspace.py` reports
-  fast_vs_ref_mm per pose);
-- the largest cluster is grid connectivity at `cluster_eps_m` on the unfiltered 1-in-4 grid, not DBSCAN on
+- the statistical threshold is sampled (relative spread about 1 %, at most 3.5 % over 24 seeds on three bench
+  frames): a point near the threshold can then flip, which moves a vertex by about a millimetre, rarely 3 mm
+  (`bench/workspace.py` reports fast_vs_ref_mm per pose; 8 of its 10 frames come out identical);
+- the largest cluster is grid connectivity at `cluster_eps_m` on the unfiltered 4-pixel grid, not DBSCAN on
   the filtered cloud (the same split wherever surfaces are separated by more than eps in depth);
 - hull vertices are searched in a band `_BAND_PX` pixels wide along the subject's boundary (image border,
-  mask edge, holes, depth jumps): a point deeper inside would need a range error of several centimetres and
-  still pass both filters; a check on the 1-in-4 grid redoes the hull over every point if one does.
+  mask edge, holes, depth jumps). A point of the top deeper inside would need a range error of several
+  centimetres and still pass both filters; a visible vertical face projects onto the top's edge in xy, so
+  its points can be vertices up to its image height inside (10 px seen on the bench frames). A check on the
+  4-pixel grid redoes the hull over every point when a surviving grid node lies outside the hull.
 """
 
 from __future__ import annotations
@@ -402,7 +404,7 @@ class _Fast:
     def _in_cluster(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Whether a grid node of the largest cluster within two grid steps lies within eps of each point."""
         rows, cols = np.divmod(pf, self.wp)
-        gh, gw = self.grid_label.shape
+        gh, gw = self.grid_in.shape
         gr = (rows - _PAD) // _GRID
         gc = (cols - _PAD) // _GRID
         pts = np.column_stack([plane.ravel()[pf] for plane in self.planes])
@@ -519,13 +521,7 @@ class _Fast:
         eps2 = np.float32(self.p.cluster_eps_m**2)
         right = (((pts[:, 1:] - pts[:, :-1]) ** 2).sum(axis=-1) < eps2) & node[:, 1:] & node[:, :-1]
         down = (((pts[1:] - pts[:-1]) ** 2).sum(axis=-1) < eps2) & node[1:] & node[:-1]
-        gh, gw = node.shape
-        img = np.zeros((2 * gh - 1, 2 * gw - 1), np.uint8)
-        img[::2, ::2] = node
-        img[::2, 1::2] = right
-        img[1::2, ::2] = down
-        n_lab, labels = cv2.connectedComponents(img, connectivity=4, ltype=cv2.CV_32S)
-        node_lab = labels[::2, ::2]
+        n_lab, node_lab = grid_components(node, right, down)
         if n_lab < 2:
             raise WorkspaceNotFound("no cluster in the cloud", reason="too_few_points")
         sizes = np.bincount(node_lab[node], minlength=n_lab)
@@ -535,8 +531,6 @@ class _Fast:
             raise WorkspaceNotFound(
                 "largest cluster too small", reason="too_few_points", points=int(sizes[best]) * g * g
             )
-        self.grid_label = node_lab
-        self.best_label = best
         self.grid_pts = pts
         in_best = node_lab == best
         self.grid_in = in_best
@@ -730,6 +724,28 @@ class _Fast:
             pf = (rr[out] * g + _PAD) * self.wp + cc[out] * g + _PAD
             if np.any(self._survives(pf)):
                 raise _BandTooNarrow
+
+
+def grid_components(
+    node: NDArray[np.bool_], right: NDArray[np.bool_], down: NDArray[np.bool_]
+) -> tuple[int, NDArray[np.int32]]:
+    """Connected components of a grid graph, by cv2.connectedComponents on an image of twice its resolution.
+
+    Args:
+        node: (H, W) which grid cells are nodes.
+        right: (H, W - 1) edge between (i, j) and (i, j + 1) (only between nodes).
+        down: (H - 1, W) edge between (i, j) and (i + 1, j) (only between nodes).
+
+    Returns:
+        (number of labels including the background 0, labels (H, W): 0 off the nodes, 1.. per component).
+    """
+    gh, gw = node.shape
+    img = np.zeros((2 * gh - 1, 2 * gw - 1), np.uint8)
+    img[::2, ::2] = node
+    img[::2, 1::2] = right & node[:, 1:] & node[:, :-1]
+    img[1::2, ::2] = down & node[1:] & node[:-1]
+    n_lab, labels = cv2.connectedComponents(img, connectivity=4, ltype=cv2.CV_32S)
+    return int(n_lab), np.ascontiguousarray(labels[::2, ::2])
 
 
 @lru_cache(maxsize=8)

@@ -6,13 +6,21 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from cellctl.csm.kinematics import rpy_to_matrix
 from cellctl.faults import FrameInvalid, WorkspaceNotFound
-from cellctl.vision.workspace import WorkspaceParams, detect_workspace, detect_workspace_full, groups_left, survey_stack
-from cellctl.vision.workspace_common import deproject_paper, order_vertices, tcp_matrix
+from cellctl.vision.workspace import (
+    WorkspaceParams,
+    _ray_spacing,
+    detect_workspace,
+    detect_workspace_full,
+    grid_components,
+    groups_left,
+    survey_stack,
+)
+from cellctl.vision.workspace_common import deproject_paper, order_vertices, tcp_matrix, unit_rays
 from cellctl.vision.workspace_synth import (
     Box,
     Scene,
@@ -158,6 +166,11 @@ def test_bad_intrinsics_and_pose_raise_frame_invalid(stack8: tuple[Scene, Box]) 
         detect_workspace(ir, depth, SMALL.intrinsics, (0.0, 0.0, 1.0))  # type: ignore[arg-type]
 
 
+# Fast vs reference: the fast path's one approximation that moves vertices on these frames is the sampled
+# statistical threshold (about 1 % of it): a point near the threshold may flip, moving a vertex by up to ~3 mm.
+FAST_VS_REF_TOL_M = 0.003
+
+
 def test_fast_path_matches_open3d_reference(stack8: tuple[Scene, Box]) -> None:
     from cellctl.vision.workspace_reference import detect_workspace_reference
 
@@ -167,8 +180,120 @@ def test_fast_path_matches_open3d_reference(stack8: tuple[Scene, Box]) -> None:
     pose = pose_from_matrix(T)
     fast = detect_workspace(ir, depth, SMALL.intrinsics, pose)
     ref = detect_workspace_reference(ir, depth, SMALL.intrinsics, pose)
-    # Same answer up to the sampled statistical threshold (about 1 % of it): well under a millimetre or two.
-    assert np.linalg.norm(fast - ref.vertices_base, axis=1).max() < 0.003
+    assert np.linalg.norm(fast - ref.vertices_base, axis=1).max() < FAST_VS_REF_TOL_M
+
+
+@pytest.fixture(scope="module")
+def bad_frames(stack8: tuple[Scene, Box]) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, WorkspaceParams]]:
+    """Frames each detector must refuse, by the reason it must give."""
+    ir, depth = _frame(stack8[0], TOP_DOWN)
+    no_range = depth.copy()
+    no_range[ir > 60] = 0  # the bright top returns no range
+    tiny = Scene((Box((1.15, 0.15, -0.2), (0.08, 0.10, 1.4), 0.0, 0.9),))
+    T_tiny = look_at([1.15, 0.15, 0.9], [1.15, 0.15, 0.0])
+    ir_t, depth_t = _frame(tiny, T_tiny)
+    return {
+        "no_contour": (np.zeros_like(ir), depth, TOP_DOWN, WorkspaceParams()),
+        "too_few_points": (ir, no_range, TOP_DOWN, WorkspaceParams()),
+        "implausible_box": (ir_t, depth_t, T_tiny, WorkspaceParams(min_contour_area_px=200)),
+    }
+
+
+@pytest.mark.parametrize("reason", ["no_contour", "too_few_points", "implausible_box"])
+def test_fast_and_reference_fail_alike_on_bad_frames(bad_frames: dict, reason: str) -> None:
+    from cellctl.vision.workspace_reference import detect_workspace_reference
+
+    ir, depth, T, params = bad_frames[reason]
+    reasons = []
+    for detector in (detect_workspace_full, detect_workspace_reference):
+        with pytest.raises(WorkspaceNotFound) as exc:
+            detector(ir, depth, SMALL.intrinsics, pose_from_matrix(T), params)
+        reasons.append(exc.value.context["reason"])
+    assert reasons == [reason, reason]
+
+
+@pytest.fixture(scope="module")
+def twin_view() -> tuple[np.ndarray, np.ndarray, tuple[float, float, float, float], np.ndarray, object]:
+    """One twin ToF capture of the whole top, 0.95 m away, with the pose the daemon knows (nominal FK)."""
+    tof = pytest.importorskip("cellctl.twin.tof")
+    from cellctl.csm.kinematics import forward, inverse, invert
+    from cellctl.twin.scenario import Scenario
+    from cellctl.twin.world import World
+
+    world = World(Scenario())
+    z = world.stack_top_z() - world.pallet_top_z_m
+    # Look at the middle of the top from 0.55 m in front of it and 0.78 m above (the whole top in view, clear
+    # of the finger blade, which hides the upper image rows).
+    top = world.from_stack(np.array([[0.3, 0.45, z]]))[0]
+    T_cam = look_at(top + np.array([-0.55, 0.0, 0.78]), top)
+    q = inverse(world.nominal_dh, T_cam @ invert(world.T_flange_tof), world.joints())
+    world.set_joints(q)
+    depth, ir, K, _ = tof.render_tof(world, 0)
+    T_nom = forward(world.nominal_dh, q) @ world.T_flange_tof
+    return ir, depth, K, T_nom, world
+
+
+def test_fast_path_matches_open3d_reference_on_twin_frame(twin_view: tuple) -> None:
+    from cellctl.vision.workspace_reference import detect_workspace_reference
+
+    ir, depth, K, T_nom, _ = twin_view
+    pose = pose_from_matrix(T_nom)
+    fast = detect_workspace(ir, depth, K, pose)
+    ref = detect_workspace_reference(ir, depth, K, pose)
+    assert np.linalg.norm(fast - ref.vertices_base, axis=1).max() < FAST_VS_REF_TOL_M
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.booleans(), min_size=48, max_size=48),
+    st.lists(st.booleans(), min_size=42, max_size=42),
+    st.lists(st.booleans(), min_size=40, max_size=40),
+)
+def test_grid_components_match_a_graph_search(nodes: list[bool], rights: list[bool], downs: list[bool]) -> None:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    h, w = 6, 8
+    node = np.array(nodes).reshape(h, w)
+    right = np.array(rights).reshape(h, w - 1)
+    down = np.array(downs).reshape(h - 1, w)
+    n_lab, labels = grid_components(node, right, down)
+    idx = np.arange(h * w).reshape(h, w)
+    er = right & node[:, 1:] & node[:, :-1]
+    ed = down & node[1:] & node[:-1]
+    src = np.concatenate([idx[:, :-1][er], idx[:-1, :][ed]])
+    dst = np.concatenate([idx[:, 1:][er], idx[1:, :][ed]])
+    graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(h * w, h * w))
+    _, comp = connected_components(graph, directed=False)
+    assert np.all((labels > 0) == node)
+    assert n_lab - 1 == len(np.unique(comp[node.ravel()]))
+    lab = labels[node]
+    ref = comp[node.ravel()]
+    # Same partition of the nodes: a one-to-one map between the two labellings.
+    assert len(set(zip(lab.tolist(), ref.tolist(), strict=True))) == len(np.unique(ref))
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    u=st.integers(0, 639),
+    v=st.integers(0, 479),
+    du=st.integers(-11, 11),
+    dv=st.integers(-11, 11),
+)
+def test_ray_spacing_bounds_the_angle_between_window_rays(u: int, v: int, du: int, dv: int) -> None:
+    # The window proofs rest on this: rays c pixels apart (Chebyshev, c <= the largest window + 1) are at least
+    # c times the pixel's spacing bound apart in angle, so a point at range r is at least r sin(c * ang) from
+    # every point outside its (2c - 1)^2 window.
+    from cellctl.vision.workspace import _PAD
+
+    K = (525.0, 525.0, 319.5, 239.5)
+    shape = (480, 640)
+    c = max(abs(du), abs(dv))
+    assume(c > 0 and 0 <= u + du < 640 and 0 <= v + dv < 480)
+    rays = unit_rays(shape, K)
+    ang = _ray_spacing(shape, K).reshape(480 + 2 * _PAD, 640 + 2 * _PAD)[v + _PAD, u + _PAD]
+    cos_t = float(np.clip(rays[v, u] @ rays[v + dv, u + du], -1.0, 1.0))
+    assert math.acos(cos_t) >= c * float(ang) * (1 - 1e-4)
 
 
 @settings(max_examples=60, deadline=None)
@@ -203,24 +328,11 @@ def test_groups_left() -> None:
     assert groups_left(-0.516 + 0.004) == 1
 
 
-def test_twin_frame() -> None:
-    tof = pytest.importorskip("cellctl.twin.tof")
-    from cellctl.csm.kinematics import forward, inverse, invert
-    from cellctl.twin.scenario import Scenario
-    from cellctl.twin.world import World
-
-    world = World(Scenario())
+def test_twin_frame(twin_view: tuple) -> None:
+    ir, depth, K, T_nom, world = twin_view
     z = world.stack_top_z() - world.pallet_top_z_m
     truth = world.from_stack(np.array([[0, 0, z], [0.6, 0, z], [0.6, 0.9, z], [0, 0.9, z]]))
-    # Look at the middle of the top from 0.55 m in front of it and 0.78 m above (the whole top in view, clear
-    # of the finger blade, which hides the upper image rows).
-    top = world.from_stack(np.array([[0.3, 0.45, z]]))[0]
-    T_cam = look_at(top + np.array([-0.55, 0.0, 0.78]), top)
-    q = inverse(world.nominal_dh, T_cam @ invert(world.T_flange_tof), world.joints())
-    world.set_joints(q)
-    depth, ir, K, _ = tof.render_tof(world, 0)
     # The daemon knows only the nominal kinematics: FK(q) @ T_flange_tof.
-    T_nom = forward(world.nominal_dh, q) @ world.T_flange_tof
     s = survey_stack(ir, depth, K, pose_from_matrix(T_nom))
     assert _err_mm(s.vertices_base, truth).max() < 30.0
     assert abs(s.top_z_m - world.stack_top_z()) < 0.01
