@@ -15,6 +15,7 @@ Modbus TCP connection (an S7-1200 needs one more MB_SERVER instance; see docs/pl
 from __future__ import annotations
 
 import contextlib
+import os
 import socket
 import struct
 import threading
@@ -43,6 +44,8 @@ class HaltWatch:
             already holds.
         period_s: poll period.
         timeout_s: connect and reply timeout; a failed link is retried after `period_s * 50` (at least 0.1 s).
+        nice: the thread's own nice value (Linux: per thread), e.g. -10 so that a loaded CPU runs it first; needs
+            CAP_SYS_NICE or RLIMIT_NICE (systemd `LimitNICE=`), else it stays as it is (`nice_applied` False).
 
     Raises:
         ValueError: non-positive period or timeout.
@@ -58,6 +61,7 @@ class HaltWatch:
         *,
         period_s: float = 0.002,
         timeout_s: float = 0.25,
+        nice: int | None = None,
     ) -> None:
         if not period_s > 0 or not timeout_s > 0:
             raise ValueError(f"period_s and timeout_s must be > 0, got {period_s}, {timeout_s}")
@@ -65,6 +69,8 @@ class HaltWatch:
         self.on_trip = on_trip
         self.period_s = period_s
         self.timeout_s = timeout_s
+        self.nice = nice
+        self.nice_applied = False
         lo = min(registers.command, registers.plc_status)
         self._start_addr = lo
         self._count = abs(registers.command - registers.plc_status) + 1
@@ -152,6 +158,10 @@ class HaltWatch:
         return bytes(buf)
 
     def _run(self) -> None:
+        if self.nice is not None:
+            with contextlib.suppress(OSError, AttributeError):
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+                self.nice_applied = True
         tripped = {"halt": False, "safety_lost": False}
         retry_s = max(0.1, 50 * self.period_s)
         next_t = time.monotonic()

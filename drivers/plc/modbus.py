@@ -289,7 +289,9 @@ class ModbusCellPlc:
             finally:
                 self._waiters.discard(fut)
 
-    def watch_halt(self, on_trip: Callable[[str, dict[str, int]], None], period_s: float = 0.002) -> Callable[[], None]:
+    def watch_halt(
+        self, on_trip: Callable[[str, dict[str, int]], None], period_s: float = 0.002, nice: int | None = None
+    ) -> Callable[[], None]:
         """Watch HALT and SAFETY_OK on a short poll of their own (`HaltWatch`: a thread, a second connection).
 
         `on_trip("halt" | "safety_lost", timing)` is called from that thread when HALT rises or SAFETY_OK falls, without
@@ -298,7 +300,7 @@ class ModbusCellPlc:
         """
         from .halt_watch import HaltWatch
 
-        watch = HaltWatch(self.host, self.port, self.unit_id, self.registers, on_trip, period_s=period_s)
+        watch = HaltWatch(self.host, self.port, self.unit_id, self.registers, on_trip, period_s=period_s, nice=nice)
         watch.start()
         self._watches.append(watch)
 

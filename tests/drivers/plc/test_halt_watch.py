@@ -5,6 +5,7 @@ Waits are bounded; no latency is asserted (that is `bench/halt_latency.py`'s job
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -90,3 +91,21 @@ def test_watch_survives_a_dropped_link_and_a_raising_callback() -> None:
 def test_bad_arguments() -> None:
     with pytest.raises(ValueError):
         HaltWatch("127.0.0.1", 502, 1, RegisterMap(), lambda r, t: None, period_s=0.0)
+
+
+def test_thread_nice_is_applied_to_the_watch_thread_only() -> None:
+    with PlcSimulator(pallet_present=True) as sim:
+        names: list[int] = []
+
+        def on_trip(reason: str, timing: dict[str, int]) -> None:
+            names.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+
+        watch = HaltWatch(sim.host, sim.port, sim.unit_id, sim.registers, on_trip, nice=os.nice(0) + 5)
+        watch.start()
+        try:
+            sim.press_halt()
+            assert _wait(lambda: bool(names))
+            assert watch.nice_applied and names == [os.nice(0) + 5]  # a lower priority is always allowed
+            assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == os.nice(0)  # not this thread
+        finally:
+            watch.stop()
