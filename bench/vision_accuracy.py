@@ -13,8 +13,22 @@ located and verified; then the top group is lifted. Errors are against the twin'
   Corner error compares nominal-frame corner with the true corner (includes the frames' mm-level difference).
 - `true`: the twin's TRUE cameras (per-frame jitter included) behind the same locate/project API: the vision
   error alone, without the CSM model.
-Compute time per group = spot detection (all frames) + matching/location + corner and gap fits (wall time; the
-machine is shared, read medians). Rendering, sampling and truth bookkeeping are not counted.
+Compute time per group = spot detection (all frames) + shake registration + matching/location + corner and gap
+fits (wall time; the machine is shared, read medians). Rendering, sampling and truth bookkeeping are not counted.
+Scan time: `shots_per_group` (each shot is a pan/tilt move and a capture; rescans included).
+
+Camera shake (CSM mode; `--no-shake` turns it off): every frame has its own small camera rotation (the twin's
+`cameras.jitter_deg`). The CSM models describe the cameras' mean pose (fitted to cue samples from many frames,
+each sample pose's cue pixels averaged over `--cue-frames` frames), so each shot's spots are moved into that pose
+(`cellctl.vision.shake`: the frame's image shift against the dark frame, the dark frame's against the mean of
+`--dark-frames` dark frames).
+
+Error budget per found group (`decomp_mm`, nominal frame, components along the true gap frame s (along the
+face), h (up), d (into the stack)): `total_shd` the located gap centre minus the nominal-frame truth (the point
+that commands the juncture onto the true centre), `corner_shd` the same for the corner, `gap_in_corner_shd`
+their difference; `spot3d_bias_shd_mm` / `spot3d_rms_shd_mm`: the located spots against their true hit points
+(median, rms: the CSM location and shake part). Honesty of the claim: `needed_uncertainty_mm` is the uncertainty
+that would make the claimed clearance equal the true one; `claimed_over_true_clearance_max_mm` must stay <= 0.
 
 Usage: .venv/bin/python bench/vision_accuracy.py [--seeds 3] [--groups 8] [--scenarios default,hard] [--locate csm]
 """
@@ -38,13 +52,15 @@ from cellctl.csm.positioning import joints_for_juncture
 from cellctl.csm.sampling import cue_positions_nominal, plan_samples
 from cellctl.csm.solver import CsmSolver
 from cellctl.faults import CellFault
+from cellctl.settings import VisionSettings
 from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import parse_scenario
-from cellctl.twin.world import World
+from cellctl.twin.world import GroupTruth, World
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan
-from cellctl.vision.stack import Recipe, fit_corner, locate_gap
+from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
+from cellctl.vision.stack import FRAME_SIGMA_FACTOR, Recipe, fit_corner, locate_gap
 
 HARD = {
     "stack": {
@@ -112,6 +128,51 @@ class TrueCameras:
         return X
 
 
+def reach_true(world: World, x_nom: np.ndarray, approach: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
+    """Where the juncture truly goes when commanded (nominal IK) to a nominal-frame point."""
+    q = joints_for_juncture(world.nominal_dh, x_nom, approach, q_seed)
+    T = forward(world.true_dh, q)
+    return np.asarray(T[:3, :3] @ world.tool_juncture_flange + T[:3, 3])
+
+
+def nominal_of(world: World, p_true: np.ndarray, approach: np.ndarray, q_seed: np.ndarray | None) -> np.ndarray:
+    """The nominal-frame point that commands the juncture onto a true point (what a perfect CSM would report)."""
+    p = np.asarray(p_true, float)
+    if q_seed is None:  # locate=true: the vision works in the true frame
+        return p.copy()
+    x = p.copy()
+    for _ in range(3):
+        x = x - (reach_true(world, x, approach, q_seed) - p)
+    return x
+
+
+def true_gap_frame(gt: GroupTruth) -> np.ndarray:
+    """Rows (s along the front face away from the side, h up, d into the stack) of the true group."""
+    d = np.array(gt.insertion_dir, dtype=float)
+    h = np.array([0.0, 0.0, 1.0])
+    s = np.cross(h, d)
+    if float(s @ -np.array(gt.normals[1], dtype=float)) < 0:
+        s = -s
+    return np.array([s, h, d])
+
+
+def spot_errors(
+    located: list[np.ndarray], hits: list[np.ndarray], shift: np.ndarray, gate_m: float = 0.006
+) -> np.ndarray:
+    """Error vectors (M, 3) of located spots against the nearest true hit of their shot (moved by `shift` into
+    the nominal frame); spots farther than the gate from every hit (wrong matches) are left out."""
+    out = []
+    for X, H in zip(located, hits, strict=True):
+        H = H[np.all(np.isfinite(H), axis=1)] - shift
+        if not len(X) or not len(H):
+            continue
+        dm = np.linalg.norm(X[:, None] - H[None], axis=2)
+        k = dm.argmin(axis=1)
+        ok = dm[np.arange(len(X)), k] < gate_m
+        out.append(X[ok] - H[k[ok]])
+    return np.vstack(out) if out else np.zeros((0, 3))
+
+
 Q_HOME = np.array([0.0, -1.9, 1.9, -1.57, -1.57, 0.0])
 
 
@@ -122,6 +183,9 @@ def csm_for_group(
     approach: np.ndarray,
     seq: int,
     extra_hints: tuple[np.ndarray, ...] = (),
+    cue_frames: int = 1,
+    n_poses: int = 14,
+    weight_scale_m: float = 0.10,
 ) -> tuple[CsmSolver, np.ndarray, int]:
     """CSM from cue samples near the hint (and the extra hints, e.g. the corner): (solver, joint seed, next seq)."""
     rig = rig_for(world)
@@ -131,7 +195,7 @@ def csm_for_group(
     for h in (hint, *extra_hints):
         qs = joints_for_juncture(world.nominal_dh, h, approach, Q_HOME)
         poses += list(
-            plan_samples(world.nominal_dh, h, approach, qs, n_poses=14, seed=int(rng.integers(0, 2**31 - 1))).poses
+            plan_samples(world.nominal_dh, h, approach, qs, n_poses=n_poses, seed=int(rng.integers(0, 2**31 - 1))).poses
         )
     xyz: dict[str, list] = {c: [] for c in cams}
     xy: dict[str, list] = {c: [] for c in cams}
@@ -142,14 +206,19 @@ def csm_for_group(
         pts = world.cue_positions_true(q)
         nom = cue_positions_nominal(world.nominal_dh, q, world.cue_positions_flange)
         for c in cams:
-            px = rig.project_true(c, pts, seq) + rng.normal(0, 0.1, (len(pts), 2))
+            # Each cue's pixels averaged over `cue_frames` frames at the pose (each frame has its own shake and
+            # 0.1 px detection noise): the shake, not the detector, dominates the CSM's residual.
+            px = np.mean(
+                [rig.project_true(c, pts, seq + k) + rng.normal(0, 0.1, (len(pts), 2)) for k in range(cue_frames)],
+                axis=0,
+            )
             ok = rig.visible(c, pts, seq, state, tol_m=tol) & np.all(np.isfinite(px), axis=1)
             xyz[c].append(nom[ok])
             xy[c].append(px[ok])
-            seq += 1
+            seq += cue_frames
     world.set_joints(Q_HOME)
     samples = {c: (np.vstack(xyz[c]), np.vstack(xy[c])) for c in cams}
-    return CsmSolver(samples, target_hint=hint), q_seed, seq
+    return CsmSolver(samples, target_hint=hint, weight_scale_m=weight_scale_m), q_seed, seq
 
 
 def run_group(
@@ -159,6 +228,12 @@ def run_group(
     locate: str = "csm",
     use_roi: bool = True,
     max_rescans: int = 2,
+    cue_frames: int = 1,
+    dark_frames: int = 1,
+    shake: bool = False,
+    min_clearance_m: float = VisionSettings().min_clearance_m,
+    n_poses: int = 14,
+    weight_scale_m: float = 0.10,
 ) -> tuple[dict, int]:
     rig = rig_for(world)
     cams = [f"cam{i}" for i in range(len(rig.models))]
@@ -192,7 +267,17 @@ def run_group(
         corner_region = rough + 0.05 * e_s - np.array([0.0, 0.0, 0.04])
         ends = tuple(rough_gap + k * 0.11 * e_s for k in (-1, 1))
         try:
-            csm, q_seed, seq = csm_for_group(world, rng, rough_gap, approach, seq, (corner_region, *ends))
+            csm, q_seed, seq = csm_for_group(
+                world,
+                rng,
+                rough_gap,
+                approach,
+                seq,
+                (corner_region, *ends),
+                cue_frames=cue_frames,
+                n_poses=n_poses,
+                weight_scale_m=weight_scale_m,
+            )
         except CellFault as e:  # the CSM model itself failed (e.g. residual above its limit): no vision
             return {
                 "group": top,
@@ -207,16 +292,37 @@ def run_group(
                 "match_ms": float("nan"),
                 "fit_ms": float("nan"),
             }, seq + 1000
+    if csm is not None:
+        out_csm_res = max(csm.residuals_px.values())
+        csm_sigma = csm.location_sigma_m(rough_gap)
     world.set_digital_outputs(0)
     off = {}
+    darks: dict[str, list[np.ndarray]] = {}
     for c in cams:
-        off[c] = rig.render(c, 0.0, seq)[0]
-        seq += 1
+        darks[c] = []
+        for _ in range(max(1, dark_frames)):
+            darks[c].append(rig.render(c, 0.0, seq)[0])
+            seq += 1
+        off[c] = darks[c][0]
+    # Shake correction (CSM mode only: the true cameras already move with each frame): every spot is moved
+    # into the cameras' mean pose, by its frame's shift against the dark frame and the dark frame's shake about
+    # the mean of the dark frames, measured over the region around the corner and the slot.
+    ref_to_mean: dict[str, tuple[float, float]] = {}
+    scan_views = None
+    t_shake = 0.0
+    if shake and csm is not None:
+        t0 = time.perf_counter()
+        scan_views = linearise(csm, cams, 0.5 * (rough + rough_gap), 0.2)
+        for c in cams:
+            roi_c = region_roi(scan_views, c, 0.2, (rig.width, rig.height))
+            ref_to_mean[c] = mean_pose_shift(darks[c], roi=roi_c) if roi_c is not None else (0.0, 0.0)
+        t_shake += time.perf_counter() - t0
     spot_err: list[float] = []
     n_true = n_found = n_false = 0
     t_detect = t_match = 0.0
     pts: list[np.ndarray] = []
     origins: list[np.ndarray] = []
+    true_hits: list[np.ndarray] = []  # per shot: the beams' true hit points (for the 3D spot error)
     lin_cache: dict = {}
     lin_rms: list[float] = []
     gate_px = 3.0 if csm is not None else 2.0
@@ -248,8 +354,10 @@ def run_group(
                 t0 = time.perf_counter()
                 roi = region_roi(views, c, 0.14, (rig.width, rig.height)) if use_roi else None
                 xy = detect_spots(on, off[c], roi=roi) if roi is not None or not use_roi else np.zeros((0, 2))
-                t_detect += time.perf_counter() - t0
                 found[c] = xy
+                if c in ref_to_mean and len(xy) and roi is not None:
+                    found[c] = to_mean_pose(xy, frame_shift(on, off[c], roi=roi), ref_to_mean[c])
+                t_detect += time.perf_counter() - t0
                 tru = px[vis & np.isfinite(px).all(axis=1)]
                 if roi is not None:  # recall within the region the detector was asked to search
                     tru = tru[
@@ -288,10 +396,15 @@ def run_group(
             )
             t_match += time.perf_counter() - t0
             pts.append(loc.xyz)
+            true_hits.append(rig.laser_spot_truth(cams[0], seq - 1)[0])
             origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, mount)[None], len(loc), axis=0))
         world.set_digital_outputs(0)
 
     out: dict = {"group": top}
+    if csm is not None:
+        out["csm_residual_px"] = float(out_csm_res)
+        out["csm_sigma_mm"] = (csm_sigma * 1e3).round(3).tolist()
+        out["dark_shake_px"] = {c: [round(v, 3) for v in ref_to_mean.get(c, (0.0, 0.0))] for c in cams}
     cur = plan
     t_fit = 0.0
     for attempt in range(1 + max_rescans):
@@ -319,7 +432,15 @@ def run_group(
             else:
                 corner_true_reach = corner.point
             out["corner_err_mm"] = float(np.linalg.norm(corner_true_reach - np.array(gt.corner_m)) * 1e3)
-            gap = locate_gap(P, corner, recipe, beam_origins=O)
+            gap = locate_gap(
+                P,
+                corner,
+                recipe,
+                beam_origins=O,
+                finger_thickness_m=world.scenario.tool.finger_thickness_m,
+                min_clearance_m=min_clearance_m,
+                frame_uncertainty_m=0.0 if csm is None else FRAME_SIGMA_FACTOR * float(csm_sigma[2]),
+            )
             if csm is not None:
                 # End to end: command the juncture to the located (nominal-frame) centre, see where it truly goes.
                 q_cmd = joints_for_juncture(world.nominal_dh, gap.centre, gap.insertion_dir, q_seed)
@@ -328,11 +449,36 @@ def run_group(
             else:
                 target = gap.centre
             err = target - np.array(gt.gap_centre_m)
+            # Where the error comes from, in the true gap frame (s along the face, h up, d in), nominal frame:
+            # the corner, the gap relative to the corner, and the located spots' own bias near the gap (the
+            # CSM location error plus the frames' jitter; it moves corner and gap alike).
+            Rg = true_gap_frame(gt)
+            g_nom = nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed)
+            c_nom = nominal_of(world, np.array(gt.corner_m), np.array(gt.insertion_dir), q_seed)
+            v_c = corner.point - c_nom
+            v_t = gap.centre - g_nom
+            out["decomp_mm"] = {
+                "total_shd": (Rg @ v_t * 1e3).round(3).tolist(),
+                "corner_shd": (Rg @ v_c * 1e3).round(3).tolist(),
+                "gap_in_corner_shd": (Rg @ (v_t - v_c) * 1e3).round(3).tolist(),
+            }
+            e_pos = np.array(gt.gap_centre_m) - g_nom  # kinematic error field at the gap (nominal -> true)
+            ev = spot_errors(pts, true_hits, e_pos)
+            if len(ev):
+                out["spot3d_err_mm"] = float(np.median(np.linalg.norm(ev, axis=1)) * 1e3)
+                out["spot3d_bias_shd_mm"] = (Rg @ np.median(ev, axis=0) * 1e3).round(3).tolist()
+                out["spot3d_rms_shd_mm"] = (np.sqrt(np.mean((ev @ Rg.T) ** 2, axis=0)) * 1e3).round(3).tolist()
             out["found"] = True
             out.pop("fault", None)
             out["target_err_mm"] = float(np.linalg.norm(err) * 1e3)
             out["target_err_vertical_mm"] = float(err[2] * 1e3)
             out["height_err_mm"] = float((gap.height_m - gt.gap_height_m) * 1e3)
+            # The slot's bottom and top against the truth, relative to the fitted corner's top plane.
+            G = recipe.group_size_m[2]
+            out["bottom_err_mm"] = float((gap.bottom_h_m + G) * 1e3)
+            out["top_err_mm"] = float((gap.top_h_m + G - gt.gap_height_m) * 1e3)
+            out["uncertainty_mm"] = float(gap.uncertainty_m * 1e3)
+            out["gap_checks"] = {k: round(float(v), 5) for k, v in gap.checks.items()}
             # True clearance of a finger centred on our target: the truth slot's top/bottom minus the blade.
             t_f = world.scenario.tool.finger_thickness_m
             z_true_bot = gt.gap_centre_m[2] - gt.gap_height_m / 2
@@ -341,14 +487,17 @@ def run_group(
                 min(z_true_top - (target[2] + t_f / 2), (target[2] - t_f / 2) - z_true_bot) * 1e3
             )
             out["claimed_clearance_mm"] = float(gap.clearance_m * 1e3)
+            out["needed_uncertainty_mm"] = (
+                out["uncertainty_mm"] + out["claimed_clearance_mm"] - out["true_clearance_mm"]
+            )
         except CellFault as e:
             out["found"] = False
             out["fault"] = f"{type(e).__name__}: {e.message[:160]}"
         t_fit += time.perf_counter() - t0
-        if out["found"] or "GapTooSmall" in out.get("fault", ""):
+        if out["found"]:  # (GapTooSmall too is a rescan in the daemon: more spots narrow the uncertainty)
             break
         cur = rescan_plan(cur, world.scenario.laser.pitch_deg)
-    out["compute_ms"] = (t_detect + t_match + t_fit) * 1e3
+    out["compute_ms"] = (t_detect + t_match + t_fit + t_shake) * 1e3
     out["detect_ms"] = t_detect * 1e3
     out["match_ms"] = t_match * 1e3
     out["fit_ms"] = t_fit * 1e3
@@ -388,6 +537,34 @@ def summarise(rows: list[dict]) -> dict:
             (r["claimed_clearance_mm"] - r["true_clearance_mm"] for r in found), default=None
         ),
         "shots_per_group": float(np.mean([r["shots"] for r in rows])),
+        # Claimed uncertainty against the one that would have been exact (>= 1: a true bound; ~1: not padded).
+        "uncertainty_over_needed": {
+            "min": min((r["uncertainty_mm"] / max(r["needed_uncertainty_mm"], 0.1) for r in found), default=None),
+            "median": pct([r["uncertainty_mm"] / max(r["needed_uncertainty_mm"], 0.1) for r in found], 50),
+        },
+        "uncertainty_mm_median": pct([r["uncertainty_mm"] for r in found], 50),
+        "needed_uncertainty_mm": {
+            "median": pct([r["needed_uncertainty_mm"] for r in found], 50),
+            "max": max((r["needed_uncertainty_mm"] for r in found), default=None),
+        },
+        # Error budget of the insertion target (found groups; nominal frame, true gap frame s/h/d): median |.|
+        # per component of the corner, the gap relative to the corner, and the located spots' bias.
+        "decomp_median_abs_mm": {
+            part: (
+                np.median(np.abs([r["decomp_mm"][part] for r in found]), axis=0).round(3).tolist() if found else None
+            )
+            for part in ("total_shd", "corner_shd", "gap_in_corner_shd")
+        }
+        | {
+            "spot3d_bias_shd": (
+                np.median(np.abs([r["spot3d_bias_shd_mm"] for r in found if "spot3d_bias_shd_mm" in r]), axis=0)
+                .round(3)
+                .tolist()
+                if any("spot3d_bias_shd_mm" in r for r in found)
+                else None
+            )
+        },
+        "spot3d_err_mm_median": pct([r["spot3d_err_mm"] for r in rows if "spot3d_err_mm" in r], 50),
         "faults": sorted({r["fault"].split(":")[0] for r in rows if "fault" in r}),
     }
 
@@ -401,9 +578,14 @@ def main() -> int:
     ap.add_argument("--max-groups", type=int, default=0, help="measure at most this many groups per seed (0: all)")
     ap.add_argument("--rescans", type=int, default=2, help="rescans (shifted PTU, spots accumulated) per group")
     ap.add_argument("--no-roi", action="store_true", help="detect spots on whole frames (default: the shot's ROI)")
+    ap.add_argument("--cue-frames", type=int, default=4, help="frames averaged per CSM sample pose")
+    ap.add_argument("--dark-frames", type=int, default=6, help="laser-off frames per scan (mean camera pose)")
+    ap.add_argument("--no-shake", action="store_true", help="no shake correction of the spots (CSM mode)")
+    ap.add_argument("--poses", type=int, default=14, help="CSM sample poses per sampling region")
+    ap.add_argument("--weight-scale", type=float, default=0.10, help="CSM sample weighting scale about the target, m")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
-    result: dict = {"bench": "vision_accuracy", "locate": args.locate, "scenarios": {}}
+    result: dict = {"bench": "vision_accuracy", "args": vars(args), "scenarios": {}}
     for name in args.scenarios.split(","):
         rows: list[dict] = []
         for seed in range(args.seeds):
@@ -416,11 +598,24 @@ def main() -> int:
             done = 0
             while world.top_group is not None and (args.max_groups <= 0 or done < args.max_groups):
                 done += 1
-                r, seq = run_group(world, rng, seq, args.locate, not args.no_roi, args.rescans)
+                r, seq = run_group(
+                    world,
+                    rng,
+                    seq,
+                    args.locate,
+                    not args.no_roi,
+                    args.rescans,
+                    cue_frames=args.cue_frames,
+                    dark_frames=args.dark_frames,
+                    shake=not args.no_shake,
+                    n_poses=args.poses,
+                    weight_scale_m=args.weight_scale,
+                )
                 r["seed"] = seed
                 rows.append(r)
                 if args.verbose:
                     print(json.dumps({k: v for k, v in r.items() if k != "spot_err_px"}), file=sys.stderr)
+                r.pop("gap_checks", None)
                 world.remove_top_group()
         result["scenarios"][name] = summarise(rows)
     print(json.dumps(result, indent=1))

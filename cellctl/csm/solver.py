@@ -244,6 +244,27 @@ class CsmSolver:
             )
         return view
 
+    def location_sigma_m(self, point_m: FloatArray) -> FloatArray:
+        """Standard deviation (3,) of a point located from one observation per camera with the fits' noise, m.
+
+        The models about the point (`fit`), each camera's 2x3 map from the point to its pixels, and each camera's
+        fit residual as its pixel noise: the covariance of the least-squares location. The fit residual carries
+        what the models cannot follow (sample noise, each sample frame's camera shake), so this is the scale of
+        the location error near the point; callers calibrate a multiple of it against the twin.
+
+        Raises:
+            CsmFitFailed: the models about the point cannot be fitted.
+            ValueError: fewer than two cameras.
+        """
+        views = self.fit(np.asarray(point_m, dtype=float).reshape(3))
+        if len(views) < 2:
+            raise ValueError(f"a location needs at least two cameras, got {len(views)}")
+        info = np.zeros((3, 3))
+        for v in views.values():
+            J = v.A  # at the origin itself the flattening factor is one
+            info += J.T @ J / max(v.rms_px, 0.05) ** 2
+        return np.sqrt(np.diag(np.linalg.inv(info)))
+
     @property
     def residuals_px(self) -> dict[str, float]:
         """Weighted rms residual of each camera's latest fit, px."""

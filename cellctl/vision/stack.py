@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooSmall
 
 __all__ = [
+    "FRAME_SIGMA_FACTOR",
     "Corner",
     "Gap",
     "GapGeometry",
@@ -47,6 +48,12 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+
+# The frame's part of the gap uncertainty is this many times the CSM's single-observation location sigma at the
+# gap (vertical): calibrated on the twin (bench/vision_accuracy.py, default and hard scenarios), where the spots
+# near the gap were off together by up to about three such sigmas (the models' own error, which the fit
+# residual scales with, and the cameras' remaining shake).
+FRAME_SIGMA_FACTOR = 2.0
 
 
 class GapGeometry(Protocol):
@@ -122,8 +129,9 @@ class Gap:
         insertion_dir: unit direction into the stack (minus the front plane's normal), (3,).
         verified: True only when every property was found two ways and the two agree.
         bottom_h_m, top_h_m: bottom and top of the slot, height relative to the corner along the top normal, m.
-        uncertainty_m: half-width of the bracket on the slot's top plus the bottom's spread, m (height of the
-            band in which the true edges lie).
+        uncertainty_m: how far either edge (top, bottom) may be from where it was measured, m: the larger of
+            the top's bound (half its bracket plus the crossing noise) and the floor's (the error of its mean),
+            plus the frame's (`frame_uncertainty_m`: how far the located spots may be off together).
         clearance_m: (height - finger thickness) / 2 - uncertainty_m: what the finger is sure to have above
             and below it when inserted at `centre`.
         checks: the numbers behind each verification (for the decision record).
@@ -515,6 +523,9 @@ def locate_gap(
     max_bottom_bracket_m: float = 0.010,
     max_lateral_error_m: float = 0.015,
     min_floor_spots: int = 3,
+    frame_uncertainty_m: float = 0.0,
+    floor_bias_m: float = 0.0005,
+    lateral_sigma_m: float = 0.002,
 ) -> Gap:
     """The topmost gap from the spots on and in the front face, verified two ways (see the module docstring).
 
@@ -536,6 +547,13 @@ def locate_gap(
             pattern only confirms it).
         max_lateral_error_m: the measured slot sides must be within this of the recipe's (about the corner).
         min_floor_spots: fewer floor spots raises `GapNotFound`.
+        frame_uncertainty_m: how far the located spots near the gap may be off vertically all together (the CSM
+            location error and the cameras' remaining shake; `cellctl.csm.CsmSolver.location_sigma_m` times a
+            factor calibrated on the twin), m. It moves both edges alike and is added to the uncertainty.
+        floor_bias_m: how far the floor spots' mean may be from the floor's plane under the finger (bumps and
+            the lower group's rounded front edge), m.
+        lateral_sigma_m: sigma of the slot's lateral centre from the corner and the recipe alone, m (weighs it
+            against the sides measured in the spot pattern).
 
     Raises:
         ValueError: malformed points or beam origins.
@@ -715,6 +733,7 @@ def locate_gap(
     on_face = band & near_s & (d < face_tol_m) & (d > -2 * face_tol_m)
     sides: list[tuple[str, float, float, int]] = []
     walls_seen: list[str] = []
+    wall_sigma: dict[str, float] = {}
     for name, want, face_m, in_m in (
         ("left", s0n, on_face & (s_cross < s0n + 0.03), went_in & (s_cross < s0n + 0.08)),
         ("right", s1n, on_face & (s_cross > s1n - 0.03), went_in & (s_cross > s1n - 0.08)),
@@ -738,6 +757,7 @@ def locate_gap(
             s_w, n_w = _densest(s[wall], 2 * floor_tol_m)
             on_wall = wall & (np.abs(s - s_w) < floor_tol_m)
             edge, br, bad = s_w, 4.0 * float(np.std(s[on_wall])) + 2 * floor_tol_m, int(wall.sum() - on_wall.sum())
+            wall_sigma[name] = float(np.std(s[on_wall])) / np.sqrt(max(int(on_wall.sum()), 1)) + 5e-4
             bad = min(bad, 0) if n_w >= 3 else bad
         elif not toward and face_m.any() and in_m.any():
             # (On the wall side a face/entered boundary is biased: beams entering next to the wall end on it.)
@@ -794,20 +814,39 @@ def locate_gap(
     height = h_top - h_bot_1
     s_left, s_right = sides[0][1], sides[1][1]
     width = (s_right - s_left) if all(resolved) else float(recipe.gap_width_m)
-    # Lateral centre: from the end wall the beams travel toward when it was measured (its spots stand on one
-    # plane, well within a mm), else from the corner and the recipe (the side face's bumps move the corner by a
-    # mm or two along the front). Either way the other one verified it above.
-    s_mid = 0.5 * (s0n + s1n)
+    # Lateral centre: the corner and the recipe, and every side measured in the spot pattern, weighted by how
+    # well each is known. The corner's position along the front rests on the side face, whose bumps move it by
+    # a mm or two, and a few tenths of a degree of yaw in the front normal move the slot 0.25 m away by as much
+    # (the twin: 2-4 mm lateral error from the corner alone); an end wall's spots stand on one plane, and a
+    # face/entered boundary is known to its empty bracket (uniform: bracket / sqrt(12)). Each estimate was
+    # verified against the others above.
+    ests = [(0.5 * (s0n + s1n), lateral_sigma_m)]
     for (name, edge, br, _bad), ok in zip(sides, resolved, strict=True):
-        if ok and name in walls_seen and br < 0.01:
-            s_mid = edge - recipe.gap_width_m / 2 if name == "right" else edge + recipe.gap_width_m / 2
-            checks["lateral_from"] = 1.0 if name == "right" else -1.0
+        if ok and np.isfinite(br) and br < 0.01:
+            half = recipe.gap_width_m / 2
+            sg = wall_sigma.get(name, br / np.sqrt(12.0) + 5e-4)
+            ests.append((edge - half if name == "right" else edge + half, sg))
+            checks["lateral_from"] = checks.get("lateral_from", 0.0) + (1.0 if name == "right" else -1.0)
+    wts = np.array([1.0 / sg**2 for _, sg in ests])
+    s_mid = float(np.dot(wts, [v for v, _ in ests]) / wts.sum())
+    checks["lateral_sigma_m"] = float(1.0 / np.sqrt(wts.sum()))
     h_mid = 0.5 * (h_top + h_bot_1)
     centre = origin + s_mid * R[0] + h_mid * R[1]
-    # Half the top's bracket and the crossing noise, plus the floor's spread: the band in which the true edges
-    # lie. (How far wrong-side spots reach is recorded in checks; counting it here rejected good gaps in the
-    # bench without catching the one over-claimed case.)
-    uncertainty = 0.5 * (min(top_bracket, 1.0) + 2.0 * sig_cross) + 2.0 * sig_h
+    # How far each edge may be from where it was measured. The finger centred between the measured edges has
+    # (measured clearance - top error) above it and (measured clearance + bottom error) below, so the bound is
+    # the larger of the two edges' errors -- not their sum -- plus what moves both alike (the frame).
+    # Top: the true edge lies in the empty bracket (half of it either side of the threshold), widened by the
+    # crossing noise of the two spots that bound it (2 sigma). Bottom: the error of the floor spots' mean
+    # (3 sigma of the mean; the spread itself is the spots' noise and the bumps, not the floor's error).
+    # Calibrated on the twin (bench/vision_accuracy.py: claimed vs true clearance); the earlier sum of the
+    # bracket, the crossing noise and twice the floor's spread claimed 2-3 times the real error.
+    n_floor = max(int(floor.sum()), 1)
+    u_top = 0.5 * min(top_bracket, 1.0) + 2.0 * sig_cross
+    u_bot = 3.0 * sig_h / np.sqrt(n_floor) + floor_bias_m
+    uncertainty = max(u_top, u_bot) + max(frame_uncertainty_m, 0.0)
+    checks["u_top_m"] = u_top
+    checks["u_bottom_m"] = u_bot
+    checks["u_frame_m"] = max(frame_uncertainty_m, 0.0)
     clearance = 0.5 * (height - finger_thickness_m) - uncertainty
     gap = Gap(
         centre=centre,

@@ -194,3 +194,21 @@ def test_bad_input() -> None:
         CsmSolver(SAMPLES, target_hint=np.zeros(2))
     with pytest.raises(ValueError, match="3 finite"):
         SOLVER.project(np.array([0.0, math.nan, 0.0]))
+
+
+def test_location_sigma_is_the_spread_of_located_points_under_the_fit_noise() -> None:
+    # Samples with 0.4 px pixel noise per axis: `location_sigma_m` must predict the spread of targets located
+    # from observations with the fit's residual as their noise (within 30 %), per axis.
+    cams = make_cameras()
+    samples = synth_samples(cams, CENTRE, 80, 0.1, 0.4, seed=3)
+    solver = CsmSolver(samples, target_hint=CENTRE)
+    sig = solver.location_sigma_m(CENTRE)
+    rng = np.random.default_rng(5)
+    clean = _obs(cams, CENTRE)
+    res = max(solver.residuals_px.values())
+    located = np.array([solver.locate({c: v + rng.normal(0, res, 2) for c, v in clean.items()}) for _ in range(40)])
+    spread = located.std(axis=0)
+    assert np.all(spread < 1.3 * sig) and np.all(spread > 0.7 * sig / 1.3)
+    # Noisier samples, larger sigma.
+    noisy = CsmSolver(synth_samples(cams, CENTRE, 80, 0.1, 0.9, seed=3), target_hint=CENTRE)
+    assert np.all(noisy.location_sigma_m(CENTRE) > 1.8 * sig)

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified
+from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooSmall
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 from cellctl.vision.scan import PtuMount, beam_origin, plan_scan
@@ -163,3 +163,22 @@ def test_recorded_crunched_layer_is_verified_and_conservative(scans: int) -> Non
     for side, want in (("left", 0.10), ("right", 0.40)):
         if gap.checks[f"side_{side}_bracket_m"] <= 0.03:
             assert abs(gap.checks[f"side_{side}_s_m"] - want) < 0.01
+
+
+def test_frame_uncertainty_moves_both_edges_and_can_refuse_the_gap() -> None:
+    # The frame's uncertainty (the CSM's location error near the gap, common to every spot) adds to the edges'
+    # bound one for one; when it eats the clearance the gap is refused as too small, never reported found.
+    world = World(parse_scenario({"scenario": {"seed": 0}}))
+    gt = world.group_truth(world.top_group)
+    P, O = _scan_points(world, 0.0002, 0)
+    corner = fit_corner(P, weights_toward=np.array(gt.corner_m) + 0.01, max_depth_m=0.11)
+    g0 = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.003)
+    g1 = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.003, frame_uncertainty_m=0.002)
+    assert g1.uncertainty_m == pytest.approx(g0.uncertainty_m + 0.002)
+    assert g1.clearance_m == pytest.approx(g0.clearance_m - 0.002)
+    assert g0.uncertainty_m == pytest.approx(max(g0.checks["u_top_m"], g0.checks["u_bottom_m"]))
+    # Noise-free spots: the bound holds against the truth (the edges' errors are within the uncertainty).
+    err_top = (g0.top_h_m - g0.bottom_h_m) - gt.gap_height_m
+    assert abs(err_top) < 2 * g0.uncertainty_m
+    with pytest.raises(GapTooSmall):
+        locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.003, frame_uncertainty_m=0.012)
