@@ -6,6 +6,10 @@ back to the hand-made ray-cast if the twin is not importable); both detectors ru
 against the twin's truth (mean, max, mm) and the stage timings are collected. Prints one JSON document.
 
     .venv/bin/python bench/workspace.py [--repeats N] [--ref-repeats N] [--synthetic]
+
+Wall time is what the target is about; process CPU time per call is printed beside it because the shared
+2-core machine is often loaded by other work (load average at start and end are in the output): CPU time is
+less affected by waiting for a core, though still by cache and memory contention.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import os
 import sys
 import time
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -101,6 +106,10 @@ def _stats(ms: list[float]) -> dict:
     return {"median_ms": round(float(np.median(a)), 2), "p95_ms": round(float(np.percentile(a, 95)), 2)}
 
 
+def _med(ms: list[float]) -> float | None:
+    return round(float(np.median(ms)), 2) if ms else None
+
+
 def _spread(points: list[np.ndarray]) -> dict:
     if len(points) < 2:
         return {}
@@ -131,8 +140,11 @@ def main() -> int:
         frames = _synthetic_frames()
         source = "synthetic"
 
+    load_start = [round(x, 2) for x in os.getloadavg()]
     fast_total: list[float] = []
     ref_total: list[float] = []
+    fast_cpu: list[float] = []
+    ref_cpu: list[float] = []
     fast_stage: dict[str, list[float]] = {}
     ref_stage: dict[str, list[float]] = {}
     rows = []
@@ -146,18 +158,20 @@ def main() -> int:
         fast = ref = None
         try:
             for _ in range(args.repeats):
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 fast = detect_workspace_full(*args_)
                 fast_total.append((time.perf_counter() - t0) * 1e3)
+                fast_cpu.append((time.process_time() - c0) * 1e3)
                 for k, v in fast.stage_ms.items():
                     fast_stage.setdefault(k, []).append(v)
         except CellFault as exc:
             row["fast_fault"] = exc.message
         try:
             for _ in range(args.ref_repeats):
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 ref = detect_workspace_reference(*args_)
                 ref_total.append((time.perf_counter() - t0) * 1e3)
+                ref_cpu.append((time.process_time() - c0) * 1e3)
                 for k, v in ref.stage_ms.items():
                     ref_stage.setdefault(k, []).append(v)
         except CellFault as exc:
@@ -201,10 +215,21 @@ def main() -> int:
         "frames": source,
         "resolution": [int(frames[0]["depth"].shape[1]), int(frames[0]["depth"].shape[0])],
         "cpu_count": os.cpu_count(),
-        "load_avg": [round(x, 2) for x in os.getloadavg()],
+        "cv2_threads": cv2.getNumThreads(),
+        "load_avg_start": load_start,
+        "load_avg_end": [round(x, 2) for x in os.getloadavg()],
         "note": "shared 2-core machine, loaded by other engineers while measuring",
-        "fast": {**_stats(fast_total), "stages": {k: _stats(v) for k, v in fast_stage.items()}} if fast_total else {},
-        "reference": {**_stats(ref_total), "stages": {k: _stats(v) for k, v in ref_stage.items()}} if ref_total else {},
+        "fast": {**_stats(fast_total), "cpu_median_ms": _med(fast_cpu)} if fast_total else {},
+        "reference": {**_stats(ref_total), "cpu_median_ms": _med(ref_cpu)} if ref_total else {},
+        # Stage by stage, side by side (the two paths split their work differently: the fast path's radial and
+        # statistical verdicts are evaluated lazily inside "statistical", "top" and "hull_box").
+        "stages": {
+            k: {
+                "fast": _stats(fast_stage[k]) if k in fast_stage else None,
+                "reference": _stats(ref_stage[k]) if k in ref_stage else None,
+            }
+            for k in dict.fromkeys([*ref_stage, *fast_stage])
+        },
         "speedup_median": round(float(np.median(ref_total) / np.median(fast_total)), 1)
         if fast_total and ref_total
         else None,

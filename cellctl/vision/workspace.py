@@ -267,7 +267,8 @@ def survey_stack(
 
 _K_MAX = 10  # largest pixel window half-size (21 x 21)
 _PAD = _K_MAX  # padding of the point image: windows never leave the array
-_K_STAT = 6  # first window half-size of the 45-neighbour search (then `_K_MAX`)
+_K_STAT = 6  # first window half-size of the 45-neighbour search (then 8, then `_K_MAX`)
+_K_BUCKETS = (3, 5, 7, _K_MAX)  # window half-sizes of the proven radial count
 _GRID = 4  # pixel stride of the cluster grid
 _BAND_PX = 12  # width of the hull band along the subject's boundary, px
 _JUMP_MM = 30  # range step between 4-neighbours that counts as a depth edge (flying pixels), mm
@@ -356,9 +357,16 @@ class _Fast:
             verdict[np.count_nonzero(self._d2(unknown, 1) < r2, axis=1) >= need] = 1
             rest = np.flatnonzero(verdict == 0)
             if len(rest):
-                k = int(np.clip(self._k_needed(unknown[rest], self.p.radius_m).max(), 1, _K_MAX))
-                c = np.count_nonzero(self._d2(unknown[rest], k) < r2, axis=1)
-                verdict[rest] = np.where(c >= need, 1, -1)
+                k_r = self._k_needed(unknown[rest], self.p.radius_m)
+                for k in _K_BUCKETS:  # few window sizes: few calls, not many more distances
+                    sel = rest[k_r <= k] if k < _K_MAX else rest
+                    if len(sel):
+                        c = np.count_nonzero(self._d2(unknown[sel], k) < r2, axis=1)
+                        verdict[sel] = np.where(c >= need, 1, -1)
+                    rest = rest[k_r > k]
+                    k_r = k_r[k_r > k]
+                    if len(rest) == 0:
+                        break
             self.radial[unknown] = verdict
         return (self.radial[flat] == 1).reshape(pf.shape)
 
@@ -398,7 +406,7 @@ class _Fast:
             done = rejected | exact | (k >= _K_MAX)
             out[todo[done]] = np.where(rejected[done], lower[done], md[done])
             todo = todo[~done]
-            k = _K_MAX
+            k = min(k + 2, _K_MAX)
         return out
 
     def _in_cluster(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
