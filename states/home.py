@@ -26,18 +26,29 @@ class Home(StateHandler):
         await robot.connect()  # a no-op when connected; after a link loss this is the bounded reconnect
         st = robot.state()
         # With an emergency stop active there is nothing to recover: the motion below reports EmergencyStop.
-        needs_recovery = (st.protective_stopped or st.robot_mode != ROBOT_MODE_RUNNING) and not st.emergency_stopped
+        stopped = st.protective_stopped or st.robot_mode != ROBOT_MODE_RUNNING or not st.program_running
+        needs_recovery = stopped and not st.emergency_stopped
         if needs_recovery:
             # Recovery is the operator's explicit request (RESET), never something the cell does by itself
             # (a START after a restart does not unlock or power anything), and never past the safety system.
             if not reset:
-                what = "in a protective stop" if st.protective_stopped else f"not running (robot mode {st.robot_mode})"
+                what = (
+                    "in a protective stop"
+                    if st.protective_stopped
+                    else f"not running (robot mode {st.robot_mode}, program running {st.program_running})"
+                )
                 raise RobotNotReady(f"the arm is {what}: RESET on the PLC recovers it", robot_mode=st.robot_mode)
             inputs = ctx.devices.plc.inputs()
             if not inputs.safety_ok or inputs.halt:
                 raise SafetyLost("recovery refused: SAFETY_OK is false or HALT is set", halt=bool(inputs.halt))
-        if needs_recovery and st.protective_stopped:
-            ctx.decision("recover_protective_stop", {"safety_mode": st.safety_mode}, {"unlock": True}, "PLC reset")
+        if needs_recovery and st.robot_mode == ROBOT_MODE_RUNNING:
+            # Unlock a protective stop and/or restart the control program (stopped by a watchdog, the pendant, ...).
+            ctx.decision(
+                "recover_protective_stop",
+                {"safety_mode": st.safety_mode, "program_running": st.program_running},
+                {"unlock": st.protective_stopped, "restart_program": True},
+                "PLC reset",
+            )
             await robot.recover_protective_stop()
             st = robot.state()
         if needs_recovery and st.robot_mode != ROBOT_MODE_RUNNING:
