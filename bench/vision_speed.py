@@ -20,6 +20,7 @@ Usage: .venv/bin/python bench/vision_speed.py [--seeds 2] [--scenarios default,h
 from __future__ import annotations
 
 import argparse
+import copy
 import cProfile
 import io
 import json
@@ -186,7 +187,12 @@ def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
 
 
 def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
-    """One group's compute, timed by stage (detect, linearise, match, fit), with everything needed to score it."""
+    """One group's compute, timed by stage (detect, linearise, match, fit), with everything needed to score it.
+
+    Each call starts from a copy of the captured CSM solver (made before the clock starts): the solver caches its
+    fit per origin, and a reused one would make every repetition after the first skip the CSM fits.
+    """
+    solver = copy.deepcopy(cap.solver)
     t_det = t_lin = t_match = 0.0
     cpu0 = time.process_time()
     lin: dict = {}
@@ -197,7 +203,7 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
     for shot in cap.shots:
         t0 = time.perf_counter()
         if shot.aim_m not in lin:
-            lin[shot.aim_m] = linearise(cap.solver, cap.cams, np.array(shot.aim_m), 0.15)
+            lin[shot.aim_m] = linearise(solver, cap.cams, np.array(shot.aim_m), 0.15)
         views = lin[shot.aim_m]
         t1 = time.perf_counter()
         beams = grid_beams(shot.pan_rad, shot.tilt_rad, cap.mount, cap.grid, cap.pitch_deg)
@@ -210,7 +216,7 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
         t2 = time.perf_counter()
         loc = match_spots(
             found,
-            cap.solver,
+            solver,
             region_centre_m=np.array(shot.aim_m),
             region_radius_m=0.25,
             beams=beams,
