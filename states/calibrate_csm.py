@@ -60,10 +60,11 @@ class CalibrateCsm(StateHandler):
             ctx.csm = await off_loop(build_solver, ctx, target)
         except CellFault as e:  # recorded too: the re-run must fail the same way
             inputs = ctx.scratch.get("csm_inputs", {"target_m": target.tolist()})
-            ctx.decision("csm_model", inputs, checks.error_outcome(e), "the fit failed")
+            await off_loop(ctx.decision, "csm_model", inputs, checks.error_outcome(e), "the fit failed")
             raise
         summary = {**ctx.csm.summary(), "rejected_samples": ctx.scratch.get("csm_rejected", {})}
-        ctx.decision("csm_model", ctx.scratch["csm_inputs"], summary, "weighted toward the next target")
+        # Off the loop: with a full sample store (600 per camera) the decision's JSON is ~250 kB, ~10 ms.
+        await off_loop(ctx.decision, "csm_model", ctx.scratch["csm_inputs"], summary, "weighted toward the next target")
         if ctx.recorder is not None:
             ctx.recorder.csm_model(summary)
         return "calibrated"

@@ -268,3 +268,18 @@ def test_cli_replay_and_recover_through_the_real_entry_point(fresh, tmp_path: Pa
     junk.write_bytes(b"\x00" * 100)
     r = subprocess.run([*run, "replay", str(junk)], cwd=repo, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and str(junk) in r.stderr and "not an MCAP file" in r.stderr
+
+
+def test_check_catches_a_decision_altered_after_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The file itself rewritten (alter_decision.py, the tool for real recordings): one spot, then the CSM fit."""
+    from alter_decision import alter
+
+    ev, _ = build_recording(tmp_path / "rec", groups=1)
+    assert replay_command(ev, check=True) == 0
+    capsys.readouterr()
+    for name, key in (("scan_spots", "shots.0.cam2.1.0"), ("csm_model", "cameras.cam0.c.4")):
+        bad = alter(ev, tmp_path / name, name, key, 0.3)
+        assert replay_command(bad, check=True) == 1
+        out = capsys.readouterr().out
+        assert re.search(rf"check {name} #\d+ \[group 0\]: DIFFERS", out), out
+        assert "1 differ" in out
