@@ -383,7 +383,8 @@ def test_power_on_waits_for_the_safety_system(emu: UrEmulatorProcess, rtde_r: ob
 
 def test_watchdog_stops_the_program(emu: UrEmulatorProcess, ready: object) -> None:
     c = ready
-    assert c.setWatchdog(20.0)  # type: ignore[attr-defined]
+    # 1 Hz: kicks 5 ms apart keep it alive even when a loaded machine stalls this process for a while
+    assert c.setWatchdog(1.0)  # type: ignore[attr-defined]
     for _ in range(5):
         c.kickWatchdog()  # type: ignore[attr-defined]
         time.sleep(0.005)

@@ -16,6 +16,7 @@ DH = kinematics.dh_for("ur10e")
 joint_vectors = st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6).map(np.array)
 
 
+@settings(deadline=None)  # no wall-time limit: the machine may be loaded (one example took 287 ms at load 39)
 @given(st.floats(0.0, 10.0), st.floats(0.01, 5.0), st.floats(0.01, 50.0))
 def test_trapezoid_endpoints_and_limits(distance: float, v: float, a: float) -> None:
     p = motion.trapezoid(distance, v, a)
@@ -45,7 +46,7 @@ def test_trapezoid_known_values_and_bad_input() -> None:
 
 
 @given(joint_vectors, joint_vectors, st.floats(0.1, 3.0), st.floats(0.1, 20.0))
-@settings(max_examples=50)
+@settings(max_examples=50, deadline=None)
 def test_joint_move_respects_every_joint_limit(q0: np.ndarray, q1: np.ndarray, v: float, a: float) -> None:
     prof = motion.joint_move_profile(q0, q1, v, a, DH)
     dq = np.abs(q1 - q0)
@@ -62,7 +63,7 @@ def test_joint_move_respects_every_joint_limit(q0: np.ndarray, q1: np.ndarray, v
 
 
 @given(joint_vectors)
-@settings(max_examples=40)
+@settings(max_examples=40, deadline=None)
 def test_jacobian_matches_finite_differences(q: np.ndarray) -> None:
     T_tcp = kinematics.pose_to_matrix([0.0, 0.02, 0.25, 0.0, 0.0, 0.0])
     J = motion.jacobian(DH, q, T_tcp)
@@ -76,7 +77,7 @@ def test_jacobian_matches_finite_differences(q: np.ndarray) -> None:
 
 
 @given(joint_vectors, st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6).map(np.array))
-@settings(max_examples=40)
+@settings(max_examples=40, deadline=None)
 def test_ik_round_trip_from_a_nearby_seed(q: np.ndarray, dq: np.ndarray) -> None:
     T_tcp = kinematics.pose_to_matrix([0.0, 0.0, 0.25, 0.0, 0.0, 0.0])
     J = motion.jacobian(DH, q, T_tcp)
