@@ -195,17 +195,18 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
     solver = copy.deepcopy(cap.solver)
     t_det = t_lin = t_match = 0.0
     cpu0 = time.process_time()
+    c_lin = c_det = c_match = 0.0  # the same stages in CPU time of this thread
     lin: dict = {}
     found_all: list[dict[str, np.ndarray]] = []
     rois: list[dict[str, tuple[int, int, int, int] | None]] = []
     located = []
     pts, origins = [], []
     for shot in cap.shots:
-        t0 = time.perf_counter()
+        t0, u0 = time.perf_counter(), time.thread_time()
         if shot.aim_m not in lin:
             lin[shot.aim_m] = linearise(solver, cap.cams, np.array(shot.aim_m), 0.15)
         views = lin[shot.aim_m]
-        t1 = time.perf_counter()
+        t1, u1 = time.perf_counter(), time.thread_time()
         beams = grid_beams(shot.pan_rad, shot.tilt_rad, cap.mount, cap.grid, cap.pitch_deg)
         found: dict[str, np.ndarray] = {}
         rr: dict[str, tuple[int, int, int, int] | None] = {}
@@ -213,7 +214,7 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
             roi = region_roi(views, c, 0.14, cap.image_size, beams=beams if roi_mode == "beams" else None)
             found[c] = detect_spots(shot.on[c], cap.off[c], roi=roi) if roi is not None else np.zeros((0, 2))
             rr[c] = roi
-        t2 = time.perf_counter()
+        t2, u2 = time.perf_counter(), time.thread_time()
         loc = match_spots(
             found,
             solver,
@@ -225,7 +226,8 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
             beam_tol_m=0.006,
             linear_tol_px=0.05,
         )
-        t3 = time.perf_counter()
+        t3, u3 = time.perf_counter(), time.thread_time()
+        c_lin, c_det, c_match = c_lin + u1 - u0, c_det + u2 - u1, c_match + u3 - u2
         t_lin += t1 - t0
         t_det += t2 - t1
         t_match += t3 - t2
@@ -234,7 +236,7 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
         located.append(loc)
         pts.append(loc.xyz)
         origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, cap.mount)[None], len(loc), axis=0))
-    t0 = time.perf_counter()
+    t0, u0 = time.perf_counter(), time.thread_time()
     fit: dict[str, Any] = {}
     try:
         P = np.concatenate(pts)
@@ -246,9 +248,11 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
     except CellFault as e:
         fit["fault"] = type(e).__name__
     t_fit = time.perf_counter() - t0
+    c_fit = time.thread_time() - u0
     return {
         "t": {"detect": t_det, "linearise": t_lin, "match": t_match, "fit": t_fit},
         "cpu_s": time.process_time() - cpu0,
+        "cpu_stage_s": {"detect": c_det, "linearise": c_lin, "match": c_match, "fit": c_fit},
         "found": found_all,
         "rois": rois,
         "located": located,
@@ -354,9 +358,11 @@ def main() -> int:
     per_group_ms: list[float] = []
     per_group_cpu_ms: list[float] = []
     stage_ms: dict[str, list[float]] = {k: [] for k in ("detect", "linearise", "match", "fit")}
+    stage_cpu_ms: dict[str, list[float]] = {k: [] for k in stage_ms}
     for cap in caps:
         totals = []
         cpus: list[float] = []
+        cstages: list[dict[str, float]] = []
         res: dict[str, Any] = {}
         for rep in range(max(1, args.repeats)):
             if args.profile and rep == 0:
@@ -371,9 +377,11 @@ def main() -> int:
             res = compute_group(cap, args.roi)
             totals.append(res["t"])
             cpus.append(res["cpu_s"])
+            cstages.append(res["cpu_stage_s"])
         if not totals:
             totals.append(res["t"])
             cpus.append(res["cpu_s"])
+            cstages.append(res["cpu_stage_s"])
         # Median over repetitions (the machine is shared: the median is the honest figure).
         med = {k: float(np.median([t[k] for t in totals])) * 1e3 for k in totals[0]}
         sc = score(cap, res)
@@ -382,6 +390,7 @@ def main() -> int:
         per_group_cpu_ms.append(float(np.median(cpus)) * 1e3)
         for k in stage_ms:
             stage_ms[k].append(med[k])
+            stage_cpu_ms[k].append(float(np.median([c[k] for c in cstages])) * 1e3)
         rows.append(
             {
                 "scenario": cap.name,
@@ -406,6 +415,7 @@ def main() -> int:
         # Process CPU time of the same work: on a shared machine the wall time includes waiting for a core.
         "cpu_ms_per_group": {"median": pct(per_group_cpu_ms, 50), "max": max(per_group_cpu_ms, default=None)},
         "stage_ms_median": {k: pct(v, 50) for k, v in stage_ms.items()},
+        "stage_cpu_ms_median": {k: pct(v, 50) for k, v in stage_cpu_ms.items()},
         "compute_ms_per_shot_median": pct([r["compute_ms"] / r["shots"] for r in rows], 50),
         "spot_err_px": {"median": pct(errs, 50), "p95": pct(errs, 95), "n": len(errs)},
         "spot_recall_mean": float(np.mean([r["recall"] for r in rows])) if rows else None,
