@@ -84,6 +84,68 @@ def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
     return scan
 
 
+def record_spots(
+    ctx: CellContext,
+    darks: list[dict[str, Any]],
+    to_mean: dict[str, Any],
+    on_t: list[dict[str, int]],
+    scan: ScanResult,
+    dark_region: tuple[Any, float] | None,
+    cache: dict[Any, Any],
+) -> None:
+    """Record this pass's spot detection with its frames, regions and parameters (`scan_spots`), so that
+    `cellctl replay --check` finds the spots again (`cellctl.recording.checks`; keep `detect` and it alike).
+    `dark_region` is the (centre, radius) the dark frames were registered over (None: the spots were not moved
+    into the mean pose). A recording problem is logged, never raised into the scan."""
+    try:
+        _record_spots(ctx, darks, to_mean, on_t, scan, dark_region, cache)
+    except Exception as e:
+        from cellctl import logs
+
+        logs.get_logger("cellctl.recording").warning("scan_spots not recorded", error=f"{type(e).__name__}: {e}")
+
+
+def _record_spots(
+    ctx: CellContext,
+    darks: list[dict[str, Any]],
+    to_mean: dict[str, Any],
+    on_t: list[dict[str, int]],
+    scan: ScanResult,
+    dark_region: tuple[Any, float] | None,
+    cache: dict[Any, Any],
+) -> None:
+    from cellctl.recording import checks
+    from cellctl.vision.laser import SpotParams
+    from cellctl.vision.matching import linearise, region_roi
+
+    assert ctx.recorder is not None
+    off = darks[0]
+    size = {c: off[c].image.shape[::-1] for c in off}
+    shake = dark_region is not None  # the spots were moved into the mean pose
+    dark_roi: dict[str, Any] = {c: None for c in off}
+    if dark_region is not None:
+        centre, radius = dark_region
+        dark_views = linearise(ctx.csm, list(off), centre, radius)  # the region of `mean_pose_shifts`
+        dark_roi = {c: region_roi(dark_views, c, radius, size[c]) for c in off}
+    n = len(on_t)
+    aims = scan.aims_m[-n:]
+    views = [views_for(ctx, a, cache) for a in aims]  # the regions `detect` searched
+    rois = [{c: region_roi(v, c, ROI_RADIUS_M, size[c]) for c in t} for t, v in zip(on_t, views, strict=True)]
+    inputs = checks.scan_spots_inputs(
+        {c: [d[c].t_acq_ns for d in darks] for c in off},
+        dark_roi,
+        on_t,
+        rois,
+        params=SpotParams(),
+        shake=shake,
+        aims_m=aims,
+        ptu_rad=scan.ptu_rad[-n:],
+    )
+    outcome = checks.scan_spots_outcome({c: to_mean.get(c, (0.0, 0.0)) for c in off}, scan.shots[-n:])
+    reason = "on/off difference in each shot's region" + (", into the cameras' mean pose" if shake else "")
+    ctx.recorder.decision("scan_spots", inputs, outcome, reason, group_index=ctx.group_index, cycle_id=ctx.cycle_id)
+
+
 class LaserScan(StateHandler):
     """Scan positions from the expected corner and gap; each rescan shifts them (`ctx.scan_shift`)."""
 
@@ -129,6 +191,7 @@ class LaserScan(StateHandler):
             return out
 
         await set_output(ctx, grid_do, True)
+        on_t: list[dict[str, int]] = []  # recording: each shot's laser-on frame stamps (the scan_spots decision)
         try:
             for shot in plan.shots:
                 t0 = time.monotonic()
@@ -136,6 +199,7 @@ class LaserScan(StateHandler):
                 ctx.motion_s += time.monotonic() - t0
                 await asyncio.sleep(s.laser.settle_s)
                 on = await capture_all(ctx)
+                on_t.append({c: f.t_acq_ns for c, f in on.items()})
                 t1 = time.monotonic()
                 spots = await off_loop(detect, on, shot.aim_m)
                 ctx.vision_s += time.monotonic() - t1
@@ -144,6 +208,8 @@ class LaserScan(StateHandler):
                 scan.aims_m.append(shot.aim_m)
         finally:
             await set_output(ctx, grid_do, False)
+        if ctx.recorder is not None and on_t:  # off the loop: the decision's JSON is ~100 kB
+            await off_loop(record_spots, ctx, [off], {}, on_t, scan, None, cache)
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}
         if sum(seen.values()) == 0:
             raise LaserFailed("the grid laser was on but no camera saw a spot", shots=len(plan))
