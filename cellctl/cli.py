@@ -98,6 +98,32 @@ def diagram_command() -> int:
     return 0
 
 
+def exit_despite_blocked_threads(rc: int, grace_s: float = 5.0) -> int:
+    """Return `rc`, or end the process with it when worker threads are still blocked after `grace_s`.
+
+    A ur_rtde call into a controller that has gone away (connect, stop, disconnect) can block its worker thread
+    for good; the interpreter joins such threads at exit, so a daemon told to stop by systemd would hang until
+    it is killed. Everything the daemon owns (recorder, state files, devices) is closed by then.
+    """
+    import os
+    import threading
+    import time
+
+    deadline = time.monotonic() + grace_s
+    for t in threading.enumerate():
+        if t is not threading.current_thread() and not t.daemon:
+            t.join(max(0.0, deadline - time.monotonic()))
+    stuck = [
+        t.name for t in threading.enumerate() if t.is_alive() and not t.daemon and t is not threading.current_thread()
+    ]
+    if not stuck:
+        return rc
+    print(f"cellctl: exiting with {len(stuck)} worker thread(s) still blocked: {', '.join(stuck)}", file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `cellctl` script."""
     parser = build_parser()
@@ -117,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "run":
         from cellctl.daemon import run_command
 
-        return run_command(args.config)
+        return exit_despite_blocked_threads(run_command(args.config))
     if args.command == "twin":
         from cellctl.twin.process import twin_command
 

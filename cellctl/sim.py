@@ -348,6 +348,10 @@ def sim_command(
     """`cellctl sim`: 0 only if every layer was picked without contact."""
     from cellctl.twin.scenario import ScenarioError
 
+    def terminated(signum: int, frame: Any) -> None:
+        raise SystemExit(128 + signum)  # unwinds run_pallet, which stops the twin and the daemon it started
+
+    previous = {sig: signal.signal(sig, terminated) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
         report = run_pallet(scenario, out, layers=layers, speed=speed, config=config)
     except (ScenarioError, SimConfigError) as exc:
@@ -356,6 +360,9 @@ def sim_command(
     except SimError as exc:
         print(f"cellctl sim: {exc} (see {out}/twin.log and {out}/daemon.log)", file=sys.stderr)
         return 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     from cellctl.simreport import summary_text
 
     print(summary_text(report))
