@@ -93,6 +93,77 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def parts(n: int = 100) -> dict[str, Any]:
+    """Where the time goes, per call: the control side's hand-over (median us) and the writer's steps (CPU ms)."""
+    import pickle
+    import zlib
+
+    from mcap.writer import CompressionType
+    from mcap_protobuf.writer import Writer as ProtobufWriter
+
+    from cellctl.recording import topics as tp
+
+    img = np.clip(np.random.default_rng(1).normal(100, 20, (1024, 1280)), 0, 255).astype(np.uint8)
+    ring = np.zeros(64 * 1024 * 1024, np.uint8)  # touched: no page faults in the copy
+
+    def med_us(fn: Any, k: int = n) -> float:
+        ts = []
+        for _ in range(k):
+            t = time.perf_counter_ns()
+            fn()
+            ts.append(time.perf_counter_ns() - t)
+        return round(float(np.median(ts)) / 1e3, 1)
+
+    def cpu_ms(fn: Any, k: int = n) -> float:
+        t = time.process_time()
+        for _ in range(k):
+            fn()
+        return round((time.process_time() - t) / k * 1e3, 3)
+
+    off = [0]
+
+    def copy() -> None:
+        o = off[0] % (60 * 1024 * 1024)
+        ring[o : o + img.size] = img.ravel()
+        off[0] += img.size
+
+    item = ("/camera/cam0/image", "image", 1, 1, 0, ("cam0", img))
+    side: dict[str, float] = {
+        "memcpy_image_1280x1024": med_us(copy),
+        "pickle5_header": med_us(lambda: pickle.dumps(item, protocol=5, buffer_callback=lambda b: None)),
+    }
+    d = Path(tempfile.mkdtemp(prefix="bench-recorder-parts-"))
+    try:
+        rec = Recorder(d / "r", backend="process")
+        time.sleep(0.5)
+        side["Recorder.image"] = med_us(lambda: rec.image("cam0", img))
+        side["Recorder.joints"] = med_us(lambda: rec.joints([0.0] * 6, tcp_pose=[0.0] * 6), 5 * n)
+        side["Recorder.plc_io"] = med_us(lambda: rec.plc_io([1, 2, 3, 4], [1, 2, 3, 4, 5, 6]), 5 * n)
+        rec.close(120.0)
+        data = img.tobytes()
+
+        def build() -> bytes:
+            m = tp.RawImage(frame_id="cam0", width=1280, height=1024, encoding="mono8", step=1280, data=img.tobytes())
+            return m.SerializeToString()
+
+        msg = tp.RawImage(frame_id="cam0", width=1280, height=1024, encoding="mono8", step=1280, data=data)
+        with open(d / "w.mcap", "wb") as fh:
+            w = ProtobufWriter(fh, chunk_size=4 * 1024 * 1024, compression=CompressionType.NONE)
+            t = time.process_time()
+            for i in range(n):
+                w.write_message("/c", msg, i, i, i)
+            total_ms = (time.process_time() - t) / n * 1e3
+            w.finish()
+        writer = {
+            "protobuf_build_and_serialise": cpu_ms(build),
+            "crc32": cpu_ms(lambda: zlib.crc32(data)),
+            "write_message (serialise + mcap chunk + file write)": round(total_ms, 3),
+        }
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+    return {"control_side_us": side, "writer_cpu_ms_per_image": writer}
+
+
 def pct(v: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(v), q)) if v else float("nan")
 
@@ -105,14 +176,19 @@ def main() -> int:
     ap.add_argument(
         "--backend",
         default="both",
-        choices=["thread", "process", "both", "all"],
-        help="both: thread and process; all: also the process writer with its scheduling group at nice +10",
+        choices=["thread", "process", "both", "all", "nice"],
+        help="both: thread and process; all: also the process writer with its scheduling group at nice +10; "
+        "nice: process and process_nice10",
     )
     ap.add_argument("--queue-size", type=int, default=256)
     ap.add_argument("--loop-priority", default="normal", choices=["normal", "fifo"])
     ap.add_argument("--no-aa", action="store_true", help="leave out the second arm without the recorder")
     ap.add_argument("--out", default=None, help="directory for the files (default: a temp dir, removed)")
+    ap.add_argument("--parts", action="store_true", help="only time the hand-over and the writer's steps")
     args = ap.parse_args()
+    if args.parts:
+        print(json.dumps({"bench": "recorder parts", **parts(), "loadavg": os.getloadavg()}, indent=2))
+        return 0
 
     rng = np.random.default_rng(0)
     cams = [make_frames(rng, 6, (1024, 1280)) for _ in range(3)]
@@ -120,7 +196,11 @@ def main() -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-recorder-"))
     out.mkdir(parents=True, exist_ok=True)
     variants = {"thread": ("thread", 0), "process": ("process", 0), "process_nice10": ("process", 10)}
-    chosen = {"both": ["thread", "process"], "all": ["thread", "process", "process_nice10"]}
+    chosen = {
+        "both": ["thread", "process"],
+        "all": ["thread", "process", "process_nice10"],
+        "nice": ["process", "process_nice10"],
+    }
     backends = chosen.get(args.backend, [args.backend])
 
     if args.loop_priority == "fifo":

@@ -820,8 +820,9 @@ class Recorder:
             hand-over, no extra process). See docs/recording.md for the measured lateness.
         ring_bytes: shared-memory ring of the process backend (256 MiB: ~5 s of 3 cameras + ToF).
         writer_nice: lower the writer process's scheduling group by this much (its session autogroup's nice,
-            `_lower_priority`). 0 (default) leaves it an equal share: on the loaded 2-core VM (load 12-23) a
-            writer at +10 got 0.04 core for the 0.2 it needs and dropped 153 messages in 30 s of recording.
+            `_lower_priority`). 0 (default) leaves it an equal share: on the loaded 2-core VM (load 21-34) a
+            writer at +10 got 0.02 core for the 0.15 it needs and dropped 813 messages in 30 s of recording
+            (bench/recorder.py --backend nice).
 
     Raises:
         RecorderFailed: the directory cannot be created or the first files cannot be opened.
