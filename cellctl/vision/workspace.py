@@ -295,7 +295,6 @@ class _Fast:
         validate_frame(ir, depth)
         self.K = check_intrinsics(intrinsics)
         self.T = tcp_matrix(tcp_pose)
-        self.R32 = self.T[:3, :3].astype(np.float32)
         self.ir = ir
         self.depth = depth
         self.p = params
@@ -351,8 +350,8 @@ class _Fast:
             unknown = unknown[self._stamp[unknown] == pos]
             r2 = np.float32(self.p.radius_m**2)
             need = self.p.radius_min_points + 1  # the window holds the point itself
-            # Enough neighbours in the 3 x 3 window prove a pass; the rest are counted in one window proven to
-            # hold every point within the radius for all of them (few calls: their overhead is the cost here).
+            # Enough neighbours in the 3 x 3 window prove a pass; the rest are counted in a window proven to hold
+            # every point within the radius, in four sizes (call overhead is much of the cost here).
             verdict = np.zeros(len(unknown), np.int8)
             verdict[np.count_nonzero(self._d2(unknown, 1) < r2, axis=1) >= need] = 1
             rest = np.flatnonzero(verdict == 0)
