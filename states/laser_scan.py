@@ -4,6 +4,7 @@ spots in every camera, match them across cameras with the CSM models, and locate
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -46,6 +47,28 @@ def ptu_mount(ctx: CellContext) -> Any:
 
 ROI_RADIUS_M = 0.14  # half-size of the cube about a shot's aim point whose image is searched for spots
 LINEARISE_RADIUS_M = 0.15
+# Laser-off frames per scan: the first is the dark frame every shot is differenced against; all of them give the
+# cameras' mean pose (the CSM models'), against which each frame's shake is undone (`cellctl.vision.shake`).
+# Lead: settings `laser.dark_frames` (count, default 6).
+DARK_FRAMES = 6
+SHAKE_ROI_RADIUS_M = 0.2  # region (about the corner and the slot) over which the dark frames are registered
+
+
+def mean_pose_shifts(ctx: CellContext, darks: list[dict[str, Any]], centre_m: np.ndarray) -> dict[str, Any]:
+    """Per camera, the first dark frame's shake about the mean of the dark frames (px), over the scan region."""
+    from cellctl.vision.matching import linearise, region_roi
+    from cellctl.vision.shake import mean_pose_shift
+
+    views = linearise(ctx.csm, list(ctx.devices.cameras), centre_m, SHAKE_ROI_RADIUS_M)
+    out: dict[str, Any] = {}
+    for c in ctx.devices.cameras:
+        imgs = [d[c].image for d in darks]
+        roi = region_roi(views, c, SHAKE_ROI_RADIUS_M, imgs[0].shape[::-1])
+        try:
+            out[c] = mean_pose_shift(imgs, roi=roi) if roi is not None else (0.0, 0.0)
+        except ValueError:  # too little texture to register: no correction (the spots keep the frame's shake)
+            out[c] = (0.0, 0.0)
+    return out
 
 
 def views_for(ctx: CellContext, aim: tuple[float, float, float], cache: dict[Any, Any]) -> Any:
@@ -178,16 +201,32 @@ class LaserScan(StateHandler):
         grid_do = s.robot.io.grid_laser_do
         # One dark frame for the whole scan: the scene does not change while only the pan/tilt head moves,
         # and the detector registers gain and shift between the two frames (ambient flicker, camera jitter).
-        off = await capture_all(ctx)
+        darks = [await capture_all(ctx) for _ in range(DARK_FRAMES)]
+        off = darks[0]
+        # The scan region: between the corner and the rough slot centre.
+        G = float(ctx.recipe.group_size_m[2])
+        e_s = np.array([-math.sin(est.yaw_rad), math.cos(est.yaw_rad), 0.0])
+        centre = corner + 0.5 * (ctx.recipe.gap_offset_m + ctx.recipe.gap_width_m / 2) * e_s
+        centre[2] -= 0.5 * G
+        to_mean = await off_loop(mean_pose_shifts, ctx, darks, centre)
         cache: dict[Any, Any] = {}
 
         def detect(on: dict[str, Any], aim: tuple[float, float, float]) -> dict[str, np.ndarray]:
+            from cellctl.vision.shake import frame_shift, to_mean_pose
+
             # Search only where the shot's spots can appear: faster, and no stray blobs from far away.
             views = views_for(ctx, aim, cache)
             out = {}
             for c in on:
                 roi = region_roi(views, c, ROI_RADIUS_M, on[c].image.shape[::-1])
-                out[c] = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
+                xy = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
+                if len(xy) and roi is not None:
+                    # Into the cameras' mean pose (the CSM models'): this frame's shake against the dark frame,
+                    # and the dark frame's own about the mean.
+                    # (Not registrable, ValueError: the spots keep this frame's shake.)
+                    with contextlib.suppress(ValueError):
+                        xy = to_mean_pose(xy, frame_shift(on[c].image, off[c].image, roi=roi), to_mean[c])
+                out[c] = xy
             return out
 
         await set_output(ctx, grid_do, True)
@@ -209,7 +248,7 @@ class LaserScan(StateHandler):
         finally:
             await set_output(ctx, grid_do, False)
         if ctx.recorder is not None and on_t:  # off the loop: the decision's JSON is ~100 kB
-            await off_loop(record_spots, ctx, [off], {}, on_t, scan, None, cache)
+            await off_loop(record_spots, ctx, darks, to_mean, on_t, scan, (centre, SHAKE_ROI_RADIUS_M), cache)
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}
         if sum(seen.values()) == 0:
             raise LaserFailed("the grid laser was on but no camera saw a spot", shots=len(plan))

@@ -16,12 +16,15 @@ from states.common import off_loop
 
 def locate(ctx: CellContext) -> None:
     """Locate the gap from `ctx.scan` and `ctx.corner` into `ctx.gap` (raises the gap faults)."""
-    from cellctl.vision.stack import locate_gap
+    from cellctl.vision.stack import FRAME_SIGMA_FACTOR, locate_gap, rough_gap
 
+    # How far the located spots near the gap may be off together: the CSM's location sigma there, calibrated.
+    sigma = ctx.csm.location_sigma_m(rough_gap(ctx.corner, ctx.recipe).centre)
     params = {
         "beam_origins": ctx.scan.origins_m,
         "finger_thickness_m": ctx.settings.tool.finger_thickness_m,
         "min_clearance_m": ctx.settings.vision.min_clearance_m,
+        "frame_uncertainty_m": FRAME_SIGMA_FACTOR * float(sigma[2]),
     }
     t0 = time.monotonic()
     gap = locate_gap(ctx.scan.points_m, ctx.corner, ctx.recipe, **params)
