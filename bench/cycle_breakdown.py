@@ -16,6 +16,7 @@ import json
 import sys
 from collections import defaultdict
 from datetime import datetime
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,7 @@ def transitions(log_path: Path) -> list[tuple[float, str]]:
 def per_state_seconds(trs: list[tuple[float, str]]) -> dict[str, float]:
     """Total wall seconds spent in each state (the last state, still current, is not counted)."""
     total: dict[str, float] = defaultdict(float)
-    for (t0, state), (t1, _) in zip(trs, trs[1:], strict=False):
+    for (t0, state), (t1, _) in pairwise(trs):
         total[state] += t1 - t0
     return dict(total)
 
