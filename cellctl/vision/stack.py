@@ -130,7 +130,8 @@ class Gap:
         verified: True only when every property was found two ways and the two agree.
         bottom_h_m, top_h_m: bottom and top of the slot, height relative to the corner along the top normal, m.
         uncertainty_m: how far either edge (top, bottom) may be from where it was measured, m: the larger of
-            the top's bound (half its bracket plus the crossing noise) and the floor's (the error of its mean),
+            the top's bound (half its bracket, the crossing noise, and how far misplaced spots reach past it)
+            and the floor's (the error of its mean),
             plus the frame's (`frame_uncertainty_m`: how far the located spots may be off together).
         clearance_m: (height - finger thickness) / 2 - uncertainty_m: what the finger is sure to have above
             and below it when inserted at `centre`.
@@ -840,8 +841,13 @@ def locate_gap(
     # (3 sigma of the mean; the spread itself is the spots' noise and the bumps, not the floor's error).
     # Calibrated on the twin (bench/vision_accuracy.py: claimed vs true clearance); the earlier sum of the
     # bracket, the crossing noise and twice the floor's spread claimed 2-3 times the real error.
+    # Spots on the wrong side of the top (allowed in small numbers by the verification) mean the true edge may
+    # lie as far past the threshold as they reach: with perfect spots (the twin's true cameras) two misplaced
+    # spots 2.8 mm past it put the top 4 mm off with a 3.4 mm bracket. Wrong-side spots more than 10 mm past
+    # it are gross outliers (another surface), not evidence about the edge.
     n_floor = max(int(floor.sum()), 1)
-    u_top = 0.5 * min(top_bracket, 1.0) + 2.0 * sig_cross
+    reach = top_span if top_span < 0.010 else 0.0
+    u_top = 0.5 * min(top_bracket, 1.0) + 2.0 * sig_cross + reach
     u_bot = 3.0 * sig_h / np.sqrt(n_floor) + floor_bias_m
     uncertainty = max(u_top, u_bot) + max(frame_uncertainty_m, 0.0)
     checks["u_top_m"] = u_top
