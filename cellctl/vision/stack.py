@@ -842,11 +842,12 @@ def locate_gap(
     # Calibrated on the twin (bench/vision_accuracy.py: claimed vs true clearance); the earlier sum of the
     # bracket, the crossing noise and twice the floor's spread claimed 2-3 times the real error.
     # Spots on the wrong side of the top (allowed in small numbers by the verification) mean the true edge may
-    # lie as far past the threshold as they reach: with perfect spots (the twin's true cameras) two misplaced
-    # spots 2.8 mm past it put the top 4 mm off with a 3.4 mm bracket. Wrong-side spots more than 10 mm past
-    # it are gross outliers (another surface), not evidence about the edge.
+    # lie past the threshold by as much as they reach beyond the crossing noise (the noise itself is in the
+    # 2 sigma): with perfect spots (the twin's true cameras) two misplaced spots 2.8 mm past it put the top 4 mm
+    # off with a 3.4 mm bracket, while on noisy recorded layers (sigma 2-3 mm) a 1.7 mm reach is the noise.
+    # Wrong-side spots more than 10 mm past it are gross outliers (another surface), not evidence of the edge.
     n_floor = max(int(floor.sum()), 1)
-    reach = top_span if top_span < 0.010 else 0.0
+    reach = max(top_span - sig_cross, 0.0) if top_span < 0.010 else 0.0
     u_top = 0.5 * min(top_bracket, 1.0) + 2.0 * sig_cross + reach
     u_bot = 3.0 * sig_h / np.sqrt(n_floor) + floor_bias_m
     uncertainty = max(u_top, u_bot) + max(frame_uncertainty_m, 0.0)
