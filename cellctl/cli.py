@@ -7,7 +7,13 @@ only validates configs.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+
+# One BLAS thread: the cell's linear algebra is many tiny calls (3x3 solves, 128x12 SVDs), which OpenBLAS's
+# thread pool made cost 5-35 ms each on a busy 2-core PC instead of 0.1 ms (measured by the vision-speed work).
+# Set before numpy is first imported; a value from the environment wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -105,7 +111,6 @@ def exit_despite_blocked_threads(rc: int, grace_s: float = 5.0) -> int:
     for good; the interpreter joins such threads at exit, so a daemon told to stop by systemd would hang until
     it is killed. Everything the daemon owns (recorder, state files, devices) is closed by then.
     """
-    import os
     import threading
     import time
 
