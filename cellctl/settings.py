@@ -247,6 +247,7 @@ class CsmSettings(Section):
     """Camera-space manipulation: how many samples, how good the model must be."""
 
     samples_per_target: Annotated[int, Field(ge=3, le=100)] = 16
+    cue_frames: Annotated[int, Field(ge=1, le=16)] = 4  # captures averaged per cue pattern at a sample pose
     resample_poses: Annotated[int, Field(ge=3, le=100)] = 8  # poses when re-sampling for the next layer
     min_samples_per_camera: Annotated[int, Field(ge=3)] = 8
     sample_radius_m: Annotated[float, Field(gt=0, le=0.5)] = 0.06

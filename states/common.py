@@ -106,11 +106,24 @@ async def set_output(ctx: CellContext, do_index: int, value: bool) -> None:
     await asyncio.sleep(ctx.settings.laser.settle_s)
 
 
+def mean_image(images: Sequence[NDArray[np.uint8]]) -> NDArray[np.uint8]:
+    """The mean of frames of one camera at one pose: a cue's blob lands at its mean position over the frames'
+    camera shake, and the sensor noise drops by the square root of their number."""
+    if len(images) == 1:
+        return images[0]
+    acc = np.zeros(images[0].shape, dtype=np.float32)
+    for im in images:
+        acc += im
+    return np.rint(acc / len(images)).astype(np.uint8)
+
+
 async def sample_cues(ctx: CellContext) -> int:
     """Cue samples at the current pose into `ctx.samples`: nominal cue positions against their pixels.
 
     The cue LEDs are lit in binary-coded patterns (`cellctl.vision.cues`): one dark frame and three coded
-    frames identify six cues, instead of one frame per cue.
+    frames identify six cues, instead of one frame per cue. Each of them is the mean of `csm.cue_frames`
+    captures: the cameras shake from frame to frame (0.4-1 px on the twin), and the model is only as good as
+    the samples it is fitted to.
 
     Returns:
         Samples added (one per cue per camera that saw it).
@@ -125,8 +138,9 @@ async def sample_cues(ctx: CellContext) -> int:
     q = current_q(ctx)
     n_cues = len(ctx.settings.tool.cue_positions_m)
     leds = io.cue_led_do[:n_cues]
-    off = await capture_all(ctx)
-    coded: list[dict[str, Any]] = []
+    repeats = ctx.settings.csm.cue_frames
+    off = [await capture_all(ctx) for _ in range(repeats)]
+    coded: list[list[dict[str, Any]]] = []
     lit: set[int] = set()
     try:
         for b in range(frames_needed(n_cues)):
@@ -137,17 +151,18 @@ async def sample_cues(ctx: CellContext) -> int:
                 await ctx.devices.robot.set_digital_out(do, True)
             lit = want
             await asyncio.sleep(ctx.settings.laser.settle_s)
-            coded.append(await capture_all(ctx))
+            coded.append([await capture_all(ctx) for _ in range(repeats)])
     finally:
         for do in sorted(lit):
             await ctx.devices.robot.set_digital_out(do, False)
     t0 = time.monotonic()
 
     def decode() -> dict[str, FloatArray]:
-        return {
-            c: decode_cues([detect_spots(fr[c].image, off[c].image) for fr in coded], n_cues)
-            for c in ctx.devices.cameras
-        }
+        out = {}
+        for c in ctx.devices.cameras:
+            dark = mean_image([fr[c].image for fr in off])
+            out[c] = decode_cues([detect_spots(mean_image([fr[c].image for fr in b]), dark) for b in coded], n_cues)
+        return out
 
     pixels = await off_loop(decode)
     ctx.vision_s += time.monotonic() - t0
