@@ -250,8 +250,15 @@ class LaserScan(StateHandler):
         if ctx.recorder is not None and on_t:  # off the loop: the decision's JSON is ~100 kB
             await off_loop(record_spots, ctx, darks, to_mean, on_t, scan, (centre, SHAKE_ROI_RADIUS_M), cache)
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}
-        if sum(seen.values()) == 0:
-            raise LaserFailed("the grid laser was on but no camera saw a spot", shots=len(plan))
+        # A working grid puts dozens of spots per shot into the cameras; a dark one leaves at most a stray
+        # reflection or two in the whole pass (seen on the twin: 1 spot in 24 shots). Count this pass only.
+        this_pass = sum(len(sh[c]) for sh in scan.shots[-len(plan.shots) :] for c in sh) if len(plan.shots) else 0
+        if this_pass < len(plan.shots):
+            raise LaserFailed(
+                f"the grid laser was on but the cameras saw {this_pass} spot(s) in {len(plan.shots)} shots",
+                shots=len(plan),
+                spots=this_pass,
+            )
         ctx.scan = await off_loop(locate_scan, ctx, scan)
         ctx.decision(
             "laser_scan",
