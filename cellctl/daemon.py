@@ -55,10 +55,9 @@ MOTION_STATES = frozenset(
     }
 )
 RETRY_BUDGET = 2  # re-runs of a state after a RETRY fault before it counts as a stop
-HALT_WATCH_PERIOD_S = 0.002  # HALT / SAFETY_OK on their own poll (a thread in the PLC driver), see _on_halt_line
-# The watch thread's nice: a loaded CPU runs it first. Needs RLIMIT_NICE (systemd LimitNICE=30 allows -10) or
-# CAP_SYS_NICE; without them it keeps the daemon's priority.
-HALT_WATCH_NICE = -10
+# HALT / SAFETY_OK also on a poll of their own (`plc.halt_watch_period_s`, a thread in the PLC driver, see
+# _on_halt_line) at `plc.halt_watch_nice`: a loaded CPU runs it first. That needs RLIMIT_NICE (the unit's
+# LimitNICE=30 allows -10) or CAP_SYS_NICE; without them it keeps the daemon's priority.
 
 
 async def _bounded(coro: Any, timeout_s: float) -> Any:
@@ -178,7 +177,8 @@ class Daemon:
             # HALT and SAFETY_OK also on a short poll of their own whose thread sends the robot stop itself:
             # the event loop can be busy (a handler, the GIL behind vision threads) when the main poll reads it.
             watch = getattr(self.devices.plc, "watch_halt", None)
-            unwatch = watch(self._on_halt_line, HALT_WATCH_PERIOD_S, HALT_WATCH_NICE) if watch is not None else None
+            p = self.settings.plc
+            unwatch = watch(self._on_halt_line, p.halt_watch_period_s, p.halt_watch_nice) if watch is not None else None
 
             def unsubscribe() -> None:
                 unsub_sample()

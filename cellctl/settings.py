@@ -75,6 +75,7 @@ class RobotSettings(Section):
     connect_timeout_s: PositiveFloat = 5.0
     reconnect_attempts: Annotated[int, Field(ge=0, le=20)] = 3
     reconnect_backoff_s: PositiveFloat = 0.5
+    power_on_timeout_s: PositiveFloat = 30.0  # power on -> IDLE, and brake release -> RUNNING, each
     joint_speed_rps: Annotated[float, Field(gt=0, le=3.2)] = 1.0
     joint_accel_rps2: Annotated[float, Field(gt=0, le=40)] = 2.0
     linear_speed_mps: Annotated[float, Field(gt=0, le=1.0)] = 0.25
@@ -132,6 +133,9 @@ class PlcSettings(Section):
     connect_timeout_s: PositiveFloat = 1.0
     request_timeout_s: Annotated[float, Field(gt=0, le=10.0)] = 0.25
     reconnect_backoff_min_s: PositiveFloat = 0.1
+    # HALT and SAFETY_OK are also read on a second connection of their own, whose thread sends the robot stop.
+    halt_watch_period_s: Annotated[float, Field(gt=0, le=0.1)] = 0.002
+    halt_watch_nice: Annotated[int, Field(ge=-20, le=19)] = -10  # needs RLIMIT_NICE (the unit's LimitNICE)
     reconnect_backoff_max_s: PositiveFloat = 2.0
     registers: PlcRegisters = PlcRegisters()
 
@@ -188,6 +192,7 @@ class LaserSettings(Section):
     grid: tuple[Annotated[int, Field(ge=1, le=31)], Annotated[int, Field(ge=1, le=31)]] = (7, 7)
     pitch_deg: Annotated[float, Field(gt=0, le=10)] = 1.0
     settle_s: NonNegFloat = 0.02
+    dark_frames: Annotated[int, Field(ge=1, le=16)] = 6  # laser-off frames per scan: their mean is the shake reference
 
 
 class TofSettings(Section):
@@ -304,6 +309,8 @@ class RecordingSettings(Section):
     disk_budget_mb: Annotated[float, Field(gt=0)] = 200_000.0
     flush_period_s: Annotated[float, Field(gt=0, le=10)] = 0.5
     queue_size: Annotated[int, Field(ge=8)] = 256
+    ring_mb: Annotated[float, Field(ge=16)] = 256.0  # shared-memory ring to the writer process; full = drops
+    writer_nice: Annotated[int, Field(ge=0, le=19)] = 0  # +10 starved the writer on a loaded 2-core PC
 
 
 class LoggingSettings(Section):

@@ -26,6 +26,7 @@ def build_devices(settings: Settings) -> Devices:
         frequency_hz=r.frequency_hz,
         reconnect_attempts=r.reconnect_attempts,
         reconnect_backoff_s=r.reconnect_backoff_s,
+        power_on_timeout_s=r.power_on_timeout_s,
     )
     p = settings.plc
     regs = p.registers
@@ -78,6 +79,8 @@ def build_recorder(settings: Settings, config_path: Path | None = None) -> Any:
         disk_budget_bytes=int(rec.disk_budget_mb * 1024**2),
         flush_period_s=rec.flush_period_s,
         queue_size=rec.queue_size,
+        ring_bytes=int(rec.ring_mb * 1024**2),
+        writer_nice=rec.writer_nice,
         metadata=meta,
     )
 

@@ -47,10 +47,9 @@ def ptu_mount(ctx: CellContext) -> Any:
 
 ROI_RADIUS_M = 0.14  # half-size of the cube about a shot's aim point whose image is searched for spots
 LINEARISE_RADIUS_M = 0.15
-# Laser-off frames per scan: the first is the dark frame every shot is differenced against; all of them give the
-# cameras' mean pose (the CSM models'), against which each frame's shake is undone (`cellctl.vision.shake`).
-# Lead: settings `laser.dark_frames` (count, default 6).
-DARK_FRAMES = 6
+# Laser-off frames per scan (`laser.dark_frames`): the first is the dark frame every shot is differenced against;
+# all of them give the cameras' mean pose (the CSM models'), against which each frame's shake is undone
+# (`cellctl.vision.shake`).
 SHAKE_ROI_RADIUS_M = 0.2  # region (about the corner and the slot) over which the dark frames are registered
 
 
@@ -201,7 +200,7 @@ class LaserScan(StateHandler):
         grid_do = s.robot.io.grid_laser_do
         # One dark frame for the whole scan: the scene does not change while only the pan/tilt head moves,
         # and the detector registers gain and shift between the two frames (ambient flicker, camera jitter).
-        darks = [await capture_all(ctx) for _ in range(DARK_FRAMES)]
+        darks = [await capture_all(ctx) for _ in range(s.laser.dark_frames)]
         off = darks[0]
         # The scan region: between the corner and the rough slot centre.
         G = float(ctx.recipe.group_size_m[2])
