@@ -292,8 +292,11 @@ def test_ray_spacing_bounds_the_angle_between_window_rays(u: int, v: int, du: in
     assume(c > 0 and 0 <= u + du < 640 and 0 <= v + dv < 480)
     rays = unit_rays(shape, K)
     ang = _ray_spacing(shape, K).reshape(480 + 2 * _PAD, 640 + 2 * _PAD)[v + _PAD, u + _PAD]
-    cos_t = float(np.clip(rays[v, u] @ rays[v + dv, u + du], -1.0, 1.0))
-    assert math.acos(cos_t) >= c * float(ang) * (1 - 1e-4)
+    # The angle from the float32 rays in float64, by atan2: acos of a float32 dot product near 1 is off by
+    # several per cent at these angles (hypothesis found 0.2 % below the bound that way).
+    a, b = rays[v, u].astype(np.float64), rays[v + dv, u + du].astype(np.float64)
+    angle = math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b))
+    assert angle >= c * float(ang) * (1 - 1e-4)
 
 
 @settings(max_examples=60, deadline=None)
