@@ -263,7 +263,17 @@ def test_io_bits_and_second_io_in_use(emu: UrEmulatorProcess, rtde_r: object) ->
         wait_until(lambda: rtde_r.getActualDigitalOutputBits() == 0, what="DO cleared")  # type: ignore[attr-defined]
     finally:
         io.disconnect()
-    io2 = rtde_io.RTDEIOInterface(emu.host)  # ownership released with the first connection
+    # Ownership goes with the first connection: the controller notices the closed socket a moment later (on a
+    # loaded machine more than a moment), so the second client may be refused until then, not after.
+    deadline = time.monotonic() + 20.0
+    while True:
+        try:
+            io2 = rtde_io.RTDEIOInterface(emu.host)
+            break
+        except RuntimeError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
     io2.disconnect()
 
 
