@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -106,6 +107,22 @@ def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
     return scan
 
 
+def _logged_not_raised(fn: Any) -> Any:
+    """A recording step whose failure is logged, never raised into the scan."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> None:
+        try:
+            fn(*args, **kwargs)
+        except Exception as e:
+            from cellctl import logs
+
+            logs.get_logger("cellctl.recording").warning(f"{fn.__name__} failed", error=f"{type(e).__name__}: {e}")
+
+    return wrapper
+
+
+@_logged_not_raised
 def record_spots(
     ctx: CellContext,
     darks: list[dict[str, Any]],
@@ -119,23 +136,6 @@ def record_spots(
     `cellctl replay --check` finds the spots again (`cellctl.recording.checks`; keep `detect` and it alike).
     `dark_region` is the (centre, radius) the dark frames were registered over (None: the spots were not moved
     into the mean pose). A recording problem is logged, never raised into the scan."""
-    try:
-        _record_spots(ctx, darks, to_mean, on_t, scan, dark_region, cache)
-    except Exception as e:
-        from cellctl import logs
-
-        logs.get_logger("cellctl.recording").warning("scan_spots not recorded", error=f"{type(e).__name__}: {e}")
-
-
-def _record_spots(
-    ctx: CellContext,
-    darks: list[dict[str, Any]],
-    to_mean: dict[str, Any],
-    on_t: list[dict[str, int]],
-    scan: ScanResult,
-    dark_region: tuple[Any, float] | None,
-    cache: dict[Any, Any],
-) -> None:
     from cellctl.recording import checks
     from cellctl.vision.laser import SpotParams
     from cellctl.vision.matching import linearise, region_roi
