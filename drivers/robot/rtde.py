@@ -457,10 +457,12 @@ class RtdeRobotArm:
     ) -> None:
         await self._ensure_ready(what)
         before = await self._progress()
-        ok = await self._run(lambda: self._locked_control(send, what))
-        if not ok:
-            raise self._refused(what)
         try:
+            # A cancellation can land while the worker thread is handing the command over, or after the
+            # controller took it but before this coroutine resumed: the arm may be moving either way.
+            ok = await self._run(lambda: self._locked_control(send, what))
+            if not ok:
+                raise self._refused(what)
             await self._await_motion(what, before)
         except asyncio.CancelledError:
             # a cancelled motion must not keep the arm moving
