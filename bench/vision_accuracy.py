@@ -221,6 +221,23 @@ def csm_for_group(
     return CsmSolver(samples, target_hint=hint, weight_scale_m=weight_scale_m), q_seed, seq
 
 
+def scenario_recipe(world: World) -> Recipe:
+    """The recipe the cell would have for the scenario's stack (its gap geometry, uncompressed)."""
+    st = world.scenario.stack
+    return Recipe(
+        group_size_m=tuple(st.group_size_m),  # type: ignore[arg-type]
+        gap_height_m=st.gap_height_m,
+        gap_depth_m=st.gap_depth_m,
+        gap_width_m=st.gap_width_m,
+        gap_offset_m=st.gap_offset_m,
+    )
+
+
+def scenario_mount(world: World) -> PtuMount:
+    """The pan/tilt unit where the scenario's cell has it."""
+    return PtuMount(position_m=tuple(world.scenario.cell.ptu_mount_m))  # type: ignore[arg-type]
+
+
 def run_group(
     world: World,
     rng: np.random.Generator,
@@ -241,14 +258,7 @@ def run_group(
     assert top is not None
     gt = world.group_truth(top)
     st = world.scenario.stack
-    recipe = Recipe(
-        group_size_m=tuple(st.group_size_m),  # type: ignore[arg-type]
-        gap_height_m=st.gap_height_m,
-        gap_depth_m=st.gap_depth_m,
-        gap_width_m=st.gap_width_m,
-        gap_offset_m=st.gap_offset_m,
-    )
-    mount = PtuMount(position_m=tuple(world.scenario.cell.ptu_mount_m))  # type: ignore[arg-type]
+    recipe, mount = scenario_recipe(world), scenario_mount(world)
     rough = np.array(gt.corner_m) + rng.normal(0, 0.01, 3)
     yaw = math.radians(st.yaw_deg) + rng.normal(0, math.radians(0.5))
     plan = plan_scan(rough, yaw, recipe, mount, pitch_deg=world.scenario.laser.pitch_deg)

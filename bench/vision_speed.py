@@ -101,14 +101,7 @@ def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
             break
         gt = world.group_truth(top)
         st = world.scenario.stack
-        recipe = Recipe(
-            group_size_m=tuple(st.group_size_m),  # type: ignore[arg-type]
-            gap_height_m=st.gap_height_m,
-            gap_depth_m=st.gap_depth_m,
-            gap_width_m=st.gap_width_m,
-            gap_offset_m=st.gap_offset_m,
-        )
-        mount = PtuMount(position_m=tuple(world.scenario.cell.ptu_mount_m))  # type: ignore[arg-type]
+        recipe, mount = vision_accuracy.scenario_recipe(world), vision_accuracy.scenario_mount(world)
         rough = np.array(gt.corner_m) + rng.normal(0, 0.01, 3)
         yaw = math.radians(st.yaw_deg) + rng.normal(0, math.radians(0.5))
         plan = plan_scan(rough, yaw, recipe, mount, pitch_deg=world.scenario.laser.pitch_deg)
