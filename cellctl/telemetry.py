@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from cellctl import logs
 from cellctl.csm.kinematics import DhParams, dh_for, forward
 from cellctl.recording.recorder import RecorderLogHandler
+from cellctl.ur_modes import ROBOT_MODES, SAFETY_MODES
 from cellctl.vision.stack import Corner, Gap, gap_frame
 
 if TYPE_CHECKING:
@@ -55,35 +56,6 @@ FLANGE_FRAME = "flange"  # the recorder's `tool` scene entity is frame-locked to
 TOOL_FRAME = "tool0"
 
 TOOL_DI_SHIFT = 16  # tool digital inputs are bits 16-17 of the UR digital input word
-
-# UR RTDE enums (robot_mode, safety_mode), for a readable `mode` string on /robot/joints.
-ROBOT_MODES = {
-    -1: "NO_CONTROLLER",
-    0: "DISCONNECTED",
-    1: "CONFIRM_SAFETY",
-    2: "BOOTING",
-    3: "POWER_OFF",
-    4: "POWER_ON",
-    5: "IDLE",
-    6: "BACKDRIVE",
-    7: "RUNNING",
-    8: "UPDATING_FIRMWARE",
-}
-SAFETY_MODES = {
-    1: "NORMAL",
-    2: "REDUCED",
-    3: "PROTECTIVE_STOP",
-    4: "RECOVERY",
-    5: "SAFEGUARD_STOP",
-    6: "SYSTEM_EMERGENCY_STOP",
-    7: "ROBOT_EMERGENCY_STOP",
-    8: "VIOLATION",
-    9: "FAULT",
-    10: "VALIDATE_JOINT_ID",
-    11: "UNDEFINED_SAFETY_MODE",
-    12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
-    13: "SYSTEM_THREE_POSITION_ENABLING_STOP",
-}
 
 _log = logs.get_logger("cellctl.telemetry")
 

@@ -32,6 +32,7 @@ import numpy as np
 from cellctl.csm import kinematics
 from cellctl.csm.kinematics import DhParams, FloatArray
 from cellctl.twin import ur_emulator_motion as motion
+from cellctl.ur_modes import ROBOT_MODES, SAFETY_MODES
 
 log = logging.getLogger(__name__)
 
@@ -52,29 +53,6 @@ RUNTIME_STOPPED = 1
 RUNTIME_PLAYING = 2
 RUNTIME_PAUSED = 4
 
-_ROBOT_MODE_NAMES = {
-    -1: "NO_CONTROLLER",
-    0: "DISCONNECTED",
-    1: "CONFIRM_SAFETY",
-    2: "BOOTING",
-    3: "POWER_OFF",
-    4: "POWER_ON",
-    5: "IDLE",
-    6: "BACKDRIVE",
-    7: "RUNNING",
-    8: "UPDATING_FIRMWARE",
-}
-_SAFETY_MODE_NAMES = {
-    1: "NORMAL",
-    2: "REDUCED",
-    3: "PROTECTIVE_STOP",
-    4: "RECOVERY",
-    5: "SAFEGUARD_STOP",
-    6: "SYSTEM_EMERGENCY_STOP",
-    7: "ROBOT_EMERGENCY_STOP",
-    8: "VIOLATION",
-    9: "FAULT",
-}
 _SAFETY_BITS = {SAFETY_NORMAL: 1 << 0, SAFETY_PROTECTIVE_STOP: 1 << 2, SAFETY_ROBOT_EMERGENCY_STOP: (1 << 6) | (1 << 7)}
 
 # --- RTDE variable table ------------------------------------------------------------------------------------------
@@ -648,7 +626,7 @@ class UrControllerEmulator:
         if time.monotonic() >= due:
             self._power_step = None
             self._robot_mode = mode
-            self._event(f"robot mode {_ROBOT_MODE_NAMES.get(mode)}")
+            self._event(f"robot mode {ROBOT_MODES.get(mode)}")
 
     def _advance_motion(self, dt: float) -> None:
         m = self._motion
@@ -822,8 +800,8 @@ class UrControllerEmulator:
                 log.warning(
                     "program %s refused: robot mode %s, safety %s",
                     name,
-                    _ROBOT_MODE_NAMES.get(self._robot_mode),
-                    _SAFETY_MODE_NAMES.get(self._safety_mode),
+                    ROBOT_MODES.get(self._robot_mode),
+                    SAFETY_MODES.get(self._safety_mode),
                 )
                 return
             if name == "rtde_control":
@@ -1155,11 +1133,11 @@ class UrControllerEmulator:
             if low == "get robot model":
                 return "UR" + "".join(ch for ch in self.model if ch.isdigit())
             if low == "robotmode":
-                return "Robotmode: " + _ROBOT_MODE_NAMES.get(self._robot_mode, "UNKNOWN")
+                return "Robotmode: " + ROBOT_MODES.get(self._robot_mode, "UNKNOWN")
             if low == "safetymode":
-                return "Safetymode: " + _SAFETY_MODE_NAMES.get(self._safety_mode, "UNDEFINED")
+                return "Safetymode: " + SAFETY_MODES.get(self._safety_mode, "UNDEFINED")
             if low == "safetystatus":
-                return "Safetystatus: " + _SAFETY_MODE_NAMES.get(self._safety_mode, "UNDEFINED")
+                return "Safetystatus: " + SAFETY_MODES.get(self._safety_mode, "UNDEFINED")
             if low == "programstate":
                 state = {RUNTIME_PLAYING: "PLAYING", RUNTIME_PAUSED: "PAUSED"}.get(self._runtime_state, "STOPPED")
                 return f"{state} {prog}"
