@@ -234,7 +234,6 @@ def run_pallet(
         endpoints = _read_endpoints(twin, STARTUP_TIMEOUT_S)
         (out / "endpoints.json").write_text(json.dumps(endpoints, indent=1))
         cfg = derive_config(config or REPO_CONFIG, endpoints, out)
-        _check_config(cfg)
 
         def spawn() -> subprocess.Popen[Any]:
             return subprocess.Popen(

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from cellctl import faults
 from cellctl.context import CellContext, StateHandler
 from cellctl.csm import CsmSolver
 from cellctl.csm.outliers import consistent_samples
@@ -14,6 +15,9 @@ from cellctl.faults import CellFault
 from cellctl.fsm import State
 from cellctl.recording import checks
 from states.common import off_loop
+
+# What `build_solver` raises when the samples do not give a good enough model.
+MODEL_FAULTS = (faults.CsmFitFailed, faults.CsmTooFewSamples, faults.CsmTargetOutsideModel, faults.CsmNotEnoughCameras)
 
 
 def build_solver(ctx: CellContext, target_hint: Any) -> CsmSolver:

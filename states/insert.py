@@ -13,7 +13,7 @@ import numpy as np
 from cellctl import faults
 from cellctl.context import CellContext, StateHandler
 from cellctl.fsm import State
-from states.calibrate_csm import build_solver
+from states.calibrate_csm import MODEL_FAULTS, build_solver
 from states.common import current_q, flange_pose, juncture_q, move_joints, move_linear, off_loop, sample_cues
 from states.fit_corner import fit
 from states.laser_scan import locate_scan
@@ -25,10 +25,7 @@ APPROACH_STANDOFF_M = 0.10
 ENTRY_STANDOFF_M = 0.02
 # What a failed model refresh may raise without stopping the insertion (robot and PLC faults still do).
 REFRESH_FAULTS = (
-    faults.CsmFitFailed,
-    faults.CsmTooFewSamples,
-    faults.CsmTargetOutsideModel,
-    faults.CsmNotEnoughCameras,
+    *MODEL_FAULTS,
     faults.CuesNotVisible,
     faults.CameraTimeout,
     faults.FrameInvalid,

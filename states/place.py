@@ -7,14 +7,11 @@ import time
 
 import numpy as np
 
-from cellctl import faults
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import OutfeedTimeout
 from cellctl.fsm import State
-from states.calibrate_csm import build_solver
+from states.calibrate_csm import MODEL_FAULTS, build_solver
 from states.common import distance_to_samples, move_joints, off_loop
-
-REFIT_FAULTS = (faults.CsmFitFailed, faults.CsmTooFewSamples, faults.CsmTargetOutsideModel, faults.CsmNotEnoughCameras)
 
 
 class Place(StateHandler):
@@ -69,7 +66,7 @@ class Place(StateHandler):
         """
         try:
             ctx.csm = await off_loop(build_solver, ctx, ctx.scratch["target_estimate"])
-        except REFIT_FAULTS as exc:
+        except MODEL_FAULTS as exc:
             ctx.resample_needed = True
             ctx.decision("csm_model", {}, {"refitted": False}, f"re-sampling: {exc}")
 
