@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.csm.kinematics import matrix_to_rpy
+from cellctl.faults import WorkspaceNotFound
 
 FloatArray = NDArray[np.float64]
 
@@ -116,34 +117,56 @@ def stack_from_top_vertices(
     pallet_top_z_m: float,
     group_height_m: float,
     base_groups: int,
+    footprint_m: tuple[float, float] | None = None,
+    footprint_tolerance_m: float = 0.05,
+    corner_tolerance_m: float | None = None,
 ) -> StackEstimate:
     """A stack estimate from the four top vertices of the ToF workspace box.
 
     The corner is the vertex nearest the nominal corner; the front face runs to the neighbouring vertex whose
-    direction is closest to the nominal front-face direction.
+    direction is closest to the nominal front-face direction. The sampling and scan poses are planned from this
+    estimate, so a box that is not the stack's top is refused rather than moved to.
+
+    Args:
+        footprint_m: the recipe's (along the front face, into the stack) size; the box's front and side edges
+            must match it within `footprint_tolerance_m` (a box cut short by a lost part of the top, or one
+            spanning more than the stack, is not the stack).
+        corner_tolerance_m: how far the corner may lie from the nominal one (the pallet's placement tolerance).
 
     Raises:
         ValueError: not four finite vertices.
+        WorkspaceNotFound: the box does not match the footprint, or its corner is too far from the nominal one.
     """
     v = np.asarray(vertices_m, dtype=float)
     if v.shape != (4, 3) or not np.all(np.isfinite(v)):
         raise ValueError(f"need 4 finite top vertices, got shape {v.shape}")
     nominal = np.array([*nominal_corner_xy_m])
-    i = int(np.argmin(np.linalg.norm(v[:, :2] - nominal, axis=1)))
+    offsets = np.linalg.norm(v[:, :2] - nominal, axis=1)
+    i = int(np.argmin(offsets))
     corner = v[i]
+    if corner_tolerance_m is not None and offsets[i] > corner_tolerance_m:
+        raise WorkspaceNotFound(
+            f"surveyed corner ({corner[0]:.3f}, {corner[1]:.3f}) is {offsets[i] * 1e3:.0f} mm from the nominal "
+            f"corner (tolerance {corner_tolerance_m * 1e3:.0f} mm)",
+            reason="implausible_box",
+        )
     along_nominal, _ = face_axes(nominal_yaw_rad)
-    best, best_cos = None, -2.0
-    for j in range(4):
-        if j == i:
-            continue
-        d = v[j, :2] - corner[:2]
-        n = float(np.linalg.norm(d))
-        if n < 1e-6:
-            continue
-        cos = float(np.dot(d / n, along_nominal[:2]))
-        if cos > best_cos:
-            best, best_cos = d / n, cos
-    assert best is not None
+    edges = [v[j, :2] - corner[:2] for j in ((i + 1) % 4, (i + 3) % 4)]  # to the corner's neighbours on the box
+    lengths = [float(np.linalg.norm(e)) for e in edges]
+    if min(lengths) < 1e-6:
+        raise WorkspaceNotFound("degenerate top box (two of its vertices coincide)", reason="implausible_box")
+    cosines = [float(np.dot(e / n, along_nominal[:2])) for e, n in zip(edges, lengths, strict=True)]
+    front = int(np.argmax(cosines))
+    best, front_len, side_len = edges[front] / lengths[front], lengths[front], lengths[1 - front]
+    if footprint_m is not None:
+        want_front, want_side = footprint_m
+        if abs(front_len - want_front) > footprint_tolerance_m or abs(side_len - want_side) > footprint_tolerance_m:
+            raise WorkspaceNotFound(
+                f"surveyed top box {front_len * 1e3:.0f} x {side_len * 1e3:.0f} mm (front x side) does not match "
+                f"the recipe's {want_front * 1e3:.0f} x {want_side * 1e3:.0f} mm "
+                f"(tolerance {footprint_tolerance_m * 1e3:.0f} mm)",
+                reason="implausible_box",
+            )
     yaw = math.atan2(-best[0], best[1])  # inverse of face_axes: along = (-sin, cos)
     top_z = float(np.mean(v[:, 2]))
     groups = round((top_z - pallet_top_z_m) / group_height_m) - base_groups

@@ -243,6 +243,11 @@ class PalletSettings(Section):
     nominal_corner_xy_m: tuple[float, float] = (0.85, -0.30)
     nominal_yaw_deg: Annotated[float, Field(ge=-45, le=45)] = 0.0
     survey_eye_m: Vec3 = (0.45, -0.40, 0.90)
+    # The survey's box is refused (WorkspaceNotFound, retried) when its corner is farther than this from the
+    # nominal corner or its edges differ from the recipe's footprint by more than this: the sampling and scan
+    # poses are planned from it (bench-8 of the pallet bench drove into the stack on a box 1.04 x 0.48 m).
+    corner_tolerance_m: Annotated[float, Field(gt=0, le=0.5)] = 0.08
+    footprint_tolerance_m: Annotated[float, Field(gt=0, le=0.3)] = 0.05
 
 
 # --- algorithms -----------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import numpy as np
 
 from cellctl.context import CellContext, StateHandler
 from cellctl.csm.kinematics import forward, inverse, invert, transform
+from cellctl.faults import WorkspaceNotFound
 from cellctl.fsm import State
 from cellctl.poses import StackEstimate, camera_pose_vector, face_axes, look_at, stack_from_top_vertices
 from states.common import current_q, move_joints, nominal_dh, off_loop
@@ -58,14 +59,21 @@ class Survey(StateHandler):
         )
         ctx.vision_s += time.monotonic() - t0
 
-        est = stack_from_top_vertices(
-            vertices,
-            s.pallet.nominal_corner_xy_m,
-            math.radians(s.pallet.nominal_yaw_deg),
-            s.pallet.top_z_m,
-            h,
-            s.pallet.base_groups,
-        )
+        try:
+            est = stack_from_top_vertices(
+                vertices,
+                s.pallet.nominal_corner_xy_m,
+                math.radians(s.pallet.nominal_yaw_deg),
+                s.pallet.top_z_m,
+                h,
+                s.pallet.base_groups,
+                footprint_m=(w, d),
+                footprint_tolerance_m=s.pallet.footprint_tolerance_m,
+                corner_tolerance_m=s.pallet.corner_tolerance_m,
+            )
+        except WorkspaceNotFound as exc:  # the box that was refused stays in the record
+            ctx.decision("survey", {"vertices_m": np.round(vertices, 4).tolist()}, {"refused": True}, exc.message)
+            raise
         ctx.survey = est
         ctx.groups_left = est.groups_left
         ctx.scratch["target_estimate"] = est.rough_gap_center(ctx.recipe)

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cellctl.csm.kinematics import rpy_to_matrix
+from cellctl.faults import WorkspaceNotFound
 from cellctl.poses import (
     StackEstimate,
     camera_pose_vector,
@@ -78,3 +79,54 @@ def test_rough_gap_is_at_the_top_groups_bottom_along_the_face() -> None:
 def test_bad_vertices_are_refused() -> None:
     with pytest.raises(ValueError, match="4 finite top vertices"):
         stack_from_top_vertices(np.zeros((3, 3)), (0.85, -0.3), 0.0, -0.756, 0.12, 1)
+
+
+def _top_box(corner: np.ndarray, yaw: float, front_m: float, side_m: float, top: float) -> np.ndarray:
+    along, into = face_axes(yaw)
+    rect = [corner, corner + along[:2] * front_m, corner + along[:2] * front_m + into[:2] * side_m]
+    rect.append(corner + into[:2] * side_m)
+    return np.array([[p[0], p[1], top] for p in rect])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.floats(-0.15, 0.15),
+    st.floats(-0.045, 0.045),
+    st.floats(-0.045, 0.045),
+    st.floats(-0.04, 0.04),
+    st.floats(-0.04, 0.04),
+    st.integers(0, 3),
+)
+def test_a_box_near_the_recipe_footprint_is_the_stack(
+    yaw: float, dx: float, dy: float, d_front: float, d_side: float, start: int
+) -> None:
+    corner = np.array([0.85 + dx, -0.30 + dy])
+    v = np.roll(_top_box(corner, yaw, 0.9 + d_front, 0.6 + d_side, 0.084), start, axis=0)
+    est = stack_from_top_vertices(
+        v, (0.85, -0.30), 0.0, -0.756, 0.12, 1, footprint_m=(0.9, 0.6), corner_tolerance_m=0.08
+    )
+    assert np.allclose(est.corner_m[:2], corner, atol=1e-9)
+    assert est.yaw_rad == pytest.approx(yaw, abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-0.15, 0.15), st.sampled_from([(1, 0), (0, 1), (1, 1)]), st.floats(0.052, 0.3), st.integers(0, 3))
+def test_a_box_that_is_not_the_recipe_footprint_is_refused(
+    yaw: float, which: tuple[int, int], err: float, start: int
+) -> None:
+    front, side = 0.9 + which[0] * err, 0.6 - which[1] * err
+    v = np.roll(_top_box(np.array([0.85, -0.30]), yaw, front, side, 0.084), start, axis=0)
+    with pytest.raises(WorkspaceNotFound, match="does not match the recipe's 900 x 600 mm"):
+        stack_from_top_vertices(v, (0.85, -0.30), 0.0, -0.756, 0.12, 1, footprint_m=(0.9, 0.6))
+
+
+def test_the_box_that_drove_bench_8_into_the_stack_is_refused() -> None:
+    # The survey box of the pallet bench's scenario 8 (seed 2026) after a reset: part of the top was lost, the
+    # min-area box came out 1.04 x 0.48 m with its nearest vertex 30 cm from the corner; the sample poses planned
+    # from it put the tool into the stack (protective stop, contact).
+    v = np.array([[0.5716, 0.4697, -0.4998], [1.1359, -0.4043, -0.4998], [1.5387, -0.1443, -0.4998]])
+    v = np.vstack([v, [0.9744, 0.7297, -0.4998]])
+    with pytest.raises(WorkspaceNotFound, match="304 mm from the nominal corner"):
+        stack_from_top_vertices(v, (0.85, -0.30), 0.0, -0.756, 0.12, 1, corner_tolerance_m=0.08)
+    with pytest.raises(WorkspaceNotFound, match="does not match"):
+        stack_from_top_vertices(v, (0.85, -0.30), 0.0, -0.756, 0.12, 1, footprint_m=(0.9, 0.6))
