@@ -54,7 +54,7 @@ from cellctl.csm.solver import CsmSolver
 from cellctl.faults import CellFault
 from cellctl.settings import VisionSettings
 from cellctl.twin.render import rig_for
-from cellctl.twin.scenario import parse_scenario
+from cellctl.twin.scenario import load_scenario, parse_scenario
 from cellctl.twin.world import GroupTruth, World
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
@@ -75,6 +75,9 @@ HARD = {
     "lighting": {"flicker": 0.25, "texture": "printed", "ambient": 0.75},
     "laser": {"power": 0.5},
 }
+
+
+DUMP_DIR: Path | None = None  # --dump
 
 
 class TrueCameras:
@@ -432,6 +435,26 @@ def run_group(
                 "linearisation_rms_px": max(lin_rms) if lin_rms else None,
             }
         )
+        if DUMP_DIR is not None:  # the located spots of each attempt, to re-run the fits offline
+            meta = world.scenario.scenario
+            DUMP_DIR.mkdir(parents=True, exist_ok=True)
+            np.savez(
+                DUMP_DIR / f"{meta.name}-s{meta.seed}-g{top}-a{attempt}-{seq0}.npz",
+                points=P,
+                origins=O,
+                rough=rough,
+                yaw=yaw,
+                frame_sigma_m=0.0 if csm is None else float(csm_sigma[2]),
+                gap_centre=np.array(gt.gap_centre_m),
+                gap_height=gt.gap_height_m,
+                corner_true=np.array(gt.corner_m),
+                recipe=np.array([*recipe.group_size_m, recipe.gap_height_m, recipe.gap_depth_m]),
+                recipe_lateral=np.array([recipe.gap_width_m, recipe.gap_offset_m]),
+                finger=world.scenario.tool.finger_thickness_m,
+                finger_width=world.scenario.tool.finger_width_m,
+                # the nominal-frame point that commands the juncture onto the true gap centre
+                gap_centre_nominal=nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed),
+            )
         t0 = time.perf_counter()
         try:
             corner = fit_corner(P, weights_toward=rough, yaw_rad=yaw, max_depth_m=recipe.group_size_m[2] - 0.01)
@@ -448,6 +471,7 @@ def run_group(
                 recipe,
                 beam_origins=O,
                 finger_thickness_m=world.scenario.tool.finger_thickness_m,
+                finger_width_m=world.scenario.tool.finger_width_m,
                 min_clearance_m=min_clearance_m,
                 frame_uncertainty_m=0.0 if csm is None else FRAME_SIGMA_FACTOR * float(csm_sigma[2]),
             )
@@ -593,16 +617,32 @@ def main() -> int:
     ap.add_argument("--no-shake", action="store_true", help="no shake correction of the spots (CSM mode)")
     ap.add_argument("--poses", type=int, default=14, help="CSM sample poses per sampling region")
     ap.add_argument("--weight-scale", type=float, default=0.10, help="CSM sample weighting scale about the target, m")
+    ap.add_argument(
+        "--scenario-file",
+        type=Path,
+        default=None,
+        help="a scenario TOML (e.g. bench/pallet.py's) instead of --scenarios; --seeds then varies the bench's RNG",
+    )
+    ap.add_argument("--skip-groups", type=int, default=0, help="lift this many top groups before measuring")
+    ap.add_argument("--dump", type=Path, default=None, help="save each attempt's located spots here (npz)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
+    global DUMP_DIR
+    DUMP_DIR = args.dump
     result: dict = {"bench": "vision_accuracy", "args": vars(args), "scenarios": {}}
-    for name in args.scenarios.split(","):
+    names = [str(args.scenario_file)] if args.scenario_file else args.scenarios.split(",")
+    for name in names:
         rows: list[dict] = []
         for seed in range(args.seeds):
-            data: dict = {"scenario": {"name": name, "seed": seed, "groups": args.groups}}
-            if name == "hard":
-                data.update(HARD)
-            world = World(parse_scenario(data, f"<{name}>"))
+            if args.scenario_file:
+                world = World(load_scenario(args.scenario_file))
+            else:
+                data: dict = {"scenario": {"name": name, "seed": seed, "groups": args.groups}}
+                if name == "hard":
+                    data.update(HARD)
+                world = World(parse_scenario(data, f"<{name}>"))
+            for _ in range(args.skip_groups):
+                world.remove_top_group()
             rng = np.random.default_rng(seed + 1000)
             seq = 0
             done = 0
@@ -628,7 +668,7 @@ def main() -> int:
                 r.pop("gap_checks", None)
                 world.remove_top_group()
         result["scenarios"][name] = summarise(rows)
-    print(json.dumps(result, indent=1))
+    print(json.dumps(result, indent=1, default=str))
     return 0
 
 

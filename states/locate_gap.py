@@ -23,6 +23,7 @@ def locate(ctx: CellContext) -> None:
     params = {
         "beam_origins": ctx.scan.origins_m,
         "finger_thickness_m": ctx.settings.tool.finger_thickness_m,
+        "finger_width_m": ctx.settings.tool.finger_width_m,
         "min_clearance_m": ctx.settings.vision.min_clearance_m,
         "frame_uncertainty_m": FRAME_SIGMA_FACTOR * float(sigma[2]),
     }

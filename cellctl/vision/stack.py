@@ -516,13 +516,15 @@ def locate_gap(
     *,
     beam_origins: FloatArray | None = None,
     finger_thickness_m: float = 0.012,
+    finger_width_m: float = 0.20,
     min_clearance_m: float = 0.006,
     face_tol_m: float = 0.004,
     floor_tol_m: float = 0.0025,
     lip_margin_m: float = 0.015,
     max_bracket_m: float = 0.006,
-    max_bottom_bracket_m: float = 0.010,
+    max_bottom_bracket_m: float = 0.020,
     max_lateral_error_m: float = 0.015,
+    lateral_margin_m: float = 0.010,
     min_floor_spots: int = 3,
     frame_uncertainty_m: float = 0.0,
     floor_bias_m: float = 0.0005,
@@ -538,6 +540,8 @@ def locate_gap(
             crossing heights; without it the top of the slot can only be bounded by the face spots, and the
             gap is not verified.
         finger_thickness_m: blade thickness, m.
+        finger_width_m: blade width (along the face), m: where the mouth must be open when the slot's ends are not
+            resolved.
         min_clearance_m: the finger must be sure of this much above and below it.
         face_tol_m: a spot within this of the front plane is on the face.
         floor_tol_m: a spot within this of the floor height is on the floor.
@@ -545,8 +549,12 @@ def locate_gap(
         max_bracket_m: a bracket on the slot's top wider than this is not a verification (the top is estimated
             from it).
         max_bottom_bracket_m: the same for the bottom's face pattern (the floor spots measure the bottom; the
-            pattern only confirms it).
-        max_lateral_error_m: the measured slot sides must be within this of the recipe's (about the corner).
+            pattern only confirms it). The lower group's rounded front edge leaves a bracket about its radius
+            wide: the face spots stop a radius below the floor and the nose under the upper group's overhang is
+            seen by too few cameras to be located (12 mm brackets on 12.7 mm edges on the pallet bench).
+        max_lateral_error_m: how far the slot's centre may be from the corner + recipe's (a side bracket wider
+            than twice this does not resolve the side; the open-path check widens the blade's span by it).
+        lateral_margin_m: the blade's span must stay this far inside every resolved side and the recipe's slot.
         min_floor_spots: fewer floor spots raises `GapNotFound`.
         frame_uncertainty_m: how far the located spots near the gap may be off vertically all together (the CSM
             location error and the cameras' remaining shake; `cellctl.csm.CsmSolver.location_sigma_m` times a
@@ -792,29 +800,23 @@ def locate_gap(
                 f"bottom: floor at {h_bot_1 * 1e3:.1f} mm, face pattern says {bot_2 * 1e3:.1f} mm "
                 f"(bracket {bot_bracket * 1e3:.1f} mm)"
             )
-    # The lateral position: the corner + recipe (way 1) and the slot's sides in the spot pattern (way 2). At
-    # least one side must be resolved and every resolved side must agree; a side the scan did not resolve
-    # (beams travelling toward that end wall end on it) is recorded, and the width then falls back on the recipe.
+    # The lateral position: the corner + recipe (way 1) and the slot's sides in the spot pattern (way 2). A side
+    # the scan did not resolve (beams travelling toward that end wall end on it) is recorded, and the width then
+    # falls back on the recipe; with neither resolved, the open path across the blade's span is way 2.
     resolved = [bool(np.isfinite(e) and br <= 2 * max_lateral_error_m) for _, e, br, _ in sides]
     checks["sides_resolved"] = float(sum(resolved))
     if not any(resolved):
-        problems.append("neither side of the slot resolved (no spots on both sides of either end)")
-    for (name, edge, br, bad), ok in zip(sides, resolved, strict=True):
-        want = s0n if name == "left" else s1n
-        if not ok:
-            continue
-        # The true side lies in the empty bracket around `edge`: the recipe's side must fall inside it (widened
-        # by a third of the lateral tolerance for the spots' noise).
-        if abs(edge - want) > 0.5 * br + max_lateral_error_m / 3 or bad > allowed(int(band.sum()) // 2):
+        # Neither end of the slot is in the pattern (on crunched slots the band between floor and top is a few
+        # mm: few beams cross it beside the slot). The finger does not need the ends, only an open mouth where
+        # it goes: the corner + recipe put it there (way 1); way 2 is the pattern across the finger's span,
+        # widened by the lateral tolerance: beams went in all along it and none stopped on a face inside it.
+        path = _finger_path(s_cross[entered], s_cross[on_face], 0.5 * (s0n + s1n), finger_width_m, max_lateral_error_m)
+        checks["path_bins_empty"], checks["path_face_spots"] = float(path[0]), float(path[1])
+        if path != (0, 0):
             problems.append(
-                f"{name} side at {edge * 1e3:.1f} mm from the corner, recipe {want * 1e3:.1f} mm ({bad} misplaced)"
+                "neither side of the slot resolved (no spots on both sides of either end), and the finger's path "
+                f"is not shown open ({path[0]} stretches without a beam that went in, {path[1]} face spots in it)"
             )
-    if abs(h_bot_1 + G) > 0.5 * gh_n:
-        problems.append(f"floor {(h_bot_1 + G) * 1e3:.1f} mm from where the recipe puts it")
-
-    height = h_top - h_bot_1
-    s_left, s_right = sides[0][1], sides[1][1]
-    width = (s_right - s_left) if all(resolved) else float(recipe.gap_width_m)
     # Lateral centre: the corner and the recipe, and every side measured in the spot pattern, weighted by how
     # well each is known. The corner's position along the front rests on the side face, whose bumps move it by
     # a mm or two, and a few tenths of a degree of yaw in the front normal move the slot 0.25 m away by as much
@@ -831,6 +833,29 @@ def locate_gap(
     wts = np.array([1.0 / sg**2 for _, sg in ests])
     s_mid = float(np.dot(wts, [v for v, _ in ests]) / wts.sum())
     checks["lateral_sigma_m"] = float(1.0 / np.sqrt(wts.sum()))
+    # Every resolved side must leave the finger room: the blade's span about the lateral centre stays inside
+    # the measured side (its bracket's half is where the true side may lie) and inside the recipe's slot, each
+    # by `lateral_margin_m`. A side measured off the recipe's by a rounded end or a narrow crunched band (16-24 mm
+    # on the pallet bench) is no danger while the blade clears it; the slot is 10 cm wider than the blade.
+    half_f = 0.5 * finger_width_m
+    for (name, edge, br, bad), ok in zip(sides, resolved, strict=True):
+        want = s0n if name == "left" else s1n
+        blade = s_mid - half_f if name == "left" else s_mid + half_f
+        to_recipe = blade - want if name == "left" else want - blade
+        to_side = (blade - edge if name == "left" else edge - blade) - 0.5 * br if ok else float("inf")
+        room = min(to_recipe, to_side)
+        checks[f"side_{name}_room_m"] = room
+        if room < lateral_margin_m or (ok and bad > allowed(int(band.sum()) // 2)):
+            problems.append(
+                f"{name} side at {edge * 1e3:.1f} mm from the corner (recipe {want * 1e3:.1f} mm, {bad} misplaced) "
+                f"leaves the blade {room * 1e3:.1f} mm (need {lateral_margin_m * 1e3:.1f})"
+            )
+    if abs(h_bot_1 + G) > 0.5 * gh_n:
+        problems.append(f"floor {(h_bot_1 + G) * 1e3:.1f} mm from where the recipe puts it")
+
+    height = h_top - h_bot_1
+    s_left, s_right = sides[0][1], sides[1][1]
+    width = (s_right - s_left) if all(resolved) else float(recipe.gap_width_m)
     h_mid = 0.5 * (h_top + h_bot_1)
     centre = origin + s_mid * R[0] + h_mid * R[1]
     # How far each edge may be from where it was measured. The finger centred between the measured edges has
@@ -902,6 +927,22 @@ def _boundary(lo: FloatArray, hi: FloatArray) -> tuple[float, float, int]:
         edge = float(upper[j]) if np.isfinite(upper[j]) else float(lower[j])
         return edge, float("inf"), best
     return float(0.5 * (lower[j] + upper[j])), float(widths[j]), best
+
+
+def _finger_path(
+    s_in: FloatArray, s_face: FloatArray, s_mid: float, width_m: float, margin_m: float, bin_m: float = 0.04
+) -> tuple[int, int]:
+    """Whether the slot's mouth is open across the finger's span [s_mid -+ (width / 2 + margin)].
+
+    Returns (stretches of `bin_m` along the span without a beam that went in, face spots inside the span):
+    (0, 0) shows the path open.
+    """
+    half = 0.5 * width_m + margin_m
+    n_bins = max(1, int(np.ceil(2 * half / bin_m)))
+    edges = np.linspace(s_mid - half, s_mid + half, n_bins + 1)
+    counts, _ = np.histogram(s_in, bins=edges)
+    face_in = int(np.count_nonzero((s_face > s_mid - half) & (s_face < s_mid + half)))
+    return int(np.count_nonzero(counts == 0)), face_in
 
 
 def _wrong_side_span(lo: FloatArray, hi: FloatArray, t: float) -> float:

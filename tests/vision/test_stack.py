@@ -14,7 +14,7 @@ from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooS
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 from cellctl.vision.scan import PtuMount, beam_origin, plan_scan
-from cellctl.vision.stack import Recipe, fit_corner, locate_gap
+from cellctl.vision.stack import Corner, Recipe, _finger_path, fit_corner, gap_frame, locate_gap
 
 
 def _scan_points(world: World, noise_m: float, seed: int, gap_columns: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -182,3 +182,56 @@ def test_frame_uncertainty_moves_both_edges_and_can_refuse_the_gap() -> None:
     assert abs(err_top) < 2 * g0.uncertainty_m
     with pytest.raises(GapTooSmall):
         locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.003, frame_uncertainty_m=0.012)
+
+
+def _slot_coords(P: np.ndarray, corner: Corner) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    q = (P - corner.point) @ gap_frame(corner).T
+    return q[:, 0], q[:, 1], q[:, 2]
+
+
+def test_a_slot_whose_ends_are_not_seen_is_verified_by_the_open_path_and_refused_when_it_is_blocked() -> None:
+    world = World(parse_scenario({"scenario": {"seed": 1}}))
+    gt = world.group_truth(world.top_group)
+    P, O = _scan_points(world, 0.0002, 1)
+    corner = fit_corner(P, weights_toward=np.array(gt.corner_m), max_depth_m=0.11)
+    rec = Recipe()
+    s, h, d = _slot_coords(P, corner)
+    s0, s1 = rec.gap_offset_m, rec.gap_offset_m + rec.gap_width_m
+    # No spots within 4 cm of either end (as on a crunched slot seen from far): the ends cannot be resolved.
+    far_from_ends = (np.abs(s - s0) > 0.04) & (np.abs(s - s1) > 0.04)
+    gap = locate_gap(P[far_from_ends], corner, rec, beam_origins=O[far_from_ends])
+    assert gap.verified and gap.checks["sides_resolved"] == 0
+    assert gap.checks["path_bins_empty"] == 0 and gap.checks["path_face_spots"] == 0
+    assert abs(gap.centre @ gap_frame(corner)[0] - np.array(gt.gap_centre_m) @ gap_frame(corner)[0]) < 3e-3
+    # The same scan with 5 cm of the mouth under the finger closed (a bag bulging into it): the beams that went
+    # in there stop on the mouth's plane instead.
+    mid = 0.5 * (s0 + s1)
+    shut = far_from_ends & (np.abs(s - (mid + 0.05)) < 0.025) & (d > 0.004) & (h > -0.125) & (h < -0.06)
+    R = gap_frame(corner)
+    beam = P - O
+    t = ((P - corner.point) @ R[2]) / (beam @ R[2])  # back along each beam to d = 0
+    Q = np.where(shut[:, None], P - t[:, None] * beam, P)
+    with pytest.raises(GapNotVerified, match="finger's path is not shown open"):
+        locate_gap(Q[far_from_ends], corner, rec, beam_origins=O[far_from_ends])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    mid=st.floats(0.1, 0.5),
+    width=st.floats(0.05, 0.3),
+    margin=st.floats(0.0, 0.03),
+    hole=st.floats(0.02, 0.98),
+    face=st.booleans(),
+)
+def test_the_finger_path_is_open_only_with_beams_in_all_along_and_no_face_in_it(
+    mid: float, width: float, margin: float, hole: float, face: bool
+) -> None:
+    half = width / 2 + margin
+    s_in = np.linspace(mid - half - 0.01, mid + half + 0.01, 400)  # beams in every 1 mm
+    assert _finger_path(s_in, np.array([mid - half - 0.02, mid + half + 0.02]), mid, width, margin) == (0, 0)
+    # A 9 cm stretch without beams that went in always empties at least one 4 cm bin.
+    at = mid - half + hole * 2 * half
+    gap_in = s_in[np.abs(s_in - at) > 0.045]
+    assert _finger_path(gap_in, np.array([]), mid, width, margin)[0] >= 1
+    if face:
+        assert _finger_path(s_in, np.array([at]), mid, width, margin)[1] == 1

@@ -1,0 +1,118 @@
+"""Corner and gap fits re-run on located spots saved by `bench/vision_accuracy.py --dump DIR`. Prints JSON.
+
+Rendering and spot location take a minute per group; the fits take milliseconds. This replays every saved
+attempt (one npz per scan attempt: the spots accumulated so far, their beam origins, the rough corner and the
+twin's truth) through `fit_corner` and `locate_gap` with the current code, so a change to the gap's verification
+or its uncertainty can be judged on dozens of groups in seconds: how many groups are found, and whether the
+claimed clearance stays a bound on the true one (`claimed_minus_true_mm` must stay <= 0).
+
+True clearance: a finger centred on the located gap, against the true slot, in the nominal frame (the located
+centre is compared with the nominal-frame point that commands the juncture onto the true centre; the CSM
+positioning error of the arm itself is not in it).
+
+    .venv/bin/python bench/vision_accuracy.py --scenario-file S.toml --max-groups 1 --seeds 1 --dump DIR
+    .venv/bin/python bench/gap_offline.py DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cellctl.faults import CellFault
+from cellctl.settings import VisionSettings
+from cellctl.vision.stack import FRAME_SIGMA_FACTOR, Recipe, fit_corner, locate_gap
+
+
+def _true_clearance(z: np.lib.npyio.NpzFile, centre_z: float, finger_m: float) -> float:
+    """Smaller of the true gaps above and below a finger centred at `centre_z` (nominal frame), m."""
+    g_nom = z["gap_centre_nominal"]
+    half = float(z["gap_height"]) / 2
+    return min(g_nom[2] + half - (centre_z + finger_m / 2), (centre_z - finger_m / 2) - (g_nom[2] - half))
+
+
+def replay(path: Path) -> dict:
+    """One saved attempt through the fits."""
+    z = np.load(path)
+    G, W, D, gh, gd = (float(v) for v in z["recipe"])
+    gw, go = (float(v) for v in z["recipe_lateral"])
+    recipe = Recipe(group_size_m=(G, W, D), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
+    row: dict = {"file": path.name, "true_height_mm": round(float(z["gap_height"]) * 1e3, 2)}
+    try:
+        corner = fit_corner(z["points"], weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=G - 0.01)
+        gap = locate_gap(
+            z["points"],
+            corner,
+            recipe,
+            beam_origins=z["origins"],
+            finger_thickness_m=float(z["finger"]),
+            finger_width_m=float(z["finger_width"]) if "finger_width" in z else 0.20,
+            min_clearance_m=VisionSettings().min_clearance_m,
+            frame_uncertainty_m=FRAME_SIGMA_FACTOR * float(z["frame_sigma_m"]),
+        )
+    except CellFault as e:
+        row["fault"] = f"{type(e).__name__}: {e.message}"
+        chk = e.context.get("gap", {}).get("checks", {})
+        row["u_mm"] = {k[2:-2]: round(v * 1e3, 2) for k, v in chk.items() if k.startswith("u_")}
+        if "centre_m" in e.context.get("gap", {}):  # what a finger sent there anyway would have had
+            g = e.context["gap"]
+            row["true_clearance_mm"] = round(_true_clearance(z, float(g["centre_m"][2]), float(z["finger"])) * 1e3, 2)
+            row["claimed_clearance_mm"] = round(float(g["clearance_mm"]), 2)
+        return row
+    true_clear = _true_clearance(z, float(gap.centre[2]), float(z["finger"]))
+    row.update(
+        {
+            "height_mm": round(gap.height_m * 1e3, 2),
+            "height_err_mm": round((gap.height_m - float(z["gap_height"])) * 1e3, 2),
+            "centre_err_mm": round(float(np.linalg.norm(gap.centre - z["gap_centre_nominal"])) * 1e3, 2),
+            "uncertainty_mm": round(gap.uncertainty_m * 1e3, 2),
+            "claimed_clearance_mm": round(gap.clearance_m * 1e3, 2),
+            "true_clearance_mm": round(true_clear * 1e3, 2),
+            "claimed_minus_true_mm": round((gap.clearance_m - true_clear) * 1e3, 2),
+            "u_mm": {k[2:-2]: round(v * 1e3, 2) for k, v in gap.checks.items() if k.startswith("u_")},
+        }
+    )
+    return row
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dump", type=Path)
+    ap.add_argument("--rows", action="store_true", help="print every attempt")
+    args = ap.parse_args()
+    files = sorted(args.dump.glob("*.npz"))
+    rows = [replay(f) for f in files]
+    # A group is found when any of its attempts is (the daemon stops at the first that is).
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(re.sub(r"-a\d+-\d+\.npz$", "", r["file"]), []).append(r)
+    found = {g: next((r for r in rs if "fault" not in r), None) for g, rs in groups.items()}
+    ok = [r for r in found.values() if r is not None]
+    last_faults = Counter(
+        re.sub(r"[-\d.]+", "N", rs[-1]["fault"]) for g, rs in groups.items() if found[g] is None and "fault" in rs[-1]
+    )
+    out = {
+        "attempts": len(rows),
+        "groups": len(groups),
+        "found": len(ok),
+        "worst_claimed_minus_true_mm": max((r["claimed_minus_true_mm"] for r in ok), default=None),
+        "height_err_mm_abs_p95": float(np.percentile([abs(r["height_err_mm"]) for r in ok], 95)) if ok else None,
+        "uncertainty_mm_median": float(np.median([r["uncertainty_mm"] for r in ok])) if ok else None,
+        "not_found_last_fault": dict(last_faults.most_common()),
+    }
+    if args.rows:
+        out["rows"] = rows
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
