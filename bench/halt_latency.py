@@ -1,12 +1,21 @@
 """Halt latency: PLC HALT set to robot stop command received by the controller, over many trials (issue 9).
 
-The twin (its own process: the UR emulator, the PLC simulator, ...) and the production daemon (`cellctl run`, its
-own process: ur_rtde cannot share a process with the emulator) run on a free loopback address. Each trial waits
-until the cell runs and the arm moves, presses HALT on the simulated PLC panel (the twin timestamps the press just
-before the PLC's register image changes), and reads back from the twin when the emulator received the first stop
-command after it (stopJ/stopL/... written to the RTDE command register, or the dashboard `stop`). Both stamps are
-taken in the twin process on the same monotonic clock. Then HALT is released, RESET pressed, and the next trial
-waits for motion again. Prints one JSON object: median, p95, p99, max (ms), trials without a stop, fault codes.
+The twin (its own process: the UR emulator, the renderers, ...; the PLC simulator in a child process of its own)
+and the production daemon (`cellctl run`, its own process: ur_rtde cannot share a process with the emulator) run
+on a free loopback address. Each trial waits until the cell runs and the arm moves, presses HALT on the simulated
+PLC panel, and reads back from the twin when the first stop command after it reached the controller.
+
+What exactly is timed, on which clock (CLOCK_MONOTONIC, system-wide, so stamps from different processes compare):
+- start: HALT set. Stamped in the PLC simulator's process immediately before it sets the bit; its register image
+  is evaluated on every read, so any read from then on sees HALT (errs long by the stamp-to-set microseconds).
+- end: the stop command sent, as the controller receives it: the kernel's receive timestamp (SO_TIMESTAMPNS) of
+  the RTDE packet that writes the stop id (stopJ/stopL/...) into the command register, or for the dashboard
+  `stop` the time its line was read. On loopback, "received by the kernel" is "sent" plus microseconds. The
+  emulator's own thread may decode the packet later (its process renders); that delay is the twin's, reported
+  apart (`emulator_decode_delay_ms`) together with the latency by the decode stamp (`latency_by_decode_ms`, an
+  upper bound).
+Then HALT is released, RESET pressed, and the next trial waits for motion again. Prints one JSON object: median,
+p95, p99, max (ms), trials without a stop, fault codes.
 
     .venv/bin/python bench/halt_latency.py --trials 100 --speed 1 --out runs/bench-halt
 
@@ -67,9 +76,15 @@ class HaltRig:
     """
 
     def __init__(
-        self, out: Path, scenario: Path = DEFAULT_SCENARIO, speed: float = 1.0, startup_timeout_s: float = 120.0
+        self,
+        out: Path,
+        scenario: Path = DEFAULT_SCENARIO,
+        speed: float = 1.0,
+        startup_timeout_s: float = 120.0,
+        watch_nice: int | None = None,
     ) -> None:
         self.out = out
+        self.watch_nice = watch_nice
         self.scenario = scenario
         self.speed = speed
         self.startup_timeout_s = startup_timeout_s
@@ -109,6 +124,14 @@ class HaltRig:
         endpoints = _read_endpoints(self.twin, self.startup_timeout_s)
         (self.out / "endpoints.json").write_text(json.dumps(endpoints, indent=1))
         cfg = derive_config(REPO_CONFIG, endpoints, self.out)
+        if self.watch_nice is not None:
+            import tomllib
+
+            import tomli_w
+
+            data = tomllib.loads(cfg.read_text())
+            data.setdefault("plc", {})["halt_watch_nice"] = self.watch_nice
+            cfg.write_text(tomli_w.dumps(data))
         self.daemon = subprocess.Popen(
             [sys.executable, "-m", "cellctl", "run", "--config", str(cfg)],
             stdout=daemon_log,
@@ -209,9 +232,10 @@ class HaltRig:
         """The first stop command the emulator received at or after `t_mono_ns`, or None within `timeout_s`."""
         deadline = time.monotonic() + timeout_s
         while True:
-            stops = [s for s in self.ur()["stops"] if int(s["mono_ns"]) >= t_mono_ns]
+            ur = self.ur()
+            stops = [s for s in ur["stops"] if int(s["mono_ns"]) >= t_mono_ns]
             if stops:
-                return dict(min(stops, key=lambda s: int(s["mono_ns"])))
+                return {**min(stops, key=lambda s: int(s["mono_ns"])), "handled": ur.get("stops_handled", [])}
             if time.monotonic() > deadline:
                 return None
             time.sleep(poll_s)
@@ -259,6 +283,8 @@ def run_trials(
     rig.wait_state({int(State.IDLE)}, rig.startup_timeout_s)
     rig.press("start")
     latencies_ms: list[float] = []
+    decode_ms: list[float] = []  # press -> the emulator's thread decoded the stop (upper bound)
+    decode_delay_ms: list[float] = []  # kernel receive -> decoded: the twin's own delay
     pairs: list[tuple[int, int]] = []  # (pressed, stop arrived) monotonic ns, for the split below
     no_stop = 0
     fault_codes: Counter[int] = Counter()
@@ -281,6 +307,10 @@ def run_trials(
             latencies_ms.append((int(stop["mono_ns"]) - int(pressed["pressed_mono_ns"])) / 1e6)
             pairs.append((int(pressed["pressed_mono_ns"]), int(stop["mono_ns"])))
             kinds[str(stop["what"])] += 1
+            handled = [h for h in stop.get("handled", []) if int(h["arrived_mono_ns"]) == int(stop["mono_ns"])]
+            if handled:
+                decode_ms.append((int(handled[0]["handled_mono_ns"]) - int(pressed["pressed_mono_ns"])) / 1e6)
+                decode_delay_ms.append((int(handled[0]["handled_mono_ns"]) - int(stop["mono_ns"])) / 1e6)
         try:
             st = rig.wait_state({int(State.FAULT)}, 10.0)
             fault_codes[int(st["fault_code"])] += 1
@@ -308,6 +338,8 @@ def run_trials(
         },
         "target_p99_ms": TARGET_P99_MS,
         "meets_target": bool(lat.size == trials and q(99) is not None and q(99) <= TARGET_P99_MS),  # type: ignore[operator]
+        "latency_by_decode_ms": _stats_ms(decode_ms),
+        "emulator_decode_delay_ms": _stats_ms(decode_delay_ms),
         "fault_codes": {str(k): v for k, v in sorted(fault_codes.items())},
         "state_at_halt": dict(states),
         "stop_command": dict(kinds),
@@ -491,6 +523,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dwell-s", type=float, default=6.0, help="the cell runs up to this long before each halt")
     ap.add_argument("--parts", action="store_true", help="measure the PLC detection and the stop call apart")
+    ap.add_argument(
+        "--watch-nice",
+        type=int,
+        default=None,
+        help="override plc.halt_watch_nice of the config (0: the HALT watch thread at normal priority)",
+    )
     args = ap.parse_args()
     t0 = time.monotonic()
     load_before = os.getloadavg()
@@ -504,7 +542,7 @@ def main() -> int:
         )
         print(json.dumps(result))
         return 0
-    with HaltRig(args.out, args.scenario, args.speed) as rig:
+    with HaltRig(args.out, args.scenario, args.speed, watch_nice=args.watch_nice) as rig:
         result = run_trials(rig, args.trials, args.seed, dwell_s=args.dwell_s)
         result["host"] = rig.host
     result.update(
@@ -512,6 +550,8 @@ def main() -> int:
         speed=args.speed,
         scenario=str(args.scenario),
         plc_poll_period_s=_plc_poll_period_s(),
+        halt_watch_nice=args.watch_nice if args.watch_nice is not None else _config_value("halt_watch_nice"),
+        bench_nice=os.nice(0),
         wall_s=round(time.monotonic() - t0, 1),
         loadavg_before=[round(x, 2) for x in load_before],
         loadavg_after=[round(x, 2) for x in os.getloadavg()],
@@ -522,10 +562,16 @@ def main() -> int:
 
 
 def _plc_poll_period_s() -> float | None:
+    value = _config_value("poll_period_s")
+    return None if value is None else float(value)
+
+
+def _config_value(key: str) -> Any:
+    """A `[plc]` value of the repository's sim config (None when absent)."""
     import tomllib
 
     with contextlib.suppress(Exception):
-        return float(tomllib.loads(REPO_CONFIG.read_text())["plc"]["poll_period_s"])
+        return tomllib.loads(REPO_CONFIG.read_text())["plc"][key]
     return None
 
 

@@ -23,17 +23,21 @@ Fault injection: `drop_link(duration_s)` closes every connection and refuses new
 is closed, so connects are refused); `freeze_heartbeat(duration_s)`; `poke(address, word)` forces a raw input
 register (also values outside their meaning). `inject("plc_drop", duration_s)` serves a scenario's fault list.
 
-Two ways to run it: `start()` / `stop()` run the server in its own thread with its own event loop (the panel and
-getters are thread-safe); `await astart()` / `await astop()` run it in the caller's event loop.
+Three ways to run it: `start()` / `stop()` run the server in its own thread with its own event loop (the panel and
+getters are thread-safe); `await astart()` / `await astop()` run it in the caller's event loop; `PlcSimulatorProcess`
+runs it in a child process of its own, with the panel and getters forwarded over a pipe (what the twin does: a
+PLC in the renderer's process answered the cell's reads late whenever the renderer held the GIL, issue 9).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import multiprocessing as mp
 import threading
 import time
 from collections.abc import Callable, Collection
+from multiprocessing.connection import Connection
 from typing import Any
 
 from pymodbus.server import ModbusTcpServer
@@ -657,3 +661,317 @@ class PlcSimulator:
 
 async def _call(fn: Callable[[], Any]) -> Any:
     return fn()
+
+
+# --- the simulator in a process of its own ---------------------------------------------------------------------
+
+#: Operator panel and line actions; `PlcSimulatorProcess.press` stamps each in the child just before it acts.
+PANEL_ACTIONS = (
+    "press_start",
+    "press_cycle_stop",
+    "press_reset",
+    "press_halt",
+    "release_halt",
+    "open_safety",
+    "close_safety",
+    "load_pallet",
+    "remove_pallet",
+    "set_recipe",
+    "block_outfeed",
+)
+_QUERIES = frozenset(
+    {
+        "commands",
+        "status",
+        "heartbeat",
+        "input_words",
+        "output_words",
+        "outputs",
+        "cell_outputs",
+        "state_code",
+        "fault_code",
+        "cell_status",
+        "cell_heartbeat",
+        "groups_delivered",
+        "last_cycle_ms",
+        "cell_writes",
+        "link_up",
+        "drop_link",
+        "freeze_heartbeat",
+        "poke",
+        "inject",
+    }
+)
+
+
+def _serve_process(conn: Connection, kwargs: dict[str, Any]) -> None:
+    """Child process: run a threaded `PlcSimulator` and answer the parent's requests until told to stop."""
+    try:
+        sim = PlcSimulator(**kwargs)
+        sim.start()
+    except Exception as exc:
+        conn.send(("error", exc))
+        return
+    conn.send(("ready", sim.port))
+    try:
+        while True:
+            if not conn.poll(1.0):
+                continue
+            name, args = conn.recv()
+            if name == "stop":
+                sim.stop()
+                conn.send(("ok", None))
+                return
+            try:
+                if name in PANEL_ACTIONS:
+                    # "Set" is this moment: the register image is evaluated on read, so every read from here on
+                    # sees the change (a latency measured from this stamp errs long, never short).
+                    t_mono_ns, t_wall_ns = time.monotonic_ns(), time.time_ns()
+                    result = getattr(sim, name)(*args)
+                    conn.send(("ok", (result, t_mono_ns, t_wall_ns)))
+                elif name in _QUERIES:
+                    conn.send(("ok", getattr(sim, name)(*args)))
+                else:
+                    raise ValueError(f"PlcSimulatorProcess: no such request {name!r}")
+            except Exception as exc:
+                conn.send(("error", exc))
+    except (EOFError, OSError):  # the parent went away: shut down
+        sim.stop()
+
+
+class PlcSimulatorProcess:
+    """A `PlcSimulator` in a child process of its own; same constructor arguments.
+
+    Why a process: the simulator answers every Modbus read from its event loop, and in the twin's process that
+    loop waited for the GIL whenever the renderer or the UR emulator held it (round trips of 40-135 ms p99 under
+    load made the tail of the halt latency, issue 9). The cell still reads and writes the registers over Modbus
+    TCP; the twin's other parts (operator panel, fault scheduler, sim status) reach the simulator through a pipe:
+    one request, one reply, the same method names. The panel buttons are the PLC's own inputs (wires on a real
+    PLC), not registers a Modbus master may write, so they cannot go over Modbus without a path a real PLC
+    does not have.
+
+    Thread-safe: requests from several threads are serialised on the pipe.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        self.kwargs = kwargs
+        self.host: str = kwargs.get("host", "127.0.0.1")
+        self.port: int = int(kwargs.get("port", 0))
+        self._proc: Any = None
+        self._conn: Connection | None = None
+        self._lock = threading.Lock()
+
+    # --- running ---
+
+    def start(self, timeout_s: float = 30.0) -> None:
+        """Start the child; returns when it listens (`port` is then the bound port).
+
+        Raises:
+            RuntimeError: already running, or the child did not come up within `timeout_s`.
+            OSError, ValueError: the child's own error (a port in use, a bad argument), re-raised.
+        """
+        if self._proc is not None:
+            raise RuntimeError("PlcSimulatorProcess already running")
+        ctx = mp.get_context("spawn")  # the twin has threads: never fork it
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve_process, args=(child, dict(self.kwargs)), daemon=True, name="plc-sim")
+        self._proc.start()
+        child.close()
+        self._conn = parent
+        if not parent.poll(timeout_s):
+            self._kill()
+            raise RuntimeError(f"PLC simulator process did not start within {timeout_s} s")
+        kind, value = parent.recv()
+        if kind == "error":
+            self._kill()
+            raise value
+        self.port = int(value)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the simulator and join the child. Idempotent."""
+        if self._proc is None:
+            return
+        try:
+            if self._proc.is_alive():
+                with contextlib.suppress(TimeoutError, EOFError, OSError, RuntimeError):
+                    self._request("stop", (), timeout_s)
+        finally:
+            self._proc.join(timeout_s)
+            self._kill()
+            if self._conn is not None:
+                self._conn.close()
+            self._proc = None
+            self._conn = None
+
+    def _kill(self) -> None:
+        if self._proc is not None and self._proc.is_alive():
+            self._proc.terminate()  # our own child, by handle
+            self._proc.join(5.0)
+
+    def pid(self) -> int | None:
+        """The child's process id (None when not running)."""
+        return None if self._proc is None else int(self._proc.pid)
+
+    def __enter__(self) -> PlcSimulatorProcess:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _request(self, name: str, args: tuple[Any, ...], timeout_s: float = 5.0) -> Any:
+        with self._lock:
+            conn = self._conn
+            if conn is None:
+                raise RuntimeError("PLC simulator process is not running")
+            conn.send((name, args))
+            if not conn.poll(timeout_s):
+                raise TimeoutError(f"PLC simulator process did not answer {name!r} within {timeout_s} s")
+            kind, value = conn.recv()
+        if kind == "error":
+            raise value
+        return value
+
+    def call(self, name: str, *args: Any) -> Any:
+        """Any getter or fault injection of `PlcSimulator` by name (panel actions: use `press`)."""
+        return self._request(name, args)
+
+    def press(self, action: str, *args: Any) -> tuple[Any, int, int]:
+        """A panel or line action (`PANEL_ACTIONS`); (its result, monotonic ns, wall epoch ns) stamped in the
+        child just before the register image changed.
+
+        Raises:
+            ValueError: not a panel action.
+        """
+        if action not in PANEL_ACTIONS:
+            raise ValueError(f"{action!r} is not a panel action (one of {list(PANEL_ACTIONS)})")
+        result, t_mono_ns, t_wall_ns = self._request(action, args)
+        return result, int(t_mono_ns), int(t_wall_ns)
+
+    # --- the PlcSimulator methods the twin uses, forwarded ---
+
+    def press_start(self) -> bool:
+        """Forwarded `PlcSimulator.press_start`."""
+        return bool(self.press("press_start")[0])
+
+    def press_cycle_stop(self) -> None:
+        """Forwarded."""
+        self.press("press_cycle_stop")
+
+    def press_reset(self) -> None:
+        """Forwarded."""
+        self.press("press_reset")
+
+    def press_halt(self) -> None:
+        """Forwarded."""
+        self.press("press_halt")
+
+    def release_halt(self) -> None:
+        """Forwarded."""
+        self.press("release_halt")
+
+    def open_safety(self) -> None:
+        """Forwarded."""
+        self.press("open_safety")
+
+    def close_safety(self) -> None:
+        """Forwarded."""
+        self.press("close_safety")
+
+    def load_pallet(self) -> None:
+        """Forwarded."""
+        self.press("load_pallet")
+
+    def remove_pallet(self) -> None:
+        """Forwarded."""
+        self.press("remove_pallet")
+
+    def set_recipe(self, recipe: int) -> None:
+        """Forwarded."""
+        self.press("set_recipe", recipe)
+
+    def block_outfeed(self, blocked: bool = True) -> None:
+        """Forwarded."""
+        self.press("block_outfeed", blocked)
+
+    def drop_link(self, duration_s: float) -> None:
+        """Forwarded."""
+        self.call("drop_link", duration_s)
+
+    def freeze_heartbeat(self, duration_s: float) -> None:
+        """Forwarded."""
+        self.call("freeze_heartbeat", duration_s)
+
+    def poke(self, address: int, word: int | None) -> None:
+        """Forwarded."""
+        self.call("poke", address, word)
+
+    def inject(self, kind: str, duration_s: float) -> None:
+        """Forwarded."""
+        self.call("inject", kind, duration_s)
+
+    def link_up(self) -> bool:
+        """Forwarded."""
+        return bool(self.call("link_up"))
+
+    def commands(self) -> PlcCommand:
+        """Forwarded."""
+        return PlcCommand(self.call("commands"))
+
+    def status(self) -> PlcStatus:
+        """Forwarded."""
+        return PlcStatus(self.call("status"))
+
+    def heartbeat(self) -> int:
+        """Forwarded."""
+        return int(self.call("heartbeat"))
+
+    def input_words(self) -> list[int]:
+        """Forwarded."""
+        return list(self.call("input_words"))
+
+    def output_words(self) -> list[int]:
+        """Forwarded."""
+        return list(self.call("output_words"))
+
+    def outputs(self) -> OutputImage:
+        """Forwarded (decoded in the parent from the raw words, so an invalid word raises here)."""
+        return decode_output_block(self.output_words(), self.kwargs.get("registers", RegisterMap()), self.fault_codes)
+
+    @property
+    def fault_codes(self) -> Collection[int] | None:
+        """Fault codes `outputs()` accepts (None: any)."""
+        codes: Collection[int] | None = self.kwargs.get("fault_codes")
+        return codes
+
+    def cell_outputs(self) -> PlcOutputs:
+        """Forwarded."""
+        return PlcOutputs.from_image(self.outputs())
+
+    def state_code(self) -> int:
+        """Forwarded."""
+        return int(self.call("state_code"))
+
+    def fault_code(self) -> int:
+        """Forwarded."""
+        return int(self.call("fault_code"))
+
+    def cell_status(self) -> CellStatus:
+        """Forwarded."""
+        return self.outputs().status
+
+    def cell_heartbeat(self) -> int:
+        """Forwarded."""
+        return int(self.call("cell_heartbeat"))
+
+    def groups_delivered(self) -> int:
+        """Forwarded."""
+        return int(self.call("groups_delivered"))
+
+    def last_cycle_ms(self) -> int:
+        """Forwarded."""
+        return int(self.call("last_cycle_ms"))
+
+    def cell_writes(self) -> int:
+        """Forwarded."""
+        return int(self.call("cell_writes"))

@@ -1,7 +1,8 @@
 """`cellctl twin`: one process that plays every device of the simulated cell over the devices' own protocols.
 
 `Twin` assembles the world (`world.py`) and its renderers (`render.py`, `tof.py`), the UR controller emulator
-(RTDE 30004, dashboard 29999, script 30003), the line PLC (Modbus TCP), the pan/tilt unit on a pty and the frame
+(RTDE 30004, dashboard 29999, script 30003), the line PLC (Modbus TCP, in a child process of its own: in this
+process it answered the cell late whenever the renderer held the GIL), the pan/tilt unit on a pty and the frame
 server for the cameras and the ToF camera, and wires them:
 
 - every 2 ms controller cycle (the emulator's `on_cycle`): joint angles and digital outputs go to the world
@@ -189,7 +190,7 @@ class Twin:
             log.info("twin: %s warmed up in %.2f s", device, time.monotonic() - t)
 
     def _start_servers(self) -> None:
-        from cellctl.twin.plc_sim import PlcSimulator
+        from cellctl.twin.plc_sim import PlcSimulatorProcess
         from cellctl.twin.render import rig_for
         from cellctl.twin.ur_emulator import UrControllerEmulator
 
@@ -209,7 +210,9 @@ class Twin:
             truth=self.truth,
             control=self.control,
         ).start()
-        self.plc = PlcSimulator(host=self.host, port=self._plc_port, pallet_present=True)
+        # Its own process: the cell's Modbus reads (the 2 ms HALT watch above all) must not wait for this
+        # process's GIL; the panel, the fault scheduler and the sim status reach it over a pipe.
+        self.plc = PlcSimulatorProcess(host=self.host, port=self._plc_port, pallet_present=True)
         self.plc.start()
         rtde, dash, script = self._ur_ports
         self.ur = UrControllerEmulator(
@@ -394,15 +397,15 @@ class Twin:
         """
         action = request.get("action")
         plc = self.plc
-        buttons: dict[str, Callable[[], Any]] = {
-            "start": plc.press_start,
-            "cycle_stop": plc.press_cycle_stop,
-            "reset": plc.press_reset,
-            "halt": plc.press_halt,
-            "release_halt": plc.release_halt,
-            "open_safety": plc.open_safety,
-            "close_safety": plc.close_safety,
-            "load_pallet": plc.load_pallet,
+        buttons = {
+            "start": "press_start",
+            "cycle_stop": "press_cycle_stop",
+            "reset": "press_reset",
+            "halt": "press_halt",
+            "release_halt": "release_halt",
+            "open_safety": "open_safety",
+            "close_safety": "close_safety",
+            "load_pallet": "load_pallet",
         }
         if action == "status":
             out = plc.cell_outputs()
@@ -428,10 +431,10 @@ class Twin:
             return {"ur_events": self._ur_events()}
         if action not in buttons:
             raise ValueError(f"unknown action {action!r}; expected status, ur_events or one of {sorted(buttons)}")
-        # The press time (wall epoch ns and monotonic ns, the emulator's clocks) for latency measurements: taken
-        # just before the PLC's register image changes, so a measured latency errs long, never short.
-        t_wall_ns, t_mono_ns = time.time_ns(), time.monotonic_ns()
-        buttons[str(action)]()
+        # The press time (wall epoch ns and CLOCK_MONOTONIC ns, system-wide clocks) for latency measurements:
+        # stamped in the PLC's own process just before its register image changes, so a measured latency errs
+        # long, never short, and the pipe hop to the PLC process is not counted as the cell's.
+        _result, t_mono_ns, t_wall_ns = plc.press(buttons[str(action)])
         return {"action": action, "pressed_wall_ns": t_wall_ns, "pressed_mono_ns": t_mono_ns}
 
     def _ur_events(self) -> dict[str, Any]:
@@ -440,6 +443,8 @@ class Twin:
         qd = np.asarray(ur.qd, dtype=float)
         return {
             "stops": [{"wall_ns": w, "mono_ns": m, "what": what} for w, m, what in list(ur.stop_commands)],
+            # RTDE stops: kernel receive time and when the emulator's thread (this busy process) decoded it
+            "stops_handled": [{"arrived_mono_ns": a, "handled_mono_ns": h, "what": w} for a, h, w in ur.stop_handled],
             "moving": bool(ur.moving),
             "qd_max_rps": float(np.max(np.abs(qd))),
             "program_running": bool(ur.program_running),

@@ -13,6 +13,7 @@ calibration); `true_dh` is what the twin's world uses to place the tool.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import logging
@@ -95,6 +96,9 @@ _IN_DOUBLE = [f"input_double_register_{i}" for i in range(48)]
 _RT_COMMANDS = frozenset({6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71})
 # stopL, stopJ, speedStop, servoStop, jogStop: their arrival is timestamped (`stop_commands`)
 _STOP_COMMANDS = {33: "stopL", 34: "stopJ", 15: "speedStop", 16: "servoStop", 42: "jogStop"}
+
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux
+_TIMESPEC = struct.Struct("@qq")
 
 _PROGRAM_START = re.compile(r"^def (\w+)\(\):[ \t]*\r?$", re.M)
 _PROGRAM_END = re.compile(r"^end[ \t]*\r?$", re.M)
@@ -223,6 +227,10 @@ class UrControllerEmulator:
         self._input_owner: dict[str, _RtdeConnection] = {}
         self.callback_error: BaseException | None = None
         self._refuse_until = 0.0
+        self.control_stream_lag_s = 0.0
+        """Fault injection (0: off): `RTDEControlInterface` streams carry the controller's state from this long
+        ago, the other streams are current. What a client sees when the control interface's receive thread runs
+        late on a loaded machine: its cached runtime state and command register trail the receive interface's."""
 
         # controller state (guarded by _lock)
         self._t_s = 0.0
@@ -280,7 +288,13 @@ class UrControllerEmulator:
         """Every non-zero command id the control script processed, in order (for tests)."""
         self.stop_commands: list[tuple[int, int, str]] = []
         """(wall epoch ns, monotonic ns, what) of each stop command on arrival, newest last (bounded): an RTDE
-        stop id written to the command register (before the next cycle runs it), or the dashboard `stop`."""
+        stop id written to the command register (before the next cycle runs it), or the dashboard `stop`. For
+        RTDE the stamp is the kernel's receive time of the packet (SO_TIMESTAMPNS), so a late emulator thread (its
+        process busy rendering) does not count as the sender's latency; `stop_handled` has when this process got
+        to it."""
+        self.stop_handled: list[tuple[int, int, str]] = []
+        """(kernel receive monotonic ns or -1, monotonic ns when the emulator's thread decoded it, what), per
+        RTDE stop, newest last (bounded): the difference is the emulator's own delay."""
         self._T_prev: tuple[FloatArray, float] = (np.eye(4), -1.0)
         self._snapshot: dict[str, Any] = {}
         self._snapshot = self._build_outputs()
@@ -755,13 +769,13 @@ class UrControllerEmulator:
                     self._input_owner[n] = conn
             return busy
 
-    def _apply_inputs(self, values: dict[str, Any]) -> None:
+    def _apply_inputs(self, values: dict[str, Any], arrived_mono_ns: int = -1) -> None:
         with self._lock:
             for name, v in values.items():
                 if name.startswith("input_int_register_"):
                     i = int(name.rsplit("_", 1)[1])
                     if i == self._reg_off and int(v) in _STOP_COMMANDS and self._in_int[i] != int(v):
-                        self._stop_arrived(_STOP_COMMANDS[int(v)])
+                        self._stop_arrived(_STOP_COMMANDS[int(v)], arrived_mono_ns)
                     self._in_int[i] = int(v)
                     if i == self._reg_off:
                         self._wd_last_kick = time.monotonic()
@@ -847,8 +861,13 @@ class UrControllerEmulator:
             self._motion = None
             self._qd = np.zeros(6)
 
-    def _stop_arrived(self, what: str) -> None:
-        self.stop_commands.append((time.time_ns(), time.monotonic_ns(), what))
+    def _stop_arrived(self, what: str, arrived_mono_ns: int = -1) -> None:
+        wall, mono = time.time_ns(), time.monotonic_ns()
+        if arrived_mono_ns >= 0:
+            self.stop_handled.append((arrived_mono_ns, mono, what))
+            del self.stop_handled[:-200]
+            wall, mono = wall - (mono - arrived_mono_ns), arrived_mono_ns
+        self.stop_commands.append((wall, mono, what))
         del self.stop_commands[:-200]
 
     def _event(self, what: str) -> None:
@@ -1333,13 +1352,32 @@ class _RtdeConnection(_Connection):
         self._offer_cond = threading.Condition()
         self._offered: tuple[dict[str, Any], int] | None = None
         self._sender_started = False
+        self.arrived_mono_ns = -1
+        self._history: collections.deque[tuple[float, dict[str, Any], int]] = collections.deque()
 
     def offer(self, outputs: dict[str, Any], cycle: int) -> None:
         if not self.streaming or cycle % self.divisor:
             return
+        lag_s = self.emu.control_stream_lag_s
+        if lag_s > 0 and self._is_control_stream():
+            # fault injection: this stream shows the controller as it was lag_s ago
+            now = time.monotonic()
+            self._history.append((now, outputs, cycle))
+            while len(self._history) > 1 and self._history[1][0] <= now - lag_s:
+                self._history.popleft()
+            t, outputs, cycle = self._history[0]
+            if t > now - lag_s:
+                return  # nothing old enough yet
+        elif self._history:
+            self._history.clear()
         with self._offer_cond:
             self._offered = (outputs, cycle)
             self._offer_cond.notify()
+
+    def _is_control_stream(self) -> bool:
+        """An `RTDEControlInterface` stream: its own recipe (runtime state, command-state register, no joints)."""
+        names = self.out_names
+        return "runtime_state" in names and "actual_q" not in names and any(n.startswith("output_int") for n in names)
 
     def _sender(self) -> None:
         try:
@@ -1374,10 +1412,33 @@ class _RtdeConnection(_Connection):
         self.send(struct.pack(">HB", 3 + len(payload), ord(ptype)) + payload)
 
     def run(self) -> None:
+        with contextlib.suppress(OSError):  # kernel receive stamps: for the stop arrival times only
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        read_done_ns = 0
         while not self._closed.is_set():
-            size, ptype = struct.unpack(">HB", self.recv_exact(3))
+            head, arrived = self._recv_head()
+            size, ptype = struct.unpack(">HB", head)
             payload = self.recv_exact(size - 3) if size > 3 else b""
+            # A stamp older than the end of the previous read can belong to bytes the kernel merged into an
+            # earlier packet's buffer: then the packet's own arrival is unknown (the thread's time is used, late).
+            self.arrived_mono_ns = arrived if arrived >= read_done_ns else -1
             self.handle(chr(ptype), payload)
+            read_done_ns = time.monotonic_ns()
+
+    def _recv_head(self) -> tuple[bytes, int]:
+        """The 3-byte packet header and the kernel's receive time of its first bytes (monotonic ns, -1 unknown)."""
+        data, anc, _flags, _addr = self.sock.recvmsg(3, socket.CMSG_SPACE(_TIMESPEC.size))
+        if not data:
+            raise EOFError
+        arrived = -1
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack(raw[: _TIMESPEC.size])
+                # the stamp is CLOCK_REALTIME: move it onto the monotonic clock the rest of the emulator uses
+                arrived = time.monotonic_ns() - (time.time_ns() - (sec * 1_000_000_000 + nsec))
+        if len(data) < 3:
+            data += self.recv_exact(3 - len(data))
+        return data, arrived
 
     def handle(self, ptype: str, payload: bytes) -> None:
         if ptype == "V":
@@ -1466,7 +1527,7 @@ class _RtdeConnection(_Connection):
                 vals = st.unpack_from(body, off)
                 off += st.size
                 values[name] = vals if vec else vals[0]
-            self.emu._apply_inputs(values)
+            self.emu._apply_inputs(values, self.arrived_mono_ns)
         # 'M' text messages and unknown types: ignored
 
 

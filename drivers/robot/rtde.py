@@ -5,8 +5,17 @@ IO and dashboard calls hold their own locks; blocking calls run in a small threa
 running. Motions are sent asynchronous (`moveJ(..., asynchronous=True)` returns as soon as the controller has
 started the motion) and completion is polled from the receive stream (the control script's async progress
 register and the safety/runtime words), so the control lock is free while an arm moves and `stop()` goes out
-within milliseconds. If the control interface is busy anyway (a call stuck in its 4 s ready wait), `stop()`
-falls back to the dashboard's `stop`, which ends the program and with it the motion.
+within milliseconds. Stops are sent asynchronous too (the deceleration is watched on the receive stream, not
+under the lock), and only one at a time: a stop asked for while another is being sent does not queue behind
+it (`stop_now` returns at once, `stop()` waits for that one). If the control interface is busy with something
+else for long (a call stuck in its 4 s ready wait), the stop falls back to the dashboard's `stop`, which ends the
+program and with it the motion.
+
+After a halt the control program must still run: a dashboard `stop` fallback taken only because a second stop
+waited behind a synchronous first one (which held the lock for the whole deceleration) ended the program at
+most halts ("RTDE control script is not running!" from the waiting stopJ), so the next reset had to re-upload
+it, and a re-upload is only done once the control interface's own stream says PLAYING: the receive stream may
+say so first, and a moveJ sent in between is refused silently (fault 12 "moveJ refused", 2-6 % of resets).
 
 Measured with the real client: the 1.6.5 bindings release the GIL in blocking calls such as `moveJ` but keep
 it in the constructors (`RTDEReceiveInterface` blocks until its first data package arrives), so a connect
@@ -143,6 +152,8 @@ class RtdeRobotArm:
         self._io: Any = None
         self._dashboard: Any = None
         self._control_lock = threading.Lock()
+        self._stop_lock = threading.Lock()  # held while a stop is being sent: a stop "in flight"
+        self._stop_sent_ns = 0  # monotonic ns when the last stop went out (for stop() callers behind it)
         self._io_lock = threading.Lock()
         self._dash_lock = threading.Lock()
         self._connect_lock = asyncio.Lock()
@@ -275,7 +286,7 @@ class RtdeRobotArm:
                 # the process (it waits for a pause reply on a closed socket): reconnect it with the others.
                 self._io.reconnect()
         if can_run:
-            self._wait_blocking(lambda: self._sample().program_running, 5.0, "control program did not start")
+            self._wait_blocking(self._script_running, 5.0, "control program did not start")
         self._link_lost = False
 
     async def close(self) -> None:
@@ -354,6 +365,22 @@ class RtdeRobotArm:
         except RuntimeError as exc:
             raise RobotLinkLost(f"async progress: {exc}", host=self.host) from exc
 
+    def _script_running(self) -> bool:
+        """The control program runs as both the receive stream and the control interface's own stream see it.
+
+        The control interface refuses a command at once (False, no message) while ITS latest package says
+        STOPPED, whatever the receive stream says; the two streams are separate sockets read by separate
+        threads, so after a (re)start one may see PLAYING milliseconds before the other. A read of the
+        interface's state cache: no control lock (it must stay free for a stop).
+        """
+        if not self._sample().program_running:
+            return False
+        c = self._control
+        try:
+            return c is not None and bool(c.isProgramRunning())
+        except RuntimeError as exc:
+            raise RobotLinkLost(f"program state: {exc}", host=self.host) from exc
+
     def tool_digital_in(self, index: int) -> bool:
         """Tool digital input 0 or 1 from the latest sample.
 
@@ -385,7 +412,7 @@ class RtdeRobotArm:
                 raise RobotNotReady(f"{what}: control program not running", runtime_state="stopped")
             # our own stop fallback ended the program: restart it (no safety event involved)
             await self._run(lambda: self._locked_control(lambda c: c.reuploadScript(), "reupload"))
-            await self._wait(lambda: self._sample().program_running, 5.0, "control program did not restart")
+            await self._wait(self._script_running, 5.0, "control program did not restart")
             self._program_stopped_by_us = False
 
     def _refused(self, what: str) -> CellFault:
@@ -457,13 +484,14 @@ class RtdeRobotArm:
     ) -> None:
         await self._ensure_ready(what)
         before = await self._progress()
+        since_ns = time.monotonic_ns()
         try:
             # A cancellation can land while the worker thread is handing the command over, or after the
             # controller took it but before this coroutine resumed: the arm may be moving either way.
             ok = await self._run(lambda: self._locked_control(send, what))
             if not ok:
                 raise self._refused(what)
-            await self._await_motion(what, before)
+            await self._await_motion(what, before, since_ns)
         except asyncio.CancelledError:
             # a cancelled motion must not keep the arm moving
             with contextlib.suppress(CellFault):
@@ -485,8 +513,9 @@ class RtdeRobotArm:
             raise RobotMotionFailed(f"{what}: control program stopped during the motion", error=err)
         raise RobotMotionFailed(f"{what}: stopped {err:.4g} from the target", error=err)
 
-    async def _await_motion(self, what: str, before: int) -> None:
+    async def _await_motion(self, what: str, before: int, since_ns: int) -> None:
         deadline = time.monotonic() + self.motion_timeout_s
+        seen_running = False
         while True:
             try:
                 st = self._sample()
@@ -499,9 +528,13 @@ class RtdeRobotArm:
             if not st.program_running:
                 raise RobotMotionFailed(f"{what}: control program stopped during the motion")
             progress = await self._progress()
-            # done: not running, and the op id parity moved on (the controller started and ended our op)
-            if progress < 0 and (before >= 0 or progress != before):
+            # done: not running, and the op id parity moved on (the controller started and ended our op), or our
+            # op was seen running, or a stop went out since it was sent (an asynchronous stopJ is an op of its
+            # own: it replaces ours and moves the parity on once more)
+            stopped = self._stop_sent_ns >= since_ns
+            if progress < 0 and (before >= 0 or progress != before or seen_running or stopped):
                 return
+            seen_running = seen_running or progress >= 0
             if time.monotonic() > deadline:
                 with contextlib.suppress(CellFault):
                     await self.stop()
@@ -509,7 +542,8 @@ class RtdeRobotArm:
             await asyncio.sleep(self.poll_period_s)
 
     async def stop(self, decel_rps2: float = 2.0) -> None:
-        """Decelerate to a stop (stopJ); falls back to the dashboard `stop` when the control link is busy.
+        """Decelerate to a stop (stopJ) and return when the arm stands still; falls back to the dashboard `stop`
+        when the control link is busy. A stop already being sent by another caller is waited for, not repeated.
 
         Raises:
             ValueError: non-positive deceleration.
@@ -522,32 +556,46 @@ class RtdeRobotArm:
         """Send the stop from the calling thread and return once it is sent (no wait for the arm to stand still).
 
         For a caller outside the event loop that must not wait for it (the PLC's HALT watch thread);
-        thread-safe. `stop()` is the awaitable form that also waits for standstill.
+        thread-safe. Never waits on a lock when a stop is already in flight: it returns at once, the stop being
+        sent is the same stop. `stop()` is the awaitable form that also waits for standstill.
 
         Raises:
             ValueError: non-positive deceleration.
             RobotLinkLost: neither the control interface nor the dashboard could send the stop.
         """
-        # Asynchronous stopJ: the control lock is free again as soon as the controller has the command (a
-        # synchronous one holds it for the whole deceleration, and the daemon's own stop() right behind this
-        # one would fall back to the dashboard's `stop`, which ends the program).
-        self._send_stop(_positive(decel_rps2, "decel_rps2"), asynchronous=True)
+        a = _positive(decel_rps2, "decel_rps2")
+        if not self._stop_lock.acquire(blocking=False):
+            return  # a stop is on its way this moment
+        try:
+            self._send_stop(a)
+        finally:
+            self._stop_lock.release()
 
     def _stop_blocking(self, decel: float) -> None:
-        self._send_stop(decel)
+        t_call = time.monotonic_ns()
+        with self._stop_lock:  # in a worker thread: waiting here for a stop in flight blocks no one
+            if self._stop_sent_ns < t_call:  # no stop went out since this call began: send one
+                self._send_stop(decel)
         # return once the arm stands still (the dashboard path ends the program; the arm still decelerates)
         deadline = time.monotonic() + 10.0
         with contextlib.suppress(RobotLinkLost):
             while float(np.max(np.abs(self._sample().qd))) > 1e-4 and time.monotonic() < deadline:
                 time.sleep(0.004)
 
-    def _send_stop(self, decel: float, asynchronous: bool = False) -> None:
+    def _send_stop(self, decel: float) -> None:
+        """Send one stop; the caller holds `_stop_lock`.
+
+        Always the asynchronous stopJ: the control lock is free again as soon as the controller has the command
+        (a synchronous one holds it for the whole deceleration, so any other stop or command behind it waited
+        and the stop fell back to the dashboard's `stop`, which ends the program).
+        """
         if self._control_lock.acquire(timeout=0.2):
             try:
                 c = self._control
                 if c is not None and c.isConnected() and c.isProgramRunning():
                     try:
-                        c.stopJ(decel, asynchronous)
+                        c.stopJ(decel, True)  # returns None in 1.6.5: nothing to check
+                        self._stop_sent_ns = time.monotonic_ns()
                         return
                     except RuntimeError:
                         pass  # fall through to the dashboard
@@ -555,10 +603,12 @@ class RtdeRobotArm:
                     # program not running: the arm is not under script control; nothing moves it
                     with contextlib.suppress(RobotLinkLost):
                         if float(np.max(np.abs(self._sample().qd))) < 1e-4:
+                            self._stop_sent_ns = time.monotonic_ns()
                             return
             finally:
                 self._control_lock.release()
         reply = self._dash_call(lambda d: d.stop(), "stop")
+        self._stop_sent_ns = time.monotonic_ns()
         self._program_stopped_by_us = True
         del reply
 
@@ -660,7 +710,7 @@ class RtdeRobotArm:
         if not self._sample().program_running:
             await self._run(lambda: self._locked_control(lambda c: c.reuploadScript(), "reuploadScript"))
             await self._wait(
-                lambda: self._sample().program_running,
+                self._script_running,
                 self.recover_timeout_s,
                 "control program did not start after power on",
             )
@@ -709,7 +759,7 @@ class RtdeRobotArm:
         if not self._sample().program_running:
             await self._run(lambda: self._locked_control(lambda c: c.reuploadScript(), "reuploadScript"))
             await self._wait(
-                lambda: self._sample().program_running,
+                self._script_running,
                 self.recover_timeout_s,
                 "control program did not start after recovery",
             )

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 import pytest
 
 from cellctl.faults import PlcRegisterInvalid
-from cellctl.twin.plc_sim import FAULT_KINDS, PlcSimulator
+from cellctl.twin.plc_sim import FAULT_KINDS, PlcSimulator, PlcSimulatorProcess
 from drivers.plc.registers import CellStatus, PlcCommand, PlcStatus
 
 MBPOLL = shutil.which("mbpoll")
@@ -300,3 +300,36 @@ def test_start_stop_twice_and_busy_port() -> None:
     finally:
         s.stop()
         s.stop()
+
+
+def test_simulator_in_its_own_process_serves_modbus_and_the_panel() -> None:
+    # The twin's way of running it: the panel and the getters over a pipe, the registers over Modbus TCP.
+    proc = PlcSimulatorProcess(pallet_present=True, recipe=5)
+    proc.start()
+    c = foreign_client(proc.port)
+    try:
+        assert proc.pid() not in (None, os.getpid())
+        assert proc.link_up()
+        _, pressed_ns, pressed_wall_ns = proc.press("press_halt")
+        seen_ns = time.monotonic_ns()
+        words = c.read_holding_registers(0, 4)
+        assert words is not None and words[0] == int(PlcCommand.HALT) and words[3] == 5
+        # the press is stamped in the child on the system-wide monotonic clock, before the register changed
+        assert 0 < pressed_ns <= seen_ns and pressed_wall_ns > 0
+        assert proc.commands() == PlcCommand.HALT
+        assert proc.press_start() is False  # refused under HALT, as the in-process simulator does
+        proc.release_halt()
+        assert c.write_multiple_registers(100, [7, 0, int(CellStatus.BUSY), 1, 2, 300])
+        assert proc.state_code() == 7 and proc.groups_delivered() == 2 and proc.cell_status() == CellStatus.BUSY
+        assert proc.cell_outputs().last_cycle_ms == 300
+        with pytest.raises(ValueError, match="not in the PLC -> cell block"):  # the child's error, re-raised here
+            proc.poke(100, 1)
+        with pytest.raises(ValueError, match="not a panel action"):
+            proc.press("drop_link")
+        proc.inject("plc_drop", 0.3)
+        assert not proc.link_up()
+    finally:
+        c.close()
+        proc.stop()
+        proc.stop()  # idempotent
+    assert proc.pid() is None
