@@ -57,6 +57,7 @@ def replay(path: Path) -> dict:
             finger_width_m=float(z["finger_width"]) if "finger_width" in z else 0.20,
             min_clearance_m=VisionSettings().min_clearance_m,
             frame_uncertainty_m=FRAME_SIGMA_FACTOR * float(z["frame_sigma_m"]),
+            location_sigma_m=float(z["frame_sigma_m"]),
         )
     except CellFault as e:
         row["fault"] = f"{type(e).__name__}: {e.message}"

@@ -474,6 +474,7 @@ def run_group(
                 finger_width_m=world.scenario.tool.finger_width_m,
                 min_clearance_m=min_clearance_m,
                 frame_uncertainty_m=0.0 if csm is None else FRAME_SIGMA_FACTOR * float(csm_sigma[2]),
+                location_sigma_m=0.0 if csm is None else float(csm_sigma[2]),
             )
             if csm is not None:
                 # End to end: command the juncture to the located (nominal-frame) centre, see where it truly goes.

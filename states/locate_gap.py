@@ -26,6 +26,7 @@ def locate(ctx: CellContext) -> None:
         "finger_width_m": ctx.settings.tool.finger_width_m,
         "min_clearance_m": ctx.settings.vision.min_clearance_m,
         "frame_uncertainty_m": FRAME_SIGMA_FACTOR * float(sigma[2]),
+        "location_sigma_m": float(sigma[2]),
     }
     t0 = time.monotonic()
     gap = locate_gap(ctx.scan.points_m, ctx.corner, ctx.recipe, **params)

@@ -37,6 +37,7 @@ from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooS
 
 __all__ = [
     "FRAME_SIGMA_FACTOR",
+    "SLOPE_SIGMA_FACTOR",
     "Corner",
     "Gap",
     "GapGeometry",
@@ -54,6 +55,12 @@ FloatArray = NDArray[np.float64]
 # near the gap were off together by up to about three such sigmas (the models' own error, which the fit
 # residual scales with, and the cameras' remaining shake).
 FRAME_SIGMA_FACTOR = 2.0
+
+# The top's part from the floor spots' depth error against the mouth plane: this many CSM location sigmas (the
+# vertical one), times the beams' slope. Calibrated on the twin (bench/gap_offline.py, 54 groups of the pallet
+# bench's scenarios): with the CSM the slot came out up to 4.2 mm too high (with the true cameras 1.1 mm too
+# low); 0.57 would have covered every group, 1.0 leaves the worst 0.6 mm inside its claim.
+SLOPE_SIGMA_FACTOR = 1.0
 
 
 class GapGeometry(Protocol):
@@ -529,6 +536,7 @@ def locate_gap(
     frame_uncertainty_m: float = 0.0,
     floor_bias_m: float = 0.0005,
     lateral_sigma_m: float = 0.002,
+    location_sigma_m: float = 0.0,
 ) -> Gap:
     """The topmost gap from the spots on and in the front face, verified two ways (see the module docstring).
 
@@ -563,6 +571,10 @@ def locate_gap(
             the lower group's rounded front edge), m.
         lateral_sigma_m: sigma of the slot's lateral centre from the corner and the recipe alone, m (weighs it
             against the sides measured in the spot pattern).
+        location_sigma_m: the CSM's single-spot location sigma near the gap, m. The floor spots (seen through the
+            mouth) and the face spots that place the mouth's plane are off against each other in depth by about
+            this much, and the beams' slope (2-3 for a head above the stack) multiplies a depth error into the
+            crossing heights that bound the top: `SLOPE_SIGMA_FACTOR` times it is added to the top's bound.
 
     Raises:
         ValueError: malformed points or beam origins.
@@ -692,7 +704,9 @@ def locate_gap(
         raise GapNotVerified("no spots on the face above the slot: the top is not bounded from above")
     # Noise of a crossing height: the floor's spread, amplified by the beam slope.
     sig_h = max(float(np.std(h[floor])), 2e-4)
-    sig_cross = sig_h * float(np.sqrt(1.0 + np.median(kh[fl] ** 2)))
+    slope = float(np.median(np.abs(kh[fl])))
+    sig_cross = sig_h * float(np.sqrt(1.0 + slope**2))
+    checks["beam_slope"] = slope
     h_top, top_bracket, top_bad = _boundary(h_cross[entered], h_cross[upper])
     top_span = _wrong_side_span(h_cross[entered], h_cross[upper], h_top)
     checks["top_wrong_span_m"] = top_span
@@ -873,7 +887,8 @@ def locate_gap(
     # Wrong-side spots more than 10 mm past it are gross outliers (another surface), not evidence of the edge.
     n_floor = max(int(floor.sum()), 1)
     reach = max(top_span - sig_cross, 0.0) if top_span < 0.010 else 0.0
-    u_top = 0.5 * min(top_bracket, 1.0) + 2.0 * sig_cross + reach
+    u_top = 0.5 * min(top_bracket, 1.0) + 2.0 * sig_cross + reach + SLOPE_SIGMA_FACTOR * location_sigma_m * slope
+    checks["u_slope_m"] = SLOPE_SIGMA_FACTOR * location_sigma_m * slope
     u_bot = 3.0 * sig_h / np.sqrt(n_floor) + floor_bias_m
     uncertainty = max(u_top, u_bot) + max(frame_uncertainty_m, 0.0)
     checks["u_top_m"] = u_top

@@ -14,7 +14,7 @@ from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooS
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 from cellctl.vision.scan import PtuMount, beam_origin, plan_scan
-from cellctl.vision.stack import Corner, Recipe, _finger_path, fit_corner, gap_frame, locate_gap
+from cellctl.vision.stack import SLOPE_SIGMA_FACTOR, Corner, Recipe, _finger_path, fit_corner, gap_frame, locate_gap
 
 
 def _scan_points(world: World, noise_m: float, seed: int, gap_columns: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -182,6 +182,29 @@ def test_frame_uncertainty_moves_both_edges_and_can_refuse_the_gap() -> None:
     assert abs(err_top) < 2 * g0.uncertainty_m
     with pytest.raises(GapTooSmall):
         locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.003, frame_uncertainty_m=0.012)
+
+
+def test_a_depth_error_of_the_floor_spots_moves_the_top_by_the_beam_slope_and_the_bound_covers_it() -> None:
+    # The floor spots (seen through the mouth) off in depth against the face that places the mouth's plane: the
+    # crossing heights that bound the top move by the beams' slope times that error (2-3 mm per mm for a head
+    # above the stack). The top's bound grows by SLOPE_SIGMA_FACTOR x location sigma x slope, and with the CSM's
+    # sigma as large as the error it still holds.
+    world = World(parse_scenario({"scenario": {"seed": 0}}))
+    gt = world.group_truth(world.top_group)
+    P, O = _scan_points(world, 0.0002, 0)
+    corner = fit_corner(P, weights_toward=np.array(gt.corner_m) + 0.01, max_depth_m=0.11)
+    s, h, d = _slot_coords(P, corner)
+    shift_m = 0.001
+    inside = (d > 0.006) & (h < -0.12 + 0.045)  # floor and deep spots, not the face or its lip
+    P2 = P + np.where(inside[:, None], shift_m * gap_frame(corner)[2], 0.0)  # 1 mm deeper
+    g0 = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.0)
+    g1 = locate_gap(P2, corner, Recipe(), beam_origins=O, min_clearance_m=0.0)
+    slope = g1.checks["beam_slope"]
+    assert slope > 1.0
+    assert g1.top_h_m - g0.top_h_m == pytest.approx(slope * shift_m, rel=0.5)
+    g2 = locate_gap(P2, corner, Recipe(), beam_origins=O, min_clearance_m=0.0, location_sigma_m=shift_m)
+    assert g2.checks["u_slope_m"] == pytest.approx(SLOPE_SIGMA_FACTOR * shift_m * slope)
+    assert g2.top_h_m - g2.checks["u_top_m"] < g0.top_h_m + 0.5e-3  # the bound reaches back to the unbiased top
 
 
 def _slot_coords(P: np.ndarray, corner: Corner) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
