@@ -193,7 +193,7 @@ def test_a_depth_error_of_the_floor_spots_moves_the_top_by_the_beam_slope_and_th
     gt = world.group_truth(world.top_group)
     P, O = _scan_points(world, 0.0002, 0)
     corner = fit_corner(P, weights_toward=np.array(gt.corner_m) + 0.01, max_depth_m=0.11)
-    s, h, d = _slot_coords(P, corner)
+    _s, h, d = _slot_coords(P, corner)
     shift_m = 0.001
     inside = (d > 0.006) & (h < -0.12 + 0.045)  # floor and deep spots, not the face or its lip
     P2 = P + np.where(inside[:, None], shift_m * gap_frame(corner)[2], 0.0)  # 1 mm deeper
