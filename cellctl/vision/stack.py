@@ -516,6 +516,28 @@ def _densest(values: FloatArray, width: float) -> tuple[float, int]:
     return float(np.median(sel)), int(counts[k])
 
 
+def _floor_height(values: FloatArray, width: float, prior: float, share: float = 0.6) -> float:
+    """The slot floor's height among the heights of the spots behind the mouth.
+
+    The densest window of `width` is the floor unless another window with at least `share` of its count lies
+    nearer the recipe's floor (`prior`): then that one. Where the lower group stands recessed (lean), beams fly
+    past the floor's edge onto its face, and one grid row there is as tight in height as the floor's strip
+    (pallet bench: a row 13 mm below the floor was taken for it and the blade sent onto the floor).
+    """
+    v = np.sort(values)
+    j = np.searchsorted(v, v + width, side="right")
+    counts = j - np.arange(v.size)
+    # The clusters' modes: the densest windows, each more than a window from a denser one.
+    modes: list[tuple[float, int]] = []
+    for k in np.argsort(-counts, kind="stable"):
+        if counts[k] < share * counts.max():
+            break
+        centre = float(np.median(v[k : j[k]]))
+        if all(abs(centre - m) > width for m, _ in modes):
+            modes.append((centre, int(counts[k])))
+    return min(modes, key=lambda m: abs(m[0] - prior))[0]
+
+
 def locate_gap(
     points: FloatArray,
     corner: Corner,
@@ -648,7 +670,7 @@ def locate_gap(
             f"{int(deep.sum())} spots behind the front plane where the recipe puts the slot; need {min_floor_spots}",
             deep_spots=int(deep.sum()),
         )
-    h_f0, _n_mode = _densest(h[deep], 2 * floor_tol_m)
+    h_f0 = _floor_height(h[deep], 2 * floor_tol_m, -G)
     floor = deep & (np.abs(h - h_f0) < floor_tol_m)
     if floor.sum() < min_floor_spots:
         raise GapNotFound(f"no floor: {int(floor.sum())} spots at one height behind the front plane")

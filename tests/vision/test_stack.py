@@ -14,7 +14,16 @@ from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooS
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 from cellctl.vision.scan import PtuMount, beam_origin, plan_scan
-from cellctl.vision.stack import SLOPE_SIGMA_FACTOR, Corner, Recipe, _finger_path, fit_corner, gap_frame, locate_gap
+from cellctl.vision.stack import (
+    SLOPE_SIGMA_FACTOR,
+    Corner,
+    Recipe,
+    _finger_path,
+    _floor_height,
+    fit_corner,
+    gap_frame,
+    locate_gap,
+)
 
 
 def _scan_points(world: World, noise_m: float, seed: int, gap_columns: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -258,3 +267,49 @@ def test_the_finger_path_is_open_only_with_beams_in_all_along_and_no_face_in_it(
     assert _finger_path(gap_in, np.array([]), mid, width, margin)[0] >= 1
     if face:
         assert _finger_path(s_in, np.array([at]), mid, width, margin)[1] == 1
+
+
+def test_a_face_row_of_a_recessed_lower_group_is_not_taken_for_the_floor() -> None:
+    # Spots of the pallet bench's scenario 14 (seed 2026; lean 4.9 mm, the lower group 13 mm behind the mouth):
+    # the beams fly past the floor's edge onto the lower face, and one grid row there, 13 mm below the floor, was
+    # as dense in height as the floor's narrow strip. Taken for the floor it made a self-consistent slot 12 mm
+    # too low whose blade would have touched the floor (claimed 3.95 mm clearance, true -0.06 mm).
+    z = np.load(Path(__file__).parent / "data" / "recessed_lower_group.npz")
+    pts = z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"]
+    origins = z["origins"].astype(float)
+    corner = fit_corner(pts, weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=0.11)
+    sigma = float(z["frame_sigma_m"])
+    gap = locate_gap(
+        pts,
+        corner,
+        Recipe(gap_height_m=0.035229),
+        beam_origins=origins,
+        min_clearance_m=0.003,
+        frame_uncertainty_m=2 * sigma,
+        location_sigma_m=sigma,
+    )
+    assert abs(gap.bottom_h_m + 0.12) < 4e-3
+    true_c, half = z["gap_centre_nominal"], float(z["gap_height"]) / 2
+    c = float(gap.centre[2])
+    true_clearance = min(true_c[2] + half - (c + 0.006), (c - 0.006) - (true_c[2] - half))
+    assert gap.clearance_m <= true_clearance
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    floor=st.floats(-0.13, -0.11),
+    below=st.floats(0.008, 0.03),
+    n_floor=st.integers(5, 30),
+    extra=st.integers(0, 5),
+)
+def test_the_floor_is_the_dense_height_nearest_the_recipes(
+    floor: float, below: float, n_floor: int, extra: int
+) -> None:
+    rng = np.random.default_rng(n_floor)
+    prior = -0.12
+    floor_h = floor + rng.normal(0, 4e-4, n_floor)
+    row_h = floor - below + rng.normal(0, 4e-4, n_floor + extra)  # a face row, up to 5 spots denser
+    scatter = rng.uniform(-0.095, -0.08, 3)  # stray spots above, sparser than either
+    h = _floor_height(np.concatenate([floor_h, row_h, scatter]), 0.005, prior)
+    if n_floor >= 0.6 * (n_floor + extra) and abs(floor - prior) < abs(floor - below - prior):
+        assert abs(h - floor) < 2e-3
