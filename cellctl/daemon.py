@@ -1,10 +1,11 @@
 """The daemon: one asyncio loop that polls the PLC, runs each state's handler as its own task, fires triggers
 through the state table, and is the single place that catches faults.
 
-On a fault it cancels the handler, stops the robot (first, before anything else), switches the lasers off,
-records the fault and writes its code to the PLC, then fires `fault`. A RETRY fault re-runs the state within a
-budget instead (fit_corner and locate_gap shift the pan/tilt unit and `rescan`). PLC HALT or SAFETY_OK lost
-reaches the robot stop from the PLC driver's poll task directly, without waiting for the loop's tick.
+On a fault it cancels the handler (and any background work it started, `states.background`), stops the robot
+(first, before anything else), switches the lasers off, records the fault and writes its code to the PLC, then
+fires `fault`. A RETRY fault re-runs the state within a budget instead (fit_corner and locate_gap shift the
+pan/tilt unit and `rescan`). PLC HALT or SAFETY_OK lost reaches the robot stop from the PLC driver's poll task
+directly, without waiting for the loop's tick.
 
 The systemd watchdog is pinged only from the loop's tick, so a blocked loop stops the pings. The daemon always
 starts in `boot` and never resumes motion by itself: after a restart it waits in `idle` for START, or in `fault`
@@ -37,6 +38,7 @@ from cellctl.fsm import CellModel, MachineError, State, build_machine
 from cellctl.persist import CellMemory, StateStore
 from cellctl.sdnotify import SdNotifier
 from cellctl.settings import Settings
+from states import background
 
 # States in which the robot may be moving: HALT and SAFETY_OK loss stop it at once there.
 MOTION_STATES = frozenset(
@@ -55,9 +57,21 @@ MOTION_STATES = frozenset(
     }
 )
 RETRY_BUDGET = 2  # re-runs of a state after a RETRY fault before it counts as a stop
+# The arm counts as moving (motion time) while its fastest joint turns faster than this, rad/s: the RTDE stream's
+# actual joint speeds, sampled every tick. Only the arm: pan/tilt moves, the press stroke, captures and vision
+# while the arm stands still are not motion.
+ARM_MOVING_RPS = 1e-3
 # HALT / SAFETY_OK also on a poll of their own (`plc.halt_watch_period_s`, a thread in the PLC driver, see
 # _on_halt_line) at `plc.halt_watch_nice`: a loaded CPU runs it first. That needs RLIMIT_NICE (the unit's
 # LimitNICE=30 allows -10) or CAP_SYS_NICE; without them it keeps the daemon's priority.
+
+
+def moving_share(dt_s: float, was_moving: bool, moving: bool) -> float:
+    """How much of a tick interval the arm moved: all of it when seen moving at both ends, half when only at
+    one (it started or stopped inside), none when standing at both (a move shorter than a tick is missed)."""
+    if dt_s <= 0.0:
+        return 0.0
+    return dt_s * (int(was_moving) + int(moving)) / 2.0
 
 
 async def _bounded(coro: Any, timeout_s: float) -> Any:
@@ -130,6 +144,9 @@ class Daemon:
         self._unsubscribe: Callable[[], None] | None = None
         self.ticks = 0
         self.thread_stops = 0  # stops sent by the HALT watch thread
+        self.arm_motion_s = 0.0  # arm moving since boot, wall s (each transition logs it: bench/cycle_breakdown.py)
+        self._motion_t: float | None = None  # the last tick that metered the motion
+        self._was_moving = False
 
     # --- lifecycle --------------------------------------------------------------------------------------------
 
@@ -367,6 +384,8 @@ class Daemon:
             task.cancel()
             with contextlib.suppress(BaseException):
                 await task
+        # What the handler started beside itself (the next layer's scan during place) goes with it.
+        background.cancel_all(self.ctx)
 
     async def _handler_finished(self, task: asyncio.Task[str]) -> None:
         self._task = None
@@ -388,12 +407,15 @@ class Daemon:
 
     async def _fire(self, trigger: str) -> bool:
         ok = await self.model.fire(trigger)
+        if ok and self.state is not State.LASER_SCAN:
+            # Background work is started in `place` for the `laser_scan` that follows; anywhere else it is stale.
+            background.cancel_all(self.ctx)
         if ok and self.state is not State.FAULT:
             self._start_handler(self.state)
         return ok
 
     def _on_change(self, source: str, dest: str, trigger: str) -> None:
-        self.log.info("transition", source=source, dest=dest, trigger=trigger)
+        self.log.info("transition", source=source, dest=dest, trigger=trigger, arm_motion_s=round(self.arm_motion_s, 3))
         logs.bind_context(state=dest)
         if self.recorder is not None:
             self.recorder.state(dest)
@@ -407,6 +429,7 @@ class Daemon:
 
     async def _on_fault(self, fault: CellFault, state: State | None = None) -> None:
         state = state or self.state
+        background.cancel_all(self.ctx)  # a re-run starts its own; a stop leaves nothing running
         key = state.label
         if fault.severity is Severity.RETRY and state in MOTION_STATES:
             used = self.ctx.retries.get(key, 0)
@@ -479,12 +502,26 @@ class Daemon:
         self.ctx.resample_needed = True
         self.log.info("new pallet", pallet_id=self.ctx.memory.pallet_id)
 
+    def _meter_motion(self, robot_state: Any) -> None:
+        """Motion time: the time since the last tick while the arm's joints turn (`moving_share`)."""
+        now = time.monotonic()
+        try:
+            moving = robot_state is not None and float(max(abs(v) for v in robot_state.qd)) > ARM_MOVING_RPS
+        except (AttributeError, TypeError, ValueError):
+            moving = False
+        if self._motion_t is not None:
+            dt = moving_share(now - self._motion_t, self._was_moving, moving)
+            self.arm_motion_s += dt
+            self.ctx.motion_s += dt
+        self._motion_t, self._was_moving = now, moving
+
     def _write_outputs(self) -> None:
         state = self.state
         robot_state = None
         with contextlib.suppress(Exception):
             robot_state = self.devices.robot.state()
         at_home = False
+        self._meter_motion(robot_state)
         if robot_state is not None:
             q = robot_state.q
             at_home = bool(max(abs(a - b) for a, b in zip(q, self.settings.robot.home_q_rad, strict=True)) < 0.01)

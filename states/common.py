@@ -1,7 +1,7 @@
 """What several states do: timed motions, synchronous captures from every camera, laser and cue differencing.
 
-Motion time and vision compute time are accumulated on the context, so the report can tell robot motion from
-everything else in a cycle.
+Vision compute time is accumulated on the context here; motion time (the arm moving) is metered by the daemon
+from the robot's joint speeds every tick, so waiting on a command, a camera or the PLC never counts as motion.
 """
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -26,6 +27,30 @@ async def off_loop(fn: Any, *args: Any, **kwargs: Any) -> Any:
     return await asyncio.to_thread(fn, *args, **kwargs)
 
 
+class Stopwatch:
+    """Wall seconds of a state's steps, logged as one `timing` event (bench/cycle_breakdown.py sums them)."""
+
+    def __init__(self, what: str) -> None:
+        self.what = what
+        self.t0 = self._t = time.monotonic()
+        self.steps: dict[str, float] = {}
+
+    def lap(self, step: str) -> None:
+        """Charge the time since the previous lap (or the start) to `step` (repeated steps add up)."""
+        now = time.monotonic()
+        self.steps[step] = self.steps.get(step, 0.0) + now - self._t
+        self._t = now
+
+    def log(self, **extra: Any) -> None:
+        """One `timing` event with every step's seconds and the total."""
+        from cellctl import logs
+
+        steps = {k: round(v, 4) for k, v in self.steps.items()}
+        logs.get_logger("cellctl.timing").info(
+            "timing", what=self.what, steps=steps, total_s=round(time.monotonic() - self.t0, 4), **extra
+        )
+
+
 def nominal_dh(ctx: CellContext) -> Any:
     """The robot's nominal DH table (the controller's model, CSM's nominal world)."""
     return dh_for(ctx.settings.robot.model)
@@ -37,25 +62,21 @@ def current_q(ctx: CellContext) -> FloatArray:
 
 
 async def move_joints(ctx: CellContext, q: Sequence[float] | FloatArray, *, speed_rps: float | None = None) -> None:
-    """A joint move at the configured speed; its duration counts as motion time."""
+    """A joint move at the configured speed."""
     r = ctx.settings.robot
-    t0 = time.monotonic()
     await ctx.devices.robot.move_joints(
         np.asarray(q, dtype=float), speed_rps=speed_rps or r.joint_speed_rps, accel_rps2=r.joint_accel_rps2
     )
-    ctx.motion_s += time.monotonic() - t0
 
 
 async def move_linear(ctx: CellContext, T_base_flange: FloatArray, *, speed_mps: float | None = None) -> None:
-    """A straight flange move (nominal model) to a 4x4 pose; its duration counts as motion time."""
+    """A straight flange move (nominal model) to a 4x4 pose."""
     from cellctl.csm.kinematics import matrix_to_pose
 
     r = ctx.settings.robot
-    t0 = time.monotonic()
     await ctx.devices.robot.move_linear(
         matrix_to_pose(T_base_flange), speed_mps=speed_mps or r.linear_speed_mps, accel_mps2=r.linear_accel_mps2
     )
-    ctx.motion_s += time.monotonic() - t0
 
 
 def juncture_q(
@@ -117,29 +138,33 @@ def mean_image(images: Sequence[NDArray[np.uint8]]) -> NDArray[np.uint8]:
     return np.rint(acc / len(images)).astype(np.uint8)
 
 
-async def sample_cues(ctx: CellContext) -> int:
-    """Cue samples at the current pose into `ctx.samples`: nominal cue positions against their pixels.
+@dataclass
+class CueCapture:
+    """The frames of one cue sampling pose (`capture_cues`), to be decoded into samples (`add_cue_samples`)."""
+
+    q: FloatArray
+    off: list[dict[str, Any]]
+    coded: list[list[dict[str, Any]]]
+
+
+async def capture_cues(ctx: CellContext) -> CueCapture:
+    """The frames for cue samples at the current pose: dark, then each binary-coded LED pattern.
 
     The cue LEDs are lit in binary-coded patterns (`cellctl.vision.cues`): one dark frame and three coded
     frames identify six cues, instead of one frame per cue. Each of them is the mean of `csm.cue_frames`
     captures: the cameras shake from frame to frame (0.4-1 px on the twin), and the model is only as good as
     the samples it is fitted to.
-
-    Returns:
-        Samples added (one per cue per camera that saw it).
-
-    Raises:
-        CuesNotVisible: fewer than two cameras saw any cue.
     """
-    from cellctl.vision.cues import decode_cues, frames_needed, lit_in_frame
-    from cellctl.vision.laser import detect_spots
+    from cellctl.vision.cues import frames_needed, lit_in_frame
 
     io = ctx.settings.robot.io
     q = current_q(ctx)
     n_cues = len(ctx.settings.tool.cue_positions_m)
     leds = io.cue_led_do[:n_cues]
     repeats = ctx.settings.csm.cue_frames
+    sw = Stopwatch("capture_cues")
     off = [await capture_all(ctx) for _ in range(repeats)]
+    sw.lap("capture")
     coded: list[list[dict[str, Any]]] = []
     lit: set[int] = set()
     try:
@@ -151,26 +176,58 @@ async def sample_cues(ctx: CellContext) -> int:
                 await ctx.devices.robot.set_digital_out(do, True)
             lit = want
             await asyncio.sleep(ctx.settings.laser.settle_s)
+            sw.lap("leds")
             coded.append([await capture_all(ctx) for _ in range(repeats)])
+            sw.lap("capture")
     finally:
         for do in sorted(lit):
             await ctx.devices.robot.set_digital_out(do, False)
+    sw.lap("leds")
+    sw.log()
+    return CueCapture(q, off, coded)
+
+
+async def add_cue_samples(ctx: CellContext, cap: CueCapture) -> int:
+    """Decode a pose's cue frames (off the loop) and add the samples to `ctx.samples`.
+
+    Returns:
+        Samples added (one per cue per camera that saw it).
+
+    Raises:
+        CuesNotVisible: fewer than two cameras saw any cue.
+    """
+    from cellctl.vision.cues import decode_cues
+    from cellctl.vision.laser import detect_spots
+
+    n_cues = len(ctx.settings.tool.cue_positions_m)
     t0 = time.monotonic()
 
     def decode() -> dict[str, FloatArray]:
         out = {}
         for c in ctx.devices.cameras:
-            dark = mean_image([fr[c].image for fr in off])
-            out[c] = decode_cues([detect_spots(mean_image([fr[c].image for fr in b]), dark) for b in coded], n_cues)
+            dark = mean_image([fr[c].image for fr in cap.off])
+            out[c] = decode_cues([detect_spots(mean_image([fr[c].image for fr in b]), dark) for b in cap.coded], n_cues)
         return out
 
     pixels = await off_loop(decode)
     ctx.vision_s += time.monotonic() - t0
     seen = [c for c, px in pixels.items() if np.isfinite(px).all(axis=1).any()]
     if len(seen) < 2:
-        raise CuesNotVisible(f"cues seen by {len(seen)} camera(s) at q={np.round(q, 3).tolist()}", cameras=seen)
+        raise CuesNotVisible(f"cues seen by {len(seen)} camera(s) at q={np.round(cap.q, 3).tolist()}", cameras=seen)
     cues = np.asarray(ctx.settings.tool.cue_positions_m, dtype=float)
-    return int(ctx.samples.add_pose(nominal_dh(ctx), q, cues, {c: pixels[c] for c in seen}, time.monotonic()))
+    return int(ctx.samples.add_pose(nominal_dh(ctx), cap.q, cues, {c: pixels[c] for c in seen}, time.monotonic()))
+
+
+async def sample_cues(ctx: CellContext) -> int:
+    """Cue samples at the current pose into `ctx.samples` (`capture_cues`, then `add_cue_samples`).
+
+    Returns:
+        Samples added (one per cue per camera that saw it).
+
+    Raises:
+        CuesNotVisible: fewer than two cameras saw any cue.
+    """
+    return await add_cue_samples(ctx, await capture_cues(ctx))
 
 
 def distance_to_samples(ctx: CellContext, xyz: FloatArray) -> float:

@@ -14,7 +14,16 @@ from cellctl import faults
 from cellctl.context import CellContext, StateHandler
 from cellctl.fsm import State
 from states.calibrate_csm import MODEL_FAULTS, build_solver
-from states.common import current_q, flange_pose, juncture_q, move_joints, move_linear, off_loop, sample_cues
+from states.common import (
+    Stopwatch,
+    current_q,
+    flange_pose,
+    juncture_q,
+    move_joints,
+    move_linear,
+    off_loop,
+    sample_cues,
+)
 from states.fit_corner import fit
 from states.laser_scan import locate_scan
 from states.locate_gap import locate
@@ -47,13 +56,18 @@ class Insert(StateHandler):
         direction[2] = 0.0
         direction /= np.linalg.norm(direction)
         approach = np.asarray(gap.centre, dtype=float) - direction * APPROACH_STANDOFF_M
+        sw = Stopwatch("insert")
         q_app = juncture_q(ctx, approach, direction, current_q(ctx))
+        sw.lap("plan")
         await move_joints(ctx, q_app)
+        sw.lap("approach")
         # Samples during an ordinary motion: refresh the model right where the finger will go.
         previous_gap, previous_csm = gap, ctx.csm
         try:
             await sample_cues(ctx)
+            sw.lap("refresh_cues")
             ctx.csm = await off_loop(build_solver, ctx, gap.centre)
+            sw.lap("refresh_model")
             await off_loop(locate_scan, ctx, ctx.scan)
             await off_loop(fit, ctx)
             await off_loop(locate, ctx)
@@ -68,6 +82,7 @@ class Insert(StateHandler):
             # A failed refresh keeps the model and the gap found with it: both passed their own checks.
             ctx.gap, ctx.csm, gap = previous_gap, previous_csm, previous_gap
             ctx.decision("csm_refresh", {}, {"refreshed": False}, f"kept the previous model: {exc}")
+        sw.lap("refresh_locate")
         target = np.asarray(gap.centre, dtype=float) + direction * ctx.recipe.insert_depth_m
         approach = np.asarray(gap.centre, dtype=float) - direction * APPROACH_STANDOFF_M
         q_app2 = juncture_q(ctx, approach, direction, current_q(ctx))
@@ -87,8 +102,13 @@ class Insert(StateHandler):
             "CSM-located gap, nominal IK",
         )
         q_entry = juncture_q(ctx, entry, direction, q_app2)
+        sw.lap("plan")
         if np.max(np.abs(q_app2 - current_q(ctx))) > 1e-4:
             await move_joints(ctx, q_app2)
+        sw.lap("re_approach")
         await move_linear(ctx, flange_pose(ctx, q_entry))
+        sw.lap("to_entry")
         await move_linear(ctx, flange_pose(ctx, q_in), speed_mps=ctx.settings.robot.insert_speed_mps)
+        sw.lap("into_slot")
+        sw.log()
         return "inserted"

@@ -16,7 +16,7 @@ import numpy as np
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import LaserFailed
 from cellctl.fsm import State
-from states.common import capture_all, current_q, move_joints, off_loop, set_output
+from states.common import Stopwatch, capture_all, current_q, move_joints, off_loop, set_output
 
 
 @dataclass
@@ -168,90 +168,238 @@ def record_spots(
     ctx.recorder.decision("scan_spots", inputs, outcome, reason, group_index=ctx.group_index, cycle_id=ctx.cycle_id)
 
 
+@dataclass
+class ScanPass:
+    """One pass of shots as acquired (before the recording and the 3D location): what `laser_scan` consumes.
+
+    `for_group` is the group index it was taken for; `corner_m` and `shift` the plan's inputs (a pass taken in
+    the background is used only when they are still what the scan would plan now).
+    """
+
+    for_group: int
+    corner_m: np.ndarray
+    shift: int
+    plan: Any
+    centre_m: np.ndarray
+    darks: list[dict[str, Any]]
+    to_mean: dict[str, Any]
+    on_t: list[dict[str, int]]
+    shots: list[dict[str, np.ndarray]]
+    cache: dict[Any, Any]
+    vision_s: float = 0.0
+    steps: dict[str, float] = field(default_factory=dict)
+    q_arm: np.ndarray | None = None  # the arm's joints while the frames were taken
+
+
+def scan_corner(ctx: CellContext, survey: Any, group_index: int) -> np.ndarray:
+    """The corner a scan of `group_index` aims at: the survey's (lowered) one, or the corner found so far when
+    this is a rescan of the same group."""
+    corner = np.asarray(survey.corner_m, dtype=float)
+    if ctx.corner is not None and ctx.scratch.get("corner_group") == group_index:
+        corner = np.asarray(ctx.corner.point, dtype=float)
+    return corner
+
+
+def scan_plan(ctx: CellContext, corner: np.ndarray, yaw_rad: float, shift: int, *, gap_only: bool = False) -> Any:
+    """The pan/tilt positions for one pass (`shift` rescans shifted); `gap_only`: only the shots across the
+    slot's mouth (a rescan once the corner was found: the corner's and side's spots of the earlier passes are
+    kept, and what failed is the slot's verification, which only the slot's spots decide)."""
+    from dataclasses import replace
+
+    from cellctl.vision.scan import plan_scan, rescan_plan
+
+    s = ctx.settings
+    plan = plan_scan(corner, yaw_rad, ctx.recipe, ptu_mount(ctx), pitch_deg=s.laser.pitch_deg)
+    for _ in range(shift):
+        plan = rescan_plan(plan, pitch_deg=s.laser.pitch_deg)
+    if gap_only:
+        plan = replace(plan, shots=tuple(sh for sh in plan.shots if sh.purpose == "gap"))
+    return plan
+
+
+def scan_centre(ctx: CellContext, corner: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """The scan region's centre (the dark frames are registered about it): between the corner and the slot."""
+    G = float(ctx.recipe.group_size_m[2])
+    e_s = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
+    centre = corner + 0.5 * (ctx.recipe.gap_offset_m + ctx.recipe.gap_width_m / 2) * e_s
+    centre[2] -= 0.5 * G
+    return centre
+
+
+def scan_region(plan: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box (lo, hi) holding every region a shot's spots are searched in (its aim +- ROI_RADIUS_M)."""
+    aims = np.asarray([sh.aim_m for sh in plan.shots], dtype=float).reshape(-1, 3)
+    return aims.min(axis=0) - ROI_RADIUS_M, aims.max(axis=0) + ROI_RADIUS_M
+
+
+async def acquire(
+    ctx: CellContext,
+    plan: Any,
+    corner: np.ndarray,
+    centre: np.ndarray,
+    for_group: int,
+    shift: int,
+    reuse: ScanPass | None = None,
+) -> ScanPass:
+    """Dark frames, the shake reference, then per shot: pan/tilt, laser-on frame, spots in each camera's region.
+
+    The arm must stand clear of the sight lines meanwhile (the caller's job). Touches nothing of the cycle's
+    results on the context (it may run in the background while `place` finishes the previous group); the
+    camera frames are recorded as they come, as in every capture. `reuse`: an earlier pass of the same group
+    taken with the arm where it is now, whose dark frames and shake reference still hold (the scene has not
+    changed: only the pan/tilt head moved since).
+
+    Raises:
+        CameraTimeout, FrameInvalid, PtuTimeout, ...: from the drivers (the grid laser is switched off first).
+    """
+    from cellctl.vision.laser import detect_spots
+    from cellctl.vision.matching import region_roi
+
+    s = ctx.settings
+    sw = Stopwatch("scan_pass")
+    ptu = ctx.devices.ptu
+    grid_do = s.robot.io.grid_laser_do
+    # One dark frame for the whole scan: the scene does not change while only the pan/tilt head moves,
+    # and the detector registers gain and shift between the two frames (ambient flicker, camera jitter).
+    q_arm = current_q(ctx)
+    if reuse is not None:
+        darks, to_mean, centre = reuse.darks, reuse.to_mean, reuse.centre_m
+    else:
+        darks = [await capture_all(ctx) for _ in range(s.laser.dark_frames)]
+        sw.lap("darks")
+        to_mean = await off_loop(mean_pose_shifts, ctx, darks, centre)
+        sw.lap("shake_reference")
+    off = darks[0]
+    cache: dict[Any, Any] = {}
+    # Every shot's linearised views up front: the detection threads below only read them.
+    await off_loop(lambda: [views_for(ctx, shot.aim_m, cache) for shot in plan.shots])
+    sw.lap("views")
+    p = ScanPass(for_group, corner, shift, plan, centre, darks, to_mean, [], [], cache, q_arm=q_arm)
+
+    def detect(on: dict[str, Any], aim: tuple[float, float, float]) -> dict[str, np.ndarray]:
+        from cellctl.vision.shake import frame_shift, to_mean_pose
+
+        # Search only where the shot's spots can appear: faster, and no stray blobs from far away.
+        views = views_for(ctx, aim, cache)
+        out = {}
+        for c in on:
+            roi = region_roi(views, c, ROI_RADIUS_M, on[c].image.shape[::-1])
+            xy = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
+            if len(xy) and roi is not None:
+                # Into the cameras' mean pose (the CSM models'): this frame's shake against the dark frame,
+                # and the dark frame's own about the mean.
+                # (Not registrable, ValueError: the spots keep this frame's shake.)
+                with contextlib.suppress(ValueError):
+                    xy = to_mean_pose(xy, frame_shift(on[c].image, off[c].image, roi=roi), to_mean[c])
+            out[c] = xy
+        return out
+
+    def timed_detect(on: dict[str, Any], aim: tuple[float, float, float]) -> tuple[dict[str, np.ndarray], float]:
+        t1 = time.monotonic()
+        spots = detect(on, aim)
+        return spots, time.monotonic() - t1
+
+    # Each shot's spots are searched off the loop while the head moves on to the next shot and captures there.
+    detecting: list[asyncio.Future[tuple[dict[str, np.ndarray], float]]] = []
+    await set_output(ctx, grid_do, True)
+    sw.lap("laser")
+    try:
+        for shot in plan.shots:
+            await ptu.move_to(shot.pan_rad, shot.tilt_rad, timeout_s=s.ptu.move_timeout_s)
+            sw.lap("ptu")
+            await asyncio.sleep(s.laser.settle_s)
+            sw.lap("settle")
+            on = await capture_all(ctx)
+            sw.lap("capture")
+            p.on_t.append({c: f.t_acq_ns for c, f in on.items()})  # recording: the scan_spots decision
+            detecting.append(asyncio.ensure_future(off_loop(timed_detect, on, shot.aim_m)))
+    except BaseException:
+        for d in detecting:
+            d.cancel()  # on the way out with a fault: the threads finish, nobody waits for them
+        raise
+    finally:
+        await set_output(ctx, grid_do, False)
+        sw.lap("laser")
+    for spots, dt in await asyncio.gather(*detecting):
+        p.shots.append(spots)
+        p.vision_s += dt
+    sw.lap("detect_wait")
+    p.steps = dict(sw.steps)
+    sw.log(shots=len(plan.shots), group=for_group)
+    return p
+
+
+PRESCAN = "scan"  # the background task's name (states.background): the next group's first pass
+
+
 class LaserScan(StateHandler):
-    """Scan positions from the expected corner and gap; each rescan shifts them (`ctx.scan_shift`)."""
+    """Scan positions from the expected corner and gap; each rescan shifts them (`ctx.scan_shift`).
+
+    The first pass of a group is usually taken already, in the background while `place` delivered the previous
+    group (`states.place`); this state then only waits for it, records it and locates its spots.
+    """
 
     state = State.LASER_SCAN
     timeout_s = 240.0  # about 30 shots, each a pan/tilt move, a capture and the spot search on 3 cameras
 
     async def run(self, ctx: CellContext) -> str:
-        from cellctl.vision.laser import detect_spots
-        from cellctl.vision.matching import region_roi
-        from cellctl.vision.scan import plan_scan, rescan_plan
+        from states import background
 
         s = ctx.settings
+        sw = Stopwatch("laser_scan")
         est = ctx.survey
-        corner = np.asarray(est.corner_m, dtype=float)
-        if ctx.corner is not None and ctx.scratch.get("corner_group") == ctx.group_index:
-            corner = np.asarray(ctx.corner.point, dtype=float)  # a rescan aims at the corner found so far
-        mount = ptu_mount(ctx)
-        plan = plan_scan(corner, est.yaw_rad, ctx.recipe, mount, pitch_deg=s.laser.pitch_deg)
-        for _ in range(ctx.scan_shift):
-            plan = rescan_plan(plan, pitch_deg=s.laser.pitch_deg)
-        # The tool must not shade the stack from the lasers or the cameras: scan with the arm parked.
-        if np.max(np.abs(current_q(ctx) - np.asarray(s.robot.home_q_rad))) > 0.01:
-            await move_joints(ctx, s.robot.home_q_rad)
+        corner = scan_corner(ctx, est, ctx.group_index)
+        shift = ctx.scan_shift
+        p: ScanPass | None = None
+        task = background.get(ctx, PRESCAN)
+        if task is not None:
+            try:
+                pre: ScanPass = await task  # its fault is this state's fault
+            finally:
+                background.drop(ctx, PRESCAN)
+            if pre.for_group == ctx.group_index and pre.shift == shift and np.allclose(pre.corner_m, corner):
+                p = pre
+            sw.lap("wait_background")
+        if p is None:
+            corner_found = ctx.corner is not None and ctx.scratch.get("corner_group") == ctx.group_index
+            plan = scan_plan(ctx, corner, est.yaw_rad, shift, gap_only=shift > 0 and corner_found)
+            # The tool must not shade the stack from the lasers or the cameras: park the arm unless it is clear.
+            if not await off_loop(arm_clear_of_scan, ctx, current_q(ctx), plan):
+                await move_joints(ctx, s.robot.home_q_rad)
+            sw.lap("park_arm")
+            last = ctx.scratch.get("last_pass")
+            reuse = None
+            if (
+                isinstance(last, ScanPass)
+                and last.for_group == ctx.group_index
+                and last.q_arm is not None
+                and float(np.max(np.abs(last.q_arm - current_q(ctx)))) < 1e-3
+            ):
+                reuse = last
+            centre = scan_centre(ctx, corner, est.yaw_rad)
+            p = await acquire(ctx, plan, corner, centre, ctx.group_index, shift, reuse=reuse)
+            sw.lap("acquire")
+        ctx.scratch["last_pass"] = p
+        ctx.vision_s += p.vision_s
+        plan = p.plan
         # A rescan of the same group adds to the spots found so far (the paper accumulates spots by shifting the
         # pan/tilt unit): the shifted shots fill in between the earlier ones.
-        again = ctx.scan is not None and ctx.scan_shift > 0 and ctx.scratch.get("scan_group") == ctx.group_index
+        again = ctx.scan is not None and shift > 0 and ctx.scratch.get("scan_group") == ctx.group_index
         scan = ctx.scan if again else ScanResult()
         ctx.scratch["scan_group"] = ctx.group_index
-        ptu = ctx.devices.ptu
-        grid_do = s.robot.io.grid_laser_do
-        # One dark frame for the whole scan: the scene does not change while only the pan/tilt head moves,
-        # and the detector registers gain and shift between the two frames (ambient flicker, camera jitter).
-        darks = [await capture_all(ctx) for _ in range(s.laser.dark_frames)]
-        off = darks[0]
-        # The scan region: between the corner and the rough slot centre.
-        G = float(ctx.recipe.group_size_m[2])
-        e_s = np.array([-math.sin(est.yaw_rad), math.cos(est.yaw_rad), 0.0])
-        centre = corner + 0.5 * (ctx.recipe.gap_offset_m + ctx.recipe.gap_width_m / 2) * e_s
-        centre[2] -= 0.5 * G
-        to_mean = await off_loop(mean_pose_shifts, ctx, darks, centre)
-        cache: dict[Any, Any] = {}
-
-        def detect(on: dict[str, Any], aim: tuple[float, float, float]) -> dict[str, np.ndarray]:
-            from cellctl.vision.shake import frame_shift, to_mean_pose
-
-            # Search only where the shot's spots can appear: faster, and no stray blobs from far away.
-            views = views_for(ctx, aim, cache)
-            out = {}
-            for c in on:
-                roi = region_roi(views, c, ROI_RADIUS_M, on[c].image.shape[::-1])
-                xy = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
-                if len(xy) and roi is not None:
-                    # Into the cameras' mean pose (the CSM models'): this frame's shake against the dark frame,
-                    # and the dark frame's own about the mean.
-                    # (Not registrable, ValueError: the spots keep this frame's shake.)
-                    with contextlib.suppress(ValueError):
-                        xy = to_mean_pose(xy, frame_shift(on[c].image, off[c].image, roi=roi), to_mean[c])
-                out[c] = xy
-            return out
-
-        await set_output(ctx, grid_do, True)
-        on_t: list[dict[str, int]] = []  # recording: each shot's laser-on frame stamps (the scan_spots decision)
-        try:
-            for shot in plan.shots:
-                t0 = time.monotonic()
-                await ptu.move_to(shot.pan_rad, shot.tilt_rad, timeout_s=s.ptu.move_timeout_s)
-                ctx.motion_s += time.monotonic() - t0
-                await asyncio.sleep(s.laser.settle_s)
-                on = await capture_all(ctx)
-                on_t.append({c: f.t_acq_ns for c, f in on.items()})
-                t1 = time.monotonic()
-                spots = await off_loop(detect, on, shot.aim_m)
-                ctx.vision_s += time.monotonic() - t1
-                scan.shots.append(spots)
-                scan.ptu_rad.append((shot.pan_rad, shot.tilt_rad))
-                scan.aims_m.append(shot.aim_m)
-        finally:
-            await set_output(ctx, grid_do, False)
-        if ctx.recorder is not None and on_t:  # off the loop: the decision's JSON is ~100 kB
-            await off_loop(record_spots, ctx, darks, to_mean, on_t, scan, (centre, SHAKE_ROI_RADIUS_M), cache)
+        for shot, spots in zip(plan.shots, p.shots, strict=True):
+            scan.shots.append(spots)
+            scan.ptu_rad.append((shot.pan_rad, shot.tilt_rad))
+            scan.aims_m.append(shot.aim_m)
+        if ctx.recorder is not None and p.on_t:  # off the loop: the decision's JSON is ~100 kB
+            await off_loop(
+                record_spots, ctx, p.darks, p.to_mean, p.on_t, scan, (p.centre_m, SHAKE_ROI_RADIUS_M), p.cache
+            )
+        sw.lap("record")
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}
         # A working grid puts dozens of spots per shot into the cameras; a dark one leaves at most a stray
         # reflection or two in the whole pass (seen on the twin: 1 spot in 24 shots). Count this pass only.
-        this_pass = sum(len(sh[c]) for sh in scan.shots[-len(plan.shots) :] for c in sh) if len(plan.shots) else 0
+        this_pass = sum(len(sh[c]) for sh in p.shots for c in sh)
         if this_pass < len(plan.shots):
             raise LaserFailed(
                 f"the grid laser was on but the cameras saw {this_pass} spot(s) in {len(plan.shots)} shots",
@@ -259,11 +407,71 @@ class LaserScan(StateHandler):
                 spots=this_pass,
             )
         ctx.scan = await off_loop(locate_scan, ctx, scan)
+        sw.lap("locate")
         ctx.decision(
             "laser_scan",
-            {"ptu_deg": [[round(math.degrees(a), 3) for a in p] for p in scan.ptu_rad], "shift": ctx.scan_shift},
+            {"ptu_deg": [[round(math.degrees(a), 3) for a in p] for p in scan.ptu_rad], "shift": shift},
             {"spots_per_camera": seen, "located": len(ctx.scan.points_m)},
         )
         if ctx.recorder is not None and len(ctx.scan.points_m):
             ctx.recorder.points("/vision/spots", ctx.scan.points_m)
+        sw.log(shots=len(plan.shots), background=task is not None)
         return "scanned"
+
+
+CAMERA_RANGE_M = 2.5  # how far up its viewing direction a camera is taken to be when its model does not say
+
+
+def scan_sensors(ctx: CellContext, centre_m: np.ndarray) -> np.ndarray:
+    """Where the scan's sight lines end: the pan/tilt head, and each camera's centre from its CSM model's
+    projective map about the region. The CSM model is close to affine over the region, so the centre's depth is
+    poorly determined: one outside 1-4 m of the region is replaced by the point `CAMERA_RANGE_M` up the viewing
+    direction (the cell's cameras are 1.5-2.5 m from the corner; a longer sight line only blocks more)."""
+    from cellctl.vision.matching import linearise
+
+    out = [ptu_mount(ctx).head_m()]
+    if ctx.csm is None:
+        return np.asarray(out)
+    views = linearise(ctx.csm, list(ctx.devices.cameras), np.asarray(centre_m, dtype=float), 0.2)
+    for P in views.P.values():
+        P = np.asarray(P, dtype=float)
+        _, _, vt = np.linalg.svd(P)
+        h = vt[-1]
+        c = np.asarray(centre_m, dtype=float)
+        if abs(h[3]) > 1e-12 and 1.0 < float(np.linalg.norm(h[:3] / h[3] - c)) < 4.0:
+            out.append(h[:3] / h[3])
+            continue
+        d = h[:3] / h[3] - c if abs(h[3]) > 1e-12 else h[:3]
+        d = d / np.linalg.norm(d)
+        out.append(c + CAMERA_RANGE_M * (d if d[2] >= 0 else -d))  # ceiling cameras look down on the stack
+    return np.asarray(out)
+
+
+def scan_sight_lines(ctx: CellContext, plan: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The sight-line segments of a pass (`states.occlusion.sight_segments` over `scan_region`) that the arm
+    parked at home with an empty tool leaves free (`states.occlusion.free_of`)."""
+    from states.common import nominal_dh
+    from states.occlusion import free_of, sight_segments
+
+    lo, hi = scan_region(plan)
+    starts, ends = sight_segments(lo, hi, scan_sensors(ctx, (lo + hi) / 2))
+    return free_of(nominal_dh(ctx), np.asarray(ctx.settings.robot.home_q_rad, dtype=float), starts, ends)
+
+
+def held_load(ctx: CellContext) -> Any:
+    """The tool, with the group when it holds one, as a flange-frame box (`states.occlusion`)."""
+    from states.occlusion import TOOL_BOX, load_box
+
+    if not ctx.holding_load:
+        return TOOL_BOX
+    r = ctx.recipe
+    return load_box(r.group_size_m, r.gap_offset_m, r.gap_width_m, r.insert_depth_m, ctx.settings.tool.juncture_m[2])
+
+
+def arm_clear_of_scan(ctx: CellContext, q: np.ndarray, plan: Any) -> bool:
+    """True when the arm at q (with the tool, and the group if it holds one) cuts none of the pass's sight lines."""
+    from states.common import nominal_dh
+    from states.occlusion import pose_clear
+
+    starts, ends = scan_sight_lines(ctx, plan)
+    return pose_clear(nominal_dh(ctx), q, starts, ends, held_load(ctx))

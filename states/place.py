@@ -1,17 +1,38 @@
-"""place: carry the group to the outfeed, wait for OUTFEED_READY, release, count it (persisted at once)."""
+"""place: carry the group to the outfeed, wait for OUTFEED_READY, release, count it (persisted at once).
+
+While the arm carries the group away, the next layer's first laser pass starts in the background (the pan/tilt
+unit, the lasers and the cameras are idle meanwhile) as soon as the arm, the tool and the group stand clear of
+every sight line of that pass for the rest of the move (`states.occlusion`); `laser_scan` consumes it. It is
+started only when `laser_scan` comes next (no cycle stop, groups left, the CSM samples still cover the next
+target) and with the model refitted for that target, as the scan would have used.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import time
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from cellctl import logs
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import OutfeedTimeout
 from cellctl.fsm import State
 from states.calibrate_csm import MODEL_FAULTS, build_solver
-from states.common import distance_to_samples, move_joints, off_loop
+from states.common import Stopwatch, current_q, distance_to_samples, move_joints, nominal_dh, off_loop
+
+CLEAR_POLL_S = 0.01  # how often the arm's progress along the place move is checked against the clear fraction
+
+
+@dataclass(frozen=True)
+class NextLayer:
+    """What the next layer's scan needs, worked out before the group is delivered (nothing on ctx changes)."""
+
+    survey: Any
+    target_m: np.ndarray
+    resample: bool
 
 
 class Place(StateHandler):
@@ -23,15 +44,34 @@ class Place(StateHandler):
     async def run(self, ctx: CellContext) -> str:
         robot = ctx.devices.robot
         io = ctx.settings.robot.io
-        await move_joints(ctx, ctx.settings.place.place_q_rad)
+        sw = Stopwatch("place")
+        nxt = self._next_layer(ctx)
+        q_place = np.asarray(ctx.settings.place.place_q_rad, dtype=float)
+        refit: dict[str, Any] = {}
+        q_from = current_q(ctx)
+        move = asyncio.ensure_future(move_joints(ctx, q_place))
+        watch = None
+        if nxt is not None and not nxt.resample:
+            watch = asyncio.ensure_future(self._prescan_when_clear(ctx, q_from, q_place, nxt, refit))
+        try:
+            await move  # a failed or cancelled move raises here as itself
+            if watch is not None:
+                await watch  # the arm is at the place pose: the pass starts now if it had not yet
+        finally:
+            for t in (move, watch):
+                if t is not None and not t.done():
+                    t.cancel()
+        sw.lap("move")
         try:
             await ctx.devices.plc.wait_for(lambda i: i.outfeed_ready, ctx.settings.place.outfeed_timeout_s)
         except TimeoutError:
             raise OutfeedTimeout(f"OUTFEED_READY not set within {ctx.settings.place.outfeed_timeout_s} s") from None
+        sw.lap("outfeed")
         await robot.set_digital_out(io.press_extend_do, False)
         deadline = time.monotonic() + ctx.settings.tool.press_timeout_s
         while robot.tool_digital_in(io.press_at_end_tool_di) and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
+        sw.lap("release")
         ctx.holding_load = False
         cycle_ms = int((time.monotonic() - ctx.cycle_started_s) * 1000)
         ctx.memory = ctx.memory.delivered(cycle_ms)
@@ -41,7 +81,11 @@ class Place(StateHandler):
             ctx.pallet_empty = ctx.groups_left <= 0
         self._advance_targets(ctx)
         if not ctx.resample_needed:
-            await self._refit_for_next_target(ctx)
+            if "model" in refit:  # fitted for this target already, while the arm moved
+                ctx.csm = refit["model"]
+            else:
+                await self._refit_for_next_target(ctx)
+        sw.lap("count_refit")
         ctx.decision(
             "placed",
             {"group": ctx.group_index, "cycle_ms": cycle_ms},
@@ -54,8 +98,59 @@ class Place(StateHandler):
                 "vision_s": round(ctx.vision_s, 3),
             },
         )
+        sw.log(prescan=refit.get("started_at"))
         ctx.new_cycle()
         return "placed"
+
+    @staticmethod
+    def _next_layer(ctx: CellContext) -> NextLayer | None:
+        """The next layer when `laser_scan` follows this delivery (None: the cell goes home after it)."""
+        if ctx.survey is None or ctx.cycle_stop_requested:
+            return None
+        if ctx.groups_left is not None and ctx.groups_left - 1 <= 0:
+            return None
+        survey = ctx.survey.lowered(ctx.recipe.group_size_m[2])
+        target = np.asarray(survey.rough_gap_center(ctx.recipe))
+        resample = distance_to_samples(ctx, target) > ctx.settings.csm.resample_distance_m
+        return NextLayer(survey, target, resample)
+
+    @staticmethod
+    async def _prescan_when_clear(
+        ctx: CellContext, q_from: np.ndarray, q_to: np.ndarray, nxt: NextLayer, refit: dict[str, Any]
+    ) -> None:
+        """Refit the model for the next target, then start the next layer's first pass in the background once
+        the rest of the place move keeps the arm and the group out of its sight lines."""
+        from states import background
+        from states.laser_scan import PRESCAN, acquire, held_load, scan_centre, scan_plan, scan_sight_lines
+        from states.occlusion import clear_from, path_fraction
+
+        try:
+            model = await off_loop(build_solver, ctx, nxt.target_m)
+        except MODEL_FAULTS:
+            return  # `place` refits (and finds the re-sampling) after the delivery, as without the pipeline
+        refit["model"] = model
+        corner = np.asarray(nxt.survey.corner_m, dtype=float)
+        group = ctx.group_index + 1
+        previous, ctx.csm = ctx.csm, model  # the scan's regions come from the model fitted for its target
+        try:
+            plan = scan_plan(ctx, corner, nxt.survey.yaw_rad, 0)
+            starts, ends = await off_loop(scan_sight_lines, ctx, plan)
+        except Exception:
+            ctx.csm = previous
+            raise
+        s_clear = await off_loop(clear_from, nominal_dh(ctx), q_from, q_to, starts, ends, held_load(ctx))
+        log = logs.get_logger("cellctl.place")
+        sensors = np.unique(np.round(ends, 3), axis=0).tolist()
+        if s_clear is None:
+            # the place pose itself is in the way: `laser_scan` scans once the arm is clear
+            log.warning("next layer's scan not overlapped: the place pose is in its sight lines", sensors_m=sensors)
+            return
+        log.info("next layer's scan starts along the place move", from_fraction=round(s_clear, 3), sensors_m=sensors)
+        while path_fraction(q_from, q_to, current_q(ctx)) < s_clear:
+            await asyncio.sleep(CLEAR_POLL_S)
+        refit["started_at"] = round(path_fraction(q_from, q_to, current_q(ctx)), 3)
+        centre = scan_centre(ctx, corner, nxt.survey.yaw_rad)
+        background.start(ctx, PRESCAN, acquire(ctx, plan, corner, centre, group, 0))
 
     @staticmethod
     async def _refit_for_next_target(ctx: CellContext) -> None:

@@ -27,7 +27,6 @@ class Press(StateHandler):
                 await robot.set_digital_out(io.press_extend_do, False)
                 raise PressFeedbackMissing(f"no end-position feedback within {ctx.settings.tool.press_timeout_s} s")
             await asyncio.sleep(0.01)
-        ctx.motion_s += time.monotonic() - t0  # the actuator's stroke is motion, not thinking
         ctx.holding_load = True
         ctx.decision("pressed", {}, {"feedback": True, "stroke_s": round(time.monotonic() - t0, 3)})
         return "pressed"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
 
 import numpy as np
@@ -9,7 +10,7 @@ import numpy as np
 from cellctl.context import CellContext, StateHandler
 from cellctl.csm.sampling import SampleStore, plan_samples
 from cellctl.fsm import State
-from states.common import move_joints, nominal_dh, sample_cues
+from states.common import add_cue_samples, capture_cues, move_joints, nominal_dh
 
 
 def target_estimate(ctx: CellContext) -> np.ndarray:
@@ -46,10 +47,17 @@ class Sample(StateHandler):
             juncture_flange_m=np.asarray(s.tool.juncture_m),
             seed=ctx.memory.cycles_total,
         )
-        added = 0
-        for q in plan.poses:
-            await move_joints(ctx, q)
-            added += await sample_cues(ctx)
+        # Each pose's frames are decoded off the loop while the arm goes on to the next pose and captures there.
+        decoding: list[asyncio.Future[int]] = []
+        try:
+            for q in plan.poses:
+                await move_joints(ctx, q)
+                cap = await capture_cues(ctx)
+                decoding.append(asyncio.ensure_future(add_cue_samples(ctx, cap)))
+            added = sum(await asyncio.gather(*decoding))  # the first CuesNotVisible is this state's fault
+        finally:
+            for d in decoding:
+                d.cancel()
         ctx.store.save_samples(ctx.samples.samples())
         ctx.decision(
             "sampled",
