@@ -381,7 +381,15 @@ def _split(daemon_log: Path, pairs: list[tuple[int, int]]) -> dict[str, Any]:
                 gap.append((int(poll["request"]) - int(poll["previous_request"])) / 1e6)
             if int(poll.get("kernel_wait", -1)) >= 0:
                 waited.append(int(poll["kernel_wait"]) / 1e6)
+    last = (seen[-1].get("poll_mono_ns") or {}) if seen else {}
     return {
+        # the watch's own counters over the whole run (compiled engine): how often its 2 ms poll was held up (the
+        # OS did not run the thread, or the twin's PLC answered late: `max_rtt`, `rtts_over_10ms`)
+        "watch_counters": {
+            k: (round(int(last[k]) / 1e6, 2) if k.startswith("max") else int(last[k]))
+            for k in ("polls", "gaps_over_10ms", "gaps_over_25ms", "max_gap", "rtts_over_10ms", "max_rtt")
+            if k in last
+        },
         "stops_from_watch": len(detect),
         "press_to_watch_ms": _stats_ms(detect),
         "watch_to_arrival_ms": _stats_ms(send),
