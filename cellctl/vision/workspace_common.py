@@ -8,7 +8,7 @@ computed. Nothing here is stateful except a small cache of per-intrinsics ray ta
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import cv2
@@ -69,6 +69,32 @@ class WorkspaceParams:
     def min_range_mm(self) -> int:
         """`min_range_m` in depth-image units."""
         return round(self.min_range_m * 1000.0)
+
+
+@dataclass(frozen=True)
+class WorkspaceResult:
+    """Everything `detect_workspace` found; `vertices_base` is its return value.
+
+    Attributes:
+        vertices_base: top vertices (4, 3), base frame, m; counter-clockwise from above, starting nearest the
+            robot base.
+        top_z_m: median height of the cleaned points within 30 mm of the box top (the plane of the top; the
+            box top itself sits on the highest noisy point).
+        yaw_rad: direction of the box's first edge (vertex 0 to vertex 1) about base z.
+        polygon_px: the Douglas-Peucker polygon in the IR image (K, 2), pixel (x, y).
+        n_points: valid points inside the mask.
+        fill: area of the cleaned cloud's xy hull over the box footprint (1 for a fully seen rectangular top;
+            lower when a corner is hidden by the tool or outside the view).
+        stage_ms: time per stage.
+    """
+
+    vertices_base: FloatArray
+    top_z_m: float
+    yaw_rad: float
+    polygon_px: NDArray[np.int32]
+    n_points: int
+    fill: float
+    stage_ms: dict[str, float] = field(default_factory=dict)
 
 
 def validate_frame(ir: NDArray, depth: NDArray) -> None:
@@ -134,12 +160,15 @@ def ir_to_u8(ir: NDArray) -> NDArray[np.uint8]:
     if ir.dtype == np.uint8:
         return ir
     # 65535 marks saturated IR (too close or too strong a return, e.g. the tool in view): no data, like 0.
-    unsat = ir[ir != 65535]
+    sat = ir == 65535
+    any_sat = bool(sat.any())
+    unsat = ir[~sat] if any_sat else ir.ravel()
     top = float(np.percentile(unsat[::7], 99.9)) if unsat.size else 0.0
     if top <= 0:
         return np.zeros(ir.shape, np.uint8)
     out = np.asarray(cv2.convertScaleAbs(ir, alpha=255.0 / top), dtype=np.uint8)
-    out[ir == 65535] = 0
+    if any_sat:
+        out[sat] = 0
     return out
 
 
@@ -165,9 +194,10 @@ def segment_ir(
     if depth is not None:
         # Returns nearer than the workspace can be are the robot's own tool (the finger blade is in view):
         # far brighter than the stack, they would set the IR scale and win the threshold.
-        near = (depth != 0) & (depth < params.min_range_mm)
-        if np.any(near):
-            ir = np.where(near, 0, ir).astype(ir.dtype)
+        near = cv2.inRange(depth, 1, params.min_range_mm - 1)  # 0 < depth < min_range_mm
+        if cv2.countNonZero(near):
+            ir = ir.copy()
+            ir[near > 0] = 0
     ir8 = ir_to_u8(ir)
     _, binary = cv2.threshold(ir8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)

@@ -13,14 +13,13 @@ from cellctl.csm.kinematics import rpy_to_matrix
 from cellctl.faults import FrameInvalid, WorkspaceNotFound
 from cellctl.vision.workspace import (
     WorkspaceParams,
-    _ray_spacing,
     detect_workspace,
     detect_workspace_full,
-    grid_components,
     groups_left,
     survey_stack,
 )
 from cellctl.vision.workspace_common import deproject_paper, order_vertices, tcp_matrix, unit_rays
+from cellctl.vision.workspace_numpy import PAD, grid_components, ray_spacing
 from cellctl.vision.workspace_synth import (
     Box,
     Scene,
@@ -284,14 +283,12 @@ def test_ray_spacing_bounds_the_angle_between_window_rays(u: int, v: int, du: in
     # The window proofs rest on this: rays c pixels apart (Chebyshev, c <= the largest window + 1) are at least
     # c times the pixel's spacing bound apart in angle, so a point at range r is at least r sin(c * ang) from
     # every point outside its (2c - 1)^2 window.
-    from cellctl.vision.workspace import _PAD
-
     K = (525.0, 525.0, 319.5, 239.5)
     shape = (480, 640)
     c = max(abs(du), abs(dv))
     assume(c > 0 and 0 <= u + du < 640 and 0 <= v + dv < 480)
     rays = unit_rays(shape, K)
-    ang = _ray_spacing(shape, K).reshape(480 + 2 * _PAD, 640 + 2 * _PAD)[v + _PAD, u + _PAD]
+    ang = ray_spacing(shape, K).reshape(480 + 2 * PAD, 640 + 2 * PAD)[v + PAD, u + PAD]
     # The angle from the float32 rays in float64, by atan2: acos of a float32 dot product near 1 is off by
     # several per cent at these angles (hypothesis found 0.2 % below the bound that way).
     a, b = rays[v, u].astype(np.float64), rays[v + dv, u + du].astype(np.float64)

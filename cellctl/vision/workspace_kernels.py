@@ -1,0 +1,873 @@
+"""Compiled (numba) kernels of the fast workspace detector: filter verdicts, clustering, highest point, hull.
+
+Each kernel is the numpy step of `cellctl.vision.workspace_numpy.NumpyEngine` it replaces, point for point: the
+same windows, the same float32 distances, the same verdicts (tests compare them on random organized clouds).
+They work on the same data: the organized cloud as padded flat float32 planes `X`, `Y`, `Z` (optical frame, m),
+`R` (range, m; `FAR_M` where there is no point), `A` (per-pixel lower bound of the angle between neighbouring
+rays, rad) and the padded width `wp`; the padding is `PAD` >= the largest window, so windows never leave the
+arrays. `rad` caches radial verdicts per padded pixel (0 unknown, 1 passes, -1 rejected).
+
+Compilation: every kernel is `numba.njit(cache=True, nogil=True)`. The on-disk cache goes where numba finds a
+writable place (NUMBA_CACHE_DIR, else `__pycache__` beside this file, else the user's cache directory); when
+none is writable (a read-only install under systemd with ProtectSystem=strict and ProtectHome=yes) it goes to
+`$STATE_DIRECTORY/numba-cache` if systemd gave the unit a state directory, else the kernels compile in memory
+only (`CACHE_DIR` below says which). `warm_up()` in `cellctl.vision.workspace` compiles or loads them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numba
+import numpy as np
+from numba.core import config as _config
+
+K_MAX = 10  # largest pixel window half-size (21 x 21)
+PAD = K_MAX  # padding of the point image
+K_STAT = 6  # first window half-size of the 45-neighbour search (then 8, then K_MAX)
+GRID = 4  # pixel stride of the cluster grid
+FAR_M = 1.0e4  # range of the pixels without a point
+
+_numba_config: Any = _config  # its settings are module attributes read at decoration time
+
+#: Where the compiled kernels are cached: "numba" (numba's own choice), a directory, or None (memory only).
+CACHE_DIR: str | None = "numba"
+
+
+def _state_cache_dir() -> str | None:
+    """`$STATE_DIRECTORY/numba-cache` if systemd set a state directory and it is writable, else None."""
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    if not state:
+        return None
+    path = os.path.join(state, "numba-cache")
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".probe-{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError:
+        return None
+    return path
+
+
+def _compile(fn: Callable[..., Any], inline: str) -> Any:
+    """`numba.njit(cache=True, nogil=True)`, falling back to the state directory, then to no disk cache."""
+    global CACHE_DIR
+    opts: dict[str, Any] = {"nogil": True, "inline": inline}
+    if CACHE_DIR == "numba":
+        try:
+            return numba.njit(cache=True, **opts)(fn)
+        except RuntimeError:  # "cannot cache function ...: no locator available": nowhere writable
+            CACHE_DIR = _state_cache_dir()
+    if CACHE_DIR is not None:
+        # numba reads its cache directory when a kernel is decorated (UserProvidedCacheLocator): point it at
+        # the state directory for this module's kernels only, then put the process-wide setting back.
+        saved = _numba_config.CACHE_DIR
+        _numba_config.CACHE_DIR = CACHE_DIR
+        try:
+            return numba.njit(cache=True, **opts)(fn)
+        except RuntimeError:
+            CACHE_DIR = None
+        finally:
+            _numba_config.CACHE_DIR = saved
+    return numba.njit(cache=False, **opts)(fn)
+
+
+def _jit(fn: Callable[..., Any]) -> Any:
+    """A kernel: compiled on first use (or loaded from the on-disk cache), released GIL."""
+    return _compile(fn, "never")
+
+
+def _jit_inline(fn: Callable[..., Any]) -> Any:
+    """A small hot helper, inlined into the kernels that call it."""
+    return _compile(fn, "always")
+
+
+# --- per-point verdicts ---------------------------------------------------------------------------------------
+
+
+@_jit_inline
+def _count_within(p, k, X, Y, Z, wp, r2, stop):  # type: ignore[no-untyped-def]
+    """Points of the (2k+1)^2 window around padded pixel p closer than sqrt(r2) (itself included), up to stop."""
+    px, py, pz = X[p], Y[p], Z[p]
+    c = 0
+    for dr in range(-k, k + 1):
+        base = p + dr * wp
+        for q in range(base - k, base + k + 1):
+            dx = X[q] - px
+            dy = Y[q] - py
+            dz = Z[q] - pz
+            if dx * dx + dy * dy + dz * dz < r2:
+                c += 1
+        if c >= stop:
+            return c
+    return c
+
+
+@_jit_inline
+def k_needed(r_m, a_rad, dist_m):  # type: ignore[no-untyped-def]
+    """Smallest window half-size proven to hold every point within dist_m of a point at range r_m."""
+    s = min(max(dist_m / np.float64(r_m), 0.0), 1.0)
+    return math.ceil(math.asin(s) / np.float64(a_rad))
+
+
+@_jit_inline
+def outside(r_m, a_rad, k):  # type: ignore[no-untyped-def]
+    """Lower bound of the distance from a point at range r_m to any point outside its (2k+1)^2 window."""
+    return np.float64(r_m) * math.sin(min((k + 1) * np.float64(a_rad), 1.5))
+
+
+@_jit
+def radial_one(p, X, Y, Z, R, A, rad, wp, r2, need, radius_m):  # type: ignore[no-untyped-def]
+    """Radial-filter verdict of padded pixel p (cached in rad): at least `need` points (itself included) within
+    the radius, counted in a window proven to hold them all (3 x 3 first: enough there proves a pass)."""
+    v = rad[p]
+    if v != 0:
+        return v == 1
+    c = _count_within(p, 1, X, Y, Z, wp, r2, need)
+    if c < need:
+        # The numpy engine counts the whole window of the bucket (3, 5, 7, K_MAX) holding the proven size;
+        # counting it ring by ring from the centre gives the same verdict and usually stops at ring 2.
+        kr = k_needed(R[p], A[p], radius_m)
+        k = 3 if kr <= 3 else 5 if kr <= 5 else 7 if kr <= 7 else K_MAX
+        px, py, pz = X[p], Y[p], Z[p]
+        for ring in range(2, k + 1):
+            for dr in (-ring, ring):  # top and bottom rows of the ring
+                base = p + dr * wp
+                for q in range(base - ring, base + ring + 1):
+                    dx = X[q] - px
+                    dy = Y[q] - py
+                    dz = Z[q] - pz
+                    if dx * dx + dy * dy + dz * dz < r2:
+                        c += 1
+            for dr in range(-ring + 1, ring):  # left and right columns
+                for q in (p + dr * wp - ring, p + dr * wp + ring):
+                    dx = X[q] - px
+                    dy = Y[q] - py
+                    dz = Z[q] - pz
+                    if dx * dx + dy * dy + dz * dz < r2:
+                        c += 1
+            if c >= need:
+                break
+    ok = c >= need
+    rad[p] = 1 if ok else -1
+    return ok
+
+
+@_jit_inline
+def _sqrt32(x):  # type: ignore[no-untyped-def]
+    """float32 square root, correctly rounded (as numpy's on float32)."""
+    return np.float32(math.sqrt(np.float64(x)))
+
+
+@_jit_inline
+def _f32_step(x, up):  # type: ignore[no-untyped-def]
+    """The float32 next to positive normal x, up or down (float32 spacing from the binary exponent)."""
+    m, e = math.frexp(np.float64(x))  # x = m 2^e, 0.5 <= m < 1: the spacing is 2^(e - 24) (below 2^(e - 25)
+    if up:  # when x is a power of two)
+        return np.float32(np.float64(x) + math.ldexp(1.0, e - 24))
+    return np.float32(np.float64(x) - math.ldexp(1.0, e - 25 if m == 0.5 else e - 24))
+
+
+@_jit
+def _d2_limit(d_out):  # type: ignore[no-untyped-def]
+    """The float32 t with d2 <= t exactly when float64(sqrt32(d2)) <= d_out, for float32 d2 >= 0, d_out > 0.
+
+    It lets the window loops compare squared distances (no square root, no branch) with the numpy engine's
+    test `sqrt(d2) <= d_out` on float32 distances.
+    """
+    c = np.float32(d_out)
+    if np.float64(c) > d_out:
+        c = _f32_step(c, False)  # the largest float32 <= d_out
+    t = np.float32(np.float64(c) * np.float64(c))
+    while t > 0 and _sqrt32(t) > c:
+        t = _f32_step(t, False)
+    while _sqrt32(_f32_step(t, True)) <= c:
+        t = _f32_step(t, True)
+    return t
+
+
+@_jit_inline
+def _kth_bits(bits, m, kk, hi):  # type: ignore[no-untyped-def]
+    """Bit pattern of the kk-th smallest of the non-negative float32 values whose int32 patterns are bits[:m]
+    (all <= hi): a binary search on the pattern with branch-free counting (faster than a select here)."""
+    lo = 0
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        c = 0
+        for j in range(m):
+            c += bits[j] <= mid
+        if c >= kk:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@_jit_inline
+def _mean_smallest(dv, bits, m, kk, b):  # type: ignore[no-untyped-def]
+    """Mean of the float32 square roots of the kk smallest of dv[:m] (squared distances), b = the kk-th's
+    pattern; summed in float64, which is exact whatever the order (kk float32 values)."""
+    s = 0.0
+    less = 0
+    at_b = np.float32(0.0)
+    for j in range(m):
+        if bits[j] < b:
+            s += np.float64(_sqrt32(dv[j]))
+            less += 1
+        elif bits[j] == b:
+            at_b = dv[j]
+    return (s + (kk - less) * np.float64(_sqrt32(at_b))) / kk
+
+
+@_jit
+def _drop_rejects(dv, bits, qv, m, kk, X, Y, Z, R, A, rad, wp, r2, need, radius_m):  # type: ignore[no-untyped-def]
+    """Drop radial rejects among the kk smallest of dv[:m] until the kk smallest all pass.
+
+    Returns (candidates left, the kk-th smallest's pattern); fewer than kk left: not enough survivors.
+    """
+    hi = 0
+    for j in range(m):
+        hi = max(hi, bits[j])
+    while True:
+        b = _kth_bits(bits, m, kk, hi)
+        dropped = False
+        j = 0
+        while j < m:
+            if bits[j] <= b:
+                v = rad[qv[j]]
+                ok = (v == 1) if v != 0 else radial_one(qv[j], X, Y, Z, R, A, rad, wp, r2, need, radius_m)
+                if not ok:
+                    m -= 1
+                    dv[j] = dv[m]
+                    qv[j] = qv[m]
+                    dropped = True
+                    if m < kk:
+                        return m, b
+                    continue
+            j += 1
+        if not dropped:
+            return m, b
+
+
+@_jit
+def mean_dist_one(p, thr, cascade, verdict_only, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk):  # type: ignore[no-untyped-def]
+    """Mean distance to the kk nearest radial survivors (itself included) of radial survivor p.
+
+    The window grows (K_STAT, +2, .., K_MAX) until the kk-th nearest lies within its proven radius d_out; at
+    K_MAX the window's value is used (an upper bound). A lower bound at or above `thr` (kk nearest of all
+    points, anything beyond d_out counted at d_out) is returned as soon as found. Without `cascade` the
+    neighbours' radial verdicts are not looked at. With `verdict_only` a window value below `thr` is returned
+    at once (it bounds the true value from above, so the verdict `< thr` is already the final one).
+    Distances are float32 square roots of float32 squared distances (as the numpy engine's), sums float64.
+    """
+    nmax = (2 * K_MAX + 1) * (2 * K_MAX + 1)
+    dv = np.empty(nmax, np.float32)  # squared distances of the window's points within d_out
+    bits = dv.view(np.int32)  # their patterns, ordered as the values (all >= 0)
+    qv = np.empty(nmax, np.int64)
+    k = K_STAT
+    px, py, pz = X[p], Y[p], Z[p]
+    while True:
+        d_out = outside(R[p], A[p], k)
+        t = _d2_limit(d_out)
+        m_in = 0
+        for dr in range(-k, k + 1):
+            base = p + dr * wp
+            for q in range(base - k, base + k + 1):
+                dx = X[q] - px
+                dy = Y[q] - py
+                dz = Z[q] - pz
+                d2 = dx * dx + dy * dy + dz * dz
+                dv[m_in] = d2
+                qv[m_in] = q
+                m_in += d2 <= t
+        last = k >= K_MAX
+        if m_in < kk:
+            s_in = 0.0
+            for j in range(m_in):
+                s_in += np.float64(_sqrt32(dv[j]))
+            lower = (s_in + (kk - m_in) * d_out) / kk
+            if lower >= thr:
+                return lower
+            if last:
+                return _window_mean(p, k, cascade, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk)
+            k = min(k + 2, K_MAX)
+            continue
+        hi = 0
+        for j in range(m_in):
+            hi = max(hi, bits[j])
+        lower = _mean_smallest(dv, bits, m_in, kk, _kth_bits(bits, m_in, kk, hi))
+        if lower >= thr or not cascade:
+            return lower  # without cascade: the kk nearest of all points, all within d_out: exact
+        m, b = _drop_rejects(dv, bits, qv, m_in, kk, X, Y, Z, R, A, rad, wp, r2, need, radius_m)
+        if m >= kk:
+            return _mean_smallest(dv, bits, m, kk, b)
+        # Fewer than kk survivors within d_out: not proven in this window.
+        if verdict_only or last:
+            md = _window_mean(p, k, cascade, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk)
+            if last or md < thr:
+                return md
+        k = min(k + 2, K_MAX)
+
+
+@_jit
+def _window_mean(p, k, cascade, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk):  # type: ignore[no-untyped-def]
+    """Mean distance to the kk nearest (radial survivors if cascade) of the whole (2k+1)^2 window, inf if
+    fewer: the value used where the window cannot prove the true one."""
+    n = (2 * k + 1) * (2 * k + 1)
+    dv = np.empty(n, np.float32)
+    bits = dv.view(np.int32)
+    qv = np.empty(n, np.int64)
+    px, py, pz = X[p], Y[p], Z[p]
+    hi = 0
+    i = 0
+    for dr in range(-k, k + 1):
+        base = p + dr * wp
+        for q in range(base - k, base + k + 1):
+            dx = X[q] - px
+            dy = Y[q] - py
+            dz = Z[q] - pz
+            dv[i] = dx * dx + dy * dy + dz * dz
+            qv[i] = q
+            hi = max(hi, bits[i])
+            i += 1
+    m = n
+    if cascade:
+        m, b = _drop_rejects(dv, bits, qv, m, kk, X, Y, Z, R, A, rad, wp, r2, need, radius_m)
+        if m < kk:
+            return np.inf
+    else:
+        b = _kth_bits(bits, m, kk, hi)
+    return _mean_smallest(dv, bits, m, kk, b)
+
+
+@_jit_inline
+def in_cluster_one(p, X, Y, Z, wp, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+    """Whether a grid node of the largest cluster within two grid steps lies within eps of padded pixel p."""
+    gh, gw = grid_in.shape
+    row = p // wp
+    col = p - row * wp
+    gr = (row - PAD) // GRID
+    gc = (col - PAD) // GRID
+    px, py, pz = X[p], Y[p], Z[p]
+    for dr in range(-2, 3):
+        r = min(max(gr + dr, 0), gh - 1)
+        for dc in range(-2, 3):
+            c = min(max(gc + dc, 0), gw - 1)
+            if grid_in[r, c]:
+                dx = grid_pts[r, c, 0] - px
+                dy = grid_pts[r, c, 1] - py
+                dz = grid_pts[r, c, 2] - pz
+                if dx * dx + dy * dy + dz * dz < eps2:
+                    return True
+    return False
+
+
+@_jit
+def survives_one(p, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+    """Whether padded pixel p survives both filters and lies in the largest cluster."""
+    # The same AND as the numpy engine's, cheapest test first.
+    if not radial_one(p, X, Y, Z, R, A, rad, wp, r2, need, radius_m):
+        return False
+    if not in_cluster_one(p, X, Y, Z, wp, grid_pts, grid_in, eps2):
+        return False
+    return mean_dist_one(p, thr, True, True, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk) < thr
+
+
+@_jit
+def radial_many(pf, X, Y, Z, R, A, rad, wp, r2, need, radius_m):  # type: ignore[no-untyped-def]
+    """`radial_one` for each padded pixel of pf (1-D)."""
+    out = np.empty(len(pf), np.bool_)
+    for i in range(len(pf)):
+        out[i] = radial_one(pf[i], X, Y, Z, R, A, rad, wp, r2, need, radius_m)
+    return out
+
+
+@_jit
+def mean_dist_many(pf, thr, cascade, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk):  # type: ignore[no-untyped-def]
+    """`mean_dist_one` (full value, not verdict only) for each padded pixel of pf (radial survivors)."""
+    out = np.empty(len(pf), np.float64)
+    for i in range(len(pf)):
+        out[i] = mean_dist_one(pf[i], thr, cascade, False, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk)
+    return out
+
+
+@_jit
+def survives_many(pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+    """`survives_one` for each padded pixel of pf."""
+    out = np.empty(len(pf), np.bool_)
+    for i in range(len(pf)):
+        out[i] = survives_one(pf[i], thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2)
+    return out
+
+
+# --- deprojection and cluster ---------------------------------------------------------------------------------
+
+
+@_jit
+def deproject(depth, valid8, RX, RY, RZ, X, Y, Z, R, rad):  # type: ignore[no-untyped-def]
+    """Fill the padded planes: ray x range (float32, mm x 1e-3) where valid8, ray x FAR_M elsewhere.
+
+    Only the bounding box of the valid pixels grown by PAD is written: no window or grid read that matters
+    reaches beyond it (windows are centred on valid pixels; grid nodes and candidates are valid pixels).
+    Returns the padded indices of the valid pixels in raster order.
+    """
+    h, w = depth.shape
+    wp = w + 2 * PAD
+    far = np.float32(FAR_M)
+    milli = np.float32(1e-3)
+    y0, y1, x0, x1 = h, -1, w, -1
+    n_valid = 0
+    for i in range(h):
+        for j in range(w):
+            if valid8[i, j]:
+                n_valid += 1
+                y0 = min(y0, i)
+                y1 = max(y1, i)
+                x0 = min(x0, j)
+                x1 = max(x1, j)
+    vidx = np.empty(n_valid, np.int64)
+    m = 0
+    for pi in range(y0, y1 + 2 * PAD + 1):  # padded rows of the grown bounding box
+        i = pi - PAD
+        for pj in range(x0, x1 + 2 * PAD + 1):
+            j = pj - PAD
+            q = pi * wp + pj
+            if 0 <= i < h and 0 <= j < w and valid8[i, j]:
+                r = np.float32(depth[i, j]) * milli
+                R[q] = r
+                rad[q] = 0
+                vidx[m] = q
+                m += 1
+            else:
+                r = far
+                R[q] = far
+                rad[q] = -1
+            X[q] = RX[q] * r
+            Y[q] = RY[q] * r
+            Z[q] = RZ[q] * r
+    return vidx
+
+
+@_jit
+def _find(parent, i):  # type: ignore[no-untyped-def]
+    root = i
+    while parent[root] != root:
+        root = parent[root]
+    while parent[i] != root:  # path compression
+        nxt = parent[i]
+        parent[i] = root
+        i = nxt
+    return root
+
+
+@_jit
+def grid_labels(node, right, down):  # type: ignore[no-untyped-def]
+    """Connected components of a grid graph (union-find), labelled 1.. in raster order of their first node.
+
+    Args: node (H, W) bool; right (H, W - 1) edge (i, j)-(i, j + 1); down (H - 1, W) edge (i, j)-(i + 1, j);
+    an edge counts only between two nodes. Returns (labels including the background 0, labels (H, W) int32).
+    """
+    gh, gw = node.shape
+    parent = np.arange(gh * gw)
+    for i in range(gh):
+        for j in range(gw):
+            if not node[i, j]:
+                continue
+            a = i * gw + j
+            if j + 1 < gw and right[i, j] and node[i, j + 1]:
+                ra, rb = _find(parent, a), _find(parent, a + 1)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+            if i + 1 < gh and down[i, j] and node[i + 1, j]:
+                ra, rb = _find(parent, a), _find(parent, a + gw)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+    labels = np.zeros((gh, gw), np.int32)
+    root_label = np.zeros(gh * gw, np.int32)
+    n_lab = 1
+    for i in range(gh):
+        for j in range(gw):
+            if node[i, j]:
+                r = _find(parent, i * gw + j)
+                if root_label[r] == 0:
+                    root_label[r] = n_lab
+                    n_lab += 1
+                labels[i, j] = root_label[r]
+    return n_lab, labels
+
+
+@_jit
+def grid_cluster(valid8, X, Y, Z, wp, eps2):  # type: ignore[no-untyped-def]
+    """The cluster grid: every GRID-th pixel, 4-neighbour edges closer than sqrt(eps2) between valid nodes.
+
+    Returns (grid points (gh, gw, 3) float32, nodes (gh, gw) bool, labels count, labels (gh, gw) int32).
+    """
+    h, w = valid8.shape
+    gh = (h + GRID - 1) // GRID
+    gw = (w + GRID - 1) // GRID
+    pts = np.empty((gh, gw, 3), np.float32)
+    node = np.zeros((gh, gw), np.bool_)
+    for i in range(gh):
+        for j in range(gw):
+            q = (i * GRID + PAD) * wp + j * GRID + PAD
+            pts[i, j, 0] = X[q]
+            pts[i, j, 1] = Y[q]
+            pts[i, j, 2] = Z[q]
+            node[i, j] = valid8[i * GRID, j * GRID] > 0
+    right = np.zeros((gh, max(gw - 1, 0)), np.bool_)
+    down = np.zeros((max(gh - 1, 0), gw), np.bool_)
+    for i in range(gh):
+        for j in range(gw):
+            for di, dj in ((0, 1), (1, 0)):
+                i2, j2 = i + di, j + dj
+                if i2 >= gh or j2 >= gw:
+                    continue
+                dx = pts[i2, j2, 0] - pts[i, j, 0]
+                dy = pts[i2, j2, 1] - pts[i, j, 1]
+                dz = pts[i2, j2, 2] - pts[i, j, 2]
+                e = dx * dx + dy * dy + dz * dz < eps2 and node[i, j] and node[i2, j2]
+                if di == 0:
+                    right[i, j] = e
+                else:
+                    down[i, j] = e
+    n_lab, labels = grid_labels(node, right, down)
+    return pts, node, n_lab, labels
+
+
+# --- highest point and hull -----------------------------------------------------------------------------------
+
+
+@_jit
+def highest(vidx, RX, RY, RZ, t2, lows, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+    """Padded pixel of the highest point (base z) that survives, or -1.
+
+    Candidates (the valid pixels vidx, raster order) are taken in height bands (lo, done] for lo in `lows`
+    (descending; -inf last), each in descending float32 base z (ties in raster order), until one survives:
+    everything above it was checked. t2 = the base-frame z row of T_base_cam (4,).
+    """
+    tz0, tz1, tz2, tz3 = np.float32(t2[0]), np.float32(t2[1]), np.float32(t2[2]), np.float32(t2[3])
+    n = len(vidx)
+    zall = np.empty(n, np.float32)
+    for t in range(n):
+        q = vidx[t]
+        zr = RX[q] * tz0
+        zr = zr + RY[q] * tz1
+        zr = zr + RZ[q] * tz2
+        zall[t] = zr * R[q] + tz3
+    done = np.inf
+    cand = np.empty(1024, np.int64)
+    zc = np.empty(1024, np.float32)
+    for lo in lows:
+        m = 0
+        for t in range(n):
+            z = zall[t]
+            if z > lo and z <= done:
+                if m == len(cand):
+                    cand = np.concatenate((cand, np.empty(m, np.int64)))
+                    zc = np.concatenate((zc, np.empty(m, np.float32)))
+                cand[m] = vidx[t]
+                zc[m] = -z
+                m += 1
+        order = np.argsort(zc[:m], kind="mergesort")
+        for o in order:
+            p = cand[o]
+            if survives_one(p, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):
+                return p
+        done = lo
+    return -1
+
+
+@_jit
+def _best_survivor(
+    cand, score, verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2
+):  # type: ignore[no-untyped-def]
+    """Index (into the hull's points) of the highest-scoring survivor among cand, or -1.
+
+    The top `m` by score (not known rejected) are checked in order; if none survives, the next top 2m, ...
+    """
+    n = len(cand)
+    m = 16
+    while True:
+        top_i = np.empty(m, np.int64)
+        top_s = np.empty(m, np.float64)
+        cnt = 0
+        for t in range(n):
+            c = cand[t]
+            if verdict[c] == -1:
+                continue
+            s = score[t]
+            if cnt < m:
+                j = cnt
+                cnt += 1
+            elif s > top_s[m - 1]:
+                j = m - 1
+            else:
+                continue
+            while j > 0 and top_s[j - 1] < s:  # sorted descending; ties keep the earlier candidate first
+                top_s[j] = top_s[j - 1]
+                top_i[j] = top_i[j - 1]
+                j -= 1
+            top_s[j] = s
+            top_i[j] = c
+        if cnt == 0:
+            return -1
+        for t in range(cnt):
+            c = top_i[t]
+            if verdict[c] == 0:
+                ok = survives_one(pf[c], thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2)
+                verdict[c] = 1 if ok else -1
+            if verdict[c] == 1:
+                return c
+        if cnt < m:
+            return -1
+        m *= 2
+
+
+@_jit
+def _beyond(P, a, b, cand, verdict):  # type: ignore[no-untyped-def]
+    """Candidates strictly left of the directed line a -> b (not known rejected), with their distance score."""
+    dx = P[b, 0] - P[a, 0]
+    dy = P[b, 1] - P[a, 1]
+    keep = np.empty(len(cand), np.int64)
+    score = np.empty(len(cand), np.float64)
+    m = 0
+    for t in range(len(cand)):
+        c = cand[t]
+        if verdict[c] == -1:
+            continue
+        cr = dx * (P[c, 1] - P[a, 1]) - dy * (P[c, 0] - P[a, 0])
+        if cr > 0:
+            keep[m] = c
+            score[m] = cr
+            m += 1
+    return keep[:m], score[:m]
+
+
+@_jit
+def lazy_hull(P, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+    """Convex hull (indices into P, in order) of the points P (N, 2) whose pixels pf survive.
+
+    QuickHull with survival evaluated lazily: an edge's farthest point is searched in order of distance and
+    the first survivor becomes a vertex; everything farther was checked and rejected. Returns an empty array
+    when fewer than two distinct extremes survive.
+    """
+    n = len(P)
+    verdict = np.zeros(n, np.int8)
+    everything = np.arange(n)
+    a = _best_survivor(
+        everything, -P[:, 0], verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2
+    )
+    b = _best_survivor(
+        everything,
+        P[:, 0].copy(),
+        verdict,
+        pf,
+        thr,
+        X,
+        Y,
+        Z,
+        R,
+        A,
+        rad,
+        wp,
+        r2,
+        need,
+        radius_m,
+        kk,
+        grid_pts,
+        grid_in,
+        eps2,
+    )
+    if a < 0 or b < 0 or a == b:
+        return np.empty(0, np.int64)
+    nxt = np.full(n, -1, np.int64)
+    nxt[a] = b
+    nxt[b] = a
+    stack_a = [a, b]
+    stack_b = [b, a]
+    c0, s0 = _beyond(P, a, b, everything, verdict)
+    c1, s1 = _beyond(P, b, a, everything, verdict)
+    stack_c = [c0, c1]
+    stack_s = [s0, s1]
+    while len(stack_a):
+        u = stack_a.pop()
+        v = stack_b.pop()
+        cand = stack_c.pop()
+        score = stack_s.pop()
+        if len(cand) == 0:
+            continue
+        c = _best_survivor(
+            cand, score, verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2
+        )
+        if c < 0:
+            continue
+        nxt[u] = c
+        nxt[c] = v
+        for e0, e1 in ((u, c), (c, v)):
+            sc, ss = _beyond(P, e0, e1, cand, verdict)
+            stack_a.append(e0)
+            stack_b.append(e1)
+            stack_c.append(sc)
+            stack_s.append(ss)
+    out = [a]
+    i = nxt[a]
+    while i != a:
+        out.append(i)
+        i = nxt[i]
+    return np.array(out, np.int64)
+
+
+@_jit
+def base_xy(pf, X, Y, Z, T):  # type: ignore[no-untyped-def]
+    """Base-frame (x, y) float64 of padded pixels pf, with T = T_base_cam (4, 4)."""
+    out = np.empty((len(pf), 2), np.float64)
+    for i in range(len(pf)):
+        p = pf[i]
+        x, y, z = np.float64(X[p]), np.float64(Y[p]), np.float64(Z[p])
+        out[i, 0] = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+        out[i, 1] = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+    return out
+
+
+@_jit
+def _inside_all_edges(hull, sign, bx, by):  # type: ignore[no-untyped-def]
+    """Inside or on the convex polygon (either orientation, `sign` of its area): every edge's cross >= 0."""
+    k = len(hull)
+    for e in range(k):
+        f = (e + 1) % k
+        cr = (hull[f, 0] - hull[e, 0]) * (by - hull[e, 1]) - (hull[f, 1] - hull[e, 1]) * (bx - hull[e, 0])
+        if sign * cr < 0:
+            return False
+    return True
+
+
+@_jit
+def outside_hull_survivor(
+    interior, hull, T, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2
+):  # type: ignore[no-untyped-def]
+    """Whether a surviving node of the largest cluster's grid inside the band's interior lies outside the hull.
+
+    interior: (H, W) uint8 (the image pixels farther than the band from the subject's boundary); hull (K, 2).
+    A node is inside when every edge's cross product is >= 0 (as `_inside_convex`); a fan wedge search
+    (O(log K)) settles the clear cases, the edge-by-edge test the ones within rounding of the boundary.
+    """
+    gh, gw = grid_in.shape
+    k = len(hull)
+    area2 = 0.0
+    for e in range(k):
+        f = (e + 1) % k
+        area2 += hull[e, 0] * hull[f, 1] - hull[f, 0] * hull[e, 1]
+    sign = 1.0 if area2 >= 0 else -1.0
+    ccw = hull if sign > 0 else hull[::-1].copy()
+    ox, oy = ccw[0, 0], ccw[0, 1]
+    scale = 0.0
+    for e in range(k):
+        scale = max(scale, abs(ccw[e, 0] - ox) + abs(ccw[e, 1] - oy))
+    margin = 1e-9 * scale * scale
+    for i in range(gh):
+        for j in range(gw):
+            if not (grid_in[i, j] and interior[i * GRID, j * GRID] > 0):
+                continue
+            x, y, z = np.float64(grid_pts[i, j, 0]), np.float64(grid_pts[i, j, 1]), np.float64(grid_pts[i, j, 2])
+            bx = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+            by = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+            clear = False
+            if k >= 3:
+                px, py = bx - ox, by - oy
+                lo, hi = 1, k - 1
+                c_lo = (ccw[lo, 0] - ox) * py - (ccw[lo, 1] - oy) * px
+                c_hi = (ccw[hi, 0] - ox) * py - (ccw[hi, 1] - oy) * px
+                if c_lo > margin and c_hi < -margin:
+                    while hi - lo > 1:  # the wedge v0, v_lo, v_hi holding the node
+                        mid = (lo + hi) // 2
+                        c = (ccw[mid, 0] - ox) * py - (ccw[mid, 1] - oy) * px
+                        if c >= 0:
+                            lo = mid
+                        else:
+                            hi = mid
+                    ex, ey = ccw[hi, 0] - ccw[lo, 0], ccw[hi, 1] - ccw[lo, 1]
+                    clear = ex * (by - ccw[lo, 1]) - ey * (bx - ccw[lo, 0]) > margin
+            if clear or _inside_all_edges(hull, sign, bx, by):
+                continue
+            p = (i * GRID + PAD) * wp + j * GRID + PAD
+            if survives_one(p, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):
+                return True
+    return False
+
+
+# --- the hull band --------------------------------------------------------------------------------------------
+
+
+@_jit
+def band(valid8, depth, band_px, jump_mm):  # type: ignore[no-untyped-def]
+    """The numpy engine's `_band` (cv2 morphology) computed directly; exact (binary morphology).
+
+    region = valid8 closed by a 3 x 3 square (dilation with 0 outside, erosion with 1 outside), then cleared at
+    both pixels of every 4-neighbour depth jump > jump_mm between valid pixels; interior = region eroded by a
+    (2 band_px + 1)^2 square with 0 outside the image. Returns (interior uint8 (H, W), padded indices of the
+    valid pixels outside the interior, raster order).
+    """
+    h, w = valid8.shape
+    # 3 x 3 closing, separably: dilation (rows, then columns; nothing outside), erosion (likewise; outside
+    # ignored).
+    t = np.zeros((h, w), np.uint8)
+    for i in range(h):
+        for j in range(w):
+            t[i, j] = (valid8[i, j] > 0) | (j > 0 and valid8[i, j - 1] > 0) | (j + 1 < w and valid8[i, j + 1] > 0)
+    dil = np.zeros((h, w), np.uint8)
+    for i in range(h):
+        for j in range(w):
+            dil[i, j] = t[i, j] | (i > 0 and t[i - 1, j]) | (i + 1 < h and t[i + 1, j])
+    for i in range(h):
+        for j in range(w):
+            t[i, j] = dil[i, j] & (j == 0 or dil[i, j - 1]) & (j + 1 == w or dil[i, j + 1])
+    region = np.zeros((h, w), np.uint8)
+    for i in range(h):
+        for j in range(w):
+            region[i, j] = t[i, j] & (i == 0 or t[i - 1, j]) & (i + 1 == h or t[i + 1, j])
+    for i in range(h):
+        for j in range(w):
+            if not valid8[i, j]:
+                continue
+            d0 = np.int64(depth[i, j])
+            if j + 1 < w and valid8[i, j + 1] and abs(np.int64(depth[i, j + 1]) - d0) > jump_mm:
+                region[i, j] = 0
+                region[i, j + 1] = 0
+            if i + 1 < h and valid8[i + 1, j] and abs(np.int64(depth[i + 1, j]) - d0) > jump_mm:
+                region[i, j] = 0
+                region[i + 1, j] = 0
+    size = 2 * band_px + 1
+    # Erosion by the square, separably: a pixel's row run, then its column run, of ones covering the window.
+    rowok = np.zeros((h, w), np.uint8)
+    for i in range(h):
+        run = 0
+        for j in range(w):
+            run = run + 1 if region[i, j] else 0
+            if run >= size:
+                rowok[i, j - band_px] = 1
+    interior = np.zeros((h, w), np.uint8)
+    for j in range(w):
+        run = 0
+        for i in range(h):
+            run = run + 1 if rowok[i, j] else 0
+            if run >= size:
+                interior[i - band_px, j] = 1
+    wp = w + 2 * PAD
+    m = 0
+    for i in range(h):
+        for j in range(w):
+            if valid8[i, j] and not interior[i, j]:
+                m += 1
+    out = np.empty(m, np.int64)
+    m = 0
+    for i in range(h):
+        for j in range(w):
+            if valid8[i, j] and not interior[i, j]:
+                out[m] = (i + PAD) * wp + j + PAD
+                m += 1
+    return interior, out

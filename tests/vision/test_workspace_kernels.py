@@ -1,0 +1,291 @@
+"""The compiled workspace kernels against their numpy reference (and against brute force where both are exact)."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cellctl.vision import workspace_kernels as kern
+from cellctl.vision.workspace import _KernelEngine, detect_workspace_full, warm_up
+from cellctl.vision.workspace_common import WorkspaceParams, segment_ir
+from cellctl.vision.workspace_numpy import PAD, NumpyEngine
+from cellctl.vision.workspace_synth import TofModel, look_at, pose_from_matrix, render_frame, stack_scene
+
+K_SMALL = (60.0, 60.0, 19.5, 15.5)  # a 40 x 32 camera with the twin's angular pixel pitch scaled up 9x
+PARAMS = WorkspaceParams()
+
+
+def _valid8(depth: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    in_range = cv2.inRange(depth, PARAMS.min_range_mm, 65534)
+    return np.asarray(cv2.bitwise_and(in_range, in_range, mask=keep.astype(np.uint8)), np.uint8)
+
+
+def _engines(depth: np.ndarray, valid8: np.ndarray, cloud: np.ndarray | None, K=K_SMALL, params=PARAMS):
+    """Both engines set up on the same organized cloud (from the depth image, or `cloud` (H, W, 3) itself)."""
+    ir = np.zeros(depth.shape, np.uint8)
+    out = []
+    for cls in (NumpyEngine, _KernelEngine):
+        e = cls(ir, depth, K, (0.0, 0.0, 1.0, math.pi, 0.0, 0.0), params)
+        e._deproject(valid8)
+        if cloud is not None:  # an arbitrary organized cloud in place of ray x range (same in both engines)
+            inner = (slice(PAD, PAD + e.h), slice(PAD, PAD + e.w))
+            sel = valid8 > 0
+            for c in range(3):
+                e.planes[c][inner][sel] = cloud[..., c][sel]
+            rng = e.range_flat.reshape(e.hp, e.wp)
+            rng[inner][sel] = np.maximum(np.linalg.norm(cloud, axis=-1), 0.05).astype(np.float32)[sel]
+        out.append(e)
+    return out
+
+
+def _strict_hull(hull: np.ndarray) -> list[tuple[float, float]]:
+    """The polygon's corners without the vertices that lie on an edge (QuickHull keeps the first point it
+    meets among exactly tied farthest points: which one depends on the order, not the polygon)."""
+    from scipy.spatial import ConvexHull
+
+    if len(hull) < 3:
+        return sorted(map(tuple, hull.tolist()))
+    return sorted(map(tuple, hull[ConvexHull(hull).vertices].tolist()))
+
+
+def _valid_idx(e: NumpyEngine, valid8: np.ndarray) -> np.ndarray:
+    rr, cc = np.nonzero(valid8)
+    return (rr + PAD) * e.wp + cc + PAD
+
+
+@st.composite
+def organized_frames(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A 32 x 40 depth image (a tilted plane with steps, noise, holes, 0 / 65535 pixels), its subject mask, and
+    sometimes an arbitrary organized cloud with NaN pixels instead of the depth image's own."""
+    h, w = 32, 40
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    base = draw(st.floats(0.6, 1.6))
+    tilt = draw(st.floats(-0.01, 0.01))
+    noise = draw(st.sampled_from([0.0, 0.002, 0.006]))
+    yy, xx = np.mgrid[0:h, 0:w]
+    r = base + tilt * (xx - w / 2) + rng.normal(0, noise, (h, w))
+    if draw(st.booleans()):  # a step (a box edge): flying pixels and depth jumps
+        r = np.where(xx > draw(st.integers(5, w - 5)), r + draw(st.floats(0.03, 0.3)), r)
+    depth = np.clip(np.round(r * 1000), 1, 65534).astype(np.uint16)
+    bad = rng.random((h, w))
+    depth[bad < draw(st.floats(0, 0.15))] = 0
+    depth[bad > 1 - draw(st.floats(0, 0.05))] = 65535
+    keep = rng.random((h, w)) > draw(st.floats(0, 0.2))
+    keep[: draw(st.integers(0, 6)), :] = False  # the mask edge
+    cloud = None
+    if draw(st.booleans()):
+        scale = draw(st.sampled_from([0.004, 0.01, 0.03]))
+        cloud = np.stack([xx * scale, yy * scale, base + rng.normal(0, scale, (h, w))], -1).astype(np.float32)
+        cloud[rng.random((h, w)) < 0.1] = np.nan
+        keep &= np.isfinite(cloud).all(-1)  # NaN pixels are no point (PCL's organized-cloud convention)
+    return depth, keep, cloud
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(organized_frames())
+def test_filter_verdicts_match_the_numpy_engine(frame: tuple) -> None:
+    depth, keep, cloud = frame
+    valid8 = _valid8(depth, keep)
+    if cv2.countNonZero(valid8) < 2:
+        return
+    ref, fast = _engines(depth, valid8, cloud)
+    idx = _valid_idx(ref, valid8)
+    rad_ref, rad_fast = ref._radial(idx), fast._radial(idx)
+    assert np.array_equal(rad_ref, rad_fast)
+    live = idx[rad_ref]
+    if len(live) == 0:
+        return
+    # Means over all points (the threshold's proxy) and over radial survivors: the same float64 values.
+    for cascade in (False, True):
+        m_ref = ref._mean_dist(live, math.inf, cascade=cascade)
+        m_fast = fast._mean_dist(live, math.inf, cascade=cascade)
+        assert np.array_equal(m_ref, m_fast), cascade
+    # With a finite threshold each engine may stop at a bound; the verdicts must agree.
+    thr = float(np.median(m_ref[np.isfinite(m_ref)])) if np.isfinite(m_ref).any() else 1.0
+    assert np.array_equal(ref._mean_dist(live, thr) < thr, fast._mean_dist(live, thr) < thr)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(organized_frames(), st.floats(0.2, 0.8))
+def test_cluster_top_band_and_hull_match_the_numpy_engine(frame: tuple, thr_q: float) -> None:
+    depth, keep, cloud = frame
+    valid8 = _valid8(depth, keep)
+    params = WorkspaceParams(min_points=1)
+    if cv2.countNonZero(valid8) < 2:
+        return
+    ref, fast = _engines(depth, valid8, cloud, params=params)
+    results = []
+    for e in (ref, fast):
+        try:
+            gz = e._cluster(valid8)
+        except Exception as exc:
+            results.append(("cluster", type(exc).__name__))
+            continue
+        idx = _valid_idx(e, valid8)
+        md = e._mean_dist(idx[e._radial(idx)], math.inf)
+        e.stat_thr = float(np.quantile(md[np.isfinite(md)], thr_q)) if np.isfinite(md).any() else 1.0
+        row: list = [e.grid_in.copy(), e._survives(idx)]
+        try:
+            row.append(e._highest(valid8, gz))
+        except Exception as exc:
+            row.append(type(exc).__name__)
+        try:
+            band = e._band(valid8)
+            row += [band, e.interior > 0]
+            row.append(_strict_hull(e._hull(band, check=False)))
+        except Exception as exc:
+            row.append(type(exc).__name__)
+        results.append(tuple(row))
+    a, b = results
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        if isinstance(x, np.ndarray):
+            assert np.array_equal(x, y)
+        else:
+            assert x == y
+
+
+def test_kernels_match_brute_force_on_a_depth_frame() -> None:
+    """Radial counts and 45-neighbour means from the pixel windows equal a k-d tree's over the whole cloud."""
+    from scipy.spatial import cKDTree
+
+    scene, _ = stack_scene(8)
+    T = look_at([0.60, -0.3, 1.2], [1.10, 0.12, 0.3])  # tilted: edges, a face, the floor behind
+    model = TofModel()
+    ir, depth = render_frame(scene, T, model)
+    mask, _ = segment_ir(ir, PARAMS, depth)
+    valid8 = _valid8(depth, mask > 0)
+    _, fast = _engines(depth, valid8, None, K=model.intrinsics)
+    idx = _valid_idx(fast, valid8)
+    pts = np.column_stack([fast.planes[c].ravel()[idx] for c in range(3)]).astype(np.float64)
+    rad = fast._radial(idx)
+    tree = cKDTree(pts)
+    pick = np.random.default_rng(1).choice(len(idx), 400, replace=False)
+    counts = np.array([len(n) for n in tree.query_ball_point(pts[pick], PARAMS.radius_m)])
+    d_near = tree.query(pts[pick], 12)[0]
+    clear = np.all(np.abs(d_near - PARAMS.radius_m) > 1e-6, axis=1)  # no neighbour on the radius (rounding)
+    assert np.array_equal(rad[pick][clear], (counts >= PARAMS.radius_min_points + 1)[clear])
+    surv = np.flatnonzero(rad)
+    tree_s = cKDTree(pts[surv])
+    pick_s = np.random.default_rng(2).choice(len(surv), 400, replace=False)
+    d45 = tree_s.query(pts[surv][pick_s], PARAMS.stat_neighbors)[0]
+    md = fast._mean_dist(idx[surv][pick_s], math.inf)
+    # Exact where the window proves it (the usual case), an upper bound elsewhere.
+    assert np.all(md >= d45.mean(axis=1) - 1e-6)
+    assert np.mean(np.abs(md - d45.mean(axis=1)) < 1e-6) > 0.95
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["top_down", "tilted", "invalid_pixels"],
+)
+def test_full_pipeline_same_answer_as_the_numpy_engine(case: str) -> None:
+    scene, _ = stack_scene(8)
+    eye, model = {
+        "top_down": ([1.15, 0.15, 1.2], TofModel()),
+        "tilted": ([0.60, -0.3, 1.2], TofModel()),
+        "invalid_pixels": ([1.15, 0.15, 1.2], TofModel(dropout=0.05, saturated=0.02, flying_pixels=1.0, seed=3)),
+    }[case]
+    T = look_at(eye, [1.15, 0.15, 0.3] if case != "tilted" else [1.10, 0.12, 0.3])
+    ir, depth = render_frame(scene, T, model)
+    args = (ir, depth, model.intrinsics, pose_from_matrix(T))
+    fast = detect_workspace_full(*args, engine="numba")
+    ref = detect_workspace_full(*args, engine="numpy")
+    assert np.abs(fast.vertices_base - ref.vertices_base).max() < 1e-9
+    assert fast.top_z_m == pytest.approx(ref.top_z_m, abs=1e-9)
+    assert fast.fill == pytest.approx(ref.fill, abs=1e-9)
+
+
+def test_unknown_engine_is_refused() -> None:
+    scene, _ = stack_scene(8)
+    T = look_at([1.15, 0.15, 1.2], [1.15, 0.15, 0.3])
+    ir, depth = render_frame(scene, T)
+    with pytest.raises(ValueError, match="engine"):
+        detect_workspace_full(ir, depth, (525.0, 525.0, 319.5, 239.5), pose_from_matrix(T), engine="cuda")  # type: ignore[arg-type]
+
+
+def test_warm_up_leaves_nothing_to_compile_for_a_survey() -> None:
+    warm_up()
+    kernels = {n: o for n, o in vars(kern).items() if hasattr(o, "signatures") and callable(o)}
+    before = {n: len(o.signatures) for n, o in kernels.items()}
+    scene, _ = stack_scene(5, yaw_rad=0.1)
+    T = look_at([0.60, -0.3, 1.0], [1.10, 0.12, 0.0])
+    model = TofModel(dropout=0.01, seed=7)
+    ir, depth = render_frame(scene, T, model)
+    ir16 = ir.astype(np.uint16) * 200  # the twin's IR is uint16
+    detect_workspace_full(ir16, depth, model.intrinsics, pose_from_matrix(T))
+    assert {n: len(o.signatures) for n, o in kernels.items()} == before
+
+
+def test_f32_helpers() -> None:
+    rng = np.random.default_rng(0)
+    xs = np.concatenate([rng.uniform(1e-8, 1.0, 2000), 2.0 ** np.arange(-30, 3)]).astype(np.float32)
+    for x in xs:
+        assert np.float32(kern._f32_step(x, True)) == np.nextafter(x, np.float32(np.inf))
+        assert np.float32(kern._f32_step(x, False)) == np.nextafter(x, np.float32(0))
+    for d in rng.uniform(1e-4, 0.05, 500):
+        t = np.float32(kern._d2_limit(d))  # numba hands float32 scalars back as Python floats
+        assert float(np.sqrt(t)) <= d < float(np.sqrt(np.nextafter(t, np.float32(1))))
+
+
+# --- the on-disk cache when the install is read-only ----------------------------------------------------------
+
+_PROBE = """
+import os, sys
+import numpy as np
+from cellctl.vision import workspace_kernels as k
+print("CACHE_DIR", k.CACHE_DIR)
+print("value", k.grid_labels(np.ones((2, 3), np.bool_), np.ones((2, 2), np.bool_), np.zeros((1, 3), np.bool_))[0])
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None, reason="needs root to become nobody")
+def test_read_only_install_caches_in_the_state_directory() -> None:
+    # As under systemd (ProtectSystem=strict, ProtectHome=yes, StateDirectory=cellctl): the package tree and
+    # the home directory are not writable by the daemon's user; $STATE_DIRECTORY is.
+    with tempfile.TemporaryDirectory() as tmp:  # pytest's tmp_path is not reachable for other users
+        os.chmod(tmp, 0o755)
+        _read_only_install(Path(tmp))
+
+
+def _read_only_install(tmp_path: Path) -> None:
+    src = Path(kern.__file__).resolve().parents[2]
+    tree = tmp_path / "opt"
+    for rel in ("cellctl/__init__.py", "cellctl/vision/__init__.py", "cellctl/vision/workspace_kernels.py"):
+        (tree / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src / rel, tree / rel)
+    state = tmp_path / "state"
+    state.mkdir()
+    os.chown(state, 65534, 65534)
+    env = {
+        "PATH": os.environ.get("PATH", ""),
+        "HOME": "/nonexistent",
+        "PYTHONPATH": str(tree),
+        "PYTHONDONTWRITEBYTECODE": "1",
+    }
+
+    def probe(extra: dict) -> str:
+        cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c", _PROBE]
+        res = subprocess.run(cmd, env={**env, **extra}, capture_output=True, text=True, timeout=120, check=False)
+        assert res.returncode == 0, res.stderr
+        return res.stdout
+
+    out = probe({"STATE_DIRECTORY": str(state)})
+    assert f"CACHE_DIR {state / 'numba-cache'}" in out and "value 3" in out
+    assert any(p.suffix == ".nbi" for p in (state / "numba-cache").rglob("*")), "nothing cached"
+    assert not list((tree / "cellctl" / "vision").glob("__pycache__"))
+    # Without a state directory: no disk cache at all, and still working (compiled in memory).
+    out = probe({})
+    assert "CACHE_DIR None" in out and "value 3" in out
