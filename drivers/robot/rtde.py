@@ -154,6 +154,7 @@ class RtdeRobotArm:
         self._control_lock = threading.Lock()
         self._stop_lock = threading.Lock()  # held while a stop is being sent: a stop "in flight"
         self._stop_sent_ns = 0  # monotonic ns when the last stop went out (for stop() callers behind it)
+        self._motion_sent_ns = 0  # monotonic ns when the controller last took a motion command
         self._io_lock = threading.Lock()
         self._dash_lock = threading.Lock()
         self._connect_lock = asyncio.Lock()
@@ -184,13 +185,23 @@ class RtdeRobotArm:
 
     def _locked_control(self, fn: Callable[[Any], T], what: str) -> T:
         with self._control_lock:
-            c = self._control
-            if c is None:
-                raise RobotLinkLost(f"{what}: control interface not connected", host=self.host)
-            try:
-                return fn(c)
-            except RuntimeError as exc:
-                raise RobotLinkLost(f"{what}: {exc}", host=self.host) from exc
+            return self._locked_control_held(fn, what)
+
+    def _sent_motion(self, send: Callable[[Any], bool], what: str) -> bool:
+        with self._control_lock:  # the stamp under the same hold as the send: ordered against the stops
+            ok = self._locked_control_held(send, what)
+            if ok:
+                self._motion_sent_ns = time.monotonic_ns()
+            return ok
+
+    def _locked_control_held(self, fn: Callable[[Any], T], what: str) -> T:
+        c = self._control
+        if c is None:
+            raise RobotLinkLost(f"{what}: control interface not connected", host=self.host)
+        try:
+            return fn(c)
+        except RuntimeError as exc:
+            raise RobotLinkLost(f"{what}: {exc}", host=self.host) from exc
 
     def _dash_call(self, fn: Callable[[Any], T], what: str) -> T:
         with self._dash_lock:
@@ -488,7 +499,7 @@ class RtdeRobotArm:
         try:
             # A cancellation can land while the worker thread is handing the command over, or after the
             # controller took it but before this coroutine resumed: the arm may be moving either way.
-            ok = await self._run(lambda: self._locked_control(send, what))
+            ok = await self._run(lambda: self._sent_motion(send, what))
             if not ok:
                 raise self._refused(what)
             await self._await_motion(what, before, since_ns)
@@ -574,7 +585,8 @@ class RtdeRobotArm:
     def _stop_blocking(self, decel: float) -> None:
         t_call = time.monotonic_ns()
         with self._stop_lock:  # in a worker thread: waiting here for a stop in flight blocks no one
-            if self._stop_sent_ns < t_call:  # no stop went out since this call began: send one
+            # a stop that went out since this call began, with no motion command after it, is this stop
+            if not (self._stop_sent_ns >= t_call and self._stop_sent_ns > self._motion_sent_ns):
                 self._send_stop(decel)
         # return once the arm stands still (the dashboard path ends the program; the arm still decelerates)
         deadline = time.monotonic() + 10.0
