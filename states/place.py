@@ -145,10 +145,15 @@ class Place(StateHandler):
             # the place pose itself is in the way: `laser_scan` scans once the arm is clear
             log.warning("next layer's scan not overlapped: the place pose is in its sight lines", sensors_m=sensors)
             return
-        log.info("next layer's scan starts along the place move", from_fraction=round(s_clear, 3), sensors_m=sensors)
         while path_fraction(q_from, q_to, current_q(ctx)) < s_clear:
             await asyncio.sleep(CLEAR_POLL_S)
         refit["started_at"] = round(path_fraction(q_from, q_to, current_q(ctx)), 3)
+        log.info(
+            "next layer's scan starts along the place move",
+            clear_from=round(s_clear, 3),
+            at_fraction=refit["started_at"],
+            sensors_m=sensors,
+        )
         centre = scan_centre(ctx, corner, nxt.survey.yaw_rad)
         background.start(ctx, PRESCAN, acquire(ctx, plan, corner, centre, group, 0))
 
