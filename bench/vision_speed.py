@@ -1,9 +1,15 @@
 """Vision compute time per group on twin frames, stage by stage, with the accuracy it must keep. Prints JSON.
 
 The frames, CSM models and beams are produced exactly as in `bench/vision_accuracy.py` (same scenarios, same
-CSM sampling), once per group; then the compute of one scan is repeated `--repeats` times on those inputs:
-spot detection in every frame of every shot (in the shot's region ROI), linearisation of the CSM models per aim
-point, matching and location per shot, and the corner and gap fits. Rendering and sampling are not timed.
+CSM sampling), once per group; then the compute of one scan is repeated `--repeats` times on those inputs, as
+the daemon's laser_scan state does it: the dark frames' mean pose (`shake.mean_pose_shift` over the scan
+region, `--dark-frames` frames), then per shot and camera spot detection in the shot's region ROI and the
+frame's shake against the dark frame (`shake.frame_shift`, spots moved into the mean pose), linearisation of the
+CSM models per aim point (a CSM fit each: `cellctl.csm`), matching and location per shot, and the corner and gap
+fits. Rendering and sampling are not timed. Stages: detect, shake, linearise, match, fit; per group the CPU time
+of this thread and the wall time, median and p95 over groups (each group's figure the median of its repeats).
+`--reference` runs the numpy reference of the compiled kernels (same answers; for the speed-up on the same load).
+The kernels are compiled (or loaded from numba's cache) before the clock starts: `warm_up_s` says how long.
 
 Besides time, the figures that the speed must not cost:
 - spot error (px) and recall of detected spots against the twin's true spot pixels,
@@ -14,7 +20,7 @@ Besides time, the figures that the speed must not cost:
 - located spots per group, and whether the corner and gap fits succeed (the accuracy bench has their errors).
 
 Usage: .venv/bin/python bench/vision_speed.py [--seeds 2] [--scenarios default,hard] [--repeats 5]
-    [--groups-per-seed 1] [--rescans 0] [--cache DIR] [--profile]
+    [--groups-per-seed 1] [--rescans 0] [--dark-frames 6] [--cache DIR] [--profile] [--reference]
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import cProfile
 import io
 import json
 import math
+import os
 import pickle
 import pstats
 import sys
@@ -47,9 +54,11 @@ from cellctl.faults import CellFault, CsmFitFailed
 from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
+from cellctl.vision._jit import warm_up
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan, rescan_plan
+from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
 from cellctl.vision.stack import Recipe, fit_corner, locate_gap
 
 
@@ -71,6 +80,7 @@ class Capture:
     cams: list[str]
     image_size: tuple[int, int]
     off: dict[str, np.ndarray]
+    darks: dict[str, list[np.ndarray]]  # laser-off frames per camera, darks[c][0] is off[c]
     shots: list[Shot]
     solver: Any
     rough: np.ndarray
@@ -81,7 +91,7 @@ class Capture:
     pitch_deg: float
 
 
-def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
+def capture(name: str, seed: int, groups: int, rescans: int, dark_frames: int = 6) -> list[Capture]:
     """Render the first `groups` groups of one twin seed as the accuracy bench does (plan + `rescans`)."""
     data: dict = {"scenario": {"name": name, "seed": seed, "groups": 8}}
     if name == "hard":
@@ -135,9 +145,13 @@ def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
             continue
         world.set_digital_outputs(0)
         off = {}
+        darks: dict[str, list[np.ndarray]] = {}
         for c in cams:
-            off[c] = rig.render(c, 0.0, seq)[0]
-            seq += 1
+            darks[c] = []
+            for _ in range(max(1, dark_frames)):
+                darks[c].append(rig.render(c, 0.0, seq)[0])
+                seq += 1
+            off[c] = darks[c][0]
         shots: list[Shot] = []
         cur = plan
         for attempt in range(1 + rescans):
@@ -165,6 +179,7 @@ def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
                 cams,
                 (rig.width, rig.height),
                 off,
+                darks,
                 shots,
                 solver,
                 rough,
@@ -179,37 +194,85 @@ def capture(name: str, seed: int, groups: int, rescans: int) -> list[Capture]:
     return out
 
 
-def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
-    """One group's compute, timed by stage (detect, linearise, match, fit), with everything needed to score it.
+def scan_centre(cap: Capture) -> np.ndarray:
+    """The region the dark frames are registered over, as `states/laser_scan.py` places it."""
+    e_s = np.array([-math.sin(cap.yaw), math.cos(cap.yaw), 0.0])
+    centre = cap.rough + 0.5 * (cap.recipe.gap_offset_m + cap.recipe.gap_width_m / 2) * e_s
+    centre[2] -= 0.5 * cap.recipe.group_size_m[2]
+    return centre
+
+
+STAGES = ("detect", "shake", "linearise", "match", "fit")
+
+
+def compute_group(cap: Capture, roi_mode: str = "beams", compiled: bool = True) -> dict[str, Any]:
+    """One group's compute, timed by stage (detect, shake, linearise, match, fit), with what is needed to score it.
 
     Each call starts from a copy of the captured CSM solver (made before the clock starts): the solver caches its
     fit per origin, and a reused one would make every repetition after the first skip the CSM fits.
     """
     solver = copy.deepcopy(cap.solver)
-    t_det = t_lin = t_match = 0.0
+    wall = dict.fromkeys(STAGES, 0.0)
+    cpu = dict.fromkeys(STAGES, 0.0)
     cpu0 = time.process_time()
-    c_lin = c_det = c_match = 0.0  # the same stages in CPU time of this thread
+
+    def clock() -> tuple[float, float]:
+        return time.perf_counter(), time.thread_time()
+
+    def add(stage: str, t0: tuple[float, float]) -> tuple[float, float]:
+        t1 = clock()
+        wall[stage] += t1[0] - t0[0]
+        cpu[stage] += t1[1] - t0[1]
+        return t1
+
     lin: dict = {}
-    found_all: list[dict[str, np.ndarray]] = []
+    found_all: list[dict[str, np.ndarray]] = []  # as detected (frame pose: scored against the frame's truth)
     rois: list[dict[str, tuple[int, int, int, int] | None]] = []
     located = []
     pts, origins = [], []
+    # The dark frames' mean pose over the scan region (one CSM linearisation about its centre).
+    t = clock()
+    scan_views = linearise(solver, cap.cams, scan_centre(cap), 0.2)
+    t = add("linearise", t)
+    to_mean: dict[str, tuple[float, float]] = {}
+    for c in cap.cams:
+        roi_c = region_roi(scan_views, c, 0.2, cap.image_size)
+        try:
+            to_mean[c] = (
+                mean_pose_shift(cap.darks[c], roi=roi_c, compiled=compiled) if roi_c is not None else (0.0, 0.0)
+            )
+        except ValueError:
+            to_mean[c] = (0.0, 0.0)
+    t = add("shake", t)
     for shot in cap.shots:
-        t0, u0 = time.perf_counter(), time.thread_time()
+        t = clock()
         if shot.aim_m not in lin:
             lin[shot.aim_m] = linearise(solver, cap.cams, np.array(shot.aim_m), 0.15)
         views = lin[shot.aim_m]
-        t1, u1 = time.perf_counter(), time.thread_time()
+        t = add("linearise", t)
         beams = grid_beams(shot.pan_rad, shot.tilt_rad, cap.mount, cap.grid, cap.pitch_deg)
         found: dict[str, np.ndarray] = {}
+        moved: dict[str, np.ndarray] = {}  # in the cameras' mean pose (matched)
         rr: dict[str, tuple[int, int, int, int] | None] = {}
         for c in cap.cams:
             roi = region_roi(views, c, 0.14, cap.image_size, beams=beams if roi_mode == "beams" else None)
-            found[c] = detect_spots(shot.on[c], cap.off[c], roi=roi) if roi is not None else np.zeros((0, 2))
+            xy = (
+                detect_spots(shot.on[c], cap.off[c], roi=roi, compiled=compiled)
+                if roi is not None
+                else np.zeros((0, 2))
+            )
+            t = add("detect", t)
+            found[c] = moved[c] = xy
+            if len(xy) and roi is not None:
+                try:
+                    u = frame_shift(shot.on[c], cap.off[c], roi=roi, compiled=compiled)
+                    moved[c] = to_mean_pose(xy, u, to_mean[c])
+                except ValueError:  # not registrable: the spots keep this frame's shake (as the daemon)
+                    pass
             rr[c] = roi
-        t2, u2 = time.perf_counter(), time.thread_time()
+            t = add("shake", t)
         loc = match_spots(
-            found,
+            moved,
             solver,
             region_centre_m=np.array(shot.aim_m),
             region_radius_m=0.25,
@@ -218,18 +281,15 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
             gate_px=3.0,
             beam_tol_m=0.006,
             linear_tol_px=0.05,
+            compiled=compiled,
         )
-        t3, u3 = time.perf_counter(), time.thread_time()
-        c_lin, c_det, c_match = c_lin + u1 - u0, c_det + u2 - u1, c_match + u3 - u2
-        t_lin += t1 - t0
-        t_det += t2 - t1
-        t_match += t3 - t2
+        t = add("match", t)
         found_all.append(found)
         rois.append(rr)
         located.append(loc)
         pts.append(loc.xyz)
         origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, cap.mount)[None], len(loc), axis=0))
-    t0, u0 = time.perf_counter(), time.thread_time()
+    t = clock()
     fit: dict[str, Any] = {}
     try:
         P = np.concatenate(pts)
@@ -240,12 +300,11 @@ def compute_group(cap: Capture, roi_mode: str = "beams") -> dict[str, Any]:
         fit["gap_height_m"] = float(gap.height_m)
     except CellFault as e:
         fit["fault"] = type(e).__name__
-    t_fit = time.perf_counter() - t0
-    c_fit = time.thread_time() - u0
+    add("fit", t)
     return {
-        "t": {"detect": t_det, "linearise": t_lin, "match": t_match, "fit": t_fit},
+        "t": wall,
         "cpu_s": time.process_time() - cpu0,
-        "cpu_stage_s": {"detect": c_det, "linearise": c_lin, "match": c_match, "fit": c_fit},
+        "cpu_stage_s": cpu,
         "found": found_all,
         "rois": rois,
         "located": located,
@@ -294,7 +353,8 @@ def score(cap: Capture, res: dict[str, Any]) -> dict[str, Any]:
             fits = np.ones(len(shot.beam_px[cap.cams[0]]), bool)
             for c in cap.cams:
                 if loc.index[c][r] >= 0:
-                    e = np.linalg.norm(shot.beam_px[c] - loc.pixels[c][r], axis=1)
+                    # The spot as detected (frame pose), against the frame's true beam pixels.
+                    e = np.linalg.norm(shot.beam_px[c] - found[c][loc.index[c][r]], axis=1)
                     fits &= np.nan_to_num(e, nan=np.inf) < 2.0
             if not fits.any():
                 wrong += 1
@@ -314,14 +374,26 @@ def pct(v: list[float], q: float) -> float | None:
     return float(np.percentile(v, q)) if len(v) else None
 
 
+def load() -> dict[str, Any]:
+    """The machine's load (`uptime`'s figures) and core count, for every timing figure."""
+    one, five, fifteen = os.getloadavg()
+    return {"loadavg_1_5_15": [round(one, 2), round(five, 2), round(fifteen, 2)], "cpus": os.cpu_count()}
+
+
+def spread(v: list[float]) -> dict[str, float | None]:
+    return {"median": pct(v, 50), "p95": pct(v, 95), "max": max(v, default=None)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--scenarios", default="default,hard")
     ap.add_argument("--groups-per-seed", type=int, default=1)
     ap.add_argument("--rescans", type=int, default=0, help="rescan plans appended to each group's shots")
+    ap.add_argument("--dark-frames", type=int, default=6, help="laser-off frames per scan (laser.dark_frames)")
     ap.add_argument("--repeats", type=int, default=5, help="timed repetitions of each group's compute")
     ap.add_argument("--cache", type=Path, default=None, help="directory to keep rendered inputs between runs")
+    ap.add_argument("--reference", action="store_true", help="the numpy reference instead of the compiled kernels")
     ap.add_argument(
         "--profile", action="store_true", help="cProfile one repetition (CPU time), top functions to stderr"
     )
@@ -333,25 +405,30 @@ def main() -> int:
         help="detection box: the shot's beam segments inside the region (default) or the whole region cube",
     )
     args = ap.parse_args()
+    compiled = not args.reference
     caps: list[Capture] = []
     for name in args.scenarios.split(","):
         for seed in range(args.seeds):
             f = None
             if args.cache is not None:
                 args.cache.mkdir(parents=True, exist_ok=True)
-                f = args.cache / f"{name}_s{seed}_g{args.groups_per_seed}_r{args.rescans}.pkl"
+                f = args.cache / f"{name}_s{seed}_g{args.groups_per_seed}_r{args.rescans}_d{args.dark_frames}.pkl"
             if f is not None and f.exists():
                 caps += pickle.loads(f.read_bytes())
                 continue
-            got = capture(name, seed, args.groups_per_seed, args.rescans)
+            got = capture(name, seed, args.groups_per_seed, args.rescans, args.dark_frames)
             if f is not None:
                 f.write_bytes(pickle.dumps(got))
             caps += got
+    t0, c0 = time.perf_counter(), time.process_time()
+    warm = warm_up()
+    warm_s = {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0, "per_module_wall": warm}
+    load_before = load()
     rows = []
     per_group_ms: list[float] = []
     per_group_cpu_ms: list[float] = []
-    stage_ms: dict[str, list[float]] = {k: [] for k in ("detect", "linearise", "match", "fit")}
-    stage_cpu_ms: dict[str, list[float]] = {k: [] for k in stage_ms}
+    stage_ms: dict[str, list[float]] = {k: [] for k in STAGES}
+    stage_cpu_ms: dict[str, list[float]] = {k: [] for k in STAGES}
     for cap in caps:
         totals = []
         cpus: list[float] = []
@@ -361,13 +438,13 @@ def main() -> int:
             if args.profile and rep == 0:
                 pr = cProfile.Profile(time.process_time)  # CPU time: the machine is shared
                 pr.enable()
-                res = compute_group(cap, args.roi)
+                res = compute_group(cap, args.roi, compiled)
                 pr.disable()
                 s = io.StringIO()
                 pstats.Stats(pr, stream=s).sort_stats(args.sort).print_stats(25)
                 print(f"--- {cap.name} seed {cap.seed} group {cap.group}\n{s.getvalue()}", file=sys.stderr)
                 continue
-            res = compute_group(cap, args.roi)
+            res = compute_group(cap, args.roi, compiled)
             totals.append(res["t"])
             cpus.append(res["cpu_s"])
             cstages.append(res["cpu_stage_s"])
@@ -376,22 +453,26 @@ def main() -> int:
             cpus.append(res["cpu_s"])
             cstages.append(res["cpu_stage_s"])
         # Median over repetitions (the machine is shared: the median is the honest figure).
-        med = {k: float(np.median([t[k] for t in totals])) * 1e3 for k in totals[0]}
+        med = {k: float(np.median([t[k] for t in totals])) * 1e3 for k in STAGES}
+        med_cpu = {k: float(np.median([c[k] for c in cstages])) * 1e3 for k in STAGES}
         sc = score(cap, res)
-        total = sum(med.values())
+        total = float(np.median([sum(t.values()) for t in totals])) * 1e3
         per_group_ms.append(total)
-        per_group_cpu_ms.append(float(np.median(cpus)) * 1e3)
-        for k in stage_ms:
+        per_group_cpu_ms.append(float(np.median([sum(c.values()) for c in cstages])) * 1e3)
+        for k in STAGES:
             stage_ms[k].append(med[k])
-            stage_cpu_ms[k].append(float(np.median([c[k] for c in cstages])) * 1e3)
+            stage_cpu_ms[k].append(med_cpu[k])
         rows.append(
             {
                 "scenario": cap.name,
                 "seed": cap.seed,
                 "group": cap.group,
                 "shots": len(cap.shots),
+                "frames": len(cap.shots) * len(cap.cams) + sum(len(d) for d in cap.darks.values()),
                 "compute_ms": total,
+                "cpu_ms": per_group_cpu_ms[-1],
                 **{f"{k}_ms": v for k, v in med.items()},
+                **{f"{k}_cpu_ms": v for k, v in med_cpu.items()},
                 **{k: v for k, v in sc.items() if k != "spot_err_px"},
                 "spot_err_px_median": pct(sc["spot_err_px"], 50),
                 "spot_err_px_p95": pct(sc["spot_err_px"], 95),
@@ -401,15 +482,24 @@ def main() -> int:
     errs = [e for r in rows for e in r.pop("_err")]
     result = {
         "bench": "vision_speed",
+        "kernels": "numpy reference" if args.reference else "compiled (numba)",
         "groups": len(rows),
         "repeats": args.repeats,
         "roi": args.roi,
-        "compute_ms_per_group": {"median": pct(per_group_ms, 50), "max": max(per_group_ms, default=None)},
-        # Process CPU time of the same work: on a shared machine the wall time includes waiting for a core.
-        "cpu_ms_per_group": {"median": pct(per_group_cpu_ms, 50), "max": max(per_group_cpu_ms, default=None)},
-        "stage_ms_median": {k: pct(v, 50) for k, v in stage_ms.items()},
-        "stage_cpu_ms_median": {k: pct(v, 50) for k, v in stage_cpu_ms.items()},
-        "compute_ms_per_shot_median": pct([r["compute_ms"] / r["shots"] for r in rows], 50),
+        "rescans": args.rescans,
+        "dark_frames": args.dark_frames,
+        "load_before": load_before,
+        "load_after": load(),
+        "warm_up_s": warm_s,
+        # CPU time of this thread (the machine is shared: wall time includes waiting for a core).
+        "cpu_ms_per_group": spread(per_group_cpu_ms),
+        "wall_ms_per_group": spread(per_group_ms),
+        "stage_cpu_ms": {k: spread(v) for k, v in stage_cpu_ms.items()},
+        "stage_wall_ms": {k: spread(v) for k, v in stage_ms.items()},
+        "cpu_ms_per_group_without_linearise": spread(
+            [t - lin for t, lin in zip(per_group_cpu_ms, stage_cpu_ms["linearise"], strict=True)]
+        ),
+        "cpu_ms_per_shot_median": pct([r["cpu_ms"] / r["shots"] for r in rows], 50),
         "spot_err_px": {"median": pct(errs, 50), "p95": pct(errs, 95), "n": len(errs)},
         "spot_recall_mean": float(np.mean([r["recall"] for r in rows])) if rows else None,
         "false_spots_total": int(sum(r["false_spots"] for r in rows)),

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.faults import FrameInvalid
+from cellctl.vision._jit import njit
 
 __all__ = [
     "MASK_FIG7",
@@ -52,6 +53,7 @@ MASK_FIG7: NDArray[np.float32] = np.array(
     dtype=np.float32,
 )
 _MASK_NORM = MASK_FIG7 / MASK_FIG7.sum()
+_MASK_NORM_64 = _MASK_NORM.astype(np.float64)
 # Noise gain of the normalised mask: sigma(response) = sigma(difference) * sqrt(sum w^2).
 _MASK_NOISE_GAIN = float(np.sqrt((_MASK_NORM**2).sum()))
 _BORDER = 3  # the paper leaves the outer 3 rows/columns out of the mask pass
@@ -186,7 +188,14 @@ _SAT_KERNEL = np.ones((5, 5), np.uint8)
 
 def _difference(on: NDArray[np.uint8], off: NDArray[np.uint8], params: SpotParams) -> tuple[NDArray[np.float32], bool]:
     """`difference_image` without the input checks, and whether the laser-off frame has saturated pixels."""
-    g, b, ux, uy = _estimate_photometry(on, off, params)
+    return _difference_from(on, off, params, _estimate_photometry(on, off, params))
+
+
+def _difference_from(
+    on: NDArray[np.uint8], off: NDArray[np.uint8], params: SpotParams, photometry: tuple[float, float, float, float]
+) -> tuple[NDArray[np.float32], bool]:
+    """`_difference` with the gain, offset and shift already estimated."""
+    g, b, ux, uy = photometry
     off_f: NDArray[np.float32] = off.astype(np.float32)
     if params.register and (abs(ux) > 0.02 or abs(uy) > 0.02):
         M = np.array([[1.0, 0.0, ux], [0.0, 1.0, uy]], dtype=np.float64)
@@ -455,7 +464,8 @@ def _texture_and_saturation(
     win = _gather(off, xs, ys, _O9Y, _O9X).astype(np.float32)
     box = sum(win[:, a : a + 7, b : b + 7] for a in range(3) for b in range(3)) / 9.0
     hp = np.abs(win[:, 1:8, 1:8] - box)
-    tex = np.einsum("kij,ij->k", hp, _MASK_NORM).astype(np.float64)
+    # Summed in float64 (a float32 einsum's order is numpy's own; the compiled detector must reproduce it).
+    tex = np.einsum("kij,ij->k", hp.astype(np.float64), _MASK_NORM_64)
     if not has_sat:
         return tex, np.zeros(xs.size, bool)
     sat = _gather(off, xs, ys, _O13Y, _O13X).max(axis=(1, 2))
@@ -468,6 +478,7 @@ def detect_spots_scored(
     *,
     params: SpotParams = DEFAULT_PARAMS,
     roi: tuple[int, int, int, int] | None = None,
+    compiled: bool = True,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Every spot candidate with a confidence in [0, 1], strongest first.
 
@@ -480,6 +491,7 @@ def detect_spots_scored(
         off: laser-off frame, uint8 (H, W), same shape.
         params: detector tuning.
         roi: optional (x0, y0, x1, y1) pixel box (end exclusive) to search; coordinates stay full-frame.
+        compiled: the compiled kernel (default) or the numpy/OpenCV reference it reproduces (tests compare them).
 
     Returns:
         xy (N, 2) float64 sub-pixel centres (x = column, y = row) and confidence (N,).
@@ -495,6 +507,44 @@ def detect_spots_scored(
     h, w = on.shape
     bx0, by0 = max(0, x0 - _CONTEXT_PX), max(0, y0 - _CONTEXT_PX)
     bx1, by1 = min(w, x1 + _CONTEXT_PX), min(h, y1 + _CONTEXT_PX)
+    if compiled:
+        on_f, off_f = np.ascontiguousarray(on), np.ascontiguousarray(off)
+        # The float32 images through OpenCV as in the reference (its SIMD kernels, bit for bit), the rest compiled.
+        phot = _k_photometry(
+            on_f, off_f, by0, bx0, by1 - by0, bx1 - bx0, params.sample_stride, params.register, params.max_shift_px
+        )
+        diff, has_sat = _difference_from(on_f[by0:by1, bx0:bx1], off_f[by0:by1, bx0:bx1], params, phot)
+        xy, conf = _k_detect(
+            on_f,
+            off_f,
+            diff,
+            mask_response(diff),
+            int(has_sat),
+            np.array([bx0, by0, bx1, by1], np.int64),
+            np.array([x0, y0, x1, y1], np.int64),
+            np.array(
+                [
+                    params.min_peak_dn,
+                    params.min_snr,
+                    params.centroid_fraction,
+                    params.max_spot_sigma_px,
+                    params.max_shift_px,
+                ],
+                np.float64,
+            ),
+            np.array(
+                [
+                    int(params.min_separation_px),
+                    int(params.centroid_radius_px),
+                    int(params.max_spots),
+                    int(params.register),
+                    int(params.sample_stride),
+                ],
+                np.int64,
+            ),
+        )
+        o = np.argsort(-conf, kind="stable")
+        return xy[o].reshape(-1, 2), conf[o]
     on_c, off_c = on[by0:by1, bx0:bx1], off[by0:by1, bx0:bx1]
     diff, has_sat = _difference(on_c, off_c, params)
     resp = mask_response(diff)
@@ -549,13 +599,14 @@ def detect_spots(
     *,
     params: SpotParams = DEFAULT_PARAMS,
     roi: tuple[int, int, int, int] | None = None,
+    compiled: bool = True,
 ) -> NDArray[np.float64]:
     """All spots of a grid pointer with confidence >= `params.min_confidence`, (N, 2) (x, y), most confident first.
 
     Raises:
         FrameInvalid: frames are not uint8 (H, W) of the same shape.
     """
-    xy, conf = detect_spots_scored(on, off, params=params, roi=roi)
+    xy, conf = detect_spots_scored(on, off, params=params, roi=roi, compiled=compiled)
     return xy[conf >= params.min_confidence]
 
 
@@ -565,6 +616,7 @@ def detect_spot(
     *,
     params: SpotParams = DEFAULT_PARAMS,
     roi: tuple[int, int, int, int] | None = None,
+    compiled: bool = True,
 ) -> tuple[float, float] | None:
     """The single pointer's spot: the largest Fig. 7 mask response, refined to sub-pixel; None when no spot.
 
@@ -574,7 +626,425 @@ def detect_spot(
     Raises:
         FrameInvalid: frames are not uint8 (H, W) of the same shape.
     """
-    xy, conf = detect_spots_scored(on, off, params=params, roi=roi)
+    xy, conf = detect_spots_scored(on, off, params=params, roi=roi, compiled=compiled)
     if xy.shape[0] == 0 or conf[0] < params.min_confidence:
         return None
     return float(xy[0, 0]), float(xy[0, 1])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Compiled detector: the same computation as the numpy reference above. The float32 images (registered
+# difference, saturation mask, Fig. 7 response) still come from the same OpenCV calls, so they are identical;
+# the numpy-call-heavy rest (photometry, noise, peaks, suppression, centroids, shape, texture, confidence) is
+# compiled. Its float64 sums (normal equations, moments, texture) run in a fixed order that differs from
+# numpy's BLAS/einsum order in the last bits only: spots and confidences agree to ~1e-12 (tests compare them).
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@njit
+def _k_photometry(
+    on: NDArray[np.uint8],
+    off: NDArray[np.uint8],
+    by0: int,
+    bx0: int,
+    hc: int,
+    wc: int,
+    stride: int,
+    register: bool,
+    max_shift_px: float,
+) -> tuple[float, float, float, float]:
+    """`_estimate_photometry` on the crop [by0:by0+hc, bx0:bx0+wc]."""
+    s = max(1, stride)
+    nr = (hc - 2 + s - 1) // s
+    nc = (wc - 2 + s - 1) // s
+    n = nr * nc
+    p = 4 if register else 2
+    A = np.empty((n, p))
+    y = np.empty(n)
+    ok = np.empty(n, np.bool_)
+    k = 0
+    for i in range(nr):
+        r = by0 + 1 + s * i
+        for j in range(nc):
+            c = bx0 + 1 + s * j
+            a8 = off[r, c]
+            o8 = on[r, c]
+            A[k, 0] = float(a8)
+            A[k, 1] = 1.0
+            if register:
+                A[k, 2] = 0.5 * (float(off[r, c + 1]) - float(off[r, c - 1]))
+                A[k, 3] = 0.5 * (float(off[r + 1, c]) - float(off[r - 1, c]))
+            y[k] = float(o8)
+            ok[k] = a8 < 250 and o8 < 250 and a8 > 2
+            k += 1
+    cnt = 0
+    for q in range(n):
+        if ok[q]:
+            cnt += 1
+    if cnt < 50:
+        return 1.0, 0.0, 0.0, 0.0
+    sol = np.zeros(p)
+    sol[0] = 1.0
+    rr = np.empty(n)
+    buf = np.empty(n)
+    for _ in range(3):
+        AtA = np.zeros((p, p))
+        Atb = np.zeros(p)
+        for q in range(n):
+            if ok[q]:
+                for a in range(p):
+                    Atb[a] += A[q, a] * y[q]
+                    for b in range(p):
+                        AtA[a, b] += A[q, a] * A[q, b]
+        try:
+            sol = np.asarray(np.linalg.solve(AtA, Atb), np.float64)
+        except Exception:  # singular (LinAlgError): no estimate
+            return 1.0, 0.0, 0.0, 0.0
+        m = 0
+        for q in range(n):
+            t = A[q, 0] * sol[0]
+            for a in range(1, p):
+                t += A[q, a] * sol[a]
+            rr[q] = abs(y[q] - t)
+            if ok[q]:
+                buf[m] = rr[q]
+                m += 1
+        sig = 1.4826 * _k_median(buf, m) + 1e-3
+        lim = 4.0 * sig + 1.0
+        nxt = 0
+        for q in range(n):
+            if ok[q] and rr[q] < lim:
+                nxt += 1
+        if nxt < 50:
+            break
+        for q in range(n):
+            ok[q] = ok[q] and rr[q] < lim
+    g = sol[0]
+    b = sol[1]
+    if not np.isfinite(g) or g <= 0.05:
+        return 1.0, 0.0, 0.0, 0.0
+    ux = sol[2] / g if register else 0.0
+    uy = sol[3] / g if register else 0.0
+    if not (abs(ux) <= max_shift_px and abs(uy) <= max_shift_px):
+        ux = 0.0
+        uy = 0.0
+    return g, b, ux, uy
+
+
+@njit
+def _k_median(a: NDArray[Any], n: int) -> float:
+    """The median of a[:n] as `_median` computes it (NaN-free input; reorders a[:n]); NaN when n is 0."""
+    if n == 0:
+        return np.nan
+    h = n // 2
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        p1, p2, p3 = a[lo], a[mid], a[hi]
+        if p1 > p2:
+            p1, p2 = p2, p1
+        if p2 > p3:
+            p2 = p3
+            if p1 > p2:
+                p2 = p1
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < p2:
+                i += 1
+            while a[j] > p2:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+        if h <= j:
+            hi = j
+        elif h >= i:
+            lo = i
+        else:
+            break
+    kth = a[h]
+    if n % 2:
+        return float(kth)
+    below = a[0]
+    for q in range(1, h):
+        if a[q] > below:
+            below = a[q]
+    # (a + b) in the input's precision (float32 stays float32, as numpy adds them), halved exactly.
+    return float(below + kth) * 0.5
+
+
+@njit
+def _k_detect(
+    on: NDArray[np.uint8],
+    off: NDArray[np.uint8],
+    d: NDArray[np.float32],
+    resp: NDArray[np.float32],
+    has_sat_i: int,
+    crop: NDArray[np.int64],
+    roi: NDArray[np.int64],
+    fparams: NDArray[np.float64],
+    iparams: NDArray[np.int64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """`detect_spots_scored` from the crop's difference and response on: (xy (N, 2) full-frame px, confidence)."""
+    bx0, by0, bx1, by1 = crop[0], crop[1], crop[2], crop[3]
+    x0, y0, x1, y1 = roi[0], roi[1], roi[2], roi[3]
+    # fparams: min_peak_dn, min_snr, centroid_fraction, max_spot_sigma_px, (max_shift_px: photometry only);
+    # iparams: min_separation_px, centroid_radius_px, max_spots, (register: photometry only), sample_stride.
+    min_peak_dn, min_snr, centroid_fraction, max_spot_sigma_px = fparams[0], fparams[1], fparams[2], fparams[3]
+    min_sep, centroid_r, max_spots, stride = iparams[0], iparams[1], iparams[2], iparams[4]
+    hc = by1 - by0
+    wc = bx1 - bx0
+    has_sat = has_sat_i != 0
+    # --- noise (`_noise_sigma`): horizontal neighbour differences on every stride-th row and column
+    s = max(1, stride)
+    na = (wc - 1 + s - 1) // s  # columns 1, 1 + s, ...
+    nbb = (wc + s - 1) // s  # columns 0, s, ...
+    npair = min(na - 1, nbb)
+    nrow = (hc + s - 1) // s
+    ndd = nrow * max(npair, 0)
+    if ndd < 10:
+        sigma_d = 1.0
+    else:
+        dd = np.empty(ndd, np.float32)
+        k = 0
+        for i in range(nrow):
+            for j in range(npair):
+                dd[k] = abs(d[i * s, 1 + s * j] - d[i * s, s * j])
+                k += 1
+        sigma_d = max(0.25, 1.4826 * _k_median(dd, ndd) / np.sqrt(2.0))
+    sigma_r = sigma_d * _MASK_NOISE_GAIN
+    thr = max(min_peak_dn, min_snr * sigma_r)
+    # --- local maxima above the threshold, row-major (np.nonzero's order)
+    nmax = 0
+    cy = np.empty(64, np.int64)
+    cx = np.empty(64, np.int64)
+    cv = np.empty(64, np.float32)
+    kdil = max(3, min_sep | 1) // 2
+    for yy in range(3, hc - 3):
+        for xx in range(3, wc - 3):
+            v = resp[yy, xx]
+            if not (v > thr):
+                continue
+            # At least every response in the (k x k) box (cv2.dilate; the frame's border is ignored).
+            is_max = True
+            for a in range(max(0, yy - kdil), min(hc, yy + kdil + 1)):
+                for c in range(max(0, xx - kdil), min(wc, xx + kdil + 1)):
+                    if resp[a, c] > v:
+                        is_max = False
+                        break
+                if not is_max:
+                    break
+            if not is_max:
+                continue
+            if nmax == cy.size:
+                cy = np.concatenate((cy, np.empty(cy.size, np.int64)))
+                cx = np.concatenate((cx, np.empty(cx.size, np.int64)))
+                cv = np.concatenate((cv, np.empty(cv.size, np.float32)))
+            cy[nmax] = yy
+            cx[nmax] = xx
+            cv[nmax] = v
+            nmax += 1
+    if nmax == 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    ys = cy[:nmax]
+    xs = cx[:nmax]
+    vals = cv[:nmax]
+    order = np.argsort(-vals, kind="mergesort")[: 4 * max_spots]
+    # --- one peak per separation, strongest first (`_one_per_separation`)
+    sep = max(1, min_sep)
+    r2 = sep * sep
+    kept = np.empty(order.size, np.int64)
+    nk = 0
+    for oi in range(order.size):
+        i = order[oi]
+        ok = True
+        for kj in range(nk):
+            j = kept[kj]
+            ddx = xs[i] - xs[j]
+            ddy = ys[i] - ys[j]
+            if ddx * ddx + ddy * ddy < r2:
+                ok = False
+                break
+        if ok:
+            kept[nk] = i
+            nk += 1
+    nk = min(nk, max_spots)
+    sel = np.empty(nk, np.int64)
+    ns = 0
+    for q in range(nk):
+        i = kept[q]
+        if xs[i] >= x0 - bx0 and xs[i] < x1 - bx0 and ys[i] >= y0 - by0 and ys[i] < y1 - by0:
+            sel[ns] = i
+            ns += 1
+    sel = sel[:ns]
+    out_xy = np.empty((ns, 2))
+    conf = np.empty(ns)
+    R = 7
+    big = np.empty((2 * R + 1, 2 * R + 1))
+    for q in range(ns):
+        ki = sel[q]
+        kx = xs[ki]
+        ky = ys[ki]
+        # --- window of the difference (zero beyond the crop), minus the fraction of its core peak
+        peak = -np.inf
+        for a in range(-R, R + 1):
+            for c in range(-R, R + 1):
+                yy = ky + a
+                xx = kx + c
+                v = float(d[yy, xx]) if 0 <= yy < hc and 0 <= xx < wc else 0.0
+                big[a + R, c + R] = v
+                if abs(a) <= 1 and abs(c) <= 1 and v > peak:
+                    peak = v
+        cut = centroid_fraction * max(peak, 0.0)
+        for a in range(2 * R + 1):
+            for c in range(2 * R + 1):
+                big[a, c] = max(big[a, c] - cut, 0.0)
+        # --- pixels nearer to a separated neighbour maximum belong to it
+        for nj in range(nmax):
+            ndx = xs[nj] - kx
+            ndy = ys[nj] - ky
+            if not (2 * R * (abs(ndx) + abs(ndy)) > ndx * ndx + ndy * ndy):
+                continue
+            valley = np.float32(np.inf)
+            for t in range(1, 10):
+                tt = _T_VALLEY[t - 1]
+                sx = int(np.rint(kx + tt * ndx))
+                sy = int(np.rint(ky + tt * ndy))
+                rv = resp[sy, sx]
+                if rv < valley:
+                    valley = rv
+            if not (valley < np.float32(0.5) * min(vals[ki], vals[nj])):
+                continue
+            n2 = float(ndx * ndx + ndy * ndy)
+            for a in range(-R, R + 1):
+                for c in range(-R, R + 1):
+                    if 2.0 * float(c * ndx + a * ndy) > n2:
+                        big[a + R, c + R] = 0.0
+        # --- moments (`_refine`)
+        t0 = 0.0
+        t1 = 0.0
+        t2 = 0.0
+        m0 = 0.0
+        m1 = 0.0
+        m2 = 0.0
+        m3 = 0.0
+        m4 = 0.0
+        m5 = 0.0
+        for a in range(-R, R + 1):
+            for c in range(-R, R + 1):
+                w = big[a + R, c + R]
+                if abs(c) <= centroid_r and abs(a) <= centroid_r:
+                    t0 += w
+                    t1 += w * c
+                    t2 += w * a
+                m0 += w
+                m1 += w * c
+                m2 += w * a
+                m3 += w * (c * c)
+                m4 += w * (a * a)
+                m5 += w * (c * a)
+        ok1 = t0 > 0
+        mx = t1 / t0 if ok1 else 0.0
+        my = t2 / t0 if ok1 else 0.0
+        nrm = max(m0, 1e-12)
+        cxx = (m3 - 2.0 * mx * m1 + mx * mx * m0) / nrm
+        cyy = (m4 - 2.0 * my * m2 + my * my * m0) / nrm
+        cxy = (m5 - mx * m2 - my * m1 + mx * my * m0) / nrm
+        tr = cxx + cyy
+        first_l1 = tr / 2 + np.sqrt(max(0.0, tr * tr / 4 - (cxx * cyy - cxy * cxy)))
+        rr2 = int(min(max(np.ceil(2.0 * np.sqrt(first_l1)), centroid_r), R))
+        cxr = int(np.rint(mx))
+        cyr = int(np.rint(my))
+        rr2 = min(rr2, R - max(abs(cxr), abs(cyr)))
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for a in range(-R, R + 1):
+            if abs(a - cyr) > rr2:
+                continue
+            for c in range(-R, R + 1):
+                if abs(c - cxr) > rr2:
+                    continue
+                w = big[a + R, c + R]
+                s0 += w
+                s1 += w * c
+                s2 += w * a
+        if s0 > 0:
+            mx = s1 / s0
+            my = s2 / s0
+        bsafe = m0 if m0 > 0 else 1.0
+        cxx = (m3 - 2.0 * mx * m1 + mx * mx * m0) / bsafe
+        cyy = (m4 - 2.0 * my * m2 + my * my * m0) / bsafe
+        cxy = (m5 - mx * m2 - my * m1 + mx * my * m0) / bsafe
+        tr = cxx + cyy
+        det = cxx * cyy - cxy * cxy
+        disc = np.sqrt(max(0.0, tr * tr / 4 - det))
+        l1 = tr / 2 + disc
+        l2 = max(1e-6, tr / 2 - disc)
+        aniso = np.sqrt(l1 / l2)
+        cin = 0.0
+        for a in range(-R, R + 1):
+            for c in range(-R, R + 1):
+                if (a - my) ** 2 + (c - mx) ** 2 <= 16.0:
+                    cin += big[a + R, c + R]
+        compact = cin / bsafe
+        if not ok1:
+            compact = 0.0
+            aniso = 1.0
+        size = np.sqrt(max(l1, 0.0))
+        # --- confidence (`detect_spots_scored`)
+        kv = float(vals[ki])
+        snr = kv / sigma_r
+        c_snr = 1.0 - np.exp(-((snr / (2.0 * min_snr)) ** 2))
+        sat_on = on[by0 + ky, bx0 + kx] >= 250
+        c_compact = 1.0 if sat_on else min(max((compact - 0.6) / 0.25, 0.0), 1.0)
+        c_shape = c_compact * min(max((2.6 - aniso) / 0.6, 0.0), 1.0)
+        c_size = 1.0 if sat_on else min(max((max_spot_sigma_px - size) / 1.0 + 1.0, 0.0), 1.0)
+        # Texture: the mask on |off - its 3x3 mean| (float32, edge pixels of the crop replicated).
+        win = np.empty((9, 9), np.float32)
+        for a in range(9):
+            yy = min(max(ky - 4 + a, 0), hc - 1)
+            for c in range(9):
+                xx = min(max(kx - 4 + c, 0), wc - 1)
+                win[a, c] = np.float32(off[by0 + yy, bx0 + xx])
+        tex = 0.0
+        for a in range(7):
+            for c in range(7):
+                bs = np.float32(0.0)
+                for e in range(3):
+                    for f in range(3):
+                        bs = bs + win[a + e, c + f]
+                box = bs / np.float32(9.0)
+                hp = abs(win[a + 1, c + 1] - box)
+                tex += float(hp) * _MASK_NORM_64[a, c]
+        near_sat = False
+        if has_sat:
+            for a in range(-6, 7):
+                yy = min(max(ky + a, 0), hc - 1)
+                for c in range(-6, 7):
+                    xx = min(max(kx + c, 0), wc - 1)
+                    if off[by0 + yy, bx0 + xx] >= 250:
+                        near_sat = True
+        qq = kv / (tex + sigma_r)
+        c_tex = min(max((qq - 0.5) / 1.5, 0.0), 1.0)
+        c_sat = 0.3 if near_sat else 1.0
+        conf[q] = c_snr * c_shape * c_size * c_tex * c_sat
+        out_xy[q, 0] = kx + mx + bx0
+        out_xy[q, 1] = ky + my + by0
+    return out_xy, conf
+
+
+def _warm_up() -> None:
+    """Compile the detector on a tiny frame pair with one spot (see `cellctl.vision._jit.warm_up`)."""
+    rng = np.random.default_rng(0)
+    off = rng.integers(40, 60, (48, 64)).astype(np.uint8)
+    on = off.copy()
+    on[20:24, 30:34] = 200
+    off[5, 5] = 255  # a highlight: the saturation branch
+    detect_spots_scored(on, off)
+    detect_spots_scored(on, off, roi=(8, 8, 56, 40))

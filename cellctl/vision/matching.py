@@ -30,6 +30,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from cellctl.vision._jit import njit
+
 __all__ = ["LinearViews", "LocatedSpots", "SpotLocator", "fit_dlt", "linearise", "match_spots", "region_roi"]
 
 FloatArray = NDArray[np.float64]
@@ -480,6 +482,7 @@ def _locate(
     region_radius_m: float,
     gate_px: float,
     linear_tol_px: float,
+    compiled: bool = False,
 ) -> LocatedSpots:
     """3D location of the accepted matches by the CSM models, then the reprojection gate with the same models."""
     M = chosen.shape[0]
@@ -494,6 +497,23 @@ def _locate(
     if M == 0:
         return LocatedSpots(np.zeros((0, 3)), pix, idx, np.zeros(0, np.int64), np.zeros(0))
     seen_mask = chosen >= 0
+    if compiled and max(views.rms_px[c] for c in cams) <= linear_tol_px:
+        xyz, res, keep = _k_locate_linear(
+            np.stack([views.P[c] for c in cams]),
+            np.stack([pix[c] for c in cams]),
+            np.ascontiguousarray(seen_mask.T),
+            centre,
+            float(region_radius_m),
+            float(gate_px),
+        )
+        n_views = seen_mask.sum(axis=1).astype(np.int64)
+        return LocatedSpots(
+            xyz=xyz[keep],
+            pixels={c: pix[c][keep] for c in cams},
+            index={c: idx[c][keep] for c in cams},
+            n_views=n_views[keep],
+            residual_px=res[keep],
+        )
     if max(views.rms_px[c] for c in cams) <= linear_tol_px:
         # Through the linearised models (the same model to well below the gate; no further CSM fits): a linear
         # start from the cameras that saw each match (one batch), then Gauss-Newton with all views.
@@ -547,6 +567,7 @@ def match_spots(
     beam_tol_m: float = 0.006,
     views: LinearViews | None = None,
     linear_tol_px: float = 0.05,
+    compiled: bool = True,
 ) -> LocatedSpots:
     """Spots of one grid shot matched among the cameras and located in 3D (see the module docstring).
 
@@ -567,6 +588,7 @@ def match_spots(
         views: the models already linearised about (near) this region (`linearise`); made here when None.
         linear_tol_px: when every camera's linearisation fits the CSM model better than this, matches are
             located through it (same model, no further CSM fits); otherwise by the solver's `locate_many`.
+        compiled: the compiled pair, selection and location loops (default) or their numpy reference.
 
     Raises:
         ValueError: fewer than two cameras, or spot arrays not (N, 2).
@@ -584,10 +606,16 @@ def match_spots(
     if views is None:
         views = linearise(solver, cams, centre, min(region_radius_m, 0.25))
     n_spots = [len(p) for p in pts]
-    cands = _pair_candidates(pts, cams, views, centre, region_radius_m, gate_px, ambiguity_px)
+    if compiled:
+        cands = _pair_candidates_compiled(pts, cams, views, centre, region_radius_m, gate_px, ambiguity_px)
+    else:
+        cands = _pair_candidates(pts, cams, views, centre, region_radius_m, gate_px, ambiguity_px)
 
     def once(allow: bool, bm: tuple[FloatArray, FloatArray] | None, tol: float) -> LocatedSpots:
-        chosen = _select(cands, n_spots, gate_px=gate_px, allow_pairs=allow, beams=bm, beam_tol_m=tol)
+        if compiled:
+            chosen = _select_compiled(cands, n_spots, gate_px=gate_px, allow_pairs=allow, beams=bm, beam_tol_m=tol)
+        else:
+            chosen = _select(cands, n_spots, gate_px=gate_px, allow_pairs=allow, beams=bm, beam_tol_m=tol)
         return _locate(
             chosen,
             pts,
@@ -598,6 +626,7 @@ def match_spots(
             region_radius_m=region_radius_m,
             gate_px=gate_px,
             linear_tol_px=linear_tol_px,
+            compiled=compiled,
         )
 
     if beams is not None:
@@ -612,3 +641,464 @@ def match_spots(
                 o = o + np.median(perp, axis=0)
         beams = (o, d)
     return once(allow_pairs, beams, beam_tol_m)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Compiled matching: the per-pair loops of `_pair_candidates`, `_select` and the linear path of `_locate` with the
+# same arithmetic (float64; dot products in the reference's order, so matches and points agree to ~1e-15).
+# The numpy functions above stay the reference (`match_spots(..., compiled=False)`; tests compare the two).
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@njit
+def _k_proj(P: FloatArray, X0: float, X1: float, X2: float) -> tuple[float, float]:
+    h0 = X0 * P[0, 0] + X1 * P[0, 1] + X2 * P[0, 2] + P[0, 3]
+    h1 = X0 * P[1, 0] + X1 * P[1, 1] + X2 * P[1, 2] + P[1, 3]
+    h2 = X0 * P[2, 0] + X1 * P[2, 1] + X2 * P[2, 2] + P[2, 3]
+    return h0 / h2, h1 / h2
+
+
+@njit
+def _k_solve3(N: FloatArray, r: FloatArray) -> tuple[float, float, float, float]:
+    """`_solve3` for one system: (x0, x1, x2, det), NaN where singular (division by a zero determinant)."""
+    a, b_, c = N[0, 0], N[0, 1], N[0, 2]
+    d, e, f = N[1, 0], N[1, 1], N[1, 2]
+    g, h, i = N[2, 0], N[2, 1], N[2, 2]
+    k00, k01, k02 = e * i - f * h, c * h - b_ * i, b_ * f - c * e
+    k10, k11, k12 = f * g - d * i, a * i - c * g, c * d - a * f
+    k20, k21, k22 = d * h - e * g, b_ * g - a * h, a * e - b_ * d
+    det = a * k00 + b_ * k10 + c * k20
+    r0, r1, r2 = r[0], r[1], r[2]
+    if det == 0.0:
+        return np.nan, np.nan, np.nan, det
+    inv = 1.0 / det
+    return (
+        (k00 * r0 + k01 * r1 + k02 * r2) * inv,
+        (k10 * r0 + k11 * r1 + k12 * r2) * inv,
+        (k20 * r0 + k21 * r1 + k22 * r2) * inv,
+        det,
+    )
+
+
+@njit
+def _k_triangulate(Ps: FloatArray, xs: FloatArray, seen: NDArray[np.bool_], m: int, out: FloatArray) -> None:
+    """`_triangulate` of point m: Ps (C, 3, 4), xs (C, 2) its pixels, seen (C,); into out (3,)."""
+    N = np.zeros((3, 3))
+    r = np.zeros(3)
+    A = np.empty(4)
+    for c in range(Ps.shape[0]):
+        for k in range(2):
+            xk = xs[c, k] if seen[c] else 0.0
+            for j in range(4):
+                A[j] = xk * Ps[c, 2, j] - Ps[c, k, j]
+                if not seen[c]:
+                    A[j] = A[j] * 0.0
+            for i in range(3):
+                for j in range(3):
+                    N[i, j] += A[i] * A[j]
+                r[i] += A[i] * A[3]
+    for i in range(3):
+        r[i] = -r[i]
+    x0, x1, x2, det = _k_solve3(N, r)
+    if not (abs(det) > 0):
+        x0 = x1 = x2 = np.nan
+    out[0], out[1], out[2] = x0, x1, x2
+
+
+@njit
+def _k_pair_candidates(
+    pts: FloatArray,
+    starts: NDArray[np.int64],
+    Ps: FloatArray,
+    Fs: FloatArray,
+    centre: FloatArray,
+    region_radius_m: float,
+    gate_px: float,
+    ambiguity_px: float,
+) -> tuple[NDArray[np.int64], FloatArray, FloatArray, FloatArray, NDArray[np.int64], NDArray[np.int64], int]:
+    """`_pair_candidates` over all camera pairs: spots of camera c are pts[starts[c]:starts[c + 1]].
+
+    Fs (C, C, 3, 3): the fundamental matrix of each pair (a < b). Returns mem, dist, third_px, X, key_a, key_b,
+    n_keys.
+    """
+    C = Ps.shape[0]
+    cap = 64
+    mem = np.full((cap, C), -1, np.int64)
+    dist_o = np.empty(cap)
+    third_o = np.empty(cap)
+    X_o = np.empty((cap, 3))
+    ka_o = np.empty(cap, np.int64)
+    kb_o = np.empty(cap, np.int64)
+    K = 0
+    offset = 0
+    two = np.empty((2, 3, 4))
+    xy2 = np.empty((2, 2))
+    seen2 = np.ones(2, np.bool_)
+    X = np.empty(3)
+    for a in range(C):
+        for b in range(a + 1, C):
+            na = starts[a + 1] - starts[a]
+            nb = starts[b + 1] - starts[b]
+            if na == 0 or nb == 0:
+                continue
+            F = Fs[a, b]
+            two[0] = Ps[a]
+            two[1] = Ps[b]
+            for i in range(na):
+                xa0 = pts[starts[a] + i, 0]
+                xa1 = pts[starts[a] + i, 1]
+                l0 = xa0 * F[0, 0] + xa1 * F[0, 1] + F[0, 2]
+                l1 = xa0 * F[1, 0] + xa1 * F[1, 1] + F[1, 2]
+                l2 = xa0 * F[2, 0] + xa1 * F[2, 1] + F[2, 2]
+                nrm = np.sqrt(l0**2 + l1**2)
+                for j in range(nb):
+                    xb0 = pts[starts[b] + j, 0]
+                    xb1 = pts[starts[b] + j, 1]
+                    dd = abs(l0 * xb0 + l1 * xb1 + l2) / nrm
+                    if not (dd < ambiguity_px):
+                        continue
+                    xy2[0, 0], xy2[0, 1] = xa0, xa1
+                    xy2[1, 0], xy2[1, 1] = xb0, xb1
+                    _k_triangulate(two, xy2, seen2, 0, X)
+                    dv0, dv1, dv2 = X[0] - centre[0], X[1] - centre[1], X[2] - centre[2]
+                    if not (dv0 * dv0 + dv1 * dv1 + dv2 * dv2 < region_radius_m**2):
+                        continue
+                    if cap == K:
+                        cap *= 2
+                        mem2 = np.full((cap, C), -1, np.int64)
+                        mem2[:K] = mem[:K]
+                        mem = mem2
+                        dist_o = np.concatenate((dist_o, np.empty(K)))
+                        third_o = np.concatenate((third_o, np.empty(K)))
+                        X_o = np.concatenate((X_o, np.empty((K, 3))))
+                        ka_o = np.concatenate((ka_o, np.empty(K, np.int64)))
+                        kb_o = np.concatenate((kb_o, np.empty(K, np.int64)))
+                    mem[K, a] = i
+                    mem[K, b] = j
+                    dist_o[K] = dd
+                    third = -np.inf
+                    if dd < gate_px:
+                        # Only candidates within the gate can become hypotheses: the others need no third camera.
+                        for c in range(C):
+                            if c == a or c == b:  # noqa: SIM109 (plain comparisons compile simply)
+                                continue
+                            nc = starts[c + 1] - starts[c]
+                            if nc == 0:
+                                continue
+                            p0, p1 = _k_proj(Ps[c], X[0], X[1], X[2])
+                            best = np.inf
+                            bi = -1
+                            for q in range(nc):
+                                e0 = p0 - pts[starts[c] + q, 0]
+                                e1 = p1 - pts[starts[c] + q, 1]
+                                dq = np.sqrt(e0 * e0 + e1 * e1)
+                                if bi < 0 or dq < best:  # np.argmin: the first minimum
+                                    best = dq
+                                    bi = q
+                            if best < gate_px:
+                                mem[K, c] = bi
+                                third = max(third, best)
+                    third_o[K] = third
+                    X_o[K, 0], X_o[K, 1], X_o[K, 2] = X[0], X[1], X[2]
+                    ka_o[K] = offset + i
+                    kb_o[K] = offset + na + j
+                    K += 1
+            offset += na + nb
+    return (
+        mem[:K].copy(),
+        dist_o[:K].copy(),
+        third_o[:K].copy(),
+        X_o[:K].copy(),
+        ka_o[:K].copy(),
+        kb_o[:K].copy(),
+        offset,
+    )
+
+
+@njit
+def _k_beam_distance(X: FloatArray, o: FloatArray, d: FloatArray) -> tuple[NDArray[np.int64], FloatArray]:
+    """`_beam_distance`: nearest beam line in front of its origin and the distance to it (inf: none)."""
+    M = X.shape[0]
+    B = o.shape[0]
+    k_o = np.zeros(M, np.int64)
+    p_o = np.empty(M)
+    od = np.empty(B)
+    oo = np.empty(B)
+    for bb in range(B):
+        od[bb] = o[bb, 0] * d[bb, 0] + o[bb, 1] * d[bb, 1] + o[bb, 2] * d[bb, 2]
+        oo[bb] = o[bb, 0] * o[bb, 0] + o[bb, 1] * o[bb, 1] + o[bb, 2] * o[bb, 2]
+    for m in range(M):
+        xx = X[m, 0] * X[m, 0] + X[m, 1] * X[m, 1] + X[m, 2] * X[m, 2]
+        best = np.inf
+        bi = 0
+        for bb in range(B):
+            t = (X[m, 0] * d[bb, 0] + X[m, 1] * d[bb, 1] + X[m, 2] * d[bb, 2]) - od[bb]
+            xo = X[m, 0] * o[bb, 0] + X[m, 1] * o[bb, 1] + X[m, 2] * o[bb, 2]
+            v2 = xx - 2.0 * xo + oo[bb]
+            p2 = max(v2 - t * t, 0.0)
+            if t <= 0:
+                p2 = np.inf
+            # np.argmin: the first minimum; NaN wins (as numpy's argmin returns the first NaN).
+            if p2 < best or (p2 != p2 and best == best):
+                best = p2
+                bi = bb
+                if p2 != p2:
+                    break
+        k_o[m] = bi
+        p_o[m] = np.sqrt(best)
+    return k_o, p_o
+
+
+@njit
+def _k_select(
+    mem: NDArray[np.int64],
+    n_views: NDArray[np.int64],
+    dist: FloatArray,
+    third_px: FloatArray,
+    X: FloatArray,
+    key_a: NDArray[np.int64],
+    key_b: NDArray[np.int64],
+    n_keys: int,
+    n_spots: NDArray[np.int64],
+    gate_px: float,
+    allow_pairs: bool,
+    use_beams: bool,
+    bo: FloatArray,
+    bd: FloatArray,
+    beam_tol_m: float,
+) -> NDArray[np.int64]:
+    """`_select`: rows of `mem` accepted best first, every spot (and beam) used at most once."""
+    K = dist.size
+    C = n_spots.size
+    if K == 0:
+        return np.zeros((0, C), np.int64)
+    if use_beams:
+        beam_of, perp = _k_beam_distance(X, bo, bd)
+    else:
+        beam_of = np.full(K, -1, np.int64)
+        perp = np.zeros(K)
+    ok = np.empty(K, np.bool_)
+    comp = np.empty(K, np.bool_)
+    cost = np.empty(K)
+    for k in range(K):
+        close = dist[k] < gate_px
+        if use_beams:
+            ok[k] = perp[k] < beam_tol_m
+            cost[k] = dist[k] + perp[k] * 1e3
+            comp[k] = ok[k] and close
+        else:
+            ok[k] = True
+            cost[k] = dist[k]
+            comp[k] = True
+        # np.maximum (NaN propagates)
+        if third_px[k] > cost[k] or third_px[k] != third_px[k]:
+            cost[k] = third_px[k]
+    cnt_a = np.zeros(n_keys, np.int64)
+    cnt_b = np.zeros(n_keys, np.int64)
+    for k in range(K):
+        if comp[k]:
+            cnt_a[key_a[k]] += 1
+            cnt_b[key_b[k]] += 1
+    sel = np.empty(K, np.int64)
+    ns = 0
+    for k in range(K):
+        unique_pair = allow_pairs and cnt_a[key_a[k]] == 1 and cnt_b[key_b[k]] == 1
+        if ok[k] and dist[k] < gate_px and (n_views[k] > 2 or unique_pair):
+            sel[ns] = k
+            ns += 1
+    sel = sel[:ns]
+    cs = cost[sel]
+    order = np.argsort(cs, kind="mergesort")
+    nv = np.empty(ns, np.int64)
+    for q in range(ns):
+        nv[q] = -n_views[sel[order[q]]]
+    order = order[np.argsort(nv, kind="mergesort")]
+    offs = np.zeros(C + 1, np.int64)
+    for c in range(C):
+        offs[c + 1] = offs[c] + n_spots[c]
+    used = np.zeros(offs[C], np.bool_)
+    used_beam = np.zeros(max(1, bo.shape[0]), np.bool_)
+    chosen = np.empty(ns, np.int64)
+    nc = 0
+    for q in range(ns):
+        r = sel[order[q]]
+        bm = beam_of[r]
+        if bm >= 0 and used_beam[bm]:
+            continue
+        clash = False
+        for c in range(C):
+            i = mem[r, c]
+            if i >= 0 and used[offs[c] + i]:
+                clash = True
+                break
+        if clash:
+            continue
+        for c in range(C):
+            i = mem[r, c]
+            if i >= 0:
+                used[offs[c] + i] = True
+        if bm >= 0:
+            used_beam[bm] = True
+        chosen[nc] = r
+        nc += 1
+    out = np.empty((nc, C), np.int64)
+    for q in range(nc):
+        out[q] = mem[chosen[q]]
+    return out
+
+
+@njit
+def _k_locate_linear(
+    Ps: FloatArray, pix: FloatArray, seen: NDArray[np.bool_], centre: FloatArray, region_radius_m: float, gate_px: float
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """The linear path of `_locate`: (xyz (M, 3), residual_px (M,), keep (M,)). pix (C, M, 2), seen (C, M)."""
+    C = Ps.shape[0]
+    M = pix.shape[1]
+    xyz = np.empty((M, 3))
+    res = np.zeros(M)
+    keep = np.zeros(M, np.bool_)
+    X = np.empty(3)
+    xs = np.empty((C, 2))
+    sc = np.empty(C, np.bool_)
+    J = np.empty((2, 3))
+    JtJ = np.empty((3, 3))
+    Jtr = np.empty(3)
+    for m in range(M):
+        for c in range(C):
+            xs[c, 0] = pix[c, m, 0]
+            xs[c, 1] = pix[c, m, 1]
+            sc[c] = seen[c, m]
+        _k_triangulate(Ps, xs, sc, m, X)
+        # `_refine_points`: Gauss-Newton on the reprojection error (3 rounds).
+        for _ in range(3):
+            JtJ[:] = 0.0
+            Jtr[:] = 0.0
+            for c in range(C):
+                P = Ps[c]
+                h0 = X[0] * P[0, 0] + X[1] * P[0, 1] + X[2] * P[0, 2] + P[0, 3]
+                h1 = X[0] * P[1, 0] + X[1] * P[1, 1] + X[2] * P[1, 2] + P[1, 3]
+                w = X[0] * P[2, 0] + X[1] * P[2, 1] + X[2] * P[2, 2] + P[2, 3]
+                u0 = h0 / w
+                u1 = h1 / w
+                s = (1.0 if sc[c] else 0.0) / w
+                for j in range(3):
+                    J[0, j] = (P[0, j] - u0 * P[2, j]) * s
+                    J[1, j] = (P[1, j] - u1 * P[2, j]) * s
+                r0 = u0 - (xs[c, 0] if sc[c] else 0.0) if sc[c] else 0.0
+                r1 = u1 - (xs[c, 1] if sc[c] else 0.0) if sc[c] else 0.0
+                for j in range(3):
+                    for k in range(3):
+                        JtJ[j, k] += J[0, j] * J[0, k] + J[1, j] * J[1, k]
+                    Jtr[j] += J[0, j] * r0 + J[1, j] * r1
+            d0, d1, d2, det = _k_solve3(JtJ, Jtr)
+            if det > 1e-18:
+                X[0] -= d0
+                X[1] -= d1
+                X[2] -= d2
+        xyz[m, 0], xyz[m, 1], xyz[m, 2] = X[0], X[1], X[2]
+        good = np.isfinite(X[0]) and np.isfinite(X[1]) and np.isfinite(X[2])
+        Y0, Y1, Y2 = (X[0], X[1], X[2]) if good else (centre[0], centre[1], centre[2])
+        rm = 0.0
+        for c in range(C):
+            p0, p1 = _k_proj(Ps[c], Y0, Y1, Y2)
+            if sc[c]:
+                e = np.sqrt((p0 - xs[c, 0]) ** 2 + (p1 - xs[c, 1]) ** 2)
+                if e > rm or e != e:
+                    rm = e if e == e else rm  # np.fmax ignores NaN
+            res[m] = rm
+        dc = np.sqrt((Y0 - centre[0]) ** 2 + (Y1 - centre[1]) ** 2 + (Y2 - centre[2]) ** 2)
+        keep[m] = good and rm < gate_px and dc < region_radius_m
+    return xyz, res, keep
+
+
+def _pair_candidates_compiled(
+    pts: list[FloatArray],
+    cams: list[str],
+    views: LinearViews,
+    centre: FloatArray,
+    region_radius_m: float,
+    gate_px: float,
+    ambiguity_px: float,
+) -> _Candidates:
+    """`_pair_candidates` through `_k_pair_candidates`."""
+    C = len(cams)
+    Fs = np.zeros((C, C, 3, 3))
+    for a, b in itertools.combinations(range(C), 2):
+        if len(pts[a]) and len(pts[b]):
+            Fs[a, b] = views.fundamental(cams[a], cams[b])
+    starts = np.zeros(C + 1, np.int64)
+    starts[1:] = np.cumsum([len(p) for p in pts])
+    flat = np.ascontiguousarray(np.concatenate(pts), dtype=np.float64).reshape(-1, 2)
+    mem, dist, third, X, ka, kb, n_keys = _k_pair_candidates(
+        flat,
+        starts,
+        np.stack([views.P[c] for c in cams]),
+        Fs,
+        np.asarray(centre, np.float64),
+        float(region_radius_m),
+        float(gate_px),
+        float(ambiguity_px),
+    )
+    return _Candidates(mem, (mem >= 0).sum(axis=1).astype(np.int64), dist, third, X, ka, kb, int(n_keys))
+
+
+def _select_compiled(
+    cands: _Candidates,
+    n_spots: list[int],
+    *,
+    gate_px: float,
+    allow_pairs: bool,
+    beams: tuple[FloatArray, FloatArray] | None,
+    beam_tol_m: float,
+) -> NDArray[np.int64]:
+    """`_select` through `_k_select`."""
+    if beams is None:
+        bo = bd = np.zeros((0, 3))
+    else:
+        bo, bd = (np.ascontiguousarray(v, dtype=np.float64).reshape(-1, 3) for v in beams)
+    out: NDArray[np.int64] = _k_select(
+        cands.mem,
+        cands.n_views,
+        cands.dist,
+        cands.third_px,
+        cands.X,
+        cands.key_a,
+        cands.key_b,
+        int(cands.n_keys),
+        np.asarray(n_spots, np.int64),
+        float(gate_px),
+        bool(allow_pairs),
+        beams is not None,
+        bo,
+        bd,
+        float(beam_tol_m),
+    )
+    return out
+
+
+def _warm_up() -> None:
+    """Compile the matching kernels on a tiny synthetic rig (see `cellctl.vision._jit.warm_up`)."""
+    K = np.array([[1000.0, 0.0, 640.0], [0.0, 1000.0, 512.0], [0.0, 0.0, 1.0]])
+    P = {}
+    for k, cx in enumerate((-0.5, 0.0, 0.5)):
+        Rt = np.c_[np.eye(3), -np.array([cx, 0.0, -2.0])]
+        P[f"cam{k}"] = K @ Rt
+    views = LinearViews(centre_m=np.zeros(3), P=P, rms_px={c: 0.0 for c in P})
+    X = np.array([[0.0, 0.0, 0.0], [0.05, 0.02, 0.01], [-0.04, 0.03, -0.02]])
+    spots = {c: _proj(Pc, X) for c, Pc in P.items()}
+    beams = (
+        np.tile([0.0, 0.0, -2.0], (3, 1)),
+        (X - [0.0, 0.0, -2.0]) / np.linalg.norm(X - [0.0, 0.0, -2.0], axis=1)[:, None],
+    )
+    match_spots(spots, _NoSolver(), region_centre_m=np.zeros(3), views=views, beams=beams)
+    match_spots(spots, _NoSolver(), region_centre_m=np.zeros(3), views=views)
+
+
+class _NoSolver:
+    """A locator that is never asked (the warm-up's views are exact): `match_spots` only needs the protocol."""
+
+    def locate(self, targets_px: Mapping[str, FloatArray]) -> FloatArray:
+        raise NotImplementedError
+
+    def project(self, xyz: FloatArray) -> dict[str, FloatArray]:
+        raise NotImplementedError

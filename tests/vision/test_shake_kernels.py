@@ -1,0 +1,114 @@
+"""The compiled shake registration against its numpy/OpenCV reference, and its Lanczos resampling against cv2."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+from cellctl.vision.shake import _L4, _lanczos, _lanczos_kernel, _median_inplace, frame_shift, mean_pose_shift
+
+H, W = 120, 160
+
+
+def _scene(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (H, W)).astype(np.float32), (0, 0), 2.0)
+    img = (img - img.min()) / (img.max() - img.min()) * 160 + 40
+    img[30:60, 50:90] *= 0.6
+    return cv2.GaussianBlur(img, (0, 0), 0.8).astype(np.float32)
+
+
+def _shaken(scene: np.ndarray, shake: tuple[float, float], noise: float, seed: int, gain: float) -> np.ndarray:
+    img = np.fft.ifft2(ndimage.fourier_shift(np.fft.fft2(scene), (shake[1], shake[0]))).real
+    rng = np.random.default_rng(seed)
+    return np.clip(np.round(gain * img + rng.normal(0, noise, img.shape)), 0, 255).astype(np.uint8)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 300),
+    scale=st.floats(0.0, 1.0),
+)
+def test_lanczos_kernel_is_cv2_remap_bit_for_bit(seed: int, n: int, scale: float) -> None:
+    rng = np.random.default_rng(seed)
+    img = (rng.random((40, 50)) * 255).astype(np.float32)
+    # Inside and across the border (OpenCV's two code paths), phases on and between the 1/32 px steps.
+    x = rng.uniform(-6, 56, n) * scale + rng.uniform(3, 46, n) * (1 - scale)
+    y = rng.uniform(-6, 46, n) * scale + rng.uniform(3, 36, n) * (1 - scale)
+    x[: n // 3] = np.round(x[: n // 3] * 32) / 32
+    np.testing.assert_array_equal(_lanczos_kernel(img, x, y, _L4), _lanczos(img, x, y))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 1000),
+    jx=st.floats(-3.0, 3.0),
+    jy=st.floats(-3.0, 3.0),
+    gain=st.floats(0.8, 1.2),
+    spots=st.integers(0, 20),
+    highlight=st.booleans(),
+    roi=st.one_of(
+        st.none(), st.tuples(st.integers(0, 40), st.integers(0, 30), st.integers(90, 170), st.integers(70, 130))
+    ),
+    stride=st.integers(2, 4),
+)
+def test_compiled_shift_is_the_reference_shift(
+    seed: int,
+    jx: float,
+    jy: float,
+    gain: float,
+    spots: int,
+    highlight: bool,
+    roi: tuple[int, int, int, int] | None,
+    stride: int,
+) -> None:
+    scene = _scene(seed % 7)
+    ref = _shaken(scene, (0.0, 0.0), 2.0, seed, 1.0)
+    frame = _shaken(scene, (jx, jy), 2.0, seed + 1, gain).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W]
+    for cx, cy in rng.uniform([10, 10], [W - 10, H - 10], (spots, 2)):  # laser spots, saturated cores
+        frame += 255 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 1.5**2))
+    if highlight:
+        frame[40:50, 100:115] = 255
+    f8 = np.clip(frame, 0, 255).astype(np.uint8)
+    want: tuple[float, float] | str
+    try:
+        want = frame_shift(f8, ref, roi=roi, stride=stride, compiled=False)
+    except ValueError as e:
+        want = str(e)
+    try:
+        got: tuple[float, float] | str = frame_shift(f8, ref, roi=roi, stride=stride)
+    except ValueError as e:
+        got = str(e)
+    if isinstance(want, str) or isinstance(got, str):
+        assert got == want
+    else:
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+
+
+def test_untextured_region_raises_in_both() -> None:
+    flat = np.full((H, W), 120, np.uint8)
+    for compiled in (False, True):
+        with pytest.raises(ValueError, match=r"texture|usable"):
+            frame_shift(flat, flat, compiled=compiled)
+
+
+def test_mean_pose_compiled_and_reference() -> None:
+    scene = _scene(3)
+    darks = [_shaken(scene, tuple(j), 1.5, 10 + k, 1.0) for k, j in enumerate([[0.6, -0.4], [-0.2, 0.3], [0.1, 0.5]])]
+    np.testing.assert_allclose(mean_pose_shift(darks), mean_pose_shift(darks, compiled=False), rtol=0, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0, 100), min_size=1, max_size=200), st.booleans())
+def test_kernel_median_is_numpys(v: list[float], ties: bool) -> None:
+    a = np.asarray(v)
+    if ties:
+        a = np.round(a / 10)
+    assert _median_inplace(a.copy(), a.size) == float(np.median(a))
