@@ -1,15 +1,18 @@
 """The HALT watch's poll loop compiled without the GIL (numba, nogil): see `drivers.plc.halt_watch`.
 
 A module of its own so that importing the watch does not import numba; module level so that numba's disk cache
-holds across processes (closures are recompiled every time). Linux: glibc's send/recv/clock_* by symbol.
+holds across processes (closures are recompiled every time). Linux: glibc's send/recv/clock_* by symbol. The
+decorator is the vision kernels' (`cellctl.vision._jit.njit`: nogil, cached where numba finds a writable place,
+else in the unit's state directory, else compiled in memory), so a read-only install does not break the import.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-import numba
 from numba import types
+
+from cellctl.vision._jit import njit
 
 from .halt_watch_layout import (
     _CLOCK_MONOTONIC,
@@ -46,13 +49,13 @@ c_send: Any = types.ExternalFunction("send", types.intp(types.int32, types.voidp
 c_recv: Any = types.ExternalFunction("recv", types.intp(types.int32, types.voidptr, types.uintp, types.int32))
 
 
-@numba.njit(cache=True, nogil=True)
+@njit
 def now_ns(ts: Any) -> int:
     clock_gettime(_CLOCK_MONOTONIC, ts.ctypes)
     return int(ts[0] * 1_000_000_000 + ts[1])
 
 
-@numba.njit(cache=True, nogil=True)
+@njit
 def recv_exact(fd: int, buf: Any, n: int, t0: int, timeout_ns: int, ts: Any) -> bool:
     got = 0
     while got < n:
@@ -66,7 +69,7 @@ def recv_exact(fd: int, buf: Any, n: int, t0: int, timeout_ns: int, ts: Any) -> 
     return True
 
 
-@numba.njit(cache=True, nogil=True)
+@njit
 def poll_until_trip(
     fd: int,
     req: Any,
