@@ -263,10 +263,22 @@ def _gauss_newton_kernel(
     accb = np.empty(nx, np.float32)
     partb = np.empty(nx, np.float32)
     outb = np.empty(nx)
+    qx = np.empty(nx, np.int64)  # the 1/32 px sample positions of the last resampling (R depends on nothing else)
+    qy = np.empty(ny, np.int64)
     for it in range(iterations):
+        same = it > 0
+        for i in range(nx):
+            v = int(np.rint(np.float32(float(x0 + stride * i) + u0 - cx0) * np.float32(32.0)))
+            same = same and v == qx[i]
+            qx[i] = v
         for j in range(ny):
-            _lanczos_row(rc, x0, stride, u0, cx0, ys[j * nx] + u1 - cy0, tab, outb, accb, partb)
-            R[j * nx : (j + 1) * nx] = outb
+            v = int(np.rint(np.float32(ys[j * nx] + u1 - cy0) * np.float32(32.0)))
+            same = same and v == qy[j]
+            qy[j] = v
+        if not same:  # u moved by less than a resampling step: the same R (it is near its fixed point)
+            for j in range(ny):
+                _lanczos_row(rc, x0, stride, u0, cx0, ys[j * nx] + u1 - cy0, tab, outb, accb, partb)
+                R[j * nx : (j + 1) * nx] = outb
         m = 0
         for q in range(n):
             use[q] = ok[q] and R[q] < 250.0
