@@ -142,3 +142,34 @@ async def test_a_restarted_program_takes_the_next_move_though_the_control_stream
     finally:
         emulator.set("control_stream_lag_s", 0.0)
         await arm.close()
+
+
+async def test_stop_now_does_not_wait_behind_a_stop_in_flight(emulator: UrEmulatorProcess) -> None:
+    # A stop being sent holds the stop lock (and, while it hands the command over, the control lock): a second
+    # caller from the HALT watch must return at once, neither queue behind it nor take the dashboard's `stop`.
+    from drivers.robot.rtde import RtdeRobotArm
+
+    arm = RtdeRobotArm(emulator.host, motion_timeout_s=30.0)
+    await arm.connect()
+    try:
+        stops_before = len(emulator.get("stop_commands"))
+        released = threading.Event()
+
+        def in_flight() -> None:
+            with arm._stop_lock, arm._control_lock:
+                released.wait(10.0)
+
+        holder = threading.Thread(target=in_flight)
+        holder.start()
+        try:
+            caller = threading.Thread(target=arm.stop_now)
+            caller.start()
+            caller.join(5.0)  # bounded: a caller that waited would still be blocked here
+            assert not caller.is_alive(), "stop_now waited behind the stop in flight"
+        finally:
+            released.set()
+            holder.join(5.0)
+        assert len(emulator.get("stop_commands")) == stops_before  # nothing sent twice, no dashboard stop
+        assert arm.state().program_running
+    finally:
+        await arm.close()
