@@ -5,11 +5,14 @@ repeatability table) one frame is rendered by the twin's ToF camera (`cellctl.tw
 back to the hand-made ray-cast if the twin is not importable); both detectors run on it; the vertex error
 against the twin's truth (mean, max, mm) and the stage timings are collected. Prints one JSON document.
 
-    .venv/bin/python bench/workspace.py [--repeats N] [--ref-repeats N] [--synthetic]
+    .venv/bin/python bench/workspace.py [--repeats N] [--ref-repeats N] [--numpy-repeats N] [--synthetic]
 
-Wall time is what the target is about; process CPU time per call is printed beside it because the shared
-2-core machine is often loaded by other work (load average at start and end are in the output): CPU time is
-less affected by waiting for a core, though still by cache and memory contention.
+"fast" is `detect_workspace` as the daemon runs it (compiled numba kernels, after `warm_up()`; the warm-up
+time and where the kernels were loaded from are in "warm_up"); "fast_numpy" is the same pipeline in numpy
+(the kernels' reference, `engine="numpy"`); "reference" is paper 001's steps on Open3D. Wall time is what the
+target is about; process CPU time per call is printed beside it because the shared 2-core machine is often
+loaded by other work (`uptime` and the load average at start and end are in the output, and the process's
+nice value): CPU time is less affected by waiting for a core, though still by cache and memory contention.
 """
 
 from __future__ import annotations
@@ -18,16 +21,19 @@ import argparse
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 
 import cv2
+import numba
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from cellctl.faults import CellFault
-from cellctl.vision.workspace import detect_workspace_full, survey_stack
+from cellctl.vision import workspace_kernels
+from cellctl.vision.workspace import detect_workspace_full, survey_stack, warm_up
 from cellctl.vision.workspace_common import order_vertices
 from cellctl.vision.workspace_reference import detect_workspace_reference
 from cellctl.vision.workspace_synth import look_at, pose_from_matrix, render_frame, stack_scene
@@ -106,6 +112,13 @@ def _stats(ms: list[float]) -> dict:
     return {"median_ms": round(float(np.median(a)), 2), "p95_ms": round(float(np.percentile(a, 95)), 2)}
 
 
+def _uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5, check=False).stdout.strip()
+    except OSError:
+        return ""
+
+
 def _med(ms: list[float]) -> float | None:
     return round(float(np.median(ms)), 2) if ms else None
 
@@ -126,6 +139,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=15, help="fast-path runs per frame")
     ap.add_argument("--ref-repeats", type=int, default=1, help="reference runs per frame")
+    ap.add_argument("--numpy-repeats", type=int, default=3, help="runs per frame of the numpy engine")
     ap.add_argument("--synthetic", action="store_true", help="use the hand-made ray-cast instead of the twin")
     args = ap.parse_args()
     source = "synthetic"
@@ -140,7 +154,18 @@ def main() -> int:
         frames = _synthetic_frames()
         source = "synthetic"
 
+    t0 = time.perf_counter()
+    warm_s = warm_up()
+    warm = {"s": round(warm_s, 3), "cache_dir": workspace_kernels.CACHE_DIR}
+    a0 = (frames[0]["ir"], frames[0]["depth"], frames[0]["K"], frames[0]["tcp"])
+    t1 = time.perf_counter()
+    detect_workspace_full(*a0)
+    warm["first_call_after_ms"] = round((time.perf_counter() - t1) * 1e3, 2)
+    warm["total_s"] = round(time.perf_counter() - t0, 3)
+    uptime_start = _uptime()
     load_start = [round(x, 2) for x in os.getloadavg()]
+    np_total: list[float] = []
+    np_stage: dict[str, list[float]] = {}
     fast_total: list[float] = []
     ref_total: list[float] = []
     fast_cpu: list[float] = []
@@ -166,6 +191,18 @@ def main() -> int:
                     fast_stage.setdefault(k, []).append(v)
         except CellFault as exc:
             row["fast_fault"] = exc.message
+        try:
+            for _ in range(args.numpy_repeats):
+                t0 = time.perf_counter()
+                res_np = detect_workspace_full(*args_, engine="numpy")
+                np_total.append((time.perf_counter() - t0) * 1e3)
+                for k, v in res_np.stage_ms.items():
+                    np_stage.setdefault(k, []).append(v)
+            if args.numpy_repeats and fast is not None:
+                d = np.abs(res_np.vertices_base - fast.vertices_base).max() * 1e3
+                row["fast_vs_numpy_engine_mm"] = round(float(d), 6)
+        except CellFault as exc:
+            row["numpy_fault"] = exc.message
         try:
             for _ in range(args.ref_repeats):
                 c0, t0 = time.process_time(), time.perf_counter()
@@ -216,19 +253,26 @@ def main() -> int:
         "resolution": [int(frames[0]["depth"].shape[1]), int(frames[0]["depth"].shape[0])],
         "cpu_count": os.cpu_count(),
         "cv2_threads": cv2.getNumThreads(),
+        "numba": numba.__version__,
+        "nice": os.nice(0),
+        "uptime_start": uptime_start,
+        "uptime_end": _uptime(),
         "load_avg_start": load_start,
         "load_avg_end": [round(x, 2) for x in os.getloadavg()],
         "note": "shared 2-core machine, loaded by other engineers while measuring",
+        "warm_up": warm,
         "fast": {**_stats(fast_total), "cpu_median_ms": _med(fast_cpu)} if fast_total else {},
+        "fast_numpy": _stats(np_total) if np_total else {},
         "reference": {**_stats(ref_total), "cpu_median_ms": _med(ref_cpu)} if ref_total else {},
         # Stage by stage, side by side (the two paths split their work differently: the fast path's radial and
         # statistical verdicts are evaluated lazily inside "statistical", "top" and "hull_box").
         "stages": {
             k: {
                 "fast": _stats(fast_stage[k]) if k in fast_stage else None,
+                "fast_numpy": _stats(np_stage[k]) if k in np_stage else None,
                 "reference": _stats(ref_stage[k]) if k in ref_stage else None,
             }
-            for k in dict.fromkeys([*ref_stage, *fast_stage])
+            for k in dict.fromkeys([*ref_stage, *fast_stage, *np_stage])
         },
         "speedup_median": round(float(np.median(ref_total) / np.median(fast_total)), 1)
         if fast_total and ref_total

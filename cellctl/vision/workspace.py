@@ -33,6 +33,15 @@ need a verdict:
    lazily (the farthest surviving point beyond an edge becomes a vertex, everything farther was rejected),
    then the minimum-area rectangle and its top four vertices.
 
+The kernels and the numpy engine give the SAME answer, not a close one: the same pixel windows, the same
+float32 distances and float64 sums (a sum of 45 float32 values in float64 is exact whatever the order), the
+same random sample; the kernels only stop earlier where a bound already settles a verdict, and count rings
+from the centre where the numpy engine counts whole windows. `tests/vision/test_workspace_kernels.py` checks
+verdicts and vertices against the numpy engine on random organized clouds (with NaN and invalid pixels) and
+the radial counts and 45-neighbour means against a k-d tree. Compiling all kernels takes about 20 s of CPU
+(once per install: numba's on-disk cache; see `workspace_kernels` for where it goes on a read-only install);
+loading them from the cache well under a second.
+
 Where the fast path is EXACT against the reference (given the same threshold):
 - deprojection, base transform, the box rule and the plausibility checks are the same code;
 - the radial count uses a pixel window proven to hold every point within 7 mm (a point at range r is at least
@@ -270,7 +279,8 @@ class _KernelEngine(NumpyEngine):
     def _deproject(self, valid8: NDArray[np.uint8]) -> None:
         rx, ry, rz = (plane.ravel() for plane in padded_rays((self.h, self.w), self.K))
         X, Y, Z, R, rad = _scratch(self.hp * self.wp)
-        self.valid_idx = kern.deproject(self.depth, valid8, rx, ry, rz, X, Y, Z, R, rad)
+        t2 = np.ascontiguousarray(self.T[2])
+        self.valid_idx, self.valid_z = kern.deproject(self.depth, valid8, rx, ry, rz, t2, X, Y, Z, R, rad)
         self.rays_flat = (rx, ry, rz)
         self.planes = [X.reshape(self.hp, self.wp), Y.reshape(self.hp, self.wp), Z.reshape(self.hp, self.wp)]
         self.range_flat = R
@@ -290,12 +300,25 @@ class _KernelEngine(NumpyEngine):
     def _cluster_args(self) -> tuple:
         return (*self.cloud, self.grid_pts, self.grid_in, self.eps2)
 
+    # The statistical sample is in random order; evaluated in pixel order, neighbouring windows share cached
+    # rows (the per-point results do not depend on the order).
+
     def _radial(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
-        flat = np.ascontiguousarray(pf, dtype=np.int64).ravel()
-        return kern.radial_many(flat, *self.cloud[:-1]).reshape(np.shape(pf))
+        flat = np.asarray(pf, dtype=np.int64).ravel()
+        order = np.argsort(flat)
+        out = np.empty(len(flat), np.bool_)
+        out[order] = kern.radial_many(flat[order], *self.cloud[:-1])
+        return out.reshape(np.shape(pf))
 
     def _mean_dist(self, pf: NDArray[np.int64], thr: float, cascade: bool = True) -> NDArray[np.float64]:
-        return kern.mean_dist_many(np.ascontiguousarray(pf, dtype=np.int64), float(thr), cascade, *self.cloud)
+        flat = np.asarray(pf, dtype=np.int64)
+        order = np.argsort(flat)
+        out = np.empty(len(flat))
+        out[order] = kern.mean_dist_many(flat[order], float(thr), cascade, *self.cloud)
+        return out
+
+    def _sample(self, valid8: NDArray[np.uint8], n_valid: int) -> NDArray[np.int64]:
+        return kern.first_distinct_valid(self._draws(valid8, n_valid), valid8, self.p.stat_sample, self.wp)
 
     def _survives(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
         pf = np.ascontiguousarray(pf, dtype=np.int64)
@@ -308,9 +331,7 @@ class _KernelEngine(NumpyEngine):
 
     def _highest(self, valid8: NDArray[np.uint8], grid_z: NDArray[np.float64]) -> float:
         lows = np.append(np.percentile(grid_z, [99.5, 97.0, 85.0]) - 1e-6, -math.inf)
-        rx, ry, rz = self.rays_flat
-        t2 = np.ascontiguousarray(self.T[2])
-        p = kern.highest(self.valid_idx, rx, ry, rz, t2, lows, float(self.stat_thr), *self._cluster_args())
+        p = kern.highest(self.valid_idx, self.valid_z, lows, float(self.stat_thr), *self._cluster_args())
         if p < 0:
             raise WorkspaceNotFound("no point survives the filters", reason="too_few_points")
         return float(self._base(np.array([p]))[0, 2])
@@ -332,8 +353,10 @@ class _KernelEngine(NumpyEngine):
 def warm_up() -> float:
     """Compile the workspace kernels (or load them from numba's on-disk cache) by detecting a hand-made frame.
 
-    Call once at boot, before the first survey: a cold compile takes seconds (numba), a cache hit well under
-    one. Where the cache lives: `cellctl.vision.workspace_kernels.CACHE_DIR`.
+    Call once at boot, before the first survey, off the event loop (compiling holds the GIL): a cold compile
+    takes about 20 s of CPU (a minute of wall time on a loaded 2-core machine), a cache hit 0.5-2 s (most of it
+    rendering the frame). Where the cache lives: `cellctl.vision.workspace_kernels.CACHE_DIR`. Safe to call
+    again. Without it the first `detect_workspace` pays the same cost.
 
     Returns:
         The time it took, s.

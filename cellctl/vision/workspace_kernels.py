@@ -405,17 +405,41 @@ def survives_many(pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_
     return out
 
 
+@_jit
+def first_distinct_valid(flat, valid8, n_keep, wp):  # type: ignore[no-untyped-def]
+    """Padded indices of the first n_keep distinct entries of flat (image indices) that are valid pixels,
+    in their order of first appearance (the numpy engine's np.unique(return_index) selection)."""
+    h, w = valid8.shape
+    seen = np.zeros(h * w, np.bool_)
+    out = np.empty(min(n_keep, len(flat)), np.int64)
+    m = 0
+    for t in range(len(flat)):
+        f = flat[t]
+        i = f // w
+        j = f - i * w
+        if seen[f] or not valid8[i, j]:
+            continue
+        seen[f] = True
+        out[m] = (i + PAD) * wp + j + PAD
+        m += 1
+        if m == len(out):
+            break
+    return out[:m]
+
+
 # --- deprojection and cluster ---------------------------------------------------------------------------------
 
 
 @_jit
-def deproject(depth, valid8, RX, RY, RZ, X, Y, Z, R, rad):  # type: ignore[no-untyped-def]
+def deproject(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad):  # type: ignore[no-untyped-def]
     """Fill the padded planes: ray x range (float32, mm x 1e-3) where valid8, ray x FAR_M elsewhere.
 
     Only the bounding box of the valid pixels grown by PAD is written: no window or grid read that matters
     reaches beyond it (windows are centred on valid pixels; grid nodes and candidates are valid pixels).
-    Returns the padded indices of the valid pixels in raster order.
+    Returns the padded indices of the valid pixels in raster order and their base z (float32, as the numpy
+    engine's: (ray . T[2, :3]) x range + T[2, 3]); t2 = the z row of T_base_cam (4,).
     """
+    tz0, tz1, tz2, tz3 = np.float32(t2[0]), np.float32(t2[1]), np.float32(t2[2]), np.float32(t2[3])
     h, w = depth.shape
     wp = w + 2 * PAD
     far = np.float32(FAR_M)
@@ -431,6 +455,7 @@ def deproject(depth, valid8, RX, RY, RZ, X, Y, Z, R, rad):  # type: ignore[no-un
                 x0 = min(x0, j)
                 x1 = max(x1, j)
     vidx = np.empty(n_valid, np.int64)
+    zv = np.empty(n_valid, np.float32)
     m = 0
     for pi in range(y0, y1 + 2 * PAD + 1):  # padded rows of the grown bounding box
         i = pi - PAD
@@ -442,6 +467,10 @@ def deproject(depth, valid8, RX, RY, RZ, X, Y, Z, R, rad):  # type: ignore[no-un
                 R[q] = r
                 rad[q] = 0
                 vidx[m] = q
+                zr = RX[q] * tz0
+                zr = zr + RY[q] * tz1
+                zr = zr + RZ[q] * tz2
+                zv[m] = zr * r + tz3
                 m += 1
             else:
                 r = far
@@ -450,7 +479,7 @@ def deproject(depth, valid8, RX, RY, RZ, X, Y, Z, R, rad):  # type: ignore[no-un
             X[q] = RX[q] * r
             Y[q] = RY[q] * r
             Z[q] = RZ[q] * r
-    return vidx
+    return vidx, zv
 
 
 @_jit
@@ -543,37 +572,30 @@ def grid_cluster(valid8, X, Y, Z, wp, eps2):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def highest(vidx, RX, RY, RZ, t2, lows, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+def highest(vidx, zall, lows, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
     """Padded pixel of the highest point (base z) that survives, or -1.
 
-    Candidates (the valid pixels vidx, raster order) are taken in height bands (lo, done] for lo in `lows`
-    (descending; -inf last), each in descending float32 base z (ties in raster order), until one survives:
-    everything above it was checked. t2 = the base-frame z row of T_base_cam (4,).
+    Candidates (the valid pixels vidx, raster order, base z zall from `deproject`) are taken in height bands
+    (lo, done] for lo in `lows` (descending; -inf last), each in descending z (ties in raster order), until
+    one survives: everything above it was checked.
     """
-    tz0, tz1, tz2, tz3 = np.float32(t2[0]), np.float32(t2[1]), np.float32(t2[2]), np.float32(t2[3])
     n = len(vidx)
-    zall = np.empty(n, np.float32)
-    for t in range(n):
-        q = vidx[t]
-        zr = RX[q] * tz0
-        zr = zr + RY[q] * tz1
-        zr = zr + RZ[q] * tz2
-        zall[t] = zr * R[q] + tz3
     done = np.inf
-    cand = np.empty(1024, np.int64)
-    zc = np.empty(1024, np.float32)
     for lo in lows:
+        # Count, then fill (growing an array inside the loop would cost reference counting per pixel).
+        m = 0
+        for t in range(n):
+            m += zall[t] > lo and zall[t] <= done
+        cand = np.empty(m, np.int64)
+        zc = np.empty(m, np.float32)
         m = 0
         for t in range(n):
             z = zall[t]
             if z > lo and z <= done:
-                if m == len(cand):
-                    cand = np.concatenate((cand, np.empty(m, np.int64)))
-                    zc = np.concatenate((zc, np.empty(m, np.float32)))
                 cand[m] = vidx[t]
                 zc[m] = -z
                 m += 1
-        order = np.argsort(zc[:m], kind="mergesort")
+        order = np.argsort(zc, kind="mergesort")
         for o in order:
             p = cand[o]
             if survives_one(p, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):

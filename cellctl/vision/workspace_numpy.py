@@ -325,6 +325,23 @@ class NumpyEngine:
         zb = pts[in_best].astype(np.float64) @ self.T[2, :3] + self.T[2, 3]
         return zb
 
+    def _draws(self, valid8: NDArray[np.uint8], n_valid: int) -> NDArray[np.int64]:
+        """Random pixels (flat image indices, fixed seed) of the subject's bounding box, enough to find
+        `stat_sample` distinct subject pixels among them."""
+        rng = np.random.default_rng(_SEED)
+        x, y, bw, bh = cv2.boundingRect(valid8)
+        frac = max(n_valid / float(bw * bh), 0.02)
+        n_draw = int(min(2_000_000, 2 * self.p.stat_sample / frac))
+        return rng.integers(y, y + bh, n_draw) * self.w + rng.integers(x, x + bw, n_draw)
+
+    def _sample(self, valid8: NDArray[np.uint8], n_valid: int) -> NDArray[np.int64]:
+        """Padded indices of up to `stat_sample` distinct subject pixels, in random order (fixed seed)."""
+        flat = self._draws(valid8, n_valid)
+        flat = flat[valid8.ravel()[flat] > 0]
+        _, first = np.unique(flat, return_index=True)
+        flat = flat[np.sort(first)][: self.p.stat_sample]  # distinct, in random order
+        return (flat // self.w + PAD) * self.wp + flat % self.w + PAD
+
     def _threshold(self, valid8: NDArray[np.uint8], n_valid: int) -> float:
         """Statistical threshold mean + 2 sigma of the 45-neighbour mean distance over radial survivors.
 
@@ -333,15 +350,7 @@ class NumpyEngine:
         `stat_subsample` of them. Unbiased whatever the proxy; precise because the two correlate closely.
         """
         p = self.p
-        rng = np.random.default_rng(_SEED)
-        x, y, bw, bh = cv2.boundingRect(valid8)
-        frac = max(n_valid / float(bw * bh), 0.02)
-        n_draw = int(min(2_000_000, 2 * p.stat_sample / frac))
-        flat = rng.integers(y, y + bh, n_draw) * self.w + rng.integers(x, x + bw, n_draw)
-        flat = flat[valid8.ravel()[flat] > 0]
-        _, first = np.unique(flat, return_index=True)
-        flat = flat[np.sort(first)][: p.stat_sample]  # distinct, in random order
-        pf = (flat // self.w + PAD) * self.wp + flat % self.w + PAD
+        pf = self._sample(valid8, n_valid)
         # Proxy: the exact radial verdict (cached, cheap), and the mean over the window's 45 nearest of ALL
         # points (radial rejects not dropped; anything outside the window counted at its proven radius).
         s_all = self._radial(pf)
