@@ -881,7 +881,10 @@ def locate_gap(
         to_side = (blade - edge if name == "left" else edge - blade) - 0.5 * br if ok else float("inf")
         room = min(to_recipe, to_side)
         checks[f"side_{name}_room_m"] = room
-        if room < lateral_margin_m or (ok and bad > allowed(int(band.sum()) // 2)):
+        # Spots on the wrong side of a resolved end (a rounded end, a narrow crunched band) make the end fuzzy,
+        # not the blade's way: they count only where the room left is within twice the lateral tolerance.
+        fuzzy = ok and bad > allowed(int(band.sum()) // 2) and room < lateral_margin_m + 2 * max_lateral_error_m
+        if room < lateral_margin_m or fuzzy:
             problems.append(
                 f"{name} side at {edge * 1e3:.1f} mm from the corner (recipe {want * 1e3:.1f} mm, {bad} misplaced) "
                 f"leaves the blade {room * 1e3:.1f} mm (need {lateral_margin_m * 1e3:.1f})"
