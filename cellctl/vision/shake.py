@@ -427,7 +427,7 @@ def frame_shift(
     if f.ndim != 2 or f.shape != r.shape:
         raise ValueError(f"frame {f.shape} and reference {r.shape} must be 2-D images of the same shape")
     if f.dtype != np.uint8 or r.dtype != np.uint8:
-        raise ValueError(f"frame and reference must be mono8 (uint8), got {f.dtype} and {r.dtype}")
+        compiled = False  # the kernel is compiled for mono8 frames; other types take the reference path
     h, w = f.shape
     m = int(np.ceil(max_shift_px)) + 2
     x0, y0, x1, y1 = (0, 0, w, h) if roi is None else (int(v) for v in roi)

@@ -112,3 +112,11 @@ def test_kernel_median_is_numpys(v: list[float], ties: bool) -> None:
     if ties:
         a = np.round(a / 10)
     assert _median_inplace(a.copy(), a.size) == float(np.median(a))
+
+
+def test_frames_other_than_mono8_take_the_reference_path() -> None:
+    scene = _scene(5)
+    ref = _shaken(scene, (0.0, 0.0), 1.5, 1, 1.0)
+    frame = _shaken(scene, (0.7, -0.3), 1.5, 2, 1.05)
+    got = frame_shift(frame.astype(np.float32), ref.astype(np.float32))
+    np.testing.assert_allclose(got, frame_shift(frame, ref), rtol=0, atol=1e-9)
