@@ -186,6 +186,9 @@ class Daemon:
         self.notifier.status("boot")
         await self._record_state(State.BOOT)
         try:
+            # Before the PLC link: compiling holds the GIL for seconds, the poll would stall into a stale sample.
+            self.notifier.status("boot: compiling the vision kernels")
+            await asyncio.to_thread(self._warm_up_kernels)
             self.ctx.memory = self.ctx.store.load()
             await self.devices.plc.start()
             unsub_sample = self.devices.plc.subscribe(self._on_plc_sample)
@@ -214,6 +217,21 @@ class Daemon:
             return
         await self.model.fire("ready")
         self.notifier.ready("idle")
+
+    def _warm_up_kernels(self) -> None:
+        """Compile (or load from numba's cache) the vision and workspace kernels, so that their first call is not
+        in a survey or a scan (a cold compile takes a minute on a loaded 2-core machine: a StateTimeout)."""
+        from cellctl.vision import _jit, workspace
+
+        t0 = time.monotonic()
+        per_module = _jit.warm_up()
+        ws_s = workspace.warm_up()
+        self.log.info(
+            "kernels ready",
+            seconds=round(time.monotonic() - t0, 3),
+            vision_s={k: round(v, 3) for k, v in per_module.items()},
+            workspace_s=round(ws_s, 3),
+        )
 
     async def _connect_devices(self) -> None:
         await self.devices.robot.connect()
