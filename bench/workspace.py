@@ -264,8 +264,10 @@ def main() -> int:
         "fast": {**_stats(fast_total), "cpu_median_ms": _med(fast_cpu)} if fast_total else {},
         "fast_numpy": _stats(np_total) if np_total else {},
         "reference": {**_stats(ref_total), "cpu_median_ms": _med(ref_cpu)} if ref_total else {},
-        # Stage by stage, side by side (the two paths split their work differently: the fast path's radial and
-        # statistical verdicts are evaluated lazily inside "statistical", "top" and "hull_box").
+        # Stage by stage, side by side (the paths split their work differently: the fast paths' radial and
+        # statistical verdicts are evaluated lazily inside "statistical", "top" and "hull"; the compiled one
+        # runs cluster and band beside statistical, and hull beside top, in two threads, so its stage times
+        # overlap and only "total" is its wall time).
         "stages": {
             k: {
                 "fast": _stats(fast_stage[k]) if k in fast_stage else None,

@@ -29,9 +29,12 @@ need a verdict:
    over all points, radial rejects not dropped; corrected by the exact value on `stat_subsample` of them).
 5. top: candidates in descending base z, checked one by one, until one survives both filters and lies in the
    cluster; everything above it was checked and rejected.
-6. hull_box: QuickHull over the pixels of a band along the subject's image boundary with survival evaluated
-   lazily (the farthest surviving point beyond an edge becomes a vertex, everything farther was rejected),
-   then the minimum-area rectangle and its top four vertices.
+6. band, hull: QuickHull over the pixels of a band along the subject's image boundary with survival
+   evaluated lazily (the farthest surviving point beyond an edge becomes a vertex, everything farther was
+   rejected); box: the minimum-area rectangle and its top four vertices.
+
+The compiled engine runs two stages at a time where their inputs allow (cluster and band beside the
+threshold, hull beside top; the kernels release the GIL), in one helper thread.
 
 The kernels and the numpy engine give the SAME answer, not a close one: the same pixel windows, the same
 float32 distances and float64 sums (a sum of 45 float32 values in float64 is exact whatever the order), the
@@ -68,8 +71,10 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,7 +82,7 @@ from numpy.typing import NDArray
 from cellctl.faults import WorkspaceNotFound
 from cellctl.vision import workspace_kernels as kern
 from cellctl.vision.workspace_common import WorkspaceParams, WorkspaceResult
-from cellctl.vision.workspace_numpy import _BAND_PX, _JUMP_MM, BandTooNarrow, NumpyEngine, padded_rays, ray_spacing
+from cellctl.vision.workspace_numpy import _BAND_PX, _JUMP_MM, PAD, BandTooNarrow, NumpyEngine, padded_rays, ray_spacing
 
 FloatArray = NDArray[np.float64]
 Engine = Literal["numba", "numpy"]
@@ -259,6 +264,17 @@ def survey_stack(
 
 
 _tls = threading.local()
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def _helper() -> ThreadPoolExecutor:
+    """One helper thread: the kernels release the GIL, so two stages run at once on two cores."""
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="workspace")
+        return _pool
 
 
 def _scratch(n: int) -> tuple[NDArray[np.float32], ...]:
@@ -280,7 +296,12 @@ class _KernelEngine(NumpyEngine):
         rx, ry, rz = (plane.ravel() for plane in padded_rays((self.h, self.w), self.K))
         X, Y, Z, R, rad = _scratch(self.hp * self.wp)
         t2 = np.ascontiguousarray(self.T[2])
-        self.valid_idx, self.valid_z = kern.deproject(self.depth, valid8, rx, ry, rz, t2, X, Y, Z, R, rad)
+        y0, y1, x0, x1, _ = kern.valid_bbox(valid8)
+        # Padded rows and columns of the bounding box grown by PAD (one thread: splitting the rows between
+        # two did not pay for the hand-over on the loaded bench machine).
+        self.valid_idx, self.valid_z = kern.deproject_rows(
+            self.depth, valid8, rx, ry, rz, t2, X, Y, Z, R, rad, y0, y1 + 2 * PAD + 1, x0, x1 + 2 * PAD + 1
+        )
         self.rays_flat = (rx, ry, rz)
         self.planes = [X.reshape(self.hp, self.wp), Y.reshape(self.hp, self.wp), Z.reshape(self.hp, self.wp)]
         self.range_flat = R
@@ -290,6 +311,43 @@ class _KernelEngine(NumpyEngine):
         self.cloud = (X, Y, Z, R, self.ang_flat, rad, self.wp, np.float32(p.radius_m**2), p.radius_min_points + 1,
                       float(p.radius_m), int(p.stat_neighbors))  # fmt: skip
         self.eps2 = np.float32(p.cluster_eps_m**2)
+
+    def _stages(
+        self, valid8: NDArray[np.uint8], n_valid: int
+    ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+        """The numpy engine's stages, two at a time: cluster and band beside the threshold, then the hull
+        beside the highest point (independent inputs; the radial verdict cache is shared, and a verdict is
+        the same whoever writes it). Refusals are raised in the numpy engine's order. Stage times overlap."""
+
+        def timed(name: str, fn: Callable[[], Any]) -> Any:
+            t = time.perf_counter()
+            try:
+                return fn()
+            except (WorkspaceNotFound, BandTooNarrow) as exc:
+                return exc
+            finally:
+                self.stage[name] = (time.perf_counter() - t) * 1e3
+
+        def side() -> tuple[Any, Any]:
+            return timed("cluster", lambda: self._cluster(valid8)), timed("band", lambda: self._band(valid8))
+
+        pool = _helper()
+        fut = pool.submit(side)
+        thr = timed("statistical", lambda: self._threshold(valid8, n_valid))
+        grid_z, band = fut.result()
+        for r in (grid_z, thr):
+            if isinstance(r, Exception):
+                raise r
+        self.stat_thr = thr
+        hull_fut = (
+            None if isinstance(band, Exception) else pool.submit(timed, "hull", lambda: self._hull_of(valid8, band))
+        )
+        z_max = timed("top", lambda: self._highest(valid8, grid_z))
+        hull_xy = band if hull_fut is None else hull_fut.result()
+        for r in (z_max, band, hull_xy):
+            if isinstance(r, Exception):
+                raise r
+        return grid_z, z_max, hull_xy
 
     def _band(self, valid8: NDArray[np.uint8]) -> NDArray[np.int64]:
         self.interior, idx = kern.band(valid8, self.depth, _BAND_PX, _JUMP_MM)

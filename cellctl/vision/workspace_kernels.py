@@ -431,19 +431,9 @@ def first_distinct_valid(flat, valid8, n_keep, wp):  # type: ignore[no-untyped-d
 
 
 @_jit
-def deproject(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad):  # type: ignore[no-untyped-def]
-    """Fill the padded planes: ray x range (float32, mm x 1e-3) where valid8, ray x FAR_M elsewhere.
-
-    Only the bounding box of the valid pixels grown by PAD is written: no window or grid read that matters
-    reaches beyond it (windows are centred on valid pixels; grid nodes and candidates are valid pixels).
-    Returns the padded indices of the valid pixels in raster order and their base z (float32, as the numpy
-    engine's: (ray . T[2, :3]) x range + T[2, 3]); t2 = the z row of T_base_cam (4,).
-    """
-    tz0, tz1, tz2, tz3 = np.float32(t2[0]), np.float32(t2[1]), np.float32(t2[2]), np.float32(t2[3])
-    h, w = depth.shape
-    wp = w + 2 * PAD
-    far = np.float32(FAR_M)
-    milli = np.float32(1e-3)
+def valid_bbox(valid8):  # type: ignore[no-untyped-def]
+    """(first row, last row, first column, last column, count) of the valid pixels (rows > last when none)."""
+    h, w = valid8.shape
     y0, y1, x0, x1 = h, -1, w, -1
     n_valid = 0
     for i in range(h):
@@ -454,12 +444,34 @@ def deproject(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad):  # type: ignore[n
                 y1 = max(y1, i)
                 x0 = min(x0, j)
                 x1 = max(x1, j)
+    return y0, y1, x0, x1, n_valid
+
+
+@_jit
+def deproject_rows(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad, pr0, pr1, px0, px1):  # type: ignore[no-untyped-def]
+    """Fill padded rows [pr0, pr1) x columns [px0, px1) of the planes: ray x range (float32, mm x 1e-3) where
+    valid8, ray x FAR_M elsewhere (disjoint row ranges can be filled by different threads).
+
+    Only the bounding box of the valid pixels grown by PAD needs writing: no window or grid read that matters
+    reaches beyond it (windows are centred on valid pixels; grid nodes and candidates are valid pixels).
+    Returns the padded indices of the valid pixels in raster order and their base z (float32, as the numpy
+    engine's: (ray . T[2, :3]) x range + T[2, 3]); t2 = the z row of T_base_cam (4,).
+    """
+    tz0, tz1, tz2, tz3 = np.float32(t2[0]), np.float32(t2[1]), np.float32(t2[2]), np.float32(t2[3])
+    h, w = depth.shape
+    wp = w + 2 * PAD
+    far = np.float32(FAR_M)
+    milli = np.float32(1e-3)
+    n_valid = 0
+    for pi in range(max(pr0, PAD), min(pr1, h + PAD)):
+        for j in range(max(px0 - PAD, 0), min(px1 - PAD, w)):
+            n_valid += valid8[pi - PAD, j] > 0
     vidx = np.empty(n_valid, np.int64)
     zv = np.empty(n_valid, np.float32)
     m = 0
-    for pi in range(y0, y1 + 2 * PAD + 1):  # padded rows of the grown bounding box
+    for pi in range(pr0, pr1):
         i = pi - PAD
-        for pj in range(x0, x1 + 2 * PAD + 1):
+        for pj in range(px0, px1):
             j = pj - PAD
             q = pi * wp + pj
             if 0 <= i < h and 0 <= j < w and valid8[i, j]:

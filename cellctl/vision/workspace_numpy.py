@@ -249,28 +249,10 @@ class NumpyEngine:
         t2 = time.perf_counter()
         self.stage["deproject"] = (t2 - t1) * 1e3
 
-        grid_z = self._cluster(valid8)
-        t3 = time.perf_counter()
-        self.stage["cluster"] = (t3 - t2) * 1e3
-
-        self.stat_thr = self._threshold(valid8, n_valid)
-        t4 = time.perf_counter()
-        self.stage["statistical"] = (t4 - t3) * 1e3
-
-        z_max = self._highest(valid8, grid_z)
+        grid_z, z_max, hull_xy = self._stages(valid8, n_valid)
         t5 = time.perf_counter()
-        self.stage["top"] = (t5 - t4) * 1e3
-
-        band = self._band(valid8)
-        try:
-            hull_xy = self._hull(band)
-        except BandTooNarrow:
-            every = cv2.findNonZero(valid8).reshape(-1, 2).astype(np.int64)
-            self.hull_fallback = True
-            hull_xy = self._hull((every[:, 1] + PAD) * self.wp + every[:, 0] + PAD, check=False)
         vertices = box_top_vertices(hull_xy, z_max, p)
-        t6 = time.perf_counter()
-        self.stage["hull_box"] = (t6 - t5) * 1e3
+        self.stage["box"] = (time.perf_counter() - t5) * 1e3
 
         # The plane of the top: median height of the cluster's grid nodes near the box top.
         near = grid_z[grid_z > z_max - 0.03]
@@ -287,6 +269,36 @@ class NumpyEngine:
             fill=fill,
             stage_ms=self.stage,
         )
+
+    def _stages(
+        self, valid8: NDArray[np.uint8], n_valid: int
+    ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+        """Cluster, statistical threshold, highest point, hull: (grid node base z, top z, hull xy)."""
+        t = time.perf_counter()
+        grid_z = self._cluster(valid8)
+        t, t0 = time.perf_counter(), t
+        self.stage["cluster"] = (t - t0) * 1e3
+        self.stat_thr = self._threshold(valid8, n_valid)
+        t, t0 = time.perf_counter(), t
+        self.stage["statistical"] = (t - t0) * 1e3
+        z_max = self._highest(valid8, grid_z)
+        t, t0 = time.perf_counter(), t
+        self.stage["top"] = (t - t0) * 1e3
+        band = self._band(valid8)
+        t, t0 = time.perf_counter(), t
+        self.stage["band"] = (t - t0) * 1e3
+        hull_xy = self._hull_of(valid8, band)
+        self.stage["hull"] = (time.perf_counter() - t) * 1e3
+        return grid_z, z_max, hull_xy
+
+    def _hull_of(self, valid8: NDArray[np.uint8], band: NDArray[np.int64]) -> NDArray[np.float64]:
+        """The hull over the band, or over every point when the band proves too narrow."""
+        try:
+            return self._hull(band)
+        except BandTooNarrow:
+            every = cv2.findNonZero(valid8).reshape(-1, 2).astype(np.int64)
+            self.hull_fallback = True
+            return self._hull((every[:, 1] + PAD) * self.wp + every[:, 0] + PAD, check=False)
 
     def _cluster(self, valid8: NDArray[np.uint8]) -> NDArray[np.float64]:
         """Largest cluster on the 1-in-`GRID` pixel grid; returns the base z of its nodes.

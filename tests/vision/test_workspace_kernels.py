@@ -45,6 +45,11 @@ def _engines(depth: np.ndarray, valid8: np.ndarray, cloud: np.ndarray | None, K=
                 e.planes[c][inner][sel] = cloud[..., c][sel]
             rng = e.range_flat.reshape(e.hp, e.wp)
             rng[inner][sel] = np.maximum(np.linalg.norm(cloud, axis=-1), 0.05).astype(np.float32)[sel]
+            if isinstance(e, _KernelEngine):  # its deproject also gave the base z per point: redo it from the
+                rx, ry, rz = e.rays_flat  # new ranges as the numpy engine's `_highest` computes it
+                t = e.T[2].astype(np.float32)
+                q = e.valid_idx
+                e.valid_z = (rx[q] * t[0] + ry[q] * t[1] + rz[q] * t[2]) * e.range_flat[q] + t[3]
         out.append(e)
     return out
 
