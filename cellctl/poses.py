@@ -129,13 +129,13 @@ def stack_from_top_vertices(
 
     Args:
         footprint_m: the recipe's (along the front face, into the stack) size; the box's front and side edges
-            must match it within `footprint_tolerance_m` (a box cut short by a lost part of the top, or one
-            spanning more than the stack, is not the stack).
+            may not exceed it by more than `footprint_tolerance_m` (a box spanning more than the stack is not the
+            stack; a shorter one is the top cut by the camera's view).
         corner_tolerance_m: how far the corner may lie from the nominal one (the pallet's placement tolerance).
 
     Raises:
         ValueError: not four finite vertices.
-        WorkspaceNotFound: the box does not match the footprint, or its corner is too far from the nominal one.
+        WorkspaceNotFound: the box is larger than the footprint, or its corner is too far from the nominal one.
     """
     v = np.asarray(vertices_m, dtype=float)
     if v.shape != (4, 3) or not np.all(np.isfinite(v)):
@@ -159,10 +159,12 @@ def stack_from_top_vertices(
     front = int(np.argmax(cosines))
     best, front_len, side_len = edges[front] / lengths[front], lengths[front], lengths[1 - front]
     if footprint_m is not None:
+        # Only a box larger than the stack is refused: a smaller one is the top cut by the ToF's view (the top of a
+        # full default stack is seen 794 x 500 mm from the survey eye), and its corner is still the stack's.
         want_front, want_side = footprint_m
-        if abs(front_len - want_front) > footprint_tolerance_m or abs(side_len - want_side) > footprint_tolerance_m:
+        if front_len > want_front + footprint_tolerance_m or side_len > want_side + footprint_tolerance_m:
             raise WorkspaceNotFound(
-                f"surveyed top box {front_len * 1e3:.0f} x {side_len * 1e3:.0f} mm (front x side) does not match "
+                f"surveyed top box {front_len * 1e3:.0f} x {side_len * 1e3:.0f} mm (front x side) is larger than "
                 f"the recipe's {want_front * 1e3:.0f} x {want_side * 1e3:.0f} mm "
                 f"(tolerance {footprint_tolerance_m * 1e3:.0f} mm)",
                 reason="implausible_box",

@@ -111,13 +111,18 @@ def test_a_box_near_the_recipe_footprint_is_the_stack(
 
 @settings(max_examples=60, deadline=None)
 @given(st.floats(-0.15, 0.15), st.sampled_from([(1, 0), (0, 1), (1, 1)]), st.floats(0.052, 0.3), st.integers(0, 3))
-def test_a_box_that_is_not_the_recipe_footprint_is_refused(
+def test_a_box_larger_than_the_recipe_footprint_is_refused_a_cut_one_is_not(
     yaw: float, which: tuple[int, int], err: float, start: int
 ) -> None:
-    front, side = 0.9 + which[0] * err, 0.6 - which[1] * err
+    front, side = 0.9 + which[0] * err, 0.6 + which[1] * err
     v = np.roll(_top_box(np.array([0.85, -0.30]), yaw, front, side, 0.084), start, axis=0)
-    with pytest.raises(WorkspaceNotFound, match="does not match the recipe's 900 x 600 mm"):
+    with pytest.raises(WorkspaceNotFound, match="is larger than the recipe's 900 x 600 mm"):
         stack_from_top_vertices(v, (0.85, -0.30), 0.0, -0.756, 0.12, 1, footprint_m=(0.9, 0.6))
+    # The same amount short (the ToF's view cuts the top of a tall stack): the corner and yaw are still right.
+    front, side = 0.9 - which[0] * min(err, 0.4), 0.6 - which[1] * min(err, 0.3)
+    v = np.roll(_top_box(np.array([0.85, -0.30]), yaw, front, side, 0.084), start, axis=0)
+    est = stack_from_top_vertices(v, (0.85, -0.30), 0.0, -0.756, 0.12, 1, footprint_m=(0.9, 0.6))
+    assert np.allclose(est.corner_m[:2], [0.85, -0.30], atol=1e-9)
 
 
 def test_the_box_that_drove_bench_8_into_the_stack_is_refused() -> None:
@@ -128,5 +133,5 @@ def test_the_box_that_drove_bench_8_into_the_stack_is_refused() -> None:
     v = np.vstack([v, [0.9744, 0.7297, -0.4998]])
     with pytest.raises(WorkspaceNotFound, match="304 mm from the nominal corner"):
         stack_from_top_vertices(v, (0.85, -0.30), 0.0, -0.756, 0.12, 1, corner_tolerance_m=0.08)
-    with pytest.raises(WorkspaceNotFound, match="does not match"):
+    with pytest.raises(WorkspaceNotFound, match="is larger than"):
         stack_from_top_vertices(v, (0.85, -0.30), 0.0, -0.756, 0.12, 1, footprint_m=(0.9, 0.6))
