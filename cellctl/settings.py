@@ -244,8 +244,9 @@ class PalletSettings(Section):
     nominal_yaw_deg: Annotated[float, Field(ge=-45, le=45)] = 0.0
     survey_eye_m: Vec3 = (0.45, -0.40, 0.90)
     # The survey's box is refused (WorkspaceNotFound, retried) when its corner is farther than this from the
-    # nominal corner or its edges differ from the recipe's footprint by more than this: the sampling and scan
-    # poses are planned from it (bench-8 of the pallet bench drove into the stack on a box 1.04 x 0.48 m).
+    # nominal corner or its edges exceed the recipe's footprint by more than this (a shorter box is the top cut by
+    # the ToF's view): the sampling and scan poses are planned from it (bench-8 of the pallet bench drove into
+    # the stack on a box 1.04 x 0.48 m whose corner was 30 cm off).
     corner_tolerance_m: Annotated[float, Field(gt=0, le=0.5)] = 0.08
     footprint_tolerance_m: Annotated[float, Field(gt=0, le=0.3)] = 0.05
 
