@@ -41,6 +41,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -374,6 +375,60 @@ def pct(v: list[float], q: float) -> float | None:
     return float(np.percentile(v, q)) if len(v) else None
 
 
+def shake_diagnostics(cap: Capture) -> dict[str, Any]:
+    """Where `shake.frame_shift`'s time goes, and whether the detector's own on/off registration could replace it.
+
+    Per shot frame (the shot's beam ROI): CPU of the phase-correlation start (cv2.phaseCorrelate, as frame_shift
+    calls it) and of the compiled Gauss-Newton; the difference between the detector's one-step shift estimate
+    (`laser._k_photometry` on the detector's crop) and frame_shift's; and how far frame_shift's answer moves when
+    its start moves by 1e-6 px (a converged iteration would not follow the start).
+    """
+    from cellctl.vision import laser, shake
+
+    lin: dict = {}
+    t_pc: list[float] = []
+    t_gn: list[float] = []
+    fold: list[float] = []
+    follow: list[float] = []
+    for shot in cap.shots:
+        if shot.aim_m not in lin:
+            lin[shot.aim_m] = linearise(cap.solver, cap.cams, np.array(shot.aim_m), 0.15)
+        beams = grid_beams(shot.pan_rad, shot.tilt_rad, cap.mount, cap.grid, cap.pitch_deg)
+        for c in cap.cams:
+            roi = region_roi(lin[shot.aim_m], c, 0.14, cap.image_size, beams=beams)
+            if roi is None:
+                continue
+            on, off = shot.on[c], cap.off[c]
+            h, w = on.shape
+            m = 10  # frame_shift's margin for max_shift_px = 8
+            x0, y0, x1, y1 = max(roi[0], m), max(roi[1], m), min(roi[2], w - m), min(roi[3], h - m)
+            rc = off[y0 - m : y1 + m, x0 - m : x1 + m].astype(np.float32)
+            c0 = time.thread_time()
+            (sx, sy), _ = cv2.phaseCorrelate(
+                on[y0:y1, x0:x1].astype(np.float32), rc[m:-m, m:-m], shake._hanning(x1 - x0, y1 - y0)
+            )
+            c1 = time.thread_time()
+            box = np.array([x0, y0, x1, y1, x0 - m, y0 - m], np.int64)
+            st, ux, uy = shake._gauss_newton_kernel(on, rc, box, 3, np.array([sx, sy]), 6, 8.0, shake._L4)
+            c2 = time.thread_time()
+            t_pc.append(c1 - c0)
+            t_gn.append(c2 - c1)
+            _, ux2, uy2 = shake._gauss_newton_kernel(on, rc, box, 3, np.array([sx + 1e-6, sy]), 6, 8.0, shake._L4)
+            follow.append(math.hypot(ux2 - ux, uy2 - uy))
+            bx0, by0 = max(0, roi[0] - 8), max(0, roi[1] - 8)
+            bx1, by1 = min(w, roi[2] + 8), min(h, roi[3] + 8)
+            _, _, dx, dy = laser._k_photometry(on, off, by0, bx0, by1 - by0, bx1 - bx0, 6, True, 3.0)
+            if st == 0:
+                fold.append(math.hypot(dx - ux, dy - uy))
+    return {
+        "frames": len(t_pc),
+        "phase_correlation_cpu_ms_per_frame": pct([t * 1e3 for t in t_pc], 50),
+        "gauss_newton_cpu_ms_per_frame": pct([t * 1e3 for t in t_gn], 50),
+        "detector_shift_minus_frame_shift_px": {"median": pct(fold, 50), "p95": pct(fold, 95), "max": max(fold)},
+        "answer_moved_by_start_moved_1e-6px": {"median": pct(follow, 50), "max": max(follow)},
+    }
+
+
 def load() -> dict[str, Any]:
     """The machine's load (`uptime`'s figures) and core count, for every timing figure."""
     one, five, fifteen = os.getloadavg()
@@ -394,6 +449,9 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5, help="timed repetitions of each group's compute")
     ap.add_argument("--cache", type=Path, default=None, help="directory to keep rendered inputs between runs")
     ap.add_argument("--reference", action="store_true", help="the numpy reference instead of the compiled kernels")
+    ap.add_argument(
+        "--shake-diagnostics", action="store_true", help="per group: frame_shift's time split and fold-in check"
+    )
     ap.add_argument(
         "--profile", action="store_true", help="cProfile one repetition (CPU time), top functions to stderr"
     )
@@ -509,6 +567,8 @@ def main() -> int:
         "fits_ok": int(sum(r["fit_ok"] for r in rows)),
         "rows": rows,
     }
+    if args.shake_diagnostics:
+        result["shake_diagnostics"] = [shake_diagnostics(cap) for cap in caps]
     print(json.dumps(result, indent=1))
     return 0
 
