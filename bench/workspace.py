@@ -32,6 +32,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from cellctl.faults import CellFault
+from cellctl.vision import workspace as workspace_mod
 from cellctl.vision import workspace_kernels
 from cellctl.vision.workspace import detect_workspace_full, survey_stack, warm_up
 from cellctl.vision.workspace_common import order_vertices
@@ -254,6 +255,7 @@ def main() -> int:
         "cpu_count": os.cpu_count(),
         "cv2_threads": cv2.getNumThreads(),
         "numba": numba.__version__,
+        "parallel_stages": workspace_mod.PARALLEL_STAGES,
         "nice": os.nice(0),
         "uptime_start": uptime_start,
         "uptime_end": _uptime(),
@@ -265,9 +267,8 @@ def main() -> int:
         "fast_numpy": _stats(np_total) if np_total else {},
         "reference": {**_stats(ref_total), "cpu_median_ms": _med(ref_cpu)} if ref_total else {},
         # Stage by stage, side by side (the paths split their work differently: the fast paths' radial and
-        # statistical verdicts are evaluated lazily inside "statistical", "top" and "hull"; the compiled one
-        # runs cluster and band beside statistical, and hull beside top, in two threads, so its stage times
-        # overlap and only "total" is its wall time).
+        # statistical verdicts are evaluated lazily inside "statistical", "top" and "hull"; with
+        # workspace.PARALLEL_STAGES the compiled one runs two stages at a time and its stage times overlap).
         "stages": {
             k: {
                 "fast": _stats(fast_stage[k]) if k in fast_stage else None,

@@ -33,8 +33,9 @@ need a verdict:
    evaluated lazily (the farthest surviving point beyond an edge becomes a vertex, everything farther was
    rejected); box: the minimum-area rectangle and its top four vertices.
 
-The compiled engine runs two stages at a time where their inputs allow (cluster and band beside the
-threshold, hull beside top; the kernels release the GIL), in one helper thread.
+The compiled engine can run two stages at a time where their inputs allow (cluster and band beside the
+threshold, hull beside top; the kernels release the GIL) in one helper thread: `PARALLEL_STAGES`, off (it
+was slower on the loaded bench machine).
 
 The kernels and the numpy engine give the SAME answer, not a close one: the same pixel windows, the same
 float32 distances and float64 sums (a sum of 45 float32 values in float64 is exact whatever the order), the
@@ -263,6 +264,11 @@ def survey_stack(
 # --- the compiled engine --------------------------------------------------------------------------------------
 
 
+#: Run two stages at a time in a helper thread (`_KernelEngine._stages`). Off: on the shared, loaded 2-core
+#: bench machine (load 22) it was slower than one thread (median 134 vs 101 ms, 10th percentile 39 vs 22 ms:
+#: the helper waits for a core); it can only pay on an otherwise idle controller, which is not measured yet.
+PARALLEL_STAGES = False
+
 _tls = threading.local()
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
@@ -317,7 +323,10 @@ class _KernelEngine(NumpyEngine):
     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
         """The numpy engine's stages, two at a time: cluster and band beside the threshold, then the hull
         beside the highest point (independent inputs; the radial verdict cache is shared, and a verdict is
-        the same whoever writes it). Refusals are raised in the numpy engine's order. Stage times overlap."""
+        the same whoever writes it). Refusals are raised in the numpy engine's order. Stage times overlap.
+        Only with `PARALLEL_STAGES`; else the numpy engine's sequence."""
+        if not PARALLEL_STAGES:
+            return super()._stages(valid8, n_valid)
 
         def timed(name: str, fn: Callable[[], Any]) -> Any:
             t = time.perf_counter()

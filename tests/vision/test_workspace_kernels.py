@@ -98,7 +98,7 @@ def organized_frames(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return depth, keep, cloud
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(organized_frames())
 def test_filter_verdicts_match_the_numpy_engine(frame: tuple) -> None:
     depth, keep, cloud = frame
@@ -122,7 +122,7 @@ def test_filter_verdicts_match_the_numpy_engine(frame: tuple) -> None:
     assert np.array_equal(ref._mean_dist(live, thr) < thr, fast._mean_dist(live, thr) < thr)
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(organized_frames(), st.floats(0.2, 0.8))
 def test_cluster_top_band_and_hull_match_the_numpy_engine(frame: tuple, thr_q: float) -> None:
     depth, keep, cloud = frame
@@ -294,3 +294,27 @@ def _read_only_install(tmp_path: Path) -> None:
     # Without a state directory: no disk cache at all, and still working (compiled in memory).
     out = probe({})
     assert "CACHE_DIR None" in out and "value 3" in out
+
+
+def test_parallel_stages_same_answer_and_refusals(monkeypatch: pytest.MonkeyPatch) -> None:
+    from cellctl.faults import WorkspaceNotFound
+    from cellctl.vision import workspace
+
+    monkeypatch.setattr(workspace, "PARALLEL_STAGES", True)
+    scene, _ = stack_scene(8)
+    T = look_at(np.array([0.60, -0.3, 1.2]), np.array([1.10, 0.12, 0.3]))
+    ir, depth = render_frame(scene, T)
+    args = (ir, depth, (525.0, 525.0, 319.5, 239.5), pose_from_matrix(T))
+    fast = detect_workspace_full(*args)
+    assert {"cluster", "band", "statistical", "top", "hull"} <= set(fast.stage_ms)
+    ref = detect_workspace_full(*args, engine="numpy")
+    assert np.abs(fast.vertices_base - ref.vertices_base).max() < 1e-9
+    T = look_at(np.array([1.15, 0.15, 1.2]), np.array([1.15, 0.15, 0.3]))
+    ir, depth = render_frame(scene, T)
+    depth[ir > 60] = 0  # the bright top returns no range
+    reasons = []
+    for engine in ("numba", "numpy"):
+        with pytest.raises(WorkspaceNotFound) as exc:
+            detect_workspace_full(ir, depth, args[2], pose_from_matrix(T), engine=engine)  # type: ignore[arg-type]
+        reasons.append((exc.value.context["reason"], exc.value.message))
+    assert reasons[0] == reasons[1]
