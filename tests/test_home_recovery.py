@@ -88,6 +88,10 @@ async def cell(
     plc_sim.close_safety()
     emulator.call("set_emergency_stop", False)
     await _until(lambda: devices.plc.inputs().safety_ok and not devices.plc.inputs().halt)
+    # The arm's released e-stop must be on the RTDE stream before home decides whether to power on (seen: home
+    # read the stream from before the release and sent moveJ to a powered-off arm).
+    await _until(lambda: not devices.robot.state().emergency_stopped)
+    await asyncio.sleep(0.1)
     ctx.scratch[OPERATOR_RESET] = True
     await Home().run(ctx)
 

@@ -129,6 +129,7 @@ def test_movej_reaches_target_in_trapezoid_time(emu: UrEmulatorProcess, rtde_r: 
     q1 = q0 + np.array([0.8, -0.3, 0.4, 0.2, -0.5, 1.0])
     t_before = r.getTimestamp()  # type: ignore[attr-defined]
     assert c.moveJ(list(q1), 1.05, 1.4)  # type: ignore[attr-defined]
+    time.sleep(0.05)  # the receive stream's latest sample can be a few packets old (seen: 22 ms)
     t_after = r.getTimestamp()  # type: ignore[attr-defined]
     np.testing.assert_allclose(emu.q, q1, atol=1e-12)  # joint angles are exact
     expected = motion.joint_move_duration_s(q0, q1, 1.05, 1.4, DH)
