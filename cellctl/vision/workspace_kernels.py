@@ -17,13 +17,14 @@ only (`CACHE_DIR` below says which). `warm_up()` in `cellctl.vision.workspace` c
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Callable
 from typing import Any
 
 import numba
 import numpy as np
 from numba.core import config as _config
+
+from cellctl.vision._jit import _state_cache_dir  # the same fallback for every kernel module
 
 K_MAX = 10  # largest pixel window half-size (21 x 21)
 PAD = K_MAX  # padding of the point image
@@ -35,23 +36,6 @@ _numba_config: Any = _config  # its settings are module attributes read at decor
 
 #: Where the compiled kernels are cached: "numba" (numba's own choice), a directory, or None (memory only).
 CACHE_DIR: str | None = "numba"
-
-
-def _state_cache_dir() -> str | None:
-    """`$STATE_DIRECTORY/numba-cache` if systemd set a state directory and it is writable, else None."""
-    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
-    if not state:
-        return None
-    path = os.path.join(state, "numba-cache")
-    try:
-        os.makedirs(path, exist_ok=True)
-        probe = os.path.join(path, f".probe-{os.getpid()}")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
-    except OSError:
-        return None
-    return path
 
 
 def _compile(fn: Callable[..., Any], inline: str) -> Any:
