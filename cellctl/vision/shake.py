@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.vision._jit import njit
+from cellctl.vision.laser import _k_median  # the one quickselect median of the vision kernels
 
 __all__ = ["frame_shift", "mean_pose_shift", "to_mean_pose"]
 
@@ -169,51 +170,6 @@ def _lanczos_row(
 
 
 @njit
-def _median_inplace(a: FloatArray, n: int) -> float:
-    """np.median of a[:n] (no NaNs), by quickselect; reorders a[:n]."""
-    h = n // 2
-    lo = 0
-    hi = n - 1
-    while lo < hi:
-        # Median of three as the pivot, Hoare partition.
-        mid = (lo + hi) // 2
-        p1, p2, p3 = a[lo], a[mid], a[hi]
-        if p1 > p2:
-            p1, p2 = p2, p1
-        if p2 > p3:
-            p2 = p3
-            if p1 > p2:
-                p2 = p1
-        i = lo
-        j = hi
-        while i <= j:
-            while a[i] < p2:
-                i += 1
-            while a[j] > p2:
-                j -= 1
-            if i <= j:
-                t = a[i]
-                a[i] = a[j]
-                a[j] = t
-                i += 1
-                j -= 1
-        if h <= j:
-            hi = j
-        elif h >= i:
-            lo = i
-        else:
-            break
-    kth = a[h]
-    if n % 2:
-        return kth
-    below = a[0]
-    for q in range(1, h):
-        if a[q] > below:
-            below = a[q]
-    return 0.5 * (below + kth)
-
-
-@njit
 def _gauss_newton_kernel(
     f: NDArray[np.uint8],
     rc: NDArray[np.float32],
@@ -286,7 +242,7 @@ def _gauss_newton_kernel(
                 absr[m] = abs(fv[q] - (g * R[q] + b))
                 m += 1
         if it > 0 and m > 0:
-            sig = 1.4826 * _median_inplace(absr, m) + 1e-3
+            sig = 1.4826 * _k_median(absr, m) + 1e-3
             lim = 4.0 * sig + 1.0
             for q in range(n):
                 if use[q] and not (abs(fv[q] - (g * R[q] + b)) < lim):

@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from cellctl.vision.shake import _L4, _lanczos, _lanczos_kernel, _median_inplace, frame_shift, mean_pose_shift
+from cellctl.vision.laser import _k_median
+from cellctl.vision.shake import _L4, _lanczos, _lanczos_kernel, frame_shift, mean_pose_shift
 
 H, W = 120, 160
 
@@ -111,7 +112,7 @@ def test_kernel_median_is_numpys(v: list[float], ties: bool) -> None:
     a = np.asarray(v)
     if ties:
         a = np.round(a / 10)
-    assert _median_inplace(a.copy(), a.size) == float(np.median(a))
+    assert _k_median(a.copy(), a.size) == float(np.median(a))
 
 
 def test_frames_other_than_mono8_take_the_reference_path() -> None:
