@@ -268,7 +268,13 @@ def test_read_only_install_caches_in_the_state_directory() -> None:
 def _read_only_install(tmp_path: Path) -> None:
     src = Path(kern.__file__).resolve().parents[2]
     tree = tmp_path / "opt"
-    for rel in ("cellctl/__init__.py", "cellctl/vision/__init__.py", "cellctl/vision/workspace_kernels.py"):
+    rels = (
+        "cellctl/__init__.py",
+        "cellctl/vision/__init__.py",
+        "cellctl/vision/_jit.py",
+        "cellctl/vision/workspace_kernels.py",
+    )
+    for rel in rels:
         (tree / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(src / rel, tree / rel)
     state = tmp_path / "state"
@@ -280,6 +286,12 @@ def _read_only_install(tmp_path: Path) -> None:
         "PYTHONPATH": str(tree),
         "PYTHONDONTWRITEBYTECODE": "1",
     }
+
+    # The interpreter and its packages must be readable by the daemon's user (a clone under a 0700 directory,
+    # e.g. `mktemp -d`, is not): then this cannot be tried here.
+    base = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c", "import numpy, numba"]
+    if subprocess.run(base, env=env, capture_output=True, timeout=120, check=False).returncode != 0:
+        pytest.skip("the virtual environment is not readable by user nobody")
 
     def probe(extra: dict) -> str:
         cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c", _PROBE]
