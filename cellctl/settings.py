@@ -261,7 +261,7 @@ class CsmSettings(Section):
     cue_frames: Annotated[int, Field(ge=1, le=16)] = 4  # captures averaged per cue pattern at a sample pose
     resample_poses: Annotated[int, Field(ge=3, le=100)] = 8  # poses when re-sampling for the next layer
     min_samples_per_camera: Annotated[int, Field(ge=3)] = 8
-    sample_radius_m: Annotated[float, Field(gt=0, le=0.5)] = 0.06
+    sample_radius_m: Annotated[float, Field(gt=0, le=0.5)] = 0.15
     sample_standoff_m: Annotated[float, Field(ge=0, le=0.3)] = 0.05
     sample_tilt_deg: Annotated[float, Field(ge=0, le=20)] = 3.0
     weight_radius_m: Annotated[float, Field(gt=0, le=1.0)] = 0.15
