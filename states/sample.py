@@ -20,6 +20,19 @@ def target_estimate(ctx: CellContext) -> np.ndarray:
     return ctx.survey.rough_gap_center(ctx.recipe)
 
 
+# Kept between the lowest part of the tool and the pallet's top while sampling, m.
+PALLET_MARGIN_M = 0.02
+
+
+def lowest_juncture_z(ctx: CellContext) -> float:
+    """How low the juncture may go while sampling: the lowest cue (the lowest part of the tool below the
+    juncture in the insertion posture, flange y up) and the blade stay `PALLET_MARGIN_M` above the pallet."""
+    s = ctx.settings
+    cues = np.asarray(s.tool.cue_positions_m, dtype=float).reshape(-1, 3)
+    below = max(0.5 * s.tool.finger_thickness_m, float(np.max(s.tool.juncture_m[1] - cues[:, 1])))
+    return float(s.pallet.top_z_m + below + PALLET_MARGIN_M)
+
+
 class Sample(StateHandler):
     """Visit the sampling plan's poses, lighting each cue LED in turn, and store the samples."""
 
@@ -45,6 +58,7 @@ class Sample(StateHandler):
             spread_m=s.csm.sample_radius_m,
             tilt_rad=math.radians(s.csm.sample_tilt_deg),
             juncture_flange_m=np.asarray(s.tool.juncture_m),
+            min_juncture_z_m=lowest_juncture_z(ctx),
             seed=ctx.memory.cycles_total,
         )
         # Each pose's frames are decoded off the loop while the arm goes on to the next pose and captures there.

@@ -69,11 +69,13 @@ def plan_samples(
     standoff_m: float = 0.02,
     depth_m: float = 0.0,
     spread_m: float = 0.06,
+    spread_y_m: float | None = None,
     tilt_rad: float = math.radians(3.0),
     roll_rad: float = 0.0,
     juncture_flange_m: ArrayLike = DEFAULT_JUNCTURE_FLANGE_M,
     y_reference: ArrayLike = DEFAULT_Y_REFERENCE,
     max_joint_step_rad: float = 1.0,
+    min_juncture_z_m: float | None = None,
     visible: Callable[[FloatArray], bool] | None = None,
     seed: int = 0,
 ) -> SamplingPlan:
@@ -89,7 +91,13 @@ def plan_samples(
         standoff_m: the juncture stays at least this far back from the target along the approach, m (the tool
             never enters the stack while sampling).
         depth_m: the juncture is spread over a further `depth_m` back along the approach, m.
-        spread_m: half-size of the spread across the approach direction, m.
+        spread_m: half-size of the spread across the approach direction, m (along the flange x axis, and along
+            flange y too unless `spread_y_m` is given). The model is exact only near the samples: the spots it
+            locates lie over the whole corner-and-slot region (0.5 m along the face), and a spread much smaller
+            than that leaves it extrapolating (measured on the twin: +-0.06 m scatters the located floor spots
+            by 1.4 mm, +-0.15 m by 0.3 mm, for the same number of poses).
+        spread_y_m: half-size of the spread along the flange y axis (vertical in the insertion posture), m;
+            None: `spread_m`.
         tilt_rad: largest tilt of the tool away from the insertion posture, rad. Keep it small: the arm's
             kinematic error is partly fixed to the tool, and rotates with it, so samples at other orientations
             see a different nominal-to-true offset than the insertion posture will (the paper's asymptotic
@@ -98,6 +106,9 @@ def plan_samples(
         juncture_flange_m: the juncture in the flange frame.
         y_reference: see `positioning.tool_rotation`.
         max_joint_step_rad: a pose whose joints differ from the seed by more is dropped (no flips).
+        min_juncture_z_m: a pose whose juncture (nominal) is lower than this is dropped, m (the tool hangs below
+            the juncture: on the lowest layers the spread would take it down to the pallet); the centre pose is
+            kept whatever its height (the finger goes there anyway). None: no limit.
         visible: optional test `visible(q) -> bool` (e.g. enough cues in every camera).
         seed: scrambling seed of the design.
 
@@ -105,7 +116,8 @@ def plan_samples(
         CsmTooFewSamples: fewer than `min_poses` usable poses.
         ValueError: bad arguments.
     """
-    if n_poses < 1 or min_poses < 1 or min(spread_m, depth_m, tilt_rad, standoff_m) < 0:
+    spread_y = spread_m if spread_y_m is None else spread_y_m
+    if n_poses < 1 or min_poses < 1 or min(spread_m, spread_y, depth_m, tilt_rad, standoff_m) < 0:
         raise ValueError("n_poses, min_poses must be positive; spread, depth, tilt, standoff non-negative")
     t = np.asarray(target_m, dtype=float).reshape(3)
     a = np.asarray(approach, dtype=float).reshape(3)
@@ -129,12 +141,14 @@ def plan_samples(
     junctures: list[FloatArray] = []
     skipped = 0
 
-    def pose_for(u: FloatArray) -> tuple[FloatArray, FloatArray] | None:
-        p = centre + spread_m * (across @ u[:2]) - depth_m * 0.5 * (u[2] + 1.0) * a
+    def pose_for(u: FloatArray, z_limit: bool = True) -> tuple[FloatArray, FloatArray] | None:
+        p = centre + across @ (u[:2] * (spread_m, spread_y)) - depth_m * 0.5 * (u[2] + 1.0) * a
         R = rotvec_to_matrix(u[3:] * tilt_rad / math.sqrt(3.0)) @ T0[:3, :3]
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = p - R @ j_fl  # tilt about the juncture: it stays clear of the stack
+        if z_limit and min_juncture_z_m is not None and float(p[2]) < min_juncture_z_m:
+            return None
         try:
             q = ik_inverse(dh, T, seed_q)
         except NoIkSolution:
@@ -143,7 +157,7 @@ def plan_samples(
             return None
         return q, p
 
-    q_centre_p = pose_for(design[0])
+    q_centre_p = pose_for(design[0], z_limit=False)  # the target's own pose: where the finger will go anyway
     if q_centre_p is None:
         raise CsmTooFewSamples(
             f"the centre sampling pose near {np.round(t, 3).tolist()} is not reachable", usable=0, needed=min_poses
@@ -168,7 +182,8 @@ def plan_samples(
         # arm's error), where a Cartesian mirror would not be near the shoulder singularity.
         q_minus = 2.0 * q_centre - plus[0]
         p_minus = juncture_position(dh, q_minus, j_fl)
-        if float(p_minus @ a) > clear_limit or float(np.max(np.abs(q_minus - seed_q))) > max_joint_step_rad:
+        too_low = min_juncture_z_m is not None and float(p_minus[2]) < min_juncture_z_m
+        if too_low or float(p_minus @ a) > clear_limit or float(np.max(np.abs(q_minus - seed_q))) > max_joint_step_rad:
             skipped += 2
             continue
         if visible is not None and not visible(q_minus):

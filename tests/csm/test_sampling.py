@@ -11,7 +11,7 @@ from csm_synth import make_cameras, synth_samples
 from cellctl.csm import CsmSolver, SampleStore, plan_samples
 from cellctl.csm.kinematics import dh_for, forward
 from cellctl.csm.positioning import joints_for_juncture, juncture_position
-from cellctl.csm.sampling import cue_positions_nominal
+from cellctl.csm.sampling import SamplingPlan, cue_positions_nominal
 from cellctl.faults import CsmTooFewSamples
 
 DH = dh_for("ur10e")
@@ -112,3 +112,35 @@ def test_joint_space_weights_favour_the_insertion_posture() -> None:
     np.testing.assert_allclose(restored.weights(0.0, q_ref=Q_SEED)["cam0"], w)
     with pytest.raises(ValueError, match="q must be"):
         store.add("cam0", xyz, xy, t_s=0.0, q=np.zeros((2, 6)))
+
+
+def test_plan_spread_per_axis_and_lowest_juncture() -> None:
+    """The spread is set per flange axis (x along the face, y vertical), and no pose but the centre goes below
+    the juncture limit (the tool must stay off the pallet on the lowest layers)."""
+
+    def plan(spread_y_m: float | None = None, min_z: float | None = None, min_poses: int = 3) -> SamplingPlan:
+        return plan_samples(
+            DH,
+            TARGET,
+            APPROACH,
+            Q_SEED,
+            n_poses=15,
+            min_poses=min_poses,
+            standoff_m=0.05,
+            spread_m=0.15,
+            spread_y_m=spread_y_m,
+            min_juncture_z_m=min_z,
+            seed=1,
+        )
+
+    wide = plan(spread_y_m=0.02)
+    along = np.cross([0.0, 0.0, 1.0], APPROACH)
+    along /= np.linalg.norm(along)
+    rel = wide.juncture_m - (TARGET - 0.05 * APPROACH)
+    assert np.ptp(rel @ along) > 0.15  # spread along the face
+    assert np.max(np.abs(rel[:, 2])) < 0.02 * math.sqrt(2) + 0.01  # little vertically (tilt moves it a bit)
+    limit = float(TARGET[2]) - 0.03
+    assert float(plan(min_z=limit).juncture_m[:, 2].min()) >= limit - 1e-9
+    assert float(plan().juncture_m[:, 2].min()) < limit  # the limit did something
+    # The centre pose stays even when the target itself is below the limit.
+    assert len(plan(min_z=10.0, min_poses=1)) == 1
