@@ -4,7 +4,8 @@ floor spread, the uncertainty terms and the claimed clearance of each attempt, f
 The daemon's gap is bounded by the scatter of its located spots (`floor_spread_mm` x the beam slope is the
 crossing noise in the top's bound); this reads it from the MCAP events (`/cell/decision` locate_gap and
 `csm_refresh`, `/cell/fault` gap faults with the refused gap in their context), per run and group, with the
-twin's truth from report.json (true slot height, outcome).
+twin's truth from report.json (outcome, the judge's true clearance): for every picked layer the claimed clearance
+of the gap it was inserted into minus the true one (`worst_claimed_minus_true_mm` must stay <= 0).
 
     .venv/bin/python bench/gap_decisions.py runs/bench-pallet/run-0 runs/bench-pallet/run-1 ...
 """
@@ -71,6 +72,13 @@ def run_rows(run: Path) -> dict[str, Any]:
         }
         for lay in report.get("layers", [])
     }
+    # The gap each picked layer was inserted into: the last one found or re-located for that group (a refresh that
+    # failed keeps the one found before it). Its claimed clearance must not exceed the judge's true one.
+    for g, lay in truth.items():
+        used = [r for r in rows if r["group"] == g and r["kind"] in ("found", "refresh")]
+        if lay["outcome"] == "picked" and used and lay["true_clearance_mm"] is not None:
+            lay["claimed_clearance_mm"] = used[-1]["clearance_mm"]
+            lay["claimed_minus_true_mm"] = round(used[-1]["clearance_mm"] - lay["true_clearance_mm"], 2)
     return {"run": str(run), "layers": truth, "decisions": rows}
 
 
@@ -83,8 +91,13 @@ def main() -> int:
     rows = [r for run in runs for r in run["decisions"]]
     first = [r for r in rows if r["kind"] != "refresh" and np.isfinite(r["floor_spread_mm"])]
     spread = [r["floor_spread_mm"] for r in first]
+    margins = [
+        lay["claimed_minus_true_mm"] for run in runs for lay in run["layers"].values() if "claimed_minus_true_mm" in lay
+    ]
     out: dict[str, Any] = {
         "runs": len(runs),
+        "picked_layers": len(margins),
+        "worst_claimed_minus_true_mm": max(margins) if margins else None,
         "attempts": len(first),
         "found": sum(1 for r in first if r["kind"] == "found"),
         "floor_spread_mm": {
