@@ -8,7 +8,9 @@ against the twin's truth (mean, max, mm) and the stage timings are collected. Pr
     .venv/bin/python bench/workspace.py [--repeats N] [--ref-repeats N] [--numpy-repeats N] [--synthetic]
 
 "fast" is `detect_workspace` as the daemon runs it (compiled numba kernels, after `warm_up()`; the warm-up
-time and where the kernels were loaded from are in "warm_up"); "fast_numpy" is the same pipeline in numpy
+time and where the kernels were loaded from are in "warm_up"), "fast_parallel_stages_on|off" the same with the
+other setting of `workspace.PARALLEL_STAGES` (two threads or one), and "two_thread_slowdown" how free the
+second core was; "fast_numpy" is the same pipeline in numpy
 (the kernels' reference, `engine="numpy"`); "reference" is paper 001's steps on Open3D. Wall time is what the
 target is about; process CPU time per call is printed beside it because the shared 2-core machine is often
 loaded by other work (`uptime` and the load average at start and end are in the output, and the process's
@@ -120,6 +122,33 @@ def _uptime() -> str:
         return ""
 
 
+@numba.njit(nogil=True, cache=False)
+def _spin(n: int) -> float:
+    s = 0.0
+    for i in range(n):
+        s += (i % 7) * 0.5
+    return s
+
+
+def _two_core_check(n: int = 2_000_000, rounds: int = 15) -> float:
+    """Median over rounds of (wall time of `_spin` in two threads at once) / (in one thread)."""
+    import threading
+
+    _spin(10)
+    ratios = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        _spin(n)
+        one = time.perf_counter() - t0
+        th = threading.Thread(target=_spin, args=(n,))
+        t0 = time.perf_counter()
+        th.start()
+        _spin(n)
+        th.join()
+        ratios.append((time.perf_counter() - t0) / one)
+    return round(float(np.median(ratios)), 2)
+
+
 def _med(ms: list[float]) -> float | None:
     return round(float(np.median(ms)), 2) if ms else None
 
@@ -170,6 +199,9 @@ def main() -> int:
     fast_total: list[float] = []
     ref_total: list[float] = []
     fast_cpu: list[float] = []
+    other_total: list[float] = []
+    other_cpu: list[float] = []
+    cores_start = _two_core_check()
     ref_cpu: list[float] = []
     fast_stage: dict[str, list[float]] = {}
     ref_stage: dict[str, list[float]] = {}
@@ -192,6 +224,23 @@ def main() -> int:
                     fast_stage.setdefault(k, []).append(v)
         except CellFault as exc:
             row["fast_fault"] = exc.message
+        if args.repeats:  # the same in one thread, for comparison (the other setting of PARALLEL_STAGES)
+            saved = workspace_mod.PARALLEL_STAGES
+            workspace_mod.PARALLEL_STAGES = not saved
+            try:
+                for _ in range(args.repeats):
+                    c0, t0 = time.process_time(), time.perf_counter()
+                    other = detect_workspace_full(*args_)
+                    other_total.append((time.perf_counter() - t0) * 1e3)
+                    other_cpu.append((time.process_time() - c0) * 1e3)
+                if fast is not None:
+                    row["parallel_vs_one_thread_mm"] = round(
+                        float(np.abs(other.vertices_base - fast.vertices_base).max() * 1e3), 6
+                    )
+            except CellFault:
+                pass
+            finally:
+                workspace_mod.PARALLEL_STAGES = saved
         try:
             for _ in range(args.numpy_repeats):
                 t0 = time.perf_counter()
@@ -264,6 +313,13 @@ def main() -> int:
         "note": "shared 2-core machine, loaded by other engineers while measuring",
         "warm_up": warm,
         "fast": {**_stats(fast_total), "cpu_median_ms": _med(fast_cpu)} if fast_total else {},
+        # The fast path with the other setting of workspace.PARALLEL_STAGES (interleaved frame by frame).
+        "fast_parallel_stages_" + ("off" if workspace_mod.PARALLEL_STAGES else "on"): (
+            {**_stats(other_total), "cpu_median_ms": _med(other_cpu)} if other_total else {}
+        ),
+        # How free the second core was: wall time of a compute loop in two threads / in one (1.0: two free
+        # cores; 2.0: the two threads shared one). The parallel stages can only pay near 1.0.
+        "two_thread_slowdown": {"start": cores_start, "end": _two_core_check()},
         "fast_numpy": _stats(np_total) if np_total else {},
         "reference": {**_stats(ref_total), "cpu_median_ms": _med(ref_cpu)} if ref_total else {},
         # Stage by stage, side by side (the paths split their work differently: the fast paths' radial and

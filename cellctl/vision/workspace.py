@@ -73,9 +73,9 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -267,7 +267,10 @@ def survey_stack(
 #: Run two stages at a time in a helper thread (`_KernelEngine._stages`). Off: on the shared, loaded 2-core
 #: bench machine (load 22) it was slower than one thread (median 134 vs 101 ms, 10th percentile 39 vs 22 ms:
 #: the helper waits for a core); it can only pay on an otherwise idle controller, which is not measured yet.
-PARALLEL_STAGES = False
+PARALLEL_STAGES = True
+
+#: Fewest proxy means worth splitting between the two threads (the hand-over costs tens of microseconds).
+_SPLIT_MIN = 256
 
 _tls = threading.local()
 _pool: ThreadPoolExecutor | None = None
@@ -281,6 +284,17 @@ def _helper() -> ThreadPoolExecutor:
         if _pool is None:
             _pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="workspace")
         return _pool
+
+
+def _timed(stage: dict[str, float], name: str, fn: Callable[[], Any]) -> Any:
+    """fn's result, or the refusal it raised (returned, to be raised in order); its time into stage[name], ms."""
+    t = time.perf_counter()
+    try:
+        return fn()
+    except (WorkspaceNotFound, BandTooNarrow) as exc:
+        return exc
+    finally:
+        stage[name] = (time.perf_counter() - t) * 1e3
 
 
 def _scratch(n: int) -> tuple[NDArray[np.float32], ...]:
@@ -298,11 +312,21 @@ def _scratch(n: int) -> tuple[NDArray[np.float32], ...]:
 class _KernelEngine(NumpyEngine):
     """`NumpyEngine`'s pipeline with its per-point steps in the compiled kernels of `workspace_kernels`."""
 
+    _band_future: Future | None = None
+    _early_band = False
+    _valid_bbox: tuple[int, int, int, int] | None = None
+
+    def run(self) -> WorkspaceResult:
+        self._early_band = PARALLEL_STAGES
+        return super().run()
+
     def _deproject(self, valid8: NDArray[np.uint8]) -> None:
+        y0, y1, x0, x1 = self._bbox(valid8)
+        if self._early_band:  # the band needs only the mask and the depth: on the helper, beside this
+            self._band_future = _helper().submit(_timed, self.stage, "band", lambda: self._band(valid8))
         rx, ry, rz = (plane.ravel() for plane in padded_rays((self.h, self.w), self.K))
         X, Y, Z, R, rad = _scratch(self.hp * self.wp)
         t2 = np.ascontiguousarray(self.T[2])
-        y0, y1, x0, x1, _ = kern.valid_bbox(valid8)
         # Padded rows and columns of the bounding box grown by PAD (one thread: splitting the rows between
         # two did not pay for the hand-over on the loaded bench machine).
         self.valid_idx, self.valid_z = kern.deproject_rows(
@@ -318,48 +342,49 @@ class _KernelEngine(NumpyEngine):
                       float(p.radius_m), int(p.stat_neighbors))  # fmt: skip
         self.eps2 = np.float32(p.cluster_eps_m**2)
 
+    def _bbox(self, valid8: NDArray[np.uint8]) -> tuple[int, int, int, int]:
+        """(first row, last row, first column, last column) of the valid pixels, computed once per frame (first
+        by `_deproject`, before the band can start beside it)."""
+        if self._valid_bbox is None:
+            y0, y1, x0, x1, _ = kern.valid_bbox(valid8)
+            self._valid_bbox = (y0, y1, x0, x1)
+        return self._valid_bbox
+
     def _stages(
         self, valid8: NDArray[np.uint8], n_valid: int
     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
-        """The numpy engine's stages, two at a time: cluster and band beside the threshold, then the hull
-        beside the highest point (independent inputs; the radial verdict cache is shared, and a verdict is
-        the same whoever writes it). Refusals are raised in the numpy engine's order. Stage times overlap.
-        Only with `PARALLEL_STAGES`; else the numpy engine's sequence."""
+        """The numpy engine's stages on two cores (with `PARALLEL_STAGES`; else its sequence).
+
+        The helper thread takes the band (started beside the deprojection, `_deproject`), then the cluster
+        and half of the statistical sample beside the other half; then the highest point beside the hull.
+        Inputs allow it: the band needs only the mask and the depth, the sample's proxy means only read the
+        cloud, and the radial verdict cache they share is the same whoever writes a verdict. Refusals are
+        raised in the numpy engine's order. Stage times overlap.
+        """
         if not PARALLEL_STAGES:
             return super()._stages(valid8, n_valid)
-
-        def timed(name: str, fn: Callable[[], Any]) -> Any:
-            t = time.perf_counter()
-            try:
-                return fn()
-            except (WorkspaceNotFound, BandTooNarrow) as exc:
-                return exc
-            finally:
-                self.stage[name] = (time.perf_counter() - t) * 1e3
-
-        def side() -> tuple[Any, Any]:
-            return timed("cluster", lambda: self._cluster(valid8)), timed("band", lambda: self._band(valid8))
-
         pool = _helper()
-        fut = pool.submit(side)
-        thr = timed("statistical", lambda: self._threshold(valid8, n_valid))
-        grid_z, band = fut.result()
+        band_fut = self._band_future
+        cluster_fut = pool.submit(_timed, self.stage, "cluster", lambda: self._cluster(valid8))
+        thr = _timed(self.stage, "statistical", lambda: self._threshold(valid8, n_valid))
+        grid_z = cluster_fut.result()
+        band = band_fut.result() if band_fut is not None else _timed(self.stage, "band", lambda: self._band(valid8))
         for r in (grid_z, thr):
             if isinstance(r, Exception):
                 raise r
         self.stat_thr = thr
-        hull_fut = (
-            None if isinstance(band, Exception) else pool.submit(timed, "hull", lambda: self._hull_of(valid8, band))
+        top_fut = pool.submit(_timed, self.stage, "top", lambda: self._highest(valid8, grid_z))
+        hull_xy = (
+            band if isinstance(band, Exception) else _timed(self.stage, "hull", lambda: self._hull_of(valid8, band))
         )
-        z_max = timed("top", lambda: self._highest(valid8, grid_z))
-        hull_xy = band if hull_fut is None else hull_fut.result()
+        z_max = top_fut.result()
         for r in (z_max, band, hull_xy):
             if isinstance(r, Exception):
                 raise r
-        return grid_z, z_max, hull_xy
+        return cast(FloatArray, grid_z), cast(float, z_max), cast(FloatArray, hull_xy)
 
     def _band(self, valid8: NDArray[np.uint8]) -> NDArray[np.int64]:
-        self.interior, idx = kern.band(valid8, self.depth, _BAND_PX, _JUMP_MM)
+        self.interior, idx = kern.band(valid8, self.depth, _BAND_PX, _JUMP_MM, *self._bbox(valid8))
         if len(idx) == 0:
             raise WorkspaceNotFound("no boundary points", reason="too_few_points")
         return idx
@@ -382,6 +407,21 @@ class _KernelEngine(NumpyEngine):
         order = np.argsort(flat)
         out = np.empty(len(flat))
         out[order] = kern.mean_dist_many(flat[order], float(thr), cascade, *self.cloud)
+        return out
+
+    def _proxy_mean(self, pf: NDArray[np.int64]) -> NDArray[np.float64]:
+        flat = np.asarray(pf, dtype=np.int64)
+        order = np.argsort(flat)
+        srt = flat[order]
+        out = np.empty(len(flat))
+        if PARALLEL_STAGES and len(srt) >= _SPLIT_MIN:
+            # The proxy only reads the cloud: the helper takes the upper half of the pixels.
+            half = len(srt) // 2
+            upper = _helper().submit(lambda: kern.mean_dist_many(srt[half:], math.inf, False, *self.cloud))
+            lower = kern.mean_dist_many(srt[:half], math.inf, False, *self.cloud)
+            out[order] = np.concatenate((lower, upper.result()))
+        else:
+            out[order] = kern.mean_dist_many(srt, math.inf, False, *self.cloud)
         return out
 
     def _sample(self, valid8: NDArray[np.uint8], n_valid: int) -> NDArray[np.int64]:
@@ -407,9 +447,18 @@ class _KernelEngine(NumpyEngine):
         idx = np.ascontiguousarray(idx, dtype=np.int64)
         X, Y, Z = self.cloud[:3]
         P = kern.base_xy(idx, X, Y, Z, self.T)
-        order = kern.lazy_hull(P, idx, float(self.stat_thr), *self._cluster_args())
-        if len(order) == 0:
+        args = (float(self.stat_thr), *self._cluster_args())
+        a, b, verdict = kern.hull_ends(P, idx, *args)
+        if a < 0:
             raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
+        if PARALLEL_STAGES:  # the two chains hold disjoint candidates: one on the helper
+            upper_fut = _helper().submit(kern.hull_chain, P, a, b, verdict, idx, *args)
+            lower = kern.hull_chain(P, b, a, verdict, idx, *args)
+            upper = upper_fut.result()
+        else:
+            upper = kern.hull_chain(P, a, b, verdict, idx, *args)
+            lower = kern.hull_chain(P, b, a, verdict, idx, *args)
+        order = np.concatenate(([a], upper, [b], lower)).astype(np.int64)
         hull = P[order]
         if check and kern.outside_hull_survivor(self.interior, hull, self.T, float(self.stat_thr),
                                                 *self._cluster_args()):  # fmt: skip

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from cellctl.csm.kinematics import rpy_to_matrix
 from cellctl.faults import FrameInvalid, WorkspaceNotFound
+from cellctl.vision import workspace_kernels as kern
 
 FloatArray = NDArray[np.float64]
 
@@ -155,21 +156,42 @@ def tcp_matrix(tcp_pose: tuple[float, float, float, float, float, float]) -> Flo
     return T
 
 
-def ir_to_u8(ir: NDArray) -> NDArray[np.uint8]:
-    """IR as mono8: uint16 IR scaled by its 99.9th percentile (hot pixels must not set the scale); saturated = 0."""
+def ir_to_u8(ir: NDArray, depth: NDArray | None = None, near_mm: int = 0) -> NDArray[np.uint8]:
+    """IR as mono8: uint16 IR scaled by its 99.9th percentile (hot pixels must not set the scale); saturated = 0.
+
+    Pixels whose depth is valid but nearer than `near_mm` are zeroed first (the tool's own returns).
+    The percentile is numpy's (linear) over every 7th unsaturated pixel in raster order, taken from a
+    histogram; the scaling is cv2.convertScaleAbs's. One compiled pass for both (`workspace_kernels`;
+    the same numbers as the numpy and OpenCV calls, checked by the tests).
+    """
     if ir.dtype == np.uint8:
+        if depth is not None and near_mm > 1:
+            near = cv2.inRange(depth, 1, near_mm - 1)  # 0 < depth < near_mm
+            if cv2.countNonZero(near):
+                ir = ir.copy()
+                ir[near > 0] = 0
         return ir
     # 65535 marks saturated IR (too close or too strong a return, e.g. the tool in view): no data, like 0.
-    sat = ir == 65535
-    any_sat = bool(sat.any())
-    unsat = ir[~sat] if any_sat else ir.ravel()
-    top = float(np.percentile(unsat[::7], 99.9)) if unsat.size else 0.0
+    # near_mm = 0 zeroes nothing (the IR stands in for the depth).
+    clean, hist, n, _ = kern.ir_clean_sample(ir, ir if depth is None else depth, near_mm, _IR_SCALE_STEP)
+    top = _percentile_from_hist(hist, n, 99.9) if n else 0.0
     if top <= 0:
         return np.zeros(ir.shape, np.uint8)
-    out = np.asarray(cv2.convertScaleAbs(ir, alpha=255.0 / top), dtype=np.uint8)
-    if any_sat:
-        out[sat] = 0
-    return out
+    return np.asarray(kern.ir_scale_u8(clean, 255.0 / top), dtype=np.uint8)
+
+
+_IR_SCALE_STEP = 7  # every 7th unsaturated pixel sets the IR scale (enough for a percentile, 7x cheaper)
+
+
+def _percentile_from_hist(hist: NDArray[np.int32], n: int, q: float) -> float:
+    """np.percentile(values, q) (method "linear") of the n values counted in hist (bin = value)."""
+    h = (n - 1) * (q / 100)
+    lo = math.floor(h)
+    g = h - lo
+    a = float(kern.hist_kth(hist, lo))
+    b = float(kern.hist_kth(hist, min(lo + 1, n - 1)))
+    d = b - a
+    return b - d * (1 - g) if g >= 0.5 else a + d * g
 
 
 def segment_ir(
@@ -191,14 +213,9 @@ def segment_ir(
     Raises:
         WorkspaceNotFound: no contour, or the largest is smaller than `params.min_contour_area_px`.
     """
-    if depth is not None:
-        # Returns nearer than the workspace can be are the robot's own tool (the finger blade is in view):
-        # far brighter than the stack, they would set the IR scale and win the threshold.
-        near = cv2.inRange(depth, 1, params.min_range_mm - 1)  # 0 < depth < min_range_mm
-        if cv2.countNonZero(near):
-            ir = ir.copy()
-            ir[near > 0] = 0
-    ir8 = ir_to_u8(ir)
+    # Returns nearer than the workspace can be are the robot's own tool (the finger blade is in view): far
+    # brighter than the stack, they would set the IR scale and win the threshold.
+    ir8 = ir_to_u8(ir, depth, params.min_range_mm if depth is not None else 0)
     _, binary = cv2.threshold(ir8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     if not contours:

@@ -28,7 +28,7 @@ from cellctl.vision._jit import _state_cache_dir  # the same fallback for every 
 
 K_MAX = 10  # largest pixel window half-size (21 x 21)
 PAD = K_MAX  # padding of the point image
-K_STAT = 6  # first window half-size of the 45-neighbour search (then 8, then K_MAX)
+K_STAT = 5  # first window half-size of the 45-neighbour search (then 7, 9, K_MAX; 5 was 10 % faster than 6)
 GRID = 4  # pixel stride of the cluster grid
 FAR_M = 1.0e4  # range of the pixels without a point
 
@@ -251,8 +251,14 @@ def mean_dist_one(p, thr, cascade, verdict_only, X, Y, Z, R, A, rad, wp, r2, nee
     """
     nmax = (2 * K_MAX + 1) * (2 * K_MAX + 1)
     dv = np.empty(nmax, np.float32)  # squared distances of the window's points within d_out
-    bits = dv.view(np.int32)  # their patterns, ordered as the values (all >= 0)
     qv = np.empty(nmax, np.int64)
+    return _mean_dist_in(p, thr, cascade, verdict_only, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, dv, qv)
+
+
+@_jit_inline
+def _mean_dist_in(p, thr, cascade, verdict_only, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, dv, qv):  # type: ignore[no-untyped-def]
+    """`mean_dist_one` with its scratch: dv (float32) and qv (int64) of (2 K_MAX + 1)^2 entries."""
+    bits = dv.view(np.int32)  # the squared distances' patterns, ordered as the values (all >= 0)
     k = K_STAT
     px, py, pz = X[p], Y[p], Z[p]
     while True:
@@ -375,8 +381,11 @@ def radial_many(pf, X, Y, Z, R, A, rad, wp, r2, need, radius_m):  # type: ignore
 def mean_dist_many(pf, thr, cascade, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk):  # type: ignore[no-untyped-def]
     """`mean_dist_one` (full value, not verdict only) for each padded pixel of pf (radial survivors)."""
     out = np.empty(len(pf), np.float64)
+    nmax = (2 * K_MAX + 1) * (2 * K_MAX + 1)
+    dv = np.empty(nmax, np.float32)
+    qv = np.empty(nmax, np.int64)
     for i in range(len(pf)):
-        out[i] = mean_dist_one(pf[i], thr, cascade, False, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk)
+        out[i] = _mean_dist_in(pf[i], thr, cascade, False, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, dv, qv)
     return out
 
 
@@ -667,51 +676,39 @@ def _beyond(P, a, b, cand, verdict):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def lazy_hull(P, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
-    """Convex hull (indices into P, in order) of the points P (N, 2) whose pixels pf survive.
+def hull_ends(P, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+    """QuickHull's first step, survival evaluated lazily: the surviving points of least and greatest x.
 
-    QuickHull with survival evaluated lazily: an edge's farthest point is searched in order of distance and
-    the first survivor becomes a vertex; everything farther was checked and rejected. Returns an empty array
-    when fewer than two distinct extremes survive.
+    Returns (a, b, verdict): indices into P (-1 when fewer than two distinct extremes survive) and the
+    verdicts so far (0 unknown, 1 survives, -1 rejected), for `hull_chain`.
     """
     n = len(P)
     verdict = np.zeros(n, np.int8)
     everything = np.arange(n)
-    a = _best_survivor(
-        everything, -P[:, 0], verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2
-    )
-    b = _best_survivor(
-        everything,
-        P[:, 0].copy(),
-        verdict,
-        pf,
-        thr,
-        X,
-        Y,
-        Z,
-        R,
-        A,
-        rad,
-        wp,
-        r2,
-        need,
-        radius_m,
-        kk,
-        grid_pts,
-        grid_in,
-        eps2,
-    )
+    args = (thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2)
+    a = _best_survivor(everything, -P[:, 0], verdict, pf, *args)
+    b = _best_survivor(everything, P[:, 0].copy(), verdict, pf, *args)
     if a < 0 or b < 0 or a == b:
-        return np.empty(0, np.int64)
-    nxt = np.full(n, -1, np.int64)
-    nxt[a] = b
-    nxt[b] = a
-    stack_a = [a, b]
-    stack_b = [b, a]
-    c0, s0 = _beyond(P, a, b, everything, verdict)
-    c1, s1 = _beyond(P, b, a, everything, verdict)
-    stack_c = [c0, c1]
-    stack_s = [s0, s1]
+        return -1, -1, verdict
+    return a, b, verdict
+
+
+@_jit
+def hull_chain(P, u0, v0, verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+    """The hull's vertices strictly left of the directed line u0 -> v0, in order from u0 to v0 (indices into P).
+
+    QuickHull with survival evaluated lazily: an edge's farthest point is searched in order of distance and
+    the first survivor becomes a vertex; everything farther was checked and rejected. The two chains of
+    `hull_ends`' extremes hold disjoint candidates, so they can run at once (each writes only its own
+    verdicts; the radial cache gets the same verdict whoever writes it).
+    """
+    args = (thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2)
+    nxt = {u0: v0}
+    c0, s0 = _beyond(P, u0, v0, np.arange(len(P)), verdict)
+    stack_a = [u0]
+    stack_b = [v0]
+    stack_c = [c0]
+    stack_s = [s0]
     while len(stack_a):
         u = stack_a.pop()
         v = stack_b.pop()
@@ -719,9 +716,7 @@ def lazy_hull(P, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_p
         score = stack_s.pop()
         if len(cand) == 0:
             continue
-        c = _best_survivor(
-            cand, score, verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2
-        )
+        c = _best_survivor(cand, score, verdict, pf, *args)
         if c < 0:
             continue
         nxt[u] = c
@@ -732,12 +727,31 @@ def lazy_hull(P, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_p
             stack_b.append(e1)
             stack_c.append(sc)
             stack_s.append(ss)
-    out = [a]
-    i = nxt[a]
-    while i != a:
+    out = []
+    i = nxt[u0]
+    while i != v0:
         out.append(i)
         i = nxt[i]
     return np.array(out, np.int64)
+
+
+@_jit
+def lazy_hull(P, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
+    """Convex hull (indices into P, in order) of the points P (N, 2) whose pixels pf survive: `hull_ends`,
+    then both `hull_chain`s in one thread. Returns an empty array when fewer than two distinct extremes survive.
+    """
+    args = (thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2)
+    a, b, verdict = hull_ends(P, pf, *args)
+    if a < 0:
+        return np.empty(0, np.int64)
+    upper = hull_chain(P, a, b, verdict, pf, *args)
+    lower = hull_chain(P, b, a, verdict, pf, *args)
+    out = np.empty(len(upper) + len(lower) + 2, np.int64)
+    out[0] = a
+    out[1 : 1 + len(upper)] = upper
+    out[1 + len(upper)] = b
+    out[2 + len(upper) :] = lower
+    return out
 
 
 @_jit
@@ -822,70 +836,147 @@ def outside_hull_survivor(
 
 
 @_jit
-def band(valid8, depth, band_px, jump_mm):  # type: ignore[no-untyped-def]
+def band(valid8, depth, band_px, jump_mm, y0, y1, x0, x1):  # type: ignore[no-untyped-def]
     """The numpy engine's `_band` (cv2 morphology) computed directly; exact (binary morphology).
 
     region = valid8 closed by a 3 x 3 square (dilation with 0 outside, erosion with 1 outside), then cleared at
     both pixels of every 4-neighbour depth jump > jump_mm between valid pixels; interior = region eroded by a
     (2 band_px + 1)^2 square with 0 outside the image. Returns (interior uint8 (H, W), padded indices of the
     valid pixels outside the interior, raster order).
+
+    Only the window rows [y0, y1] x columns [x0, x1] (the valid pixels' bounding box, `valid_bbox`) grown by
+    2 is computed: the closing cannot reach farther, and everything outside is 0.
     """
     h, w = valid8.shape
-    # 3 x 3 closing, separably: dilation (rows, then columns; nothing outside), erosion (likewise; outside
-    # ignored).
-    t = np.zeros((h, w), np.uint8)
-    for i in range(h):
-        for j in range(w):
-            t[i, j] = (valid8[i, j] > 0) | (j > 0 and valid8[i, j - 1] > 0) | (j + 1 < w and valid8[i, j + 1] > 0)
-    dil = np.zeros((h, w), np.uint8)
-    for i in range(h):
-        for j in range(w):
-            dil[i, j] = t[i, j] | (i > 0 and t[i - 1, j]) | (i + 1 < h and t[i + 1, j])
-    for i in range(h):
-        for j in range(w):
-            t[i, j] = dil[i, j] & (j == 0 or dil[i, j - 1]) & (j + 1 == w or dil[i, j + 1])
-    region = np.zeros((h, w), np.uint8)
-    for i in range(h):
-        for j in range(w):
-            region[i, j] = t[i, j] & (i == 0 or t[i - 1, j]) & (i + 1 == h or t[i + 1, j])
-    for i in range(h):
-        for j in range(w):
-            if not valid8[i, j]:
+    interior = np.zeros((h, w), np.uint8)
+    if y1 < y0:
+        return interior, np.empty(0, np.int64)
+    wy0, wy1 = max(y0 - 2, 0), min(y1 + 3, h)
+    wx0, wx1 = max(x0 - 2, 0), min(x1 + 3, w)
+    hh, ww = wy1 - wy0, wx1 - wx0
+    v = valid8[wy0:wy1, wx0:wx1]
+    # 3 x 3 closing, separably: dilation (rows, then columns; nothing outside), erosion (likewise; outside the
+    # image ignored). The window's own edges are not the image's: beyond them everything is 0.
+    t = np.zeros((hh, ww), np.uint8)
+    for i in range(hh):
+        for j in range(ww):
+            t[i, j] = (v[i, j] > 0) | (j > 0 and v[i, j - 1] > 0) | (j + 1 < ww and v[i, j + 1] > 0)
+    dil = np.zeros((hh, ww), np.uint8)
+    for i in range(hh):
+        for j in range(ww):
+            dil[i, j] = t[i, j] | (i > 0 and t[i - 1, j]) | (i + 1 < hh and t[i + 1, j])
+    left_edge, right_edge = wx0 == 0, wx1 == w
+    top_edge, bottom_edge = wy0 == 0, wy1 == h
+    for i in range(hh):
+        for j in range(ww):
+            lft = dil[i, j - 1] if j > 0 else left_edge
+            rgt = dil[i, j + 1] if j + 1 < ww else right_edge
+            t[i, j] = dil[i, j] & lft & rgt
+    region = np.zeros((hh, ww), np.uint8)
+    for i in range(hh):
+        for j in range(ww):
+            up = t[i - 1, j] if i > 0 else top_edge
+            dn = t[i + 1, j] if i + 1 < hh else bottom_edge
+            region[i, j] = t[i, j] & up & dn
+    d = depth[wy0:wy1, wx0:wx1]
+    for i in range(hh):
+        for j in range(ww):
+            if not v[i, j]:
                 continue
-            d0 = np.int64(depth[i, j])
-            if j + 1 < w and valid8[i, j + 1] and abs(np.int64(depth[i, j + 1]) - d0) > jump_mm:
+            d0 = np.int64(d[i, j])
+            if j + 1 < ww and v[i, j + 1] and abs(np.int64(d[i, j + 1]) - d0) > jump_mm:
                 region[i, j] = 0
                 region[i, j + 1] = 0
-            if i + 1 < h and valid8[i + 1, j] and abs(np.int64(depth[i + 1, j]) - d0) > jump_mm:
+            if i + 1 < hh and v[i + 1, j] and abs(np.int64(d[i + 1, j]) - d0) > jump_mm:
                 region[i, j] = 0
                 region[i + 1, j] = 0
     size = 2 * band_px + 1
-    # Erosion by the square, separably: a pixel's row run, then its column run, of ones covering the window.
-    rowok = np.zeros((h, w), np.uint8)
-    for i in range(h):
+    # Erosion by the square, separably: a pixel's row run, then its column run, of ones covering the window
+    # (region is 0 beyond the window, and the image's outside counts as 0 here).
+    rowok = np.zeros((hh, ww), np.uint8)
+    for i in range(hh):
         run = 0
-        for j in range(w):
+        for j in range(ww):
             run = run + 1 if region[i, j] else 0
             if run >= size:
                 rowok[i, j - band_px] = 1
-    interior = np.zeros((h, w), np.uint8)
-    for j in range(w):
+    for j in range(ww):
         run = 0
-        for i in range(h):
+        for i in range(hh):
             run = run + 1 if rowok[i, j] else 0
             if run >= size:
-                interior[i - band_px, j] = 1
+                interior[wy0 + i - band_px, wx0 + j] = 1
     wp = w + 2 * PAD
     m = 0
-    for i in range(h):
-        for j in range(w):
+    for i in range(wy0, wy1):
+        for j in range(wx0, wx1):
             if valid8[i, j] and not interior[i, j]:
                 m += 1
     out = np.empty(m, np.int64)
     m = 0
-    for i in range(h):
-        for j in range(w):
+    for i in range(wy0, wy1):
+        for j in range(wx0, wx1):
             if valid8[i, j] and not interior[i, j]:
                 out[m] = (i + PAD) * wp + j + PAD
                 m += 1
     return interior, out
+
+
+# --- IR scaling (segmentation) --------------------------------------------------------------------------------
+
+
+@_jit
+def ir_clean_sample(ir, depth, near_mm, step):  # type: ignore[no-untyped-def]
+    """One pass for `workspace_common.ir_to_u8`: the IR with the returns nearer than near_mm zeroed (a copy),
+    whether any pixel is saturated (65535), and the histogram (int32, 65536 bins) and count of every step-th
+    unsaturated value in raster order (numpy's ir[ir != 65535][::step])."""
+    h, w = ir.shape
+    out = np.empty((h, w), np.uint16)
+    hist = np.zeros(65536, np.int32)
+    any_sat = False
+    c = 0
+    n = 0
+    for i in range(h):
+        for j in range(w):
+            v = ir[i, j]
+            d = depth[i, j]
+            if d > 0 and d < near_mm:
+                v = 0
+            out[i, j] = v
+            if v == 65535:
+                any_sat = True
+                continue
+            if c == 0:
+                hist[v] += 1
+                n += 1
+            c += 1
+            if c == step:
+                c = 0
+    return out, hist, n, any_sat
+
+
+@_jit
+def hist_kth(hist, k):  # type: ignore[no-untyped-def]
+    """The k-th smallest (0-based) of the values counted in hist (bin = value); -1 past the last."""
+    c = 0
+    for v in range(len(hist)):
+        c += hist[v]
+        if c > k:
+            return v
+    return -1
+
+
+@_jit
+def ir_scale_u8(ir, alpha):  # type: ignore[no-untyped-def]
+    """cv2.convertScaleAbs(ir, alpha=alpha) for uint16 ir (float32 product, rounded half to even, saturated),
+    with saturated pixels (65535) set to 0."""
+    h, w = ir.shape
+    a = np.float32(alpha)
+    out = np.empty((h, w), np.uint8)
+    for i in range(h):
+        for j in range(w):
+            v = ir[i, j]
+            x = np.rint(np.float32(v) * a)
+            x = min(x, np.float32(255.0))
+            out[i, j] = 0 if v == 65535 else np.uint8(x)
+    return out

@@ -175,6 +175,11 @@ class NumpyEngine:
             k = min(k + 2, K_MAX)
         return out
 
+    def _proxy_mean(self, pf: NDArray[np.int64]) -> NDArray[np.float64]:
+        """The statistical threshold's proxy for radial survivors `pf`: the 45-neighbour mean over ALL points
+        (radial rejects not dropped)."""
+        return self._mean_dist(pf, math.inf, cascade=False)
+
     def _in_cluster(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Whether a grid node of the largest cluster within two grid steps lies within eps of each point."""
         rows, cols = np.divmod(pf, self.wp)
@@ -368,7 +373,7 @@ class NumpyEngine:
         s_all = self._radial(pf)
         live = np.flatnonzero(s_all)
         y_px = np.zeros(len(pf))
-        y_px[live] = self._mean_dist(pf[live], math.inf, cascade=False)
+        y_px[live] = self._proxy_mean(pf[live])
         s_px = s_all.astype(np.float64)
         n2 = min(p.stat_subsample, len(pf))
         s_ex = s_all[:n2]

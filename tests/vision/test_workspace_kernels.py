@@ -117,6 +117,7 @@ def test_filter_verdicts_match_the_numpy_engine(frame: tuple) -> None:
         m_ref = ref._mean_dist(live, math.inf, cascade=cascade)
         m_fast = fast._mean_dist(live, math.inf, cascade=cascade)
         assert np.array_equal(m_ref, m_fast), cascade
+    assert np.array_equal(ref._proxy_mean(live), fast._proxy_mean(live))  # split between two threads if long
     # With a finite threshold each engine may stop at a bound; the verdicts must agree.
     thr = float(np.median(m_ref[np.isfinite(m_ref)])) if np.isfinite(m_ref).any() else 1.0
     assert np.array_equal(ref._mean_dist(live, thr) < thr, fast._mean_dist(live, thr) < thr)
@@ -330,3 +331,37 @@ def test_parallel_stages_same_answer_and_refusals(monkeypatch: pytest.MonkeyPatc
             detect_workspace_full(ir, depth, args[2], pose_from_matrix(T), engine=engine)  # type: ignore[arg-type]
         reasons.append((exc.value.context["reason"], exc.value.message))
     assert reasons[0] == reasons[1]
+
+
+def _ir_to_u8_numpy(ir: np.ndarray, depth: np.ndarray, near_mm: int) -> np.ndarray:
+    """`ir_to_u8` as numpy and OpenCV calls (what its compiled pass replaces)."""
+    ir = ir.copy()
+    if near_mm > 1:
+        ir[cv2.inRange(depth, 1, near_mm - 1) > 0] = 0
+    sat = ir == 65535
+    unsat = ir[~sat]
+    top = float(np.percentile(unsat[::7], 99.9)) if unsat.size else 0.0
+    if top <= 0:
+        return np.zeros(ir.shape, np.uint8)
+    out = np.asarray(cv2.convertScaleAbs(ir, alpha=255.0 / top), np.uint8)
+    out[sat] = 0
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(1, 70),
+    st.integers(1, 70),
+    st.sampled_from([2, 300, 4096, 65536]),
+    st.floats(0.0, 0.3),
+    st.integers(0, 2000),
+    st.integers(0, 2**32 - 1),
+)
+def test_ir_scaling_matches_numpy_and_opencv(h: int, w: int, hi: int, sat_frac: float, near_mm: int, seed: int) -> None:
+    from cellctl.vision.workspace_common import ir_to_u8
+
+    rng = np.random.default_rng(seed)
+    ir = rng.integers(0, hi, (h, w)).astype(np.uint16)
+    ir[rng.random((h, w)) < sat_frac] = 65535
+    depth = rng.integers(0, 3000, (h, w)).astype(np.uint16)
+    assert np.array_equal(ir_to_u8(ir, depth, near_mm), _ir_to_u8_numpy(ir, depth, near_mm))
