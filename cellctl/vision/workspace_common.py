@@ -116,7 +116,7 @@ def validate_frame(ir: NDArray, depth: NDArray) -> None:
         raise FrameInvalid(f"ir must be uint8 or uint16, got {ir.dtype}")
     if min(ir.shape) < 16:
         raise FrameInvalid(f"frame too small: {ir.shape}")
-    if not np.any((depth != 0) & (depth != 65535)):
+    if not kern.any_valid_depth(depth):
         raise FrameInvalid("depth has no valid pixel (all 0 or 65535)")
 
 

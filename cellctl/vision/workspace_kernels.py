@@ -932,19 +932,28 @@ def ir_clean_sample(ir, depth, near_mm, step):  # type: ignore[no-untyped-def]
     unsaturated value in raster order (numpy's ir[ir != 65535][::step])."""
     h, w = ir.shape
     out = np.empty((h, w), np.uint16)
-    hist = np.zeros(65536, np.int32)
-    any_sat = False
-    c = 0
-    n = 0
-    for i in range(h):
+    row_sat = np.zeros(h, np.int64)
+    for i in range(h):  # branch-free: vectorises
+        n_sat = 0
         for j in range(w):
-            v = ir[i, j]
             d = depth[i, j]
-            if d > 0 and d < near_mm:
-                v = 0
+            v = np.uint16(0) if (d > 0) & (d < near_mm) else ir[i, j]
             out[i, j] = v
+            n_sat += v == 65535
+        row_sat[i] = n_sat
+    hist = np.zeros(65536, np.int32)
+    n = 0
+    c = 0  # unsaturated pixels seen so far, modulo step: the next one is sampled when c == 0
+    for i in range(h):
+        if row_sat[i] == 0:  # the row's samples are evenly spaced
+            for j in range((step - c) % step, w, step):
+                hist[out[i, j]] += 1
+                n += 1
+            c = (c + w) % step
+            continue
+        for j in range(w):
+            v = out[i, j]
             if v == 65535:
-                any_sat = True
                 continue
             if c == 0:
                 hist[v] += 1
@@ -952,7 +961,7 @@ def ir_clean_sample(ir, depth, near_mm, step):  # type: ignore[no-untyped-def]
             c += 1
             if c == step:
                 c = 0
-    return out, hist, n, any_sat
+    return out, hist, n, bool(row_sat.sum() > 0)
 
 
 @_jit
@@ -980,3 +989,15 @@ def ir_scale_u8(ir, alpha):  # type: ignore[no-untyped-def]
             x = min(x, np.float32(255.0))
             out[i, j] = 0 if v == 65535 else np.uint8(x)
     return out
+
+
+@_jit
+def any_valid_depth(depth):  # type: ignore[no-untyped-def]
+    """Whether any depth pixel carries a range (neither 0 nor 65535); stops at the first."""
+    h, w = depth.shape
+    for i in range(h):
+        for j in range(w):
+            d = depth[i, j]
+            if d != 0 and d != 65535:
+                return True
+    return False
