@@ -300,12 +300,13 @@ def _timed(stage: dict[str, float], name: str, fn: Callable[[], Any]) -> Any:
 def _scratch(n: int) -> tuple[NDArray[np.float32], ...]:
     """This thread's padded planes X, Y, Z, R (float32) and radial cache (int8) of n pixels, reused across frames.
 
-    Reuse saves the page faults of fresh 1.3 MB arrays on every frame; `kern.deproject` rewrites every part
-    that is read.
+    Reuse saves the page faults of fresh 1.3 MB arrays on every frame, and the writing of the pixels that had
+    no point in the last frame either (`kern.deproject_rows` rewrites every other part that is read). The
+    range plane starts at 0, not FAR_M: "pointless since an earlier frame" must never hold for garbage.
     """
     buf = getattr(_tls, "buf", None)
     if buf is None or len(buf[0]) != n:
-        buf = _tls.buf = (*(np.empty(n, np.float32) for _ in range(4)), np.empty(n, np.int8))
+        buf = _tls.buf = (*(np.empty(n, np.float32) for _ in range(3)), np.zeros(n, np.float32), np.empty(n, np.int8))
     return buf
 
 

@@ -446,7 +446,9 @@ def deproject_rows(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad, pr0, pr1, px0
     valid8, ray x FAR_M elsewhere (disjoint row ranges can be filled by different threads).
 
     Only the bounding box of the valid pixels grown by PAD needs writing: no window or grid read that matters
-    reaches beyond it (windows are centred on valid pixels; grid nodes and candidates are valid pixels).
+    reaches beyond it (windows are centred on valid pixels; grid nodes and candidates are valid pixels). A
+    pixel without a point whose range is already FAR_M is left as it is: the planes are reused from frame to
+    frame (`workspace._scratch`), and such a pixel was written pointless by an earlier frame, in full.
     Returns the padded indices of the valid pixels in raster order and their base z (float32, as the numpy
     engine's: (ray . T[2, :3]) x range + T[2, 3]); t2 = the z row of T_base_cam (4,).
     """
@@ -478,6 +480,8 @@ def deproject_rows(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad, pr0, pr1, px0
                 zv[m] = zr * r + tz3
                 m += 1
             else:
+                if R[q] == far:  # pointless since an earlier frame (X, Y, Z = ray x FAR_M, verdict -1): as is
+                    continue
                 r = far
                 R[q] = far
                 rad[q] = -1
