@@ -27,6 +27,7 @@ from states.common import (
 from states.fit_corner import fit
 from states.laser_scan import locate_scan
 from states.locate_gap import locate
+from states.sample import branch_seed
 
 APPROACH_STANDOFF_M = 0.10
 # The finger closes in on the face at the linear speed up to this distance, then goes in at the insertion speed:
@@ -57,7 +58,7 @@ class Insert(StateHandler):
         direction /= np.linalg.norm(direction)
         approach = np.asarray(gap.centre, dtype=float) - direction * APPROACH_STANDOFF_M
         sw = Stopwatch("insert")
-        q_app = juncture_q(ctx, approach, direction, current_q(ctx))
+        q_app = juncture_q(ctx, approach, direction, branch_seed(ctx))  # the cue samples' IK branch
         sw.lap("plan")
         await move_joints(ctx, q_app)
         sw.lap("approach")
