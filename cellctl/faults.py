@@ -324,6 +324,13 @@ class RetriesExhausted(CellFault):
     severity = Severity.STOP
 
 
+class PlacePathBlocked(CellFault):
+    """No checked way to the place pose keeps the held group out of the stack: refused before the arm moved."""
+
+    code = 63
+    severity = Severity.STOP
+
+
 # --- daemon (70-99) -------------------------------------------------------------------------------------------
 
 

@@ -300,8 +300,21 @@ class RecipeSettings(Section):
 class PlaceSettings(Section):
     """Delivering a group to the outfeed."""
 
-    place_q_rad: Joints = (1.2, -1.3, 1.4, -1.7, -1.571, 0.0)
+    # Level at the outfeed (flange z horizontal toward -y, flange y up), on the side away from the stack: the
+    # old (1.2, -1.3, 1.4, -1.7, -1.571, 0) turned the group on end and swept it through the stack.
+    place_q_rad: Joints = (-1.2, 1.2, 2.1, -3.31, -1.17, 0.0)
     outfeed_timeout_s: PositiveFloat = 30.0
+    clearance_m: Annotated[
+        float,
+        Field(
+            gt=0,
+            le=0.5,
+            description="m the held group rises above the remaining stack before it turns away (states.transfer)",
+        ),
+    ] = 0.10
+    margin_m: Annotated[
+        float, Field(ge=0, le=0.2, description="m the stack's box is grown by when a place move is checked against it")
+    ] = 0.03
 
 
 class RecordingSettings(Section):

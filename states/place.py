@@ -18,10 +18,19 @@ import numpy as np
 
 from cellctl import logs
 from cellctl.context import CellContext, StateHandler
-from cellctl.faults import OutfeedTimeout
+from cellctl.faults import NoIkSolution, OutfeedTimeout, PlacePathBlocked
 from cellctl.fsm import State
 from states.calibrate_csm import MODEL_FAULTS, build_solver
-from states.common import Stopwatch, current_q, distance_to_samples, move_joints, nominal_dh, off_loop
+from states.common import (
+    Stopwatch,
+    current_q,
+    distance_to_samples,
+    flange_pose,
+    move_joints,
+    move_linear,
+    nominal_dh,
+    off_loop,
+)
 
 CLEAR_POLL_S = 0.01  # how often the arm's progress along the place move is checked against the clear fraction
 
@@ -48,6 +57,8 @@ class Place(StateHandler):
         nxt = self._next_layer(ctx)
         q_place = np.asarray(ctx.settings.place.place_q_rad, dtype=float)
         refit: dict[str, Any] = {}
+        await self._transfer(ctx, q_place)
+        sw.lap("transfer")
         q_from = current_q(ctx)
         move = asyncio.ensure_future(move_joints(ctx, q_place))
         watch = None
@@ -101,6 +112,53 @@ class Place(StateHandler):
         sw.log(prescan=refit.get("started_at"))
         ctx.new_cycle()
         return "placed"
+
+    @staticmethod
+    async def _transfer(ctx: CellContext, q_place: np.ndarray) -> None:
+        """Carry the group clear of the stack before the move to the place pose (`states.transfer`): straight up
+        to the clearance, then the base joint alone; both that way and the rest are checked before any motion,
+        and refused (`PlacePathBlocked`) if they would take the load into the stack."""
+        from cellctl.csm.kinematics import inverse
+        from states.laser_scan import held_load
+        from states.transfer import StackBox, base_turn, load_points, path_entry_m, rise_needed_m
+
+        if ctx.survey is None:
+            raise PlacePathBlocked("no stack estimate to check the place move against")
+        st = ctx.settings.place
+        r = ctx.recipe
+        x, y, z = ctx.survey.corner_m
+        stack = StackBox((x, y, z - r.group_size_m[2]), ctx.survey.yaw_rad, (r.group_size_m[0], r.group_size_m[1]))
+        dh = nominal_dh(ctx)
+        pts = load_points(held_load(ctx))
+        q0 = current_q(ctx)
+        direct = await off_loop(path_entry_m, dh, q0, q_place, pts, stack, st.margin_m)
+        inputs = {"remaining_top_z_m": round(stack.corner_m[2], 4), "direct_entry_m": round(direct, 3)}
+        if direct <= 0.0:
+            ctx.decision("place_path", inputs, {"moves": ["place"]}, "the straight move keeps the load clear")
+            return
+        rise = rise_needed_m(dh, q0, pts, stack, st.clearance_m)
+        T_up = flange_pose(ctx, q0)
+        T_up[2, 3] += rise
+        try:
+            q_up = inverse(dh, T_up, q0)
+        except NoIkSolution as exc:
+            raise PlacePathBlocked(f"cannot rise {rise:.3f} m above the stack: {exc.message}") from None
+        q_turn = base_turn(q_up, q_place)
+        turn = await off_loop(path_entry_m, dh, q_up, q_turn, pts, stack, st.margin_m)
+        rest = await off_loop(path_entry_m, dh, q_turn, q_place, pts, stack, st.margin_m)
+        inputs.update({"rise_m": round(rise, 3), "turn_entry_m": round(turn, 3), "final_entry_m": round(rest, 3)})
+        if turn > 0.0 or rest > 0.0:
+            ctx.decision("place_path", inputs, {"moves": []}, "refused: the load would enter the stack")
+            raise PlacePathBlocked(
+                f"the place move would take the load {max(turn, rest):.3f} m into the stack (straight: {direct:.3f} m)",
+                **inputs,
+            )
+        ctx.decision(
+            "place_path", inputs, {"moves": ["rise", "turn", "place"]}, "the straight move would enter the stack"
+        )
+        if rise > 0.0:
+            await move_linear(ctx, T_up)
+        await move_joints(ctx, q_turn)
 
     @staticmethod
     def _next_layer(ctx: CellContext) -> NextLayer | None:
