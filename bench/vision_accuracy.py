@@ -21,7 +21,8 @@ Camera shake (CSM mode; `--no-shake` turns it off): every frame has its own smal
 `cameras.jitter_deg`). The CSM models describe the cameras' mean pose (fitted to cue samples from many frames,
 each sample pose's cue pixels averaged over `--cue-frames` frames), so each shot's spots are moved into that pose
 (`cellctl.vision.shake`: the frame's image shift against the dark frame, the dark frame's against the mean of
-`--dark-frames` dark frames).
+`--dark-frames` dark frames). `--registered-detect`: the detector differences the frames with that same
+registration instead of its own one-step estimate (`shake.detect_spots_registered`).
 
 Error budget per found group (`decomp_mm`, nominal frame, components along the true gap frame s (along the
 face), h (up), d (into the stack)): `total_shd` the located gap centre minus the nominal-frame truth (the point
@@ -59,7 +60,7 @@ from cellctl.twin.world import GroupTruth, World
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan
-from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
+from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, to_mean_pose
 from cellctl.vision.stack import FRAME_SIGMA_FACTOR, Recipe, fit_corner, locate_gap
 
 HARD = {
@@ -78,6 +79,7 @@ HARD = {
 
 
 DUMP_DIR: Path | None = None  # --dump
+REGISTERED_DETECT = False  # --registered-detect
 
 
 class TrueCameras:
@@ -366,10 +368,17 @@ def run_group(
                 seq += 1
                 t0 = time.perf_counter()
                 roi = region_roi(views, c, 0.14, (rig.width, rig.height)) if use_roi else None
-                xy = detect_spots(on, off[c], roi=roi) if roi is not None or not use_roi else np.zeros((0, 2))
-                found[c] = xy
-                if c in ref_to_mean and len(xy) and roi is not None:
-                    found[c] = to_mean_pose(xy, frame_shift(on, off[c], roi=roi), ref_to_mean[c])
+                if c in ref_to_mean and roi is not None and REGISTERED_DETECT:
+                    # One registration differences the frames and moves the spots into the mean pose.
+                    found[c], reg = detect_spots_registered(on, off[c], roi=roi, to_mean=ref_to_mean[c])
+                    # This frame's pixels again for the score below (to_mean_pose added the shift, took the mean's).
+                    xy = found[c] if reg is None else found[c] - np.array(reg.shift_px) + np.array(ref_to_mean[c])
+                else:
+                    # As the daemon: the detector's own registration, then the frame's shift for the spots.
+                    xy = detect_spots(on, off[c], roi=roi) if roi is not None or not use_roi else np.zeros((0, 2))
+                    found[c] = xy
+                    if c in ref_to_mean and len(xy) and roi is not None:
+                        found[c] = to_mean_pose(xy, frame_shift(on, off[c], roi=roi), ref_to_mean[c])
                 t_detect += time.perf_counter() - t0
                 tru = px[vis & np.isfinite(px).all(axis=1)]
                 if roi is not None:  # recall within the region the detector was asked to search
@@ -626,10 +635,17 @@ def main() -> int:
     )
     ap.add_argument("--skip-groups", type=int, default=0, help="lift this many top groups before measuring")
     ap.add_argument("--dump", type=Path, default=None, help="save each attempt's located spots here (npz)")
+    ap.add_argument(
+        "--registered-detect",
+        action="store_true",
+        help="one registration per frame differences it for the detector and moves its spots "
+        "(shake.detect_spots_registered) instead of the detector's own and frame_shift",
+    )
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
-    global DUMP_DIR
+    global DUMP_DIR, REGISTERED_DETECT
     DUMP_DIR = args.dump
+    REGISTERED_DETECT = args.registered_detect
     result: dict = {"bench": "vision_accuracy", "args": vars(args), "scenarios": {}}
     names = [str(args.scenario_file)] if args.scenario_file else args.scenarios.split(",")
     for name in names:

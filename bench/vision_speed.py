@@ -4,8 +4,9 @@ The frames, CSM models and beams are produced exactly as in `bench/vision_accura
 CSM sampling), once per group; then the compute of one scan is repeated `--repeats` times on those inputs, as
 the daemon's laser_scan state does it: the dark frames' mean pose (`shake.mean_pose_shift` over the scan
 region, `--dark-frames` frames), then per shot and camera spot detection in the shot's region ROI and the
-frame's shake against the dark frame (`shake.frame_shift`, spots moved into the mean pose), linearisation of the
-CSM models per aim point (a CSM fit each: `cellctl.csm`), matching and location per shot, and the corner and gap
+frame's shake against the dark frame (`shake.frame_shift`, spots moved into the mean pose; `--registered-detect`:
+one `shake.register` per frame for both, as `shake.detect_spots_registered`), linearisation of the CSM models
+per aim point (a CSM fit each: `cellctl.csm`), matching and location per shot, and the corner and gap
 fits. Rendering and sampling are not timed. Stages: detect, shake, linearise, match, fit; per group the CPU time
 of this thread and the wall time, median and p95 over groups (each group's figure the median of its repeats).
 `--reference` runs the numpy reference of the compiled kernels (same answers; for the speed-up on the same load).
@@ -26,6 +27,7 @@ Usage: .venv/bin/python bench/vision_speed.py [--seeds 2] [--scenarios default,h
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import cProfile
 import io
@@ -59,7 +61,7 @@ from cellctl.vision._jit import warm_up
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan, rescan_plan
-from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
+from cellctl.vision.shake import frame_shift, mean_pose_shift, photometry, register, to_mean_pose
 from cellctl.vision.stack import Recipe, fit_corner, locate_gap
 
 
@@ -206,7 +208,9 @@ def scan_centre(cap: Capture) -> np.ndarray:
 STAGES = ("detect", "shake", "linearise", "match", "fit")
 
 
-def compute_group(cap: Capture, roi_mode: str = "beams", compiled: bool = True) -> dict[str, Any]:
+def compute_group(
+    cap: Capture, roi_mode: str = "beams", compiled: bool = True, registered: bool = False
+) -> dict[str, Any]:
     """One group's compute, timed by stage (detect, shake, linearise, match, fit), with what is needed to score it.
 
     Each call starts from a copy of the captured CSM solver (made before the clock starts): the solver caches its
@@ -257,21 +261,33 @@ def compute_group(cap: Capture, roi_mode: str = "beams", compiled: bool = True) 
         rr: dict[str, tuple[int, int, int, int] | None] = {}
         for c in cap.cams:
             roi = region_roi(views, c, 0.14, cap.image_size, beams=beams if roi_mode == "beams" else None)
+            reg = None
+            if registered and roi is not None:
+                # `shake.detect_spots_registered` in its two steps (timed apart): the frame's registration against
+                # the dark frame, then the detector differencing the two with it.
+                # (Not registrable, ValueError: the detector's own estimate, the spots keep the shake.)
+                with contextlib.suppress(ValueError):
+                    reg = register(shot.on[c], cap.off[c], roi=roi, compiled=compiled)
+                t = add("shake", t)
+            phot = None if reg is None else photometry(reg)
             xy = (
-                detect_spots(shot.on[c], cap.off[c], roi=roi, compiled=compiled)
+                detect_spots(shot.on[c], cap.off[c], roi=roi, compiled=compiled, photometry=phot)
                 if roi is not None
                 else np.zeros((0, 2))
             )
             t = add("detect", t)
             found[c] = moved[c] = xy
-            if len(xy) and roi is not None:
+            if registered and len(xy) and reg is not None:
+                moved[c] = to_mean_pose(xy, reg.shift_px, to_mean[c])
+            elif not registered and len(xy) and roi is not None:
+                # As the daemon: the detector's own registration, then the frame's shift for the spots.
                 try:
                     u = frame_shift(shot.on[c], cap.off[c], roi=roi, compiled=compiled)
                     moved[c] = to_mean_pose(xy, u, to_mean[c])
                 except ValueError:  # not registrable: the spots keep this frame's shake (as the daemon)
                     pass
+                t = add("shake", t)
             rr[c] = roi
-            t = add("shake", t)
         loc = match_spots(
             moved,
             solver,
@@ -409,11 +425,11 @@ def shake_diagnostics(cap: Capture) -> dict[str, Any]:
             )
             c1 = time.thread_time()
             box = np.array([x0, y0, x1, y1, x0 - m, y0 - m], np.int64)
-            st, ux, uy = shake._gauss_newton_kernel(on, rc, box, 3, np.array([sx, sy]), 6, 8.0, shake._L4)
+            st, ux, uy, _, _ = shake._gauss_newton_kernel(on, rc, box, 3, np.array([sx, sy]), 6, 8.0, 1e-3)
             c2 = time.thread_time()
             t_pc.append(c1 - c0)
             t_gn.append(c2 - c1)
-            _, ux2, uy2 = shake._gauss_newton_kernel(on, rc, box, 3, np.array([sx + 1e-6, sy]), 6, 8.0, shake._L4)
+            _, ux2, uy2, _, _ = shake._gauss_newton_kernel(on, rc, box, 3, np.array([sx + 1e-6, sy]), 6, 8.0, 1e-3)
             follow.append(math.hypot(ux2 - ux, uy2 - uy))
             bx0, by0 = max(0, roi[0] - 8), max(0, roi[1] - 8)
             bx1, by1 = min(w, roi[2] + 8), min(h, roi[3] + 8)
@@ -454,6 +470,11 @@ def main() -> int:
     )
     ap.add_argument(
         "--profile", action="store_true", help="cProfile one repetition (CPU time), top functions to stderr"
+    )
+    ap.add_argument(
+        "--registered-detect",
+        action="store_true",
+        help="one registration per frame for the detector and the spots (shake.detect_spots_registered)",
     )
     ap.add_argument("--sort", default="tottime", help="pstats sort key for --profile (tottime, cumulative)")
     ap.add_argument(
@@ -496,13 +517,13 @@ def main() -> int:
             if args.profile and rep == 0:
                 pr = cProfile.Profile(time.process_time)  # CPU time: the machine is shared
                 pr.enable()
-                res = compute_group(cap, args.roi, compiled)
+                res = compute_group(cap, args.roi, compiled, args.registered_detect)
                 pr.disable()
                 s = io.StringIO()
                 pstats.Stats(pr, stream=s).sort_stats(args.sort).print_stats(25)
                 print(f"--- {cap.name} seed {cap.seed} group {cap.group}\n{s.getvalue()}", file=sys.stderr)
                 continue
-            res = compute_group(cap, args.roi, compiled)
+            res = compute_group(cap, args.roi, compiled, args.registered_detect)
             totals.append(res["t"])
             cpus.append(res["cpu_s"])
             cstages.append(res["cpu_stage_s"])
@@ -545,6 +566,7 @@ def main() -> int:
         "repeats": args.repeats,
         "roi": args.roi,
         "rescans": args.rescans,
+        "registered_detect": args.registered_detect,
         "dark_frames": args.dark_frames,
         "load_before": load_before,
         "load_after": load(),

@@ -18,6 +18,7 @@ Pixel coordinates are (x, y) = (column, row), the centre of pixel (0, 0) is (0.0
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,6 +32,7 @@ from cellctl.vision._jit import njit
 __all__ = [
     "MASK_FIG7",
     "SpotParams",
+    "dark_shots",
     "detect_spot",
     "detect_spots",
     "detect_spots_scored",
@@ -479,6 +481,7 @@ def detect_spots_scored(
     params: SpotParams = DEFAULT_PARAMS,
     roi: tuple[int, int, int, int] | None = None,
     compiled: bool = True,
+    photometry: tuple[float, float, float, float] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Every spot candidate with a confidence in [0, 1], strongest first.
 
@@ -492,6 +495,9 @@ def detect_spots_scored(
         params: detector tuning.
         roi: optional (x0, y0, x1, y1) pixel box (end exclusive) to search; coordinates stay full-frame.
         compiled: the compiled kernel (default) or the numpy/OpenCV reference it reproduces (tests compare them).
+        photometry: (g, b, ux, uy) with on(x) ~= g * off(x + u) + b, already estimated over the region (e.g. by
+            `shake.register`, which the spots' shake correction needs anyway); None: the detector's own one-step
+            estimate on the region's crop.
 
     Returns:
         xy (N, 2) float64 sub-pixel centres (x = column, y = row) and confidence (N,).
@@ -510,9 +516,11 @@ def detect_spots_scored(
     if compiled:
         on_f, off_f = np.ascontiguousarray(on), np.ascontiguousarray(off)
         # The float32 images through OpenCV as in the reference (its SIMD kernels, bit for bit), the rest compiled.
-        phot = _k_photometry(
-            on_f, off_f, by0, bx0, by1 - by0, bx1 - bx0, params.sample_stride, params.register, params.max_shift_px
-        )
+        phot = photometry
+        if phot is None:
+            phot = _k_photometry(
+                on_f, off_f, by0, bx0, by1 - by0, bx1 - bx0, params.sample_stride, params.register, params.max_shift_px
+            )
         diff, has_sat = _difference_from(on_f[by0:by1, bx0:bx1], off_f[by0:by1, bx0:bx1], params, phot)
         xy, conf = _k_detect(
             on_f,
@@ -546,7 +554,10 @@ def detect_spots_scored(
         o = np.argsort(-conf, kind="stable")
         return xy[o].reshape(-1, 2), conf[o]
     on_c, off_c = on[by0:by1, bx0:bx1], off[by0:by1, bx0:bx1]
-    diff, has_sat = _difference(on_c, off_c, params)
+    if photometry is None:
+        diff, has_sat = _difference(on_c, off_c, params)
+    else:
+        diff, has_sat = _difference_from(on_c, off_c, params, photometry)
     resp = mask_response(diff)
     sigma_d = _noise_sigma(diff, params.sample_stride)
     sigma_r = sigma_d * _MASK_NOISE_GAIN
@@ -600,13 +611,16 @@ def detect_spots(
     params: SpotParams = DEFAULT_PARAMS,
     roi: tuple[int, int, int, int] | None = None,
     compiled: bool = True,
+    photometry: tuple[float, float, float, float] | None = None,
 ) -> NDArray[np.float64]:
     """All spots of a grid pointer with confidence >= `params.min_confidence`, (N, 2) (x, y), most confident first.
+
+    `photometry`: see `detect_spots_scored`.
 
     Raises:
         FrameInvalid: frames are not uint8 (H, W) of the same shape.
     """
-    xy, conf = detect_spots_scored(on, off, params=params, roi=roi, compiled=compiled)
+    xy, conf = detect_spots_scored(on, off, params=params, roi=roi, compiled=compiled, photometry=photometry)
     return xy[conf >= params.min_confidence]
 
 
@@ -630,6 +644,25 @@ def detect_spot(
     if xy.shape[0] == 0 or conf[0] < params.min_confidence:
         return None
     return float(xy[0, 0]), float(xy[0, 1])
+
+
+def dark_shots(shots: Sequence[Mapping[str, NDArray[np.float64]]], min_spots: int = 3) -> list[int]:
+    """The shots of a grid-laser pass in which the laser was dark: fewer than `min_spots` spots in all cameras.
+
+    A lit grid puts its beams into every shot's search regions (the regions are where the shot's beams cross the
+    stack): about a hundred spots per shot over three cameras on the twin, at least 97 on the default scenario and
+    99 on the hard one. A dark one leaves none, or a stray reflection, on the default scenario. (On the hard one,
+    with print, flicker and 1-4 px of shake between frames, the detector's one-step registration leaves print
+    edges in the difference: up to 41 false spots in a dark shot; `shake.detect_spots_registered` leaves none.)
+    A pass where only some shots are dark is a laser that failed (or came back) during the pass: its spots are
+    incomplete, and a fit on them fails for the wrong reason (the corner, when the side shots were dark), so the
+    whole pass is the laser's fault.
+
+    Args:
+        shots: per shot, {camera: spots (N, 2)}.
+        min_spots: a shot with fewer spots than this over all its cameras is dark.
+    """
+    return [i for i, sh in enumerate(shots) if sum(len(v) for v in sh.values()) < min_spots]
 
 
 # ---------------------------------------------------------------------------------------------------------------

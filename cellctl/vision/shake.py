@@ -19,154 +19,110 @@ import contextlib
 import functools
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.vision._jit import njit
-from cellctl.vision.laser import _k_median  # the one quickselect median of the vision kernels
+from cellctl.vision.laser import DEFAULT_PARAMS, SpotParams, _k_median, detect_spots  # (the one quickselect median)
 
-__all__ = ["frame_shift", "mean_pose_shift", "to_mean_pose"]
+__all__ = [
+    "Registration",
+    "detect_spots_registered",
+    "frame_shift",
+    "mean_pose_shift",
+    "photometry",
+    "register",
+    "to_mean_pose",
+]
 
 FloatArray = NDArray[np.float64]
 _SATURATED = 250
 
 
-def _lanczos(img: NDArray[np.float32], x: FloatArray, y: FloatArray) -> FloatArray:
-    # remap wants maps under 32767 rows and columns: lay the samples out as a block of 256 columns.
-    n = x.size
-    cols = 256
-    pad = (-n) % cols
-    mx = np.concatenate([x, np.zeros(pad)]).astype(np.float32).reshape(-1, cols)
-    my = np.concatenate([y, np.zeros(pad)]).astype(np.float32).reshape(-1, cols)
-    out = cv2.remap(img, mx, my, interpolation=cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_REPLICATE)
-    return np.asarray(out, dtype=np.float64).ravel()[:n]
+def _lanczos4_weights(p: float) -> FloatArray:
+    """The eight Lanczos-4 taps (sinc(t) sinc(t / 4), t = p + 3 - i, normalised to sum 1) at sub-pixel phase p.
 
-
-def _lanczos4_table() -> NDArray[np.float32]:
-    """OpenCV's INTER_LANCZOS4 1-D coefficients for the 32 sub-pixel phases (`interpolateLanczos4`), float32.
-
-    The kernel below reproduces `cv2.remap(..., INTER_LANCZOS4, BORDER_REPLICATE)` bit for bit (phases rounded to
-    1/32 px, float32 products and sums in OpenCV's order); the tests compare the two.
+    The same window as OpenCV's INTER_LANCZOS4, but at the exact phase (OpenCV rounds it to 1/32 px: a shift
+    estimated through a rounded resampling has no fixed point between the steps, and the iteration went back
+    and forth between two of them). Plain `math` so that the compiled copy below computes the same floats.
     """
-    s45 = 0.70710678118654752440084436210485
-    cs = ((1.0, 0.0), (-s45, -s45), (0.0, 1.0), (s45, -s45), (-1.0, 0.0), (s45, s45), (0.0, -1.0), (-s45, s45))
-    tab = np.zeros((32, 8), np.float32)
-    for k in range(32):
-        x = np.float32(np.float32(1.0 / 32) * np.float32(k))
-        y0 = -(float(x) + 3.0) * math.pi * 0.25
-        s0, c0 = math.sin(y0), math.cos(y0)
-        co = np.zeros(8, np.float32)
-        total = np.float32(0.0)
-        for i in range(8):
-            y0_ = np.float32(x + np.float32(3 - i))
-            if abs(y0_) >= np.float32(1e-6):
-                yy = -float(y0_) * math.pi * 0.25
-                co[i] = np.float32((cs[i][0] * s0 + cs[i][1] * c0) / (yy * yy))
-            else:
-                co[i] = np.float32(1e30)
-            total = np.float32(total + co[i])
-        tab[k] = co * np.float32(np.float32(1.0) / total)
-    return tab
+    w = np.empty(8)
+    tot = 0.0
+    for i in range(8):
+        t = p + 3.0 - i
+        if abs(t) < 1e-12:
+            v = 1.0
+        else:
+            a = math.pi * t
+            v = 4.0 * math.sin(a) * math.sin(a / 4.0) / (a * a)
+        w[i] = v
+        tot += v
+    for i in range(8):
+        w[i] = w[i] / tot
+    return w
 
 
-_L4 = _lanczos4_table()
+_lanczos4_weights_jit = njit(_lanczos4_weights)
 
 
-@njit
-def _lanczos_at(img: NDArray[np.float32], x: float, y: float, tab: NDArray[np.float32]) -> float:
-    """`cv2.remap` INTER_LANCZOS4 / BORDER_REPLICATE at one point (x, y) (float64 in, float32 arithmetic)."""
-    h, w = img.shape
-    sx = int(np.rint(np.float32(x) * np.float32(32.0)))
-    sy = int(np.rint(np.float32(y) * np.float32(32.0)))
-    x0 = (sx >> 5) - 3
-    y0 = (sy >> 5) - 3
-    wx = tab[sx & 31]
-    wy = tab[sy & 31]
-    s = np.float32(0.0)
-    if 0 <= x0 < w - 7 and 0 <= y0 < h - 7:
-        # OpenCV's inner path: each row's eight products summed left to right, then added to the total.
-        for r in range(8):
-            row = img[y0 + r]
-            wr = wy[r]
-            a = row[x0] * (wr * wx[0])
-            for c in range(1, 8):
-                a = a + row[x0 + c] * (wr * wx[c])
-            s = s + a
-    else:
-        # Its border path: the 64 terms one by one, the pixel indices clamped (replicated edge).
-        for r in range(8):
-            yy = min(max(y0 + r, 0), h - 1)
-            wr = wy[r]
-            for c in range(8):
-                xx = min(max(x0 + c, 0), w - 1)
-                s = s + img[yy, xx] * (wr * wx[c])
-    return float(s)
-
-
-@njit
-def _lanczos_kernel(img: NDArray[np.float32], x: FloatArray, y: FloatArray, tab: NDArray[np.float32]) -> FloatArray:
-    out = np.empty(x.size)
-    for i in range(x.size):
-        out[i] = _lanczos_at(img, x[i], y[i], tab)
+def _resample_numpy(
+    rc: NDArray[np.float32], cols: NDArray[np.intp], rows: NDArray[np.intp], u: FloatArray
+) -> FloatArray:
+    """The reference resampling: rc at (cols + u[0], rows + u[1]) (crop pixels), Lanczos-4 at the exact phase,
+    edge pixels replicated; rows and columns of a lattice (the result is (rows.size, cols.size), float64)."""
+    h, w = rc.shape
+    fx, fy = math.floor(u[0]), math.floor(u[1])
+    wx = [float(v) for v in _lanczos4_weights(float(u[0]) - fx)]
+    wy = [float(v) for v in _lanczos4_weights(float(u[1]) - fy)]
+    out = np.zeros((rows.size, cols.size))
+    for r in range(8):
+        ri = np.clip(rows + fy - 3 + r, 0, h - 1)
+        part = np.zeros((rows.size, cols.size))
+        for c in range(8):
+            ci = np.clip(cols + fx - 3 + c, 0, w - 1)
+            part = part + wx[c] * rc[ri][:, ci].astype(np.float64)
+        out = out + wy[r] * part
     return out
 
 
 @njit
-def _lanczos_row(
-    img: NDArray[np.float32],
-    lx0: int,
-    step: int,
-    ux: float,
-    cx0: int,
-    y: float,
-    tab: NDArray[np.float32],
-    out: FloatArray,
-    acc: NDArray[np.float32],
-    part: NDArray[np.float32],
+def _resample_kernel(
+    rc: NDArray[np.float32], c0: int, r0: int, stride: int, nx: int, ny: int, u0: float, u1: float, out: FloatArray
 ) -> None:
-    """`_lanczos_at` at the points ((lx0 + step i) + ux - cx0, y), i < out.size, of one lattice row, into `out`.
-
-    The same arithmetic per point. When every point of the row has the same sub-pixel phase and lies inside
-    (the usual case: a lattice shifted by one u), the weights are shared and the loops run over the points
-    innermost (independent float32 sums, which the compiler vectorises); otherwise point by point.
-    """
-    h, w = img.shape
-    n = out.size
-    syi = int(np.rint(np.float32(y) * np.float32(32.0)))
-    y0 = (syi >> 5) - 3
-    sx0 = int(np.rint(np.float32(float(lx0) + ux - cx0) * np.float32(32.0)))
-    x00 = (sx0 >> 5) - 3
-    uniform = 0 <= y0 < h - 7 and x00 >= 0 and x00 + step * (n - 1) < w - 7
-    if uniform:
-        for i in range(n):
-            xi = float(lx0 + step * i) + ux - cx0
-            if int(np.rint(np.float32(xi) * np.float32(32.0))) != sx0 + 32 * step * i:
-                uniform = False
-                break
-    if not uniform:
-        for i in range(n):
-            out[i] = _lanczos_at(img, float(lx0 + step * i) + ux - cx0, y, tab)
-        return
-    wy = tab[syi & 31]
-    wx = tab[sx0 & 31]
-    for i in range(n):
-        acc[i] = np.float32(0.0)
-    for r in range(8):
-        row = img[y0 + r]
-        wr = wy[r]
-        w0 = wr * wx[0]
-        for i in range(n):
-            part[i] = row[x00 + step * i] * w0
-        for c in range(1, 8):
-            wc = wr * wx[c]
-            for i in range(n):
-                part[i] = part[i] + row[x00 + c + step * i] * wc
-        for i in range(n):
-            acc[i] = acc[i] + part[i]
-    for i in range(n):
-        out[i] = float(acc[i])
+    """`_resample_numpy` on the lattice cols = c0 + stride i, rows = r0 + stride j, into out (ny * nx,)."""
+    h, w = rc.shape
+    fx = math.floor(u0)
+    fy = math.floor(u1)
+    wx = _lanczos4_weights_jit(u0 - fx)
+    wy = _lanczos4_weights_jit(u1 - fy)
+    part = np.empty(nx)
+    acc = np.empty(nx)
+    xa = c0 + fx - 3  # leftmost tap of the first column
+    inside_x = xa >= 0 and xa + stride * (nx - 1) + 7 < w
+    for j in range(ny):
+        ya = r0 + stride * j + fy - 3
+        for i in range(nx):
+            acc[i] = 0.0
+        for r in range(8):
+            rr = min(max(ya + r, 0), h - 1)
+            row = rc[rr]
+            for i in range(nx):
+                part[i] = 0.0
+            for c in range(8):
+                wc = wx[c]
+                if inside_x:
+                    for i in range(nx):
+                        part[i] = part[i] + wc * float(row[xa + stride * i + c])
+                else:
+                    for i in range(nx):
+                        part[i] = part[i] + wc * float(row[min(max(xa + stride * i + c, 0), w - 1)])
+            wr = wy[r]
+            for i in range(nx):
+                acc[i] = acc[i] + wr * part[i]
+        out[j * nx : (j + 1) * nx] = acc
 
 
 @njit
@@ -178,12 +134,12 @@ def _gauss_newton_kernel(
     u_start: FloatArray,
     iterations: int,
     max_shift_px: float,
-    tab: NDArray[np.float32],
-) -> tuple[int, float, float]:
+    tol_px: float,
+) -> tuple[int, float, float, float, float]:
     """The Gauss-Newton rounds of `frame_shift` (same lattice, gate and solves as `_gauss_newton_numpy`).
 
     `box` = (x0, y0, x1, y1, cx0, cy0): the lattice region in frame pixels and the crop origin of `rc`.
-    Returns (status, ux, uy): 0 ok, 1 too few usable pixels, 2 too little texture, 3 shift beyond the limit.
+    Returns (status, ux, uy, g, b): 0 ok, 1 too few usable pixels, 2 too little texture, 3 shift beyond the limit.
     """
     x0, y0, x1, y1, cx0, cy0 = box[0], box[1], box[2], box[3], box[4], box[5]
     nx = (x1 - x0 + stride - 1) // stride
@@ -205,9 +161,13 @@ def _gauss_newton_kernel(
             v = float(f[yy, xx])
             fv[k] = v
             ok[k] = v < 250.0 and v > 2.0
-            # float32 central differences, as the reference computes them on the float32 crop.
-            gfx[k] = float(np.float32(0.5) * (np.float32(f[yy, xx + 1]) - np.float32(f[yy, xx - 1])))
-            gfy[k] = float(np.float32(0.5) * (np.float32(f[yy + 1, xx]) - np.float32(f[yy - 1, xx])))
+            # The five-point derivative (float64 of integer pixels: exact sums), as the reference computes it.
+            gfx[k] = (
+                8.0 * (float(f[yy, xx + 1]) - float(f[yy, xx - 1])) - (float(f[yy, xx + 2]) - float(f[yy, xx - 2]))
+            ) / 12.0
+            gfy[k] = (
+                8.0 * (float(f[yy + 1, xx]) - float(f[yy - 1, xx])) - (float(f[yy + 2, xx]) - float(f[yy - 2, xx]))
+            ) / 12.0
             k += 1
     u0 = u_start[0]
     u1 = u_start[1]
@@ -216,38 +176,38 @@ def _gauss_newton_kernel(
     R = np.empty(n)
     use = np.empty(n, np.bool_)
     absr = np.empty(n)
-    accb = np.empty(nx, np.float32)
-    partb = np.empty(nx, np.float32)
-    outb = np.empty(nx)
-    qx = np.empty(nx, np.int64)  # the 1/32 px sample positions of the last resampling (R depends on nothing else)
-    qy = np.empty(ny, np.int64)
     for it in range(iterations):
-        same = it > 0
-        for i in range(nx):
-            v = int(np.rint(np.float32(float(x0 + stride * i) + u0 - cx0) * np.float32(32.0)))
-            same = same and v == qx[i]
-            qx[i] = v
-        for j in range(ny):
-            v = int(np.rint(np.float32(ys[j * nx] + u1 - cy0) * np.float32(32.0)))
-            same = same and v == qy[j]
-            qy[j] = v
-        if not same:  # u moved by less than a resampling step: the same R (it is near its fixed point)
-            for j in range(ny):
-                _lanczos_row(rc, x0, stride, u0, cx0, ys[j * nx] + u1 - cy0, tab, outb, accb, partb)
-                R[j * nx : (j + 1) * nx] = outb
+        # R: the reference at x + u, the Lanczos window at the exact sub-pixel phase (smooth in u: the iteration
+        # has a fixed point, and the shift is no longer left at OpenCV's 1/32 px steps).
+        _resample_kernel(rc, x0 - cx0, y0 - cy0, stride, nx, ny, u0, u1, R)
+        if it == 0:
+            # Gain and offset at the start (least squares of the frame on R): the first round is gated too, so
+            # that the laser spots do not pull its step (ungated, it moved 0.2-0.4 px toward them).
+            c0 = c1 = c2 = c3 = c4 = 0.0
+            for q in range(n):
+                if ok[q] and R[q] < 250.0:
+                    c0 += 1.0
+                    c1 += R[q]
+                    c2 += R[q] * R[q]
+                    c3 += fv[q]
+                    c4 += R[q] * fv[q]
+            det = c0 * c2 - c1 * c1
+            if det > 0.0:
+                g = (c0 * c4 - c1 * c3) / det
+                b = (c3 - g * c1) / c0
         m = 0
         for q in range(n):
             use[q] = ok[q] and R[q] < 250.0
             if use[q]:
                 absr[m] = abs(fv[q] - (g * R[q] + b))
                 m += 1
-        if it > 0 and m > 0:
+        if m > 0:
             sig = 1.4826 * _k_median(absr, m) + 1e-3
             lim = 4.0 * sig + 1.0
             for q in range(n):
                 if use[q] and not (abs(fv[q] - (g * R[q] + b)) < lim):
                     use[q] = False
-        # Normal equations of the rows [R, 1, g gfx, g gfy] (the ten distinct sums of the symmetric A^T A).
+        # Normal equations of the rows [R, 1, gfx, gfy] (the ten distinct sums of the symmetric A^T A).
         s00 = s01 = s02 = s03 = s11 = s12 = s13 = s22 = s23 = s33 = 0.0
         b0 = b1 = b2 = b3 = 0.0
         cnt = 0
@@ -256,8 +216,8 @@ def _gauss_newton_kernel(
                 continue
             cnt += 1
             a0 = R[q]
-            a2 = g * gfx[q]
-            a3 = g * gfy[q]
+            a2 = gfx[q]
+            a3 = gfy[q]
             fq = fv[q]
             s00 += a0 * a0
             s01 += a0
@@ -278,21 +238,23 @@ def _gauss_newton_kernel(
         )
         Atb = np.array([b0, b1, b2, b3])
         if cnt < 50:
-            return 1, u0, u1
+            return 1, u0, u1, g, b
         sv = np.linalg.svd(AtA)[1]
         # np.linalg.cond: s_max / s_min (infinite for a singular matrix; NaN passes, as it does there).
         if sv[3] == 0.0 or sv[0] / sv[3] > 1e12:
-            return 2, u0, u1
+            return 2, u0, u1, g, b
         sol = np.linalg.solve(AtA, Atb)
         g = sol[0]
         b = sol[1]
         u0 += sol[2]
         u1 += sol[3]
+        moved = max(abs(sol[2]), abs(sol[3]))
         if abs(u0) > max_shift_px or abs(u1) > max_shift_px:
-            return 3, u0, u1
-        if max(abs(sol[2]), abs(sol[3])) < 1e-4:
+            return 3, u0, u1, g, b
+        # Converged when the estimate stops moving.
+        if moved < tol_px:
             break
-    return 0, u0, u1
+    return 0, u0, u1, g, b
 
 
 def _gauss_newton_numpy(
@@ -303,54 +265,79 @@ def _gauss_newton_numpy(
     u_start: FloatArray,
     iterations: int,
     max_shift_px: float,
-) -> tuple[int, float, float]:
-    """The reference form of `_gauss_newton_kernel` (numpy and cv2.remap); the same (status, ux, uy)."""
+    tol_px: float,
+) -> tuple[int, float, float, float, float]:
+    """The reference form of `_gauss_newton_kernel` (numpy); the same (status, ux, uy, g, b)."""
     x0, y0, x1, y1, cx0, cy0 = box
     ys, xs = np.mgrid[y0:y1:stride, x0:x1:stride]
     xs = xs.ravel().astype(np.float64)
     ys = ys.ravel().astype(np.float64)
     # Central differences of the float32 crop at the lattice (the crop starts at (cx0, cy0) in the frame).
     li, lj = ys.astype(np.intp) - cy0, xs.astype(np.intp) - cx0
-    fcm = f[cy0 : y1 + (y0 - cy0), cx0 : x1 + (x0 - cx0)].astype(np.float32)
-    gfx = (0.5 * (fcm[li, lj + 1] - fcm[li, lj - 1])).astype(np.float64)
-    gfy = (0.5 * (fcm[li + 1, lj] - fcm[li - 1, lj])).astype(np.float64)
+    fcm = f[cy0 : y1 + (y0 - cy0), cx0 : x1 + (x0 - cx0)].astype(np.float64)
+    # The five-point derivative: closer to the true one than the central difference at the texture's high
+    # frequencies, where the central difference is low and the steps overshoot (the iteration then oscillates
+    # toward its fixed point; the fixed point itself does not depend on the derivative).
+    gfx = (8.0 * (fcm[li, lj + 1] - fcm[li, lj - 1]) - (fcm[li, lj + 2] - fcm[li, lj - 2])) / 12.0
+    gfy = (8.0 * (fcm[li + 1, lj] - fcm[li - 1, lj]) - (fcm[li + 2, lj] - fcm[li - 2, lj])) / 12.0
     fv0 = fcm[li, lj].astype(np.float64)
     ok = (fv0 < _SATURATED) & (fv0 > 2)
     u = np.array(u_start, dtype=np.float64)
     g, b = 1.0, 0.0
+    cols = np.arange(x0, x1, stride) - cx0
+    rows = np.arange(y0, y1, stride) - cy0
     for it in range(iterations):
-        # The reference resampled at x + u with an 8x8 Lanczos kernel: a shorter kernel smooths by an amount that
-        # depends on the sub-pixel phase (bilinear biased the shift by 0.09 px, bicubic by 0.04 px).
-        rx, ry = xs + u[0] - cx0, ys + u[1] - cy0
-        R = _lanczos(rc, rx, ry)
+        # The reference resampled at x + u with an 8x8 Lanczos window at the exact phase: a shorter kernel smooths
+        # by an amount that depends on the sub-pixel phase (bilinear biased the shift by 0.09 px, bicubic by
+        # 0.04 px), and a phase rounded to 1/32 px (cv2.remap) leaves the iteration without a fixed point.
+        R = _resample_numpy(rc, cols, rows, u).ravel()
         F = fv0
-        # The frame's own gradient stands in for the reference's at x + u (frame(x) ~ ref(x + u)): it needs no
-        # resampling, and the fixed point of the iteration does not depend on it (only the convergence).
-        Gx, Gy = g * gfx, g * gfy
+        # The frame's own gradient stands in for the model's, g * grad ref(x + u) (frame(x) ~ g ref(x + u) + b): it
+        # needs no resampling, and the fixed point does not depend on it, only the convergence. (It is already
+        # scaled by the gain: multiplying it by g again made every step 1 / g too long, and under flicker the
+        # iteration oscillated toward its answer, most frames still moving after six rounds.)
+        Gx, Gy = gfx, gfy
         use = ok & (R < _SATURATED)
-        if it > 0:
+        if it == 0:  # the start's gain and offset, so that the first round is gated too (see the kernel)
+            c0, c1, c2 = float(use.sum()), float(R[use].sum()), float((R[use] * R[use]).sum())
+            c3, c4 = float(F[use].sum()), float((R[use] * F[use]).sum())
+            det = c0 * c2 - c1 * c1
+            if det > 0.0:
+                g = (c0 * c4 - c1 * c3) / det
+                b = (c3 - g * c1) / c0
+        if use.any():
             res = F - (g * R + b)
             sig = 1.4826 * float(np.median(np.abs(res[use]))) + 1e-3
             use &= np.abs(res) < 4.0 * sig + 1.0
         if use.sum() < 50:
-            return 1, float(u[0]), float(u[1])
+            return 1, float(u[0]), float(u[1]), g, b
         # Linearised about the current (g, b, u): F ~= g' R + b' + (Gx, Gy) . du.
         A = np.stack([R[use], np.ones(int(use.sum())), Gx[use], Gy[use]], axis=1)
         AtA = A.T @ A
         if np.linalg.cond(AtA) > 1e12:
-            return 2, float(u[0]), float(u[1])
+            return 2, float(u[0]), float(u[1]), g, b
         sol = np.linalg.solve(AtA, A.T @ F[use])
         g, b = float(sol[0]), float(sol[1])
         du = sol[2:4]
         u = u + du
+        moved = float(np.max(np.abs(du)))
         if np.any(np.abs(u) > max_shift_px):
-            return 3, float(u[0]), float(u[1])
-        if float(np.max(np.abs(du))) < 1e-4:
+            return 3, float(u[0]), float(u[1]), g, b
+        if moved < tol_px:
             break
-    return 0, float(u[0]), float(u[1])
+    return 0, float(u[0]), float(u[1]), g, b
 
 
-def frame_shift(
+@dataclass(frozen=True)
+class Registration:
+    """frame(x) ~= gain * ref(x + shift) + offset in a region: the shift (px, (x, y)) and the photometry."""
+
+    shift_px: tuple[float, float]
+    gain: float
+    offset: float
+
+
+def register(
     frame: NDArray[np.uint8],
     ref: NDArray[np.uint8],
     *,
@@ -358,20 +345,25 @@ def frame_shift(
     stride: int = 3,
     max_shift_px: float = 8.0,
     iterations: int = 6,
+    tol_px: float = 5e-3,
+    start_px: tuple[float, float] | None = None,
     compiled: bool = True,
-) -> tuple[float, float]:
-    """Image shift u (px, (x, y)) with frame(x) ~= g * ref(x + u) + b inside the region.
+) -> Registration:
+    """Shift u, gain g and offset b with frame(x) ~= g * ref(x + u) + b inside the region.
 
-    Phase correlation for the start (robust to shifts of several pixels), then Gauss-Newton on a pixel lattice
-    (every `stride`-th pixel) with gain and offset as nuisance parameters; pixels that do not fit (laser spots,
-    cue LEDs, saturated highlights) are left out by a robust gate.
+    Gauss-Newton on a pixel lattice (every `stride`-th pixel) with gain and offset as nuisance parameters, from
+    `start_px` or, when None, from phase correlation (robust to shifts of several pixels); pixels that do not
+    fit (laser spots, cue LEDs, saturated highlights) are left out by a robust gate.
 
     Args:
         frame, ref: mono8 (H, W) images of the same shape.
         roi: (x0, y0, x1, y1) region (end exclusive); None: the whole frame.
         stride: lattice step, px.
         max_shift_px: the search stays within this; a larger estimate raises ValueError.
-        iterations: Gauss-Newton rounds.
+        iterations: at most this many Gauss-Newton rounds.
+        tol_px: converged when a round moves the estimate by less than this (px; the iteration contracts by
+            about 0.15 a round: on twin frames the answer was then within 0.003 px (p95) of the fixed point).
+        start_px: the first estimate (px); None: phase correlation.
         compiled: the compiled Gauss-Newton (default) or its numpy reference (tests compare the two).
 
     Raises:
@@ -393,26 +385,70 @@ def frame_shift(
     # Crop with the margin once (float32) and sample it.
     cx0, cy0 = x0 - m, y0 - m
     rc = r[cy0 : y1 + m, cx0 : x1 + m].astype(np.float32)
-    fc = f[y0:y1, x0:x1].astype(np.float32)
-    win = _hanning(x1 - x0, y1 - y0)
-    (sx, sy), _resp = cv2.phaseCorrelate(fc, rc[m:-m, m:-m], win)
-    u = np.array([sx, sy], dtype=np.float64)
-    if np.any(np.abs(u) > max_shift_px):
+    if start_px is None:
+        u = _phase_start(f[y0:y1, x0:x1].astype(np.float32), rc[m:-m, m:-m])
+    else:
+        u = np.array(start_px, dtype=np.float64).reshape(2)
+    if not np.all(np.abs(u) <= max_shift_px):
         u = np.zeros(2)
     box = (x0, y0, x1, y1, cx0, cy0)
     if compiled:
-        status, ux, uy = _gauss_newton_kernel(
-            f, rc, np.array(box, np.int64), int(stride), u, int(iterations), float(max_shift_px), _L4
+        status, ux, uy, g, b = _gauss_newton_kernel(
+            f, rc, np.array(box, np.int64), int(stride), u, int(iterations), float(max_shift_px), float(tol_px)
         )
     else:
-        status, ux, uy = _gauss_newton_numpy(f, rc, box, int(stride), u, int(iterations), float(max_shift_px))
+        status, ux, uy, g, b = _gauss_newton_numpy(
+            f, rc, box, int(stride), u, int(iterations), float(max_shift_px), float(tol_px)
+        )
     if status == 1:
         raise ValueError("too few usable pixels to register the frames")
     if status == 2:
         raise ValueError("the region has too little texture to register the frames")
     if status == 3:
         raise ValueError(f"frame shift {[round(ux, 2), round(uy, 2)]} px is beyond {max_shift_px} px")
-    return float(ux), float(uy)
+    return Registration((float(ux), float(uy)), float(g), float(b))
+
+
+def frame_shift(
+    frame: NDArray[np.uint8],
+    ref: NDArray[np.uint8],
+    *,
+    roi: tuple[int, int, int, int] | None = None,
+    stride: int = 3,
+    max_shift_px: float = 8.0,
+    iterations: int = 6,
+    tol_px: float = 5e-3,
+    compiled: bool = True,
+) -> tuple[float, float]:
+    """Image shift u (px, (x, y)) with frame(x) ~= g * ref(x + u) + b inside the region (`register`'s shift,
+    from phase correlation).
+
+    Raises:
+        ValueError: see `register`.
+    """
+    reg = register(
+        frame,
+        ref,
+        roi=roi,
+        stride=stride,
+        max_shift_px=max_shift_px,
+        iterations=iterations,
+        tol_px=tol_px,
+        compiled=compiled,
+    )
+    return reg.shift_px
+
+
+def _phase_start(fc: NDArray[np.float32], rc: NDArray[np.float32]) -> FloatArray:
+    """Phase correlation of two crops of the same size: the Gauss-Newton's start (px).
+
+    (Cheaper starts were tried and dropped: phase correlation at half resolution, 0.2 instead of 0.5 ms a frame,
+    and the detector's one-step linear estimate (biased low beyond a pixel of shake) sent the iteration to
+    answers up to 2 and 3.7 px away on some twin frames.)
+    """
+    h, w = fc.shape
+    (sx, sy), _ = cv2.phaseCorrelate(fc, rc, _hanning(w, h))
+    return np.array([sx, sy], dtype=np.float64)
 
 
 @functools.lru_cache(maxsize=64)
@@ -430,7 +466,6 @@ def _warm_up() -> None:
     a = np.clip(img, 0, 255).astype(np.uint8)
     with contextlib.suppress(ValueError):
         frame_shift(a, a)
-    _lanczos_kernel(np.asarray(img, np.float32), np.array([10.3]), np.array([11.7]), _L4)
 
 
 def mean_pose_shift(
@@ -457,3 +492,42 @@ def to_mean_pose(xy: FloatArray, frame_to_ref: tuple[float, float], ref_to_mean:
     reference's shake about the mean (`mean_pose_shift`)."""
     p = np.asarray(xy, dtype=float).reshape(-1, 2)
     return p + np.array(frame_to_ref) - np.array(ref_to_mean)
+
+
+def photometry(reg: Registration) -> tuple[float, float, float, float]:
+    """A registration as the detector's (g, b, ux, uy) (`laser.detect_spots(..., photometry=...)`)."""
+    return reg.gain, reg.offset, reg.shift_px[0], reg.shift_px[1]
+
+
+def detect_spots_registered(
+    on: NDArray[np.uint8],
+    off: NDArray[np.uint8],
+    *,
+    roi: tuple[int, int, int, int] | None,
+    to_mean: tuple[float, float] = (0.0, 0.0),
+    params: SpotParams = DEFAULT_PARAMS,
+    compiled: bool = True,
+) -> tuple[FloatArray, Registration | None]:
+    """A grid shot's spots (`laser.detect_spots`) in the cameras' mean pose, from ONE registration of the frames.
+
+    The laser-on frame is registered against the dark frame over the region (`register`); the same shift, gain
+    and offset then difference the two frames for the detector and move its spots into the mean pose
+    (`to_mean_pose` with `to_mean`, the dark frame's shake about the mean: `mean_pose_shift`). Before, the
+    detector estimated its own shift in one linear step: biased at shakes over half a pixel, so that in the hard
+    scenario (1-4 px between frames) print edges stayed in the difference as false spots.
+
+    Returns:
+        The spots (N, 2) px, and the registration; None when the frames could not be registered (too little
+        texture): the detector's own estimate then differences them and the spots keep this frame's shake.
+
+    Raises:
+        FrameInvalid: frames are not uint8 (H, W) of the same shape.
+    """
+    try:
+        reg: Registration | None = register(on, off, roi=roi, compiled=compiled)
+    except ValueError:
+        reg = None
+    if reg is None:
+        return detect_spots(on, off, params=params, roi=roi, compiled=compiled), None
+    xy = detect_spots(on, off, params=params, roi=roi, compiled=compiled, photometry=photometry(reg))
+    return (to_mean_pose(xy, reg.shift_px, to_mean) if len(xy) else xy.reshape(-1, 2)), reg

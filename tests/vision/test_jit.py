@@ -41,7 +41,14 @@ def test_kernels_compile_in_memory_when_nothing_is_writable(monkeypatch: pytest.
 
 def test_kernels_are_cached_where_they_can_be() -> None:
     # This tree is writable: every vision kernel keeps its machine code where numba puts it.
-    names = ["_k_detect", "_k_photometry", "_gauss_newton_kernel", "_lanczos_row", "_k_pair_candidates", "_k_select"]
+    names = [
+        "_k_detect",
+        "_k_photometry",
+        "_gauss_newton_kernel",
+        "_resample_kernel",
+        "_k_pair_candidates",
+        "_k_select",
+    ]
     assert all(_jit.CACHED[n] == "numba" for n in names)
 
 

@@ -77,6 +77,24 @@ def test_compiled_detector_finds_the_reference_spots(
     _same(detect_spots_scored(on, off, roi=roi, compiled=False), detect_spots_scored(on, off, roi=roi))
 
 
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    sx=st.floats(-3.0, 3.0),
+    sy=st.floats(-3.0, 3.0),
+    gain=st.floats(0.7, 1.3),
+    offset=st.floats(-10.0, 10.0),
+)
+def test_given_photometry_both_detectors_use_it(seed: int, sx: float, sy: float, gain: float, offset: float) -> None:
+    # The registration handed in (`shake.register`'s) replaces the detector's own estimate in both forms.
+    on, off = _frames(seed, 25, 0.1, (sx, sy), 1, 1, 300.0)
+    phot = (gain, offset, -sx, -sy)
+    _same(
+        detect_spots_scored(on, off, compiled=False, photometry=phot),
+        detect_spots_scored(on, off, photometry=phot),
+    )
+
+
 @settings(max_examples=20, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),

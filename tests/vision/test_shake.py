@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
+from cellctl.vision.laser import dark_shots
+from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, to_mean_pose
 
 H, W = 240, 320
 
@@ -91,3 +92,48 @@ def test_bad_input_is_named() -> None:
         frame_shift(flat, flat)
     with pytest.raises(ValueError, match="at least one"):
         mean_pose_shift([])
+
+
+def _printed(seed: int) -> np.ndarray:
+    """Sharper print than `_scene` (the hard scenario's bags): residual edges if the frames are misregistered."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (H, W)).astype(np.float32), (0, 0), 1.2)
+    img = (img - img.min()) / (img.max() - img.min()) * 170 + 30
+    for _ in range(12):  # printed blocks and lines with hard edges
+        x, y = rng.integers(0, W - 40), rng.integers(0, H - 30)
+        img[y : y + rng.integers(3, 30), x : x + rng.integers(3, 40)] *= rng.uniform(0.4, 0.8)
+    return cv2.GaussianBlur(img, (0, 0), 0.6).astype(np.float32)
+
+
+@settings(max_examples=10, deadline=None)
+@given(jx=st.floats(-3.5, 3.5), jy=st.floats(-3.5, 3.5), gain=st.floats(0.75, 1.25), seed=st.integers(0, 50))
+def test_a_dark_laser_gives_no_spots_and_a_lit_one_its_spots(jx: float, jy: float, gain: float, seed: int) -> None:
+    # Two laser-off frames a shake of up to 3.5 px apart with flicker (the hard scenario's 0.05 deg): the frames
+    # are registered and differenced with the same shift, so the print cancels and nothing is a spot.
+    scene = _printed(seed)
+    off = _shaken(scene, (0.0, 0.0), 3.0, seed + 1)
+    dark = _shaken(scene, (jx, jy), 3.0, seed + 2, gain=gain)
+    roi = (24, 24, W - 24, H - 24)
+    xy, reg = detect_spots_registered(dark, off, roi=roi)
+    assert reg is not None and reg.shift_px == pytest.approx((-jx, -jy), abs=0.08)
+    assert len(xy) == 0, xy
+    # The same frame with spots: found where they are, moved into the reference's pose by the shift.
+    lit = dark.astype(np.float32)
+    yy, xx = np.mgrid[0:H, 0:W]
+    spots = np.array([[80.3, 70.6], [160.5, 120.2], [230.8, 170.4]])
+    for cx, cy in spots:
+        lit += 120 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 1.3**2))
+    xy, reg = detect_spots_registered(np.clip(lit, 0, 255).astype(np.uint8), off, roi=roi, to_mean=(0.25, -0.5))
+    assert reg is not None and len(xy) == 3
+    want = spots + np.array(reg.shift_px) - np.array([0.25, -0.5])
+    got = xy[np.argsort(xy[:, 0])]
+    np.testing.assert_allclose(got, want, atol=0.2)  # centroids on print under noise: 0.1 px is their own error
+
+
+def test_dark_shots_are_the_shots_without_spots() -> None:
+    lit = {"cam0": np.zeros((30, 2)), "cam1": np.zeros((25, 2)), "cam2": np.zeros((0, 2))}
+    stray = {"cam0": np.zeros((1, 2)), "cam1": np.zeros((0, 2)), "cam2": np.zeros((1, 2))}
+    none = {"cam0": np.zeros((0, 2)), "cam1": np.zeros((0, 2)), "cam2": np.zeros((0, 2))}
+    assert dark_shots([lit, lit, lit]) == []
+    assert dark_shots([none, stray, lit, none]) == [0, 1, 3]  # a laser back for the last shots but one
+    assert dark_shots([]) == []

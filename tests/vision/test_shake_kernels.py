@@ -1,4 +1,4 @@
-"""The compiled shake registration against its numpy/OpenCV reference, and its Lanczos resampling against cv2."""
+"""The compiled shake registration against its numpy reference, and its Lanczos resampling against cv2's."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from scipy import ndimage
 
 from cellctl.vision.laser import _k_median
-from cellctl.vision.shake import _L4, _lanczos, _lanczos_kernel, frame_shift, mean_pose_shift
+from cellctl.vision.shake import _resample_kernel, _resample_numpy, frame_shift, mean_pose_shift, register
 
 H, W = 120, 160
 
@@ -32,17 +32,47 @@ def _shaken(scene: np.ndarray, shake: tuple[float, float], noise: float, seed: i
 @settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
-    n=st.integers(1, 300),
-    scale=st.floats(0.0, 1.0),
+    ux=st.floats(-7.5, 7.5),
+    uy=st.floats(-7.5, 7.5),
+    stride=st.integers(1, 5),
 )
-def test_lanczos_kernel_is_cv2_remap_bit_for_bit(seed: int, n: int, scale: float) -> None:
+def test_compiled_resampling_is_the_reference_bit_for_bit(seed: int, ux: float, uy: float, stride: int) -> None:
     rng = np.random.default_rng(seed)
     img = (rng.random((40, 50)) * 255).astype(np.float32)
-    # Inside and across the border (OpenCV's two code paths), phases on and between the 1/32 px steps.
-    x = rng.uniform(-6, 56, n) * scale + rng.uniform(3, 46, n) * (1 - scale)
-    y = rng.uniform(-6, 46, n) * scale + rng.uniform(3, 36, n) * (1 - scale)
-    x[: n // 3] = np.round(x[: n // 3] * 32) / 32
-    np.testing.assert_array_equal(_lanczos_kernel(img, x, y, _L4), _lanczos(img, x, y))
+    # A lattice from the crop's edge inward: the taps reach past the border (replicated) for large shifts.
+    c0, r0 = int(rng.integers(0, 6)), int(rng.integers(0, 6))
+    nx, ny = (50 - c0) // stride, (40 - r0) // stride
+    out = np.empty(nx * ny)
+    _resample_kernel(img, c0, r0, stride, nx, ny, ux, uy, out)
+    cols, rows = c0 + stride * np.arange(nx), r0 + stride * np.arange(ny)
+    np.testing.assert_array_equal(out, _resample_numpy(img, cols, rows, np.array([ux, uy])).ravel())
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), kx=st.integers(-100, 100), ky=st.integers(-100, 100))
+def test_resampling_is_opencvs_lanczos4_at_its_phase_steps(seed: int, kx: int, ky: int) -> None:
+    # On OpenCV's 1/32 px phase grid the exact-phase window is cv2.remap's INTER_LANCZOS4 (float32 there).
+    rng = np.random.default_rng(seed)
+    img = (rng.random((40, 50)) * 255).astype(np.float32)
+    u = np.array([kx / 32, ky / 32])
+    cols, rows = np.arange(50), np.arange(40)
+    mx, my = np.meshgrid(cols + u[0], rows + u[1])
+    want = cv2.remap(
+        img, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_REPLICATE
+    )
+    np.testing.assert_allclose(_resample_numpy(img, cols, rows, u), want, rtol=0, atol=2e-3)
+
+
+def test_a_shift_between_phase_steps_is_a_fixed_point() -> None:
+    # The iteration converges (it stops moving) instead of following its start: two starts 0.01 px apart end at
+    # the same shift (with cv2.remap's 1/32 px phases the answer moved with the start).
+    scene = _scene(2)
+    ref = _shaken(scene, (0.0, 0.0), 1.0, 3, 1.0)
+    frame = _shaken(scene, (0.4131, -0.2717), 1.0, 4, 1.03)
+    a = register(frame, ref, start_px=(-0.40, 0.26), tol_px=1e-6, iterations=30)
+    b = register(frame, ref, start_px=(-0.41, 0.27), tol_px=1e-6, iterations=30)
+    assert a.shift_px == pytest.approx(b.shift_px, abs=1e-5)
+    assert a.shift_px == pytest.approx((-0.4131, 0.2717), abs=0.02)
 
 
 @settings(max_examples=25, deadline=None)
