@@ -398,13 +398,19 @@ class LaserScan(StateHandler):
         sw.lap("record")
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}
         # A working grid puts dozens of spots per shot into the cameras; a dark one leaves at most a stray
-        # reflection or two in the whole pass (seen on the twin: 1 spot in 24 shots). Count this pass only.
+        # reflection or two. Any dark shot of this pass fails it: a laser that went dark (or came back) during the
+        # pass leaves some shots without spots, and the fits would then fail on the missing faces instead.
+        from cellctl.vision.laser import dark_shots
+
         this_pass = sum(len(sh[c]) for sh in p.shots for c in sh)
-        if this_pass < len(plan.shots):
+        dark = dark_shots(p.shots)
+        if dark:
             raise LaserFailed(
-                f"the grid laser was on but the cameras saw {this_pass} spot(s) in {len(plan.shots)} shots",
+                f"the grid laser was on but {len(dark)} of {len(plan.shots)} shots saw no spots "
+                f"(shots {dark[:6]}{'...' if len(dark) > 6 else ''}; {this_pass} spot(s) in the pass)",
                 shots=len(plan),
                 spots=this_pass,
+                dark_shots=len(dark),
             )
         ctx.scan = await off_loop(locate_scan, ctx, scan)
         sw.lap("locate")
