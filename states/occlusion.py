@@ -121,12 +121,14 @@ def segment_distances(p0: FloatArray, p1: FloatArray, q0: FloatArray, q1: FloatA
     b = d1 @ d2
     denom = a * e - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(denom > 1e-12, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
-        t = (b * s + f) / e if e > 1e-12 else np.zeros_like(s)
+        # Parallel (or a point) only when the determinant vanishes relative to the lengths: an absolute
+        # threshold took a segment of a micrometre for a point at its start.
+        s = np.where(denom > 1e-12 * a * e, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+        t = (b * s + f) / e if e > 0.0 else np.zeros_like(s)
     # clamp t, then recompute s for the clamped t
     t_c = np.clip(t, 0.0, 1.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(a > 1e-12, np.clip((b * t_c - c) / a, 0.0, 1.0), 0.0)
+        s = np.where(a > 0.0, np.clip((b * t_c - c) / a, 0.0, 1.0), 0.0)
     diff = p0 + d1 * s[:, None] - (q0 + d2 * t_c[:, None])
     return np.linalg.norm(diff, axis=1)
 

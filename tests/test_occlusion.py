@@ -102,12 +102,15 @@ def _cell_sight_lines(layer: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return free_of(dh_for("ur10e"), Q_HOME, starts, ends)
 
 
-def test_the_configured_place_pose_blocks_the_scan() -> None:
-    """config/sim.toml's outfeed pose points the blade down with the group hanging from it, in cam1's view."""
+def test_the_configured_place_pose_leaves_the_scan_clear() -> None:
+    """config/sim.toml's outfeed pose holds the group level on the side away from the stack, out of every sight
+    line (the next layer's scan can run during place); the old one pointed the blade down with the group hanging
+    from it, in cam1's view."""
     dh = dh_for("ur10e")
     starts, ends = _cell_sight_lines()
     load = load_box((0.90, 0.60, 0.12), 0.10, 0.30, 0.08, 0.25)
-    assert not pose_clear(dh, _sim_place_q(), starts, ends, load)
+    assert pose_clear(dh, _sim_place_q(), starts, ends, load)
+    assert not pose_clear(dh, np.array([1.2, -1.3, 1.4, -1.7, -1.571, 0.0]), starts, ends, load)
 
 
 def test_a_side_outfeed_is_clear_and_the_pose_at_the_stack_is_not() -> None:
