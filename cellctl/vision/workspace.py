@@ -33,9 +33,11 @@ need a verdict:
    evaluated lazily (the farthest surviving point beyond an edge becomes a vertex, everything farther was
    rejected); box: the minimum-area rectangle and its top four vertices.
 
-The compiled engine can run two stages at a time where their inputs allow (cluster and band beside the
-threshold, hull beside top; the kernels release the GIL) in one helper thread: `PARALLEL_STAGES`, off (it
-was slower on the loaded bench machine).
+The compiled engine runs on two cores where the inputs allow (`PARALLEL_STAGES`; the kernels release the GIL):
+one helper thread takes the band beside the deprojection (it needs only the mask and the depth), the cluster
+and half of the statistical sample's proxy means beside the other half, and the highest point and one of the
+hull's two chains beside the other chain (QuickHull's chains on either side of the first split hold disjoint
+candidates). Whoever writes a radial verdict into the shared cache writes the same one.
 
 The kernels and the numpy engine give the SAME answer, not a close one: the same pixel windows, the same
 float32 distances and float64 sums (a sum of 45 float32 values in float64 is exact whatever the order), the
