@@ -80,6 +80,8 @@ __all__ = [
 ARCSEC_PER_RAD = 180.0 * 3600.0 / math.pi
 VERSION = "Pan-Tilt Controller v3.5.2 (cellctl twin)"
 _EPS = 1e-9
+#: Moves shorter than this (steps) are planned as none: far below the unit's resolution of one step.
+MOVE_DEADBAND_STEPS = _EPS
 
 
 # --- motion profile (pure) ------------------------------------------------------------------------------------

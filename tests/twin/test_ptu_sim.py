@@ -9,10 +9,18 @@ from collections.abc import Iterator
 
 import pytest
 import serial
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from cellctl.twin.ptu_sim import ARCSEC_PER_RAD, PtuConfig, PtuSimulator, evaluate_move, move_duration, plan_move
+from cellctl.twin.ptu_sim import (
+    ARCSEC_PER_RAD,
+    MOVE_DEADBAND_STEPS,
+    PtuConfig,
+    PtuSimulator,
+    evaluate_move,
+    move_duration,
+    plan_move,
+)
 
 # Threads, TCP sockets and ptys opened by a test must be gone at its end (tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("no_leaks")
@@ -217,12 +225,15 @@ def test_plan_move_reaches_target_at_rest_within_limits(
 
 
 @given(p0=finite, p1=finite, vmax=st.floats(1, 3000), amax=st.floats(1, 10000))
+@example(p0=0.0, p1=7.808283904686979e-11, vmax=1.0, amax=1.0)  # inside the deadband: found by CI's hypothesis
 def test_plan_move_from_rest_is_symmetric_and_optimal(p0: float, p1: float, vmax: float, amax: float) -> None:
     phases = plan_move(p0, 0.0, p1, vmax, amax)
     d = abs(p1 - p0)
-    # Time-optimal bang-coast-bang duration, derived independently.
+    # Time-optimal bang-coast-bang duration, derived independently; a move inside the deadband (far below one
+    # step) is none. (A move of a few ulps, e.g. 1.0 -> 1.0000000000000002, may round to none: 30 ns here.)
     expected = 2 * math.sqrt(d / amax) if d < vmax * vmax / amax else d / vmax + vmax / amax
-    # (A move of a few ulps, e.g. 1.0 -> 1.0000000000000002, may be planned as none: 30 ns by the formula.)
+    if d < MOVE_DEADBAND_STEPS:
+        expected = 0.0
     assert move_duration(phases) == pytest.approx(expected, rel=1e-9, abs=1e-6)
 
 
