@@ -9,6 +9,13 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import settings as hypothesis_settings
+
+# CI (`.ci/run` sets HYPOTHESIS_PROFILE=ci) draws the property tests' examples from a fixed sequence, so a clean
+# clone's verdict does not depend on the draw; every other run keeps drawing new ones (they found the edge cases
+# now pinned with @example).
+hypothesis_settings.register_profile("ci", derandomize=True, print_blob=True)
+hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
 def _tcp_inodes() -> set[str]:
