@@ -26,6 +26,7 @@ import os
 import subprocess
 import sys
 import time
+from typing import Any
 
 import cv2
 import numba
@@ -122,6 +123,20 @@ def _uptime() -> str:
         return ""
 
 
+def _timed_runs(n: int, args_: tuple, total: list[float], cpu: list[float], stage: dict[str, list[float]]) -> Any:
+    """`detect_workspace_full(*args_)` n times: wall and process CPU time per run (ms) and stage times appended;
+    returns the last result (None when n is 0)."""
+    res = None
+    for _ in range(n):
+        c0, t0 = time.process_time(), time.perf_counter()
+        res = detect_workspace_full(*args_)
+        total.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+        for k, v in res.stage_ms.items():
+            stage.setdefault(k, []).append(v)
+    return res
+
+
 @numba.njit(nogil=True, cache=False)
 def _spin(n: int) -> float:
     s = 0.0
@@ -215,25 +230,15 @@ def main() -> int:
         args_ = (f["ir"], f["depth"], f["K"], f["tcp"])
         fast = ref = None
         try:
-            for _ in range(args.repeats):
-                c0, t0 = time.process_time(), time.perf_counter()
-                fast = detect_workspace_full(*args_)
-                fast_total.append((time.perf_counter() - t0) * 1e3)
-                fast_cpu.append((time.process_time() - c0) * 1e3)
-                for k, v in fast.stage_ms.items():
-                    fast_stage.setdefault(k, []).append(v)
+            fast = _timed_runs(args.repeats, args_, fast_total, fast_cpu, fast_stage)
         except CellFault as exc:
             row["fast_fault"] = exc.message
         if args.repeats:  # the same in one thread, for comparison (the other setting of PARALLEL_STAGES)
             saved = workspace_mod.PARALLEL_STAGES
             workspace_mod.PARALLEL_STAGES = not saved
             try:
-                for _ in range(args.repeats):
-                    c0, t0 = time.process_time(), time.perf_counter()
-                    other = detect_workspace_full(*args_)
-                    other_total.append((time.perf_counter() - t0) * 1e3)
-                    other_cpu.append((time.process_time() - c0) * 1e3)
-                if fast is not None:
+                other = _timed_runs(args.repeats, args_, other_total, other_cpu, {})
+                if fast is not None and other is not None:
                     row["parallel_vs_one_thread_mm"] = round(
                         float(np.abs(other.vertices_base - fast.vertices_base).max() * 1e3), 6
                     )
