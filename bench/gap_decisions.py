@@ -63,9 +63,12 @@ def run_rows(run: Path) -> dict[str, Any]:
                 if out.get("refreshed"):
                     rows.append(_row("refresh", int(d.group_index), out["gap"], "re-located at the approach pose"))
     report = json.loads((run / "report.json").read_text()) if (run / "report.json").exists() else {}
+    twin = json.loads((run / "truth.json").read_text()) if (run / "truth.json").exists() else {}
+    slot_mm = {g["index"]: round(g["gap_height_m"] * 1e3, 2) for g in twin.get("group_truth", [])}
     truth = {
         lay["index"]: {
             "outcome": lay["outcome"],
+            "true_slot_mm": slot_mm.get(lay.get("twin_group")),
             "true_clearance_mm": lay.get("clearance_mm"),
             "gap_error_mm": lay.get("gap_error_mm"),
             "insert_error_mm": lay.get("insert_error_mm"),
@@ -109,6 +112,15 @@ def main() -> int:
             for k in ("top", "bottom", "slope", "frame")
         },
     }
+    # Outcome by the true slot height (the crunched bottom slots are the hard ones).
+    bins: dict[str, list[int]] = {}
+    for run in runs:
+        for lay in run["layers"].values():
+            h = lay.get("true_slot_mm")
+            if h is not None:
+                key = "<24" if h < 24 else "24-30" if h < 30 else "30-38" if h < 38 else ">=38"
+                bins.setdefault(key, [0, 0])[lay["outcome"] == "picked"] += 1
+    out["picked_by_true_slot_mm"] = {k: {"layers": sum(v), "picked": v[1]} for k, v in sorted(bins.items())}
     if args.rows:
         out["per_run"] = runs
     print(json.dumps(out, indent=1))
