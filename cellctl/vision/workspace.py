@@ -85,7 +85,16 @@ from numpy.typing import NDArray
 from cellctl.faults import WorkspaceNotFound
 from cellctl.vision import workspace_kernels as kern
 from cellctl.vision.workspace_common import WorkspaceParams, WorkspaceResult
-from cellctl.vision.workspace_numpy import _BAND_PX, _JUMP_MM, PAD, BandTooNarrow, NumpyEngine, padded_rays, ray_spacing
+from cellctl.vision.workspace_numpy import (
+    _BAND_PX,
+    _JUMP_MM,
+    GRID,
+    PAD,
+    BandTooNarrow,
+    NumpyEngine,
+    padded_rays,
+    ray_spacing,
+)
 
 FloatArray = NDArray[np.float64]
 Engine = Literal["numba", "numpy"]
@@ -266,13 +275,15 @@ def survey_stack(
 # --- the compiled engine --------------------------------------------------------------------------------------
 
 
-#: Run two stages at a time in a helper thread (`_KernelEngine._stages`). Off: on the shared, loaded 2-core
-#: bench machine (load 22) it was slower than one thread (median 134 vs 101 ms, 10th percentile 39 vs 22 ms:
-#: the helper waits for a core); it can only pay on an otherwise idle controller, which is not measured yet.
+#: Run the stages on two cores (`_KernelEngine._stages`). On: on this 2-core VM, quiet (load < 1), the median
+#: frame took 7.7-8.7 ms against 9.0-10.5 ms in one thread (`bench/workspace.py`, five runs); the second core
+#: gives only about 1.2-1.5x here, and under another process's load the two settings tie.
 PARALLEL_STAGES = True
 
-#: Fewest proxy means worth splitting between the two threads (the hand-over costs tens of microseconds).
+#: Fewest proxy means worth splitting between the two threads (the hand-over costs tens of microseconds), and
+#: the helper's share of them (it builds the cluster grid, ~0.4 ms, before it starts on them).
 _SPLIT_MIN = 256
+_HELPER_SHARE = 0.4
 
 _tls = threading.local()
 _pool: ThreadPoolExecutor | None = None
@@ -316,6 +327,7 @@ class _KernelEngine(NumpyEngine):
     """`NumpyEngine`'s pipeline with its per-point steps in the compiled kernels of `workspace_kernels`."""
 
     _band_future: Future | None = None
+    _beside_chain: Callable[[], None] | None = None  # run by `_hull` while the helper builds the other chain
     _early_band = False
     _valid_bbox: tuple[int, int, int, int] | None = None
 
@@ -376,11 +388,14 @@ class _KernelEngine(NumpyEngine):
             if isinstance(r, Exception):
                 raise r
         self.stat_thr = thr
-        top_fut = pool.submit(_timed, self.stage, "top", lambda: self._highest(valid8, grid_z))
+        # The highest point runs here while the helper builds the hull's other chain (`_hull`), else after it.
+        top: list[Any] = []
+        self._beside_chain = lambda: top.append(_timed(self.stage, "top", lambda: self._highest(valid8, grid_z)))
         hull_xy = (
             band if isinstance(band, Exception) else _timed(self.stage, "hull", lambda: self._hull_of(valid8, band))
         )
-        z_max = top_fut.result()
+        self._beside_chain = None
+        z_max = top[0] if top else _timed(self.stage, "top", lambda: self._highest(valid8, grid_z))
         for r in (z_max, band, hull_xy):
             if isinstance(r, Exception):
                 raise r
@@ -418,8 +433,9 @@ class _KernelEngine(NumpyEngine):
         srt = flat[order]
         out = np.empty(len(flat))
         if PARALLEL_STAGES and len(srt) >= _SPLIT_MIN:
-            # The proxy only reads the cloud: the helper takes the upper half of the pixels.
-            half = len(srt) // 2
+            # The proxy only reads the cloud: the helper takes the upper part of the pixels (less than half:
+            # it builds the cluster first).
+            half = len(srt) - int(len(srt) * _HELPER_SHARE)
             upper = _helper().submit(lambda: kern.mean_dist_many(srt[half:], math.inf, False, *self.cloud))
             lower = kern.mean_dist_many(srt[:half], math.inf, False, *self.cloud)
             out[order] = np.concatenate((lower, upper.result()))
@@ -435,9 +451,20 @@ class _KernelEngine(NumpyEngine):
         return kern.survives_many(pf, float(self.stat_thr), *self._cluster_args())
 
     def _cluster(self, valid8: NDArray[np.uint8]) -> NDArray[np.float64]:
+        # Compiled end to end: on the helper thread, numpy here would hold the GIL that the main thread's
+        # statistical stage needs between its kernels (it ran 2-3x slower beside it).
         X, Y, Z = self.cloud[:3]
         pts, node, n_lab, node_lab = kern.grid_cluster(valid8, X, Y, Z, self.wp, self.eps2)
-        return self._largest_cluster(pts, node, n_lab, node_lab)
+        if n_lab < 2:
+            raise WorkspaceNotFound("no cluster in the cloud", reason="too_few_points")
+        _, size, in_best, zb = kern.largest_component(pts, node, n_lab, node_lab, np.ascontiguousarray(self.T[2]))
+        if size * GRID * GRID < self.p.min_points:
+            raise WorkspaceNotFound(
+                "largest cluster too small", reason="too_few_points", points=int(size) * GRID * GRID
+            )
+        self.grid_pts = pts
+        self.grid_in = in_best
+        return np.asarray(zb)
 
     def _highest(self, valid8: NDArray[np.uint8], grid_z: NDArray[np.float64]) -> float:
         lows = np.append(np.percentile(grid_z, [99.5, 97.0, 85.0]) - 1e-6, -math.inf)
@@ -457,6 +484,9 @@ class _KernelEngine(NumpyEngine):
         if PARALLEL_STAGES:  # the two chains hold disjoint candidates: one on the helper
             upper_fut = _helper().submit(kern.hull_chain, P, a, b, verdict, idx, *args)
             lower = kern.hull_chain(P, b, a, verdict, idx, *args)
+            beside, self._beside_chain = self._beside_chain, None
+            if beside is not None:
+                beside()
             upper = upper_fut.result()
         else:
             upper = kern.hull_chain(P, a, b, verdict, idx, *args)

@@ -577,6 +577,36 @@ def grid_cluster(valid8, X, Y, Z, wp, eps2):  # type: ignore[no-untyped-def]
     return pts, node, n_lab, labels
 
 
+@_jit
+def largest_component(pts, node, n_lab, node_lab, t2):  # type: ignore[no-untyped-def]
+    """The largest labelled component of the cluster grid: (label, node count, its nodes (gh, gw) bool, their
+    base z float64 in raster order: x t2[0] + y t2[1] + z t2[2] + t2[3], as the numpy engine computes it).
+    Label 0 (background) never wins; ties go to the lower label. Label 0 and count 0 when there is none."""
+    gh, gw = node.shape
+    sizes = np.zeros(max(n_lab, 1), np.int64)
+    for i in range(gh):
+        for j in range(gw):
+            if node[i, j]:
+                sizes[node_lab[i, j]] += 1
+    sizes[0] = 0
+    best = 0
+    for lab in range(1, n_lab):
+        if sizes[lab] > sizes[best]:
+            best = lab
+    in_best = np.zeros((gh, gw), np.bool_)
+    zb = np.empty(sizes[best], np.float64)
+    m = 0
+    if best > 0:
+        for i in range(gh):
+            for j in range(gw):
+                if node_lab[i, j] == best:
+                    in_best[i, j] = True
+                    x, y, z = np.float64(pts[i, j, 0]), np.float64(pts[i, j, 1]), np.float64(pts[i, j, 2])
+                    zb[m] = x * t2[0] + y * t2[1] + z * t2[2] + t2[3]
+                    m += 1
+    return best, sizes[best], in_best, zb[:m]
+
+
 # --- highest point and hull -----------------------------------------------------------------------------------
 
 

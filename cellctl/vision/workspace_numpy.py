@@ -339,8 +339,9 @@ class NumpyEngine:
         self.grid_pts = pts
         in_best = node_lab == best
         self.grid_in = in_best
-        zb = pts[in_best].astype(np.float64) @ self.T[2, :3] + self.T[2, 3]
-        return zb
+        p64 = pts[in_best].astype(np.float64)
+        t = self.T[2]
+        return p64[:, 0] * t[0] + p64[:, 1] * t[1] + p64[:, 2] * t[2] + t[3]  # in this order, as the kernel
 
     def _draws(self, valid8: NDArray[np.uint8], n_valid: int) -> NDArray[np.int64]:
         """Random pixels (flat image indices, fixed seed) of the subject's bounding box, enough to find
@@ -372,13 +373,13 @@ class NumpyEngine:
         # points (radial rejects not dropped; anything outside the window counted at its proven radius).
         s_all = self._radial(pf)
         live = np.flatnonzero(s_all)
+        n2 = min(p.stat_subsample, len(pf))
+        s_ex = s_all[:n2]
+        md = self._mean_dist(pf[:n2][s_ex], math.inf)  # the exact values first: the proxies are the longer part
         y_px = np.zeros(len(pf))
         y_px[live] = self._proxy_mean(pf[live])
         s_px = s_all.astype(np.float64)
-        n2 = min(p.stat_subsample, len(pf))
-        s_ex = s_all[:n2]
         y_ex = np.zeros(n2)
-        md = self._mean_dist(pf[:n2][s_ex], math.inf)
         y_ex[s_ex] = np.where(np.isfinite(md), md, y_px[:n2][s_ex])
         s_ex = s_ex.astype(np.float64)
         if s_px.sum() < 10:
