@@ -35,9 +35,9 @@ need a verdict:
 
 The compiled engine runs on two cores where the inputs allow (`PARALLEL_STAGES`; the kernels release the GIL):
 one helper thread takes the band beside the deprojection (it needs only the mask and the depth), the cluster
-and half of the statistical sample's proxy means beside the other half, and the highest point and one of the
-hull's two chains beside the other chain (QuickHull's chains on either side of the first split hold disjoint
-candidates). Whoever writes a radial verdict into the shared cache writes the same one.
+and 40 % of the statistical sample's proxy means beside the exact subsample and the other 60 %, and one of the
+hull's two chains beside the other chain and the highest point (QuickHull's chains on either side of the first
+split hold disjoint candidates). Whoever writes a radial verdict into the shared cache writes the same one.
 
 The kernels and the numpy engine give the SAME answer, not a close one: the same pixel windows, the same
 float32 distances and float64 sums (a sum of 45 float32 values in float64 is exact whatever the order), the
@@ -371,7 +371,8 @@ class _KernelEngine(NumpyEngine):
         """The numpy engine's stages on two cores (with `PARALLEL_STAGES`; else its sequence).
 
         The helper thread takes the band (started beside the deprojection, `_deproject`), then the cluster
-        and half of the statistical sample beside the other half; then the highest point beside the hull.
+        and part of the statistical sample's proxies (`_proxy_mean`), then one hull chain (`_hull`, which runs
+        the highest point here meanwhile).
         Inputs allow it: the band needs only the mask and the depth, the sample's proxy means only read the
         cloud, and the radial verdict cache they share is the same whoever writes a verdict. Refusals are
         raised in the numpy engine's order. Stage times overlap.
