@@ -88,7 +88,6 @@ from cellctl.vision.workspace_common import WorkspaceParams, WorkspaceResult
 from cellctl.vision.workspace_numpy import (
     _BAND_PX,
     _JUMP_MM,
-    GRID,
     PAD,
     BandTooNarrow,
     NumpyEngine,
@@ -452,20 +451,17 @@ class _KernelEngine(NumpyEngine):
         return kern.survives_many(pf, float(self.stat_thr), *self._cluster_args())
 
     def _cluster(self, valid8: NDArray[np.uint8]) -> NDArray[np.float64]:
-        # Compiled end to end: on the helper thread, numpy here would hold the GIL that the main thread's
-        # statistical stage needs between its kernels (it ran 2-3x slower beside it).
         X, Y, Z = self.cloud[:3]
         pts, node, n_lab, node_lab = kern.grid_cluster(valid8, X, Y, Z, self.wp, self.eps2)
-        if n_lab < 2:
-            raise WorkspaceNotFound("no cluster in the cloud", reason="too_few_points")
-        _, size, in_best, zb = kern.largest_component(pts, node, n_lab, node_lab, np.ascontiguousarray(self.T[2]))
-        if size * GRID * GRID < self.p.min_points:
-            raise WorkspaceNotFound(
-                "largest cluster too small", reason="too_few_points", points=int(size) * GRID * GRID
-            )
-        self.grid_pts = pts
-        self.grid_in = in_best
-        return np.asarray(zb)
+        return self._largest_cluster(pts, node, n_lab, node_lab)
+
+    def _largest_component(
+        self, pts: NDArray, node: NDArray[np.bool_], n_lab: int, node_lab: NDArray[np.int32]
+    ) -> tuple[int, NDArray[np.bool_], NDArray[np.float64]]:
+        # Compiled: on the helper thread, numpy here would hold the GIL that the main thread's statistical
+        # stage needs between its kernels.
+        size, in_best, zb = kern.largest_component(pts, node, n_lab, node_lab, np.ascontiguousarray(self.T[2]))
+        return int(size), in_best, np.asarray(zb)
 
     def _highest(self, valid8: NDArray[np.uint8], grid_z: NDArray[np.float64]) -> float:
         lows = np.append(np.percentile(grid_z, [99.5, 97.0, 85.0]) - 1e-6, -math.inf)

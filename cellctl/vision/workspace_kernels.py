@@ -579,9 +579,9 @@ def grid_cluster(valid8, X, Y, Z, wp, eps2):  # type: ignore[no-untyped-def]
 
 @_jit
 def largest_component(pts, node, n_lab, node_lab, t2):  # type: ignore[no-untyped-def]
-    """The largest labelled component of the cluster grid: (label, node count, its nodes (gh, gw) bool, their
-    base z float64 in raster order: x t2[0] + y t2[1] + z t2[2] + t2[3], as the numpy engine computes it).
-    Label 0 (background) never wins; ties go to the lower label. Label 0 and count 0 when there is none."""
+    """The largest labelled component of the cluster grid: (node count, its nodes (gh, gw) bool, their base z
+    float64 in raster order: x t2[0] + y t2[1] + z t2[2] + t2[3], as the numpy engine computes it). Label 0
+    (background) never wins; ties go to the lower label. Count 0 when there is none."""
     gh, gw = node.shape
     sizes = np.zeros(max(n_lab, 1), np.int64)
     for i in range(gh):
@@ -604,7 +604,7 @@ def largest_component(pts, node, n_lab, node_lab, t2):  # type: ignore[no-untype
                     x, y, z = np.float64(pts[i, j, 0]), np.float64(pts[i, j, 1]), np.float64(pts[i, j, 2])
                     zb[m] = x * t2[0] + y * t2[1] + z * t2[2] + t2[3]
                     m += 1
-    return best, sizes[best], in_best, zb[:m]
+    return sizes[best], in_best, zb[:m]
 
 
 # --- highest point and hull -----------------------------------------------------------------------------------
@@ -767,25 +767,6 @@ def hull_chain(P, u0, v0, verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, ra
         out.append(i)
         i = nxt[i]
     return np.array(out, np.int64)
-
-
-@_jit
-def lazy_hull(P, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
-    """Convex hull (indices into P, in order) of the points P (N, 2) whose pixels pf survive: `hull_ends`,
-    then both `hull_chain`s in one thread. Returns an empty array when fewer than two distinct extremes survive.
-    """
-    args = (thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2)
-    a, b, verdict = hull_ends(P, pf, *args)
-    if a < 0:
-        return np.empty(0, np.int64)
-    upper = hull_chain(P, a, b, verdict, pf, *args)
-    lower = hull_chain(P, b, a, verdict, pf, *args)
-    out = np.empty(len(upper) + len(lower) + 2, np.int64)
-    out[0] = a
-    out[1 : 1 + len(upper)] = upper
-    out[1 + len(upper)] = b
-    out[2 + len(upper) :] = lower
-    return out
 
 
 @_jit

@@ -326,22 +326,27 @@ class NumpyEngine:
         self, pts: NDArray, node: NDArray[np.bool_], n_lab: int, node_lab: NDArray[np.int32]
     ) -> NDArray[np.float64]:
         """Keep the largest grid component (`grid_pts`, `grid_in`); returns the base z of its nodes."""
-        g = GRID
         if n_lab < 2:
             raise WorkspaceNotFound("no cluster in the cloud", reason="too_few_points")
+        size, in_best, zb = self._largest_component(pts, node, n_lab, node_lab)
+        if size * GRID * GRID < self.p.min_points:
+            raise WorkspaceNotFound("largest cluster too small", reason="too_few_points", points=size * GRID * GRID)
+        self.grid_pts = pts
+        self.grid_in = in_best
+        return zb
+
+    def _largest_component(
+        self, pts: NDArray, node: NDArray[np.bool_], n_lab: int, node_lab: NDArray[np.int32]
+    ) -> tuple[int, NDArray[np.bool_], NDArray[np.float64]]:
+        """(node count, nodes, their base z in raster order) of the largest labelled component (ties: the lower
+        label)."""
         sizes = np.bincount(node_lab[node], minlength=n_lab)
         sizes[0] = 0
         best = int(np.argmax(sizes))
-        if sizes[best] * g * g < self.p.min_points:
-            raise WorkspaceNotFound(
-                "largest cluster too small", reason="too_few_points", points=int(sizes[best]) * g * g
-            )
-        self.grid_pts = pts
         in_best = node_lab == best
-        self.grid_in = in_best
         p64 = pts[in_best].astype(np.float64)
         t = self.T[2]
-        return p64[:, 0] * t[0] + p64[:, 1] * t[1] + p64[:, 2] * t[2] + t[3]  # in this order, as the kernel
+        return int(sizes[best]), in_best, p64[:, 0] * t[0] + p64[:, 1] * t[1] + p64[:, 2] * t[2] + t[3]  # as the kernel
 
     def _draws(self, valid8: NDArray[np.uint8], n_valid: int) -> NDArray[np.int64]:
         """Random pixels (flat image indices, fixed seed) of the subject's bounding box, enough to find
