@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.csm.kinematics import DhParams, forward
+from cellctl.poses import face_axes
 from states.occlusion import LoadBox
 
 FloatArray = NDArray[np.float64]
@@ -63,10 +64,10 @@ class StackBox:
         return float(max((clearance_m - z[over]).max(initial=0.0), 0.0))
 
     def _local(self, pts_world: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Stack frame: u along the front face (+y at yaw 0), v into the stack (+x at yaw 0), z up from the top."""
-        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        """Stack frame (`cellctl.poses.face_axes`): u along the front face, v into the stack, z up from the top."""
+        along, into = face_axes(self.yaw_rad)
         d = np.asarray(pts_world, dtype=float) - np.asarray(self.corner_m)
-        return -s * d[:, 0] + c * d[:, 1], c * d[:, 0] + s * d[:, 1], d[:, 2]
+        return d @ along, d @ into, d[:, 2]
 
 
 def load_points(load: LoadBox, spacing_m: float = LATTICE_M) -> FloatArray:
