@@ -26,6 +26,8 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import cv2
@@ -123,13 +125,15 @@ def _uptime() -> str:
         return ""
 
 
-def _timed_runs(n: int, args_: tuple, total: list[float], cpu: list[float], stage: dict[str, list[float]]) -> Any:
-    """`detect_workspace_full(*args_)` n times: wall and process CPU time per run (ms) and stage times appended;
-    returns the last result (None when n is 0)."""
+def _timed_runs(
+    detect: Callable[[], Any], n: int, total: list[float], cpu: list[float], stage: dict[str, list[float]]
+) -> Any:
+    """`detect()` n times: wall and process CPU time per run (ms) and its stage times appended; returns the last
+    result (None when n is 0)."""
     res = None
     for _ in range(n):
         c0, t0 = time.process_time(), time.perf_counter()
-        res = detect_workspace_full(*args_)
+        res = detect()
         total.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
         for k, v in res.stage_ms.items():
@@ -230,14 +234,14 @@ def main() -> int:
         args_ = (f["ir"], f["depth"], f["K"], f["tcp"])
         fast = ref = None
         try:
-            fast = _timed_runs(args.repeats, args_, fast_total, fast_cpu, fast_stage)
+            fast = _timed_runs(partial(detect_workspace_full, *args_), args.repeats, fast_total, fast_cpu, fast_stage)
         except CellFault as exc:
             row["fast_fault"] = exc.message
         if args.repeats:  # the same in one thread, for comparison (the other setting of PARALLEL_STAGES)
             saved = workspace_mod.PARALLEL_STAGES
             workspace_mod.PARALLEL_STAGES = not saved
             try:
-                other = _timed_runs(args.repeats, args_, other_total, other_cpu, {})
+                other = _timed_runs(partial(detect_workspace_full, *args_), args.repeats, other_total, other_cpu, {})
                 if fast is not None and other is not None:
                     row["parallel_vs_one_thread_mm"] = round(
                         float(np.abs(other.vertices_base - fast.vertices_base).max() * 1e3), 6
@@ -247,25 +251,18 @@ def main() -> int:
             finally:
                 workspace_mod.PARALLEL_STAGES = saved
         try:
-            for _ in range(args.numpy_repeats):
-                t0 = time.perf_counter()
-                res_np = detect_workspace_full(*args_, engine="numpy")
-                np_total.append((time.perf_counter() - t0) * 1e3)
-                for k, v in res_np.stage_ms.items():
-                    np_stage.setdefault(k, []).append(v)
+            res_np = _timed_runs(
+                partial(detect_workspace_full, *args_, engine="numpy"), args.numpy_repeats, np_total, [], np_stage
+            )
             if args.numpy_repeats and fast is not None:
                 d = np.abs(res_np.vertices_base - fast.vertices_base).max() * 1e3
                 row["fast_vs_numpy_engine_mm"] = round(float(d), 6)
         except CellFault as exc:
             row["numpy_fault"] = exc.message
         try:
-            for _ in range(args.ref_repeats):
-                c0, t0 = time.process_time(), time.perf_counter()
-                ref = detect_workspace_reference(*args_)
-                ref_total.append((time.perf_counter() - t0) * 1e3)
-                ref_cpu.append((time.process_time() - c0) * 1e3)
-                for k, v in ref.stage_ms.items():
-                    ref_stage.setdefault(k, []).append(v)
+            ref = _timed_runs(
+                partial(detect_workspace_reference, *args_), args.ref_repeats, ref_total, ref_cpu, ref_stage
+            )
         except CellFault as exc:
             row["ref_fault"] = exc.message
         if fast is not None:
