@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooSmall
@@ -302,6 +302,7 @@ def test_a_face_row_of_a_recessed_lower_group_is_not_taken_for_the_floor() -> No
     n_floor=st.integers(5, 30),
     extra=st.integers(0, 5),
 )
+@example(floor=-0.11138223290064227, below=0.017302335287986623, n_floor=9, extra=0)  # a near tie, found by a draw
 def test_the_floor_is_the_dense_height_nearest_the_recipes(
     floor: float, below: float, n_floor: int, extra: int
 ) -> None:
@@ -311,5 +312,7 @@ def test_the_floor_is_the_dense_height_nearest_the_recipes(
     row_h = floor - below + rng.normal(0, 4e-4, n_floor + extra)  # a face row, up to 5 spots denser
     scatter = rng.uniform(-0.095, -0.08, 3)  # stray spots above, sparser than either
     h = _floor_height(np.concatenate([floor_h, row_h, scatter]), 0.005, prior)
-    if n_floor >= 0.6 * (n_floor + extra) and abs(floor - prior) < abs(floor - below - prior):
+    # Which cluster lies nearer the prior is decided on the drawn heights (their medians), not the nominal ones:
+    # with a near tie the noise can make the row the nearer one.
+    if n_floor >= 0.6 * (n_floor + extra) and abs(np.median(floor_h) - prior) < abs(np.median(row_h) - prior):
         assert abs(h - floor) < 2e-3
