@@ -98,6 +98,24 @@ def _check_config(path: Path) -> None:
         raise SimConfigError(f"the daemon config is invalid:\n{exc.message}") from None
 
 
+class _WatchedPanel:
+    """The control handed to a caller's operator (`on_status`): its CYCLE STOP presses are recorded, so that
+    `_operate` ends the run once the cell has parked after one instead of waiting out its time limit."""
+
+    def __init__(self, control: TwinControl, events: list[dict[str, Any]]) -> None:
+        self._control, self._events = control, events
+        self.cycle_stops = 0
+
+    def panel(self, action: str) -> dict[str, Any]:
+        if action == "cycle_stop":
+            self.cycle_stops += 1
+            self._events.append({"t": time.time(), "event": "cycle_stop", "by": "operator"})
+        return self._control.panel(action)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._control, name)
+
+
 class TwinControl:
     """The operator's side channel to the twin (sim only): panel buttons, status and ground truth."""
 
@@ -283,6 +301,7 @@ def _operate(
     events: list[dict[str, Any]] = []
     deadline = time.monotonic() + timeout_s
     started = stopped = False
+    panel = _WatchedPanel(control, events)
     resets = restarts = 0
     fault_since: float | None = None
     while time.monotonic() < deadline:
@@ -299,7 +318,7 @@ def _operate(
             continue
         st = control.status()
         if on_status is not None:
-            on_status(st, control)
+            on_status(st, panel)
         state = st.get("state_code", 0)
         delivered = int(st.get("groups_delivered", 0))
         if state == State.IDLE and not started:
@@ -308,6 +327,10 @@ def _operate(
             events.append({"t": time.time(), "event": "start"})
         elif state == State.IDLE and started and (st.get("pallet_empty") or delivered >= groups):
             events.append({"t": time.time(), "event": "done", "delivered": delivered})
+            break
+        elif state == State.IDLE and started and panel.cycle_stops:
+            # The caller's operator pressed CYCLE STOP: the cell finished the group in hand and parked.
+            events.append({"t": time.time(), "event": "done", "delivered": delivered, "after": "cycle_stop"})
             break
         elif state == State.IDLE and started and stopped:
             # A fault after the CYCLE STOP parked the cell before the last wanted group: start it again.

@@ -71,6 +71,7 @@ def test_default_pallet_every_group_without_contact(tmp_path: Path, config: Path
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(700)  # the run's own wall-time limit is 400 s, plus twin start-up and the report
 def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path, config: Path) -> None:
     pressed: dict[str, int] = {}
 
@@ -90,6 +91,7 @@ def test_cycle_stop_finishes_the_group_in_hand(tmp_path: Path, config: Path) -> 
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)  # the run's own wall-time limit is 300 s, plus twin start-up and the report
 def test_halt_mid_insert_stops_the_robot_then_resumes(tmp_path: Path, config: Path) -> None:
     seen: dict[str, Any] = {}
 
