@@ -13,7 +13,8 @@ class ScriptedPanel:
     daemon process); `cycle_stop` on the panel moves the script to the cell finishing the group and parking."""
 
     def __init__(self, script: list[tuple[State, int]], after_stop: list[tuple[State, int]]) -> None:
-        self.script, self.after_stop, self.pressed = list(script), list(after_stop), []
+        self.script, self.after_stop = list(script), list(after_stop)
+        self.pressed: list[str] = []
 
     def status(self) -> dict[str, Any]:
         state, delivered = self.script.pop(0) if len(self.script) > 1 else self.script[0]
@@ -42,7 +43,7 @@ def test_a_callers_cycle_stop_ends_the_run_once_the_cell_has_parked() -> None:
             control.panel("cycle_stop")
 
     # `groups` 8 of a limited run: without the caller's stop seen, the loop would wait out its time limit in IDLE.
-    events = _operate(panel, [Running()], None, 8, True, 3, 30.0, operator)  # type: ignore[arg-type]
+    events = _operate(panel, [Running()], None, 8, True, 3, 30.0, operator)  # type: ignore[arg-type, list-item]
     assert [e["event"] for e in events] == ["start", "cycle_stop", "done"]
     assert events[1]["by"] == "operator" and events[2] == {**events[2], "delivered": 2, "after": "cycle_stop"}
     assert panel.pressed == ["start", "cycle_stop"]  # no START after the stop: the cell stays parked
