@@ -14,6 +14,9 @@ The kernels are compiled (or loaded from numba's cache) before the clock starts:
 
 Besides time, the figures that the speed must not cost:
 - spot error (px) and recall of detected spots against the twin's true spot pixels,
+- mean-pose error (px): the detected spots moved into the dark frames' mean pose (shake corrected, what the
+  matching receives) against the true pixel of their beam in that pose (the mean of its true pixels over the
+  dark frames); `unregistered_frames`: frames with spots whose shift could not be estimated,
 - false spots (detections more than 2 px from every true spot),
 - wrong matches: a located match that no single beam explains (some pixel more than 2 px from that beam's true
   pixel in its camera, hidden or not); mixed matches: its pixels are nearest to different visible true spots
@@ -73,6 +76,9 @@ class Shot:
     on: dict[str, np.ndarray]
     truth_px: dict[str, np.ndarray]  # (B, 2) true pixel per beam, NaN where not visible
     beam_px: dict[str, np.ndarray]  # (B, 2) true pixel per beam whether visible or not (NaN: no hit)
+    # (B, 2) true pixel per beam in the mean pose of the scan's dark frames (the mean of its true pixels over
+    # them): where the shake correction must move the spot (`to_mean_pose`); None in caches made before.
+    mean_px: dict[str, np.ndarray] | None = None
 
 
 @dataclass
@@ -149,10 +155,13 @@ def capture(name: str, seed: int, groups: int, rescans: int, dark_frames: int = 
         world.set_digital_outputs(0)
         off = {}
         darks: dict[str, list[np.ndarray]] = {}
+        dark_seqs: dict[str, list[int]] = {}
         for c in cams:
             darks[c] = []
+            dark_seqs[c] = []
             for _ in range(max(1, dark_frames)):
                 darks[c].append(rig.render(c, 0.0, seq)[0])
+                dark_seqs[c].append(seq)
                 seq += 1
             off[c] = darks[c][0]
         shots: list[Shot] = []
@@ -163,16 +172,17 @@ def capture(name: str, seed: int, groups: int, rescans: int, dark_frames: int = 
             for shot in cur.shots:
                 world.set_ptu(shot.pan_rad, shot.tilt_rad)
                 world.set_digital_outputs(1 << 1)
-                on, truth, every = {}, {}, {}
+                on, truth, every, mean = {}, {}, {}, {}
                 for c in cams:
                     on[c] = rig.render(c, 0.0, seq)[0]
-                    _, px, vis = rig.laser_spot_truth(c, seq)
+                    hits, px, vis = rig.laser_spot_truth(c, seq)
+                    mean[c] = np.mean([rig.project_true(c, hits, k) for k in dark_seqs[c]], axis=0)
                     every[c] = np.asarray(px, float).copy()
                     px = every[c].copy()
                     px[~(vis & np.isfinite(px).all(axis=1))] = np.nan
                     truth[c] = px
                     seq += 1
-                shots.append(Shot(tuple(shot.aim_m), shot.pan_rad, shot.tilt_rad, on, truth, every))  # type: ignore[arg-type]
+                shots.append(Shot(tuple(shot.aim_m), shot.pan_rad, shot.tilt_rad, on, truth, every, mean))  # type: ignore[arg-type]
             world.set_digital_outputs(0)
         out.append(
             Capture(
@@ -232,6 +242,7 @@ def compute_group(
 
     lin: dict = {}
     found_all: list[dict[str, np.ndarray]] = []  # as detected (frame pose: scored against the frame's truth)
+    moved_all: list[dict[str, np.ndarray | None]] = []  # in the mean pose (None: the frame was not registered)
     rois: list[dict[str, tuple[int, int, int, int] | None]] = []
     located = []
     pts, origins = [], []
@@ -258,6 +269,7 @@ def compute_group(
         beams = grid_beams(shot.pan_rad, shot.tilt_rad, cap.mount, cap.grid, cap.pitch_deg)
         found: dict[str, np.ndarray] = {}
         moved: dict[str, np.ndarray] = {}  # in the cameras' mean pose (matched)
+        moved_ok: dict[str, np.ndarray | None] = {}
         rr: dict[str, tuple[int, int, int, int] | None] = {}
         for c in cap.cams:
             roi = region_roi(views, c, 0.14, cap.image_size, beams=beams if roi_mode == "beams" else None)
@@ -277,13 +289,14 @@ def compute_group(
             )
             t = add("detect", t)
             found[c] = moved[c] = xy
+            moved_ok[c] = None
             if registered and len(xy) and reg is not None:
-                moved[c] = to_mean_pose(xy, reg.shift_px, to_mean[c])
+                moved[c] = moved_ok[c] = to_mean_pose(xy, reg.shift_px, to_mean[c])
             elif not registered and len(xy) and roi is not None:
                 # As the daemon: the detector's own registration, then the frame's shift for the spots.
                 try:
                     u = frame_shift(shot.on[c], cap.off[c], roi=roi, compiled=compiled)
-                    moved[c] = to_mean_pose(xy, u, to_mean[c])
+                    moved[c] = moved_ok[c] = to_mean_pose(xy, u, to_mean[c])
                 except ValueError:  # not registrable: the spots keep this frame's shake (as the daemon)
                     pass
                 t = add("shake", t)
@@ -302,6 +315,7 @@ def compute_group(
         )
         t = add("match", t)
         found_all.append(found)
+        moved_all.append(moved_ok)
         rois.append(rr)
         located.append(loc)
         pts.append(loc.xyz)
@@ -323,6 +337,7 @@ def compute_group(
         "cpu_s": time.process_time() - cpu0,
         "cpu_stage_s": cpu,
         "found": found_all,
+        "moved": moved_all,
         "rois": rois,
         "located": located,
         "fit": fit,
@@ -335,7 +350,11 @@ def score(cap: Capture, res: dict[str, Any]) -> dict[str, Any]:
     n_true = n_hit = n_false = 0
     wrong = mixed = 0
     n_loc = 0
-    for shot, found, rois, loc in zip(cap.shots, res["found"], res["rois"], res["located"], strict=True):
+    mean_err: list[float] = []  # shake-corrected spots against their true pixel in the dark frames' mean pose
+    unregistered = 0  # frames with spots whose shift could not be estimated
+    for shot, found, moved, rois, loc in zip(
+        cap.shots, res["found"], res["moved"], res["rois"], res["located"], strict=True
+    ):
         beam_of: dict[str, np.ndarray] = {}
         for c in cap.cams:
             tru = shot.truth_px[c]
@@ -357,6 +376,11 @@ def score(cap: Capture, res: dict[str, Any]) -> dict[str, Any]:
                 b = np.argmin(d, axis=1)
                 b[near >= 2.0] = -1
                 beam_of[c] = b
+                if moved[c] is None:
+                    unregistered += 1
+                elif shot.mean_px is not None:
+                    hit = b >= 0
+                    mean_err.extend(np.linalg.norm(moved[c][hit] - shot.mean_px[c][b[hit]], axis=1).tolist())
             else:
                 beam_of[c] = np.zeros(0, np.int64)
         n_loc += len(loc)
@@ -377,6 +401,8 @@ def score(cap: Capture, res: dict[str, Any]) -> dict[str, Any]:
                 wrong += 1
     return {
         "spot_err_px": err,
+        "mean_pose_err_px": mean_err,
+        "unregistered_frames": unregistered,
         "recall": n_hit / max(1, n_true),
         "false_spots": n_false,
         "located": n_loc,
@@ -491,7 +517,7 @@ def main() -> int:
             f = None
             if args.cache is not None:
                 args.cache.mkdir(parents=True, exist_ok=True)
-                f = args.cache / f"{name}_s{seed}_g{args.groups_per_seed}_r{args.rescans}_d{args.dark_frames}.pkl"
+                f = args.cache / f"{name}_s{seed}_g{args.groups_per_seed}_r{args.rescans}_d{args.dark_frames}_m.pkl"
             if f is not None and f.exists():
                 caps += pickle.loads(f.read_bytes())
                 continue
@@ -552,13 +578,17 @@ def main() -> int:
                 "cpu_ms": per_group_cpu_ms[-1],
                 **{f"{k}_ms": v for k, v in med.items()},
                 **{f"{k}_cpu_ms": v for k, v in med_cpu.items()},
-                **{k: v for k, v in sc.items() if k != "spot_err_px"},
+                **{k: v for k, v in sc.items() if k not in ("spot_err_px", "mean_pose_err_px")},
                 "spot_err_px_median": pct(sc["spot_err_px"], 50),
                 "spot_err_px_p95": pct(sc["spot_err_px"], 95),
+                "mean_pose_err_px_median": pct(sc["mean_pose_err_px"], 50),
+                "mean_pose_err_px_p95": pct(sc["mean_pose_err_px"], 95),
                 "_err": sc["spot_err_px"],
+                "_merr": sc["mean_pose_err_px"],
             }
         )
     errs = [e for r in rows for e in r.pop("_err")]
+    merrs = [e for r in rows for e in r.pop("_merr")]
     result = {
         "bench": "vision_speed",
         "kernels": "numpy reference" if args.reference else "compiled (numba)",
@@ -581,6 +611,10 @@ def main() -> int:
         ),
         "cpu_ms_per_shot_median": pct([r["cpu_ms"] / r["shots"] for r in rows], 50),
         "spot_err_px": {"median": pct(errs, 50), "p95": pct(errs, 95), "n": len(errs)},
+        # The detected spots moved into the mean pose (shake corrected) against their true pixel there: what the
+        # matching and the CSM location receive (the spot error above is in the frame's own pose).
+        "mean_pose_err_px": {"median": pct(merrs, 50), "p95": pct(merrs, 95), "max": max(merrs, default=None)},
+        "unregistered_frames_total": int(sum(r["unregistered_frames"] for r in rows)),
         "spot_recall_mean": float(np.mean([r["recall"] for r in rows])) if rows else None,
         "false_spots_total": int(sum(r["false_spots"] for r in rows)),
         "wrong_matches_total": int(sum(r["wrong_matches"] for r in rows)),

@@ -92,36 +92,55 @@ def _resample_numpy(
 def _resample_kernel(
     rc: NDArray[np.float32], c0: int, r0: int, stride: int, nx: int, ny: int, u0: float, u1: float, out: FloatArray
 ) -> None:
-    """`_resample_numpy` on the lattice cols = c0 + stride i, rows = r0 + stride j, into out (ny * nx,)."""
+    """`_resample_numpy` on the lattice cols = c0 + stride i, rows = r0 + stride j, into out (ny * nx,).
+
+    Separable as the reference sums it (the eight taps along each row first, then the eight rows): each source
+    row's horizontal sums are made once and shared by the lattice rows whose window covers it (at a stride
+    below 8 the windows overlap: every third pixel needed 8 / 3 times the sums). The same products and sums
+    in the same order as the reference, so the same floats.
+    """
     h, w = rc.shape
     fx = math.floor(u0)
     fy = math.floor(u1)
     wx = _lanczos4_weights_jit(u0 - fx)
     wy = _lanczos4_weights_jit(u1 - fy)
-    part = np.empty(nx)
-    acc = np.empty(nx)
     xa = c0 + fx - 3  # leftmost tap of the first column
     inside_x = xa >= 0 and xa + stride * (nx - 1) + 7 < w
+    ya0 = r0 + fy - 3  # top tap of the first lattice row
+    nrows = stride * (ny - 1) + 8
+    # Horizontal sums of source row ya0 + k (clamped to the crop), k = 0 .. nrows - 1, for the rows any
+    # lattice row uses (with a stride above 8 some rows are skipped).
+    hs = np.empty((nrows, nx))
+    used = np.zeros(nrows, np.bool_)
     for j in range(ny):
-        ya = r0 + stride * j + fy - 3
+        for r in range(8):
+            used[stride * j + r] = True
+    part = np.empty(nx)
+    for k in range(nrows):
+        if not used[k]:
+            continue
+        rr = min(max(ya0 + k, 0), h - 1)
+        row = rc[rr]
+        for i in range(nx):
+            part[i] = 0.0
+        for c in range(8):
+            wc = wx[c]
+            if inside_x:
+                for i in range(nx):
+                    part[i] = part[i] + wc * float(row[xa + stride * i + c])
+            else:
+                for i in range(nx):
+                    part[i] = part[i] + wc * float(row[min(max(xa + stride * i + c, 0), w - 1)])
+        hs[k] = part
+    acc = np.empty(nx)
+    for j in range(ny):
         for i in range(nx):
             acc[i] = 0.0
         for r in range(8):
-            rr = min(max(ya + r, 0), h - 1)
-            row = rc[rr]
-            for i in range(nx):
-                part[i] = 0.0
-            for c in range(8):
-                wc = wx[c]
-                if inside_x:
-                    for i in range(nx):
-                        part[i] = part[i] + wc * float(row[xa + stride * i + c])
-                else:
-                    for i in range(nx):
-                        part[i] = part[i] + wc * float(row[min(max(xa + stride * i + c, 0), w - 1)])
             wr = wy[r]
+            hrow = hs[stride * j + r]
             for i in range(nx):
-                acc[i] = acc[i] + wr * part[i]
+                acc[i] = acc[i] + wr * hrow[i]
         out[j * nx : (j + 1) * nx] = acc
 
 
@@ -337,6 +356,26 @@ class Registration:
     offset: float
 
 
+# The start's resolution (`register`): two pyramid levels down (cv2.pyrDown twice), a lattice of at most this
+# many pixels there, and the tolerance there (in coarse px: 0.12 px at full resolution, where the iteration
+# goes on).
+_COARSE = 4
+COARSE_POINTS = 500
+_COARSE_TOL = 0.03
+# A full-resolution answer farther than this from the coarse start is redone from phase correlation: the start
+# is good to ~0.2 px, the iteration should not walk 1 px.
+_START_TRUST_PX = 1.0
+
+
+def _lattice_step(width: int, height: int, max_points: int) -> int:
+    """The smallest lattice step (at least 1) that keeps a width x height region's lattice within max_points."""
+    n = max(1, int(max_points))
+    s = max(1, math.isqrt(width * height // n))
+    while ((width + s - 1) // s) * ((height + s - 1) // s) > n:
+        s += 1
+    return s
+
+
 def register(
     frame: NDArray[np.uint8],
     ref: NDArray[np.uint8],
@@ -345,26 +384,45 @@ def register(
     stride: int = 3,
     max_shift_px: float = 8.0,
     iterations: int = 6,
-    tol_px: float = 5e-3,
+    tol_px: float = 0.02,
     start_px: tuple[float, float] | None = None,
     compiled: bool = True,
+    coarse_start: bool = True,
 ) -> Registration:
     """Shift u, gain g and offset b with frame(x) ~= g * ref(x + u) + b inside the region.
 
     Gauss-Newton on a pixel lattice (every `stride`-th pixel) with gain and offset as nuisance parameters, from
-    `start_px` or, when None, from phase correlation (robust to shifts of several pixels); pixels that do not
-    fit (laser spots, cue LEDs, saturated highlights) are left out by a robust gate.
+    `start_px` or, when None, from the coarse start below; pixels that do not fit (laser spots, cue LEDs,
+    saturated highlights) are left out by a robust gate.
+
+    The start (`coarse_start`, default) is the same iteration at a quarter of the resolution (two pyramid
+    levels, from zero shift): there a shift of 8 px is 2 px of a four times smoother image, inside the
+    iteration's reach, and the iteration on the full frame then only has ~0.2 px to go. Phase correlation (the
+    start before) was off by 0.4 px median and 1.2 px p95 on the twin's laser-on frames (the spots are in one
+    frame only), and on one frame of the default scenario its peak was a wrong one: the iteration then settled
+    2 px from the truth. When the full-resolution answer ends more than 1 px from the coarse start, or the
+    coarse level cannot register (a small region), the iteration starts again from phase correlation over the
+    region. On the twin's frames (`bench/vision_speed.py`'s beam regions) the error against the true shift
+    stayed as it was (0.048 / 0.048 / 0.075 / 0.067 px median on two default and two hard groups, against
+    0.050 / 0.047 / 0.075 / 0.069 from phase correlation) without the 2 px outlier, in 0.76 instead of 1.3 ms.
 
     Args:
         frame, ref: mono8 (H, W) images of the same shape.
         roi: (x0, y0, x1, y1) region (end exclusive); None: the whole frame.
-        stride: lattice step, px.
+        stride: lattice step, px. (A sparser lattice was tried: at most 1600 pixels of the region, stride 5
+            in the twin's beam regions, cost 0.6 instead of 0.76 ms a frame but moved the error against the
+            true shift from 0.048 to 0.055 px median on the default scenario and from 0.067-0.075 to
+            0.078-0.086 px on the hard one: the lattice's own sampling shifts the fixed point by ~0.02 px.)
         max_shift_px: the search stays within this; a larger estimate raises ValueError.
         iterations: at most this many Gauss-Newton rounds.
-        tol_px: converged when a round moves the estimate by less than this (px; the iteration contracts by
-            about 0.15 a round: on twin frames the answer was then within 0.003 px (p95) of the fixed point).
+        tol_px: converged when a round moves the estimate by less than this (px). The iteration contracts by
+            about 0.15 a round on most frames, slower on some: on the twin's frames the answer at 0.02 was within
+            0.001-0.006 px median (0.013-0.046 p95) of the converged one, and its error against the true shift
+            the same (the camera's roll about its axis, ~0.05 px across a region, is what a shift leaves);
+            5e-3 (before) cost a round more.
         start_px: the first estimate (px); None: phase correlation.
         compiled: the compiled Gauss-Newton (default) or its numpy reference (tests compare the two).
+        coarse_start: the start from the quarter-resolution iteration (default), else from phase correlation.
 
     Raises:
         ValueError: images of different shapes or not 2-D, a region too small, too little texture to register,
@@ -385,21 +443,25 @@ def register(
     # Crop with the margin once (float32) and sample it.
     cx0, cy0 = x0 - m, y0 - m
     rc = r[cy0 : y1 + m, cx0 : x1 + m].astype(np.float32)
-    if start_px is None:
-        u = _phase_start(f[y0:y1, x0:x1].astype(np.float32), rc[m:-m, m:-m])
-    else:
-        u = np.array(start_px, dtype=np.float64).reshape(2)
-    if not np.all(np.abs(u) <= max_shift_px):
-        u = np.zeros(2)
     box = (x0, y0, x1, y1, cx0, cy0)
-    if compiled:
-        status, ux, uy, g, b = _gauss_newton_kernel(
-            f, rc, np.array(box, np.int64), int(stride), u, int(iterations), float(max_shift_px), float(tol_px)
-        )
+
+    def solve(u: FloatArray) -> tuple[int, float, float, float, float]:
+        if not np.all(np.abs(u) <= max_shift_px):
+            u = np.zeros(2)
+        if compiled:
+            return _gauss_newton_kernel(  # type: ignore[no-any-return]
+                f, rc, np.array(box, np.int64), int(stride), u, int(iterations), float(max_shift_px), float(tol_px)
+            )
+        return _gauss_newton_numpy(f, rc, box, int(stride), u, int(iterations), float(max_shift_px), float(tol_px))
+
+    if start_px is not None:  # the caller's start: the caller's to check
+        status, ux, uy, g, b = solve(np.array(start_px, dtype=np.float64).reshape(2))
     else:
-        status, ux, uy, g, b = _gauss_newton_numpy(
-            f, rc, box, int(stride), u, int(iterations), float(max_shift_px), float(tol_px)
-        )
+        u0 = _coarse_shift(f, r, (x0, y0, x1, y1), max_shift_px, compiled) if coarse_start else None
+        if u0 is not None:
+            status, ux, uy, g, b = solve(u0)
+        if u0 is None or status != 0 or math.hypot(ux - u0[0], uy - u0[1]) > _START_TRUST_PX:
+            status, ux, uy, g, b = solve(_phase_start(f[y0:y1, x0:x1].astype(np.float32), rc[m:-m, m:-m]))
     if status == 1:
         raise ValueError("too few usable pixels to register the frames")
     if status == 2:
@@ -417,7 +479,7 @@ def frame_shift(
     stride: int = 3,
     max_shift_px: float = 8.0,
     iterations: int = 6,
-    tol_px: float = 5e-3,
+    tol_px: float = 0.02,
     compiled: bool = True,
 ) -> tuple[float, float]:
     """Image shift u (px, (x, y)) with frame(x) ~= g * ref(x + u) + b inside the region (`register`'s shift,
@@ -440,7 +502,7 @@ def frame_shift(
 
 
 def _phase_start(fc: NDArray[np.float32], rc: NDArray[np.float32]) -> FloatArray:
-    """Phase correlation of two crops of the same size: the Gauss-Newton's start (px).
+    """Phase correlation of two crops of the same size: the Gauss-Newton's start (px) (see `register`).
 
     (Cheaper starts were tried and dropped: phase correlation at half resolution, 0.2 instead of 0.5 ms a frame,
     and the detector's one-step linear estimate (biased low beyond a pixel of shake) sent the iteration to
@@ -449,6 +511,56 @@ def _phase_start(fc: NDArray[np.float32], rc: NDArray[np.float32]) -> FloatArray
     h, w = fc.shape
     (sx, sy), _ = cv2.phaseCorrelate(fc, rc, _hanning(w, h))
     return np.array([sx, sy], dtype=np.float64)
+
+
+def _mono8(a: NDArray[np.generic]) -> NDArray[np.uint8]:
+    """A contiguous mono8 copy or view of an image crop (other types rounded and clipped to 0..255)."""
+    if a.dtype == np.uint8:
+        return np.ascontiguousarray(a)
+    return np.clip(np.rint(a), 0, 255).astype(np.uint8)
+
+
+def _coarse_shift(
+    f: NDArray[np.uint8],
+    r: NDArray[np.uint8],
+    region: tuple[int, int, int, int],
+    max_shift_px: float,
+    compiled: bool,
+) -> FloatArray | None:
+    """The shift of `register` estimated at a quarter of the resolution, from zero: its start (px, full frame).
+
+    Both frames' region (with a rim for the shift and the Lanczos taps) go two pyramid levels down
+    (cv2.pyrDown: a 5-tap Gaussian, then every other pixel), where pixel j is full-frame pixel origin + 4 j, so
+    shifts scale by exactly 4. The same Gauss-Newton as at full resolution on at most `COARSE_POINTS` pixels.
+    None when the coarse level cannot register (too few pixels, no texture, beyond the limit).
+    """
+    x0, y0, x1, y1 = region
+    k = _COARSE
+    rim = k * (math.ceil(max_shift_px / k) + 6)
+    h, w = f.shape
+    ox0, oy0, ox1, oy1 = max(0, x0 - rim), max(0, y0 - rim), min(w, x1 + rim), min(h, y1 + rim)
+    # Through mono8 whatever the frames' type (float frames are rounded: this is only the start), so that both
+    # give the same levels; the frame's level stays mono8, as the kernel takes it.
+    f2: NDArray[np.uint8] = np.asarray(cv2.pyrDown(cv2.pyrDown(_mono8(f[oy0:oy1, ox0:ox1]))), dtype=np.uint8)
+    r2 = np.asarray(cv2.pyrDown(cv2.pyrDown(_mono8(r[oy0:oy1, ox0:ox1]))), dtype=np.float32)
+    h2, w2 = f2.shape
+    # The region at the coarse level, 2 px inside the coarse image (the five-point derivative).
+    bx0, by0 = max(2, -(-(x0 - ox0) // k)), max(2, -(-(y0 - oy0) // k))
+    bx1, by1 = min(w2 - 2, (x1 - ox0) // k), min(h2 - 2, (y1 - oy0) // k)
+    if bx1 - bx0 < 8 or by1 - by0 < 8:
+        return None
+    step = _lattice_step(bx1 - bx0, by1 - by0, COARSE_POINTS)
+    lim = max_shift_px / k
+    if compiled:
+        box = np.array([bx0, by0, bx1, by1, 0, 0], np.int64)
+        st, ux, uy, _, _ = _gauss_newton_kernel(f2, r2, box, step, np.zeros(2), 10, lim, _COARSE_TOL)
+    else:
+        st, ux, uy, _, _ = _gauss_newton_numpy(
+            f2, r2, (bx0, by0, bx1, by1, 0, 0), step, np.zeros(2), 10, lim, _COARSE_TOL
+        )
+    if st != 0:
+        return None
+    return np.array([k * ux, k * uy], dtype=np.float64)
 
 
 @functools.lru_cache(maxsize=64)

@@ -10,7 +10,15 @@ from hypothesis import strategies as st
 from scipy import ndimage
 
 from cellctl.vision.laser import dark_shots
-from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, to_mean_pose
+from cellctl.vision.shake import (
+    _coarse_shift,
+    _lattice_step,
+    detect_spots_registered,
+    frame_shift,
+    mean_pose_shift,
+    register,
+    to_mean_pose,
+)
 
 H, W = 240, 320
 
@@ -128,6 +136,39 @@ def test_a_dark_laser_gives_no_spots_and_a_lit_one_its_spots(jx: float, jy: floa
     want = spots + np.array(reg.shift_px) - np.array([0.25, -0.5])
     got = xy[np.argsort(xy[:, 0])]
     np.testing.assert_allclose(got, want, atol=0.2)  # centroids on print under noise: 0.1 px is their own error
+
+
+@settings(max_examples=12, deadline=None)
+@given(jx=st.floats(-6.5, 6.5), jy=st.floats(-6.5, 6.5), gain=st.floats(0.8, 1.2), seed=st.integers(0, 50))
+def test_shakes_of_several_pixels_are_found_from_the_coarse_start(jx: float, jy: float, gain: float, seed: int) -> None:
+    # Sharp print and shakes up to 6.5 px (the limit is 8): the quarter-resolution start lands within reach of
+    # the full-resolution iteration, which then ends on the true shift.
+    scene = _printed(seed)
+    ref = _shaken(scene, (0.0, 0.0), 3.0, seed + 1)
+    frame = _shaken(scene, (jx, jy), 3.0, seed + 2, gain=gain)
+    roi = (24, 24, W - 24, H - 24)
+    start = _coarse_shift(frame, ref, roi, 8.0, True)
+    assert start is not None and np.hypot(start[0] + jx, start[1] + jy) < 0.5
+    assert register(frame, ref, roi=roi).shift_px == pytest.approx((-jx, -jy), abs=0.05)
+
+
+def test_a_region_too_small_for_the_coarse_level_starts_from_phase_correlation() -> None:
+    scene = _printed(4)
+    ref = _shaken(scene, (0.0, 0.0), 2.0, 5)
+    frame = _shaken(scene, (1.6, -0.9), 2.0, 6)
+    roi = (100, 80, 130, 110)  # 30 x 30 px: 7 x 7 at a quarter of the resolution
+    assert _coarse_shift(frame, ref, roi, 8.0, True) is None
+    assert frame_shift(frame, ref, roi=roi) == pytest.approx((-1.6, 0.9), abs=0.08)
+
+
+@given(w=st.integers(1, 600), h=st.integers(1, 600), n=st.integers(1, 5000))
+def test_the_coarse_lattice_step_is_the_smallest_within_the_budget(w: int, h: int, n: int) -> None:
+    def size(s: int) -> int:
+        return ((w + s - 1) // s) * ((h + s - 1) // s)
+
+    s = _lattice_step(w, h, n)
+    assert size(s) <= n
+    assert s == 1 or size(s - 1) > n
 
 
 def test_dark_shots_are_the_shots_without_spots() -> None:

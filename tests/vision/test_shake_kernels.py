@@ -34,7 +34,7 @@ def _shaken(scene: np.ndarray, shake: tuple[float, float], noise: float, seed: i
     seed=st.integers(0, 2**31 - 1),
     ux=st.floats(-7.5, 7.5),
     uy=st.floats(-7.5, 7.5),
-    stride=st.integers(1, 5),
+    stride=st.integers(1, 10),  # above 8 the lattice rows' windows leave source rows out
 )
 def test_compiled_resampling_is_the_reference_bit_for_bit(seed: int, ux: float, uy: float, stride: int) -> None:
     rng = np.random.default_rng(seed)
