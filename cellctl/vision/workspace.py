@@ -35,9 +35,10 @@ need a verdict:
 
 The compiled engine runs on two cores where the inputs allow (`PARALLEL_STAGES`; the kernels release the GIL):
 one helper thread takes the band beside the deprojection (it needs only the mask and the depth), the cluster
-and 40 % of the statistical sample's proxy means beside the exact subsample and the other 60 %, and one of the
-hull's two chains beside the other chain and the highest point (QuickHull's chains on either side of the first
-split hold disjoint candidates). Whoever writes a radial verdict into the shared cache writes the same one.
+beside the statistical sample; then the two threads share the work that is left piece by piece, whoever is free
+taking the next (`_share`): the sample's exact means and its proxy means in pieces of 64, the hull's two
+extremes and the highest point, the hull's two chains (QuickHull's chains on either side of the first split
+hold disjoint candidates). Whoever writes a radial verdict into the shared cache writes the same one.
 
 The kernels and the numpy engine give the SAME answer, not a close one: the same pixel windows, the same
 float32 distances and float64 sums (a sum of 45 float32 values in float64 is exact whatever the order), the
@@ -74,11 +75,13 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Literal, cast
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -279,10 +282,10 @@ def survey_stack(
 #: gives only about 1.2-1.5x here, and under another process's load the two settings tie.
 PARALLEL_STAGES = True
 
-#: Fewest proxy means worth splitting between the two threads (the hand-over costs tens of microseconds), and
-#: the helper's share of them (it builds the cluster grid, ~0.4 ms, before it starts on them).
+#: Fewest proxy means worth sharing between the two threads (the hand-over costs tens of microseconds), and
+#: how many go to one piece of the shared work (`_share`; a kernel call costs about 2 us).
 _SPLIT_MIN = 256
-_HELPER_SHARE = 0.4
+_PROXY_PIECE = 64
 
 _tls = threading.local()
 _pool: ThreadPoolExecutor | None = None
@@ -296,6 +299,34 @@ def _helper() -> ThreadPoolExecutor:
         if _pool is None:
             _pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="workspace")
         return _pool
+
+
+def _share(tasks: Sequence[Callable[[], Any]]) -> list[Any]:
+    """Run the tasks on this thread and the helper at once, each once, whoever is free taking the next one (in
+    order); their results, in order. The helper joins when it is done with what it was given before.
+
+    Waits for the helper's last task even when one here raises: nothing of this frame may still run when the
+    next one reuses the scratch planes.
+    """
+    out: list[Any] = [None] * len(tasks)
+    claim = threading.Lock()
+    nxt = [0]
+
+    def work() -> None:
+        while True:
+            with claim:
+                i = nxt[0]
+                nxt[0] = i + 1
+            if i >= len(tasks):
+                return
+            out[i] = tasks[i]()
+
+    helper = _helper().submit(work)
+    try:
+        work()
+    finally:
+        helper.result()
+    return out
 
 
 def _timed(stage: dict[str, float], name: str, fn: Callable[[], Any]) -> Any:
@@ -326,7 +357,7 @@ class _KernelEngine(NumpyEngine):
     """`NumpyEngine`'s pipeline with its per-point steps in the compiled kernels of `workspace_kernels`."""
 
     _band_future: Future | None = None
-    _beside_chain: Callable[[], None] | None = None  # run by `_hull` while the helper builds the other chain
+    _beside_chain: Callable[[], None] | None = None  # run by `_hull` beside the hull's two extremes (`_share`)
     _early_band = False
     _valid_bbox: tuple[int, int, int, int] | None = None
 
@@ -343,8 +374,10 @@ class _KernelEngine(NumpyEngine):
         t2 = np.ascontiguousarray(self.T[2])
         # Padded rows and columns of the bounding box grown by PAD (one thread: splitting the rows between
         # two did not pay for the hand-over on the loaded bench machine).
+        rows, cols = (y0, y1 + 2 * PAD + 1), (x0, x1 + 2 * PAD + 1)
+        n_valid = cv2.countNonZero(valid8)
         self.valid_idx, self.valid_z = kern.deproject_rows(
-            self.depth, valid8, rx, ry, rz, t2, X, Y, Z, R, rad, y0, y1 + 2 * PAD + 1, x0, x1 + 2 * PAD + 1
+            self.depth, valid8, rx, ry, rz, t2, X, Y, Z, R, rad, *rows, *cols, n_valid
         )
         self.rays_flat = (rx, ry, rz)
         self.planes = [X.reshape(self.hp, self.wp), Y.reshape(self.hp, self.wp), Z.reshape(self.hp, self.wp)]
@@ -360,8 +393,8 @@ class _KernelEngine(NumpyEngine):
         """(first row, last row, first column, last column) of the valid pixels, computed once per frame (first
         by `_deproject`, before the band can start beside it)."""
         if self._valid_bbox is None:
-            y0, y1, x0, x1, _ = kern.valid_bbox(valid8)
-            self._valid_bbox = (y0, y1, x0, x1)
+            x, y, bw, bh = cv2.boundingRect(valid8)  # 4x faster than a compiled pass (0.03 against 0.13 ms)
+            self._valid_bbox = (y, y + bh - 1, x, x + bw - 1)
         return self._valid_bbox
 
     def _stages(
@@ -369,9 +402,10 @@ class _KernelEngine(NumpyEngine):
     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
         """The numpy engine's stages on two cores (with `PARALLEL_STAGES`; else its sequence).
 
-        The helper thread takes the band (started beside the deprojection, `_deproject`), then the cluster
-        and part of the statistical sample's proxies (`_proxy_mean`), then one hull chain (`_hull`, which runs
-        the highest point here meanwhile).
+        The helper thread takes the band (started beside the deprojection, `_deproject`), then the cluster,
+        then shares the statistical sample's proxy means (`_exact_and_proxies`; the exact ones are computed here
+        meanwhile), then the hull's two extremes and the highest point, then its two chains (`_hull`), with
+        this thread (`_share`: whoever is free takes the next piece, so neither waits for a fixed share).
         Inputs allow it: the band needs only the mask and the depth, the sample's proxy means only read the
         cloud, and the radial verdict cache they share is the same whoever writes a verdict. Refusals are
         raised in the numpy engine's order. Stage times overlap.
@@ -388,7 +422,7 @@ class _KernelEngine(NumpyEngine):
             if isinstance(r, Exception):
                 raise r
         self.stat_thr = thr
-        # The highest point runs here while the helper builds the hull's other chain (`_hull`), else after it.
+        # The highest point runs beside the hull's extremes (`_hull`), else after the hull.
         top: list[Any] = []
         self._beside_chain = lambda: top.append(_timed(self.stage, "top", lambda: self._highest(valid8, grid_z)))
         hull_xy = (
@@ -430,18 +464,29 @@ class _KernelEngine(NumpyEngine):
     def _proxy_mean(self, pf: NDArray[np.int64]) -> NDArray[np.float64]:
         flat = np.asarray(pf, dtype=np.int64)
         order = np.argsort(flat)
-        srt = flat[order]
         out = np.empty(len(flat))
-        if PARALLEL_STAGES and len(srt) >= _SPLIT_MIN:
-            # The proxy only reads the cloud: the helper takes the upper part of the pixels (less than half:
-            # it builds the cluster first).
-            half = len(srt) - int(len(srt) * _HELPER_SHARE)
-            upper = _helper().submit(lambda: kern.mean_dist_many(srt[half:], math.inf, False, *self.cloud))
-            lower = kern.mean_dist_many(srt[:half], math.inf, False, *self.cloud)
-            out[order] = np.concatenate((lower, upper.result()))
-        else:
-            out[order] = kern.mean_dist_many(srt, math.inf, False, *self.cloud)
+        out[order] = kern.mean_dist_many(flat[order], math.inf, False, *self.cloud)
         return out
+
+    def _exact_and_proxies(
+        self, exact: NDArray[np.int64], proxy: NDArray[np.int64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        if not (PARALLEL_STAGES and len(proxy) >= _SPLIT_MIN):
+            return self._mean_dist(exact, math.inf), self._proxy_mean(proxy)
+        # Shared in pieces with the helper, which joins once the cluster is built; the exact means first (the
+        # longest piece). Only they write the radial cache (the proxies do not look at the neighbours'
+        # verdicts), so no two pieces write the same data.
+        order = np.argsort(proxy)
+        srt = proxy[order]
+        tasks: list[Callable[[], Any]] = [partial(self._mean_dist, exact, math.inf)]
+        tasks += [
+            partial(kern.mean_dist_many, srt[i : i + _PROXY_PIECE], math.inf, False, *self.cloud)
+            for i in range(0, len(srt), _PROXY_PIECE)
+        ]
+        done = _share(tasks)
+        out = np.empty(len(srt))
+        out[order] = np.concatenate(done[1:])
+        return done[0], out
 
     def _sample(self, valid8: NDArray[np.uint8], n_valid: int) -> NDArray[np.int64]:
         return kern.first_distinct_valid(self._draws(valid8, n_valid), valid8, self.p.stat_sample, self.wp)
@@ -475,19 +520,22 @@ class _KernelEngine(NumpyEngine):
         X, Y, Z = self.cloud[:3]
         P = kern.base_xy(idx, X, Y, Z, self.T)
         args = (float(self.stat_thr), *self._cluster_args())
-        a, b, verdict = kern.hull_ends(P, idx, *args)
-        if a < 0:
-            raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
-        if PARALLEL_STAGES:  # the two chains hold disjoint candidates: one on the helper
-            upper_fut = _helper().submit(kern.hull_chain, P, a, b, verdict, idx, *args)
-            lower = kern.hull_chain(P, b, a, verdict, idx, *args)
-            beside, self._beside_chain = self._beside_chain, None
+        verdict = np.zeros(len(idx), np.int8)  # 0 unknown, 1 survives, -1 rejected
+        ends = [partial(kern.hull_extreme, P, greatest, verdict, idx, *args) for greatest in (False, True)]
+        beside, self._beside_chain = self._beside_chain, None
+        if PARALLEL_STAGES:
+            # The highest point, if given, goes with the two extremes (it needs neither), to whichever thread
+            # is free first; then the two chains, which hold disjoint candidates (each writes only its own
+            # verdicts).
+            a, b = _share(ends + ([beside] if beside is not None else []))[:2]
+        else:
+            a, b = ends[0](), ends[1]()
             if beside is not None:
                 beside()
-            upper = upper_fut.result()
-        else:
-            upper = kern.hull_chain(P, a, b, verdict, idx, *args)
-            lower = kern.hull_chain(P, b, a, verdict, idx, *args)
+        if a < 0 or b < 0 or a == b:
+            raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
+        chains = [partial(kern.hull_chain, P, u, v, verdict, idx, *args) for u, v in ((a, b), (b, a))]
+        upper, lower = _share(chains) if PARALLEL_STAGES else (chains[0](), chains[1]())
         order = np.concatenate(([a], upper, [b], lower)).astype(np.int64)
         hull = P[order]
         if check and kern.outside_hull_survivor(self.interior, hull, self.T, float(self.stat_thr),

@@ -38,10 +38,10 @@ _numba_config: Any = _config  # its settings are module attributes read at decor
 CACHE_DIR: str | None = "numba"
 
 
-def _compile(fn: Callable[..., Any], inline: str) -> Any:
+def _compile(fn: Callable[..., Any], inline: str, **extra: Any) -> Any:
     """`numba.njit(cache=True, nogil=True)`, falling back to the state directory, then to no disk cache."""
     global CACHE_DIR
-    opts: dict[str, Any] = {"nogil": True, "inline": inline}
+    opts: dict[str, Any] = {"nogil": True, "inline": inline, **extra}
     if CACHE_DIR == "numba":
         try:
             return numba.njit(cache=True, **opts)(fn)
@@ -69,6 +69,11 @@ def _jit(fn: Callable[..., Any]) -> Any:
 def _jit_inline(fn: Callable[..., Any]) -> Any:
     """A small hot helper, inlined into the kernels that call it."""
     return _compile(fn, "always")
+
+
+def _jit_reassoc(fn: Callable[..., Any]) -> Any:
+    """A kernel whose floating-point sums may be reordered (vectorised): only for sums exact in any order."""
+    return _compile(fn, "never", fastmath={"reassoc", "nsz"})
 
 
 # --- per-point verdicts ---------------------------------------------------------------------------------------
@@ -176,9 +181,66 @@ def _d2_limit(d_out):  # type: ignore[no-untyped-def]
 
 
 @_jit_inline
-def _kth_bits(bits, m, kk, hi):  # type: ignore[no-untyped-def]
+def _f32_of_bits(b):  # type: ignore[no-untyped-def]
+    """The non-negative float32 whose int32 bit pattern is b: mantissa x 2^exponent, exact (inf, NaN too)."""
+    e = b >> 23
+    if e == 255:
+        return np.float32(np.inf) if b == 0x7F800000 else np.float32(np.nan)
+    if e == 0:  # subnormal (or zero)
+        return np.float32(math.ldexp(np.float64(b), -149))
+    return np.float32(math.ldexp(np.float64((b & 0x7FFFFF) | 0x800000), e - 150))
+
+
+#: Buckets of the kk-th smallest search (`_kth_bits`), and the most values of one bucket it sorts itself.
+N_BUCKETS = 64
+_BUCKET_SORT_MAX = 24
+#: Entries of the squared-distance buffers (dv, float32) beyond the window's: `_kth_bits`' int32 scratch.
+_SCRATCH = N_BUCKETS + _BUCKET_SORT_MAX
+
+
+@_jit_inline
+def _kth_bits(bits, m, kk, hi, sc):  # type: ignore[no-untyped-def]
     """Bit pattern of the kk-th smallest of the non-negative float32 values whose int32 patterns are bits[:m]
-    (all <= hi): a binary search on the pattern with branch-free counting (faster than a select here)."""
+    (the largest is hi; 1 <= kk <= m). sc: int32 scratch of `_SCRATCH` entries.
+
+    A count per bucket of [0, largest] (value x -> bucket floor(x 64 / largest), monotone in x, so the kk-th
+    lies in the bucket where the running count reaches kk), then a selection among that bucket's few values:
+    half the time of a binary search on the pattern (31 counting passes), which is kept for a crowded bucket
+    (a far value stretching the range). Exact either way: the same pattern.
+    """
+    if hi == 0:
+        return 0
+    vals = bits.view(np.float32)
+    finite = hi < 0x7F800000  # else inf or NaN among them: no buckets
+    # float64: the scale of the smallest subnormal is finite, and every product in [0, 64] (a NaN index is
+    # out of the question: every value is finite, in [0, largest]).
+    scale = N_BUCKETS / np.float64(_f32_of_bits(hi)) if finite else 0.0
+    b = 0
+    if finite:
+        for t in range(N_BUCKETS):
+            sc[t] = 0
+        for j in range(m):
+            sc[min(int(np.float64(vals[j]) * scale), N_BUCKETS - 1)] += 1
+        below = 0
+        while below + sc[b] < kk:
+            below += sc[b]
+            b += 1
+    if finite and sc[b] <= _BUCKET_SORT_MAX:
+        r = kk - below  # the r-th smallest of bucket b
+        n = N_BUCKETS
+        for j in range(m):
+            if min(int(np.float64(vals[j]) * scale), N_BUCKETS - 1) == b:
+                sc[n] = bits[j]
+                n += 1
+        for a in range(N_BUCKETS, N_BUCKETS + r):  # partial selection sort of the bucket's values
+            best = a
+            for q in range(a + 1, n):
+                if sc[q] < sc[best]:
+                    best = q
+            t = sc[a]
+            sc[a] = sc[best]
+            sc[best] = t
+        return sc[N_BUCKETS + r - 1]
     lo = 0
     while lo < hi:
         mid = (lo + hi) >> 1
@@ -192,20 +254,19 @@ def _kth_bits(bits, m, kk, hi):  # type: ignore[no-untyped-def]
     return lo
 
 
-@_jit_inline
+@_jit_reassoc
 def _mean_smallest(dv, bits, m, kk, b):  # type: ignore[no-untyped-def]
     """Mean of the float32 square roots of the kk smallest of dv[:m] (squared distances), b = the kk-th's
-    pattern; summed in float64, which is exact whatever the order (kk float32 values)."""
+    pattern. Summed in float64, which is exact whatever the order (kk float32 values, the largest less than
+    2^23 times the smallest nonzero one, as the distances to a window's real points are): the loop may be
+    vectorised (reassociated). np.sqrt of a float32 is the correctly rounded one, as `_sqrt32`'s."""
     s = 0.0
     less = 0
-    at_b = np.float32(0.0)
     for j in range(m):
-        if bits[j] < b:
-            s += np.float64(_sqrt32(dv[j]))
-            less += 1
-        elif bits[j] == b:
-            at_b = dv[j]
-    return (s + (kk - less) * np.float64(_sqrt32(at_b))) / kk
+        lt = bits[j] < b
+        s += np.float64(np.sqrt(dv[j])) if lt else 0.0
+        less += lt
+    return (s + (kk - less) * np.float64(np.sqrt(_f32_of_bits(b)))) / kk
 
 
 @_jit
@@ -214,11 +275,12 @@ def _drop_rejects(dv, bits, qv, m, kk, X, Y, Z, R, A, rad, wp, r2, need, radius_
 
     Returns (candidates left, the kk-th smallest's pattern); fewer than kk left: not enough survivors.
     """
+    sc = bits[len(bits) - _SCRATCH :]
     hi = 0
     for j in range(m):
         hi = max(hi, bits[j])
     while True:
-        b = _kth_bits(bits, m, kk, hi)
+        b = _kth_bits(bits, m, kk, hi, sc)
         dropped = False
         j = 0
         while j < m:
@@ -250,15 +312,17 @@ def mean_dist_one(p, thr, cascade, verdict_only, X, Y, Z, R, A, rad, wp, r2, nee
     Distances are float32 square roots of float32 squared distances (as the numpy engine's), sums float64.
     """
     nmax = (2 * K_MAX + 1) * (2 * K_MAX + 1)
-    dv = np.empty(nmax, np.float32)  # squared distances of the window's points within d_out
+    dv = np.empty(nmax + _SCRATCH, np.float32)  # squared distances of the window's points within d_out
     qv = np.empty(nmax, np.int64)
     return _mean_dist_in(p, thr, cascade, verdict_only, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, dv, qv)
 
 
 @_jit_inline
 def _mean_dist_in(p, thr, cascade, verdict_only, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, dv, qv):  # type: ignore[no-untyped-def]
-    """`mean_dist_one` with its scratch: dv (float32) and qv (int64) of (2 K_MAX + 1)^2 entries."""
+    """`mean_dist_one` with its scratch: dv (float32) of (2 K_MAX + 1)^2 + `_SCRATCH` entries, qv (int64) of
+    (2 K_MAX + 1)^2."""
     bits = dv.view(np.int32)  # the squared distances' patterns, ordered as the values (all >= 0)
+    sc = bits[len(bits) - _SCRATCH :]
     k = K_STAT
     px, py, pz = X[p], Y[p], Z[p]
     while True:
@@ -290,7 +354,7 @@ def _mean_dist_in(p, thr, cascade, verdict_only, X, Y, Z, R, A, rad, wp, r2, nee
         hi = 0
         for j in range(m_in):
             hi = max(hi, bits[j])
-        lower = _mean_smallest(dv, bits, m_in, kk, _kth_bits(bits, m_in, kk, hi))
+        lower = _mean_smallest(dv, bits, m_in, kk, _kth_bits(bits, m_in, kk, hi, sc))
         if lower >= thr or not cascade:
             return lower  # without cascade: the kk nearest of all points, all within d_out: exact
         m, b = _drop_rejects(dv, bits, qv, m_in, kk, X, Y, Z, R, A, rad, wp, r2, need, radius_m)
@@ -309,7 +373,7 @@ def _window_mean(p, k, cascade, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk):
     """Mean distance to the kk nearest (radial survivors if cascade) of the whole (2k+1)^2 window, inf if
     fewer: the value used where the window cannot prove the true one."""
     n = (2 * k + 1) * (2 * k + 1)
-    dv = np.empty(n, np.float32)
+    dv = np.empty(n + _SCRATCH, np.float32)
     bits = dv.view(np.int32)
     qv = np.empty(n, np.int64)
     px, py, pz = X[p], Y[p], Z[p]
@@ -331,7 +395,7 @@ def _window_mean(p, k, cascade, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk):
         if m < kk:
             return np.inf
     else:
-        b = _kth_bits(bits, m, kk, hi)
+        b = _kth_bits(bits, m, kk, hi, bits[n:])
     return _mean_smallest(dv, bits, m, kk, b)
 
 
@@ -382,7 +446,7 @@ def mean_dist_many(pf, thr, cascade, X, Y, Z, R, A, rad, wp, r2, need, radius_m,
     """`mean_dist_one` (full value, not verdict only) for each padded pixel of pf (radial survivors)."""
     out = np.empty(len(pf), np.float64)
     nmax = (2 * K_MAX + 1) * (2 * K_MAX + 1)
-    dv = np.empty(nmax, np.float32)
+    dv = np.empty(nmax + _SCRATCH, np.float32)
     qv = np.empty(nmax, np.int64)
     for i in range(len(pf)):
         out[i] = _mean_dist_in(pf[i], thr, cascade, False, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, dv, qv)
@@ -424,24 +488,7 @@ def first_distinct_valid(flat, valid8, n_keep, wp):  # type: ignore[no-untyped-d
 
 
 @_jit
-def valid_bbox(valid8):  # type: ignore[no-untyped-def]
-    """(first row, last row, first column, last column, count) of the valid pixels (rows > last when none)."""
-    h, w = valid8.shape
-    y0, y1, x0, x1 = h, -1, w, -1
-    n_valid = 0
-    for i in range(h):
-        for j in range(w):
-            if valid8[i, j]:
-                n_valid += 1
-                y0 = min(y0, i)
-                y1 = max(y1, i)
-                x0 = min(x0, j)
-                x1 = max(x1, j)
-    return y0, y1, x0, x1, n_valid
-
-
-@_jit
-def deproject_rows(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad, pr0, pr1, px0, px1):  # type: ignore[no-untyped-def]
+def deproject_rows(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad, pr0, pr1, px0, px1, n_valid):  # type: ignore[no-untyped-def]
     """Fill padded rows [pr0, pr1) x columns [px0, px1) of the planes: ray x range (float32, mm x 1e-3) where
     valid8, ray x FAR_M elsewhere (disjoint row ranges can be filled by different threads).
 
@@ -450,17 +497,14 @@ def deproject_rows(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad, pr0, pr1, px0
     pixel without a point whose range is already FAR_M is left as it is: the planes are reused from frame to
     frame (`workspace._scratch`), and such a pixel was written pointless by an earlier frame, in full.
     Returns the padded indices of the valid pixels in raster order and their base z (float32, as the numpy
-    engine's: (ray . T[2, :3]) x range + T[2, 3]); t2 = the z row of T_base_cam (4,).
+    engine's: (ray . T[2, :3]) x range + T[2, 3]); t2 = the z row of T_base_cam (4,). n_valid: the number of
+    valid pixels in the rows and columns (the caller counts them: cv2.countNonZero is cheaper than a pass here).
     """
     tz0, tz1, tz2, tz3 = np.float32(t2[0]), np.float32(t2[1]), np.float32(t2[2]), np.float32(t2[3])
     h, w = depth.shape
     wp = w + 2 * PAD
     far = np.float32(FAR_M)
     milli = np.float32(1e-3)
-    n_valid = 0
-    for pi in range(max(pr0, PAD), min(pr1, h + PAD)):
-        for j in range(max(px0 - PAD, 0), min(px1 - PAD, w)):
-            n_valid += valid8[pi - PAD, j] > 0
     vidx = np.empty(n_valid, np.int64)
     zv = np.empty(n_valid, np.float32)
     m = 0
@@ -470,6 +514,8 @@ def deproject_rows(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad, pr0, pr1, px0
             j = pj - PAD
             q = pi * wp + pj
             if 0 <= i < h and 0 <= j < w and valid8[i, j]:
+                if m == n_valid:
+                    raise ValueError("more valid pixels than n_valid")
                 r = np.float32(depth[i, j]) * milli
                 R[q] = r
                 rad[q] = 0
@@ -488,6 +534,8 @@ def deproject_rows(depth, valid8, RX, RY, RZ, t2, X, Y, Z, R, rad, pr0, pr1, px0
             X[q] = RX[q] * r
             Y[q] = RY[q] * r
             Z[q] = RZ[q] * r
+    if m != n_valid:
+        raise ValueError("fewer valid pixels than n_valid")
     return vidx, zv
 
 
@@ -710,21 +758,17 @@ def _beyond(P, a, b, cand, verdict):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def hull_ends(P, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2):  # type: ignore[no-untyped-def]
-    """QuickHull's first step, survival evaluated lazily: the surviving points of least and greatest x.
-
-    Returns (a, b, verdict): indices into P (-1 when fewer than two distinct extremes survive) and the
-    verdicts so far (0 unknown, 1 survives, -1 rejected), for `hull_chain`.
+def hull_extreme(
+    P, greatest, verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2
+):  # type: ignore[no-untyped-def]
+    """QuickHull's first step, survival evaluated lazily: the surviving point of least x (greatest: of greatest
+    x), an index into P, or -1; verdicts (0 unknown, 1 survives, -1 rejected) go into verdict, for
+    `hull_chain`. The two extremes can be searched at once (their lists are the two ends of the points; where
+    they meet both write the same verdict).
     """
-    n = len(P)
-    verdict = np.zeros(n, np.int8)
-    everything = np.arange(n)
+    score = P[:, 0] * (1.0 if greatest else -1.0)  # exact
     args = (thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2)
-    a = _best_survivor(everything, -P[:, 0], verdict, pf, *args)
-    b = _best_survivor(everything, P[:, 0].copy(), verdict, pf, *args)
-    if a < 0 or b < 0 or a == b:
-        return -1, -1, verdict
-    return a, b, verdict
+    return _best_survivor(np.arange(len(P)), score, verdict, pf, *args)
 
 
 @_jit
@@ -733,7 +777,7 @@ def hull_chain(P, u0, v0, verdict, pf, thr, X, Y, Z, R, A, rad, wp, r2, need, ra
 
     QuickHull with survival evaluated lazily: an edge's farthest point is searched in order of distance and
     the first survivor becomes a vertex; everything farther was checked and rejected. The two chains of
-    `hull_ends`' extremes hold disjoint candidates, so they can run at once (each writes only its own
+    `hull_extreme`'s two extremes hold disjoint candidates, so they can run at once (each writes only its own
     verdicts; the radial cache gets the same verdict whoever writes it).
     """
     args = (thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, kk, grid_pts, grid_in, eps2)
@@ -859,7 +903,7 @@ def band(valid8, depth, band_px, jump_mm, y0, y1, x0, x1):  # type: ignore[no-un
     (2 band_px + 1)^2 square with 0 outside the image. Returns (interior uint8 (H, W), padded indices of the
     valid pixels outside the interior, raster order).
 
-    Only the window rows [y0, y1] x columns [x0, x1] (the valid pixels' bounding box, `valid_bbox`) grown by
+    Only the window rows [y0, y1] x columns [x0, x1] (the valid pixels' bounding box) grown by
     2 is computed: the closing cannot reach farther, and everything outside is 0.
     """
     h, w = valid8.shape

@@ -180,6 +180,12 @@ class NumpyEngine:
         (radial rejects not dropped)."""
         return self._mean_dist(pf, math.inf, cascade=False)
 
+    def _exact_and_proxies(
+        self, exact: NDArray[np.int64], proxy: NDArray[np.int64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The statistical sample's exact means (`_mean_dist`, no threshold) and proxy means (`_proxy_mean`)."""
+        return self._mean_dist(exact, math.inf), self._proxy_mean(proxy)
+
     def _in_cluster(self, pf: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Whether a grid node of the largest cluster within two grid steps lies within eps of each point."""
         rows, cols = np.divmod(pf, self.wp)
@@ -380,9 +386,9 @@ class NumpyEngine:
         live = np.flatnonzero(s_all)
         n2 = min(p.stat_subsample, len(pf))
         s_ex = s_all[:n2]
-        md = self._mean_dist(pf[:n2][s_ex], math.inf)  # the exact values first: the proxies are the longer part
+        md, y_live = self._exact_and_proxies(pf[:n2][s_ex], pf[live])
         y_px = np.zeros(len(pf))
-        y_px[live] = self._proxy_mean(pf[live])
+        y_px[live] = y_live
         s_px = s_all.astype(np.float64)
         y_ex = np.zeros(n2)
         y_ex[s_ex] = np.where(np.isfinite(md), md, y_px[:n2][s_ex])

@@ -365,3 +365,108 @@ def test_ir_scaling_matches_numpy_and_opencv(h: int, w: int, hi: int, sat_frac: 
     ir[rng.random((h, w)) < sat_frac] = 65535
     depth = rng.integers(0, 3000, (h, w)).astype(np.uint16)
     assert np.array_equal(ir_to_u8(ir, depth, near_mm), _ir_to_u8_numpy(ir, depth, near_mm))
+
+
+# --- the kk-th smallest and the mean of the kk smallest (the 45-neighbour mean's inner loop) -------------------
+
+
+@st.composite
+def squared_distances(draw: st.DrawFn, far: bool = True) -> tuple[np.ndarray, int]:
+    """float32 values >= 0 as a window's squared distances: spread, crowded (duplicates; one far value, if
+    `far`), zeros, subnormal."""
+    m = draw(st.integers(1, 160))
+    kind = draw(st.sampled_from(["spread", "crowded", "zeros", "tiny"] + (["far"] if far else [])))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    v = rng.uniform(1e-8, 1e-2, m)
+    if kind == "crowded":
+        v = rng.choice(v[: max(1, m // 10)], m)  # many equal values: one bucket holds them
+    elif kind == "far":
+        v[rng.integers(m)] = 1e8  # a pointless pixel's distance: every other value in the first bucket
+    elif kind == "zeros":
+        v[rng.random(m) < 0.5] = 0.0
+    elif kind == "tiny":
+        v = rng.uniform(0, 1e-40, m)  # subnormal float32
+    return v.astype(np.float32), draw(st.integers(1, m))
+
+
+def _scratch_for(m: int) -> tuple[np.ndarray, np.ndarray]:
+    dv = np.empty(m + kern._SCRATCH, np.float32)
+    return dv, dv.view(np.int32)
+
+
+@settings(max_examples=300, deadline=None)
+@given(squared_distances())
+def test_kth_bits_is_the_kth_smallest(case: tuple[np.ndarray, int]) -> None:
+    vals, kk = case
+    m = len(vals)
+    dv, bits = _scratch_for(m)
+    dv[:m] = vals
+    got = kern._kth_bits(bits, m, kk, int(bits[:m].max()), bits[m:])
+    assert got == np.sort(vals.view(np.int32))[kk - 1]
+    assert np.array_equal(dv[:m], vals)  # the values are left as they are
+
+
+@pytest.mark.parametrize("special", [np.inf, np.nan])
+def test_kth_bits_with_inf_or_nan_among_the_values(special: float) -> None:
+    rng = np.random.default_rng(3)
+    vals = rng.uniform(0, 1e-3, 121).astype(np.float32)
+    vals[[5, 70]] = special
+    dv, bits = _scratch_for(len(vals))
+    dv[: len(vals)] = vals
+    for kk in (1, 45, 120, 121):
+        got = kern._kth_bits(bits, len(vals), kk, int(bits[: len(vals)].max()), bits[len(vals) :])
+        assert got == np.sort(vals.view(np.int32))[kk - 1]
+
+
+@settings(max_examples=200, deadline=None)
+@given(squared_distances(far=False))  # roots within 2^24 of each other: their float64 sum is exact in any order
+def test_mean_smallest_is_the_mean_of_the_kk_smallest_roots(case: tuple[np.ndarray, int]) -> None:
+    vals, kk = case
+    m = len(vals)
+    dv, bits = _scratch_for(m)
+    dv[:m] = vals
+    b = kern._kth_bits(bits, m, kk, int(bits[:m].max()), bits[m:])
+    roots = np.sqrt(np.sort(vals)[:kk]).astype(np.float64)  # float32 roots, summed exactly in float64
+    assert kern._mean_smallest(dv, bits, m, kk, b) == math.fsum(roots) / kk
+
+
+def test_f32_of_bits() -> None:
+    rng = np.random.default_rng(1)
+    pats = np.concatenate([rng.integers(0, 0x7F800000, 5000), [0, 1, 0x7FFFFF, 0x800000, 0x7F7FFFFF, 0x7F800000]])
+    for b in pats.astype(np.int32):
+        assert np.float32(kern._f32_of_bits(int(b))) == b.view(np.float32)
+    assert math.isnan(kern._f32_of_bits(0x7FC00000))
+
+
+# --- sharing work between the two threads ----------------------------------------------------------------------
+
+
+def test_share_runs_each_task_once_and_waits_for_all_when_one_raises() -> None:
+    import threading
+    import time
+
+    from cellctl.vision import workspace
+
+    runs: list[int] = []
+    lock = threading.Lock()
+
+    def task(i: int) -> int:
+        with lock:
+            runs.append(i)
+        return i * i
+
+    assert workspace._share([lambda i=i: task(i) for i in range(20)]) == [i * i for i in range(20)]
+    assert sorted(runs) == list(range(20))
+
+    finished = threading.Event()
+
+    def fails() -> None:
+        raise RuntimeError("kernel failed")
+
+    def slow() -> None:
+        time.sleep(0.05)  # still running when the other task has raised
+        finished.set()
+
+    with pytest.raises(RuntimeError, match="kernel failed"):
+        workspace._share([fails, slow])
+    assert finished.is_set()  # nothing of the frame still runs once the refusal is out
