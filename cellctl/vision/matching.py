@@ -228,27 +228,19 @@ def region_roi(
         beam_margin_m: widening of the beam segments, m.
     """
     if beams is None:
-        pts = views.centre_m + _CUBE_CORNERS * radius_m
-    else:
-        o, d = (np.asarray(v, float).reshape(-1, 3) for v in beams)
-        lo, hi = views.centre_m - radius_m, views.centre_m + radius_m
-        # Slab test: the parameter interval of each beam inside the cube (axis-parallel beams never leave a slab
-        # they start in; the tiny divisor keeps them finite).
-        dd = np.where(np.abs(d) < 1e-12, 1e-12, d)
-        t1, t2 = (lo - o) / dd, (hi - o) / dd
-        t0 = np.maximum(np.max(np.minimum(t1, t2), axis=1), 0.0)
-        t3 = np.min(np.maximum(t1, t2), axis=1)
-        hit = t3 > t0
-        if not hit.any():
+        px = _proj(views.P[cam], views.centre_m + _CUBE_CORNERS * radius_m)
+        if not np.all(np.isfinite(px)):
             return None
-        ends = np.concatenate([o[hit] + t0[hit, None] * d[hit], o[hit] + t3[hit, None] * d[hit]])
-        pts = (ends[:, None, :] + _BOX_OFFSETS[None] * beam_margin_m).reshape(-1, 3)
-    px = _proj(views.P[cam], pts)
-    if not np.all(np.isfinite(px)):
-        return None
+        lo_f, hi_f = px.min(axis=0), px.max(axis=0)
+    else:
+        o, d = (np.ascontiguousarray(v, dtype=np.float64).reshape(-1, 3) for v in beams)
+        box = _k_beam_box(views.P[cam], views.centre_m, float(radius_m), o, d, float(beam_margin_m))
+        if box[4] == 0.0:  # no beam crosses the cube, or a point does not project
+            return None
+        lo_f, hi_f = box[:2], box[2:4]
     W, H = image_size
-    lo_px = np.floor(px.min(axis=0)) - margin_px
-    hi_px = np.ceil(px.max(axis=0)) + margin_px + 1
+    lo_px = np.floor(lo_f) - margin_px
+    hi_px = np.ceil(hi_f) + margin_px + 1
     x0, y0 = max(0, int(lo_px[0])), max(0, int(lo_px[1]))
     x1, y1 = min(W, int(hi_px[0])), min(H, int(hi_px[1]))
     if x1 - x0 < 8 or y1 - y0 < 8:
@@ -258,6 +250,58 @@ def region_roi(
 
 _CUBE_CORNERS = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) for k in (-1.0, 1.0)])
 _BOX_OFFSETS = np.r_[np.zeros((1, 3)), _CUBE_CORNERS]  # a segment end and the corners of a cube about it
+
+
+@njit
+def _k_beam_box(
+    P: FloatArray, centre: FloatArray, radius_m: float, o: FloatArray, d: FloatArray, margin_m: float
+) -> FloatArray:
+    """`region_roi`'s pixel extent of the beams' segments inside the cube: (x_min, y_min, x_max, y_max, ok).
+
+    Slab test per beam: its parameter interval inside the cube (axis-parallel beams never leave a slab they
+    start in; the tiny divisor keeps them finite). Each segment end and the 8 corners of a cube of `margin_m`
+    about it are projected through P (one compiled loop instead of ~25 numpy calls on a few hundred points:
+    0.13 ms a call before). ok = 0 when no beam crosses the cube or a point does not project to finite pixels.
+    """
+    out = np.array([np.inf, np.inf, -np.inf, -np.inf, 0.0])
+    any_hit = False
+    end = np.empty(3)
+    for b in range(o.shape[0]):
+        t0 = -np.inf
+        t3 = np.inf
+        for k in range(3):
+            dk = d[b, k]
+            if abs(dk) < 1e-12:
+                dk = 1e-12
+            t1 = (centre[k] - radius_m - o[b, k]) / dk
+            t2 = (centre[k] + radius_m - o[b, k]) / dk
+            t0 = max(t0, min(t1, t2))
+            t3 = min(t3, max(t1, t2))
+        t0 = max(t0, 0.0)
+        if not t3 > t0:
+            continue
+        any_hit = True
+        for t in (t0, t3):
+            for k in range(3):
+                end[k] = o[b, k] + t * d[b, k]
+            for q in range(9):
+                X0 = end[0] + _BOX_OFFSETS[q, 0] * margin_m
+                X1 = end[1] + _BOX_OFFSETS[q, 1] * margin_m
+                X2 = end[2] + _BOX_OFFSETS[q, 2] * margin_m
+                h0 = X0 * P[0, 0] + X1 * P[0, 1] + X2 * P[0, 2] + P[0, 3]
+                h1 = X0 * P[1, 0] + X1 * P[1, 1] + X2 * P[1, 2] + P[1, 3]
+                h2 = X0 * P[2, 0] + X1 * P[2, 1] + X2 * P[2, 2] + P[2, 3]
+                x = h0 / h2
+                y = h1 / h2
+                if not (np.isfinite(x) and np.isfinite(y)):
+                    return out
+                out[0] = min(out[0], x)
+                out[1] = min(out[1], y)
+                out[2] = max(out[2], x)
+                out[3] = max(out[3], y)
+    if any_hit:
+        out[4] = 1.0
+    return out
 
 
 def _refine_points(P: dict[str, FloatArray], pix: dict[str, FloatArray], X: FloatArray, iters: int = 3) -> FloatArray:
@@ -1092,6 +1136,7 @@ def _warm_up() -> None:
     )
     match_spots(spots, _NoSolver(), region_centre_m=np.zeros(3), views=views, beams=beams)
     match_spots(spots, _NoSolver(), region_centre_m=np.zeros(3), views=views)
+    region_roi(views, "cam0", 0.1, beams=beams)
 
 
 class _NoSolver:

@@ -100,3 +100,58 @@ def test_exact_pixels_give_the_same_set_of_matches() -> None:
         rows = [sorted(zip(*(m.index[c].tolist() for c in sorted(m.index)), strict=True)) for m in (a, b)]
         assert rows[0] == rows[1]
         assert len(a) == len(pts)
+
+
+def _beam_box_numpy(
+    P: np.ndarray, centre: np.ndarray, radius: float, o: np.ndarray, d: np.ndarray, margin: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """`region_roi`'s beam extent as numpy computed it before the kernel: slab test, ends, 9 points each."""
+    lo, hi = centre - radius, centre + radius
+    dd = np.where(np.abs(d) < 1e-12, 1e-12, d)
+    t1, t2 = (lo - o) / dd, (hi - o) / dd
+    t0 = np.maximum(np.max(np.minimum(t1, t2), axis=1), 0.0)
+    t3 = np.min(np.maximum(t1, t2), axis=1)
+    hit = t3 > t0
+    if not hit.any():
+        return None
+    ends = np.concatenate([o[hit] + t0[hit, None] * d[hit], o[hit] + t3[hit, None] * d[hit]])
+    corners = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) for k in (-1.0, 1.0)])
+    pts = (ends[:, None, :] + np.r_[np.zeros((1, 3)), corners][None] * margin).reshape(-1, 3)
+    h = pts @ P[:, :3].T + P[:, 3]
+    px = h[:, :2] / h[:, 2:3]
+    if not np.all(np.isfinite(px)):
+        return None
+    return px.min(axis=0), px.max(axis=0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 60),
+    radius=st.floats(0.02, 0.4),
+    spread_deg=st.floats(0.0, 30.0),
+    axis_parallel=st.booleans(),
+)
+def test_beam_box_kernel_is_the_numpy_computation(
+    seed: int, n: int, radius: float, spread_deg: float, axis_parallel: bool
+) -> None:
+    from cellctl.vision.matching import _k_beam_box
+
+    rng = np.random.default_rng(seed)
+    rig = PinholeRig()
+    P = rig.cams[str(rng.choice(list(rig.cams)))]
+    centre = np.array([0.68, -0.15, 0.15]) + rng.normal(0.0, 0.1, 3)
+    o = np.tile(centre + np.array([0.0, -1.5, 0.6]), (n, 1)) + rng.normal(0, 0.01, (n, 3))
+    d = (centre - o) / np.linalg.norm(centre - o, axis=1)[:, None]
+    d = d + rng.normal(0.0, np.radians(spread_deg), (n, 3))
+    if axis_parallel:  # beams along an axis: the slab test's tiny divisor
+        d[: n // 2] = [0.0, 1.0, 0.0]
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    got = _k_beam_box(P, centre, radius, o, d, 0.01)
+    want = _beam_box_numpy(P, centre, radius, o, d, 0.01)
+    if want is None:
+        assert got[4] == 0.0
+    else:
+        assert got[4] == 1.0
+        np.testing.assert_allclose(got[:2], want[0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got[2:4], want[1], rtol=0, atol=1e-9)
