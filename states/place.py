@@ -117,7 +117,7 @@ class Place(StateHandler):
     async def _transfer(ctx: CellContext, q_place: np.ndarray) -> None:
         """Carry the group clear of the stack before the move to the place pose (`states.transfer`): straight up
         to the clearance, then the base joint alone; both that way and the rest are checked before any motion,
-        and refused (`PlacePathBlocked`) if they would take the load into the stack."""
+        and refused (`PlacePathBlocked`) if they would take the load into the stack or below the pallet's top."""
         from cellctl.csm.kinematics import inverse
         from states.laser_scan import held_load
         from states.transfer import StackBox, base_turn, load_points, path_entry_m, rise_needed_m
@@ -131,8 +131,13 @@ class Place(StateHandler):
         dh = nominal_dh(ctx)
         pts = load_points(held_load(ctx))
         q0 = current_q(ctx)
-        direct = await off_loop(path_entry_m, dh, q0, q_place, pts, stack, st.margin_m)
-        inputs = {"remaining_top_z_m": round(stack.corner_m[2], 4), "direct_entry_m": round(direct, 3)}
+        ground = ctx.settings.pallet.top_z_m  # the pallet and the floor below it reach past the stack's footprint
+        direct = await off_loop(path_entry_m, dh, q0, q_place, pts, stack, st.margin_m, ground)
+        inputs = {
+            "remaining_top_z_m": round(stack.corner_m[2], 4),
+            "ground_z_m": round(ground, 4),
+            "direct_entry_m": round(direct, 3),
+        }
         if direct <= 0.0:
             ctx.decision("place_path", inputs, {"moves": ["place"]}, "the straight move keeps the load clear")
             return
@@ -144,13 +149,14 @@ class Place(StateHandler):
         except NoIkSolution as exc:
             raise PlacePathBlocked(f"cannot rise {rise:.3f} m above the stack: {exc.message}") from None
         q_turn = base_turn(q_up, q_place)
-        turn = await off_loop(path_entry_m, dh, q_up, q_turn, pts, stack, st.margin_m)
-        rest = await off_loop(path_entry_m, dh, q_turn, q_place, pts, stack, st.margin_m)
+        turn = await off_loop(path_entry_m, dh, q_up, q_turn, pts, stack, st.margin_m, ground)
+        rest = await off_loop(path_entry_m, dh, q_turn, q_place, pts, stack, st.margin_m, ground)
         inputs.update({"rise_m": round(rise, 3), "turn_entry_m": round(turn, 3), "final_entry_m": round(rest, 3)})
         if turn > 0.0 or rest > 0.0:
-            ctx.decision("place_path", inputs, {"moves": []}, "refused: the load would enter the stack")
+            ctx.decision("place_path", inputs, {"moves": []}, "refused: the load would enter the stack or the pallet")
             raise PlacePathBlocked(
-                f"the place move would take the load {max(turn, rest):.3f} m into the stack (straight: {direct:.3f} m)",
+                f"the place move would take the load {max(turn, rest):.3f} m into the stack or below the pallet's top "
+                f"(straight: {direct:.3f} m)",
                 **inputs,
             )
         ctx.decision(

@@ -13,10 +13,14 @@ therefore carries the group in three moves:
    group stays level and above the stack all the way;
 3. the joint move to the place pose, away from the stack.
 
-Each move is checked against the remaining stack's box (grown by a margin) before the arm moves; a path that
-enters it is refused (`PlacePathBlocked`), never driven. The load is the flange-frame box of `states.occlusion`
-(the group on the blade with the tool), sampled on a lattice; the stack's box comes from the survey's corner and
-yaw and the recipe's footprint, from its remaining top down (the pallet and the floor are below it).
+Each move is checked against the remaining stack's box (grown by a margin) and against the pallet's top before
+the arm moves; a path that enters the box or takes the load below the pallet's top (plus the margin) is refused
+(`PlacePathBlocked`), never driven. The load is the flange-frame box of `states.occlusion` (the group on the
+blade with the tool), sampled on a lattice; the stack's box comes from the survey's corner and yaw and the
+recipe's footprint, from its remaining top down. Below the pallet's top there are the pallet and the floor,
+wider than the stack's footprint: a place pose in the other elbow branch than the lifted pose turns the elbow
+through 0 on the straight move and takes the load 0.9 m below the pallet's top, outside the stack's box (the
+lifted poses of the pallet bench; the twin's judge caught it at the floor).
 """
 
 from __future__ import annotations
@@ -87,14 +91,32 @@ def world_points(dh: DhParams, q: FloatArray, pts_flange: FloatArray) -> FloatAr
     return np.asarray(pts_flange @ T[:3, :3].T + T[:3, 3])
 
 
+def ground_entry_m(pts_world: FloatArray, ground_z_m: float, margin_m: float) -> float:
+    """How far the lowest point is below `ground_z_m + margin_m` (m); 0 when every point is above it."""
+    return float(max(ground_z_m + margin_m - float(np.min(np.asarray(pts_world)[:, 2])), 0.0))
+
+
 def path_entry_m(
-    dh: DhParams, q0: FloatArray, q1: FloatArray, pts_flange: FloatArray, stack: StackBox, margin_m: float
+    dh: DhParams,
+    q0: FloatArray,
+    q1: FloatArray,
+    pts_flange: FloatArray,
+    stack: StackBox,
+    margin_m: float,
+    ground_z_m: float | None = None,
 ) -> float:
-    """Deepest entry of the load into the stack's box along the straight joint path q0 -> q1 (a movej)."""
+    """Deepest entry of the load into the stack's box along the straight joint path q0 -> q1 (a movej), or below
+    `ground_z_m` (grown by the margin too) when it is given, whichever is deeper."""
     q0 = np.asarray(q0, dtype=float)
     q1 = np.asarray(q1, dtype=float)
     n = max(2, math.ceil(float(np.abs(q1 - q0).max()) / PATH_STEP_RAD) + 1)
-    return max(stack.entry_m(world_points(dh, q0 + s * (q1 - q0), pts_flange), margin_m) for s in np.linspace(0, 1, n))
+    worst = 0.0
+    for s in np.linspace(0, 1, n):
+        pts = world_points(dh, q0 + s * (q1 - q0), pts_flange)
+        worst = max(worst, stack.entry_m(pts, margin_m))
+        if ground_z_m is not None:
+            worst = max(worst, ground_entry_m(pts, ground_z_m, margin_m))
+    return worst
 
 
 def rise_needed_m(dh: DhParams, q: FloatArray, pts_flange: FloatArray, stack: StackBox, clearance_m: float) -> float:

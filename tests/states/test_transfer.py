@@ -9,9 +9,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cellctl.csm.kinematics import dh_for, forward, inverse
-from cellctl.settings import PlaceSettings
+from cellctl.settings import PalletSettings, PlaceSettings
 from states.occlusion import load_box
-from states.transfer import StackBox, base_turn, load_points, path_entry_m, rise_needed_m, world_points
+from states.transfer import (
+    StackBox,
+    base_turn,
+    ground_entry_m,
+    load_points,
+    path_entry_m,
+    rise_needed_m,
+    world_points,
+)
 
 DH = dh_for("ur10e")
 # The group on the blade with the tool (default recipe: 0.9 x 0.6 x 0.12 m group, 0.08 m insertion).
@@ -93,3 +101,29 @@ def test_the_default_place_pose_holds_the_group_level() -> None:
     R = forward(DH, np.asarray(PlaceSettings().place_q_rad))[:3, :3]
     assert abs(R[2, 2]) < 0.05  # the blade (flange z) horizontal
     assert R[2, 1] > 0.99  # flange y (the group's up) up
+
+
+def test_a_place_pose_in_the_other_elbow_branch_takes_the_load_below_the_pallet_and_is_refused() -> None:
+    # The configured place pose's flange pose written elbow-down (the built-in default until 20573ec): from the
+    # elbow-up lifted pose the joint move turns the elbow through 0 and the group sweeps 0.9 m below the pallet's
+    # top, outside the stack's box; the same move to the elbow-up pose stays 0.28 m above it.
+    elbow_down = np.array([-1.2, 1.2, 2.1, -3.31, -1.17, 0.0])
+    place = np.asarray(PlaceSettings().place_q_rad)
+    margin, clearance = PlaceSettings().margin_m, PlaceSettings().clearance_m
+    ground = PalletSettings().top_z_m
+    q0 = np.asarray(LIFTED_Q[3])  # elbow-up, as the cell works now
+    stack = _remaining_stack(LIFTED_Q[3])
+    T_up = forward(DH, q0)
+    T_up[2, 3] += rise_needed_m(DH, q0, LOAD, stack, clearance)
+    q_turn = base_turn(inverse(DH, T_up, q0), elbow_down)
+    assert path_entry_m(DH, q_turn, elbow_down, LOAD, stack, margin) == 0.0  # the stack's box alone sees nothing
+    assert path_entry_m(DH, q_turn, elbow_down, LOAD, stack, margin, ground) > 0.8
+    q_turn = base_turn(inverse(DH, T_up, q0), place)
+    assert path_entry_m(DH, q_turn, place, LOAD, stack, margin, ground) == 0.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-1.0, 0.0), st.floats(0.0, 0.1), st.lists(st.floats(-1.5, 0.5), min_size=1, max_size=12))
+def test_ground_entry_is_how_far_the_lowest_point_is_below_the_grown_ground(ground, margin, zs) -> None:
+    pts = np.column_stack([np.zeros(len(zs)), np.zeros(len(zs)), zs])
+    assert ground_entry_m(pts, ground, margin) == max(ground + margin - min(zs), 0.0)
