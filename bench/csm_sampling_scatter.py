@@ -9,7 +9,9 @@ built from different cue samples, and the corner and gap are fitted on each set:
   gap, the corner, both slot ends, +-0.06 m each);
 - cues `ideal` (the true projection of the true cue positions + 0.1 px noise, averaged over the frames: the
   vision bench's) or `rendered` (the twin renders the coded LED frames, the daemon's `detect_spots` +
-  `decode_cues` on frame means: the daemon's).
+  `decode_cues` on frame means: the daemon's before `csm.register_cue_frames`) or `registered` (the same
+  frames, each capture's shake measured and the cues moved into the mean pose of the pose's captures:
+  `cellctl.vision.cue_frames.decode_pose`, the daemon's now).
 
 Per model: the located floor spots' spread (`floor_spread_mm`, the noise the slot's top bound multiplies by the
 beam slope), the gap's uncertainty terms and claimed clearance, the CSM's own location sigma at the gap, and the
@@ -49,13 +51,13 @@ from cellctl.settings import CsmSettings, ToolSettings, VisionSettings
 from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import load_scenario
 from cellctl.twin.world import World
-from cellctl.vision.cues import decode_cues, frames_needed, lit_in_frame
+from cellctl.vision.cue_frames import decode_pose
+from cellctl.vision.cues import frames_needed, lit_in_frame
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import beam_origin, grid_beams, plan_scan
 from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
 from cellctl.vision.stack import FRAME_SIGMA_FACTOR, fit_corner, locate_gap
-from states.common import mean_image
 
 DO_CUE0 = 3
 
@@ -139,9 +141,13 @@ def cue_pixels(L: Layer, q: np.ndarray, cues: str, frames: int) -> tuple[dict[st
         return out, errs
     n = len(w.cue_positions_flange)
     w.set_digital_outputs(0)
-    dark = {c: mean_image([L.frame(c) for _ in range(frames)]) for c in L.cams}
-    coded: dict[str, list[np.ndarray]] = {c: [] for c in L.cams}
     truth: dict[str, list[np.ndarray]] = {c: [] for c in L.cams}
+    dark: dict[str, list[np.ndarray]] = {c: [] for c in L.cams}
+    for c in L.cams:
+        for _ in range(frames):
+            truth[c].append(rig.project_true(c, pts, L.seq))
+            dark[c].append(L.frame(c))
+    coded: dict[str, list[list[np.ndarray]]] = {c: [] for c in L.cams}
     for b in range(frames_needed(n)):
         w.set_digital_outputs(sum(1 << (DO_CUE0 + k) for k in lit_in_frame(n, b)))
         for c in L.cams:
@@ -149,10 +155,13 @@ def cue_pixels(L: Layer, q: np.ndarray, cues: str, frames: int) -> tuple[dict[st
             for _ in range(frames):
                 truth[c].append(rig.project_true(c, pts, L.seq))
                 imgs.append(L.frame(c))
-            coded[c].append(mean_image(imgs))
+            coded[c].append(imgs)
     w.set_digital_outputs(0)
     for c in L.cams:
-        out[c] = decode_cues([detect_spots(im, dark[c]) for im in coded[c]], n)
+        # `rendered`: each pattern's mean image as it is; `registered`: moved into the mean pose of all the
+        # pose's captures (the daemon's `csm.register_cue_frames`). Errors against the mean true projection
+        # over all the captures (the mean pose).
+        out[c], _ = decode_pose(dark[c], coded[c], n, register=cues == "registered")
         ok = np.all(np.isfinite(out[c]), axis=1)
         errs.append((out[c] - np.mean(truth[c], axis=0))[ok])
     return out, errs

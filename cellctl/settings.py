@@ -259,6 +259,9 @@ class CsmSettings(Section):
 
     samples_per_target: Annotated[int, Field(ge=3, le=100)] = 16
     cue_frames: Annotated[int, Field(ge=1, le=16)] = 4  # captures averaged per cue pattern at a sample pose
+    # Each capture's shake measured and the cues moved into the mean pose of all the pose's captures
+    # (`cellctl.vision.cue_frames`); false: each pattern's mean image as it is.
+    register_cue_frames: bool = True
     resample_poses: Annotated[int, Field(ge=3, le=100)] = 8  # poses when re-sampling for the next layer
     min_samples_per_camera: Annotated[int, Field(ge=3)] = 8
     sample_radius_m: Annotated[float, Field(gt=0, le=0.5)] = 0.15

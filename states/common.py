@@ -15,11 +15,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cellctl import logs
 from cellctl.context import CellContext
 from cellctl.csm.kinematics import dh_for, forward
 from cellctl.faults import CuesNotVisible
 
 FloatArray = NDArray[np.float64]
+log = logs.get_logger("cellctl.states")
 
 
 async def off_loop(fn: Any, *args: Any, **kwargs: Any) -> Any:
@@ -43,8 +45,6 @@ class Stopwatch:
 
     def log(self, **extra: Any) -> None:
         """One `timing` event with every step's seconds and the total."""
-        from cellctl import logs
-
         steps = {k: round(v, 4) for k, v in self.steps.items()}
         logs.get_logger("cellctl.timing").info(
             "timing", what=self.what, steps=steps, total_s=round(time.monotonic() - self.t0, 4), **extra
@@ -127,17 +127,6 @@ async def set_output(ctx: CellContext, do_index: int, value: bool) -> None:
     await asyncio.sleep(ctx.settings.laser.settle_s)
 
 
-def mean_image(images: Sequence[NDArray[np.uint8]]) -> NDArray[np.uint8]:
-    """The mean of frames of one camera at one pose: a cue's blob lands at its mean position over the frames'
-    camera shake, and the sensor noise drops by the square root of their number."""
-    if len(images) == 1:
-        return images[0]
-    acc = np.zeros(images[0].shape, dtype=np.float32)
-    for im in images:
-        acc += im
-    return np.rint(acc / len(images)).astype(np.uint8)
-
-
 @dataclass
 class CueCapture:
     """The frames of one cue sampling pose (`capture_cues`), to be decoded into samples (`add_cue_samples`)."""
@@ -196,17 +185,19 @@ async def add_cue_samples(ctx: CellContext, cap: CueCapture) -> int:
     Raises:
         CuesNotVisible: fewer than two cameras saw any cue.
     """
-    from cellctl.vision.cues import decode_cues
-    from cellctl.vision.laser import detect_spots
+    from cellctl.vision.cue_frames import decode_pose
 
     n_cues = len(ctx.settings.tool.cue_positions_m)
+    register = ctx.settings.csm.register_cue_frames
     t0 = time.monotonic()
 
     def decode() -> dict[str, FloatArray]:
         out = {}
         for c in ctx.devices.cameras:
-            dark = mean_image([fr[c].image for fr in cap.off])
-            out[c] = decode_cues([detect_spots(mean_image([fr[c].image for fr in b]), dark) for b in cap.coded], n_cues)
+            dark, coded = [fr[c].image for fr in cap.off], [[fr[c].image for fr in b] for b in cap.coded]
+            out[c], info = decode_pose(dark, coded, n_cues, register=register)
+            if register and not info["registered"]:
+                log.warning("cue frames not registered", camera=c, reason=info.get("reason"))
         return out
 
     pixels = await off_loop(decode)

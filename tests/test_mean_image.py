@@ -7,7 +7,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from states.common import mean_image
+from cellctl.vision.cue_frames import mean_image
 
 frames = st.lists(arrays(np.uint8, (6, 7)), min_size=1, max_size=5)
 
