@@ -6,6 +6,7 @@ back to the hand-made ray-cast if the twin is not importable); both detectors ru
 against the twin's truth (mean, max, mm) and the stage timings are collected. Prints one JSON document.
 
     .venv/bin/python bench/workspace.py [--repeats N] [--ref-repeats N] [--numpy-repeats N] [--synthetic]
+        [--against REV]
 
 "fast" is `detect_workspace` as the daemon runs it (compiled numba kernels, after `warm_up()`; the warm-up
 time and where the kernels were loaded from are in "warm_up"), "fast_parallel_stages_on|off" the same with the
@@ -15,19 +16,25 @@ second core was; "fast_numpy" is the same pipeline in numpy
 target is about; process CPU time per call is printed beside it because the shared 2-core machine is often
 loaded by other work (`uptime` and the load average at start and end are in the output, and the process's
 nice value): CPU time is less affected by waiting for a core, though still by cache and memory contention.
+"against" (with --against REV) is the fast path of git revision REV (its workspace modules loaded as a separate
+package, with their own compiled kernels), run interleaved with this tree's frame by frame: a before/after
+figure from one process, under the same load.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -184,12 +191,39 @@ def _spread(points: list[np.ndarray]) -> dict:
     }
 
 
+_WORKSPACE_MODULES = ("workspace", "workspace_common", "workspace_kernels", "workspace_numpy", "workspace_synth")
+
+
+def _load_revision(rev: str) -> tuple[Any, str]:
+    """`cellctl.vision.workspace` as of git revision rev, as a package of its own (ws_<sha> in the temporary
+    directory; its kernels compile once and are cached beside it). Returns (module, short sha)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def git(*cmd: str) -> str:
+        return subprocess.run(["git", *cmd], cwd=root, capture_output=True, text=True, check=True).stdout
+
+    sha = git("rev-parse", "--short", rev).strip()
+    pkg = f"ws_{sha}"
+    base = os.path.join(tempfile.gettempdir(), "workspace_bench")
+    os.makedirs(os.path.join(base, pkg), exist_ok=True)
+    for name in ("__init__", *_WORKSPACE_MODULES):
+        src = "" if name == "__init__" else git("show", f"{rev}:cellctl/vision/{name}.py")
+        src = src.replace("cellctl.vision.workspace_", f"{pkg}.workspace_")
+        src = src.replace("from cellctl.vision import workspace_kernels", f"from {pkg} import workspace_kernels")
+        path = Path(base, pkg, f"{name}.py")
+        if not path.exists() or path.read_text() != src:  # only when it changed: numba's cache goes by its time
+            path.write_text(src)
+    sys.path.insert(0, base)
+    return importlib.import_module(f"{pkg}.workspace"), sha
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=15, help="fast-path runs per frame")
     ap.add_argument("--ref-repeats", type=int, default=1, help="reference runs per frame")
     ap.add_argument("--numpy-repeats", type=int, default=3, help="runs per frame of the numpy engine")
     ap.add_argument("--synthetic", action="store_true", help="use the hand-made ray-cast instead of the twin")
+    ap.add_argument("--against", metavar="REV", help="also time the fast path of this git revision, interleaved")
     args = ap.parse_args()
     source = "synthetic"
     frames = []
@@ -203,6 +237,14 @@ def main() -> int:
         frames = _synthetic_frames()
         source = "synthetic"
 
+    against = None
+    if args.against:
+        against, against_sha = _load_revision(args.against)
+        against.PARALLEL_STAGES = workspace_mod.PARALLEL_STAGES
+        against.warm_up()
+    ag_total: list[float] = []
+    ag_cpu: list[float] = []
+    ag_stage: dict[str, list[float]] = {}
     t0 = time.perf_counter()
     warm_s = warm_up()
     warm = {"s": round(warm_s, 3), "cache_dir": workspace_kernels.CACHE_DIR}
@@ -250,6 +292,16 @@ def main() -> int:
                 pass
             finally:
                 workspace_mod.PARALLEL_STAGES = saved
+        if against is not None and args.repeats:  # the other revision, right after this one's runs
+            try:
+                res_ag = _timed_runs(
+                    partial(against.detect_workspace_full, *args_), args.repeats, ag_total, ag_cpu, ag_stage
+                )
+                if fast is not None:
+                    d = np.abs(res_ag.vertices_base - fast.vertices_base).max() * 1e3
+                    row["against_vs_fast_mm"] = round(float(d), 6)
+            except CellFault as exc:
+                row["against_fault"] = exc.message
         try:
             res_np = _timed_runs(
                 partial(detect_workspace_full, *args_, engine="numpy"), args.numpy_repeats, np_total, [], np_stage
@@ -322,6 +374,16 @@ def main() -> int:
         # How free the second core was: wall time of a compute loop in two threads / in one (1.0: two free
         # cores; 2.0: the two threads shared one). The parallel stages can only pay near 1.0.
         "two_thread_slowdown": {"start": cores_start, "end": _two_core_check()},
+        "against": (
+            {
+                "rev": against_sha,
+                **_stats(ag_total),
+                "cpu_median_ms": _med(ag_cpu),
+                "stages_median_ms": {k: _med(v) for k, v in ag_stage.items()},
+            }
+            if ag_total
+            else {}
+        ),
         "fast_numpy": _stats(np_total) if np_total else {},
         "reference": {**_stats(ref_total), "cpu_median_ms": _med(ref_cpu)} if ref_total else {},
         # Stage by stage, side by side (the paths split their work differently: the fast paths' radial and

@@ -277,9 +277,10 @@ def survey_stack(
 # --- the compiled engine --------------------------------------------------------------------------------------
 
 
-#: Run the stages on two cores (`_KernelEngine._stages`). On: on this 2-core VM, quiet (load < 1), the median
-#: frame took 7.7-8.7 ms against 9.0-10.5 ms in one thread (`bench/workspace.py`, five runs); the second core
-#: gives only about 1.2-1.5x here, and under another process's load the two settings tie.
+#: Run the stages on two cores (`_KernelEngine._stages`, `_share`). On: on this 2-core VM, quiet (load < 1), the
+#: median frame took 7.7-8.7 ms against 9.0-10.5 ms in one thread with the fixed shares of session 4
+#: (`bench/workspace.py`, five runs); the second core gives only about 1.2-1.5x here, and under another
+#: process's load the two settings tie.
 PARALLEL_STAGES = True
 
 #: Fewest proxy means worth sharing between the two threads (the hand-over costs tens of microseconds), and
@@ -360,6 +361,7 @@ class _KernelEngine(NumpyEngine):
     _beside_chain: Callable[[], None] | None = None  # run by `_hull` beside the hull's two extremes (`_share`)
     _early_band = False
     _valid_bbox: tuple[int, int, int, int] | None = None
+    _n_valid: int | None = None
 
     def run(self) -> WorkspaceResult:
         self._early_band = PARALLEL_STAGES
@@ -375,10 +377,10 @@ class _KernelEngine(NumpyEngine):
         # Padded rows and columns of the bounding box grown by PAD (one thread: splitting the rows between
         # two did not pay for the hand-over on the loaded bench machine).
         rows, cols = (y0, y1 + 2 * PAD + 1), (x0, x1 + 2 * PAD + 1)
-        n_valid = cv2.countNonZero(valid8)
         self.valid_idx, self.valid_z = kern.deproject_rows(
-            self.depth, valid8, rx, ry, rz, t2, X, Y, Z, R, rad, *rows, *cols, n_valid
-        )
+            self.depth, valid8, rx, ry, rz, t2, X, Y, Z, R, rad, *rows, *cols,
+            cv2.countNonZero(valid8) if self._n_valid is None else self._n_valid,
+        )  # fmt: skip
         self.rays_flat = (rx, ry, rz)
         self.planes = [X.reshape(self.hp, self.wp), Y.reshape(self.hp, self.wp), Z.reshape(self.hp, self.wp)]
         self.range_flat = R
@@ -389,11 +391,18 @@ class _KernelEngine(NumpyEngine):
                       float(p.radius_m), int(p.stat_neighbors))  # fmt: skip
         self.eps2 = np.float32(p.cluster_eps_m**2)
 
+    def _valid(self, mask: NDArray[np.uint8]) -> tuple[NDArray[np.uint8], int]:
+        # One compiled pass instead of cv2.inRange, cv2.bitwise_and, cv2.countNonZero and cv2.boundingRect.
+        valid8, n_valid, y0, y1, x0, x1 = kern.valid_pixels(self.depth, mask, self.p.min_range_mm)
+        self._n_valid = int(n_valid)
+        self._valid_bbox = (int(y0), int(y1), int(x0), int(x1))
+        return valid8, self._n_valid
+
     def _bbox(self, valid8: NDArray[np.uint8]) -> tuple[int, int, int, int]:
-        """(first row, last row, first column, last column) of the valid pixels, computed once per frame (first
-        by `_deproject`, before the band can start beside it)."""
+        """(first row, last row, first column, last column) of the valid pixels, from `_valid` (or computed once
+        when a test calls `_deproject` or `_band` directly)."""
         if self._valid_bbox is None:
-            x, y, bw, bh = cv2.boundingRect(valid8)  # 4x faster than a compiled pass (0.03 against 0.13 ms)
+            x, y, bw, bh = cv2.boundingRect(valid8)
             self._valid_bbox = (y, y + bh - 1, x, x + bw - 1)
         return self._valid_bbox
 
@@ -509,7 +518,10 @@ class _KernelEngine(NumpyEngine):
         return int(size), in_best, np.asarray(zb)
 
     def _highest(self, valid8: NDArray[np.uint8], grid_z: NDArray[np.float64]) -> float:
-        lows = np.append(np.percentile(grid_z, [99.5, 97.0, 85.0]) - 1e-6, -math.inf)
+        # The height bands only set how many candidates are sorted at a time, not the answer (candidates are
+        # checked in descending height whatever the bands): every 8th node's percentiles do (np.percentile over
+        # all nodes took 0.1 ms).
+        lows = np.append(np.percentile(grid_z[::8], [99.5, 97.0, 85.0]) - 1e-6, -math.inf)
         p = kern.highest(self.valid_idx, self.valid_z, lows, float(self.stat_thr), *self._cluster_args())
         if p < 0:
             raise WorkspaceNotFound("no point survives the filters", reason="too_few_points")
@@ -524,10 +536,11 @@ class _KernelEngine(NumpyEngine):
         ends = [partial(kern.hull_extreme, P, greatest, verdict, idx, *args) for greatest in (False, True)]
         beside, self._beside_chain = self._beside_chain, None
         if PARALLEL_STAGES:
-            # The highest point, if given, goes with the two extremes (it needs neither), to whichever thread
-            # is free first; then the two chains, which hold disjoint candidates (each writes only its own
-            # verdicts).
-            a, b = _share(ends + ([beside] if beside is not None else []))[:2]
+            # The highest point, if given, beside the two extremes (it needs neither; the longest of the three,
+            # so first); then the two chains, which hold disjoint candidates (each writes only its own verdicts).
+            tasks: list[Callable[[], Any]] = [beside] if beside is not None else []
+            tasks += ends
+            a, b = _share(tasks)[-2:]
         else:
             a, b = ends[0](), ends[1]()
             if beside is not None:

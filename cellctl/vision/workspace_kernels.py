@@ -201,7 +201,7 @@ _SCRATCH = N_BUCKETS + _BUCKET_SORT_MAX
 @_jit_inline
 def _kth_bits(bits, m, kk, hi, sc):  # type: ignore[no-untyped-def]
     """Bit pattern of the kk-th smallest of the non-negative float32 values whose int32 patterns are bits[:m]
-    (the largest is hi; 1 <= kk <= m). sc: int32 scratch of `_SCRATCH` entries.
+    (the largest is hi; 1 <= kk <= m, else hi). sc: int32 scratch of `_SCRATCH` entries.
 
     A count per bucket of [0, largest] (value x -> bucket floor(x 64 / largest), monotone in x, so the kk-th
     lies in the bucket where the running count reaches kk), then a selection among that bucket's few values:
@@ -211,7 +211,7 @@ def _kth_bits(bits, m, kk, hi, sc):  # type: ignore[no-untyped-def]
     if hi == 0:
         return 0
     vals = bits.view(np.float32)
-    finite = hi < 0x7F800000  # else inf or NaN among them: no buckets
+    finite = hi < 0x7F800000 and kk <= m  # else inf or NaN among them (or kk past m): no buckets
     # float64: the scale of the smallest subnormal is finite, and every product in [0, 64] (a NaN index is
     # out of the question: every value is finite, in [0, largest]).
     scale = N_BUCKETS / np.float64(_f32_of_bits(hi)) if finite else 0.0
@@ -485,6 +485,36 @@ def first_distinct_valid(flat, valid8, n_keep, wp):  # type: ignore[no-untyped-d
 
 
 # --- deprojection and cluster ---------------------------------------------------------------------------------
+
+
+@_jit
+def valid_pixels(depth, mask, lo_mm):  # type: ignore[no-untyped-def]
+    """The numpy engine's valid mask in one pass: 255 where mask != 0 and lo_mm <= depth <= 65534 (cv2.inRange
+    and cv2.bitwise_and with the mask), else 0; with their count and bounding box (first row, last row, first
+    column, last column; rows > last when there is none), as cv2.countNonZero and cv2.boundingRect."""
+    h, w = depth.shape
+    out = np.empty((h, w), np.uint8)
+    col_any = np.zeros(w, np.uint8)
+    y0, y1 = h, -1
+    n = 0
+    for i in range(h):
+        c = 0
+        for j in range(w):  # branch-free: vectorises
+            d = depth[i, j]
+            v = (mask[i, j] != 0) & (d >= lo_mm) & (d <= 65534)
+            out[i, j] = 255 if v else 0
+            col_any[j] |= v
+            c += v
+        if c:
+            y0 = min(y0, i)
+            y1 = i
+        n += c
+    x0, x1 = w, -1
+    for j in range(w):
+        if col_any[j]:
+            x0 = min(x0, j)
+            x1 = j
+    return out, n, y0, y1, x0, x1
 
 
 @_jit

@@ -247,11 +247,7 @@ class NumpyEngine:
         t1 = time.perf_counter()
         self.stage["segment"] = (t1 - t0) * 1e3
 
-        # Out-of-range values carry no range (the paper drops them); returns nearer than `min_range_m` are the
-        # robot's own tool: a handful of those would dominate the statistical filter's spread.
-        in_range = cv2.inRange(self.depth, p.min_range_mm, 65534)
-        valid8 = np.asarray(cv2.bitwise_and(in_range, in_range, mask=mask), dtype=np.uint8)
-        n_valid = cv2.countNonZero(valid8)
+        valid8, n_valid = self._valid(mask)
         if n_valid < p.min_points:
             raise WorkspaceNotFound(
                 f"{n_valid} valid depth points in the mask < {p.min_points}", reason="too_few_points"
@@ -280,6 +276,16 @@ class NumpyEngine:
             fill=fill,
             stage_ms=self.stage,
         )
+
+    def _valid(self, mask: NDArray[np.uint8]) -> tuple[NDArray[np.uint8], int]:
+        """The subject's pixels with a range (255, else 0) and their count.
+
+        Out-of-range values carry no range (the paper drops them); returns nearer than `min_range_m` are the
+        robot's own tool: a handful of those would dominate the statistical filter's spread.
+        """
+        in_range = cv2.inRange(self.depth, self.p.min_range_mm, 65534)
+        valid8 = np.asarray(cv2.bitwise_and(in_range, in_range, mask=mask), dtype=np.uint8)
+        return valid8, cv2.countNonZero(valid8)
 
     def _stages(
         self, valid8: NDArray[np.uint8], n_valid: int

@@ -404,6 +404,7 @@ def test_kth_bits_is_the_kth_smallest(case: tuple[np.ndarray, int]) -> None:
     got = kern._kth_bits(bits, m, kk, int(bits[:m].max()), bits[m:])
     assert got == np.sort(vals.view(np.int32))[kk - 1]
     assert np.array_equal(dv[:m], vals)  # the values are left as they are
+    assert kern._kth_bits(bits, m, m + 1, int(bits[:m].max()), bits[m:]) == bits[:m].max()  # fewer than kk
 
 
 @pytest.mark.parametrize("special", [np.inf, np.nan])
@@ -470,3 +471,20 @@ def test_share_runs_each_task_once_and_waits_for_all_when_one_raises() -> None:
     with pytest.raises(RuntimeError, match="kernel failed"):
         workspace._share([fails, slow])
     assert finished.is_set()  # nothing of the frame still runs once the refusal is out
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 40), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.01, 0.5, 1.0]))
+def test_valid_pixels_match_opencv(h: int, w: int, seed: int, fill: float) -> None:
+    rng = np.random.default_rng(seed)
+    depth = rng.choice(np.array([0, 1, 299, 300, 301, 5000, 65534, 65535], np.uint16), (h, w))
+    mask = (rng.random((h, w)) < fill).astype(np.uint8)
+    valid8, n, y0, y1, x0, x1 = kern.valid_pixels(depth, mask, 300)
+    in_range = cv2.inRange(depth, 300, 65534)
+    expected = cv2.bitwise_and(in_range, in_range, mask=mask)
+    assert np.array_equal(valid8, expected) and n == cv2.countNonZero(expected)
+    if n:
+        x, y, bw, bh = cv2.boundingRect(expected)
+        assert (y0, y1, x0, x1) == (y, y + bh - 1, x, x + bw - 1)
+    else:
+        assert y1 < y0 and x1 < x0
