@@ -116,21 +116,50 @@ def _resample_kernel(
         for r in range(8):
             used[stride * j + r] = True
     part = np.empty(nx)
+    # At a small stride every column's sums are made (a contiguous loop the compiler vectorises: 1.65x faster at
+    # stride 3 although it sums 3x as many columns) and the lattice's taken; at a larger one only the lattice's.
+    dense = stride <= 4 and nx > 0
+    nfull = stride * (nx - 1) + 1
+    full = np.empty(nfull if dense else 0)
+    rowd = np.empty(nfull + 7 if dense else 0)
+    w0, w1, w2, w3, w4, w5, w6, w7 = wx[0], wx[1], wx[2], wx[3], wx[4], wx[5], wx[6], wx[7]
     for k in range(nrows):
         if not used[k]:
             continue
         rr = min(max(ya0 + k, 0), h - 1)
         row = rc[rr]
-        for i in range(nx):
-            part[i] = 0.0
-        for c in range(8):
-            wc = wx[c]
+        if dense:
             if inside_x:
-                for i in range(nx):
-                    part[i] = part[i] + wc * float(row[xa + stride * i + c])
+                for x in range(nfull + 7):
+                    rowd[x] = float(row[xa + x])
             else:
-                for i in range(nx):
-                    part[i] = part[i] + wc * float(row[min(max(xa + stride * i + c, 0), w - 1)])
+                for x in range(nfull + 7):
+                    rowd[x] = float(row[min(max(xa + x, 0), w - 1)])
+            # The same sum as below, tap 0 first: the same floats.
+            for x in range(nfull):
+                full[x] = (
+                    (
+                        (
+                            ((((0.0 + w0 * rowd[x]) + w1 * rowd[x + 1]) + w2 * rowd[x + 2]) + w3 * rowd[x + 3])
+                            + w4 * rowd[x + 4]
+                        )
+                        + w5 * rowd[x + 5]
+                    )
+                    + w6 * rowd[x + 6]
+                ) + w7 * rowd[x + 7]
+            for i in range(nx):
+                part[i] = full[stride * i]
+        else:
+            for i in range(nx):
+                part[i] = 0.0
+            for c in range(8):
+                wc = wx[c]
+                if inside_x:
+                    for i in range(nx):
+                        part[i] = part[i] + wc * float(row[xa + stride * i + c])
+                else:
+                    for i in range(nx):
+                        part[i] = part[i] + wc * float(row[min(max(xa + stride * i + c, 0), w - 1)])
         hs[k] = part
     acc = np.empty(nx)
     for j in range(ny):
