@@ -4,8 +4,11 @@ The frames, CSM models and beams are produced exactly as in `bench/vision_accura
 CSM sampling), once per group; then the compute of one scan is repeated `--repeats` times on those inputs, as
 the daemon's laser_scan state does it: the dark frames' mean pose (`shake.mean_pose_shift` over the scan
 region, `--dark-frames` frames), then per shot and camera spot detection in the shot's region ROI and the
-frame's shake against the dark frame (`shake.frame_shift`, spots moved into the mean pose; `--registered-detect`:
-one `shake.register` per frame for both, as `shake.detect_spots_registered`), linearisation of the CSM models
+frame's shake against the dark frame over it (`--roi`: by default the box of the shot's beam segments, about 35k
+px on the twin; the daemon's laser_scan, the accuracy bench and the replay check still search the whole region
+cube's box, about 82k px, and pay 1.4-1.5x this bench's figure for it: `--roi cube` times that)
+(`shake.frame_shift`, spots moved into the mean pose; `--registered-detect`: one `shake.register` per frame
+for both, as `shake.detect_spots_registered`), linearisation of the CSM models
 per aim point (a CSM fit each: `cellctl.csm`), matching and location per shot, and the corner and gap
 fits. Rendering and sampling are not timed. Stages: detect, shake, linearise, match, fit; per group the CPU time
 of this thread and the wall time, median and p95 over groups (each group's figure the median of its repeats).
