@@ -307,7 +307,8 @@ def _share(tasks: Sequence[Callable[[], Any]]) -> list[Any]:
     order); their results, in order. The helper joins when it is done with what it was given before.
 
     Waits for the helper's last task even when one here raises: nothing of this frame may still run when the
-    next one reuses the scratch planes.
+    next one reuses the scratch planes. A helper that has not started by the time all are done (its core busy
+    with another process) is not waited for: it will not start.
     """
     out: list[Any] = [None] * len(tasks)
     claim = threading.Lock()
@@ -326,8 +327,14 @@ def _share(tasks: Sequence[Callable[[], Any]]) -> list[Any]:
     try:
         work()
     finally:
-        helper.result()
+        if not helper.cancel():
+            helper.result()
     return out
+
+
+def _result_or_run(fut: Future, fn: Callable[[], Any]) -> Any:
+    """The helper's result of fn, or fn run here if the helper has not started it yet (its core busy)."""
+    return fn() if fut.cancel() else fut.result()
 
 
 def _timed(stage: dict[str, float], name: str, fn: Callable[[], Any]) -> Any:
@@ -425,8 +432,9 @@ class _KernelEngine(NumpyEngine):
         band_fut = self._band_future
         cluster_fut = pool.submit(_timed, self.stage, "cluster", lambda: self._cluster(valid8))
         thr = _timed(self.stage, "statistical", lambda: self._threshold(valid8, n_valid))
-        grid_z = cluster_fut.result()
-        band = band_fut.result() if band_fut is not None else _timed(self.stage, "band", lambda: self._band(valid8))
+        grid_z = _result_or_run(cluster_fut, lambda: _timed(self.stage, "cluster", lambda: self._cluster(valid8)))
+        run_band = partial(_timed, self.stage, "band", lambda: self._band(valid8))
+        band = run_band() if band_fut is None else _result_or_run(band_fut, run_band)
         for r in (grid_z, thr):
             if isinstance(r, Exception):
                 raise r

@@ -459,12 +459,15 @@ def test_share_runs_each_task_once_and_waits_for_all_when_one_raises() -> None:
     assert workspace._share([lambda i=i: task(i) for i in range(20)]) == [i * i for i in range(20)]
     assert sorted(runs) == list(range(20))
 
+    started = threading.Event()
     finished = threading.Event()
 
     def fails() -> None:
+        started.wait()  # the other task runs on the other thread
         raise RuntimeError("kernel failed")
 
     def slow() -> None:
+        started.set()
         time.sleep(0.05)  # still running when the other task has raised
         finished.set()
 
@@ -488,3 +491,31 @@ def test_valid_pixels_match_opencv(h: int, w: int, seed: int, fill: float) -> No
         assert (y0, y1, x0, x1) == (y, y + bh - 1, x, x + bw - 1)
     else:
         assert y1 < y0 and x1 < x0
+
+
+def test_a_busy_helper_is_not_waited_for(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the helper thread held up (its core busy), the frame is done on this thread alone, same answer."""
+    import threading
+
+    from cellctl.vision import workspace
+
+    monkeypatch.setattr(workspace, "PARALLEL_STAGES", True)
+    scene, _ = stack_scene(8)
+    T = look_at(np.array([0.60, -0.3, 1.2]), np.array([1.10, 0.12, 0.3]))
+    ir, depth = render_frame(scene, T)
+    args = (ir, depth, (525.0, 525.0, 319.5, 239.5), pose_from_matrix(T))
+    free = detect_workspace_full(*args)
+    hold = threading.Event()
+    released = []
+    blocker = workspace._helper().submit(hold.wait)
+    timer = threading.Timer(60.0, lambda: (released.append(True), hold.set()))  # a waiting frame ends anyway
+    timer.start()
+    try:
+        busy = detect_workspace_full(*args)
+        done_before_release = not released
+    finally:
+        hold.set()
+        timer.cancel()
+        blocker.result()
+    assert done_before_release
+    assert np.array_equal(busy.vertices_base, free.vertices_base)
