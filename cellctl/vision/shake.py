@@ -512,7 +512,7 @@ def frame_shift(
     compiled: bool = True,
 ) -> tuple[float, float]:
     """Image shift u (px, (x, y)) with frame(x) ~= g * ref(x + u) + b inside the region (`register`'s shift,
-    from phase correlation).
+    from its coarse start).
 
     Raises:
         ValueError: see `register`.
@@ -531,11 +531,12 @@ def frame_shift(
 
 
 def _phase_start(fc: NDArray[np.float32], rc: NDArray[np.float32]) -> FloatArray:
-    """Phase correlation of two crops of the same size: the Gauss-Newton's start (px) (see `register`).
+    """Phase correlation of two crops of the same size: the Gauss-Newton's start (px) when the coarse one fails.
 
-    (Cheaper starts were tried and dropped: phase correlation at half resolution, 0.2 instead of 0.5 ms a frame,
-    and the detector's one-step linear estimate (biased low beyond a pixel of shake) sent the iteration to
-    answers up to 2 and 3.7 px away on some twin frames.)
+    (Starts tried before the coarse one and dropped: phase correlation at half resolution, and the detector's
+    one-step linear estimate (biased low beyond a pixel of shake), sent the iteration to answers up to 2 and
+    3.7 px away on some twin frames; the iteration from zero at full resolution missed hard-scenario shakes of
+    1-4 px (error > 0.3 px) on 40-45 of 144 frames.)
     """
     h, w = fc.shape
     (sx, sy), _ = cv2.phaseCorrelate(fc, rc, _hanning(w, h))
