@@ -699,10 +699,11 @@ def highest(vidx, zall, lows, thr, X, Y, Z, R, A, rad, wp, r2, need, radius_m, k
     n = len(vidx)
     done = np.inf
     for lo in lows:
-        # Count, then fill (growing an array inside the loop would cost reference counting per pixel).
+        # Count (branch-free: vectorises), then fill (growing an array inside the loop would cost reference
+        # counting per pixel).
         m = 0
         for t in range(n):
-            m += zall[t] > lo and zall[t] <= done
+            m += (zall[t] > lo) & (zall[t] <= done)
         cand = np.empty(m, np.int64)
         zc = np.empty(m, np.float32)
         m = 0
