@@ -463,7 +463,7 @@ def shake_diagnostics(cap: Capture) -> dict[str, Any]:
             bx0, by0 = max(0, roi[0] - 8), max(0, roi[1] - 8)
             bx1, by1 = min(w, roi[2] + 8), min(h, roi[3] + 8)
             _, _, dx, dy = laser._k_photometry(on, off, by0, bx0, by1 - by0, bx1 - bx0, 6, True, 3.0)
-            if st == 0:
+            if st in (0, 4):  # converged, or stopped by the round limit
                 fold.append(math.hypot(dx - ux, dy - uy))
     return {
         "frames": len(t_pc),

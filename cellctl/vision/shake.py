@@ -187,7 +187,8 @@ def _gauss_newton_kernel(
     """The Gauss-Newton rounds of `frame_shift` (same lattice, gate and solves as `_gauss_newton_numpy`).
 
     `box` = (x0, y0, x1, y1, cx0, cy0): the lattice region in frame pixels and the crop origin of `rc`.
-    Returns (status, ux, uy, g, b): 0 ok, 1 too few usable pixels, 2 too little texture, 3 shift beyond the limit.
+    Returns (status, ux, uy, g, b): 0 converged, 1 too few usable pixels, 2 too little texture, 3 shift beyond the
+    limit, 4 still moving after the last round (the estimate then is where it got to).
     """
     x0, y0, x1, y1, cx0, cy0 = box[0], box[1], box[2], box[3], box[4], box[5]
     nx = (x1 - x0 + stride - 1) // stride
@@ -301,8 +302,8 @@ def _gauss_newton_kernel(
             return 3, u0, u1, g, b
         # Converged when the estimate stops moving.
         if moved < tol_px:
-            break
-    return 0, u0, u1, g, b
+            return 0, u0, u1, g, b
+    return 4, u0, u1, g, b
 
 
 def _gauss_newton_numpy(
@@ -372,8 +373,8 @@ def _gauss_newton_numpy(
         if np.any(np.abs(u) > max_shift_px):
             return 3, float(u[0]), float(u[1]), g, b
         if moved < tol_px:
-            break
-    return 0, float(u[0]), float(u[1]), g, b
+            return 0, float(u[0]), float(u[1]), g, b
+    return 4, float(u[0]), float(u[1]), g, b
 
 
 @dataclass(frozen=True)
@@ -489,8 +490,14 @@ def register(
         u0 = _coarse_shift(f, r, (x0, y0, x1, y1), max_shift_px, compiled) if coarse_start else None
         if u0 is not None:
             status, ux, uy, g, b = solve(u0)
+        # Not converged from the coarse start (status 4) is a start to doubt too: where the print gives the
+        # coarse level little to hold on to in one direction (plain bags), the coarse answer stays near zero
+        # there and the iteration crawls from it (the hard scenario with plain texture: 3 px off, stopped by the
+        # round limit).
         if u0 is None or status != 0 or math.hypot(ux - u0[0], uy - u0[1]) > _START_TRUST_PX:
             status, ux, uy, g, b = solve(_phase_start(f[y0:y1, x0:x1].astype(np.float32), rc[m:-m, m:-m]))
+    if status == 4:
+        status = 0  # the round limit: the estimate as far as it got (as before the status existed)
     if status == 1:
         raise ValueError("too few usable pixels to register the frames")
     if status == 2:

@@ -151,3 +151,23 @@ def test_frames_other_than_mono8_take_the_reference_path() -> None:
     frame = _shaken(scene, (0.7, -0.3), 1.5, 2, 1.05)
     got = frame_shift(frame.astype(np.float32), ref.astype(np.float32))
     np.testing.assert_allclose(got, frame_shift(frame, ref), rtol=0, atol=1e-9)
+
+
+def test_an_iteration_stopped_by_its_round_limit_says_so_in_both_and_still_answers() -> None:
+    from cellctl.vision.shake import _gauss_newton_kernel, _gauss_newton_numpy
+
+    scene = _scene(4)
+    ref = _shaken(scene, (0.0, 0.0), 1.5, 1, 1.0)
+    frame = _shaken(scene, (1.3, -0.6), 1.5, 2, 1.02)
+    m = 10
+    x0, y0, x1, y1 = m, m, W - m, H - m
+    rc = ref[y0 - m : y1 + m, x0 - m : x1 + m].astype(np.float32)
+    box = (x0, y0, x1, y1, x0 - m, y0 - m)
+    for rounds, want in ((1, 4), (30, 0)):  # 4: still moving after the last round; 0: converged
+        a = _gauss_newton_kernel(frame, rc, np.array(box, np.int64), 3, np.zeros(2), rounds, 8.0, 1e-4)
+        b = _gauss_newton_numpy(frame, rc, box, 3, np.zeros(2), rounds, 8.0, 1e-4)
+        assert a[0] == b[0] == want
+        np.testing.assert_allclose(a[1:3], b[1:3], rtol=0, atol=1e-9)
+    # register takes a round-limited estimate as it got (after trying the other start), as before the status.
+    u = register(frame, ref, iterations=2, tol_px=1e-6).shift_px
+    assert u == pytest.approx((-1.3, 0.6), abs=0.1)
