@@ -75,6 +75,9 @@ def test_dlt_recovers_a_projective_camera(rig: PinholeRig) -> None:
 # Found by hypothesis: cam0 missed beam 9 and cam2 beam 27; the ghost pair (cam0: 27, cam2: 9) had a smaller
 # epipolar distance than the true pair (cam0: 27, cam1: 27) and lay within the beam tolerance.
 @example(dz=-0.033203125, dy=0.0, drop=9)
+# Found by hypothesis: a corner beam's spot 0.413 m from the aim, outside match_spots' 0.4 m region (refused by
+# its contract, not missed).
+@example(dz=-0.0625, dy=0.0625, drop=0)
 def test_grid_matched_and_located(dz: float, dy: float, drop: int) -> None:
     rig = PinholeRig()
     mount = PtuMount()
@@ -93,8 +96,10 @@ def test_grid_matched_and_located(dz: float, dy: float, drop: int) -> None:
         spots[c] = px[keep][perm]
         truth[c] = np.nonzero(keep)[0][perm]
     loc = match_spots(spots, rig, region_centre_m=aim, beams=beams)
-    # Every beam seen by at least two cameras is located, to well under a millimetre; no false match.
-    assert len(loc) >= len(pts) - 3 * drop
+    # Every beam seen by at least two cameras inside the region (0.4 m, the default) is located, to well under a
+    # millimetre; no false match.
+    inside = int((np.linalg.norm(pts - aim, axis=1) < 0.4).sum())
+    assert len(loc) >= inside - 3 * drop
     for r in range(len(loc)):
         beam_ids = {int(truth[c][loc.index[c][r]]) for c in rig.cams if loc.index[c][r] >= 0}
         assert len(beam_ids) == 1, "a match combined spots of different beams"
