@@ -294,19 +294,7 @@ def run_group(
                 weight_scale_m=weight_scale_m,
             )
         except CellFault as e:  # the CSM model itself failed (e.g. residual above its limit): no vision
-            return {
-                "group": top,
-                "found": False,
-                "fault": f"{type(e).__name__}: {e.message[:160]}",
-                "shots": 0,
-                "spot_err_px": [],
-                "spot_recall": float("nan"),
-                "spot_false": 0,
-                "compute_ms": float("nan"),
-                "detect_ms": float("nan"),
-                "match_ms": float("nan"),
-                "fit_ms": float("nan"),
-            }, seq + 1000
+            return fault_row(top, e), seq + 1000
     if csm is not None:
         out_csm_res = max(csm.residuals_px.values())
         csm_sigma = csm.location_sigma_m(rough_gap)
@@ -552,6 +540,20 @@ def pct(v: list[float], q: float) -> float | None:
     return float(np.percentile(v, q)) if v else None
 
 
+def fault_row(group: int | None, exc: CellFault) -> dict:
+    """The row of a group the vision could not be run on (a CSM model that cannot be fitted): not found."""
+    return {
+        "group": group,
+        "found": False,
+        "fault": f"{type(exc).__name__}: {exc.message[:160]}",
+        "shots": 0,
+        "spot_err_px": [],
+        "spot_recall": float("nan"),
+        "spot_false": 0,
+        **{f"{k}_ms": float("nan") for k in ("compute", "detect", "match", "fit")},
+    }
+
+
 def summarise(rows: list[dict]) -> dict:
     found = [r for r in rows if r.get("found")]
     te = [r["target_err_mm"] for r in found]
@@ -665,19 +667,25 @@ def main() -> int:
             done = 0
             while world.top_group is not None and (args.max_groups <= 0 or done < args.max_groups):
                 done += 1
-                r, seq = run_group(
-                    world,
-                    rng,
-                    seq,
-                    args.locate,
-                    not args.no_roi,
-                    args.rescans,
-                    cue_frames=args.cue_frames,
-                    dark_frames=args.dark_frames,
-                    shake=not args.no_shake,
-                    n_poses=args.poses,
-                    weight_scale_m=args.weight_scale,
-                )
+                try:
+                    r, seq = run_group(
+                        world,
+                        rng,
+                        seq,
+                        args.locate,
+                        not args.no_roi,
+                        args.rescans,
+                        cue_frames=args.cue_frames,
+                        dark_frames=args.dark_frames,
+                        shake=not args.no_shake,
+                        n_poses=args.poses,
+                        weight_scale_m=args.weight_scale,
+                    )
+                except CellFault as exc:
+                    # A model that cannot be fitted about an aim point (the daemon re-samples on it): the group
+                    # counts as not found, and the bench goes on with the next one.
+                    r = fault_row(world.top_group, exc)
+                    seq += 100_000  # fresh frame numbers for the next group
                 r["seed"] = seed
                 rows.append(r)
                 if args.verbose:
