@@ -48,12 +48,12 @@ from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cellctl.csm.kinematics import forward
+from cellctl.csm.kinematics import forward, within_limits
 from cellctl.csm.positioning import joints_for_juncture
 from cellctl.csm.sampling import cue_positions_nominal, plan_samples
 from cellctl.csm.solver import CsmSolver
 from cellctl.faults import CellFault
-from cellctl.settings import VisionSettings
+from cellctl.settings import RobotSettings, VisionSettings
 from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import load_scenario, parse_scenario
 from cellctl.twin.world import GroupTruth, World
@@ -62,6 +62,7 @@ from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan
 from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, to_mean_pose
 from cellctl.vision.stack import FRAME_SIGMA_FACTOR, Recipe, fit_corner, locate_gap
+from states.sample import work_seed
 
 HARD = {
     "stack": {
@@ -195,12 +196,25 @@ def csm_for_group(
     """CSM from cue samples near the hint (and the extra hints, e.g. the corner): (solver, joint seed, next seq)."""
     rig = rig_for(world)
     cams = [f"cam{i}" for i in range(len(rig.models))]
-    q_seed = joints_for_juncture(world.nominal_dh, hint, approach, Q_HOME)
+    # One IK branch for every region and the insertion, as the daemon (`states.sample.branch_seed`): seeded from
+    # Q_HOME the regions of one group fell in different branches since the elbow is limited to +-pi (seed 0,
+    # group 8: the gap and one slot end with the shoulder at -3.8 rad, the corner and the other end with the base
+    # turned 2.3 rad), and one model cannot fit the arm's kinematic error of both (cam1 residual 1.6-2.2 px).
+    q_seed = joints_for_juncture(world.nominal_dh, hint, approach, work_seed(RobotSettings().home_q_rad))
     poses = []
     for h in (hint, *extra_hints):
-        qs = joints_for_juncture(world.nominal_dh, h, approach, Q_HOME)
+        qs = joints_for_juncture(world.nominal_dh, h, approach, q_seed)
         poses += list(
-            plan_samples(world.nominal_dh, h, approach, qs, n_poses=n_poses, seed=int(rng.integers(0, 2**31 - 1))).poses
+            plan_samples(
+                world.nominal_dh,
+                h,
+                approach,
+                qs,
+                n_poses=n_poses,
+                # the joint-space mirror of a pose can leave the joint limits (as in states.sample)
+                visible=lambda q: within_limits(world.nominal_dh, q),
+                seed=int(rng.integers(0, 2**31 - 1)),
+            ).poses
         )
     xyz: dict[str, list] = {c: [] for c in cams}
     xy: dict[str, list] = {c: [] for c in cams}
