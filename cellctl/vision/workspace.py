@@ -535,28 +535,66 @@ class _KernelEngine(NumpyEngine):
             raise WorkspaceNotFound("no point survives the filters", reason="too_few_points")
         return float(self._base(np.array([p]))[0, 2])
 
+    def _hull_shared(
+        self,
+        P: FloatArray,
+        idx: NDArray[np.int64],
+        verdict: NDArray[np.int8],
+        args: tuple,
+        beside: Callable[[], None] | None,
+    ) -> tuple[int, int, NDArray[np.int64], NDArray[np.int64]]:
+        """The hull's two extremes and two chains (and `beside`, the highest point) shared by the two threads.
+
+        One `_share`: the highest point first (the longest piece; it needs none of the others), the two
+        extremes, then the two chains, which wait until both extremes are known (each extreme is claimed
+        before either chain, so they are running or done). A chain starts as soon as its thread is free,
+        beside whatever the other thread still does. The chains hold disjoint candidates (each writes only
+        its own verdicts); where the extremes' lists meet both write the same verdict.
+        """
+        ab = [-1, -1]
+        left = [2]
+        lock = threading.Lock()
+        both = threading.Event()
+
+        def extreme(i: int) -> None:
+            try:
+                ab[i] = int(kern.hull_extreme(P, i == 1, verdict, idx, *args))
+            finally:
+                with lock:
+                    left[0] -= 1
+                    if left[0] == 0:
+                        both.set()
+
+        def chain(u: int, v: int) -> NDArray[np.int64]:
+            both.wait()
+            if ab[0] < 0 or ab[1] < 0 or ab[0] == ab[1]:
+                return np.empty(0, np.int64)
+            return cast(NDArray[np.int64], kern.hull_chain(P, ab[u], ab[v], verdict, idx, *args))
+
+        tasks: list[Callable[[], Any]] = [beside] if beside is not None else []
+        tasks += [partial(extreme, 0), partial(extreme, 1), partial(chain, 0, 1), partial(chain, 1, 0)]
+        upper, lower = _share(tasks)[-2:]
+        return ab[0], ab[1], upper, lower
+
     def _hull(self, idx: NDArray[np.int64], check: bool = True) -> NDArray[np.float64]:
         idx = np.ascontiguousarray(idx, dtype=np.int64)
         X, Y, Z = self.cloud[:3]
         P = kern.base_xy(idx, X, Y, Z, self.T)
         args = (float(self.stat_thr), *self._cluster_args())
         verdict = np.zeros(len(idx), np.int8)  # 0 unknown, 1 survives, -1 rejected
-        ends = [partial(kern.hull_extreme, P, greatest, verdict, idx, *args) for greatest in (False, True)]
         beside, self._beside_chain = self._beside_chain, None
         if PARALLEL_STAGES:
-            # The highest point, if given, beside the two extremes (it needs neither; the longest of the three,
-            # so first); then the two chains, which hold disjoint candidates (each writes only its own verdicts).
-            tasks: list[Callable[[], Any]] = [beside] if beside is not None else []
-            tasks += ends
-            a, b = _share(tasks)[-2:]
+            a, b, upper, lower = self._hull_shared(P, idx, verdict, args, beside)
         else:
-            a, b = ends[0](), ends[1]()
+            a = kern.hull_extreme(P, False, verdict, idx, *args)
+            b = kern.hull_extreme(P, True, verdict, idx, *args)
             if beside is not None:
                 beside()
+            if a >= 0 and b >= 0 and a != b:
+                upper = kern.hull_chain(P, a, b, verdict, idx, *args)
+                lower = kern.hull_chain(P, b, a, verdict, idx, *args)
         if a < 0 or b < 0 or a == b:
             raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
-        chains = [partial(kern.hull_chain, P, u, v, verdict, idx, *args) for u, v in ((a, b), (b, a))]
-        upper, lower = _share(chains) if PARALLEL_STAGES else (chains[0](), chains[1]())
         order = np.concatenate(([a], upper, [b], lower)).astype(np.int64)
         hull = P[order]
         if check and kern.outside_hull_survivor(self.interior, hull, self.T, float(self.stat_thr),
