@@ -64,8 +64,10 @@ async def test_ptu_moves_the_worlds_laser_head(twin: Twin) -> None:
         await ptu.move_to(0.7, -0.8, timeout_s=10.0)
         pan, tilt = await ptu.position()
     deadline = time.monotonic() + 5.0
-    while twin.world.ptu() != pytest.approx((pan, tilt)) and time.monotonic() < deadline:
-        time.sleep(0.01)  # the world is refreshed each controller cycle
+    # The world is refreshed each controller cycle: wait with the tolerance asserted below (the default relative
+    # 1e-6 let a world 5e-7 rad behind the reading through the wait, then fail the assertion: a fresh-clone CI run).
+    while twin.world.ptu() != pytest.approx((pan, tilt), abs=1e-9) and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert twin.world.ptu() == pytest.approx((pan, tilt), abs=1e-9)
     assert (pan, tilt) == pytest.approx((0.7, -0.8), abs=1e-3)
 
