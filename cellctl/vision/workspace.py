@@ -277,10 +277,10 @@ def survey_stack(
 # --- the compiled engine --------------------------------------------------------------------------------------
 
 
-#: Run the stages on two cores (`_KernelEngine._stages`, `_share`). On: on this 2-core VM, quiet (load < 1), the
-#: median frame took 7.7-8.7 ms against 9.0-10.5 ms in one thread with the fixed shares of session 4
-#: (`bench/workspace.py`, five runs); the second core gives only about 1.2-1.5x here, and under another
-#: process's load the two settings tie.
+#: Run the stages on two cores (`_KernelEngine._stages`, `_share`). On: on this 2-core VM (`bench/workspace.py`,
+#: load 1.4-1.6, five runs) the median frame took 6.7-7.1 ms (one run 8.6) against 8.0-8.4 ms in one thread
+#: (11.1); the second core gives only about 1.2x here, and when another process holds it
+#: (two_thread_slowdown 2) the one-thread setting is as fast or faster.
 PARALLEL_STAGES = True
 
 #: Fewest proxy means worth sharing between the two threads (the hand-over costs tens of microseconds), and
