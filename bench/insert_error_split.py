@@ -27,20 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cellctl.csm.kinematics import DhParams, dh_for, forward
 from cellctl.csm.positioning import joints_for_juncture
-from cellctl.recording.reader import iter_messages
-
-
-def decisions(run: Path) -> dict[int, dict[str, tuple[dict[str, Any], dict[str, Any]]]]:
-    """Per group, the last accepted decision of each kind: (inputs, outcome)."""
-    out: dict[int, dict[str, tuple[dict[str, Any], dict[str, Any]]]] = {}
-    for path in sorted((run / "mcap").glob("*.events.mcap")):
-        for m in iter_messages(path, topics=["/cell/decision"]):
-            d = m.decoded()
-            outcome = json.loads(d.outcome_json) if d.outcome_json else {}
-            if isinstance(outcome, dict) and "error" in outcome:
-                continue  # a refused gap: not the one the cycle acted on
-            out.setdefault(d.group_index, {})[d.name] = (json.loads(d.inputs_json) if d.inputs_json else {}, outcome)
-    return out
+from cellctl.simreport import acted_on, read_cell_record
 
 
 def split(run: Path) -> list[dict[str, Any]]:
@@ -53,11 +40,11 @@ def split(run: Path) -> list[dict[str, Any]]:
     gt = {g["index"]: g for g in truth["group_truth"]}
     judge = {g["index"]: g for g in truth["judge"]["groups"]}
     rows = []
-    for k, dec in sorted(decisions(run).items()):
+    for k, dec in sorted(acted_on(read_cell_record(run / "mcap")[0]).items()):
         g, j = gt.get(truth["groups"] - k), judge.get(truth["groups"] - k)
         if g is None or j is None or "insert_plan" not in dec or "locate_gap" not in dec or not j.get("tip_error_m"):
             continue
-        q_in = np.array(dec["insert_plan"][1]["q_insert"])
+        q_in = np.array(dec["insert_plan"].outcome["q_insert"])
         T = forward(dh_true, q_in)
         mouth = np.array(g["gap_centre_m"])
         ins = np.array(g["insertion_dir"], dtype=float)
@@ -70,7 +57,7 @@ def split(run: Path) -> list[dict[str, Any]]:
             Tn = forward(dh_nom, q)
             return np.asarray(Tn[:3, :3] @ juncture + Tn[:3, 3])
 
-        inp, lg = dec["locate_gap"]
+        inp, lg = dec["locate_gap"].inputs, dec["locate_gap"].outcome
         G = float(inp["recipe"]["group_size_m"][2])
         row: dict[str, Any] = {
             "run": run.name,
@@ -85,7 +72,9 @@ def split(run: Path) -> list[dict[str, Any]]:
             "spots": len(inp["points"]),
         }
         if "fit_corner" in dec:
-            row["corner_z_mm"] = round(float(dec["fit_corner"][1]["point"][2] - nominal_of(g["corner_m"])[2]) * 1e3, 2)
+            row["corner_z_mm"] = round(
+                float(dec["fit_corner"].outcome["point"][2] - nominal_of(g["corner_m"])[2]) * 1e3, 2
+            )
         rows.append(row)
     return rows
 

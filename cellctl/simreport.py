@@ -74,6 +74,17 @@ def read_cell_record(mcap_dir: Path) -> tuple[list[Any], list[dict[str, Any]]]:
     return decisions, faults
 
 
+def acted_on(decisions: list[Any]) -> dict[int, dict[str, Any]]:
+    """Per group index, the decision of each name the cycle acted on: the last one, refused ones left out (their
+    outcome is the fault, `checks.error_outcome`)."""
+    by_group: dict[int, dict[str, Any]] = defaultdict(dict)
+    for d in decisions:
+        refused = isinstance(d.outcome, dict) and "error" in d.outcome
+        if d.group_index >= 0 and not refused:
+            by_group[d.group_index][d.name] = d
+    return by_group
+
+
 def build_report(
     scenario: Any,
     truth: dict[str, Any],
@@ -88,12 +99,7 @@ def build_report(
     n = int(truth["groups"])
     judge = {int(g["index"]): g for g in truth.get("judge", {}).get("groups", [])}
     gtruth = {int(g["index"]): g for g in truth.get("group_truth", [])}
-    by_group: dict[int, dict[str, Any]] = defaultdict(dict)
-    for d in decisions:
-        # A refused decision (its outcome is the fault, `checks.error_outcome`) is not one the cycle acted on.
-        refused = isinstance(d.outcome, dict) and "error" in d.outcome
-        if d.group_index >= 0 and not refused:
-            by_group[d.group_index][d.name] = d  # the last of each kind wins: the one the cycle acted on
+    by_group = acted_on(decisions)
     faults_by_group: dict[int, list[dict[str, Any]]] = defaultdict(list)
     for f in faults:
         faults_by_group[f["group"]].append(f)
