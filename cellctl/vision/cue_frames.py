@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from cellctl.vision.cues import decode_cues
 from cellctl.vision.laser import detect_spots
-from cellctl.vision.shake import frame_shift
+from cellctl.vision.shake import frame_shift, to_mean_pose
 
 FloatArray = NDArray[np.float64]
 
@@ -88,7 +88,7 @@ def decode_pose(
     blobs = [detect_spots(mean_image(b), dark_mean) for b in coded]
     plain = decode_cues(blobs, n_cues)
     info: dict[str, object] = {"registered": False}
-    if not register or len(dark) + sum(len(b) for b in coded) < 2:
+    if not register:
         return plain, info
     roi = cue_roi(plain, dark[0].shape, margin_px)
     if roi is None:
@@ -104,11 +104,9 @@ def decode_pose(
         return plain, info
     every = np.vstack(u_dark + [u for b in u_coded for u in b])
     ref_to_mean = every.mean(axis=0)  # the reference's shake about the mean of all the captures
-    # A pattern's blob is at the mean of its captures' positions: + their mean shift reaches the reference, -
-    # the reference's shake about the mean reaches the mean pose.
+    # A pattern's blob is at the mean of its captures' positions, so their mean shift takes it to the reference.
     moved = [
-        np.asarray(bl, dtype=float).reshape(-1, 2) + (np.mean(u, axis=0) - ref_to_mean)
-        for bl, u in zip(blobs, u_coded, strict=True)
+        to_mean_pose(bl, tuple(np.mean(u, axis=0)), tuple(ref_to_mean)) for bl, u in zip(blobs, u_coded, strict=True)
     ]
     info.update(
         {
