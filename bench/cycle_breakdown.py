@@ -80,7 +80,8 @@ def main() -> int:
     ap.add_argument("out", type=Path, help="a `cellctl sim --out` directory")
     args = ap.parse_args()
     report = json.loads((args.out / "report.json").read_text())
-    speed = float(json.loads((args.out / "endpoints.json").read_text()).get("speed", 1.0))
+    endpoints = json.loads((args.out / "endpoints.json").read_text())
+    speed = float(endpoints.get("twin", endpoints).get("speed", 1.0))  # the twin's section says it
     picked = [lay for lay in report["layers"] if lay["outcome"] == "picked"]
     n = max(1, len(picked))
     trs = transitions(args.out / "daemon.log")
