@@ -82,9 +82,11 @@ class HaltRig:
         speed: float = 1.0,
         startup_timeout_s: float = 120.0,
         watch_nice: int | None = None,
+        robot_in_process: bool = False,
     ) -> None:
         self.out = out
         self.watch_nice = watch_nice
+        self.robot_in_process = robot_in_process
         self.scenario = scenario
         self.speed = speed
         self.startup_timeout_s = startup_timeout_s
@@ -124,13 +126,16 @@ class HaltRig:
         endpoints = _read_endpoints(self.twin, self.startup_timeout_s)
         (self.out / "endpoints.json").write_text(json.dumps(endpoints, indent=1))
         cfg = derive_config(REPO_CONFIG, endpoints, self.out)
-        if self.watch_nice is not None:
+        if self.watch_nice is not None or self.robot_in_process:
             import tomllib
 
             import tomli_w
 
             data = tomllib.loads(cfg.read_text())
-            data.setdefault("plc", {})["halt_watch_nice"] = self.watch_nice
+            if self.watch_nice is not None:
+                data.setdefault("plc", {})["halt_watch_nice"] = self.watch_nice
+            if self.robot_in_process:
+                data.setdefault("robot", {})["client_process"] = False
             cfg.write_text(tomli_w.dumps(data))
         self.daemon = subprocess.Popen(
             [sys.executable, "-m", "cellctl", "run", "--config", str(cfg)],
@@ -537,6 +542,11 @@ def main() -> int:
         default=None,
         help="override plc.halt_watch_nice of the config (0: the HALT watch thread at normal priority)",
     )
+    ap.add_argument(
+        "--robot-in-process",
+        action="store_true",
+        help="ur_rtde in the daemon's own process (robot.client_process = false) instead of its child process",
+    )
     args = ap.parse_args()
     t0 = time.monotonic()
     load_before = os.getloadavg()
@@ -550,7 +560,9 @@ def main() -> int:
         )
         print(json.dumps(result))
         return 0
-    with HaltRig(args.out, args.scenario, args.speed, watch_nice=args.watch_nice) as rig:
+    with HaltRig(
+        args.out, args.scenario, args.speed, watch_nice=args.watch_nice, robot_in_process=args.robot_in_process
+    ) as rig:
         result = run_trials(rig, args.trials, args.seed, dwell_s=args.dwell_s)
         result["host"] = rig.host
     result.update(
@@ -559,6 +571,7 @@ def main() -> int:
         scenario=str(args.scenario),
         plc_poll_period_s=_plc_poll_period_s(),
         halt_watch_nice=args.watch_nice if args.watch_nice is not None else _config_value("halt_watch_nice"),
+        robot_client_process=not args.robot_in_process,
         bench_nice=os.nice(0),
         wall_s=round(time.monotonic() - t0, 1),
         loadavg_before=[round(x, 2) for x in load_before],

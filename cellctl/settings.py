@@ -76,6 +76,9 @@ class RobotSettings(Section):
     reconnect_attempts: Annotated[int, Field(ge=0, le=20)] = 3
     reconnect_backoff_s: PositiveFloat = 0.5
     power_on_timeout_s: PositiveFloat = 30.0  # power on -> IDLE, and brake release -> RUNNING, each
+    # ur_rtde in a child process of its own (drivers/robot/rtde_process.py): its reconnect thread can crash
+    # the process on a flapping link; false runs it in the daemon's process (tools, benchmarks)
+    client_process: bool = True
     joint_speed_rps: Annotated[float, Field(gt=0, le=3.2)] = 1.0
     joint_accel_rps2: Annotated[float, Field(gt=0, le=40)] = 2.0
     linear_speed_mps: Annotated[float, Field(gt=0, le=1.0)] = 0.25

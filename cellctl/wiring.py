@@ -18,10 +18,11 @@ def build_devices(settings: Settings) -> Devices:
     from drivers.plc.registers import RegisterMap
     from drivers.ptu.serial import FlirPanTilt
     from drivers.robot.rtde import RtdeRobotArm
+    from drivers.robot.rtde_process import RtdeArmProcess
     from drivers.tof.frame_client import FrameServerTof
 
     r = settings.robot
-    robot = RtdeRobotArm(
+    robot = (RtdeArmProcess if r.client_process else RtdeRobotArm)(
         r.host,
         frequency_hz=r.frequency_hz,
         reconnect_attempts=r.reconnect_attempts,

@@ -50,7 +50,13 @@ def _make_rtde(emu: UrEmulatorProcess) -> RobotArm:
     return RtdeRobotArm(emu.host, reconnect_attempts=4, reconnect_backoff_s=0.2, motion_timeout_s=30.0)
 
 
-IMPLEMENTATIONS = {"rtde": _make_rtde}
+def _make_process(emu: UrEmulatorProcess) -> RobotArm:
+    from drivers.robot.rtde_process import RtdeArmProcess
+
+    return RtdeArmProcess(emu.host, reconnect_attempts=4, reconnect_backoff_s=0.2, motion_timeout_s=30.0)
+
+
+IMPLEMENTATIONS = {"rtde": _make_rtde, "process": _make_process}
 
 
 @pytest_asyncio.fixture(scope="module", loop_scope="module", params=sorted(IMPLEMENTATIONS))
@@ -278,10 +284,13 @@ async def test_connect_to_a_powered_off_arm_then_power_on(rig: Rig) -> None:
         await fresh.close()
 
 
-async def test_connect_to_nothing_is_link_lost() -> None:
+@pytest.mark.parametrize("impl", ["rtde", "process"])
+async def test_connect_to_nothing_is_link_lost(impl: str) -> None:
     from drivers.robot.rtde import RtdeRobotArm
+    from drivers.robot.rtde_process import RtdeArmProcess
 
-    arm = RtdeRobotArm(free_loopback_host(), reconnect_attempts=2, reconnect_backoff_s=0.01)
+    cls = RtdeRobotArm if impl == "rtde" else RtdeArmProcess
+    arm = cls(free_loopback_host(), reconnect_attempts=2, reconnect_backoff_s=0.01)
     with pytest.raises(RobotLinkLost):
         await arm.connect()
     await arm.close()
