@@ -4,9 +4,10 @@ The frames, CSM models and beams are produced exactly as in `bench/vision_accura
 CSM sampling), once per group; then the compute of one scan is repeated `--repeats` times on those inputs, as
 the daemon's laser_scan state does it: the dark frames' mean pose (`shake.mean_pose_shift` over the scan
 region, `--dark-frames` frames), then per shot and camera spot detection in the shot's region ROI and the
-frame's shake against the dark frame over it (`--roi`: by default the box of the shot's beam segments, about 35k
-px on the twin; the daemon's laser_scan, the accuracy bench and the replay check still search the whole region
-cube's box, about 82k px, and pay 1.4-1.5x this bench's figure for it: `--roi cube` times that)
+frame's shake against the dark frame (`--roi`: by default the daemon's two boxes, `states.laser_scan.shot_rois`:
+spots searched in the box of the shot's beam segments inside its region cube, about 38k px on the twin, the
+shake measured over the box of the cube, about 84k px; `beams`: the beams' box for both; `cube`: the cube's box
+for both, as the daemon did before session 7 and the accuracy bench still does)
 (`shake.frame_shift`, spots moved into the mean pose; `--registered-detect`: one `shake.register` per frame
 for both, as `shake.detect_spots_registered`), linearisation of the CSM models
 per aim point (a CSM fit each: `cellctl.csm`), matching and location per shot, and the corner and gap
@@ -69,6 +70,7 @@ from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan, rescan_plan
 from cellctl.vision.shake import frame_shift, mean_pose_shift, photometry, register, to_mean_pose
 from cellctl.vision.stack import Recipe, fit_corner, locate_gap
+from states.laser_scan import shot_rois
 
 
 @dataclass
@@ -222,7 +224,7 @@ STAGES = ("detect", "shake", "linearise", "match", "fit")
 
 
 def compute_group(
-    cap: Capture, roi_mode: str = "beams", compiled: bool = True, registered: bool = False
+    cap: Capture, roi_mode: str = "daemon", compiled: bool = True, registered: bool = False
 ) -> dict[str, Any]:
     """One group's compute, timed by stage (detect, shake, linearise, match, fit), with what is needed to score it.
 
@@ -275,7 +277,12 @@ def compute_group(
         moved_ok: dict[str, np.ndarray | None] = {}
         rr: dict[str, tuple[int, int, int, int] | None] = {}
         for c in cap.cams:
-            roi = region_roi(views, c, 0.14, cap.image_size, beams=beams if roi_mode == "beams" else None)
+            if roi_mode == "daemon":  # the boxes of states/laser_scan.py: search along the beams, shake over the cube
+                roi, shake_roi = shot_rois(views, c, beams, cap.image_size)
+            else:
+                roi = shake_roi = region_roi(
+                    views, c, 0.14, cap.image_size, beams=None if roi_mode == "cube" else beams
+                )
             reg = None
             if registered and roi is not None:
                 # `shake.detect_spots_registered` in its two steps (timed apart): the frame's registration against
@@ -298,7 +305,7 @@ def compute_group(
             elif not registered and len(xy) and roi is not None:
                 # As the daemon: the detector's own registration, then the frame's shift for the spots.
                 try:
-                    u = frame_shift(shot.on[c], cap.off[c], roi=roi, compiled=compiled)
+                    u = frame_shift(shot.on[c], cap.off[c], roi=shake_roi, compiled=compiled)
                     moved[c] = moved_ok[c] = to_mean_pose(xy, u, to_mean[c])
                 except ValueError:  # not registrable: the spots keep this frame's shake (as the daemon)
                     pass
@@ -508,9 +515,10 @@ def main() -> int:
     ap.add_argument("--sort", default="tottime", help="pstats sort key for --profile (tottime, cumulative)")
     ap.add_argument(
         "--roi",
-        choices=("beams", "cube"),
-        default="beams",
-        help="detection box: the shot's beam segments inside the region (default) or the whole region cube",
+        choices=("beams", "cube", "daemon"),
+        default="daemon",
+        help="detection and shake box: the shot's beam segments inside the region (default) or the whole region "
+        "cube; daemon: states/laser_scan.py's two boxes (spots along the beams, the shake over the cube)",
     )
     args = ap.parse_args()
     compiled = not args.reference

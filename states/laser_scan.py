@@ -46,7 +46,7 @@ def ptu_mount(ctx: CellContext) -> Any:
     )
 
 
-ROI_RADIUS_M = 0.14  # half-size of the cube about a shot's aim point whose image is searched for spots
+ROI_RADIUS_M = 0.14  # half-size of the cube about a shot's aim point whose image holds the shot's spots
 LINEARISE_RADIUS_M = 0.15
 # Laser-off frames per scan (`laser.dark_frames`): the first is the dark frame every shot is differenced against;
 # all of them give the cameras' mean pose (the CSM models'), against which each frame's shake is undone
@@ -80,20 +80,50 @@ def views_for(ctx: CellContext, aim: tuple[float, float, float], cache: dict[Any
     return cache[aim]
 
 
+def shot_beams(ctx: CellContext, pan_rad: float, tilt_rad: float) -> Any:
+    """The shot's laser beams (origins, directions) from the pan/tilt unit's nominal geometry (`scan.grid_beams`)."""
+    from cellctl.vision.scan import grid_beams
+
+    las = ctx.settings.laser
+    return grid_beams(pan_rad, tilt_rad, ptu_mount(ctx), grid=las.grid, pitch_deg=las.pitch_deg)
+
+
+_Boxes = dict[str, Any]  # per camera, a pixel box (x0, y0, x1, y1) or None
+
+
+def shot_rois(views: Any, cam: str, beams: Any, image_size: tuple[int, int]) -> tuple[Any, Any]:
+    """A shot's two boxes in one camera: where its spots are searched, and where its frame's shake is measured.
+
+    Search: the box of the shot's beam segments inside the cube of `ROI_RADIUS_M` about the aim point
+    (`matching.region_roi` with beams, each segment widened by 10 mm and 16 px; a spot off every beam is never
+    matched). On the twin (bench/vision_speed.py, default scenario, 2 groups x 48 shots x 3 cameras) it is 38k
+    px against the cube box's 84k; detection costs ~1.5x less, the spots found are the same but for ~20 of
+    10k (matched 3D points move 0.013 mm median: the detector's gain and shift come from the smaller crop), 14
+    of 3181 located spots are lost (beyond the cube, still inside its box; the matcher takes them up to 0.25 m).
+    Shake: the cube's box, as before. Over the beams' box the shift came out worse
+    (`bench/vision_accuracy.py --seeds 4 --max-groups 4`: insertion-target error p95 3.41 -> 5.03 mm, one group
+    1.7 -> 5.4 mm; with the cube's box 3.41): that box is dense with the laser spots the on/off registration
+    must leave out, and holds less of the scene's texture.
+    """
+    from cellctl.vision.matching import region_roi
+
+    search = region_roi(views, cam, ROI_RADIUS_M, image_size, beams=beams)
+    return search, region_roi(views, cam, ROI_RADIUS_M, image_size)
+
+
 def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
     """Match each shot's spots across cameras (CSM models + the shot's beam geometry) and locate them."""
     from cellctl.vision.matching import match_spots
-    from cellctl.vision.scan import beam_origin, grid_beams
+    from cellctl.vision.scan import beam_origin
 
     mount = ptu_mount(ctx)
-    las = ctx.settings.laser
     t0 = time.monotonic()
     pts: list[np.ndarray] = []
     origins: list[np.ndarray] = []
     scan.located_per_shot = []
     cache: dict[Any, Any] = {}
     for shot, (pan, tilt), aim in zip(scan.shots, scan.ptu_rad, scan.aims_m, strict=True):
-        beams = grid_beams(pan, tilt, mount, grid=las.grid, pitch_deg=las.pitch_deg)
+        beams = shot_beams(ctx, pan, tilt)
         m = match_spots(
             shot, ctx.csm, region_centre_m=np.asarray(aim), beams=beams, gate_px=3.0, views=views_for(ctx, aim, cache)
         )
@@ -130,12 +160,15 @@ def record_spots(
     on_t: list[dict[str, int]],
     scan: ScanResult,
     dark_region: tuple[Any, float] | None,
-    cache: dict[Any, Any],
+    rois: list[dict[str, Any]],
+    shake_rois: list[dict[str, Any]],
 ) -> None:
     """Record this pass's spot detection with its frames, regions and parameters (`scan_spots`), so that
     `cellctl replay --check` finds the spots again (`cellctl.recording.checks`; keep `detect` and it alike).
     `dark_region` is the (centre, radius) the dark frames were registered over (None: the spots were not moved
-    into the mean pose). A recording problem is logged, never raised into the scan."""
+    into the mean pose); `rois` and `shake_rois` per shot of the pass, per camera, the boxes `detect` searched
+    and measured the frame's shake over (`shot_rois`). A recording problem is logged, never raised into the
+    scan."""
     from cellctl.recording import checks
     from cellctl.vision.laser import SpotParams
     from cellctl.vision.matching import linearise, region_roi
@@ -151,8 +184,6 @@ def record_spots(
         dark_roi = {c: region_roi(dark_views, c, radius, size[c]) for c in off}
     n = len(on_t)
     aims = scan.aims_m[-n:]
-    views = [views_for(ctx, a, cache) for a in aims]  # the regions `detect` searched
-    rois = [{c: region_roi(v, c, ROI_RADIUS_M, size[c]) for c in t} for t, v in zip(on_t, views, strict=True)]
     inputs = checks.scan_spots_inputs(
         {c: [d[c].t_acq_ns for d in darks] for c in off},
         dark_roi,
@@ -162,6 +193,7 @@ def record_spots(
         shake=shake,
         aims_m=aims,
         ptu_rad=scan.ptu_rad[-n:],
+        shots_shake_roi=shake_rois,
     )
     outcome = checks.scan_spots_outcome({c: to_mean.get(c, (0.0, 0.0)) for c in off}, scan.shots[-n:])
     reason = "on/off difference in each shot's region" + (", into the cameras' mean pose" if shake else "")
@@ -186,6 +218,9 @@ class ScanPass:
     on_t: list[dict[str, int]]
     shots: list[dict[str, np.ndarray]]
     cache: dict[Any, Any]
+    # Per shot, per camera: the box searched for spots and the box the frame's shake was measured over (or None).
+    rois: list[dict[str, Any]] = field(default_factory=list)
+    shake_rois: list[dict[str, Any]] = field(default_factory=list)
     vision_s: float = 0.0
     steps: dict[str, float] = field(default_factory=dict)
     q_arm: np.ndarray | None = None  # the arm's joints while the frames were taken
@@ -253,7 +288,6 @@ async def acquire(
         CameraTimeout, FrameInvalid, PtuTimeout, ...: from the drivers (the grid laser is switched off first).
     """
     from cellctl.vision.laser import detect_spots
-    from cellctl.vision.matching import region_roi
 
     s = ctx.settings
     sw = Stopwatch("scan_pass")
@@ -276,31 +310,34 @@ async def acquire(
     sw.lap("views")
     p = ScanPass(for_group, corner, shift, plan, centre, darks, to_mean, [], [], cache, q_arm=q_arm)
 
-    def detect(on: dict[str, Any], aim: tuple[float, float, float]) -> dict[str, np.ndarray]:
+    def detect(on: dict[str, Any], shot: Any) -> tuple[dict[str, np.ndarray], _Boxes, _Boxes]:
         from cellctl.vision.shake import frame_shift, to_mean_pose
 
-        # Search only where the shot's spots can appear: faster, and no stray blobs from far away.
-        views = views_for(ctx, aim, cache)
+        # Search only where the shot's spots can appear (along its beams): faster, and no stray blobs from far away.
+        views = views_for(ctx, shot.aim_m, cache)
+        beams = shot_beams(ctx, shot.pan_rad, shot.tilt_rad)
         out = {}
+        rois: _Boxes = {}
+        shake_rois: _Boxes = {}
         for c in on:
-            roi = region_roi(views, c, ROI_RADIUS_M, on[c].image.shape[::-1])
+            roi, shake_roi = rois[c], shake_rois[c] = shot_rois(views, c, beams, on[c].image.shape[::-1])
             xy = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
-            if len(xy) and roi is not None:
+            if len(xy) and shake_roi is not None:
                 # Into the cameras' mean pose (the CSM models'): this frame's shake against the dark frame,
                 # and the dark frame's own about the mean.
                 # (Not registrable, ValueError: the spots keep this frame's shake.)
                 with contextlib.suppress(ValueError):
-                    xy = to_mean_pose(xy, frame_shift(on[c].image, off[c].image, roi=roi), to_mean[c])
+                    xy = to_mean_pose(xy, frame_shift(on[c].image, off[c].image, roi=shake_roi), to_mean[c])
             out[c] = xy
-        return out
+        return out, rois, shake_rois
 
-    def timed_detect(on: dict[str, Any], aim: tuple[float, float, float]) -> tuple[dict[str, np.ndarray], float]:
+    def timed_detect(on: dict[str, Any], shot: Any) -> tuple[dict[str, np.ndarray], _Boxes, _Boxes, float]:
         t1 = time.monotonic()
-        spots = detect(on, aim)
-        return spots, time.monotonic() - t1
+        spots, rois, shake_rois = detect(on, shot)
+        return spots, rois, shake_rois, time.monotonic() - t1
 
     # Each shot's spots are searched off the loop while the head moves on to the next shot and captures there.
-    detecting: list[asyncio.Future[tuple[dict[str, np.ndarray], float]]] = []
+    detecting: list[asyncio.Future[tuple[dict[str, np.ndarray], _Boxes, _Boxes, float]]] = []
     await set_output(ctx, grid_do, True)
     sw.lap("laser")
     try:
@@ -312,7 +349,7 @@ async def acquire(
             on = await capture_all(ctx)
             sw.lap("capture")
             p.on_t.append({c: f.t_acq_ns for c, f in on.items()})  # recording: the scan_spots decision
-            detecting.append(asyncio.ensure_future(off_loop(timed_detect, on, shot.aim_m)))
+            detecting.append(asyncio.ensure_future(off_loop(timed_detect, on, shot)))
     except BaseException:
         for d in detecting:
             d.cancel()  # on the way out with a fault: the threads finish, nobody waits for them
@@ -320,8 +357,10 @@ async def acquire(
     finally:
         await set_output(ctx, grid_do, False)
         sw.lap("laser")
-    for spots, dt in await asyncio.gather(*detecting):
+    for spots, rois, shake_rois, dt in await asyncio.gather(*detecting):
         p.shots.append(spots)
+        p.rois.append(rois)
+        p.shake_rois.append(shake_rois)
         p.vision_s += dt
     sw.lap("detect_wait")
     p.steps = dict(sw.steps)
@@ -393,7 +432,15 @@ class LaserScan(StateHandler):
             scan.aims_m.append(shot.aim_m)
         if ctx.recorder is not None and p.on_t:  # off the loop: the decision's JSON is ~100 kB
             await off_loop(
-                record_spots, ctx, p.darks, p.to_mean, p.on_t, scan, (p.centre_m, SHAKE_ROI_RADIUS_M), p.cache
+                record_spots,
+                ctx,
+                p.darks,
+                p.to_mean,
+                p.on_t,
+                scan,
+                (p.centre_m, SHAKE_ROI_RADIUS_M),
+                p.rois,
+                p.shake_rois,
             )
         sw.lap("record")
         seen = {c: int(sum(len(sh[c]) for sh in scan.shots)) for c in ctx.devices.cameras}

@@ -329,10 +329,13 @@ def _scan_spots(inputs: dict[str, Any]) -> Any:
         for cam, c in shot["cameras"].items():
             off = dark[cam]["frames"][0]
             roi = _roi(c.get("roi"))
+            # The box the frame's shake was measured over; recordings made before it was recorded apart used
+            # the search box for both.
+            shake_roi = _roi(c["shake_roi"]) if "shake_roi" in c else roi
             xy = detect_spots(c["on"], off, roi=roi, params=params) if roi is not None else np.zeros((0, 2))
-            if shake and len(xy) and roi is not None:
+            if shake and len(xy) and shake_roi is not None:
                 with contextlib.suppress(ValueError):
-                    xy = to_mean_pose(xy, frame_shift(c["on"], off, roi=roi), to_mean[cam])
+                    xy = to_mean_pose(xy, frame_shift(c["on"], off, roi=shake_roi), to_mean[cam])
             found[cam] = np.asarray(xy, dtype=float).reshape(-1, 2)
         shots.append(found)
     return scan_spots_outcome(to_mean, shots)
@@ -417,6 +420,7 @@ def scan_spots_inputs(
     shake: bool,
     aims_m: Sequence[Any] = (),
     ptu_rad: Sequence[Any] = (),
+    shots_shake_roi: Sequence[Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Inputs of a `scan_spots` decision: every frame by topic and acquisition stamp (`frame_at`).
 
@@ -429,6 +433,8 @@ def scan_spots_inputs(
         params: the `SpotParams` used (recorded field by field, so a later default does not change the re-run).
         shake: whether the spots were moved into the cameras' mean pose (`cellctl.vision.shake`).
         aims_m, ptu_rad: per shot, the aim point and pan/tilt angles (context for the timeline and plots).
+        shots_shake_roi: per shot, per camera, the region the laser-on frame's shake was measured over when it
+            is not the search region (None: the search region, for every shot).
     """
     from cellctl.recording import topics as tp
 
@@ -439,6 +445,9 @@ def scan_spots_inputs(
     shots = []
     for i, (ts, rois) in enumerate(zip(shots_t_ns, shots_roi, strict=True)):
         cams = {str(c): {"on": frame_at(tp.camera_image(c), t), "roi": _roi(rois.get(c))} for c, t in ts.items()}
+        if shots_shake_roi is not None:
+            for c in cams:
+                cams[c]["shake_roi"] = _roi(shots_shake_roi[i].get(c))
         shot: dict[str, Any] = {"cameras": cams}
         if i < len(aims_m):
             shot["aim_m"] = [float(x) for x in aims_m[i]]
