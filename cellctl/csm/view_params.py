@@ -37,12 +37,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 
 FloatArray = NDArray[np.float64]
+
+
+def _lm(fun: Any, jac: Any, x0: FloatArray, max_nfev: int) -> FloatArray:
+    """Levenberg-Marquardt (MINPACK's lmder) to xtol = ftol = 1e-12: what `least_squares(fun, x0, jac=jac,
+    method="lm", xtol=1e-12, ftol=1e-12, max_nfev=max_nfev)` computes (its "lm" method calls the same lmder with
+    these arguments, gtol 1e-8, diag None), the same floats, without its ~1 ms of checks and wrapping per call
+    (a CSM fit is four such calls; `matching.linearise` pays one fit per aim point).
+    """
+    x, *_ = leastsq(fun, x0, Dfun=jac, full_output=True, ftol=1e-12, xtol=1e-12, gtol=1e-8, maxfev=max_nfev)
+    return np.asarray(x, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -127,7 +138,13 @@ def rotation_of(c: FloatArray) -> FloatArray:
     if s <= 0.0:
         raise ValueError("view parameters C1..C4 are all zero")
     r1, r2 = M[0] / s, M[1] / s
-    return np.vstack([r1, r2, np.cross(r1, r2)])
+    return np.array([r1, r2, _cross(r1, r2)])
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a x b of two 3-vectors: the products and differences of `np.cross` in its order (the same floats), without
+    its axis handling (~0.1 ms a call; the CSM fits call it a few hundred times each)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def view_params_from_rotation(R_cam_world: FloatArray, scale_px_per_m: float, c5: float, c6: float) -> FloatArray:
@@ -177,14 +194,12 @@ def jacobian_ortho(c: FloatArray, dxyz: FloatArray) -> FloatArray:
     J = np.zeros((n, 2, 6))
     # Xc = (c1^2 + c2^2 - c3^2 - c4^2) dx + 2 (c2 c3 + c1 c4) dy + 2 (c2 c4 - c1 c3) dz + c5
     J[:, 0, 0] = 2 * (c1 * dx + c4 * dy - c3 * dz)
-    J[:, 0, 1] = 2 * (c2 * dx + c3 * dy + c4 * dz)
+    J[:, 0, 1] = J[:, 1, 2] = 2 * (c2 * dx + c3 * dy + c4 * dz)  # the same derivative in both rows
     J[:, 0, 2] = 2 * (-c3 * dx + c2 * dy - c1 * dz)
-    J[:, 0, 3] = 2 * (-c4 * dx + c1 * dy + c2 * dz)
+    J[:, 0, 3] = J[:, 1, 0] = 2 * (-c4 * dx + c1 * dy + c2 * dz)
     J[:, 0, 4] = 1.0
     # Yc = 2 (c2 c3 - c1 c4) dx + (c1^2 - c2^2 + c3^2 - c4^2) dy + 2 (c3 c4 + c1 c2) dz + c6
-    J[:, 1, 0] = 2 * (-c4 * dx + c1 * dy + c2 * dz)
     J[:, 1, 1] = 2 * (c3 * dx - c2 * dy + c1 * dz)
-    J[:, 1, 2] = 2 * (c2 * dx + c3 * dy + c4 * dz)
     J[:, 1, 3] = 2 * (-c1 * dx - c4 * dy + c3 * dz)
     J[:, 1, 5] = 1.0
     return J
@@ -268,8 +283,7 @@ def estimate_view_params(
     def jac(c: FloatArray) -> FloatArray:
         return (jacobian_ortho(c, d) * sw[:, None, None]).reshape(-1, 6)
 
-    res = least_squares(fun, c0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12, max_nfev=200)
-    c = res.x
+    c = _lm(fun, jac, c0, 200)
     r = project_ortho(c, d) - pix
     rms = math.sqrt(float(np.sum(w * np.sum(r * r, axis=1)) / float(np.sum(w))))
     return ViewParams(c=tuple(float(v) for v in c), origin_m=tuple(float(v) for v in o), rms_px=rms, n_samples=len(w))  # type: ignore[arg-type]
@@ -517,17 +531,17 @@ def estimate_view_params_z0(
     x0 = np.concatenate([np.asarray(start.c), [1.0 / float(start.z0_m)]])  # type: ignore[arg-type]
     if fit_pp:
         x0 = np.concatenate([x0, p])
-    res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=600)
-    inv_z0 = float(res.x[6])
+    x = _lm(fun, jac, x0, 600)
+    inv_z0 = float(x[6])
     if not (1.0 / z0_bounds_m[1] < inv_z0 < 1.0 / z0_bounds_m[0]):
         return start
-    p = res.x[7:9] if fit_pp else p
-    r = project_perspective(res.x[:6], inv_z0, d, p) - pu
+    p = x[7:9] if fit_pp else p
+    r = project_perspective(x[:6], inv_z0, d, p) - pu
     rms = math.sqrt(float(np.sum(wu * np.sum(r * r, axis=1)) / float(np.sum(wu))))
     if rms > start.rms_px:
         return start
     return ViewParams(
-        c=tuple(float(v) for v in res.x[:6]),  # type: ignore[arg-type]
+        c=tuple(float(v) for v in x[:6]),  # type: ignore[arg-type]
         origin_m=start.origin_m,
         z0_m=1.0 / inv_z0,
         principal_px=(float(p[0]), float(p[1])),
