@@ -1,8 +1,9 @@
 """The child process of `drivers.robot.rtde_process.RtdeArmProcess`: one `RtdeRobotArm`, driven over a socket.
 
 `python -m drivers.robot.rtde_child FD`: FD is this end of the socket pair. The first message is the arm's
-keyword arguments; then calls come in and answers, state samples (every 4 ms and before each answer) and
-`ready` go out. The process ends when the parent says `exit` or its end of the socket closes, always through
+keyword arguments and the stop thread's nice value; then calls come in, and answers, state samples (every 4 ms
+and before each answer) and `ready` go out. The process ends when the parent says `exit` or its end of the
+socket closes, always through
 `os._exit`: ur_rtde's destructors can crash after a link loss, and there is nothing left to tidy by then (a
 clean disconnect is the `close` call, made before `exit`).
 """
@@ -10,6 +11,7 @@ clean disconnect is the `close` call, made before `exit`).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import sys
 import threading
@@ -25,8 +27,10 @@ PUSH_PERIOD_S = 0.004
 
 def serve(conn: Connection) -> None:
     """Run the arm for the parent at the other end of `conn` until it leaves (never returns)."""
-    kwargs: dict[str, Any] = conn.recv()
-    arm = RtdeRobotArm(**kwargs)
+    setup: dict[str, Any] = conn.recv()
+    arm = RtdeRobotArm(**setup["arm"])
+    # The stop is taken by the reader thread, which needs the GIL: hand it over often (the daemon does the same).
+    sys.setswitchinterval(0.001)
     loop = asyncio.new_event_loop()
     asyncio.set_event_loop(loop)
     send_lock = threading.Lock()
@@ -76,6 +80,9 @@ def serve(conn: Connection) -> None:
             task.cancel()
 
     def read() -> None:
+        if setup.get("stop_nice") is not None:
+            with contextlib.suppress(OSError):  # without RLIMIT_NICE it keeps the default priority
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(setup["stop_nice"]))
         while True:
             try:
                 msg = conn.recv()

@@ -96,7 +96,7 @@ class _Pending:
 class _Child:
     """One child process and the reader thread that takes its messages."""
 
-    def __init__(self, kwargs: dict[str, Any]) -> None:
+    def __init__(self, kwargs: dict[str, Any], stop_nice: int | None) -> None:
         ours, theirs = socket.socketpair()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "drivers.robot.rtde_child", str(theirs.fileno())],
@@ -105,7 +105,7 @@ class _Child:
         )
         theirs.close()
         self.conn = Connection(ours.detach())
-        self.conn.send(kwargs)
+        self.conn.send({"arm": kwargs, "stop_nice": stop_nice})
         self.send_lock = threading.Lock()
         self.lock = threading.Lock()
         self.pending: dict[int, _Pending] = {}
@@ -223,6 +223,9 @@ class RtdeArmProcess:
             (it speaks every 4 ms; its stream's own 2.5 s deadline still applies to the controller).
         start_timeout_s: how long the child may take to start (imports) before `connect()` fails.
         stop_timeout_s: how long `stop_now()` waits for the child to confirm the stop was sent.
+        stop_nice: the nice value of the child's thread that takes `stop_now()` (Linux: per thread), like the
+            HALT watch's (`plc.halt_watch_nice`): on a loaded CPU the stop must not wait behind other processes.
+            Needs RLIMIT_NICE (systemd `LimitNICE=`), else the thread keeps the default.
         close_timeout_s: how long `close()` waits for a clean disconnect before the child is killed.
         **arm_kwargs: `RtdeRobotArm`'s keyword arguments (checked here, at construction).
     """
@@ -235,6 +238,7 @@ class RtdeArmProcess:
         start_timeout_s: float = 20.0,
         stop_timeout_s: float = 1.0,
         close_timeout_s: float = 10.0,
+        stop_nice: int | None = None,
         **arm_kwargs: Any,
     ) -> None:
         from drivers.robot.rtde import RtdeRobotArm
@@ -253,6 +257,7 @@ class RtdeArmProcess:
         self.start_timeout_s = float(start_timeout_s)
         self.stop_timeout_s = float(stop_timeout_s)
         self.close_timeout_s = float(close_timeout_s)
+        self.stop_nice = stop_nice
         self._kwargs = {"host": host, **arm_kwargs}
         self._child: _Child | None = None
         self._ids = itertools.count(1)
@@ -266,7 +271,7 @@ class RtdeArmProcess:
         old, self._child = self._child, None
         if old is not None:
             await asyncio.to_thread(old.kill)
-        child = _Child(self._kwargs)
+        child = _Child(self._kwargs, self.stop_nice)
         self.children_started += 1
         self._child = child
         if not await asyncio.to_thread(child.ready.wait, self.start_timeout_s) or child.dead:

@@ -161,3 +161,19 @@ async def test_unstarted_and_closed_arms_refuse_with_link_lost(emulator: UrEmula
         RtdeArmProcess(emulator.host, frequency_hz=900.0)  # the driver's own checks, at construction
     with pytest.raises(ValueError):
         RtdeArmProcess(emulator.host, state_stale_s=0.0)
+
+
+async def test_the_stop_thread_runs_at_the_nice_value_asked_for() -> None:
+    emu = UrEmulatorProcess(host=free_loopback_host(), speed=5.0)  # its own: one control client per controller
+    emu.start()
+    a = RtdeArmProcess(emu.host, stop_nice=7)  # raising nice needs no privilege; -10 needs RLIMIT_NICE
+    try:
+        await a.connect()
+        pid = a.child_pid
+        assert pid is not None
+        nice = {int(t): os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+        assert sorted(nice.values()).count(7) == 1, nice  # that one thread, the rest as they were
+        assert nice[pid] == os.getpriority(os.PRIO_PROCESS, os.getpid())
+    finally:
+        await a.close()
+        emu.stop()
