@@ -246,6 +246,11 @@ def compute_group(
         return t1
 
     lin: dict = {}
+    # As the daemon (states/laser_scan.acquire): per camera the dark frame's crops and coarse levels made once
+    # per shake box (`shake.register`'s ref_cache), the shake boxes once per aim point (here over both passes,
+    # the daemon per pass: 15 crops more, ~2 ms).
+    ref_caches: dict[str, dict] = {c: {} for c in cap.cams}
+    boxes: dict = {}
     found_all: list[dict[str, np.ndarray]] = []  # as detected (frame pose: scored against the frame's truth)
     moved_all: list[dict[str, np.ndarray | None]] = []  # in the mean pose (None: the frame was not registered)
     rois: list[dict[str, tuple[int, int, int, int] | None]] = []
@@ -278,7 +283,7 @@ def compute_group(
         rr: dict[str, tuple[int, int, int, int] | None] = {}
         for c in cap.cams:
             if roi_mode == "daemon":  # the boxes of states/laser_scan.py: search along the beams, shake over the cube
-                roi, shake_roi = shot_rois(views, c, beams, cap.image_size)
+                roi, shake_roi = shot_rois(views, c, beams, cap.image_size, boxes)
             else:
                 roi = shake_roi = region_roi(
                     views, c, 0.14, cap.image_size, beams=None if roi_mode == "cube" else beams
@@ -305,7 +310,7 @@ def compute_group(
             elif not registered and len(xy) and roi is not None:
                 # As the daemon: the detector's own registration, then the frame's shift for the spots.
                 try:
-                    u = frame_shift(shot.on[c], cap.off[c], roi=shake_roi, compiled=compiled)
+                    u = frame_shift(shot.on[c], cap.off[c], roi=shake_roi, compiled=compiled, ref_cache=ref_caches[c])
                     moved[c] = moved_ok[c] = to_mean_pose(xy, u, to_mean[c])
                 except ValueError:  # not registrable: the spots keep this frame's shake (as the daemon)
                     pass

@@ -91,7 +91,9 @@ def shot_beams(ctx: CellContext, pan_rad: float, tilt_rad: float) -> Any:
 _Boxes = dict[str, Any]  # per camera, a pixel box (x0, y0, x1, y1) or None
 
 
-def shot_rois(views: Any, cam: str, beams: Any, image_size: tuple[int, int]) -> tuple[Any, Any]:
+def shot_rois(
+    views: Any, cam: str, beams: Any, image_size: tuple[int, int], memo: dict[Any, Any] | None = None
+) -> tuple[Any, Any]:
     """A shot's two boxes in one camera: where its spots are searched, and where its frame's shake is measured.
 
     Search: the box of the shot's beam segments inside the cube of `ROI_RADIUS_M` about the aim point
@@ -104,11 +106,18 @@ def shot_rois(views: Any, cam: str, beams: Any, image_size: tuple[int, int]) -> 
     (`bench/vision_accuracy.py --seeds 4 --max-groups 4`: insertion-target error p95 3.41 -> 5.03 mm, one group
     1.7 -> 5.4 mm; with the cube's box 3.41): that box is dense with the laser spots the on/off registration
     must leave out, and holds less of the scene's texture.
+    `memo`: a dict kept over a pass: the shake box (one per aim point and camera) is made once.
     """
     from cellctl.vision.matching import region_roi
 
     search = region_roi(views, cam, ROI_RADIUS_M, image_size, beams=beams)
-    return search, region_roi(views, cam, ROI_RADIUS_M, image_size)
+    key = ("shake_roi", cam, tuple(np.asarray(views.centre_m, dtype=float)), tuple(image_size))
+    if memo is None or key not in memo:
+        box = region_roi(views, cam, ROI_RADIUS_M, image_size)
+        if memo is None:
+            return search, box
+        memo[key] = box
+    return search, memo[key]
 
 
 def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
@@ -310,6 +319,11 @@ async def acquire(
     sw.lap("views")
     p = ScanPass(for_group, corner, shift, plan, centre, darks, to_mean, [], [], cache, q_arm=q_arm)
 
+    # Per camera, the dark frame's float crops and coarse levels per shake box, made once for the pass's frames
+    # (`shake.register`'s ref_cache; the same answers), and the shake boxes per aim point.
+    ref_caches: dict[str, dict[Any, Any]] = {c: {} for c in off}
+    boxes: dict[Any, Any] = {}
+
     def detect(on: dict[str, Any], shot: Any) -> tuple[dict[str, np.ndarray], _Boxes, _Boxes]:
         from cellctl.vision.shake import frame_shift, to_mean_pose
 
@@ -320,14 +334,15 @@ async def acquire(
         rois: _Boxes = {}
         shake_rois: _Boxes = {}
         for c in on:
-            roi, shake_roi = rois[c], shake_rois[c] = shot_rois(views, c, beams, on[c].image.shape[::-1])
+            roi, shake_roi = rois[c], shake_rois[c] = shot_rois(views, c, beams, on[c].image.shape[::-1], boxes)
             xy = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
             if len(xy) and shake_roi is not None:
                 # Into the cameras' mean pose (the CSM models'): this frame's shake against the dark frame,
                 # and the dark frame's own about the mean.
                 # (Not registrable, ValueError: the spots keep this frame's shake.)
                 with contextlib.suppress(ValueError):
-                    xy = to_mean_pose(xy, frame_shift(on[c].image, off[c].image, roi=shake_roi), to_mean[c])
+                    u = frame_shift(on[c].image, off[c].image, roi=shake_roi, ref_cache=ref_caches[c])
+                    xy = to_mean_pose(xy, u, to_mean[c])
             out[c] = xy
         return out, rois, shake_rois
 

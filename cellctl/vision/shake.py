@@ -20,6 +20,7 @@ import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -418,6 +419,7 @@ def register(
     start_px: tuple[float, float] | None = None,
     compiled: bool = True,
     coarse_start: bool = True,
+    ref_cache: dict[Any, Any] | None = None,
 ) -> Registration:
     """Shift u, gain g and offset b with frame(x) ~= g * ref(x + u) + b inside the region.
 
@@ -453,6 +455,10 @@ def register(
         start_px: the first estimate (px); None: phase correlation.
         compiled: the compiled Gauss-Newton (default) or its numpy reference (tests compare the two).
         coarse_start: the start from the quarter-resolution iteration (default), else from phase correlation.
+        ref_cache: a dict the caller keeps for one reference image (the same `ref` at every call; its arrays
+            are not to be written): the reference's float crop and its quarter-resolution level are made once
+            per region instead of once per frame (a laser scan registers 48 frames per camera against one dark
+            frame over 5 regions). The same arrays, so the same answers.
 
     Raises:
         ValueError: images of different shapes or not 2-D, a region too small, too little texture to register,
@@ -472,7 +478,12 @@ def register(
         raise ValueError(f"region {roi} is too small to register in a {w}x{h} frame")
     # Crop with the margin once (float32) and sample it.
     cx0, cy0 = x0 - m, y0 - m
-    rc = r[cy0 : y1 + m, cx0 : x1 + m].astype(np.float32)
+    key = ("crop", cy0, y1 + m, cx0, x1 + m)
+    rc = None if ref_cache is None else ref_cache.get(key)
+    if rc is None:
+        rc = r[cy0 : y1 + m, cx0 : x1 + m].astype(np.float32)
+        if ref_cache is not None:
+            ref_cache[key] = rc
     box = (x0, y0, x1, y1, cx0, cy0)
 
     def solve(u: FloatArray) -> tuple[int, float, float, float, float]:
@@ -487,7 +498,7 @@ def register(
     if start_px is not None:  # the caller's start: the caller's to check
         status, ux, uy, g, b = solve(np.array(start_px, dtype=np.float64).reshape(2))
     else:
-        u0 = _coarse_shift(f, r, (x0, y0, x1, y1), max_shift_px, compiled) if coarse_start else None
+        u0 = _coarse_shift(f, r, (x0, y0, x1, y1), max_shift_px, compiled, ref_cache) if coarse_start else None
         if u0 is not None:
             status, ux, uy, g, b = solve(u0)
         # Not converged from the coarse start (status 4) is a start to doubt too: where the print gives the
@@ -517,9 +528,10 @@ def frame_shift(
     iterations: int = 6,
     tol_px: float = 0.02,
     compiled: bool = True,
+    ref_cache: dict[Any, Any] | None = None,
 ) -> tuple[float, float]:
     """Image shift u (px, (x, y)) with frame(x) ~= g * ref(x + u) + b inside the region (`register`'s shift,
-    from its coarse start).
+    from its coarse start; `ref_cache` as there).
 
     Raises:
         ValueError: see `register`.
@@ -533,6 +545,7 @@ def frame_shift(
         iterations=iterations,
         tol_px=tol_px,
         compiled=compiled,
+        ref_cache=ref_cache,
     )
     return reg.shift_px
 
@@ -563,6 +576,7 @@ def _coarse_shift(
     region: tuple[int, int, int, int],
     max_shift_px: float,
     compiled: bool,
+    ref_cache: dict[Any, Any] | None = None,
 ) -> FloatArray | None:
     """The shift of `register` estimated at a quarter of the resolution, from zero: its start (px, full frame).
 
@@ -579,7 +593,12 @@ def _coarse_shift(
     # Through mono8 whatever the frames' type (float frames are rounded: this is only the start), so that both
     # give the same levels; the frame's level stays mono8, as the kernel takes it.
     f2: NDArray[np.uint8] = np.asarray(cv2.pyrDown(cv2.pyrDown(_mono8(f[oy0:oy1, ox0:ox1]))), dtype=np.uint8)
-    r2 = np.asarray(cv2.pyrDown(cv2.pyrDown(_mono8(r[oy0:oy1, ox0:ox1]))), dtype=np.float32)
+    key = ("coarse", oy0, oy1, ox0, ox1)
+    r2 = None if ref_cache is None else ref_cache.get(key)
+    if r2 is None:
+        r2 = np.asarray(cv2.pyrDown(cv2.pyrDown(_mono8(r[oy0:oy1, ox0:ox1]))), dtype=np.float32)
+        if ref_cache is not None:
+            ref_cache[key] = r2
     h2, w2 = f2.shape
     # The region at the coarse level, 2 px inside the coarse image (the five-point derivative).
     bx0, by0 = max(2, -(-(x0 - ox0) // k)), max(2, -(-(y0 - oy0) // k))
@@ -638,7 +657,10 @@ def mean_pose_shift(
     """
     if len(darks) == 0:
         raise ValueError("need at least one dark frame")
-    us = [(0.0, 0.0)] + [frame_shift(d, darks[0], roi=roi, stride=stride, compiled=compiled) for d in darks[1:]]
+    cache: dict[Any, Any] = {}  # the first frame's crop and coarse level, made once for the others
+    us = [(0.0, 0.0)] + [
+        frame_shift(d, darks[0], roi=roi, stride=stride, compiled=compiled, ref_cache=cache) for d in darks[1:]
+    ]
     # (frame_shift(d_k, d_0) is shake_0 - shake_k, the negative of d_k's shake relative to frame 0.)
     arr = np.asarray(us)
     return float(arr[:, 0].mean()), float(arr[:, 1].mean())
