@@ -59,7 +59,13 @@ class ArmState:
         return bool((self.digital_out_bits >> index) & 1)
 
     def tool_digital_in(self, index: int) -> bool:
-        """Tool digital input 0 or 1."""
+        """Tool digital input 0 or 1.
+
+        Raises:
+            ValueError: index outside 0..1.
+        """
+        if index not in (0, 1):
+            raise ValueError(f"tool digital input index must be 0 or 1, got {index}")
         return bool((self.digital_in_bits >> (TOOL_DI_BIT0 + index)) & 1)
 
     @property

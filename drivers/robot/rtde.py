@@ -50,7 +50,6 @@ from drivers.robot.interface import (
     ROBOT_MODE_POWER_ON,
     ROBOT_MODE_RUNNING,
     SAFETY_MODE_PROTECTIVE_STOP,
-    TOOL_DI_BIT0,
     ArmState,
     FloatArray,
 )
@@ -399,9 +398,7 @@ class RtdeRobotArm:
             ValueError: index outside 0..1.
             RobotLinkLost: no stream.
         """
-        if index not in (0, 1):
-            raise ValueError(f"tool digital input index must be 0 or 1, got {index}")
-        return bool((self._sample().digital_in_bits >> (TOOL_DI_BIT0 + index)) & 1)
+        return self._sample().tool_digital_in(index)
 
     # --- readiness and faults -------------------------------------------------------------------------------------
 

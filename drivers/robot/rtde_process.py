@@ -366,8 +366,6 @@ class RtdeArmProcess:
             ValueError: index outside 0..1.
             RobotLinkLost: no stream.
         """
-        if index not in (0, 1):
-            raise ValueError(f"tool digital input index must be 0 or 1, got {index}")
         return self.state().tool_digital_in(index)
 
     async def move_joints(self, q: FloatArray, *, speed_rps: float, accel_rps2: float) -> None:
@@ -380,8 +378,6 @@ class RtdeArmProcess:
 
     async def stop(self, decel_rps2: float = 2.0) -> None:
         """As `RtdeRobotArm.stop` (also sent to a child whose link was lost: its dashboard may still answer)."""
-        if not decel_rps2 > 0:
-            raise ValueError(f"decel_rps2 must be > 0, got {decel_rps2}")
         await self._call("stop", decel_rps2)
 
     def stop_now(self, decel_rps2: float = 2.0) -> None:
@@ -412,9 +408,7 @@ class RtdeArmProcess:
             raise value
 
     async def set_digital_out(self, index: int, value: bool) -> None:
-        """As `RtdeRobotArm.set_digital_out`."""
-        if not 0 <= index <= 17:
-            raise ValueError(f"digital output index must be 0..17, got {index}")
+        """As `RtdeRobotArm.set_digital_out` (the child checks the arguments: a ValueError comes back as one)."""
         await self._call("set_digital_out", int(index), bool(value))
 
     async def set_tcp(self, pose: FloatArray) -> None:
