@@ -5,9 +5,9 @@ CSM sampling), once per group; then the compute of one scan is repeated `--repea
 the daemon's laser_scan state does it: the dark frames' mean pose (`shake.mean_pose_shift` over the scan
 region, `--dark-frames` frames), then per shot and camera spot detection in the shot's region ROI and the
 frame's shake against the dark frame (`--roi`: by default the daemon's two boxes, `states.laser_scan.shot_rois`:
-spots searched in the box of the shot's beam segments inside its region cube, about 38k px on the twin, the
-shake measured over the box of the cube, about 84k px; `beams`: the beams' box for both; `cube`: the cube's box
-for both, as the daemon did before session 7 and the accuracy bench still does)
+the box of the shot's region cube for the spots and the shake, about 84k px on the twin, made once per aim point;
+`cube`: the same box made per frame; `beams`: the box of the shot's beam segments inside the cube, about 38k
+px, for both: faster, but it cuts off spots, see states/laser_scan.py's ROI_RADIUS_M)
 (`shake.frame_shift`, spots moved into the mean pose; `--registered-detect`: one `shake.register` per frame
 for both, as `shake.detect_spots_registered`), linearisation of the CSM models
 per aim point (a CSM fit each: `cellctl.csm`), matching and location per shot, and the corner and gap
@@ -282,8 +282,8 @@ def compute_group(
         moved_ok: dict[str, np.ndarray | None] = {}
         rr: dict[str, tuple[int, int, int, int] | None] = {}
         for c in cap.cams:
-            if roi_mode == "daemon":  # the boxes of states/laser_scan.py: search along the beams, shake over the cube
-                roi, shake_roi = shot_rois(views, c, beams, cap.image_size, boxes)
+            if roi_mode == "daemon":  # the boxes of states/laser_scan.py (made once per aim point and camera)
+                roi, shake_roi = shot_rois(views, c, cap.image_size, boxes)
             else:
                 roi = shake_roi = region_roi(
                     views, c, 0.14, cap.image_size, beams=None if roi_mode == "cube" else beams
@@ -522,8 +522,8 @@ def main() -> int:
         "--roi",
         choices=("beams", "cube", "daemon"),
         default="daemon",
-        help="detection and shake box: the shot's beam segments inside the region (default) or the whole region "
-        "cube; daemon: states/laser_scan.py's two boxes (spots along the beams, the shake over the cube)",
+        help="detection and shake box: daemon (states/laser_scan.shot_rois: the region cube's box, once per aim), "
+        "cube (the same, per frame) or the shot's beam segments inside the region",
     )
     args = ap.parse_args()
     compiled = not args.reference

@@ -46,7 +46,17 @@ def ptu_mount(ctx: CellContext) -> Any:
     )
 
 
-ROI_RADIUS_M = 0.14  # half-size of the cube about a shot's aim point whose image holds the shot's spots
+ROI_RADIUS_M = 0.14  # half-size of the cube about a shot's aim point whose box is searched for spots
+# Searching only the box of the shot's beam segments (`matching.region_roi` with beams) was measured and is not
+# used: on the twin (bench/vision_speed.py inputs, default scenario, seeds 0-3) the beams inside this cube cover
+# 38k px per frame against the cube box's 84k (detection 1.5x faster, whole group 483 -> 403 ms CPU), but spots
+# beyond the cube that its box still holds (the matcher takes spots up to its region radius) are cut off: 12
+# fewer located, 6 more wrong matches (a cut-off spot leaves its neighbours to match wrongly); and on
+# bench/vision_accuracy.py (patched to the daemon's boxes, default, 4 groups per seed) seeds 0-7 found 31/32 as
+# the cube box, but seeds 8-15 15/32 against 28/32. The beams out to 0.2 m (53k px) matched the cube box on
+# located spots and wrong matches, but found 56 of 64 groups against 59. Measuring the frame's shake over the
+# beams' box was worse still (seeds 0-3: insertion-target error p95 3.41 -> 5.03 mm): that box is dense with the
+# laser spots the on/off registration must leave out.
 LINEARISE_RADIUS_M = 0.15
 # Laser-off frames per scan (`laser.dark_frames`): the first is the dark frame every shot is differenced against;
 # all of them give the cameras' mean pose (the CSM models'), against which each frame's shake is undone
@@ -91,33 +101,21 @@ def shot_beams(ctx: CellContext, pan_rad: float, tilt_rad: float) -> Any:
 _Boxes = dict[str, Any]  # per camera, a pixel box (x0, y0, x1, y1) or None
 
 
-def shot_rois(
-    views: Any, cam: str, beams: Any, image_size: tuple[int, int], memo: dict[Any, Any] | None = None
-) -> tuple[Any, Any]:
-    """A shot's two boxes in one camera: where its spots are searched, and where its frame's shake is measured.
-
-    Search: the box of the shot's beam segments inside the cube of `ROI_RADIUS_M` about the aim point
-    (`matching.region_roi` with beams, each segment widened by 10 mm and 16 px; a spot off every beam is never
-    matched). On the twin (bench/vision_speed.py, default scenario, 2 groups x 48 shots x 3 cameras) it is 38k
-    px against the cube box's 84k; detection costs ~1.5x less, the spots found are the same but for ~20 of
-    10k (matched 3D points move 0.013 mm median: the detector's gain and shift come from the smaller crop), 14
-    of 3181 located spots are lost (beyond the cube, still inside its box; the matcher takes them up to 0.25 m).
-    Shake: the cube's box, as before. Over the beams' box the shift came out worse
-    (`bench/vision_accuracy.py --seeds 4 --max-groups 4`: insertion-target error p95 3.41 -> 5.03 mm, one group
-    1.7 -> 5.4 mm; with the cube's box 3.41): that box is dense with the laser spots the on/off registration
-    must leave out, and holds less of the scene's texture.
-    `memo`: a dict kept over a pass: the shake box (one per aim point and camera) is made once.
+def shot_rois(views: Any, cam: str, image_size: tuple[int, int], memo: dict[Any, Any] | None = None) -> tuple[Any, Any]:
+    """A shot's two boxes in one camera: where its spots are searched, and where its frame's shake is measured
+    (recorded apart, `scan_spots`' shake_roi). Both are the box of the cube of `ROI_RADIUS_M` about the aim point
+    (see there for the beams' box that was tried). `memo`: a dict kept over a pass: the box (one per aim point
+    and camera) is made once.
     """
     from cellctl.vision.matching import region_roi
 
-    search = region_roi(views, cam, ROI_RADIUS_M, image_size, beams=beams)
-    key = ("shake_roi", cam, tuple(np.asarray(views.centre_m, dtype=float)), tuple(image_size))
+    key = ("roi", cam, tuple(np.asarray(views.centre_m, dtype=float)), tuple(image_size))
     if memo is None or key not in memo:
         box = region_roi(views, cam, ROI_RADIUS_M, image_size)
         if memo is None:
-            return search, box
+            return box, box
         memo[key] = box
-    return search, memo[key]
+    return memo[key], memo[key]
 
 
 def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
@@ -319,22 +317,21 @@ async def acquire(
     sw.lap("views")
     p = ScanPass(for_group, corner, shift, plan, centre, darks, to_mean, [], [], cache, q_arm=q_arm)
 
-    # Per camera, the dark frame's float crops and coarse levels per shake box, made once for the pass's frames
-    # (`shake.register`'s ref_cache; the same answers), and the shake boxes per aim point.
+    # Per camera, the dark frame's float crops and coarse levels per box, made once for the pass's frames
+    # (`shake.register`'s ref_cache; the same answers), and the boxes per aim point.
     ref_caches: dict[str, dict[Any, Any]] = {c: {} for c in off}
     boxes: dict[Any, Any] = {}
 
     def detect(on: dict[str, Any], shot: Any) -> tuple[dict[str, np.ndarray], _Boxes, _Boxes]:
         from cellctl.vision.shake import frame_shift, to_mean_pose
 
-        # Search only where the shot's spots can appear (along its beams): faster, and no stray blobs from far away.
+        # Search only where the shot's spots can appear: faster, and no stray blobs from far away.
         views = views_for(ctx, shot.aim_m, cache)
-        beams = shot_beams(ctx, shot.pan_rad, shot.tilt_rad)
         out = {}
         rois: _Boxes = {}
         shake_rois: _Boxes = {}
         for c in on:
-            roi, shake_roi = rois[c], shake_rois[c] = shot_rois(views, c, beams, on[c].image.shape[::-1], boxes)
+            roi, shake_roi = rois[c], shake_rois[c] = shot_rois(views, c, on[c].image.shape[::-1], boxes)
             xy = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
             if len(xy) and shake_roi is not None:
                 # Into the cameras' mean pose (the CSM models'): this frame's shake against the dark frame,
