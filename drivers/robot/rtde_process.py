@@ -130,9 +130,12 @@ class _Child:
         while True:
             try:
                 msg = self.conn.recv()
-            except (EOFError, OSError):
+            except Exception as exc:  # EOF, a closed socket, or a message that does not unpickle: the link is gone
                 code = self.proc.poll()
-                self._lose(RobotLinkLost(f"robot link process ended (exit code {code})"), dead=True)
+                why = "ended" if isinstance(exc, (EOFError, OSError)) else f"sent garbage ({exc!r})"
+                self._lose(RobotLinkLost(f"robot link process {why} (exit code {code})"), dead=True)
+                with contextlib.suppress(ProcessLookupError):
+                    self.proc.kill()
                 return
             self.heard_s = time.monotonic()
             kind = msg[0]
@@ -141,10 +144,10 @@ class _Child:
                 if st is not None:
                     self.state, self.state_error = st, None
                 else:
-                    exc = unpack_error(err)
-                    self.state_error = exc
-                    if self.connected and isinstance(exc, RobotLinkLost):
-                        self._lose(exc)
+                    fault = unpack_error(err)
+                    self.state_error = fault
+                    if self.connected and isinstance(fault, RobotLinkLost):
+                        self._lose(fault)
             elif kind == "ready":
                 self.ready.set()
             elif kind in ("ok", "err"):
@@ -271,7 +274,10 @@ class RtdeArmProcess:
         old, self._child = self._child, None
         if old is not None:
             await asyncio.to_thread(old.kill)
-        child = _Child(self._kwargs, self.stop_nice)
+        try:
+            child = _Child(self._kwargs, self.stop_nice)
+        except OSError as exc:
+            raise RobotLinkLost(f"cannot start the robot link process: {exc}", host=self.host) from exc
         self.children_started += 1
         self._child = child
         if not await asyncio.to_thread(child.ready.wait, self.start_timeout_s) or child.dead:
