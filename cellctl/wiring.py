@@ -22,24 +22,17 @@ def build_devices(settings: Settings) -> Devices:
     from drivers.tof.frame_client import FrameServerTof
 
     r = settings.robot
+    arm_kwargs: dict[str, Any] = {
+        "frequency_hz": r.frequency_hz,
+        "reconnect_attempts": r.reconnect_attempts,
+        "reconnect_backoff_s": r.reconnect_backoff_s,
+        "power_on_timeout_s": r.power_on_timeout_s,
+    }
     robot: RtdeArmProcess | RtdeRobotArm
-    if r.client_process:
-        robot = RtdeArmProcess(
-            r.host,
-            stop_nice=settings.plc.halt_watch_nice,  # its stop thread sends the HALT watch's stop
-            frequency_hz=r.frequency_hz,
-            reconnect_attempts=r.reconnect_attempts,
-            reconnect_backoff_s=r.reconnect_backoff_s,
-            power_on_timeout_s=r.power_on_timeout_s,
-        )
+    if r.client_process:  # its stop thread sends the HALT watch's stop: the watch's priority
+        robot = RtdeArmProcess(r.host, stop_nice=settings.plc.halt_watch_nice, **arm_kwargs)
     else:
-        robot = RtdeRobotArm(
-            r.host,
-            frequency_hz=r.frequency_hz,
-            reconnect_attempts=r.reconnect_attempts,
-            reconnect_backoff_s=r.reconnect_backoff_s,
-            power_on_timeout_s=r.power_on_timeout_s,
-        )
+        robot = RtdeRobotArm(r.host, **arm_kwargs)
     p = settings.plc
     regs = p.registers
     plc = ModbusCellPlc(

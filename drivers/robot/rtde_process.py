@@ -40,6 +40,7 @@ import numpy as np
 
 from cellctl.faults import CellFault, RobotLinkLost
 from drivers.robot.interface import ArmState, FloatArray
+from drivers.robot.rtde import RtdeRobotArm, _positive
 
 # Calls the child runs for us (coroutines of `RtdeRobotArm`). `stop` and `close` may still help after a loss.
 CALLS = frozenset(
@@ -244,29 +245,18 @@ class RtdeArmProcess:
         stop_nice: int | None = None,
         **arm_kwargs: Any,
     ) -> None:
-        from drivers.robot.rtde import RtdeRobotArm
-
         RtdeRobotArm(host, **arm_kwargs)  # the same argument checks, here and now (nothing connects)
-        for name, v in (
-            ("state_stale_s", state_stale_s),
-            ("start_timeout_s", start_timeout_s),
-            ("stop_timeout_s", stop_timeout_s),
-            ("close_timeout_s", close_timeout_s),
-        ):
-            if not v > 0:
-                raise ValueError(f"{name} must be > 0, got {v}")
         self.host = host
-        self.state_stale_s = float(state_stale_s)
-        self.start_timeout_s = float(start_timeout_s)
-        self.stop_timeout_s = float(stop_timeout_s)
-        self.close_timeout_s = float(close_timeout_s)
+        self.state_stale_s = _positive(state_stale_s, "state_stale_s")
+        self.start_timeout_s = _positive(start_timeout_s, "start_timeout_s")
+        self.stop_timeout_s = _positive(stop_timeout_s, "stop_timeout_s")
+        self.close_timeout_s = _positive(close_timeout_s, "close_timeout_s")
         self.stop_nice = stop_nice
         self._kwargs = {"host": host, **arm_kwargs}
         self._child: _Child | None = None
         self._ids = itertools.count(1)
         self._connect_lock = asyncio.Lock()
         self._tcp: list[float] | None = None
-        self.children_started = 0
 
     # --- the child --------------------------------------------------------------------------------------------
 
@@ -278,7 +268,6 @@ class RtdeArmProcess:
             child = _Child(self._kwargs, self.stop_nice)
         except OSError as exc:
             raise RobotLinkLost(f"cannot start the robot link process: {exc}", host=self.host) from exc
-        self.children_started += 1
         self._child = child
         if not await asyncio.to_thread(child.ready.wait, self.start_timeout_s) or child.dead:
             await asyncio.to_thread(child.kill)
@@ -394,8 +383,7 @@ class RtdeArmProcess:
             RobotLinkLost: no child, or it did not confirm within `stop_timeout_s`, or neither of its paths
                 could send the stop.
         """
-        if not decel_rps2 > 0:
-            raise ValueError(f"decel_rps2 must be > 0, got {decel_rps2}")
+        decel = _positive(decel_rps2, "decel_rps2")
         child = self._child
         if child is None:
             raise RobotLinkLost("stop: not connected", host=self.host)
@@ -403,7 +391,7 @@ class RtdeArmProcess:
         p = _Pending("stop", event=threading.Event())
         child.add(call_id, p)
         try:
-            child.send(("stop_now", call_id, float(decel_rps2)))
+            child.send(("stop_now", call_id, decel))
             assert p.event is not None
             if not p.event.wait(self.stop_timeout_s):
                 raise RobotLinkLost(f"stop: no answer from the robot link process in {self.stop_timeout_s} s")
