@@ -33,10 +33,10 @@ from cellctl.twin.world import SURF_FRONT, SURF_SLOT, World
 SURFACES = {SURF_FRONT: "front", SURF_SLOT: "slot"}
 
 
-def passes_under(height_above_m: float, r: float, k: float) -> bool:
-    """On an exact arc of radius r, a beam of slope k crossing the mouth plane this high above the underside
-    passes under the rounded edge into the slot."""
-    return height_above_m < r * (1.0 + k - math.sqrt(1.0 + k * k))
+def under_edge_rise(r: float, k: float) -> float:
+    """On an exact arc of radius r, how far above the underside a beam of slope k can cross the mouth plane and
+    still pass under the rounded edge into the slot."""
+    return r * (1.0 + k - math.sqrt(1.0 + k * k))
 
 
 def main() -> int:
@@ -70,7 +70,7 @@ def main() -> int:
                 "twin_surface": SURFACES.get(int(hit.surface[0]), int(hit.surface[0])),
                 "twin_depth_mm": round(float((p - mouth) @ inward) * 1e3, 2),
                 "twin_height_vs_ceiling_mm": round(float(p[2] - ceiling) * 1e3, 2),
-                "exact_arc": "into the slot" if passes_under(float(above), r, k) else "on the edge",
+                "exact_arc": "into the slot" if float(above) < under_edge_rise(r, k) else "on the edge",
             }
         )
     k_mid = float(np.median([row["beam_slope"] for row in rows]))
@@ -84,7 +84,7 @@ def main() -> int:
         "scenario": str(args.scenario),
         "edge_round_m": r,
         "head_m": [round(float(v), 3) for v in head],
-        "exact_arc_enters_up_to_mm": round(r * (1 + k_mid - math.sqrt(1 + k_mid * k_mid)) * 1e3, 2),
+        "exact_arc_enters_up_to_mm": round(under_edge_rise(r, k_mid) * 1e3, 2),
         "twin_front_spots_below_the_ceiling": len(phantom),
         "rows": rows,
     }
