@@ -9,7 +9,13 @@ steps of the `timing` events (laser_scan, insert, sample_cues: seconds per group
 for cell-time figures the compute can be compared with:
 
     .venv/bin/cellctl sim --scenario config/scenarios/default.toml --out runs/cycle --layers 2 --speed 1
-    .venv/bin/python bench/cycle_breakdown.py runs/cycle
+    .venv/bin/python bench/cycle_breakdown.py runs/cycle [--after-first]
+
+Beside the motion, the not-motion time by what the cell waited on (`still_s_per_group`, from the activity
+meter of `cellctl.activity` that each transition logs): the pan/tilt unit, camera rounds, ToF, robot outputs,
+the press stroke, the PLC, fixed settle sleeps, compute (this machine's), other. A twin capture round takes as
+long as its rendering; `real_cell_estimate` puts each round at `--frame-s` instead (a real camera's next frame),
+so the twin's rendering is reported apart (`twin_rendering_s_per_group`).
 """
 
 from __future__ import annotations
@@ -26,7 +32,13 @@ from typing import Any
 
 def transitions(log_path: Path) -> list[tuple[float, str, float | None]]:
     """(epoch s, destination state, arm motion meter s or None) of every transition in a daemon log."""
-    out: list[tuple[float, str, float | None]] = []
+    return [(t, dest, m) for t, dest, m, _ in transition_events(log_path)]
+
+
+def transition_events(log_path: Path) -> list[tuple[float, str, float | None, dict[str, Any]]]:
+    """As `transitions`, with each transition's whole log event (the activity meter's `still_s`, `started`,
+    `busy_s`: cumulative, `cellctl.activity`)."""
+    out: list[tuple[float, str, float | None, dict[str, Any]]] = []
     for line in log_path.read_text(encoding="utf-8", errors="replace").splitlines():
         body = line[line.index(">") + 1 :] if line.startswith("<") else line
         try:
@@ -36,18 +48,49 @@ def transitions(log_path: Path) -> list[tuple[float, str, float | None]]:
         if ev.get("event") == "transition":
             t = datetime.fromisoformat(ev["timestamp"].replace("Z", "+00:00")).timestamp()
             m = ev.get("arm_motion_s")
-            out.append((t, str(ev["dest"]), None if m is None else float(m)))
+            out.append((t, str(ev["dest"]), None if m is None else float(m), ev))
     return out
 
 
-def timing_steps(log_path: Path) -> dict[str, dict[str, float]]:
-    """Per `timing` event kind (`what`), the wall seconds of each step summed over the log, and `count`."""
+def per_state_activity(
+    events: list[tuple[float, str, float | None, dict[str, Any]]], key: str
+) -> dict[str, dict[str, float]]:
+    """Per state, the increase of the cumulative meter `key` (`still_s`, `started`, `busy_s`) while in it, by
+    kind (logs without the meter: {})."""
+    total: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+    for (_, state, _, e0), (_, _, _, e1) in pairwise(events):
+        a, b = e0.get(key), e1.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k, v in b.items():
+                total[state][k] += float(v) - float(a.get(k, 0.0))
+    return {s: dict(v) for s, v in total.items()}
+
+
+def real_cell_estimate(
+    still: dict[str, float], started: dict[str, float], busy: dict[str, float], frame_s: float
+) -> dict[str, float]:
+    """The still time a real cell would spend where the twin renders: each camera (ToF) round's share scaled from
+    the twin's mean round (busy_s / started: render, transfer, the modelled exposure) down to `frame_s` (never
+    up); the other kinds as measured. `compute` is this machine's, as measured."""
+    out = dict(still)
+    for kind in ("camera", "tof"):
+        n, b = started.get(kind, 0.0), busy.get(kind, 0.0)
+        if n > 0 and b > 0 and kind in out:
+            out[kind] = out[kind] * min(1.0, frame_s * n / b)
+    return out
+
+
+def timing_steps(log_path: Path, since: float | None = None) -> dict[str, dict[str, float]]:
+    """Per `timing` event kind (`what`), the wall seconds of each step summed over the log (from epoch s `since`),
+    and `count`."""
     total: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
     for line in log_path.read_text(encoding="utf-8", errors="replace").splitlines():
         body = line[line.index(">") + 1 :] if line.startswith("<") else line
         try:
             ev = json.loads(body)
         except json.JSONDecodeError:
+            continue
+        if since is not None and datetime.fromisoformat(ev["timestamp"].replace("Z", "+00:00")).timestamp() < since:
             continue
         if ev.get("event") == "timing" and isinstance(ev.get("steps"), dict):
             agg = total[str(ev.get("what"))]
@@ -75,18 +118,72 @@ def per_state_motion(trs: list[tuple[float, str, float | None]]) -> dict[str, fl
     return dict(total)
 
 
+def _by_kind(per_state: dict[str, dict[str, float]], scale: float) -> dict[str, float]:
+    """Summed over the states, by kind, times `scale`."""
+    out: dict[str, float] = defaultdict(float)
+    for kinds in per_state.values():
+        for k, v in kinds.items():
+            out[k] += v
+    return {k: round(v * scale, 3) for k, v in sorted(out.items(), key=lambda kv: -kv[1])}
+
+
+def _real_estimate(
+    still: dict[str, dict[str, float]],
+    started: dict[str, dict[str, float]],
+    busy: dict[str, dict[str, float]],
+    speed: float,
+    n: int,
+    frame_s: float,
+) -> dict[str, Any]:
+    """Per group: the still time with the twin's capture rounds at `frame_s` each (`real_cell_estimate`)."""
+    tot_still = _by_kind(still, speed / n)
+    est = real_cell_estimate(
+        tot_still, {k: v / n for k, v in _by_kind(started, 1.0).items()}, _by_kind(busy, speed / n), frame_s
+    )
+    return {
+        "frame_s": frame_s,
+        "still_s_per_group": {k: round(v, 3) for k, v in est.items()},
+        "not_motion_s_per_group": round(sum(est.values()), 3),
+        "not_motion_s_per_group_without_compute": round(sum(v for k, v in est.items() if k != "compute"), 3),
+        "twin_rendering_s_per_group": round(sum(tot_still.values()) - sum(est.values()), 3),
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path, help="a `cellctl sim --out` directory")
+    ap.add_argument(
+        "--frame-s",
+        type=float,
+        default=0.033,
+        help="a real camera round (exposure, read-out, transfer: the next frame of a 30 fps camera), cell s, "
+        "for the `real_cell_estimate` (the twin's rounds take as long as its rendering)",
+    )
+    ap.add_argument(
+        "--after-first",
+        action="store_true",
+        help="only the groups after the first (from the end of the first `place` to the end of the last: the "
+        "cycle of the pallet's later groups, without the survey, the first sampling and the final parking)",
+    )
     args = ap.parse_args()
     report = json.loads((args.out / "report.json").read_text())
     endpoints = json.loads((args.out / "endpoints.json").read_text())
     speed = float(endpoints.get("twin", endpoints).get("speed", 1.0))  # the twin's section says it
     picked = [lay for lay in report["layers"] if lay["outcome"] == "picked"]
+    events = transition_events(args.out / "daemon.log")
+    since = None
+    if args.after_first:
+        ends = [i for i, e in enumerate(events) if e[3].get("source") == "place"]  # each group ends delivered
+        events = events[ends[0] : ends[-1] + 1] if ends else []
+        since = events[0][0] if events else float("inf")
+        picked = [lay for lay in picked if lay["index"] > 0]
     n = max(1, len(picked))
-    trs = transitions(args.out / "daemon.log")
+    trs = [(t, dest, m) for t, dest, m, _ in events]
     states = per_state_seconds(trs)
     motion = per_state_motion(trs)
+    still = per_state_activity(events, "still_s")
+    started = per_state_activity(events, "started")
+    busy = per_state_activity(events, "busy_s")
     result: dict[str, Any] = {
         "dir": str(args.out),
         "speed": speed,
@@ -98,9 +195,31 @@ def main() -> int:
             if motion
             else None
         ),
+        # What the not-motion time went to (`cellctl.activity`: the daemon's tick charges each still interval to
+        # the highest-ranked thing in progress), cell s per group, by state and in all.
+        "still_s_per_group": (
+            {st: {k: round(v * speed / n, 3) for k, v in kinds.items() if v > 0} for st, kinds in still.items()}
+            if still
+            else None
+        ),
+        "still_s_per_group_total": _by_kind(still, speed / n) if still else None,
+        # Camera (ToF) rounds started per group and the twin's mean round, cell s (render + transfer + exposure).
+        "rounds_per_group": {k: round(v / n, 1) for k, v in _by_kind(started, 1.0).items()} if started else None,
+        "round_s_mean": (
+            {
+                k: round(_by_kind(busy, speed)[k] / c, 4)
+                for k, c in _by_kind(started, 1.0).items()
+                if k in ("camera", "tof", "ptu", "io") and c > 0
+            }
+            if busy
+            else None
+        ),
+        "real_cell_estimate": (
+            _real_estimate(still, started, busy, speed, n, args.frame_s) if still and started and busy else None
+        ),
         "steps_s_per_group": {
             what: {k: (int(v) if k == "count" else round(v * speed / n, 3)) for k, v in steps.items()}
-            for what, steps in timing_steps(args.out / "daemon.log").items()
+            for what, steps in timing_steps(args.out / "daemon.log", since).items()
         },
         "cycle_s_mean": round(sum(lay["cycle_s"] for lay in picked) / n, 3),
         "motion_s_mean": round(sum(lay.get("motion_s") or 0.0 for lay in picked) / n, 3),

@@ -23,7 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from cellctl import logs
+from cellctl import activity, logs
 from cellctl.context import CellContext, Devices, StateHandler
 from cellctl.faults import (
     CellFault,
@@ -433,7 +433,16 @@ class Daemon:
         return ok
 
     def _on_change(self, source: str, dest: str, trigger: str) -> None:
-        self.log.info("transition", source=source, dest=dest, trigger=trigger, arm_motion_s=round(self.arm_motion_s, 3))
+        self.log.info(
+            "transition",
+            source=source,
+            dest=dest,
+            trigger=trigger,
+            arm_motion_s=round(self.arm_motion_s, 3),
+            still_s=activity.METER.totals(),  # cumulative, by what the cell waited on (`cellctl.activity`)
+            started=activity.METER.counts(),
+            busy_s=activity.METER.busy(),
+        )
         logs.bind_context(state=dest)
         if self.recorder is not None:
             self.recorder.state(dest)
@@ -531,6 +540,7 @@ class Daemon:
             dt = moving_share(now - self._motion_t, self._was_moving, moving)
             self.arm_motion_s += dt
             self.ctx.motion_s += dt
+            activity.METER.charge(now - self._motion_t - dt)  # the rest of the tick: what the cell waited on
         self._motion_t, self._was_moving = now, moving
 
     def _write_outputs(self) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl import logs
+from cellctl.activity import doing
 from cellctl.context import CellContext
 from cellctl.csm.kinematics import dh_for, forward
 from cellctl.faults import CuesNotVisible
@@ -26,7 +27,8 @@ log = logs.get_logger("cellctl.states")
 
 async def off_loop(fn: Any, *args: Any, **kwargs: Any) -> Any:
     """Run pure compute (vision, fits) in a worker thread, so the loop keeps polling the PLC meanwhile."""
-    return await asyncio.to_thread(fn, *args, **kwargs)
+    with doing("compute"):
+        return await asyncio.to_thread(fn, *args, **kwargs)
 
 
 class Stopwatch:
@@ -64,9 +66,10 @@ def current_q(ctx: CellContext) -> FloatArray:
 async def move_joints(ctx: CellContext, q: Sequence[float] | FloatArray, *, speed_rps: float | None = None) -> None:
     """A joint move at the configured speed."""
     r = ctx.settings.robot
-    await ctx.devices.robot.move_joints(
-        np.asarray(q, dtype=float), speed_rps=speed_rps or r.joint_speed_rps, accel_rps2=r.joint_accel_rps2
-    )
+    with doing("robot"):  # the command's round trip and the arm's start and stop below the motion meter's speed
+        await ctx.devices.robot.move_joints(
+            np.asarray(q, dtype=float), speed_rps=speed_rps or r.joint_speed_rps, accel_rps2=r.joint_accel_rps2
+        )
 
 
 async def move_linear(ctx: CellContext, T_base_flange: FloatArray, *, speed_mps: float | None = None) -> None:
@@ -74,9 +77,10 @@ async def move_linear(ctx: CellContext, T_base_flange: FloatArray, *, speed_mps:
     from cellctl.csm.kinematics import matrix_to_pose
 
     r = ctx.settings.robot
-    await ctx.devices.robot.move_linear(
-        matrix_to_pose(T_base_flange), speed_mps=speed_mps or r.linear_speed_mps, accel_mps2=r.linear_accel_mps2
-    )
+    with doing("robot"):
+        await ctx.devices.robot.move_linear(
+            matrix_to_pose(T_base_flange), speed_mps=speed_mps or r.linear_speed_mps, accel_mps2=r.linear_accel_mps2
+        )
 
 
 def juncture_q(
@@ -113,7 +117,8 @@ async def capture_all(ctx: CellContext) -> dict[str, Any]:
     """
     cams = ctx.devices.cameras
     timeout = ctx.settings.vision.capture_timeout_s
-    frames = await asyncio.gather(*(cam.capture(timeout) for cam in cams.values()))
+    with doing("camera"):
+        frames = await asyncio.gather(*(cam.capture(timeout) for cam in cams.values()))
     out = dict(zip(cams, frames, strict=True))
     if ctx.recorder is not None and ctx.settings.recording.images:
         for cam_id, f in out.items():
@@ -123,8 +128,10 @@ async def capture_all(ctx: CellContext) -> dict[str, Any]:
 
 async def set_output(ctx: CellContext, do_index: int, value: bool) -> None:
     """Switch a robot digital output (the driver returns once the controller reports it), then let it settle."""
-    await ctx.devices.robot.set_digital_out(do_index, value)
-    await asyncio.sleep(ctx.settings.laser.settle_s)
+    with doing("io"):
+        await ctx.devices.robot.set_digital_out(do_index, value)
+    with doing("settle"):
+        await asyncio.sleep(ctx.settings.laser.settle_s)
 
 
 @dataclass
@@ -159,18 +166,21 @@ async def capture_cues(ctx: CellContext) -> CueCapture:
     try:
         for b in range(frames_needed(n_cues)):
             want = {leds[k] for k in lit_in_frame(n_cues, b)}
-            for do in sorted(lit - want):
-                await ctx.devices.robot.set_digital_out(do, False)
-            for do in sorted(want - lit):
-                await ctx.devices.robot.set_digital_out(do, True)
+            with doing("io"):
+                for do in sorted(lit - want):
+                    await ctx.devices.robot.set_digital_out(do, False)
+                for do in sorted(want - lit):
+                    await ctx.devices.robot.set_digital_out(do, True)
             lit = want
-            await asyncio.sleep(ctx.settings.laser.settle_s)
+            with doing("settle"):
+                await asyncio.sleep(ctx.settings.laser.settle_s)
             sw.lap("leds")
             coded.append([await capture_all(ctx) for _ in range(repeats)])
             sw.lap("capture")
     finally:
-        for do in sorted(lit):
-            await ctx.devices.robot.set_digital_out(do, False)
+        with doing("io"):
+            for do in sorted(lit):
+                await ctx.devices.robot.set_digital_out(do, False)
     sw.lap("leds")
     sw.log()
     return CueCapture(q, off, coded)

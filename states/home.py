@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cellctl.activity import doing
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import RobotNotReady, SafetyLost, ToolNotEmpty
 from cellctl.fsm import State
@@ -65,12 +66,13 @@ class Home(StateHandler):
                 "PLC reset",
             )
             await robot.power_on()  # refuses (EmergencyStop / ProtectiveStop) if the safety system holds a stop
-        await ctx.devices.laser.off()
-        for do in io.cue_led_do:
-            await robot.set_digital_out(do, False)
-        if ctx.holding_load:
-            raise ToolNotEmpty("the tool still holds a group: remove it before homing")
-        await robot.set_digital_out(io.press_extend_do, False)
+        with doing("io"):
+            await ctx.devices.laser.off()
+            for do in io.cue_led_do:
+                await robot.set_digital_out(do, False)
+            if ctx.holding_load:
+                raise ToolNotEmpty("the tool still holds a group: remove it before homing")
+            await robot.set_digital_out(io.press_extend_do, False)
         await self._draw_back_out_of_slot(ctx)
         # From the stack's front (a fault, a cycle stop) a straight joint move home would swing the tool through
         # the stack (the elbow turns through 0): over the top instead, checked before the arm moves.

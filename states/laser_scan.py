@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.activity import doing
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import LaserFailed
 from cellctl.fsm import State
@@ -354,9 +355,11 @@ async def acquire(
     sw.lap("laser")
     try:
         for shot in plan.shots:
-            await ptu.move_to(shot.pan_rad, shot.tilt_rad, timeout_s=s.ptu.move_timeout_s)
+            with doing("ptu"):
+                await ptu.move_to(shot.pan_rad, shot.tilt_rad, timeout_s=s.ptu.move_timeout_s)
             sw.lap("ptu")
-            await asyncio.sleep(s.laser.settle_s)
+            with doing("settle"):
+                await asyncio.sleep(s.laser.settle_s)
             sw.lap("settle")
             on = await capture_all(ctx)
             sw.lap("capture")

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from cellctl import logs
+from cellctl.activity import doing
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import NoIkSolution, OutfeedTimeout, PlacePathBlocked
 from cellctl.fsm import State
@@ -74,14 +75,17 @@ class Place(StateHandler):
                     t.cancel()
         sw.lap("move")
         try:
-            await ctx.devices.plc.wait_for(lambda i: i.outfeed_ready, ctx.settings.place.outfeed_timeout_s)
+            with doing("plc"):
+                await ctx.devices.plc.wait_for(lambda i: i.outfeed_ready, ctx.settings.place.outfeed_timeout_s)
         except TimeoutError:
             raise OutfeedTimeout(f"OUTFEED_READY not set within {ctx.settings.place.outfeed_timeout_s} s") from None
         sw.lap("outfeed")
-        await robot.set_digital_out(io.press_extend_do, False)
+        with doing("io"):
+            await robot.set_digital_out(io.press_extend_do, False)
         deadline = time.monotonic() + ctx.settings.tool.press_timeout_s
-        while robot.tool_digital_in(io.press_at_end_tool_di) and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
+        with doing("press"):
+            while robot.tool_digital_in(io.press_at_end_tool_di) and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
         sw.lap("release")
         ctx.holding_load = False
         cycle_ms = int((time.monotonic() - ctx.cycle_started_s) * 1000)

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from cellctl.activity import doing
 from cellctl.context import CellContext, StateHandler
 from cellctl.csm.kinematics import forward, inverse, invert, transform
 from cellctl.faults import WorkspaceNotFound
@@ -49,7 +50,8 @@ class Survey(StateHandler):
         T_flange_tof = transform(np.asarray(s.tof.flange_position_m), np.asarray(s.tof.flange_rpy_rad))
         q = inverse(nominal_dh(ctx), T_base_tof @ invert(T_flange_tof), np.asarray(s.robot.home_q_rad))
         await move_joints(ctx, q)
-        frame = await ctx.devices.tof.capture(s.tof.timeout_s)
+        with doing("tof"):
+            frame = await ctx.devices.tof.capture(s.tof.timeout_s)
         if ctx.recorder is not None and s.recording.images:
             ctx.recorder.tof(frame.depth_mm, frame.ir, frame.t_acq_ns)
         T_cam = forward(nominal_dh(ctx), current_q(ctx)) @ T_flange_tof

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from cellctl import activity
 from cellctl.context import CellContext, Devices, StateHandler
 from cellctl.daemon import Daemon, moving_share
 from cellctl.faults import CameraTimeout, PlcHalt
@@ -142,3 +143,24 @@ async def test_the_motion_meter_counts_only_a_moving_arm(tmp_path: Path) -> None
     daemon._meter_motion(robot.state())
     assert 0.0 < daemon.arm_motion_s < 1.0
     assert math.isclose(daemon.ctx.motion_s, daemon.arm_motion_s)
+
+
+async def test_the_still_time_goes_to_what_the_cell_waits_on_and_a_moving_arm_charges_none(tmp_path: Path) -> None:
+    daemon = _daemon(tmp_path)
+    robot = daemon.devices.robot
+    meter = activity.METER
+    daemon._meter_motion(robot.state())
+    cam0 = meter.still_s["camera"]
+    with activity.doing("camera"):
+        await asyncio.sleep(0.02)
+        daemon._meter_motion(robot.state())
+    assert meter.still_s["camera"] > cam0
+    assert daemon.arm_motion_s == 0.0
+    robot.arm = _Arm(qd=(0.0, 0.3, 0.0, 0.0, 0.0, 0.0))
+    daemon._meter_motion(robot.state())  # it started inside this tick: half of it still
+    still = dict(meter.still_s)
+    with activity.doing("ptu"):
+        await asyncio.sleep(0.02)
+        daemon._meter_motion(robot.state())
+    assert meter.still_s == still
+    assert daemon.arm_motion_s > 0.0
