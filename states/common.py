@@ -134,6 +134,27 @@ async def set_output(ctx: CellContext, do_index: int, value: bool) -> None:
         await asyncio.sleep(ctx.settings.laser.settle_s)
 
 
+async def set_outputs(ctx: CellContext, changes: dict[int, bool]) -> None:
+    """Switch several robot digital outputs at once: the commands go out together and their confirmations
+    (each a round trip to the controller and one of its state samples) are awaited together.
+
+    On a failure the other switches are cancelled and awaited before the first error is raised as itself,
+    so nothing switches after the caller's cleanup.
+    """
+    robot = ctx.devices.robot
+    tasks = [asyncio.ensure_future(robot.set_digital_out(do, v)) for do, v in sorted(changes.items())]
+    if not tasks:
+        return
+    with doing("io"):
+        try:
+            await asyncio.gather(*tasks)
+        except BaseException:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            raise
+
+
 @dataclass
 class CueCapture:
     """The frames of one cue sampling pose (`capture_cues`), to be decoded into samples (`add_cue_samples`)."""
@@ -162,15 +183,13 @@ async def capture_cues(ctx: CellContext) -> CueCapture:
     off = [await capture_all(ctx) for _ in range(repeats)]
     sw.lap("capture")
     coded: list[list[dict[str, Any]]] = []
-    lit: set[int] = set()
+    lit: set[int] = set()  # every LED that may be on (switched on, or being switched)
     try:
         for b in range(frames_needed(n_cues)):
             want = {leds[k] for k in lit_in_frame(n_cues, b)}
-            with doing("io"):
-                for do in sorted(lit - want):
-                    await ctx.devices.robot.set_digital_out(do, False)
-                for do in sorted(want - lit):
-                    await ctx.devices.robot.set_digital_out(do, True)
+            changes = {**dict.fromkeys(lit - want, False), **dict.fromkeys(want - lit, True)}
+            lit |= want
+            await set_outputs(ctx, changes)
             lit = want
             with doing("settle"):
                 await asyncio.sleep(ctx.settings.laser.settle_s)
@@ -178,9 +197,7 @@ async def capture_cues(ctx: CellContext) -> CueCapture:
             coded.append([await capture_all(ctx) for _ in range(repeats)])
             sw.lap("capture")
     finally:
-        with doing("io"):
-            for do in sorted(lit):
-                await ctx.devices.robot.set_digital_out(do, False)
+        await set_outputs(ctx, dict.fromkeys(lit, False))
     sw.lap("leds")
     sw.log()
     return CueCapture(q, off, coded)

@@ -32,6 +32,19 @@ class ScanResult:
     located_per_shot: list[int] = field(default_factory=list)
 
 
+async def both(*aws: Any) -> None:
+    """Await several device actions side by side; on a failure the others are cancelled and awaited, and the
+    first error is raised as itself (a fault keeps its code)."""
+    tasks = [asyncio.ensure_future(a) for a in aws]
+    try:
+        await asyncio.gather(*tasks)
+    except BaseException:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        raise
+
+
 def ptu_mount(ctx: CellContext) -> Any:
     """The pan/tilt unit's nominal geometry from the config."""
     from cellctl.vision.scan import PtuMount
@@ -307,10 +320,18 @@ async def acquire(
     if reuse is not None:
         darks, to_mean, centre = reuse.darks, reuse.to_mean, reuse.centre_m
     else:
-        darks = [await capture_all(ctx) for _ in range(s.laser.dark_frames)]
-        sw.lap("darks")
-        to_mean = await off_loop(mean_pose_shifts, ctx, darks, centre)
-        sw.lap("shake_reference")
+        # The head turns to the first shot while the dark frames are taken: with the lasers off its angles do
+        # not show in the frames, and the scene (the arm stands clear) is the one the shots will see.
+        first = asyncio.ensure_future(aim_head(ctx, plan))
+        try:
+            darks = [await capture_all(ctx) for _ in range(s.laser.dark_frames)]
+            sw.lap("darks")
+            to_mean = await off_loop(mean_pose_shifts, ctx, darks, centre)
+            sw.lap("shake_reference")
+            await first
+            sw.lap("ptu")
+        finally:
+            first.cancel()  # done by now unless a capture failed: then nobody waits for the head
     off = darks[0]
     cache: dict[Any, Any] = {}
     # Every shot's linearised views up front: the detection threads below only read them.
@@ -383,6 +404,13 @@ async def acquire(
     return p
 
 
+async def aim_head(ctx: CellContext, plan: Any) -> None:
+    """Turn the pan/tilt head to a pass's first shot (the lasers stay as they are: off, before a pass)."""
+    shot = plan.shots[0]
+    with doing("ptu"):
+        await ctx.devices.ptu.move_to(shot.pan_rad, shot.tilt_rad, timeout_s=ctx.settings.ptu.move_timeout_s)
+
+
 PRESCAN = "scan"  # the background task's name (states.background): the next group's first pass
 
 
@@ -417,9 +445,10 @@ class LaserScan(StateHandler):
         if p is None:
             corner_found = ctx.corner is not None and ctx.scratch.get("corner_group") == ctx.group_index
             plan = scan_plan(ctx, corner, est.yaw_rad, shift, gap_only=shift > 0 and corner_found)
-            # The tool must not shade the stack from the lasers or the cameras: park the arm unless it is clear.
+            # The tool must not shade the stack from the lasers or the cameras: park the arm unless it is clear;
+            # the head turns to the first shot meanwhile (it needs no sight line, and the lasers are off).
             if not await off_loop(arm_clear_of_scan, ctx, current_q(ctx), plan):
-                await move_joints(ctx, s.robot.home_q_rad)
+                await both(move_joints(ctx, s.robot.home_q_rad), aim_head(ctx, plan))
             sw.lap("park_arm")
             last = ctx.scratch.get("last_pass")
             reuse = None

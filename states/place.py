@@ -19,7 +19,7 @@ import numpy as np
 from cellctl import logs
 from cellctl.activity import doing
 from cellctl.context import CellContext, StateHandler
-from cellctl.faults import NoIkSolution, OutfeedTimeout, PlacePathBlocked
+from cellctl.faults import CellFault, NoIkSolution, OutfeedTimeout, PlacePathBlocked
 from cellctl.fsm import State
 from states.calibrate_csm import MODEL_FAULTS, build_solver
 from states.common import (
@@ -189,7 +189,7 @@ class Place(StateHandler):
         """Refit the model for the next target, then start the next layer's first pass in the background once
         the rest of the place move keeps the arm and the group out of its sight lines."""
         from states import background
-        from states.laser_scan import PRESCAN, acquire, held_load, scan_centre, scan_plan, scan_sight_lines
+        from states.laser_scan import PRESCAN, acquire, aim_head, held_load, scan_centre, scan_plan, scan_sight_lines
         from states.occlusion import clear_from, path_fraction
 
         try:
@@ -202,19 +202,31 @@ class Place(StateHandler):
         previous, ctx.csm = ctx.csm, model  # the scan's regions come from the model fitted for its target
         try:
             plan = scan_plan(ctx, corner, nxt.survey.yaw_rad, 0)
-            starts, ends = await off_loop(scan_sight_lines, ctx, plan)
         except Exception:
             ctx.csm = previous
             raise
-        s_clear = await off_loop(clear_from, nominal_dh(ctx), q_from, q_to, starts, ends, held_load(ctx))
-        log = logs.get_logger("cellctl.place")
-        sensors = np.unique(np.round(ends, 3), axis=0).tolist()
-        if s_clear is None:
-            # the place pose itself is in the way: `laser_scan` scans once the arm is clear
-            log.warning("next layer's scan not overlapped: the place pose is in its sight lines", sensors_m=sensors)
-            return
-        while path_fraction(q_from, q_to, current_q(ctx)) < s_clear:
-            await asyncio.sleep(CLEAR_POLL_S)
+        # The head turns to the pass's first shot while the arm carries the group away: it needs no sight line
+        # (the lasers are off), and the pass then starts where it is.
+        aim = asyncio.ensure_future(Place._aim_quietly(ctx, aim_head(ctx, plan)))
+        try:
+            try:
+                starts, ends = await off_loop(scan_sight_lines, ctx, plan)
+            except Exception:
+                ctx.csm = previous
+                raise
+            s_clear = await off_loop(clear_from, nominal_dh(ctx), q_from, q_to, starts, ends, held_load(ctx))
+            log = logs.get_logger("cellctl.place")
+            sensors = np.unique(np.round(ends, 3), axis=0).tolist()
+            if s_clear is None:
+                # the place pose itself is in the way: `laser_scan` scans once the arm is clear
+                log.warning("next layer's scan not overlapped: the place pose is in its sight lines", sensors_m=sensors)
+                await aim
+                return
+            while path_fraction(q_from, q_to, current_q(ctx)) < s_clear:
+                await asyncio.sleep(CLEAR_POLL_S)
+            await aim  # the pass's own first move finds the head there
+        finally:
+            aim.cancel()  # done by now, unless the place move failed
         refit["started_at"] = round(path_fraction(q_from, q_to, current_q(ctx)), 3)
         log.info(
             "next layer's scan starts along the place move",
@@ -224,6 +236,15 @@ class Place(StateHandler):
         )
         centre = scan_centre(ctx, corner, nxt.survey.yaw_rad)
         background.start(ctx, PRESCAN, acquire(ctx, plan, corner, centre, group, 0))
+
+    @staticmethod
+    async def _aim_quietly(ctx: CellContext, aim: Any) -> None:
+        """The head's turn toward the next pass, whose failure is not the delivery's: logged, and the pass's own
+        first move raises it in `laser_scan` if the unit is still at fault."""
+        try:
+            await aim
+        except CellFault as exc:
+            logs.get_logger("cellctl.place").warning("pan/tilt head not turned toward the next pass", fault=exc.code)
 
     @staticmethod
     async def _refit_for_next_target(ctx: CellContext) -> None:
