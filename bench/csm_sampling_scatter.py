@@ -57,7 +57,7 @@ from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import beam_origin, grid_beams, plan_scan
 from cellctl.vision.shake import frame_shift, mean_pose_shift, to_mean_pose
-from cellctl.vision.stack import FRAME_SIGMA_FACTOR, fit_corner, locate_gap
+from cellctl.vision.stack import fit_corner, frame_uncertainty, locate_gap
 
 DO_CUE0 = 3
 
@@ -259,7 +259,7 @@ def evaluate(L: Layer, csm: CsmSolver, shots: list) -> dict[str, Any]:
                 finger_thickness_m=tool.finger_thickness_m,
                 finger_width_m=tool.finger_width_m,
                 min_clearance_m=VisionSettings().min_clearance_m,
-                frame_uncertainty_m=FRAME_SIGMA_FACTOR * float(sigma[2]),
+                frame_uncertainty_m=frame_uncertainty(float(sigma[2])),
                 location_sigma_m=float(sigma[2]),
             )
             chk, row["outcome"] = gap.checks, "found"

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cellctl.faults import CellFault
 from cellctl.settings import VisionSettings
-from cellctl.vision.stack import FRAME_SIGMA_FACTOR, Recipe, fit_corner, locate_gap
+from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
 
 
 def _true_clearance(z: np.lib.npyio.NpzFile, centre_z: float, finger_m: float) -> float:
@@ -45,7 +45,7 @@ def replay(path: Path) -> dict:
     G, W, D, gh, gd = (float(v) for v in z["recipe"])
     gw, go = (float(v) for v in z["recipe_lateral"])
     recipe = Recipe(group_size_m=(G, W, D), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
-    row: dict = {"file": path.name, "true_height_mm": round(float(z["gap_height"]) * 1e3, 2)}
+    row: dict = {"file": path.name, "path": str(path), "true_height_mm": round(float(z["gap_height"]) * 1e3, 2)}
     try:
         corner = fit_corner(z["points"], weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=G - 0.01)
         gap = locate_gap(
@@ -56,7 +56,7 @@ def replay(path: Path) -> dict:
             finger_thickness_m=float(z["finger"]),
             finger_width_m=float(z["finger_width"]) if "finger_width" in z else 0.20,
             min_clearance_m=VisionSettings().min_clearance_m,
-            frame_uncertainty_m=FRAME_SIGMA_FACTOR * float(z["frame_sigma_m"]),
+            frame_uncertainty_m=frame_uncertainty(float(z["frame_sigma_m"])),
             location_sigma_m=float(z["frame_sigma_m"]),
         )
     except CellFault as e:
@@ -86,15 +86,15 @@ def replay(path: Path) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dump", type=Path)
+    ap.add_argument("dump", type=Path, nargs="+", help="dump directories (searched recursively for *.npz)")
     ap.add_argument("--rows", action="store_true", help="print every attempt")
     args = ap.parse_args()
-    files = sorted(args.dump.glob("*.npz"))
+    files = sorted(f for d in args.dump for f in d.rglob("*.npz"))
     rows = [replay(f) for f in files]
     # A group is found when any of its attempts is (the daemon stops at the first that is).
     groups: dict[str, list[dict]] = {}
     for r in rows:
-        groups.setdefault(re.sub(r"-a\d+-\d+\.npz$", "", r["file"]), []).append(r)
+        groups.setdefault(re.sub(r"-a\d+-\d+\.npz$", "", r["path"]), []).append(r)
     found = {g: next((r for r in rs if "fault" not in r), None) for g, rs in groups.items()}
     ok = [r for r in found.values() if r is not None]
     last_faults = Counter(

@@ -5,12 +5,13 @@ circular recess within `edge_round_m` of an edge). Over the slot's mouth that ed
 beams: the upper group's face turns into its flat underside, which faces down, away from a head above the stack.
 On an exact arc (radius r, beam slope k = drop per depth) a beam that crosses the mouth plane less than
 r (1 + k - sqrt(1 + k^2)) above the underside passes under the arc and lands in the slot (on its floor or back
-wall). The twin instead keeps such a beam on the "front face", pushed inward and down along the ray: its spot
-floats inside the slot, below the underside, and the gap's top boundary (between beams that went in and spots
-on the face above, `cellctl.vision.stack.locate_gap`) lands on the true underside by construction, where real
-spots would put it up to that much higher. This prints, for beams from the laser head through points of the top
-group's mouth plane at heights above its slot's ceiling, the twin's hit (depth behind the mouth, height against
-the ceiling, surface) and what an exact arc would do.
+wall). Until session 7 the twin kept such a beam on the "front face", pushed inward and down along the ray: its
+spot floated inside the slot, below the underside (default scenario: 3 of 12 beams, 2-9 mm below it; r = 25 mm:
+up to 27 mm below), and the gap's top boundary landed on the true underside by construction, where real spots put
+it up to that much higher. The twin now models that edge as an exact arc (`World._ceiling_arc`); this prints,
+for beams from the laser head through the top group's mouth plane at heights above its slot's ceiling, the
+twin's hit (depth behind the mouth, height against the ceiling, surface) beside the exact arc's verdict, and
+how many rows disagree (0 expected).
 
     .venv/bin/python bench/twin_edge_rounding.py --scenario config/scenarios/default.toml
 """
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -29,14 +29,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cellctl.twin.scenario import load_scenario
 from cellctl.twin.world import SURF_FRONT, SURF_SLOT, World
+from cellctl.vision.stack import under_edge_rise
 
 SURFACES = {SURF_FRONT: "front", SURF_SLOT: "slot"}
 
 
-def under_edge_rise(r: float, k: float) -> float:
-    """On an exact arc of radius r, how far above the underside a beam of slope k can cross the mouth plane and
-    still pass under the rounded edge into the slot."""
-    return r * (1.0 + k - math.sqrt(1.0 + k * k))
+def passes_under(height_above_m: float, r: float, k: float) -> bool:
+    """On an exact arc of radius r, a beam of slope k crossing the mouth plane this high above the underside
+    passes under the rounded edge into the slot."""
+    return height_above_m < under_edge_rise(r, k)
 
 
 def main() -> int:
@@ -70,7 +71,7 @@ def main() -> int:
                 "twin_surface": SURFACES.get(int(hit.surface[0]), int(hit.surface[0])),
                 "twin_depth_mm": round(float((p - mouth) @ inward) * 1e3, 2),
                 "twin_height_vs_ceiling_mm": round(float(p[2] - ceiling) * 1e3, 2),
-                "exact_arc": "into the slot" if float(above) < under_edge_rise(r, k) else "on the edge",
+                "exact_arc": "into the slot" if passes_under(float(above), r, k) else "on the edge",
             }
         )
     k_mid = float(np.median([row["beam_slope"] for row in rows]))
@@ -86,6 +87,9 @@ def main() -> int:
         "head_m": [round(float(v), 3) for v in head],
         "exact_arc_enters_up_to_mm": round(under_edge_rise(r, k_mid) * 1e3, 2),
         "twin_front_spots_below_the_ceiling": len(phantom),
+        "disagree_with_exact_arc": sum(
+            (row["twin_surface"] == "front") != (row["exact_arc"] == "on the edge") for row in rows
+        ),
         "rows": rows,
     }
     print(json.dumps(out, indent=1))

@@ -61,7 +61,7 @@ from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan
 from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, to_mean_pose
-from cellctl.vision.stack import FRAME_SIGMA_FACTOR, Recipe, fit_corner, locate_gap
+from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
 from states.sample import work_seed
 
 HARD = {
@@ -484,7 +484,7 @@ def run_group(
                 finger_thickness_m=world.scenario.tool.finger_thickness_m,
                 finger_width_m=world.scenario.tool.finger_width_m,
                 min_clearance_m=min_clearance_m,
-                frame_uncertainty_m=0.0 if csm is None else FRAME_SIGMA_FACTOR * float(csm_sigma[2]),
+                frame_uncertainty_m=0.0 if csm is None else frame_uncertainty(float(csm_sigma[2])),
                 location_sigma_m=0.0 if csm is None else float(csm_sigma[2]),
             )
             if csm is not None:

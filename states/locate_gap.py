@@ -17,7 +17,7 @@ from states.common import off_loop
 
 def gap_params(ctx: CellContext) -> dict[str, Any]:
     """The keywords `locate_gap` is called with (what the decision records besides the spots and the corner)."""
-    from cellctl.vision.stack import FRAME_SIGMA_FACTOR, rough_gap
+    from cellctl.vision.stack import frame_uncertainty, rough_gap
 
     # How far the located spots near the gap may be off together: the CSM's location sigma there, calibrated.
     sigma = ctx.csm.location_sigma_m(rough_gap(ctx.corner, ctx.recipe).centre)
@@ -26,7 +26,7 @@ def gap_params(ctx: CellContext) -> dict[str, Any]:
         "finger_thickness_m": ctx.settings.tool.finger_thickness_m,
         "finger_width_m": ctx.settings.tool.finger_width_m,
         "min_clearance_m": ctx.settings.vision.min_clearance_m,
-        "frame_uncertainty_m": FRAME_SIGMA_FACTOR * float(sigma[2]),
+        "frame_uncertainty_m": frame_uncertainty(float(sigma[2])),
         "location_sigma_m": float(sigma[2]),
     }
 

@@ -768,14 +768,24 @@ class World:
         ms = t_stack < dist
         idx = np.nonzero(ms)[0]
         if idx.size:
+            under = np.full(idx.size, np.inf)
             dist_s, n_loc, surf, grp, st = self._stack_surface(
-                o_s[idx], d_s[idx], t_stack[idx], b_stack[idx], n_stack[idx], box_grp, surface_detail, n_levels
+                o_s[idx], d_s[idx], t_stack[idx], b_stack[idx], n_stack[idx], box_grp, surface_detail, n_levels, under
             )
             dist[idx] = dist_s
             normals[idx] = mul3(n_loc, R.T)
             surface[idx] = surf
             group[idx] = grp
             face_st[idx] = st
+            on = np.nonzero(np.isfinite(under))[0]
+            if on.size:  # under a slot's rounded ceiling edge: on into the slot from just below the ceiling
+                rows, t0 = idx[on], under[on]
+                again = self.raycast_detailed(o[rows] + d[rows] * t0[:, None], d[rows], include_tool, state, True)
+                dist[rows] = t0 + again.distance_m
+                normals[rows] = again.normals
+                surface[rows] = again.surface
+                group[rows] = again.group
+                face_st[rows] = again.face_st
         if include_tool:
             t_tool, n_tool = self.raycast_tool(o, d, np.array(s.q), s.press_position)
             m = t_tool < dist
@@ -809,8 +819,13 @@ class World:
         box_grp: NDArray[np.int16],
         detail: bool,
         n_levels: int,
+        under: FloatArray,
     ) -> tuple[FloatArray, FloatArray, NDArray[np.int8], NDArray[np.int16], FloatArray]:
-        """Classify stack hits, apply bumps and rounded edges; returns distance, normal, surface, group, (s, t)."""
+        """Classify stack hits, apply bumps and rounded edges; returns distance, normal, surface, group, (s, t).
+
+        `under` (in place): for beams that pass under a slot's rounded ceiling edge, the distance at which they
+        are just below the ceiling (inf for the others); the caller casts them on from there.
+        """
         p = o_s + d_s * t[:, None]
         g = box_grp[box].astype(np.int16)
         du = self.lean_uv[g, 0]
@@ -907,4 +922,96 @@ class World:
         cos_inc = np.abs(np.sum(d_s * n_loc, axis=1))
         dt = disp / np.maximum(cos_inc, 0.2)
         dt = np.clip(dt, -3 * max(self.roughness_m, 1e-4), 3 * max(r, 1e-4))
-        return np.maximum(t + dt, 0.0), n_out, surf, g, st
+        t_out = np.maximum(t + dt, 0.0)
+        if r > 0:
+            self._ceiling_arc(p, d_s, t, surf, g, z0 + gh, v_rel, t_out, n_out, under)
+            lower_face = (surf == SURF_FRONT) & (g < top_g) & (z1 - p[:, 2] < r)
+            lower_face &= (p[:, 1] - self.lean_uv[above, 1] > go) & (p[:, 1] - self.lean_uv[above, 1] < go + gw)
+            floor_front = (surf == SURF_SLOT) & (nw > 0.5) & (u_rel < r)
+            self._floor_arc(p, d_s, t, lower_face | floor_front, du, z1.astype(np.float64), t_out, n_out)
+        return t_out, n_out, surf, g, st
+
+    def _floor_arc(
+        self,
+        p: FloatArray,
+        d_s: FloatArray,
+        t: FloatArray,
+        rows_mask: NDArray[np.bool_],
+        face_u: FloatArray,
+        top_w: FloatArray,
+        t_out: FloatArray,
+        n_out: FloatArray,
+    ) -> None:
+        """The slot floor's front edge (the lower group's top-front edge under a slot) as an exact arc (in place).
+
+        The edge is convex seen from the head, so a beam that meets the sharp box's face or floor within r of the
+        edge goes on through the material the rounding removed and meets the arc: in the plane across the edge
+        (depth u, height w) the arc's centre is r behind the face and r below the top. Pushing the hit along the
+        ray by the local recess (the other edges) puts these spots below the arc where it is steep, and a radius
+        fitted to them comes out 15-25 % large.
+        """
+        r = self.edge_round_m
+        rows = np.nonzero(rows_mask)[0]
+        if not rows.size:
+            return
+        cu = p[rows, 0] - (face_u[rows] + r)  # sharp hit minus the arc's centre: depth, height
+        cw = p[rows, 2] - (top_w[rows] - r)
+        du, dw = d_s[rows, 0], d_s[rows, 2]
+        a = np.maximum(du**2 + dw**2, 1e-12)
+        b = 2.0 * (du * cu + dw * cw)
+        c = cu**2 + cw**2 - r * r
+        lam = np.maximum((-b - np.sqrt(np.maximum(b * b - 4.0 * a * c, 0.0))) / (2.0 * a), 0.0)
+        t_out[rows] = t[rows] + lam
+        nu, nw = (cu + lam * du) / r, (cw + lam * dw) / r
+        n = np.stack([nu, np.zeros_like(nu), nw], axis=1)
+        n_out[rows] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+    def _ceiling_arc(
+        self,
+        p: FloatArray,
+        d_s: FloatArray,
+        t: FloatArray,
+        surf: NDArray[np.int8],
+        g: NDArray[np.int16],
+        ceiling: FloatArray,
+        v_rel: FloatArray,
+        t_out: FloatArray,
+        n_out: FloatArray,
+        under: FloatArray,
+    ) -> None:
+        """The slot's ceiling edge as an exact arc: beams that pass under it go on into the slot (in place).
+
+        Pushing a face hit inward along its ray (the other edges) is wrong at this one: seen from a head above
+        the stack the edge is concave, the face turning into the upper group's underside, which faces down. In
+        the plane across the edge (depth u into the stack, height w) the arc's centre is r deep and r above the
+        ceiling; a beam of slope k (drop per depth) that crosses the face less than r (1 + k - sqrt(1 + k^2))
+        above the ceiling passes under it (`under[i]` = its distance to just below the ceiling, for a second
+        cast), a beam higher up meets the arc where the circle says (`t_out`, `n_out`).
+        """
+        r = self.edge_round_m
+        go, gw = self.gap_offset_m, self.gap_width_m
+        fm = np.nonzero(surf == SURF_FRONT)[0]
+        if not fm.size:
+            return
+        s_up = p[fm, 2] - ceiling[fm]
+        du, dw = d_s[fm, 0], d_s[fm, 2]
+        zone = (v_rel[fm] > go) & (v_rel[fm] < go + gw) & (g[fm] > 0) & (s_up >= 0) & (s_up < r) & (du > 1e-9)
+        zone &= dw < 0
+        if not zone.any():
+            return
+        k = -dw / np.where(zone, du, 1.0)
+        goes_under = zone & (s_up < r * (1.0 + k - np.sqrt(1.0 + k * k)))
+        rows = fm[goes_under]
+        under[rows] = t[rows] + (s_up[goes_under] + 1e-6) / (-dw[goes_under])
+        hit = zone & ~goes_under
+        if hit.any():
+            cu = -r * np.ones(int(hit.sum()))  # face hit minus the arc's centre: depth, height
+            cw = s_up[hit] - r
+            a = du[hit] ** 2 + dw[hit] ** 2
+            b = 2.0 * (du[hit] * cu + dw[hit] * cw)
+            c = cu**2 + cw**2 - r * r
+            lam = np.maximum((-b - np.sqrt(np.maximum(b * b - 4.0 * a * c, 0.0))) / (2.0 * a), 0.0)
+            rows = fm[hit]
+            t_out[rows] = t[rows] + lam
+            nu, nw = (cu + lam * du[hit]) / r, (cw + lam * dw[hit]) / r
+            n_out[rows] = np.stack([nu, np.zeros_like(nu), nw], axis=1)

@@ -37,24 +37,40 @@ from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooS
 
 __all__ = [
     "FRAME_SIGMA_FACTOR",
+    "MIN_FRAME_SIGMA_M",
     "SLOPE_SIGMA_FACTOR",
     "Corner",
     "Gap",
     "GapGeometry",
+    "corner_profile_distance",
     "fit_corner",
+    "fit_edge_profile",
     "fit_plane",
+    "frame_uncertainty",
     "gap_frame",
     "locate_gap",
     "rough_gap",
+    "under_edge_rise",
 ]
 
 FloatArray = NDArray[np.float64]
 
 # The frame's part of the gap uncertainty is this many times the CSM's single-observation location sigma at the
-# gap (vertical): calibrated on the twin (bench/vision_accuracy.py, default and hard scenarios), where the spots
-# near the gap were off together by up to about three such sigmas (the models' own error, which the fit
-# residual scales with, and the cameras' remaining shake).
-FRAME_SIGMA_FACTOR = 2.0
+# gap (vertical), that sigma taken at least MIN_FRAME_SIGMA_M. Calibrated on the twin: on the vision bench the
+# spots near the gap were off together by up to about three such sigmas; in the daemon, where the model of a
+# layer after the first is the earlier samples weighted toward the new target plus those taken at the approach,
+# the located corner's height was off by up to 3.3 sigmas (2.3 mm at 0.7 mm; the default pallet's layer 1, whose
+# claimed clearance then exceeded the judge's by 0.5 mm with the factor at 2 and the terms in quadrature), and by
+# 4 sigmas where the sigma was smallest (1.1 mm at 0.28 mm; bench/insert_error_split.py on the pallet bench).
+FRAME_SIGMA_FACTOR = 3.5
+MIN_FRAME_SIGMA_M = 0.35e-3
+
+
+def frame_uncertainty(location_sigma_m: float) -> float:
+    """How far the located spots near the gap may be off vertically all together, m (`locate_gap`'s
+    `frame_uncertainty_m`), from the CSM's location sigma there."""
+    return FRAME_SIGMA_FACTOR * max(float(location_sigma_m), MIN_FRAME_SIGMA_M)
+
 
 # The top's part from the floor spots' depth error against the mouth plane: this many CSM location sigmas (the
 # vertical one), times the beams' slope. Calibrated on the twin (bench/gap_offline.py, 54 groups of the pallet
@@ -142,9 +158,9 @@ class Gap:
         verified: True only when every property was found two ways and the two agree.
         bottom_h_m, top_h_m: bottom and top of the slot, height relative to the corner along the top normal, m.
         uncertainty_m: how far either edge (top, bottom) may be from where it was measured, m: the larger of
-            the top's bound (half its bracket, the crossing noise, and how far misplaced spots reach past it)
-            and the floor's (the error of its mean),
-            plus the frame's (`frame_uncertainty_m`: how far the located spots may be off together).
+            the top's bound (half its bracket, the crossing noise, the slope, the edge radius and the frame's
+            `frame_uncertainty_m` in quadrature, plus how far misplaced spots reach past it) and the floor's (the
+            error of its mean plus the frame's).
         clearance_m: (height - finger thickness) / 2 - uncertainty_m: what the finger is sure to have above
             and below it when inserted at `centre`.
         checks: the numbers behind each verification (for the decision record).
@@ -569,11 +585,16 @@ def locate_gap(
     max_bottom_bracket_m: float = 0.020,
     max_lateral_error_m: float = 0.015,
     lateral_margin_m: float = 0.010,
+    min_side_spots: int = 2,
+    min_wall_spots: int = 3,
     min_floor_spots: int = 3,
     frame_uncertainty_m: float = 0.0,
     floor_bias_m: float = 0.0005,
     lateral_sigma_m: float = 0.002,
     location_sigma_m: float = 0.0,
+    edge_radius_max_m: float = 0.03,
+    edge_radius_margin_m: float = 0.001,
+    min_edge_spots: int = 8,
 ) -> Gap:
     """The topmost gap from the spots on and in the front face, verified two ways (see the module docstring).
 
@@ -600,18 +621,25 @@ def locate_gap(
         max_lateral_error_m: how far the slot's centre may be from the corner + recipe's (a side bracket wider
             than twice this does not resolve the side; the open-path check widens the blade's span by it).
         lateral_margin_m: the blade's span must stay this far inside every resolved side and the recipe's slot.
+        min_side_spots: a face/entered boundary places a side only with this many spots on either side of it.
+        min_wall_spots: an end wall places a side only with this many spots on its plane.
         min_floor_spots: fewer floor spots raises `GapNotFound`.
         frame_uncertainty_m: how far the located spots near the gap may be off vertically all together (the CSM
-            location error and the cameras' remaining shake; `cellctl.csm.CsmSolver.location_sigma_m` times a
-            factor calibrated on the twin), m. It moves both edges alike and is added to the uncertainty.
-        floor_bias_m: how far the floor spots' mean may be from the floor's plane under the finger (bumps and
-            the lower group's rounded front edge), m.
+            location error and the cameras' remaining shake: `frame_uncertainty` of
+            `cellctl.csm.CsmSolver.location_sigma_m`), m. It moves both edges alike: it adds to the floor's bound
+            in full and to the top's in quadrature with its other, independent terms.
+        floor_bias_m: how far the floor's height may be from the floor's plane under the finger (bumps), m; the
+            rounded front edge's share is fitted (`fit_edge_profile`) and its spread is in the bound.
         lateral_sigma_m: sigma of the slot's lateral centre from the corner and the recipe alone, m (weighs it
             against the sides measured in the spot pattern).
         location_sigma_m: the CSM's single-spot location sigma near the gap, m. The floor spots (seen through the
             mouth) and the face spots that place the mouth's plane are off against each other in depth by about
             this much, and the beams' slope (2-3 for a head above the stack) multiplies a depth error into the
             crossing heights that bound the top: `SLOPE_SIGMA_FACTOR` times it is added to the top's bound.
+        edge_radius_max_m: the largest edge radius of the bags (the scenario key's range), m: the search range of
+            the edge fit, and the fallback without spots at the lower group's edge.
+        edge_radius_margin_m: added to the fitted radius's spread for the top's bound (`u_round`), m.
+        min_edge_spots: fewer spots at the lower group's front edge than this: the radius is not fitted.
 
     Raises:
         ValueError: malformed points or beam origins.
@@ -762,7 +790,10 @@ def locate_gap(
     # The floor's lower tail (spots at the floor's height, behind the lower face) is not the lower face: its
     # beams went in, and counted as face spots they put floor crossings on the wrong side of the bottom edge.
     d_face = float(np.median(d[far_low])) if far_low.any() else 0.0
+    # Nor are the spots on its rounded front edge (behind the face, below the floor): their beams crossed the
+    # face's plane above the floor, and counted as face spots they put the bottom edge up to the radius high.
     lower &= ~((np.abs(h - h_bot_1) < floor_band) & (d > d_face + face_tol_m))
+    lower &= ~((d > d_face + face_tol_m) & (h > h_bot_1 - edge_radius_max_m))
     bot_2 = bot_bracket = float("nan")
     bot_bad = 0
     if lower.sum() >= 2:
@@ -783,6 +814,58 @@ def locate_gap(
     checks["bottom_bracket_m"] = bot_bracket
     checks["bottom_misplaced"] = float(bot_bad)
 
+    # 4b. The rounded ceiling edge. Seen from the head the edge over the mouth is concave: beams crossing the mouth
+    # up to `under_edge_rise(r, k)` above the upper group's flat underside pass under it into the slot, so the
+    # boundary found above is that much high (7-8 mm for r = 10 mm at the bench's slopes of 2-3.6). The radius is
+    # not visible up there (the arc faces away from the beams below its tangent point); the lower group's front
+    # edge, convex and fully lit, shows it: its spots drop off the floor toward the face along the same arc
+    # (the bags' edges are alike). Fitted there, the top comes down by the rise, and what the fit leaves open is
+    # in the uncertainty (`u_round`); without spots there the rise for half of `edge_radius_max_m` is taken, give
+    # or take that much.
+    d_edge = float(checks.get("lower_face_d_m", 0.0))
+    near_edge = (
+        in_s
+        & valid_beam
+        & (d - d_edge > -face_tol_m)
+        & (d - d_edge < edge_radius_max_m + 0.01)
+        & (h - h_bot_1 > -(edge_radius_max_m + 0.005))
+        & (h - h_bot_1 < floor_band)
+    )
+    checks["edge_spots"] = float(near_edge.sum())
+    floor_shift = floor_shift_spread = 0.0
+    if near_edge.sum() >= min_edge_spots:
+        r_edge, floor_shift, r_spread, floor_shift_spread = fit_edge_profile(
+            d[near_edge] - d_edge, h[near_edge] - h_bot_1, edge_radius_max_m, 2.0 * floor_tol_m
+        )
+    else:
+        r_edge, r_spread = 0.5 * edge_radius_max_m, 0.5 * edge_radius_max_m
+    checks["floor_shift_m"] = floor_shift
+    checks["floor_shift_spread_m"] = floor_shift_spread
+    h_bot_1 += floor_shift
+    checks["bottom_floor_h_m"] = h_bot_1
+    checks["top_boundary_h_m"] = h_top  # where the beams that went in and the face above meet
+    rise = under_edge_rise(r_edge, slope)
+    # Bottom way 2 on a rounded floor edge: the "face" spots within the face tolerance include the arc's lower
+    # part and the floor's spots within its tolerance the arc's upper part, so the pattern's boundary on the face's
+    # plane sits above the floor between the two sets' ends on the arc (`_bottom_pattern_offset`), known to the
+    # fit's spread.
+    bot_offset = _bottom_pattern_offset(r_edge, slope, face_tol_m, floor_tol_m)
+    bot_offset_tol = (
+        max(
+            abs(_bottom_pattern_offset(r_edge + r_spread, slope, face_tol_m, floor_tol_m) - bot_offset),
+            abs(_bottom_pattern_offset(max(r_edge - r_spread, 0.0), slope, face_tol_m, floor_tol_m) - bot_offset),
+        )
+        + 1e-3
+    )
+    checks["bottom_pattern_offset_m"] = bot_offset
+    r_hi = min(r_edge + r_spread + edge_radius_margin_m, edge_radius_max_m)
+    u_round = under_edge_rise(r_hi, slope) - rise
+    h_top -= rise
+    checks["edge_radius_m"] = r_edge
+    checks["edge_radius_spread_m"] = r_spread
+    checks["top_rise_m"] = rise
+    checks["top_h_m"] = h_top
+
     # 5. Sides, along s, among beams that crossed the mouth's height band: entered vs on the face beside.
     band = valid_beam & (h_cross > h_bot_1 + 0.01) & (h_cross < h_top - 0.003)
     # Went in: more than a face tolerance behind the plane (floor, or the slot's end wall for beams travelling
@@ -791,12 +874,22 @@ def locate_gap(
     near_s = (s > s0n - 0.06) & (s < s1n + 0.06)
     went_in = band & near_s & (d >= face_tol_m) & (d < recipe.gap_depth_m + 0.01) & (h > h_bot_1 - floor_tol_m)
     on_face = band & near_s & (d < face_tol_m) & (d > -2 * face_tol_m)
-    sides: list[tuple[str, float, float, int]] = []
+    # For the boundary that places a side, each set only what can be nothing else. On the side the beams travel
+    # away from, a beam that went in near it lands on the floor: a spot behind the face tolerance above the
+    # floor's band is the face beside the slot pushed in by its rounded edges (the slot's rounded end, the
+    # group's bottom edge beside the slot). And a spot at the floor's height within the face tolerance is on the
+    # floor just behind the mouth, not on a face (see `blocking` below). On the saved spots of the pallet bench
+    # such spots put sides 24-45 mm off (scenarios 3, 25, 28) and most others 1-2 mm outward.
+    face_b = on_face & (h > h_bot_1 + floor_band)
+    in_b = went_in & (np.abs(h - h_bot_1) < floor_band)
+    sides: list[tuple[str, float, float, int]] = []  # (name, edge, bracket, misplaced), for the centre
+    raw_sides: list[tuple[str, float, float, int]] = []  # from the uncut sets: still checked for the blade's room
+    side_sigma: list[float] = []  # of each side's lateral centre
     walls_seen: list[str] = []
     wall_sigma: dict[str, float] = {}
-    for name, want, face_m, in_m in (
-        ("left", s0n, on_face & (s_cross < s0n + 0.03), went_in & (s_cross < s0n + 0.08)),
-        ("right", s1n, on_face & (s_cross > s1n - 0.03), went_in & (s_cross > s1n - 0.08)),
+    for name, want, face_sel, in_sel in (
+        ("left", s0n, s_cross < s0n + 0.03, s_cross < s0n + 0.08),
+        ("right", s1n, s_cross > s1n - 0.03, s_cross > s1n - 0.08),
     ):
         # The end wall the beams travel toward catches the beams that entered near it: its spots stand on one
         # plane s = side. Where it has spots, that plane is the side (like the floor for the bottom).
@@ -812,23 +905,37 @@ def locate_gap(
             & ~floor
             & (np.abs(h - h_bot_1) > floor_band)
         )
+        face_m, in_m = on_face & face_sel, went_in & in_sel
+        edge, br, bad = float("nan"), float("inf"), 0
+        raw = (edge, br, bad)
         if toward and wall.sum() >= 3:
             walls_seen.append(name)
             s_w, n_w = _densest(s[wall], 2 * floor_tol_m)
             on_wall = wall & (np.abs(s - s_w) < floor_tol_m)
-            edge, br, bad = s_w, 4.0 * float(np.std(s[on_wall])) + 2 * floor_tol_m, int(wall.sum() - on_wall.sum())
-            wall_sigma[name] = float(np.std(s[on_wall])) / np.sqrt(max(int(on_wall.sum()), 1)) + 5e-4
-            bad = min(bad, 0) if n_w >= 3 else bad
+            bad_w = int(wall.sum() - on_wall.sum())
+            raw = (s_w, 4.0 * float(np.std(s[on_wall])) + 2 * floor_tol_m, 0 if n_w >= 3 else bad_w)
+            # A plane needs several spots: two face spots beside the slot pushed behind the face tolerance made a
+            # "wall" 15 mm past the true one with a 0.75 mm sigma (the default scenario, seed 7, group 7).
+            if int(on_wall.sum()) >= min_wall_spots:
+                edge, br, bad = raw
+                wall_sigma[name] = float(np.std(s[on_wall])) / np.sqrt(max(int(on_wall.sum()), 1)) + 5e-4
         elif not toward and face_m.any() and in_m.any():
             # (On the wall side a face/entered boundary is biased: beams entering next to the wall end on it.)
             lo, hi = (s_cross[face_m], s_cross[in_m]) if name == "left" else (s_cross[in_m], s_cross[face_m])
-            edge, br, bad = _boundary(lo, hi)
-        else:
-            edge, br, bad = float("nan"), float("inf"), 0
+            raw = _boundary(lo, hi)
+            fb, ib = face_b & face_sel, in_b & in_sel
+            if fb.sum() >= min_side_spots and ib.sum() >= min_side_spots:
+                lo, hi = (s_cross[fb], s_cross[ib]) if name == "left" else (s_cross[ib], s_cross[fb])
+                edge, br, bad = _boundary(lo, hi)
         sides.append((name, edge, br, bad))
+        raw_sides.append((name, *raw))
+        # A face/entered boundary is known to its empty bracket (uniform: bracket / sqrt(12)), an end wall to its
+        # spots' spread about their plane.
+        side_sigma.append(wall_sigma.get(name, br / np.sqrt(12.0) + 5e-4))
         checks[f"side_{name}_s_m"] = edge
         checks[f"side_{name}_bracket_m"] = br
         checks[f"side_{name}_offset_m"] = edge - want
+        checks[f"side_{name}_raw_offset_m"] = raw[0] - want
 
     # Verification: every property two ways, agreeing.
     def allowed(n: int) -> int:
@@ -846,15 +953,33 @@ def locate_gap(
             problems.append(f"bottom: {bot_bad} spots on the wrong side of the slot's bottom edge")
         if bot_bracket > max_bottom_bracket_m:
             problems.append(f"bottom bracket {bot_bracket * 1e3:.1f} mm too wide to confirm the floor")
-        elif abs(bot_2 - h_bot_1) > 0.5 * bot_bracket + 3 * sig_cross + 1e-3:
+        elif abs(bot_2 - h_bot_1 - bot_offset) > 0.5 * bot_bracket + 3 * sig_cross + 1e-3 + bot_offset_tol:
             problems.append(
                 f"bottom: floor at {h_bot_1 * 1e3:.1f} mm, face pattern says {bot_2 * 1e3:.1f} mm "
-                f"(bracket {bot_bracket * 1e3:.1f} mm)"
+                f"(bracket {bot_bracket * 1e3:.1f} mm, {bot_offset * 1e3:.1f} mm expected above the floor "
+                "for its rounded edge)"
             )
     # The lateral position: the corner + recipe (way 1) and the slot's sides in the spot pattern (way 2). A side
     # the scan did not resolve (beams travelling toward that end wall end on it) is recorded, and the width then
     # falls back on the recipe; with neither resolved, the open path across the blade's span is way 2.
-    resolved = [bool(np.isfinite(e) and br <= 2 * max_lateral_error_m) for _, e, br, _ in sides]
+    # A side is evidence only where the centre it implies agrees with the corner + recipe's within four sigmas of
+    # their difference (`_side_agrees`): a single side cannot be told wrong by the other, and wrong ones, 20-48 mm
+    # off with brackets of 2 mm, pulled the centre 18-23 mm on the saved spots (weighed 3-4 times the corner).
+    # On the saved spots of the pallet bench and the default scenario (168 sides) every side agreed within 2.1
+    # sigmas or disagreed by 12 and more; four, not three, because the corner alone was off by up to 6.6 mm (3.3
+    # of its sigmas) there, and a wall 3.6 sigmas off on the recessed lower group's layer (the tests' saved spots)
+    # would otherwise leave that layer without lateral evidence.
+    half = recipe.gap_width_m / 2
+    c_corner = 0.5 * (s0n + s1n)
+    resolved = []
+    for (name, e, br, _), sg in zip(sides, side_sigma, strict=True):
+        c_side = e - half if name == "right" else e + half
+        ok = bool(np.isfinite(e) and br <= 2 * max_lateral_error_m) and _side_agrees(
+            c_side, sg, c_corner, lateral_sigma_m
+        )
+        checks[f"side_{name}_sigma_m"] = sg
+        checks[f"side_{name}_used"] = float(ok)
+        resolved.append(ok)
     checks["sides_resolved"] = float(sum(resolved))
     if not any(resolved):
         # Neither end of the slot is in the pattern (on crunched slots the band between floor and top is a few
@@ -876,31 +1001,33 @@ def locate_gap(
     # Lateral centre: the corner and the recipe, and every side measured in the spot pattern, weighted by how
     # well each is known. The corner's position along the front rests on the side face, whose bumps move it by
     # a mm or two, and a few tenths of a degree of yaw in the front normal move the slot 0.25 m away by as much
-    # (the twin: 2-4 mm lateral error from the corner alone); an end wall's spots stand on one plane, and a
-    # face/entered boundary is known to its empty bracket (uniform: bracket / sqrt(12)). Each estimate was
-    # verified against the others above.
-    ests = [(0.5 * (s0n + s1n), lateral_sigma_m)]
-    for (name, edge, br, _bad), ok in zip(sides, resolved, strict=True):
+    # (the twin: 2-4 mm lateral error from the corner alone); each side as known (`side_sigma`). Each estimate was
+    # verified against the corner's above.
+    ests = [(c_corner, lateral_sigma_m)]
+    for (name, edge, br, _bad), sg, ok in zip(sides, side_sigma, resolved, strict=True):
         if ok and np.isfinite(br) and br < 0.01:
-            half = recipe.gap_width_m / 2
-            sg = wall_sigma.get(name, br / np.sqrt(12.0) + 5e-4)
             ests.append((edge - half if name == "right" else edge + half, sg))
             checks["lateral_from"] = checks.get("lateral_from", 0.0) + (1.0 if name == "right" else -1.0)
     wts = np.array([1.0 / sg**2 for _, sg in ests])
     s_mid = float(np.dot(wts, [v for v, _ in ests]) / wts.sum())
     checks["lateral_sigma_m"] = float(1.0 / np.sqrt(wts.sum()))
-    # Every resolved side must leave the finger room: the blade's span about the lateral centre stays inside
-    # the measured side (its bracket's half is where the true side may lie) and inside the recipe's slot, each
-    # by `lateral_margin_m`. A side measured off the recipe's by a rounded end or a narrow crunched band (16-24 mm
-    # on the pallet bench) is no danger while the blade clears it; the slot is 10 cm wider than the blade.
+    checks["lateral_s_m"] = s_mid
+    # Every side measured must leave the finger room, used for the centre or not, and as measured before the
+    # sets were cut too (`raw_sides`): a wrong side may narrow what the blade is allowed, never widen it. The
+    # blade's span about the lateral centre stays inside the measured side (its bracket's half is where the true
+    # side may lie) and inside the recipe's slot, each by `lateral_margin_m`. A side measured off the recipe's by
+    # a rounded end or a narrow crunched band (16-24 mm on the pallet bench) is no danger while the blade clears
+    # it; the slot is 10 cm wider than the blade.
     half_f = 0.5 * finger_width_m
-    for (name, edge, br, bad), ok in zip(sides, resolved, strict=True):
+    raw_only = [r for r, c in zip(raw_sides, sides, strict=True) if np.isfinite(r[1]) and r[1:] != c[1:]]
+    for name, edge, br, bad in (*sides, *raw_only):
+        ok = bool(np.isfinite(edge) and br <= 2 * max_lateral_error_m)
         want = s0n if name == "left" else s1n
         blade = s_mid - half_f if name == "left" else s_mid + half_f
         to_recipe = blade - want if name == "left" else want - blade
         to_side = (blade - edge if name == "left" else edge - blade) - 0.5 * br if ok else float("inf")
         room = min(to_recipe, to_side)
-        checks[f"side_{name}_room_m"] = room
+        checks[f"side_{name}_room_m"] = min(room, checks.get(f"side_{name}_room_m", float("inf")))
         # Spots on the wrong side of a resolved end (a rounded end, a narrow crunched band) make the end fuzzy,
         # not the blade's way: they count only where the room left is within twice the lateral tolerance.
         fuzzy = ok and bad > allowed(int(band.sum()) // 2) and room < lateral_margin_m + 2 * max_lateral_error_m
@@ -925,12 +1052,18 @@ def locate_gap(
     centre = origin + s_mid * R[0] + h_mid * R[1]
     # How far each edge may be from where it was measured. The finger centred between the measured edges has
     # (measured clearance - top error) above it and (measured clearance + bottom error) below, so the bound is
-    # the larger of the two edges' errors -- not their sum -- plus what moves both alike (the frame).
+    # the larger of the two edges' errors -- not their sum.
     # Top: the true edge lies in the empty bracket (half of it either side of the threshold), widened by the
-    # crossing noise of the two spots that bound it (2 sigma). Bottom: the error of the floor spots' mean
-    # (3 sigma of the mean; the spread itself is the spots' noise and the bumps, not the floor's error).
-    # Calibrated on the twin (bench/vision_accuracy.py: claimed vs true clearance); the earlier sum of the
-    # bracket, the crossing noise and twice the floor's spread claimed 2-3 times the real error.
+    # crossing noise of the two spots that bound it (2 sigma), the floor spots' depth error times the slope, what
+    # the fitted edge radius leaves open (`u_round`) and the frame (how far the located spots may be off all
+    # together). These come from different sources -- the spots' scatter, the CSM's depth error, the bags' edge,
+    # the CSM's shared offset -- so they add in quadrature. Added up, each at its own bound, they made a median
+    # bound of 8.5 mm against a needed 1.4 mm on the honest twin's saved spots (`bench/gap_offline.py`, 68 groups
+    # of the pallet bench's scenarios and the default's) and refused 31 mm slots with 1-3 mm of error; in
+    # quadrature 5.1 mm, and every attempt's bound still exceeds its error (by 1.2 mm at least).
+    # Bottom: the error of the floor spots' mean (3 sigma of the mean; the spread itself is the spots' noise and
+    # the bumps, not the floor's error) and of the floor's shift from the edge profile, plus the frame in full:
+    # the floor's own terms are small beside it.
     # Spots on the wrong side of the top (allowed in small numbers by the verification) mean the true edge may
     # lie past the threshold by as much as they reach beyond the crossing noise (the noise itself is in the
     # 2 sigma): with perfect spots (the twin's true cameras) two misplaced spots 2.8 mm past it put the top 4 mm
@@ -938,13 +1071,17 @@ def locate_gap(
     # Wrong-side spots more than 10 mm past it are gross outliers (another surface), not evidence of the edge.
     n_floor = max(int(floor.sum()), 1)
     reach = max(top_span - sig_cross, 0.0) if top_span < 0.010 else 0.0
-    u_top = 0.5 * min(top_bracket, 1.0) + 2.0 * sig_cross + reach + SLOPE_SIGMA_FACTOR * location_sigma_m * slope
-    checks["u_slope_m"] = SLOPE_SIGMA_FACTOR * location_sigma_m * slope
-    u_bot = 3.0 * sig_h / np.sqrt(n_floor) + floor_bias_m
-    uncertainty = max(u_top, u_bot) + max(frame_uncertainty_m, 0.0)
+    u_frame = max(frame_uncertainty_m, 0.0)
+    u_slope = SLOPE_SIGMA_FACTOR * location_sigma_m * slope
+    u_top = float(np.hypot.reduce([0.5 * min(top_bracket, 1.0), 2.0 * sig_cross, u_slope, u_round, u_frame])) + reach
+    checks["u_slope_m"] = u_slope
+    checks["u_round_m"] = u_round
+    checks["top_reach_m"] = reach
+    u_bot = float(np.hypot(3.0 * sig_h / np.sqrt(n_floor), floor_shift_spread)) + floor_bias_m + u_frame
+    uncertainty = max(u_top, u_bot)
     checks["u_top_m"] = u_top
     checks["u_bottom_m"] = u_bot
-    checks["u_frame_m"] = max(frame_uncertainty_m, 0.0)
+    checks["u_frame_m"] = u_frame
     clearance = 0.5 * (height - finger_thickness_m) - uncertainty
     gap = Gap(
         centre=centre,
@@ -995,6 +1132,13 @@ def _boundary(lo: FloatArray, hi: FloatArray) -> tuple[float, float, int]:
     return float(0.5 * (lower[j] + upper[j])), float(widths[j]), best
 
 
+def _side_agrees(c_side: float, sigma_side: float, c_corner: float, sigma_corner: float, n_sigma: float = 4.0) -> bool:
+    """Whether the slot's lateral centre implied by one side (its edge -+ half the recipe's width, known to
+    `sigma_side`) agrees with the corner + recipe's (known to `sigma_corner`): within `n_sigma` sigmas of their
+    difference. NaN never agrees."""
+    return bool(abs(c_side - c_corner) <= n_sigma * float(np.hypot(sigma_side, sigma_corner)))
+
+
 def _finger_path(
     s_in: FloatArray, s_face: FloatArray, s_mid: float, width_m: float, margin_m: float, bin_m: float = 0.04
 ) -> tuple[int, int]:
@@ -1015,3 +1159,104 @@ def _wrong_side_span(lo: FloatArray, hi: FloatArray, t: float) -> float:
     """How far past the threshold the samples on the wrong side reach (0 when none): a bound on its error."""
     w = np.concatenate([lo[lo > t] - t, t - hi[hi < t]])
     return float(w.max()) if w.size else 0.0
+
+
+def _arc_point_depth(radius_m: float, height_m: float) -> float:
+    """Depth behind the face of a convex rounded edge's profile at `height_m` (<= 0) against the top it meets."""
+    r = max(float(radius_m), 0.0)
+    y = min(max(float(height_m), -r), 0.0)
+    return r - float(np.sqrt(max(r * r - (r + y) ** 2, 0.0))) if r > 0 else 0.0
+
+
+def _bottom_pattern_offset(radius_m: float, slope: float, face_tol_m: float, floor_tol_m: float) -> float:
+    """Where the bottom's face pattern puts its boundary, over the floor, on a rounded floor edge (radius r).
+
+    The face set takes the arc's spots more than `floor_tol` below the floor and within `face_tol` of the face; the
+    floor set the arc's and the floor's within `floor_tol` of the floor. A beam of slope k crosses the face's plane
+    y + k x above the floor, so the face set reaches up to the arc's point at x* = min(face_tol, x(-floor_tol)) and
+    the floor set down to the point at y = -floor_tol: the boundary found lies between, at their middle.
+    """
+    r = max(float(radius_m), 0.0)
+    if r <= floor_tol_m:
+        return 0.0
+    k = max(float(slope), 0.0)
+    x_tol = _arc_point_depth(r, -floor_tol_m)
+    x_face = min(face_tol_m, x_tol)
+    y_face = -r + float(np.sqrt(max(r * r - (r - x_face) ** 2, 0.0)))
+    face_top = y_face + k * x_face
+    floor_low = -floor_tol_m + k * max(x_tol, 0.5 * floor_tol_m)
+    return 0.5 * (face_top + floor_low)
+
+
+def under_edge_rise(radius_m: float, slope: float) -> float:
+    """How far above a slot's ceiling a beam of `slope` (drop per depth) can cross the mouth plane and still pass
+    under the ceiling's rounded edge (radius `radius_m`) into the slot: r (1 + k - sqrt(1 + k^2)).
+
+    The edge is concave seen from a head above the stack (the face turns into the upper group's underside, which
+    faces down): the beams that went in bound the slot's top from below only this much too high.
+    """
+    k = max(float(slope), 0.0)
+    return max(float(radius_m), 0.0) * (1.0 + k - float(np.sqrt(1.0 + k * k)))
+
+
+def corner_profile_distance(x: FloatArray, y: FloatArray, radius_m: float | FloatArray) -> FloatArray:
+    """Distance of points (x: depth behind a face, y: height against the top it meets, both m) from the profile of a
+    convex edge rounded with `radius_m`: the face (x = 0, y <= -r), the quarter arc about (r, -r), the top (y = 0,
+    x >= r). The arguments broadcast (a grid of radii against the points)."""
+    r = np.maximum(np.asarray(radius_m, dtype=float), 0.0)
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    d_top = np.hypot(np.maximum(r - x, 0.0), y)
+    d_face = np.hypot(x, np.maximum(y + r, 0.0))
+    # on the arc where the point's direction from the centre lies in the quarter facing out (-x, +y)
+    cx, cy = x - r, y + r
+    in_quarter = (cx <= 0) & (cy >= 0) & (r > 0)
+    d_arc = np.where(in_quarter, np.abs(np.hypot(cx, cy) - r), np.inf)
+    return np.minimum(np.minimum(d_top, d_face), d_arc)
+
+
+def fit_edge_profile(
+    x: FloatArray,
+    y: FloatArray,
+    r_max_m: float,
+    dy_max_m: float,
+    *,
+    step_m: float = 2.5e-4,
+    coarse_m: float = 5e-4,
+    clip_m: float = 0.002,
+) -> tuple[float, float, float, float]:
+    """Radius and top height of a rounded convex edge from points near it (x: depth behind the face, y: height
+    against a first guess of the top): the profile (`corner_profile_distance`) with the top at y = dy, radius in
+    [0, r_max] and dy within +-dy_max, with the least truncated squared distance (each point counts at most
+    `clip_m`, so spots of other surfaces do not pull); on a `coarse_m` grid, then at `step_m` within one coarse
+    step of its best. A top measured as the mean of the spots at its height is low where many of them lie on the
+    arc (a crunched slot's floor is seen only within a few mm of its edge). Returns (radius, dy, their spreads:
+    half the range of either within one point's worth of cost of the best)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if x.size == 0:
+        return 0.0, 0.0, float(r_max_m), float(dy_max_m)
+
+    def costs(dys: FloatArray, radii: FloatArray) -> FloatArray:  # (dy, radius)
+        dist = corner_profile_distance(x[None, None, :], y[None, None, :] - dys[:, None, None], radii[None, :, None])
+        return np.sum(np.minimum(dist, clip_m) ** 2, axis=2)
+
+    radii_c = np.arange(0.0, r_max_m + 0.5 * coarse_m, coarse_m)
+    dys_c = np.arange(-dy_max_m, dy_max_m + 0.5 * coarse_m, coarse_m)
+    cost_c = costs(dys_c, radii_c)
+    i, j = np.unravel_index(int(np.argmin(cost_c)), cost_c.shape)
+    fine = np.arange(-coarse_m, coarse_m + 0.5 * step_m, step_m)
+    radii_f = np.clip(radii_c[j] + fine, 0.0, r_max_m)
+    dys_f = np.clip(dys_c[i] + fine, -dy_max_m, dy_max_m)
+    cost_f = costs(dys_f, radii_f)
+    k, m = np.unravel_index(int(np.argmin(cost_f)), cost_f.shape)
+    best = min(float(cost_f[k, m]), float(cost_c[i, j]))
+    near_c, near_f = cost_c <= best + clip_m**2, cost_f <= best + clip_m**2
+    r_near = np.concatenate([radii_c[near_c.any(axis=0)], radii_f[near_f.any(axis=0)]])
+    dy_near = np.concatenate([dys_c[near_c.any(axis=1)], dys_f[near_f.any(axis=1)]])
+    return (
+        float(radii_f[m]),
+        float(dys_f[k]),
+        float(0.5 * (r_near.max() - r_near.min())),
+        float(0.5 * (dy_near.max() - dy_near.min())),
+    )

@@ -303,3 +303,61 @@ def test_layout_insertion_pose_puts_the_tip_on_the_target(yaw_deg: float) -> Non
     assert R[:, 2] == pytest.approx(t.insertion_dir) and R[:, 1] == pytest.approx([0, 0, 1])
     assert T[:3, :3] @ w.tool_juncture_flange + T[:3, 3] == pytest.approx(tip)
     assert w.scenario.cell.corner_m == layout.CORNER_XY_M and layout.DO_CUE0 == 3
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    r=st.floats(0.004, 0.03),
+    slope=st.floats(0.8, 3.5),
+    above=st.floats(0.0002, 0.99),  # where the beam crosses the face, as a fraction of r above the ceiling
+)
+def test_the_slot_ceiling_edge_is_an_exact_arc(r: float, slope: float, above: float) -> None:
+    """A beam descending onto the rounded edge over a slot's mouth enters the slot exactly when it passes under
+    the arc (crossing the face less than r (1 + k - sqrt(1 + k^2)) above the ceiling), else it ends on the arc."""
+    w = _world(stack={"edge_round_m": r})
+    g = w.group_truth(w.top_group)
+    mouth = np.array(g.gap_centre_m)
+    ceiling = mouth[2] + g.gap_height_m / 2
+    inward = np.array(g.insertion_dir)
+    cross = mouth + np.array([0.0, 0.0, g.gap_height_m / 2 + above * r])  # on the face plane
+    d = inward - np.array([0.0, 0.0, slope])
+    d /= np.linalg.norm(d)
+    hit = w.raycast_detailed((cross - 0.5 * d)[None], d[None])
+    p = hit.points[0]
+    depth, height = float((p - mouth) @ inward), float(p[2] - ceiling)
+    if above * r < r * (1 + slope - math.sqrt(1 + slope * slope)) - 1e-6:
+        assert hit.surface[0] == SURF_SLOT and height < -0.01  # on the slot's floor, under the ceiling
+    elif above * r > r * (1 + slope - math.sqrt(1 + slope * slope)) + 1e-6:
+        assert hit.surface[0] == SURF_FRONT
+        # on the arc: r from its centre (r deep, r above the ceiling), between the face and the underside
+        assert math.hypot(depth - r, height - r) == pytest.approx(r, abs=1e-7)
+        assert -1e-9 <= depth <= r and -1e-9 <= height <= r
+        n = hit.normals[0]
+        assert float(n @ d) < 0  # it faces the beam
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    r=st.floats(0.004, 0.03),
+    slope=st.floats(0.8, 3.5),
+    cross=st.floats(-0.98, 0.98),  # where the beam crosses the face plane: below the floor (fraction of r), or
+    # above it (fraction of r times the slope: it reaches the floor's height less than r behind the face)
+)
+def test_the_slot_floor_front_edge_is_an_exact_arc(r: float, slope: float, cross: float) -> None:
+    """A beam descending into the slot within r of the floor's front edge, or onto the lower group's face within
+    r of its top, ends on the edge's arc: r from its centre (r behind the face, r below the floor)."""
+    w = _world(stack={"edge_round_m": r, "lean_m": 0.0})
+    g = w.group_truth(w.top_group)
+    mouth = np.array(g.gap_centre_m)
+    floor = mouth[2] - g.gap_height_m / 2
+    inward = np.array(g.insertion_dir)
+    c = cross * r * (slope if cross > 0 else 1.0)
+    on_face = mouth + np.array([0.0, 0.0, -g.gap_height_m / 2 + c])
+    d = inward - np.array([0.0, 0.0, slope])
+    d /= np.linalg.norm(d)
+    hit = w.raycast_detailed((on_face - 0.5 * d)[None], d[None])
+    p = hit.points[0]
+    depth, height = float((p - mouth) @ inward), float(p[2] - floor)
+    assert math.hypot(depth - r, height + r) == pytest.approx(r, abs=1e-7)
+    assert -1e-9 <= depth <= r + 1e-9 and -r - 1e-9 <= height <= 1e-9
+    assert float(hit.normals[0] @ d) < 0  # it faces the beam

@@ -16,14 +16,20 @@ from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
 from cellctl.vision.scan import PtuMount, beam_origin, plan_scan
 from cellctl.vision.stack import (
+    FRAME_SIGMA_FACTOR,
+    MIN_FRAME_SIGMA_M,
     SLOPE_SIGMA_FACTOR,
     Corner,
     Recipe,
     _finger_path,
     _floor_height,
+    corner_profile_distance,
     fit_corner,
+    fit_edge_profile,
+    frame_uncertainty,
     gap_frame,
     locate_gap,
+    under_edge_rise,
 )
 
 
@@ -113,8 +119,12 @@ def test_crunched_bottom_gap() -> None:
     # The lowest group is the farthest from the PTU: a denser plan along the slot.
     P, O = _scan_points(world, 0.0002, 2, gap_columns=6)
     corner = fit_corner(P, weights_toward=np.array(gt.corner_m))
-    gap = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.0)
+    # The 20 mm slot's edges are rounded (10 mm): the beams that went in reach 8 mm over its ceiling, and the
+    # radius is only known to a mm or two from the floor's front edge; the geometry, not the go/no-go, is tested.
+    gap = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=-1.0)
     assert abs(gap.height_m - gt.gap_height_m) < 3e-3
+    assert gap.checks["edge_radius_m"] == pytest.approx(0.01, abs=3e-3)
+    assert gap.height_m - 2 * gap.uncertainty_m < gt.gap_height_m  # the claimed band fits in the true slot
 
 
 def test_missing_gap_spots_are_not_a_gap() -> None:
@@ -156,7 +166,9 @@ def test_recorded_crunched_layer_is_verified_and_conservative(scans: int) -> Non
     n = int(z["first_scan"]) if scans == 1 else len(pts)
     pts, origins = pts[:n], origins[:n]
     corner = fit_corner(pts, weights_toward=z["survey_corner_m"], yaw_rad=float(z["survey_yaw_rad"]), max_depth_m=0.11)
-    gap = locate_gap(pts, corner, Recipe(), beam_origins=origins, finger_thickness_m=0.012, min_clearance_m=0.003)
+    # (recorded before the twin rounded the slot's floor edge: no radius to fit, so the top's bound carries the
+    # fit's margin; the verification and the bound are tested, not the go/no-go)
+    gap = locate_gap(pts, corner, Recipe(), beam_origins=origins, finger_thickness_m=0.012, min_clearance_m=0.0)
     assert gap.verified
     assert gap.checks["top_misplaced"] <= 2 and gap.checks["bottom_misplaced"] <= 2
     true_h = float(z["truth_gap_height_m"])
@@ -176,17 +188,22 @@ def test_recorded_crunched_layer_is_verified_and_conservative(scans: int) -> Non
 
 
 def test_frame_uncertainty_moves_both_edges_and_can_refuse_the_gap() -> None:
-    # The frame's uncertainty (the CSM's location error near the gap, common to every spot) adds to the edges'
-    # bound one for one; when it eats the clearance the gap is refused as too small, never reported found.
+    # The frame's uncertainty (the CSM's location error near the gap, common to every spot) adds to the floor's
+    # bound one for one and to the top's in quadrature with its other terms (independent sources); when it eats
+    # the clearance the gap is refused as too small, never reported found.
     world = World(parse_scenario({"scenario": {"seed": 0}}))
     gt = world.group_truth(world.top_group)
     P, O = _scan_points(world, 0.0002, 0)
     corner = fit_corner(P, weights_toward=np.array(gt.corner_m) + 0.01, max_depth_m=0.11)
     g0 = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.003)
     g1 = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=0.003, frame_uncertainty_m=0.002)
-    assert g1.uncertainty_m == pytest.approx(g0.uncertainty_m + 0.002)
-    assert g1.clearance_m == pytest.approx(g0.clearance_m - 0.002)
-    assert g0.uncertainty_m == pytest.approx(max(g0.checks["u_top_m"], g0.checks["u_bottom_m"]))
+    assert g1.checks["u_bottom_m"] == pytest.approx(g0.checks["u_bottom_m"] + 0.002)
+    reach = g0.checks["top_reach_m"]
+    assert g1.checks["u_top_m"] == pytest.approx(np.hypot(g0.checks["u_top_m"] - reach, 0.002) + reach)
+    for g in (g0, g1):
+        assert g.uncertainty_m == pytest.approx(max(g.checks["u_top_m"], g.checks["u_bottom_m"]))
+    assert g1.uncertainty_m > g0.uncertainty_m
+    assert g1.clearance_m == pytest.approx(g0.clearance_m - (g1.uncertainty_m - g0.uncertainty_m))
     # Noise-free spots: the bound holds against the truth (the edges' errors are within the uncertainty).
     err_top = (g0.top_h_m - g0.bottom_h_m) - gt.gap_height_m
     assert abs(err_top) < 2 * g0.uncertainty_m
@@ -211,7 +228,9 @@ def test_a_depth_error_of_the_floor_spots_moves_the_top_by_the_beam_slope_and_th
     g1 = locate_gap(P2, corner, Recipe(), beam_origins=O, min_clearance_m=0.0)
     slope = g1.checks["beam_slope"]
     assert slope > 1.0
-    assert g1.top_h_m - g0.top_h_m == pytest.approx(slope * shift_m, rel=0.5)
+    # The boundary moves up by at most the slope times the error (by less where the face spots above pin it).
+    moved = g1.checks["top_boundary_h_m"] - g0.checks["top_boundary_h_m"]
+    assert -0.5e-3 < moved < slope * shift_m + 0.5e-3
     g2 = locate_gap(P2, corner, Recipe(), beam_origins=O, min_clearance_m=0.0, location_sigma_m=shift_m)
     assert g2.checks["u_slope_m"] == pytest.approx(SLOPE_SIGMA_FACTOR * shift_m * slope)
     assert g2.top_h_m - g2.checks["u_top_m"] < g0.top_h_m + 0.5e-3  # the bound reaches back to the unbiased top
@@ -393,3 +412,170 @@ def test_a_dense_cluster_above_the_floor_is_taken_for_it() -> None:
     rng = np.random.default_rng(3)
     h = _floor_height(np.concatenate([-0.12 + rng.normal(0, 4e-4, 20), -0.11 + rng.normal(0, 4e-4, 8)]), 0.005)
     assert abs(h + 0.11) < 1e-3
+
+
+@given(r=st.floats(0.0, 0.05), k=st.floats(0.0, 10.0), dk=st.floats(0.0, 2.0), dr=st.floats(0.0, 0.01))
+def test_the_rise_under_a_rounded_ceiling_edge_grows_with_radius_and_slope_and_stays_below_the_radius(
+    r: float, k: float, dk: float, dr: float
+) -> None:
+    rise = under_edge_rise(r, k)
+    assert 0.0 <= rise <= r + 1e-15
+    assert under_edge_rise(r + dr, k) >= rise - 1e-15 and under_edge_rise(r, k + dk) >= rise - 1e-15
+    # the tangent from the beam's side: a line of slope k this high over the ceiling touches the arc
+    if r > 1e-4:
+        h0 = rise
+        assert abs(abs(k * r + r - h0) / math.sqrt(1 + k * k) - r) < 1e-9
+
+
+@given(r=st.floats(0.002, 0.03), theta=st.floats(math.pi / 2, math.pi), depth=st.floats(0.0, 0.05))
+def test_the_corner_profile_is_zero_on_the_face_the_arc_and_the_top(r: float, theta: float, depth: float) -> None:
+    on_arc = corner_profile_distance(np.array([r + r * math.cos(theta)]), np.array([-r + r * math.sin(theta)]), r)
+    on_top = corner_profile_distance(np.array([r + depth]), np.array([0.0]), r)
+    on_face = corner_profile_distance(np.array([0.0]), np.array([-r - depth]), r)
+    assert max(on_arc[0], on_top[0], on_face[0]) < 1e-12
+    # a point above the top at depth r + x is its height away; a point in front of the face is its distance
+    assert corner_profile_distance(np.array([r + depth]), np.array([0.003]), r)[0] == pytest.approx(0.003)
+    assert corner_profile_distance(np.array([-0.002]), np.array([-r - depth]), r)[0] == pytest.approx(0.002)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    r=st.floats(0.004, 0.03),
+    dy=st.floats(-0.004, 0.004),
+    flat_m=st.floats(0.002, 0.05),
+    seed=st.integers(0, 10_000),
+)
+def test_the_edge_radius_and_the_top_are_found_from_noisy_spots_on_the_face_the_arc_and_the_top(
+    r: float, dy: float, flat_m: float, seed: int
+) -> None:
+    # The top stands dy above the first guess (a floor measured from spots that partly lie on the arc), and its
+    # flat part may be seen over only a few mm (a crunched slot): radius and top come out together.
+    rng = np.random.default_rng(seed)
+    th = rng.uniform(math.pi / 2, math.pi, 50)
+    x = np.concatenate([r + r * np.cos(th), rng.uniform(r, r + flat_m, 40), np.zeros(20)])
+    y = np.concatenate([-r + r * np.sin(th), np.zeros(40), -r - rng.uniform(0, 0.01, 20)]) + dy
+    x, y = x + rng.normal(0, 4e-4, x.size), y + rng.normal(0, 4e-4, y.size)
+    # spots of other surfaces (the upper group's lip, stray) do not pull it
+    x, y = np.concatenate([x, rng.uniform(0, 0.03, 8)]), np.concatenate([y, rng.uniform(0.007, 0.03, 8)])
+    got_r, got_dy, r_spread, dy_spread = fit_edge_profile(x, y, 0.035, 0.005)
+    assert abs(got_r - r) < 1.5e-3 + 0.1 * r
+    assert abs(got_dy - dy) < 1e-3
+    assert 0.0 <= r_spread < 0.01 and 0.0 <= dy_spread < 0.003
+    assert fit_edge_profile(np.array([]), np.array([]), 0.03, 0.005) == (0.0, 0.0, 0.03, 0.005)
+
+
+def _stray_wall_scan(seed: int, stray_s_m: float) -> tuple[np.ndarray, np.ndarray, Corner, np.ndarray]:
+    """The twin's scan with one spot left on the slot's right end wall and two face spots put `stray_s_m` from
+    the recipe's right end, 5-6 mm behind the face (a rounded edge, a bump), on the beams of that wall's shot:
+    the default scenario's seed 7 group 7 (the truth's gap centre is returned)."""
+    world = World(parse_scenario({"scenario": {"seed": seed}}))
+    gt = world.group_truth(world.top_group)
+    P, O = _scan_points(world, 0.0002, seed)
+    corner = fit_corner(P, weights_toward=np.array(gt.corner_m) + 0.01, max_depth_m=0.11)
+    rec = Recipe()
+    s1 = rec.gap_offset_m + rec.gap_width_m
+    s, h, d = _slot_coords(P, corner)
+    wall = (np.abs(s - s1) < 0.03) & (d > 0.004) & (d < rec.gap_depth_m) & (h > -0.117) & (h < -0.083)
+    assert wall.sum() >= 3  # the beams travel toward the right end: its wall places that side
+    keep = ~wall
+    keep[np.flatnonzero(wall)[0]] = True
+    o = O[np.flatnonzero(wall)[0]]
+    R = gap_frame(corner)
+    X = corner.point + np.array([[s1 + stray_s_m, -0.097, 0.0054], [s1 + stray_s_m + 0.001, -0.113, 0.0061]]) @ R
+    return np.concatenate([P[keep], X]), np.concatenate([O[keep], [o, o]]), corner, np.array(gt.gap_centre_m)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_two_face_spots_past_the_slot_end_do_not_place_that_side(seed: int) -> None:
+    # Two face spots 22 mm past the right end and 5-6 mm behind the face, beside one spot on the end wall: the
+    # wall's densest cluster was the two face spots, a side 22 mm off with a 0.75 mm sigma, and the lateral centre
+    # followed it by 16-18 mm. Two spots are not a wall; the side is still measured for the blade's room.
+    P, O, corner, true_centre = _stray_wall_scan(seed, 0.022)
+    gap = locate_gap(P, corner, Recipe(), beam_origins=O)
+    assert gap.verified
+    assert abs((gap.centre - true_centre) @ gap_frame(corner)[0]) < 3e-3
+    assert gap.checks["side_right_used"] == 0.0
+    assert gap.checks["side_right_raw_offset_m"] == pytest.approx(0.022, abs=2e-3)
+
+
+def test_a_side_left_out_of_the_centre_still_bounds_the_blade() -> None:
+    # The same two spots 20 mm inside the right end: not a wall for the centre, but the blade must clear what they
+    # would put there by the margin (here 30 mm: the blade's end is 50 mm from the recipe's end, 30 from them).
+    P, O, corner, _ = _stray_wall_scan(0, -0.020)
+    gap = locate_gap(P, corner, Recipe(), beam_origins=O, lateral_margin_m=0.02)
+    assert gap.checks["side_right_used"] == 0.0
+    with pytest.raises(GapNotVerified, match=r"right side at 38\d\.\d mm"):
+        locate_gap(P, corner, Recipe(), beam_origins=O, lateral_margin_m=0.03)
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        # the default scenario seed 7 group 7 (old twin, /tmp/sp7/dump_b14): two face spots 15 mm past the right
+        # end wall made it (0.75 mm sigma): centre 18.6 mm off
+        "stray_wall_spots",
+        # pallet bench scenario 16 top layer (old twin): face spots beside the slot at the floor's height, pushed
+        # 5 mm in by the rounded edges below them, counted as beams that went in: left side 30 mm out, centre
+        # 23 mm off
+        "groove_spots_beside_the_slot",
+        # pallet bench scenario 3 layer 2 (old twin): a floor spot 3.8 mm behind the mouth counted as a face spot:
+        # left side 21 mm in, centre 18 mm off
+        "floor_spot_taken_for_the_face",
+    ],
+)
+def test_one_sides_stray_spots_do_not_move_the_lateral_centre(name: str) -> None:
+    # Saved spots (bench/vision_accuracy.py --dump) where one side's boundary or wall was resolved far off with a
+    # narrow bracket and pulled the centre.
+    z = np.load(Path(__file__).parent / "data" / f"{name}.npz")
+    pts = z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"]
+    G, W, D, gh, gd = (float(v) for v in z["recipe"])
+    gw, go = (float(v) for v in z["recipe_lateral"])
+    recipe = Recipe(group_size_m=(G, W, D), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
+    corner = fit_corner(pts, weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=G - 0.01)
+    sigma = float(z["frame_sigma_m"])
+    gap = locate_gap(
+        pts,
+        corner,
+        recipe,
+        beam_origins=z["origins"][z["origin_index"]],
+        finger_thickness_m=float(z["finger"]),
+        finger_width_m=float(z["finger_width"]),
+        min_clearance_m=0.003,
+        frame_uncertainty_m=2 * sigma,
+        location_sigma_m=sigma,
+    )
+    true_c, half, f = z["gap_centre_nominal"], float(z["gap_height"]) / 2, float(z["finger"]) / 2
+    assert abs((gap.centre - true_c) @ gap_frame(corner)[0]) < 4e-3
+    c = float(gap.centre[2])
+    assert gap.clearance_m <= min(true_c[2] + half - (c + f), (c - f) - (true_c[2] - half))
+
+
+@given(
+    c_side=st.floats(-0.1, 0.1),
+    c_corner=st.floats(-0.1, 0.1),
+    s_side=st.floats(1e-5, 0.02),
+    s_corner=st.floats(1e-5, 0.02),
+    grow=st.floats(1.0, 10.0),
+)
+def test_a_side_agrees_within_four_sigmas_of_the_difference(
+    c_side: float, c_corner: float, s_side: float, s_corner: float, grow: float
+) -> None:
+    from cellctl.vision.stack import _side_agrees
+
+    agree = _side_agrees(c_side, s_side, c_corner, s_corner)
+    assert agree == (abs(c_side - c_corner) <= 4.0 * math.hypot(s_side, s_corner))
+    assert agree == _side_agrees(c_corner, s_corner, c_side, s_side)  # symmetric
+    assert _side_agrees(c_side, s_side, c_side, s_corner)  # the same centre always agrees
+    if agree:  # a less certain side (or corner) agrees with whatever a more certain one agreed with
+        assert _side_agrees(c_side, s_side * grow, c_corner, s_corner)
+        assert _side_agrees(c_side, s_side, c_corner, s_corner * grow)
+    assert not _side_agrees(float("nan"), s_side, c_corner, s_corner)
+
+
+@given(sigma=st.floats(0.0, 0.01), more=st.floats(0.0, 0.01))
+def test_the_frame_uncertainty_grows_with_the_location_sigma_and_has_a_floor(sigma: float, more: float) -> None:
+    u = frame_uncertainty(sigma)
+    assert u >= FRAME_SIGMA_FACTOR * MIN_FRAME_SIGMA_M > 0
+    assert frame_uncertainty(sigma + more) >= u
+    if sigma >= MIN_FRAME_SIGMA_M:
+        assert u == pytest.approx(FRAME_SIGMA_FACTOR * sigma)
