@@ -929,6 +929,7 @@ class World:
             lower_face &= (p[:, 1] - self.lean_uv[above, 1] > go) & (p[:, 1] - self.lean_uv[above, 1] < go + gw)
             floor_front = (surf == SURF_SLOT) & (nw > 0.5) & (u_rel < r)
             self._floor_arc(p, d_s, t, lower_face | floor_front, du, z1.astype(np.float64), t_out, n_out)
+            self._end_arcs(p, d_s, t, surf, g, n_loc, u_rel, v_rel, z0.astype(np.float64), z0 + gh, t_out, n_out, under)
         return t_out, n_out, surf, g, st
 
     def _floor_arc(
@@ -965,6 +966,71 @@ class World:
         nu, nw = (cu + lam * du) / r, (cw + lam * dw) / r
         n = np.stack([nu, np.zeros_like(nu), nw], axis=1)
         n_out[rows] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+    def _end_arcs(
+        self,
+        p: FloatArray,
+        d_s: FloatArray,
+        t: FloatArray,
+        surf: NDArray[np.int8],
+        g: NDArray[np.int16],
+        n_loc: FloatArray,
+        u_rel: FloatArray,
+        v_rel: FloatArray,
+        floor_w: FloatArray,
+        ceiling: FloatArray,
+        t_out: FloatArray,
+        n_out: FloatArray,
+        under: FloatArray,
+    ) -> None:
+        """The slot's two vertical end edges (the upper group's face turning into the slot's end walls) as exact
+        arcs (in place).
+
+        In the plane across such an edge (depth u, along the face v) the arc's centre is r behind the face and r
+        inside the material beside the slot. A beam whose sharp hit is on the face within r of the edge, or on the
+        end wall within r of the face, goes on through the material the rounding removed. Travelling toward the
+        material beside the slot it meets the arc; travelling away from it (toward the slot's other end) it
+        either meets the arc or passes beside it into the slot: a beam of lateral slope k (along v per depth)
+        crossing the face less than r (1 + k - sqrt(1 + k^2)) outside the end goes in (`under[i]` = its distance
+        to just inside the end wall's plane, for a second cast), as at the ceiling edge (`_ceiling_arc`). Pushing
+        those face hits along the ray by the local recess (the other edges) kept them on the face: the slot's
+        ends looked 2 mm outside the true ones where the arc puts them 6-7 mm (r = 10 mm, slopes 1.2-1.6).
+        """
+        r = self.edge_round_m
+        go, gw = self.gap_offset_m, self.gap_width_m
+        w = p[:, 2]
+        slotted = (g > 0) & (w >= floor_w) & (w < ceiling)
+        front = surf == SURF_FRONT
+        wall_hit = (surf == SURF_SLOT) & (u_rel < r)
+        du_all, dv_all = d_s[:, 0], d_s[:, 1]
+        # (the end's v, the side of it the material is on: -1 left of the slot, +1 right of it)
+        for v_end, side in ((go, -1.0), (go + gw, 1.0)):
+            on_face = front & (side * (v_rel - v_end) >= 0) & (side * (v_rel - v_end) < r)
+            on_wall = wall_hit & (side * n_loc[:, 1] < -0.5) & (np.abs(v_rel - v_end) < 1e-6)
+            rows = np.nonzero(slotted & (on_face | on_wall) & (du_all > 1e-9))[0]
+            if not rows.size:
+                continue
+            cu = u_rel[rows] - r  # sharp hit minus the arc's centre: depth, along the face
+            cv = v_rel[rows] - (v_end + side * r)
+            du, dv = du_all[rows], dv_all[rows]
+            a = np.maximum(du**2 + dv**2, 1e-12)
+            b = 2.0 * (du * cu + dv * cv)
+            c = cu**2 + cv**2 - r * r
+            disc = b * b - 4.0 * a * c
+            lam = (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a)
+            meets = (disc >= 0.0) & (lam >= -1e-12)
+            # A beam that misses the arc leaves the removed material through the end wall's plane into the slot
+            # (it can only travel away from the material); one that would be under the floor there meets the
+            # lower group's edges first: those keep the push along the ray.
+            lam_in = (v_end - side * 1e-6 - v_rel[rows]) / np.where(meets | (np.abs(dv) < 1e-12), 1.0, dv)
+            w_in = w[rows] + lam_in * d_s[rows, 2]
+            goes_in = ~meets & (w_in > floor_w[rows] + 1e-6) & (w_in < ceiling[rows] - 1e-6)
+            under[rows[goes_in]] = t[rows[goes_in]] + lam_in[goes_in]
+            hit = rows[meets]
+            lam = np.maximum(lam[meets], 0.0)
+            t_out[hit] = t[hit] + lam
+            nu, nv = (cu[meets] + lam * du[meets]) / r, (cv[meets] + lam * dv[meets]) / r
+            n_out[hit] = np.stack([nu, nv, np.zeros_like(nu)], axis=1)
 
     def _ceiling_arc(
         self,

@@ -361,3 +361,53 @@ def test_the_slot_floor_front_edge_is_an_exact_arc(r: float, slope: float, cross
     assert math.hypot(depth - r, height + r) == pytest.approx(r, abs=1e-7)
     assert -1e-9 <= depth <= r + 1e-9 and -r - 1e-9 <= height <= 1e-9
     assert float(hit.normals[0] @ d) < 0  # it faces the beam
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    r=st.floats(0.004, 0.03),
+    slope=st.floats(0.3, 3.0),  # the beam's lateral slope: along the face per depth
+    cross=st.floats(0.0002, 0.99),  # where it crosses the face plane, as a fraction of r outside the slot's end
+    right=st.booleans(),
+    away=st.booleans(),  # travelling away from the material beside that end (toward the slot's other end)
+)
+def test_the_slot_end_edges_are_exact_arcs(r: float, slope: float, cross: float, right: bool, away: bool) -> None:
+    """A beam crossing the face within r outside one of the slot's two vertical end edges: travelling toward the
+    slot's other end it enters the slot exactly when it passes beside the arc (crossing less than
+    r (1 + k - sqrt(1 + k^2)) outside the end), else it ends on the arc; travelling toward the material it ends on
+    the arc. A beam entering the mouth that meets an end wall within r of the face ends on the arc too."""
+    w = _world(stack={"edge_round_m": r})
+    g = w.group_truth(w.top_group)
+    mouth = np.array(g.gap_centre_m)
+    inward = np.array(g.insertion_dir)
+    along = w.R_world_stack[:, 1]
+    side = 1.0 if right else -1.0  # the material beside this end is on this side of it (along v)
+    end = mouth + side * (g.gap_width_m / 2) * along
+    lateral = -side if away else side
+    d = inward + lateral * slope * along - np.array([0.0, 0.0, 0.05])  # a little down: stays in the slot's band
+    d /= np.linalg.norm(d)
+
+    def on_arc(p: np.ndarray) -> None:
+        depth, out = float((p - end) @ inward), float(side * ((p - end) @ along))
+        assert math.hypot(depth - r, out - r) == pytest.approx(r, abs=1e-7)
+        assert -1e-9 <= depth <= r + 1e-9 and -1e-9 <= out <= r + 1e-9
+
+    start = end + side * cross * r * along  # on the face plane
+    hit = w.raycast_detailed((start - 0.5 * d)[None], d[None])
+    p = hit.points[0]
+    rise = r * (1 + slope - math.sqrt(1 + slope * slope))
+    if away and cross * r < rise - 1e-6:
+        assert hit.surface[0] == SURF_SLOT and float((p - end) @ inward) > r  # on into the slot
+    elif not away or cross * r > rise + 1e-6:
+        assert hit.surface[0] == SURF_FRONT
+        on_arc(p)
+        assert float(hit.normals[0] @ d) < 0  # it faces the beam
+    if not away:
+        # entering the mouth just inside this end, toward its wall: where it meets the wall's plane less than r
+        # behind the face, it is on the arc instead
+        depth_at_wall = cross * r
+        start = end - side * depth_at_wall * slope * along
+        hit = w.raycast_detailed((start - 0.5 * d)[None], d[None])
+        assert hit.surface[0] == SURF_SLOT
+        on_arc(hit.points[0])
+        assert float(hit.normals[0] @ d) < 0
