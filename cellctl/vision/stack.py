@@ -43,6 +43,7 @@ __all__ = [
     "Gap",
     "GapGeometry",
     "corner_profile_distance",
+    "end_boundary_offsets",
     "fit_corner",
     "fit_edge_profile",
     "fit_plane",
@@ -869,8 +870,11 @@ def locate_gap(
     # 5. Sides, along s, among beams that crossed the mouth's height band: entered vs on the face beside.
     band = valid_beam & (h_cross > h_bot_1 + 0.01) & (h_cross < h_top - 0.003)
     # Went in: more than a face tolerance behind the plane (floor, or the slot's end wall for beams travelling
-    # toward it). A rounded lip (radius r) only puts spots that deep within ~r - sqrt(r^2 - (r - tol)^2) of the
-    # edge (3 mm for r = 10 mm), so the side found is at most that much inside the true one.
+    # toward it). On the end the beams travel away from, the rounded vertical edge is concave seen from the head
+    # (as the ceiling's, 4b): beams crossing the face up to `under_edge_rise(r, k)` outside the end (k the beams'
+    # lateral slope) pass beside its arc into the slot, so the boundary found there is outside the true end
+    # (6-7 mm for r = 10 mm at the bench's slopes of 1.2-1.6) and over-states the blade's room. It is moved in by
+    # that (`end_boundary_offsets`, the fitted radius of 4b), and what the fit leaves open widens its bracket.
     near_s = (s > s0n - 0.06) & (s < s1n + 0.06)
     went_in = band & near_s & (d >= face_tol_m) & (d < recipe.gap_depth_m + 0.01) & (h > h_bot_1 - floor_tol_m)
     on_face = band & near_s & (d < face_tol_m) & (d > -2 * face_tol_m)
@@ -887,6 +891,8 @@ def locate_gap(
     side_sigma: list[float] = []  # of each side's lateral centre
     walls_seen: list[str] = []
     wall_sigma: dict[str, float] = {}
+    r_lo = max(r_edge - r_spread - edge_radius_margin_m, 0.0)
+    r_hi_s = min(r_edge + r_spread + edge_radius_margin_m, edge_radius_max_m)
     for name, want, face_sel, in_sel in (
         ("left", s0n, s_cross < s0n + 0.03, s_cross < s0n + 0.08),
         ("right", s1n, s_cross > s1n - 0.03, s_cross > s1n - 0.08),
@@ -927,6 +933,20 @@ def locate_gap(
             if fb.sum() >= min_side_spots and ib.sum() >= min_side_spots:
                 lo, hi = (s_cross[fb], s_cross[ib]) if name == "left" else (s_cross[ib], s_cross[fb])
                 edge, br, bad = _boundary(lo, hi)
+            # The rounded end: both boundaries lie outside the true end by the arc's offsets (the cut sets' by
+            # the middle of the stretch the arc leaves without spots, the uncut sets' by where the arc's spots
+            # get deeper than the face tolerance); the radius's range as fitted (4b) widens the brackets.
+            k_side = float(np.median(np.abs(ks[face_m | in_m])))
+            out_cut, out_raw = end_boundary_offsets(r_edge, k_side, face_tol_m)
+            ends = [end_boundary_offsets(r_x, k_side, face_tol_m) for r_x in (r_lo, r_hi_s)]
+            tol_cut = max(abs(e[0] - out_cut) for e in ends)
+            tol_raw = max(abs(e[1] - out_raw) for e in ends)
+            inward = 1.0 if name == "left" else -1.0
+            edge, br = edge + inward * out_cut, br + 2.0 * tol_cut
+            raw = (raw[0] + inward * out_raw, raw[1] + 2.0 * tol_raw, raw[2])
+            checks[f"side_{name}_slope"] = k_side
+            checks[f"side_{name}_end_offset_m"] = out_cut
+            checks[f"side_{name}_end_offset_tol_m"] = tol_cut
         sides.append((name, edge, br, bad))
         raw_sides.append((name, *raw))
         # A face/entered boundary is known to its empty bracket (uniform: bracket / sqrt(12)), an end wall to its
@@ -1197,6 +1217,30 @@ def under_edge_rise(radius_m: float, slope: float) -> float:
     """
     k = max(float(slope), 0.0)
     return max(float(radius_m), 0.0) * (1.0 + k - float(np.sqrt(1.0 + k * k)))
+
+
+def end_boundary_offsets(radius_m: float, slope: float, face_tol_m: float) -> tuple[float, float]:
+    """How far outside a slot's true end the face/entered boundary puts it, on a rounded vertical end edge (radius
+    r), for beams of lateral `slope` k (along the face per depth) travelling away from that end.
+
+    In the plane across the edge (x depth behind the face, y along the face from the end, the material at y < 0),
+    the arc is y_a(x) = -r + sqrt(r^2 - (r - x)^2); a beam crossing the face at y_c meets it where y_c + k x =
+    y_a(x), or passes beside it into the slot where y_c > -under_edge_rise(r, k) (tangent at x_t = r (1 - k /
+    sqrt(1 + k^2))). A face spot is a hit less than `face_tol` deep, so the face set ends at the crossing of the
+    beam that meets the arc at x = min(face_tol, x_t).
+
+    Returns (the cut sets' boundary: the middle of the empty stretch between the face set's end and the first beam
+    that went in; the uncut sets': the face set's end, the deeper arc spots counting as beams in), both >= 0, m.
+    """
+    r = max(float(radius_m), 0.0)
+    k = max(float(slope), 0.0)
+    rise = under_edge_rise(r, k)
+    if r <= 0:
+        return 0.0, 0.0
+    x_t = r * (1.0 - k / float(np.sqrt(1.0 + k * k)))
+    x_f = min(max(float(face_tol_m), 0.0), x_t)
+    face_end = r - float(np.sqrt(max(r * r - (r - x_f) ** 2, 0.0))) + k * x_f  # outside the end, >= rise
+    return 0.5 * (face_end + rise), face_end
 
 
 def corner_profile_distance(x: FloatArray, y: FloatArray, radius_m: float | FloatArray) -> FloatArray:

@@ -21,9 +21,11 @@ from cellctl.vision.stack import (
     SLOPE_SIGMA_FACTOR,
     Corner,
     Recipe,
+    _boundary,
     _finger_path,
     _floor_height,
     corner_profile_distance,
+    end_boundary_offsets,
     fit_corner,
     fit_edge_profile,
     frame_uncertainty,
@@ -579,3 +581,58 @@ def test_the_frame_uncertainty_grows_with_the_location_sigma_and_has_a_floor(sig
     assert frame_uncertainty(sigma + more) >= u
     if sigma >= MIN_FRAME_SIGMA_M:
         assert u == pytest.approx(FRAME_SIGMA_FACTOR * sigma)
+
+
+def _march_end(r: float, k: float, tol: float, y_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A 2D ray march of beams crossing the face at y_c (along the face from a rounded slot end, the material at
+    y < 0) travelling away from the end at slope k: each beam's depth where it meets the material (inf: none)."""
+    x = np.linspace(0.0, r, 4001)
+    arc = -r + np.sqrt(np.maximum(r * r - (r - x) ** 2, 0.0))
+    inside = y_c[:, None] + k * x[None, :] <= arc[None, :]
+    first = np.where(inside.any(axis=1), x[np.argmax(inside, axis=1)], np.inf)
+    return np.where(y_c <= -r, 0.0, first), first
+
+
+@settings(max_examples=30, deadline=None)
+@given(r=st.floats(0.003, 0.03), k=st.floats(0.3, 3.0))
+def test_the_rounded_slot_ends_boundaries_lie_where_a_ray_march_puts_them(r: float, k: float) -> None:
+    # Face spots: hits less than the face tolerance deep; the cut sets' beams in: no hit (on into the slot), the
+    # uncut sets' also the deeper hits on the arc. Beams every 0.05 mm: each boundary within a beam of its offset.
+    tol = 0.004
+    y_c = np.arange(-0.06, 0.02, 5e-5)
+    depth, _ = _march_end(r, k, tol, y_c)
+    face, went, deep = y_c[depth < tol], y_c[~np.isfinite(depth)], y_c[np.isfinite(depth) & (depth >= tol)]
+    out_cut, out_raw = end_boundary_offsets(r, k, tol)
+    cut, _, bad_cut = _boundary(face, went)
+    raw, _, bad_raw = _boundary(face, np.concatenate([went, deep]))
+    assert bad_cut == 0 and bad_raw == 0
+    assert abs(-cut - out_cut) < 2e-4 and abs(-raw - out_raw) < 2e-4
+    # outside the end by at least the rise under the edge (the beams that passed beside it), at most the radius
+    # and the slope's reach at the face tolerance
+    assert under_edge_rise(r, k) - 1e-12 <= out_cut <= out_raw + 1e-12 <= r + k * tol + 2e-12
+    assert end_boundary_offsets(0.0, k, tol) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_side_the_beams_travel_away_from_is_corrected_for_the_rounded_end(seed: int) -> None:
+    # The twin's slot ends are exact arcs (r = 10 mm): beams crossing the face up to 7 mm outside the left end
+    # pass beside the arc into the slot, and the face/entered boundary sat 8-9 mm outside the true end
+    # (uncorrected). Moved in by the arc's offset for the fitted radius, it is within its bracket's half of the
+    # true end; the right side, placed by its end wall's plane, needs no correction.
+    world = World(parse_scenario({"scenario": {"seed": seed}}))
+    gt = world.group_truth(world.top_group)
+    P, O = _scan_points(world, 0.0002, seed)
+    corner = fit_corner(P, weights_toward=np.array(gt.corner_m) + 0.01, max_depth_m=0.11)
+    gap = locate_gap(P, corner, Recipe(), beam_origins=O)
+    c, R0 = gap.checks, gap_frame(corner)[0]
+    along, mouth = world.R_world_stack[:, 1], np.array(gt.gap_centre_m)
+    for name, sign in (("left", -1.0), ("right", 1.0)):
+        true_s = c["lateral_s_m"] + float((mouth + sign * gt.gap_width_m / 2 * along - gap.centre) @ R0)
+        outside = sign * (c[f"side_{name}_s_m"] - true_s)
+        assert c[f"side_{name}_used"] == 1.0
+        if name == "left":
+            assert c["side_left_end_offset_m"] > 0.006
+            assert abs(outside) < min(2.5e-3, 0.5 * c["side_left_bracket_m"])
+        else:
+            assert "side_right_end_offset_m" not in c
+            assert abs(outside) < 1e-3
