@@ -20,6 +20,7 @@ from cellctl.vision.stack import (
     MIN_FRAME_SIGMA_M,
     SLOPE_SIGMA_FACTOR,
     Corner,
+    Gap,
     Recipe,
     _boundary,
     _finger_path,
@@ -317,12 +318,10 @@ def test_a_face_row_of_a_recessed_lower_group_is_not_taken_for_the_floor() -> No
     assert gap.clearance_m <= true_clearance
 
 
-def test_floor_spots_just_behind_the_mouth_do_not_block_the_blades_path() -> None:
-    # Saved spots of the pallet bench's scenario 5 (seed 2026), top layer (bench/vision_accuracy.py --dump): neither
-    # slot end resolved, so way 2 is the open mouth across the blade's span. Floor spots less than the face
-    # tolerance behind the mouth, whose beams crossed it 10-14 mm above the floor, counted as face spots in the
-    # path and refused the gap; they are on the floor, not on a face.
-    z = np.load(Path(__file__).parent / "data" / "floor_spots_behind_the_mouth.npz")
+def _saved_gap(name: str) -> tuple[np.lib.npyio.NpzFile, Corner, Gap]:
+    """Saved spots (tests/vision/data/NAME.npz, from `bench/vision_accuracy.py --dump`) through the corner and gap
+    fits as the bench calls them (the frame term at 2 location sigmas, as when they were saved)."""
+    z = np.load(Path(__file__).parent / "data" / f"{name}.npz")
     pts = z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"]
     G, W, D, gh, gd = (float(v) for v in z["recipe"])
     gw, go = (float(v) for v in z["recipe_lateral"])
@@ -340,6 +339,15 @@ def test_floor_spots_just_behind_the_mouth_do_not_block_the_blades_path() -> Non
         frame_uncertainty_m=2 * sigma,
         location_sigma_m=sigma,
     )
+    return z, corner, gap
+
+
+def test_floor_spots_just_behind_the_mouth_do_not_block_the_blades_path() -> None:
+    # Saved spots of the pallet bench's scenario 5 (seed 2026), top layer (bench/vision_accuracy.py --dump): neither
+    # slot end resolved, so way 2 is the open mouth across the blade's span. Floor spots less than the face
+    # tolerance behind the mouth, whose beams crossed it 10-14 mm above the floor, counted as face spots in the
+    # path and refused the gap; they are on the floor, not on a face.
+    z, _corner, gap = _saved_gap("floor_spots_behind_the_mouth")
     assert gap.checks["sides_resolved"] == 0 and gap.checks["path_face_spots"] == 0
     true_c, half, f = z["gap_centre_nominal"], float(z["gap_height"]) / 2, float(z["finger"]) / 2
     c = float(gap.centre[2])
@@ -528,24 +536,7 @@ def test_a_side_left_out_of_the_centre_still_bounds_the_blade() -> None:
 def test_one_sides_stray_spots_do_not_move_the_lateral_centre(name: str) -> None:
     # Saved spots (bench/vision_accuracy.py --dump) where one side's boundary or wall was resolved far off with a
     # narrow bracket and pulled the centre.
-    z = np.load(Path(__file__).parent / "data" / f"{name}.npz")
-    pts = z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"]
-    G, W, D, gh, gd = (float(v) for v in z["recipe"])
-    gw, go = (float(v) for v in z["recipe_lateral"])
-    recipe = Recipe(group_size_m=(G, W, D), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
-    corner = fit_corner(pts, weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=G - 0.01)
-    sigma = float(z["frame_sigma_m"])
-    gap = locate_gap(
-        pts,
-        corner,
-        recipe,
-        beam_origins=z["origins"][z["origin_index"]],
-        finger_thickness_m=float(z["finger"]),
-        finger_width_m=float(z["finger_width"]),
-        min_clearance_m=0.003,
-        frame_uncertainty_m=2 * sigma,
-        location_sigma_m=sigma,
-    )
+    z, corner, gap = _saved_gap(name)
     true_c, half, f = z["gap_centre_nominal"], float(z["gap_height"]) / 2, float(z["finger"]) / 2
     assert abs((gap.centre - true_c) @ gap_frame(corner)[0]) < 4e-3
     c = float(gap.centre[2])
