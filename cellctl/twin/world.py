@@ -86,6 +86,19 @@ class RayHitsDetailed(NamedTuple):
     face_st: FloatArray
 
 
+def _circle_entry(
+    cx: FloatArray, cy: FloatArray, dx: FloatArray, dy: FloatArray, r: float
+) -> tuple[FloatArray, FloatArray]:
+    """Rays (x, y) = (cx, cy) + lam (dx, dy) in the plane across a rounded edge, from points relative to the arc's
+    centre, against the circle of radius r: the smaller root lam (the discriminant clamped at 0, so a ray that
+    misses gets its closest approach) and the discriminant (negative where the ray misses)."""
+    a = np.maximum(dx**2 + dy**2, 1e-12)
+    b = 2.0 * (dx * cx + dy * cy)
+    c = cx**2 + cy**2 - r * r
+    disc = b * b - 4.0 * a * c
+    return (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a), disc
+
+
 @dataclass(frozen=True)
 class WorldState:
     """A consistent snapshot of the device state the other servers set."""
@@ -958,10 +971,7 @@ class World:
         cu = p[rows, 0] - (face_u[rows] + r)  # sharp hit minus the arc's centre: depth, height
         cw = p[rows, 2] - (top_w[rows] - r)
         du, dw = d_s[rows, 0], d_s[rows, 2]
-        a = np.maximum(du**2 + dw**2, 1e-12)
-        b = 2.0 * (du * cu + dw * cw)
-        c = cu**2 + cw**2 - r * r
-        lam = np.maximum((-b - np.sqrt(np.maximum(b * b - 4.0 * a * c, 0.0))) / (2.0 * a), 0.0)
+        lam = np.maximum(_circle_entry(cu, cw, du, dw, r)[0], 0.0)
         t_out[rows] = t[rows] + lam
         nu, nw = (cu + lam * du) / r, (cw + lam * dw) / r
         n = np.stack([nu, np.zeros_like(nu), nw], axis=1)
@@ -1013,11 +1023,7 @@ class World:
             cu = u_rel[rows] - r  # sharp hit minus the arc's centre: depth, along the face
             cv = v_rel[rows] - (v_end + side * r)
             du, dv = du_all[rows], dv_all[rows]
-            a = np.maximum(du**2 + dv**2, 1e-12)
-            b = 2.0 * (du * cu + dv * cv)
-            c = cu**2 + cv**2 - r * r
-            disc = b * b - 4.0 * a * c
-            lam = (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a)
+            lam, disc = _circle_entry(cu, cv, du, dv, r)
             meets = (disc >= 0.0) & (lam >= -1e-12)
             # A beam that misses the arc leaves the removed material through the end wall's plane into the slot
             # (it can only travel away from the material); one that would be under the floor there meets the
@@ -1073,10 +1079,7 @@ class World:
         if hit.any():
             cu = -r * np.ones(int(hit.sum()))  # face hit minus the arc's centre: depth, height
             cw = s_up[hit] - r
-            a = du[hit] ** 2 + dw[hit] ** 2
-            b = 2.0 * (du[hit] * cu + dw[hit] * cw)
-            c = cu**2 + cw**2 - r * r
-            lam = np.maximum((-b - np.sqrt(np.maximum(b * b - 4.0 * a * c, 0.0))) / (2.0 * a), 0.0)
+            lam = np.maximum(_circle_entry(cu, cw, du[hit], dw[hit], r)[0], 0.0)
             rows = fm[hit]
             t_out[rows] = t[rows] + lam
             nu, nw = (cu + lam * du[hit]) / r, (cw + lam * dw[hit]) / r
