@@ -141,18 +141,24 @@ async def set_outputs(ctx: CellContext, changes: dict[int, bool]) -> None:
     On a failure the other switches are cancelled and awaited before the first error is raised as itself,
     so nothing switches after the caller's cleanup.
     """
-    robot = ctx.devices.robot
-    tasks = [asyncio.ensure_future(robot.set_digital_out(do, v)) for do, v in sorted(changes.items())]
-    if not tasks:
+    if not changes:
         return
+    robot = ctx.devices.robot
     with doing("io"):
-        try:
-            await asyncio.gather(*tasks)
-        except BaseException:
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-            raise
+        await both(*(robot.set_digital_out(do, v) for do, v in sorted(changes.items())))
+
+
+async def both(*aws: Any) -> None:
+    """Await several device actions side by side; on a failure the others are cancelled and awaited, and the
+    first error is raised as itself (a fault keeps its code)."""
+    tasks = [asyncio.ensure_future(a) for a in aws]
+    try:
+        await asyncio.gather(*tasks)
+    except BaseException:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        raise
 
 
 @dataclass

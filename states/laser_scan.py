@@ -17,7 +17,7 @@ from cellctl.activity import doing
 from cellctl.context import CellContext, StateHandler
 from cellctl.faults import LaserFailed
 from cellctl.fsm import State
-from states.common import Stopwatch, capture_all, current_q, move_joints, off_loop, set_output
+from states.common import Stopwatch, both, capture_all, current_q, move_joints, off_loop, set_output
 
 
 @dataclass
@@ -30,19 +30,6 @@ class ScanResult:
     points_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     origins_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     located_per_shot: list[int] = field(default_factory=list)
-
-
-async def both(*aws: Any) -> None:
-    """Await several device actions side by side; on a failure the others are cancelled and awaited, and the
-    first error is raised as itself (a fault keeps its code)."""
-    tasks = [asyncio.ensure_future(a) for a in aws]
-    try:
-        await asyncio.gather(*tasks)
-    except BaseException:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        raise
 
 
 def ptu_mount(ctx: CellContext) -> Any:
