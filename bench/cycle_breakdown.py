@@ -29,6 +29,8 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 
 def transitions(log_path: Path) -> list[tuple[float, str, float | None]]:
     """(epoch s, destination state, arm motion meter s or None) of every transition in a daemon log."""
@@ -101,6 +103,74 @@ def timing_steps(log_path: Path, since: float | None = None) -> dict[str, dict[s
     return {k: dict(v) for k, v in total.items()}
 
 
+def move_events(log_path: Path, since: float | None = None) -> list[dict[str, Any]]:
+    """Every `move` event of a daemon log (`states.common`: one per arm move, with its state), from epoch s
+    `since`."""
+    out = []
+    for line in log_path.read_text(encoding="utf-8", errors="replace").splitlines():
+        body = line[line.index(">") + 1 :] if line.startswith("<") else line
+        try:
+            ev = json.loads(body)
+        except json.JSONDecodeError:
+            continue
+        if ev.get("event") != "move":
+            continue
+        if since is not None and datetime.fromisoformat(ev["timestamp"].replace("Z", "+00:00")).timestamp() < since:
+            continue
+        out.append(ev)
+    return out
+
+
+def priced_move(ev: dict[str, Any], dh: Any) -> dict[str, Any]:
+    """One move with its size and the controller's rest-to-rest profile for it (the twin's UR emulator's
+    trapezoid, cell s): a joint move's leading joint (rad) and the flange's chord (m), a linear move's path (m)."""
+    from cellctl.csm.kinematics import forward, matrix_to_pose
+    from cellctl.twin.ur_emulator_motion import joint_move_profile, linear_move_profile
+
+    q0 = np.asarray(ev["q0"], dtype=float)
+    to = np.asarray(ev["to"], dtype=float)
+    T0 = forward(dh, q0)
+    if ev["kind"] == "joint":
+        prof = joint_move_profile(q0, to, float(ev["speed"]), float(ev["accel"]), dh)
+        lead = int(np.argmax(np.abs(to - q0)))
+        size = {"lead_joint": lead, "lead_rad": round(float(abs(to - q0)[lead]), 3)}
+        chord = float(np.linalg.norm(forward(dh, to)[:3, 3] - T0[:3, 3]))
+    else:
+        prof = linear_move_profile(matrix_to_pose(T0), to, float(ev["speed"]), float(ev["accel"]))
+        chord = float(np.linalg.norm(to[:3] - T0[:3, 3]))
+        size = {}
+    peak = prof.v_max * (1.0 if ev["kind"] == "joint" else chord)  # normalised path: times its length (linear)
+    return {
+        "kind": ev["kind"],
+        **size,
+        "flange_m": round(chord, 3),
+        "speed": ev["speed"],
+        "accel": ev["accel"],
+        "planned_s": round(prof.duration_s, 3),
+        "cruise_share": round(1.0 - 2 * prof.t_accel_s / prof.duration_s, 2) if prof.duration_s > 0 else 0.0,
+        "peak_speed_share": round(peak / float(ev["speed"]), 2) if ev["kind"] == "linear" else None,
+        "wall_s": ev.get("wall_s"),
+    }
+
+
+def motion_budget(moves: list[dict[str, Any]], dh: Any, speed: float, n: int) -> dict[str, Any]:
+    """Per state, the moves of one group in order (the first group's when `n` groups' moves are given: the
+    sequence repeats) and the planned and the measured seconds per group (the call's wall time times the sim's
+    speed: the command's round trip and the end check included)."""
+    per: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for ev in moves:
+        per[str(ev.get("state"))].append(priced_move(ev, dh))
+    out: dict[str, Any] = {}
+    for st, ms in per.items():
+        out[st] = {
+            "moves_per_group": round(len(ms) / n, 2),
+            "planned_s_per_group": round(sum(m["planned_s"] for m in ms) / n, 3),
+            "call_s_per_group": round(sum((m["wall_s"] or 0.0) for m in ms) * speed / n, 3),
+            "moves": ms if n == 1 else ms[: max(1, round(len(ms) / n))],
+        }
+    return out
+
+
 def per_state_seconds(trs: list[tuple[float, str, float | None]]) -> dict[str, float]:
     """Total wall seconds spent in each state (the last state, still current, is not counted)."""
     total: dict[str, float] = defaultdict(float)
@@ -146,6 +216,24 @@ def _real_estimate(
         "not_motion_s_per_group": round(sum(est.values()), 3),
         "not_motion_s_per_group_without_compute": round(sum(v for k, v in est.items() if k != "compute"), 3),
         "twin_rendering_s_per_group": round(sum(tot_still.values()) - sum(est.values()), 3),
+    }
+
+
+def _budget(out: Path, since: float | None, speed: float, n: int) -> dict[str, Any] | None:
+    """`motion_budget` of a sim's daemon log with the robot model of its config (None: no move events)."""
+    import tomllib
+
+    from cellctl.csm.kinematics import dh_for
+
+    moves = move_events(out / "daemon.log", since)
+    if not moves:
+        return None
+    model = tomllib.loads((out / "config.toml").read_text())["robot"]["model"]
+    budget = motion_budget(moves, dh_for(model), speed, n)
+    return {
+        "planned_s_per_group": round(sum(v["planned_s_per_group"] for v in budget.values()), 3),
+        "call_s_per_group": round(sum(v["call_s_per_group"] for v in budget.values()), 3),
+        "per_state": budget,
     }
 
 
@@ -221,6 +309,7 @@ def main() -> int:
             what: {k: (int(v) if k == "count" else round(v * speed / n, 3)) for k, v in steps.items()}
             for what, steps in timing_steps(args.out / "daemon.log", since).items()
         },
+        "motion_budget": _budget(args.out, since, speed, n),
         "cycle_s_mean": round(sum(lay["cycle_s"] for lay in picked) / n, 3),
         "motion_s_mean": round(sum(lay.get("motion_s") or 0.0 for lay in picked) / n, 3),
         "not_motion_s_mean": round(sum(lay["cycle_s"] - (lay.get("motion_s") or 0.0) for lay in picked) / n, 3),

@@ -63,13 +63,30 @@ def current_q(ctx: CellContext) -> FloatArray:
     return np.asarray(ctx.devices.robot.state().q, dtype=float)
 
 
+def _log_move(kind: str, q0: FloatArray, target: FloatArray, speed: float, accel: float, t0: float) -> None:
+    """One `move` event per arm move: where from (joints), where to (joints, or the flange pose of a linear
+    move), the commanded speed and acceleration and the call's wall seconds (bench/cycle_breakdown.py's motion
+    budget prices each move's profile from them)."""
+    logs.get_logger("cellctl.motion").info(
+        "move",
+        kind=kind,
+        q0=[round(float(v), 5) for v in q0],
+        to=[round(float(v), 5) for v in target],
+        speed=speed,
+        accel=accel,
+        wall_s=round(time.monotonic() - t0, 4),
+    )
+
+
 async def move_joints(ctx: CellContext, q: Sequence[float] | FloatArray, *, speed_rps: float | None = None) -> None:
     """A joint move at the configured speed."""
     r = ctx.settings.robot
+    target = np.asarray(q, dtype=float)
+    v, a = speed_rps or r.joint_speed_rps, r.joint_accel_rps2
+    q0, t0 = current_q(ctx), time.monotonic()
     with doing("robot"):  # the command's round trip and the arm's start and stop below the motion meter's speed
-        await ctx.devices.robot.move_joints(
-            np.asarray(q, dtype=float), speed_rps=speed_rps or r.joint_speed_rps, accel_rps2=r.joint_accel_rps2
-        )
+        await ctx.devices.robot.move_joints(target, speed_rps=v, accel_rps2=a)
+    _log_move("joint", q0, target, v, a, t0)
 
 
 async def move_linear(ctx: CellContext, T_base_flange: FloatArray, *, speed_mps: float | None = None) -> None:
@@ -77,10 +94,12 @@ async def move_linear(ctx: CellContext, T_base_flange: FloatArray, *, speed_mps:
     from cellctl.csm.kinematics import matrix_to_pose
 
     r = ctx.settings.robot
+    pose = matrix_to_pose(T_base_flange)
+    v, a = speed_mps or r.linear_speed_mps, r.linear_accel_mps2
+    q0, t0 = current_q(ctx), time.monotonic()
     with doing("robot"):
-        await ctx.devices.robot.move_linear(
-            matrix_to_pose(T_base_flange), speed_mps=speed_mps or r.linear_speed_mps, accel_mps2=r.linear_accel_mps2
-        )
+        await ctx.devices.robot.move_linear(pose, speed_mps=v, accel_mps2=a)
+    _log_move("linear", q0, pose, v, a, t0)
 
 
 def juncture_q(

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import pytest
 
-from bench.cycle_breakdown import per_state_activity, real_cell_estimate
+from bench.cycle_breakdown import motion_budget, per_state_activity, real_cell_estimate
 
 
 def _ev(t: float, dest: str, still: dict[str, float]) -> tuple[float, str, float | None, dict[str, Any]]:
@@ -41,3 +42,46 @@ def test_twin_camera_rounds_are_put_at_a_real_frame_and_nothing_else_changes() -
 def test_rounds_faster_than_the_real_frame_are_not_made_slower() -> None:
     est = real_cell_estimate({"camera": 1.0}, {"camera": 100}, {"camera": 1.0}, 0.033)
     assert est["camera"] == 1.0
+
+
+def _move(state: str, kind: str, q0: list[float], to: list[float], v: float, a: float, wall: float) -> dict[str, Any]:
+    return {"event": "move", "state": state, "kind": kind, "q0": q0, "to": to, "speed": v, "accel": a, "wall_s": wall}
+
+
+def test_the_motion_budget_prices_each_move_by_the_controllers_profile_per_state() -> None:
+    from cellctl.csm.kinematics import dh_for, forward, matrix_to_pose
+
+    dh = dh_for("ur10e")
+    q0 = [0.0, -1.5, -2.0, -1.0, -1.5, 0.0]
+    q1 = [1.0, -1.5, -2.0, -1.0, -1.5, 0.0]  # the base alone, 1 rad
+    T = forward(dh, np.asarray(q1))
+    T[2, 3] += 0.08  # 8 cm straight up
+    moves = [
+        _move("place", "joint", q0, q1, 2.0, 4.0, 1.1),
+        _move("lift", "linear", q1, matrix_to_pose(T).tolist(), 0.5, 1.5, 0.5),
+    ]
+    budget = motion_budget(moves, dh, speed=2.0, n=1)
+    # 1 rad at 2 rad/s after 0.5 s of ramp at 4 rad/s^2 each way: 0.5 + 0.5 s
+    (joint,) = budget["place"]["moves"]
+    assert joint["lead_joint"] == 0 and joint["lead_rad"] == 1.0
+    assert joint["planned_s"] == pytest.approx(1.0, abs=1e-3)
+    # 8 cm at 1.5 m/s^2 never reaches 0.5 m/s: a triangle of 2 sqrt(d / a)
+    (line,) = budget["lift"]["moves"]
+    assert line["flange_m"] == pytest.approx(0.08, abs=1e-3)
+    assert line["planned_s"] == pytest.approx(2 * (0.08 / 1.5) ** 0.5, abs=1e-3)
+    assert line["peak_speed_share"] < 1.0
+    # the measured call is wall time: cell time is wall time times the sim's speed
+    assert budget["place"]["call_s_per_group"] == pytest.approx(2.2)
+    assert budget["lift"]["planned_s_per_group"] == pytest.approx(line["planned_s"], abs=1e-3)
+
+
+def test_the_budget_is_per_group_and_lists_one_groups_moves() -> None:
+    from cellctl.csm.kinematics import dh_for
+
+    q0 = [0.0, -1.5, -2.0, -1.0, -1.5, 0.0]
+    q1 = [0.5, -1.5, -2.0, -1.0, -1.5, 0.0]
+    moves = [_move("insert", "joint", q0, q1, 2.0, 4.0, 1.0), _move("insert", "joint", q1, q0, 2.0, 4.0, 1.0)]
+    budget = motion_budget(moves, dh_for("ur10e"), speed=1.0, n=2)
+    assert budget["insert"]["moves_per_group"] == 1.0
+    assert len(budget["insert"]["moves"]) == 1
+    assert budget["insert"]["call_s_per_group"] == pytest.approx(1.0)
