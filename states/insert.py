@@ -19,7 +19,6 @@ from states.common import (
     current_q,
     flange_pose,
     juncture_q,
-    move_joints,
     move_linear,
     off_loop,
     sample_cues,
@@ -105,9 +104,10 @@ class Insert(StateHandler):
         )
         q_entry = juncture_q(ctx, entry, direction, q_app2)
         sw.lap("plan")
-        if np.max(np.abs(q_app2 - current_q(ctx))) > 1e-4:
-            await move_joints(ctx, q_app2)
-        sw.lap("re_approach")
+        # Straight on from the first approach pose to the re-located gap's entry: one linear move in free air (both
+        # ends stand off the face, the entry by ENTRY_STANDOFF_M), instead of a joint move to the re-located
+        # approach pose (a few mrad away), a stop there, and then the line. The last ENTRY_STANDOFF_M + depth
+        # still run along the insertion direction, slowly.
         await move_linear(ctx, flange_pose(ctx, q_entry))
         sw.lap("to_entry")
         await move_linear(ctx, flange_pose(ctx, q_in), speed_mps=ctx.settings.robot.insert_speed_mps)

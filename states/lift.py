@@ -1,13 +1,13 @@
-"""lift: raise the clamped group off the stack, then draw it straight back out of the slot."""
+"""lift: raise the clamped group off the stack, then draw it straight back out of the slot, rising on the way."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from cellctl.context import CellContext, StateHandler
-from cellctl.faults import LoadLost
+from cellctl.faults import LoadLost, NoIkSolution
 from cellctl.fsm import State
-from states.common import current_q, flange_pose, move_linear
+from states.common import FloatArray, current_q, flange_pose, move_linear, nominal_dh
 
 
 class Lift(StateHandler):
@@ -28,7 +28,36 @@ class Lift(StateHandler):
         direction = np.asarray(ctx.insert_plan["direction"], dtype=float)
         T_out = T_up.copy()
         T_out[:3, 3] -= direction * (ctx.recipe.insert_depth_m + 0.10)
-        await move_linear(ctx, T_out)
+        await move_linear(ctx, rising_draw_back(ctx, T_out))
         if not robot.tool_digital_in(io.press_at_end_tool_di):
             raise LoadLost("press feedback dropped while drawing the group out")
         return "lifted"
+
+
+def rising_draw_back(ctx: CellContext, T_out: FloatArray) -> FloatArray:
+    """The draw-back's end raised as far as `place` would raise the group before it turns away (the place
+    clearance over the remaining stack, `states.transfer`), so that the rise is part of this move instead of a
+    move and a stop of its own (0.37 s of the 0.5 m/s linear profile for the default recipe's 5 cm, plus the stop).
+
+    The orientation is the same at both ends, so at every fraction of the way each point of the load is higher
+    than on the level draw-back by that fraction of the rise: never nearer the stack than the level way. Without a
+    stack estimate, or when the raised end is out of reach (nominal IK), the level end: `place` rises (or refuses)
+    on its own then, as before.
+    """
+    from cellctl.csm.kinematics import inverse
+    from states.laser_scan import held_load
+    from states.transfer import load_points, remaining_stack, rise_over_stack_m
+
+    stack = remaining_stack(ctx)
+    if stack is None:
+        return T_out
+    rise = rise_over_stack_m(T_out, load_points(held_load(ctx)), stack, ctx.settings.place.clearance_m)
+    if rise <= 0.0:
+        return T_out
+    T = np.array(T_out, dtype=float)
+    T[2, 3] += rise
+    try:
+        inverse(nominal_dh(ctx), T, current_q(ctx))
+    except NoIkSolution:
+        return T_out
+    return T

@@ -34,6 +34,9 @@ from states.common import (
 )
 
 CLEAR_POLL_S = 0.01  # how often the arm's progress along the place move is checked against the clear fraction
+# A rise this small before the turn is `lift`'s draw-back having ended at the clearance already (within the arm's
+# repeatability and the IK's rounding): not worth a stop of its own; the turn is checked from where the arm is.
+RISE_MIN_M = 0.002
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,11 @@ class Place(StateHandler):
             ctx.groups_left -= 1
             ctx.pallet_empty = ctx.groups_left <= 0
         self._advance_targets(ctx)
+        # prepared but not started along the place move: the place pose is in the next pass's sight lines
+        blocked = watch is not None and "pass" in refit and "started_at" not in refit
+        if nxt is not None and blocked and self._scan_follows(ctx):
+            await self._wait_clear_of_scan(ctx, q_place, nxt, refit)
+            sw.lap("clear_scan")
         if not ctx.resample_needed:
             if "model" in refit:  # fitted for this target already, while the arm moved
                 ctx.csm = refit["model"]
@@ -124,14 +132,12 @@ class Place(StateHandler):
         and refused (`PlacePathBlocked`) if they would take the load into the stack or below the pallet's top."""
         from cellctl.csm.kinematics import inverse
         from states.laser_scan import held_load
-        from states.transfer import StackBox, base_turn, load_points, path_entry_m, rise_needed_m
+        from states.transfer import base_turn, load_points, path_entry_m, remaining_stack, rise_needed_m
 
-        if ctx.survey is None:
+        stack = remaining_stack(ctx)
+        if stack is None:
             raise PlacePathBlocked("no stack estimate to check the place move against")
         st = ctx.settings.place
-        r = ctx.recipe
-        x, y, z = ctx.survey.corner_m
-        stack = StackBox((x, y, z - r.group_size_m[2]), ctx.survey.yaw_rad, (r.group_size_m[0], r.group_size_m[1]))
         dh = nominal_dh(ctx)
         pts = load_points(held_load(ctx))
         q0 = current_q(ctx)
@@ -148,10 +154,12 @@ class Place(StateHandler):
         rise = rise_needed_m(dh, q0, pts, stack, st.clearance_m)
         T_up = flange_pose(ctx, q0)
         T_up[2, 3] += rise
-        try:
-            q_up = inverse(dh, T_up, q0)
-        except NoIkSolution as exc:
-            raise PlacePathBlocked(f"cannot rise {rise:.3f} m above the stack: {exc.message}") from None
+        q_up = q0
+        if rise > RISE_MIN_M:
+            try:
+                q_up = inverse(dh, T_up, q0)
+            except NoIkSolution as exc:
+                raise PlacePathBlocked(f"cannot rise {rise:.3f} m above the stack: {exc.message}") from None
         q_turn = base_turn(q_up, q_place)
         turn = await off_loop(path_entry_m, dh, q_up, q_turn, pts, stack, st.margin_m, ground)
         rest = await off_loop(path_entry_m, dh, q_turn, q_place, pts, stack, st.margin_m, ground)
@@ -163,10 +171,14 @@ class Place(StateHandler):
                 f"(straight: {direct:.3f} m)",
                 **inputs,
             )
+        risen = rise > RISE_MIN_M
         ctx.decision(
-            "place_path", inputs, {"moves": ["rise", "turn", "place"]}, "the straight move would enter the stack"
+            "place_path",
+            inputs,
+            {"moves": ["rise", "turn", "place"] if risen else ["turn", "place"]},
+            "the straight move would enter the stack",
         )
-        if rise > 0.0:
+        if risen:
             await move_linear(ctx, T_up)
         await move_joints(ctx, q_turn)
 
@@ -192,28 +204,36 @@ class Place(StateHandler):
         from states.laser_scan import PRESCAN, acquire, aim_head, held_load, scan_centre, scan_plan, scan_sight_lines
         from states.occlusion import clear_from, path_fraction
 
-        try:
-            model = await off_loop(build_solver, ctx, nxt.target_m)
-        except MODEL_FAULTS:
-            return  # `place` refits (and finds the re-sampling) after the delivery, as without the pipeline
-        refit["model"] = model
         corner = np.asarray(nxt.survey.corner_m, dtype=float)
         group = ctx.group_index + 1
-        previous, ctx.csm = ctx.csm, model  # the scan's regions come from the model fitted for its target
-        try:
-            plan = scan_plan(ctx, corner, nxt.survey.yaw_rad, 0)
-        except Exception:
-            ctx.csm = previous
-            raise
+        prepared = refit.get("pass")  # a second watch (`_wait_clear_of_scan`) reuses the first one's model and plan
+        if prepared is None:
+            try:
+                model = await off_loop(build_solver, ctx, nxt.target_m)
+            except MODEL_FAULTS:
+                return  # `place` refits (and finds the re-sampling) after the delivery, as without the pipeline
+            refit["model"] = model
+            previous, ctx.csm = ctx.csm, model  # the scan's regions come from the model fitted for its target
+            try:
+                plan = scan_plan(ctx, corner, nxt.survey.yaw_rad, 0)
+            except Exception:
+                ctx.csm = previous
+                raise
+        else:
+            plan = prepared[0]
         # The head turns to the pass's first shot while the arm carries the group away: it needs no sight line
         # (the lasers are off), and the pass then starts where it is.
         aim = asyncio.ensure_future(Place._aim_quietly(ctx, aim_head(ctx, plan)))
         try:
-            try:
-                starts, ends = await off_loop(scan_sight_lines, ctx, plan)
-            except Exception:
-                ctx.csm = previous
-                raise
+            if prepared is None:
+                try:
+                    starts, ends = await off_loop(scan_sight_lines, ctx, plan)
+                except Exception:
+                    ctx.csm = previous
+                    raise
+                refit["pass"] = (plan, starts, ends)
+            else:
+                _, starts, ends = prepared
             s_clear = await off_loop(clear_from, nominal_dh(ctx), q_from, q_to, starts, ends, held_load(ctx))
             log = logs.get_logger("cellctl.place")
             sensors = np.unique(np.round(ends, 3), axis=0).tolist()
@@ -236,6 +256,60 @@ class Place(StateHandler):
         )
         centre = scan_centre(ctx, corner, nxt.survey.yaw_rad)
         background.start(ctx, PRESCAN, acquire(ctx, plan, corner, centre, group, 0))
+
+    @staticmethod
+    def _scan_follows(ctx: CellContext) -> bool:
+        """`laser_scan` comes after this delivery (no cycle stop meanwhile, groups left, no re-sampling)."""
+        return not (ctx.cycle_stop_requested or ctx.pallet_empty or ctx.resample_needed or ctx.survey is None)
+
+    @staticmethod
+    async def _wait_clear_of_scan(ctx: CellContext, q_place: np.ndarray, nxt: NextLayer, refit: dict[str, Any]) -> None:
+        """The place pose stands in the next pass's sight lines (the default pallet's lower layers: the lines from
+        the stack's face to the pan/tilt head and the cameras pass where the arm is at the outfeed): go on to a
+        waiting pose clear of them, and start the pass along that move once the arm is out of its way.
+
+        Otherwise `laser_scan` parks the arm at home before it scans, and the insertion then turns the elbow over
+        from home and comes down over the top of the stack: place -> home 2.34 s, home -> approach 2.5 s over the
+        top and 0.5-1 s down (controller profiles, default pallet). From the waiting poses (`wait_poses`: home's
+        upright posture in the working branch) it is 1.25 s there and about 2 s to the approach, and the pass
+        starts during the first move. A waiting pose must be clear of every sight line of the pass and reached
+        from the place pose by one checked joint move (`moves_clear_of_stack`, the empty tool against the stack);
+        with none, nothing moves here and `laser_scan` parks the arm at home as before.
+        """
+        from states.occlusion import TOOL_BOX, pose_clear
+        from states.transfer import TOOL_MARGIN_M, empty_tool_points, moves_clear_of_stack, stack_box
+
+        stack = stack_box(ctx)
+        if stack is None:
+            return
+        _, starts, ends = refit["pass"]
+        dh = nominal_dh(ctx)
+        pts = empty_tool_points(ctx.settings.tool.juncture_m[2])
+        for q_wait in wait_poses(ctx, nxt):
+            if not await off_loop(pose_clear, dh, q_wait, starts, ends, TOOL_BOX):
+                continue
+            way = await off_loop(
+                moves_clear_of_stack, dh, q_place, q_wait, pts, stack, TOOL_MARGIN_M, ctx.settings.place.clearance_m
+            )
+            if way is None or len(way) != 1:
+                continue
+            ctx.decision(
+                "scan_wait",
+                {"q_place": np.round(q_place, 4).tolist()},
+                {"q_wait": np.round(q_wait, 4).tolist()},
+                "the place pose is in the next pass's sight lines",
+            )
+            move = asyncio.ensure_future(move_joints(ctx, q_wait))
+            watch = asyncio.ensure_future(Place._prescan_when_clear(ctx, q_place, q_wait, nxt, refit))
+            try:
+                await move
+                await watch
+            finally:
+                for t in (move, watch):
+                    if not t.done():
+                        t.cancel()
+            return
+        ctx.decision("scan_wait", {}, {"q_wait": None}, "no waiting pose clear of the pass: laser_scan parks at home")
 
     @staticmethod
     async def _aim_quietly(ctx: CellContext, aim: Any) -> None:
@@ -269,3 +343,23 @@ class Place(StateHandler):
         target = ctx.survey.rough_gap_center(ctx.recipe)
         ctx.resample_needed = distance_to_samples(ctx, target) > ctx.settings.csm.resample_distance_m
         ctx.scratch["target_estimate"] = np.asarray(target)
+
+
+def wait_poses(ctx: CellContext, nxt: NextLayer) -> list[np.ndarray]:
+    """Where the empty arm may wait out the next layer's scan, nearest its insertion first: home's upright
+    posture in the working branch (`states.sample.work_seed`, elbow up) turned to the base angle of the next
+    approach (from the rough target: `insert` re-plans it from the located gap), then not turned."""
+    from cellctl.poses import face_axes
+    from states.common import juncture_q
+    from states.insert import APPROACH_STANDOFF_M
+    from states.sample import branch_seed, work_seed
+
+    upright = work_seed(ctx.settings.robot.home_q_rad)
+    _, into = face_axes(nxt.survey.yaw_rad)
+    try:
+        q_app = juncture_q(ctx, nxt.target_m - into * APPROACH_STANDOFF_M, into, branch_seed(ctx))
+    except NoIkSolution:
+        return [upright]
+    turned = upright.copy()
+    turned[0] = float(q_app[0])
+    return [turned, upright]

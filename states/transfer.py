@@ -8,7 +8,7 @@ in pallet-bench runs (the twin's judge, which then dropped a lifted group, never
 therefore carries the group in three moves:
 
 1. straight up (the tool keeps its orientation) until the load's lowest point is `clearance_m` above the
-   remaining stack;
+   remaining stack (`lift` already rises that far on its way out of the slot, `rise_over_stack_m`: one stop less);
 2. the base joint alone turns to the place pose's: every point of the arm and the load keeps its height, so the
    group stays level and above the stack all the way;
 3. the joint move to the place pose, away from the stack.
@@ -123,6 +123,22 @@ def rise_needed_m(dh: DhParams, q: FloatArray, pts_flange: FloatArray, stack: St
     """How far straight up the load must go for each of its points over the stack's footprint (grown by
     clearance_m) to be clearance_m above its top (0 when they already are)."""
     return stack.height_needed_m(world_points(dh, q, pts_flange), clearance_m)
+
+
+def rise_over_stack_m(T_base_flange: FloatArray, pts_flange: FloatArray, stack: StackBox, clearance_m: float) -> float:
+    """`rise_needed_m` at a flange pose instead of joint angles: how far straight up the pose must go for the points
+    over the stack's footprint (grown by clearance_m) to be clearance_m above its top (0 when they already are)."""
+    T = np.asarray(T_base_flange, dtype=float)
+    return stack.height_needed_m(np.asarray(pts_flange) @ T[:3, :3].T + T[:3, 3], clearance_m)
+
+
+def remaining_stack(ctx: Any) -> StackBox | None:
+    """The stack left under the held group: the survey's box one group lower (None before any survey)."""
+    if ctx.survey is None:
+        return None
+    r = ctx.recipe
+    x, y, z = ctx.survey.corner_m
+    return StackBox((x, y, z - r.group_size_m[2]), ctx.survey.yaw_rad, (r.group_size_m[0], r.group_size_m[1]))
 
 
 def base_turn(q_from: FloatArray, q_place: FloatArray) -> FloatArray:
