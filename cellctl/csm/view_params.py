@@ -43,6 +43,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import leastsq
 
+from cellctl.vision._jit import njit
+
 FloatArray = NDArray[np.float64]
 
 
@@ -276,12 +278,15 @@ def estimate_view_params(
             shift = o - np.asarray(initial.origin_m)
             c0[4:] = project_ortho(c0, shift[None, :])[0]
     sw = np.sqrt(w)
+    # The residuals and their Jacobian compiled (`_k_ortho_residual`, `_k_ortho_jacobian`): MINPACK calls them
+    # ten to twenty times a fit, and the numpy forms cost ~50 us a call in small-array overhead.
+    dc, pc, swc = (np.ascontiguousarray(v, dtype=np.float64) for v in (d, pix, sw))
 
     def fun(c: FloatArray) -> FloatArray:
-        return ((project_ortho(c, d) - pix) * sw[:, None]).ravel()
+        return _k_ortho_residual(np.asarray(c, dtype=np.float64), dc, pc, swc)  # type: ignore[no-any-return]
 
     def jac(c: FloatArray) -> FloatArray:
-        return (jacobian_ortho(c, d) * sw[:, None, None]).reshape(-1, 6)
+        return _k_ortho_jacobian(np.asarray(c, dtype=np.float64), dc, swc)  # type: ignore[no-any-return]
 
     c = _lm(fun, jac, c0, 200)
     r = project_ortho(c, d) - pix
@@ -502,8 +507,13 @@ def estimate_view_params_z0(
     prior_scale = pixel_sigma_px / (z0_sigma_rel * inv_prior)
 
     fit_pp = principal_sigma_px is not None
+    dc, puc, swc = (np.ascontiguousarray(v, dtype=np.float64) for v in (d, pu, sw))
 
     def fun(x: FloatArray) -> FloatArray:
+        if not fit_pp:  # compiled (`_k_perspective_residual`): the solver's fits never estimate the principal point
+            return _k_perspective_residual(  # type: ignore[no-any-return]
+                np.asarray(x, dtype=np.float64), dc, puc, swc, p, prior_scale, inv_prior
+            )
         pp = x[7:9] if fit_pp else p
         r = ((project_perspective(x[:6], x[6], d, pp) - pu) * sw[:, None]).ravel()
         r = np.append(r, prior_scale * (x[6] - inv_prior))
@@ -512,6 +522,8 @@ def estimate_view_params_z0(
         return r
 
     def jac(x: FloatArray) -> FloatArray:
+        if not fit_pp:
+            return _k_perspective_jacobian(np.asarray(x, dtype=np.float64), dc, swc, p, prior_scale)  # type: ignore[no-any-return]
         n = 9 if fit_pp else 7
         J = np.zeros((2 * len(d) + (3 if fit_pp else 1), n))
         pp = x[7:9] if fit_pp else p
@@ -548,3 +560,158 @@ def estimate_view_params_z0(
         rms_px=rms,
         n_samples=len(wu),
     )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Compiled residuals and Jacobians of the two fits MINPACK iterates (`estimate_view_params`, and
+# `estimate_view_params_z0` without the principal point): the same formulas as `project_ortho`,
+# `jacobian_ortho`, `project_perspective` and `jacobian_perspective` (tests compare them), as loops over the
+# samples. The numpy forms reach their products through BLAS (d @ M.T), whose summation may fuse multiply and
+# add: the compiled values agree to the last bits, not bit for bit, and the fits to ~1e-12 of their parameters.
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@njit
+def _k_view_rows(c: FloatArray) -> tuple[float, float, float, float, float, float]:
+    """A11..A13, A21..A23 of `view_matrix`."""
+    c1, c2, c3, c4 = c[0], c[1], c[2], c[3]
+    return (
+        c1 * c1 + c2 * c2 - c3 * c3 - c4 * c4,
+        2 * (c2 * c3 + c1 * c4),
+        2 * (c2 * c4 - c1 * c3),
+        2 * (c2 * c3 - c1 * c4),
+        c1 * c1 - c2 * c2 + c3 * c3 - c4 * c4,
+        2 * (c3 * c4 + c1 * c2),
+    )
+
+
+@njit
+def _k_ortho_residual(c: FloatArray, d: FloatArray, pix: FloatArray, sw: FloatArray) -> FloatArray:
+    """((project_ortho(c, d) - pix) * sw[:, None]).ravel()."""
+    a11, a12, a13, a21, a22, a23 = _k_view_rows(c)
+    n = d.shape[0]
+    out = np.empty(2 * n)
+    for k in range(n):
+        x = d[k, 0] * a11 + d[k, 1] * a12 + d[k, 2] * a13 + c[4]
+        y = d[k, 0] * a21 + d[k, 1] * a22 + d[k, 2] * a23 + c[5]
+        out[2 * k] = (x - pix[k, 0]) * sw[k]
+        out[2 * k + 1] = (y - pix[k, 1]) * sw[k]
+    return out
+
+
+@njit
+def _k_ortho_rows(c: FloatArray, dx: float, dy: float, dz: float, J: FloatArray, row: int, scale: float) -> None:
+    """`jacobian_ortho`'s two rows for one sample, times `scale`, into J[row], J[row + 1] (columns 0-5)."""
+    c1, c2, c3, c4 = c[0], c[1], c[2], c[3]
+    j00 = 2 * (c1 * dx + c4 * dy - c3 * dz)
+    j01 = 2 * (c2 * dx + c3 * dy + c4 * dz)
+    j02 = 2 * (-c3 * dx + c2 * dy - c1 * dz)
+    j03 = 2 * (-c4 * dx + c1 * dy + c2 * dz)
+    J[row, 0] = j00 * scale
+    J[row, 1] = j01 * scale
+    J[row, 2] = j02 * scale
+    J[row, 3] = j03 * scale
+    J[row, 4] = scale
+    J[row, 5] = 0.0
+    J[row + 1, 0] = j03 * scale
+    J[row + 1, 1] = 2 * (c3 * dx - c2 * dy + c1 * dz) * scale
+    J[row + 1, 2] = j01 * scale
+    J[row + 1, 3] = 2 * (-c1 * dx - c4 * dy + c3 * dz) * scale
+    J[row + 1, 4] = 0.0
+    J[row + 1, 5] = scale
+
+
+@njit
+def _k_ortho_jacobian(c: FloatArray, d: FloatArray, sw: FloatArray) -> FloatArray:
+    """(jacobian_ortho(c, d) * sw[:, None, None]).reshape(-1, 6)."""
+    n = d.shape[0]
+    J = np.empty((2 * n, 6))
+    for k in range(n):
+        _k_ortho_rows(c, d[k, 0], d[k, 1], d[k, 2], J, 2 * k, sw[k])
+    return J
+
+
+@njit
+def _k_perspective_residual(
+    x: FloatArray, d: FloatArray, pu: FloatArray, sw: FloatArray, p: FloatArray, prior_scale: float, inv_prior: float
+) -> FloatArray:
+    """`estimate_view_params_z0`'s residuals (fixed principal point): the samples', then the 1 / Z0 prior's."""
+    a11, a12, a13, a21, a22, a23 = _k_view_rows(x)
+    c1, c2, c3, c4 = x[0], x[1], x[2], x[3]
+    s = c1 * c1 + c2 * c2 + c3 * c3 + c4 * c4  # `rotation_of`: the axis as the cross product of the rows / s
+    r1x, r1y, r1z = a11 / s, a12 / s, a13 / s
+    r2x, r2y, r2z = a21 / s, a22 / s, a23 / s
+    r3x = r1y * r2z - r1z * r2y
+    r3y = r1z * r2x - r1x * r2z
+    r3z = r1x * r2y - r1y * r2x
+    inv_z0 = x[6]
+    n = d.shape[0]
+    out = np.empty(2 * n + 1)
+    for k in range(n):
+        dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
+        fx = dx * a11 + dy * a12 + dz * a13 + x[4]
+        fy = dx * a21 + dy * a22 + dz * a23 + x[5]
+        D = 1.0 + inv_z0 * (dx * r3x + dy * r3y + dz * r3z)
+        out[2 * k] = ((p[0] + (fx - p[0]) / D) - pu[k, 0]) * sw[k]
+        out[2 * k + 1] = ((p[1] + (fy - p[1]) / D) - pu[k, 1]) * sw[k]
+    out[2 * n] = prior_scale * (inv_z0 - inv_prior)
+    return out
+
+
+@njit
+def _k_perspective_jacobian(
+    x: FloatArray, d: FloatArray, sw: FloatArray, p: FloatArray, prior_scale: float
+) -> FloatArray:
+    """`estimate_view_params_z0`'s Jacobian (fixed principal point): `jacobian_perspective` times the sample
+    weights, then the prior's row."""
+    a11, a12, a13, a21, a22, a23 = _k_view_rows(x)
+    c1, c2, c3, c4 = x[0], x[1], x[2], x[3]
+    inv_z0 = x[6]
+    # `_axis_and_jacobian`: r3 = m3 / s and d r3 / d(C1..C4) = dm / s - m3 (2 c)^T / s^2.
+    s = c1 * c1 + c2 * c2 + c3 * c3 + c4 * c4
+    m3 = (2 * (c2 * c4 + c1 * c3), 2 * (c3 * c4 - c1 * c2), c1 * c1 - c2 * c2 - c3 * c3 + c4 * c4)
+    dm = np.array([[c3, c4, c1, c2], [-c2, -c1, c4, c3], [c1, -c2, -c3, c4]]) * 2.0
+    cc = np.array([c1, c2, c3, c4]) * 2.0
+    dr3 = np.empty((3, 4))
+    for i in range(3):
+        for j in range(4):
+            dr3[i, j] = dm[i, j] / s - m3[i] * cc[j] / (s * s)
+    r3x, r3y, r3z = m3[0] / s, m3[1] / s, m3[2] / s
+    n = d.shape[0]
+    J = np.zeros((2 * n + 1, 7))
+    for k in range(n):
+        dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
+        fx = dx * a11 + dy * a12 + dz * a13 + x[4]
+        fy = dx * a21 + dy * a22 + dz * a23 + x[5]
+        depth = dx * r3x + dy * r3y + dz * r3z
+        D = 1.0 + inv_z0 * depth
+        relx = (fx - p[0]) / (D * D)
+        rely = (fy - p[1]) / (D * D)
+        _k_ortho_rows(x, dx, dy, dz, J, 2 * k, 1.0)
+        w = sw[k]
+        for j in range(6):
+            J[2 * k, j] = J[2 * k, j] / D
+            J[2 * k + 1, j] = J[2 * k + 1, j] / D
+        for j in range(4):
+            dd = dx * dr3[0, j] + dy * dr3[1, j] + dz * dr3[2, j]
+            J[2 * k, j] -= relx * (inv_z0 * dd)
+            J[2 * k + 1, j] -= rely * (inv_z0 * dd)
+        J[2 * k, 6] = -relx * depth
+        J[2 * k + 1, 6] = -rely * depth
+        for j in range(7):
+            J[2 * k, j] *= w
+            J[2 * k + 1, j] *= w
+    J[2 * n, 6] = prior_scale
+    return J
+
+
+def _warm_up() -> None:
+    """Compile the fits' kernels on a few samples (see `cellctl.vision._jit.warm_up`)."""
+    c = np.array([30.0, 1.0, 2.0, 3.0, 640.0, 512.0])
+    d = np.array([[0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]])
+    xy, sw, p = np.zeros((3, 2)), np.ones(3), np.array([640.0, 512.0])
+    _k_ortho_residual(c, d, xy, sw)
+    _k_ortho_jacobian(c, d, sw)
+    x = np.append(c, 0.5)
+    _k_perspective_residual(x, d, xy, sw, p, 1.0, 0.5)
+    _k_perspective_jacobian(x, d, sw, p, 1.0)

@@ -85,10 +85,12 @@ def warm_up() -> dict[str, float]:
     Call once at boot, off the event loop (compilation holds the GIL for seconds without a cache): afterwards
     the first scan runs at full speed. Safe to call again (then it costs microseconds).
     """
+    from cellctl.csm import view_params
     from cellctl.vision import laser, matching, shake
 
     out: dict[str, float] = {}
-    for name, mod in (("laser", laser), ("shake", shake), ("matching", matching)):
+    # (The CSM fits' residuals too: `matching.linearise` pays a fit per aim point of a scan.)
+    for name, mod in (("laser", laser), ("shake", shake), ("matching", matching), ("csm", view_params)):
         t0 = time.perf_counter()
         mod._warm_up()
         out[name] = time.perf_counter() - t0

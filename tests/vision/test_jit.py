@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from numba.core import caching
 
+from cellctl.csm import view_params
 from cellctl.vision import _jit, laser, matching, shake
 
 
@@ -48,14 +49,23 @@ def test_kernels_are_cached_where_they_can_be() -> None:
         "_resample_kernel",
         "_k_pair_candidates",
         "_k_select",
+        "_k_ortho_residual",
+        "_k_perspective_jacobian",
     ]
     assert all(_jit.CACHED[n] == "numba" for n in names)
 
 
 def test_warm_up_compiles_every_module() -> None:
     out = _jit.warm_up()
-    assert set(out) == {"laser", "shake", "matching"}
+    assert set(out) == {"laser", "shake", "matching", "csm"}
     assert all(v >= 0 for v in out.values())
     # Afterwards every kernel has a compiled signature: the first scan compiles nothing.
-    kernels = [laser._k_detect, laser._k_photometry, shake._gauss_newton_kernel, matching._k_select]
+    kernels = [
+        laser._k_detect,
+        laser._k_photometry,
+        shake._gauss_newton_kernel,
+        matching._k_select,
+        view_params._k_ortho_residual,
+        view_params._k_perspective_jacobian,
+    ]
     assert all(k.signatures for k in kernels)

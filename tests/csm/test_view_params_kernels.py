@@ -1,0 +1,89 @@
+"""The CSM fits' compiled residuals and Jacobians against the numpy model functions they stand for, and the fits
+made with them against the same fits through the numpy forms (`cellctl.csm.view_params`, end of module)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_view_params_lm import _pinhole_samples
+
+from cellctl.csm import view_params as vp
+
+
+def _case(seed: int, n: int) -> tuple[np.ndarray, ...]:
+    """View parameters of a camera ~1000 px/m (a scaled unit quaternion, C5, C6 near the image centre), samples
+    within 0.3 m of the origin, their pixels off the model by a few px, uneven weights, a principal point."""
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    c = np.concatenate([q / np.linalg.norm(q) * np.sqrt(rng.uniform(500, 2000)), rng.uniform(300, 900, 2)])
+    d = rng.uniform(-0.3, 0.3, (n, 3))
+    pix = vp.project_ortho(c, d) + rng.normal(0, 3.0, (n, 2))
+    sw = np.sqrt(rng.uniform(0.05, 1.0, n))
+    return c, d, pix, sw, rng.uniform(600, 680, 2), np.array([rng.uniform(0.2, 0.8)])
+
+
+def _close(got: np.ndarray, want: np.ndarray) -> None:
+    # The numpy forms reach their sums through BLAS, which may fuse multiply and add: the last bits differ.
+    np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-9 * max(1.0, float(np.abs(want).max())))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 300))
+def test_orthographic_residuals_and_jacobian_are_the_models(seed: int, n: int) -> None:
+    c, d, pix, sw, _, _ = _case(seed, n)
+    _close(vp._k_ortho_residual(c, d, pix, sw), ((vp.project_ortho(c, d) - pix) * sw[:, None]).ravel())
+    _close(vp._k_ortho_jacobian(c, d, sw), (vp.jacobian_ortho(c, d) * sw[:, None, None]).reshape(-1, 6))
+
+
+def _perspective_residual(x, d, pu, sw, p, prior_scale, inv_prior):  # type: ignore[no-untyped-def]
+    """`estimate_view_params_z0`'s residuals written with the numpy model functions."""
+    r = ((vp.project_perspective(x[:6], x[6], d, p) - pu) * sw[:, None]).ravel()
+    return np.append(r, prior_scale * (x[6] - inv_prior))
+
+
+def _perspective_jacobian(x, d, sw, p, prior_scale):  # type: ignore[no-untyped-def]
+    J = np.zeros((2 * len(d) + 1, 7))
+    J[:-1] = (vp.jacobian_perspective(x[:6], x[6], d, p) * sw[:, None, None]).reshape(-1, 7)
+    J[-1, 6] = prior_scale
+    return J
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 300), prior_scale=st.floats(0.01, 100.0))
+def test_perspective_residuals_and_jacobian_are_the_models(seed: int, n: int, prior_scale: float) -> None:
+    c, d, pix, sw, p, inv_z0 = _case(seed, n)
+    x = np.concatenate([c, inv_z0])
+    _close(
+        vp._k_perspective_residual(x, d, pix, sw, p, prior_scale, 0.5),
+        _perspective_residual(x, d, pix, sw, p, prior_scale, 0.5),
+    )
+    _close(vp._k_perspective_jacobian(x, d, sw, p, prior_scale), _perspective_jacobian(x, d, sw, p, prior_scale))
+
+
+def _numpy_ortho_residual(c, d, pix, sw):  # type: ignore[no-untyped-def]
+    return ((vp.project_ortho(c, d) - pix) * sw[:, None]).ravel()
+
+
+def _numpy_ortho_jacobian(c, d, sw):  # type: ignore[no-untyped-def]
+    return (vp.jacobian_ortho(c, d) * sw[:, None, None]).reshape(-1, 6)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(12, 300), z0=st.floats(1.2, 3.5))
+def test_the_fits_are_those_of_the_numpy_forms(seed: int, n: int, z0: float) -> None:
+    # The whole CSM fit (orthographic start, flattening rounds, Z0 joint fit) through the compiled functions and
+    # through the numpy forms: the same model to far below a pixel (MINPACK stops at 1e-12 relative).
+    xyz, xy, w, origin, pp = _pinhole_samples(seed, n)
+    got = vp.estimate_view_params_z0(xyz, xy, w, origin, z0, pp)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(vp, "_k_ortho_residual", _numpy_ortho_residual)
+        m.setattr(vp, "_k_ortho_jacobian", _numpy_ortho_jacobian)
+        m.setattr(vp, "_k_perspective_residual", _perspective_residual)
+        m.setattr(vp, "_k_perspective_jacobian", _perspective_jacobian)
+        want = vp.estimate_view_params_z0(xyz, xy, w, origin, z0, pp)
+    probe = origin + np.random.default_rng(seed).uniform(-0.2, 0.2, (50, 3))
+    np.testing.assert_allclose(got.project(probe), want.project(probe), rtol=0, atol=1e-6)
+    assert got.rms_px == pytest.approx(want.rms_px, rel=1e-6, abs=1e-9)
+    assert np.isfinite(got.rms_px) and got.rms_px < 2.0  # a real fit, not two equal failures
