@@ -723,12 +723,40 @@ def _k_photometry(
     for _ in range(3):
         AtA = np.zeros((p, p))
         Atb = np.zeros(p)
-        for q in range(n):
-            if ok[q]:
-                for a in range(p):
-                    Atb[a] += A[q, a] * y[q]
-                    for b in range(p):
-                        AtA[a, b] += A[q, a] * A[q, b]
+        if register:
+            # The four-column case in scalars, the upper triangle mirrored (A[q, b] A[q, a] is the same product,
+            # summed in the same order: the same floats as the loop below, in 0.6 of its time).
+            s00 = s01 = s02 = s03 = s11 = s12 = s13 = s22 = s23 = s33 = 0.0
+            t0 = t1 = t2 = t3 = 0.0
+            for q in range(n):
+                if ok[q]:
+                    a0, a1, a2, a3, yq = A[q, 0], A[q, 1], A[q, 2], A[q, 3], y[q]
+                    t0 += a0 * yq
+                    t1 += a1 * yq
+                    t2 += a2 * yq
+                    t3 += a3 * yq
+                    s00 += a0 * a0
+                    s01 += a0 * a1
+                    s02 += a0 * a2
+                    s03 += a0 * a3
+                    s11 += a1 * a1
+                    s12 += a1 * a2
+                    s13 += a1 * a3
+                    s22 += a2 * a2
+                    s23 += a2 * a3
+                    s33 += a3 * a3
+            AtA[0, 0], AtA[0, 1], AtA[0, 2], AtA[0, 3] = s00, s01, s02, s03
+            AtA[1, 0], AtA[1, 1], AtA[1, 2], AtA[1, 3] = s01, s11, s12, s13
+            AtA[2, 0], AtA[2, 1], AtA[2, 2], AtA[2, 3] = s02, s12, s22, s23
+            AtA[3, 0], AtA[3, 1], AtA[3, 2], AtA[3, 3] = s03, s13, s23, s33
+            Atb[0], Atb[1], Atb[2], Atb[3] = t0, t1, t2, t3
+        else:
+            for q in range(n):
+                if ok[q]:
+                    for a in range(p):
+                        Atb[a] += A[q, a] * y[q]
+                        for b in range(p):
+                            AtA[a, b] += A[q, a] * A[q, b]
         try:
             sol = np.asarray(np.linalg.solve(AtA, Atb), np.float64)
         except Exception:  # singular (LinAlgError): no estimate
