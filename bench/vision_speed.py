@@ -9,10 +9,12 @@ the box of the shot's region cube for the spots and the shake, about 84k px on t
 `cube`: the same box made per frame; `beams`: the box of the shot's beam segments inside the cube, about 38k
 px, for both: faster, but it cuts off spots, see states/laser_scan.py's ROI_RADIUS_M)
 (`shake.frame_shift`, spots moved into the mean pose; `--registered-detect`: one `shake.register` per frame
-for both, as `shake.detect_spots_registered`), linearisation of the CSM models
-per aim point (a CSM fit each: `cellctl.csm`), matching and location per shot, and the corner and gap
-fits. Rendering and sampling are not timed. Stages: detect, shake, linearise, match, fit; per group the CPU time
-of this thread and the wall time, median and p95 over groups (each group's figure the median of its repeats).
+for both, as `shake.detect_spots_registered`), linearisation of the CSM models per aim point (a CSM fit each:
+`cellctl.csm`), matching and location per shot (`states.laser_scan.match_shot`, the daemon's call: its 3 px gate
+and 0.4 m region; before session 9 the bench matched within 0.25 m, which the daemon never did), and the corner
+and gap fits. Rendering and sampling are not timed. Stages: detect, shake, linearise, match, fit; per group the
+CPU time of this thread and the wall time, median and p95 over groups (each group's figure the median of its
+repeats).
 `--reference` runs the numpy reference of the compiled kernels (same answers; for the speed-up on the same load).
 The kernels are compiled (or loaded from numba's cache) before the clock starts: `warm_up_s` says how long.
 
@@ -70,7 +72,7 @@ from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, beam_origin, grid_beams, plan_scan, rescan_plan
 from cellctl.vision.shake import frame_shift, mean_pose_shift, photometry, register, to_mean_pose
 from cellctl.vision.stack import Recipe, fit_corner, locate_gap
-from states.laser_scan import shot_rois
+from states.laser_scan import MATCH_GATE_PX, MATCH_RADIUS_M, match_shot, shot_rois
 
 
 @dataclass
@@ -316,18 +318,19 @@ def compute_group(
                     pass
                 t = add("shake", t)
             rr[c] = roi
-        loc = match_spots(
-            moved,
-            solver,
-            region_centre_m=np.array(shot.aim_m),
-            region_radius_m=0.25,
-            beams=beams,
-            views=views,
-            gate_px=3.0,
-            beam_tol_m=0.006,
-            linear_tol_px=0.05,
-            compiled=compiled,
-        )
+        if compiled:  # the daemon's call (its gates and region: states/laser_scan.match_shot)
+            loc = match_shot(moved, solver, shot.aim_m, beams, views)
+        else:
+            loc = match_spots(
+                moved,
+                solver,
+                region_centre_m=np.array(shot.aim_m),
+                region_radius_m=MATCH_RADIUS_M,
+                beams=beams,
+                views=views,
+                gate_px=MATCH_GATE_PX,
+                compiled=False,
+            )
         t = add("match", t)
         found_all.append(found)
         moved_all.append(moved_ok)

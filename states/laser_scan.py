@@ -119,9 +119,32 @@ def shot_rois(views: Any, cam: str, image_size: tuple[int, int], memo: dict[Any,
     return memo[key], memo[key]
 
 
-def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
-    """Match each shot's spots across cameras (CSM models + the shot's beam geometry) and locate them."""
+MATCH_GATE_PX = 3.0  # epipolar and reprojection gate of the matching (`matching.match_spots`)
+MATCH_RADIUS_M = 0.4  # matches that triangulate farther than this from the shot's aim point are dropped
+
+
+def match_shot(spots: dict[str, np.ndarray], csm: Any, aim: Any, beams: Any, views: Any) -> Any:
+    """One shot's spots matched across the cameras and located (`matching.match_spots` with the scan's gates and
+    the shot's beams); `bench/vision_speed.py` times this call."""
     from cellctl.vision.matching import match_spots
+
+    return match_spots(
+        spots,
+        csm,
+        region_centre_m=np.asarray(aim),
+        region_radius_m=MATCH_RADIUS_M,
+        beams=beams,
+        gate_px=MATCH_GATE_PX,
+        views=views,
+    )
+
+
+def locate_scan(ctx: CellContext, scan: ScanResult, views: dict[Any, Any] | None = None) -> ScanResult:
+    """Match each shot's spots across cameras (CSM models + the shot's beam geometry) and locate them.
+
+    `views`: the models already linearised about the shots' aim points with `ctx.csm` (a pass's `cache`, when
+    `ScanPass.csm` is still `ctx.csm`); aim points not in it are linearised here.
+    """
     from cellctl.vision.scan import beam_origin
 
     mount = ptu_mount(ctx)
@@ -129,12 +152,10 @@ def locate_scan(ctx: CellContext, scan: ScanResult) -> ScanResult:
     pts: list[np.ndarray] = []
     origins: list[np.ndarray] = []
     scan.located_per_shot = []
-    cache: dict[Any, Any] = {}
+    cache: dict[Any, Any] = dict(views) if views is not None else {}
     for shot, (pan, tilt), aim in zip(scan.shots, scan.ptu_rad, scan.aims_m, strict=True):
         beams = shot_beams(ctx, pan, tilt)
-        m = match_spots(
-            shot, ctx.csm, region_centre_m=np.asarray(aim), beams=beams, gate_px=3.0, views=views_for(ctx, aim, cache)
-        )
+        m = match_shot(shot, ctx.csm, aim, beams, views_for(ctx, aim, cache))
         scan.located_per_shot.append(len(m))
         if len(m):
             pts.append(m.xyz)
@@ -232,6 +253,7 @@ class ScanPass:
     vision_s: float = 0.0
     steps: dict[str, float] = field(default_factory=dict)
     q_arm: np.ndarray | None = None  # the arm's joints while the frames were taken
+    csm: Any = None  # the CSM model `cache`'s views were linearised from (ctx.csm at the time)
 
 
 def scan_corner(ctx: CellContext, survey: Any, group_index: int) -> np.ndarray:
@@ -322,9 +344,16 @@ async def acquire(
     off = darks[0]
     cache: dict[Any, Any] = {}
     # Every shot's linearised views up front: the detection threads below only read them.
-    await off_loop(lambda: [views_for(ctx, shot.aim_m, cache) for shot in plan.shots])
+
+    def linearise_all() -> Any:
+        model = ctx.csm  # what the views come from (`locate_scan` reuses them while it is still the model)
+        for shot in plan.shots:
+            views_for(ctx, shot.aim_m, cache)
+        return model
+
+    csm = await off_loop(linearise_all)
     sw.lap("views")
-    p = ScanPass(for_group, corner, shift, plan, centre, darks, to_mean, [], [], cache, q_arm=q_arm)
+    p = ScanPass(for_group, corner, shift, plan, centre, darks, to_mean, [], [], cache, q_arm=q_arm, csm=csm)
 
     # Per camera, the dark frame's float crops and coarse levels per box, made once for the pass's frames
     # (`shake.register`'s ref_cache; the same answers), and the boxes per aim point.
@@ -490,7 +519,9 @@ class LaserScan(StateHandler):
                 spots=this_pass,
                 dark_shots=len(dark),
             )
-        ctx.scan = await off_loop(locate_scan, ctx, scan)
+        # The pass's views again when they came from the model the spots are located with (one CSM linearisation
+        # per aim point instead of two; a model refitted since, e.g. by `place`, is linearised anew).
+        ctx.scan = await off_loop(locate_scan, ctx, scan, p.cache if p.csm is ctx.csm else None)
         sw.lap("locate")
         ctx.decision(
             "laser_scan",

@@ -81,7 +81,7 @@ def _ctx(robot: _Robot, head: _Head | None = None) -> tuple[SimpleNamespace, lis
     log: list[tuple[dict[int, bool], Any]] = []
     cams = {c: _Camera(robot, head, log) for c in ("cam0", "cam1")}
     devices = SimpleNamespace(robot=robot, ptu=head, cameras=cams)
-    return SimpleNamespace(settings=s, recipe=s.recipes["bag-50kg"], devices=devices, recorder=None), log
+    return SimpleNamespace(settings=s, recipe=s.recipes["bag-50kg"], devices=devices, recorder=None, csm=None), log
 
 
 async def test_outputs_switched_together_all_end_as_asked() -> None:
