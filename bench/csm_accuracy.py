@@ -222,7 +222,12 @@ def run(args: argparse.Namespace) -> dict[str, object]:
                 weights = store.weights(t_s, q_ref=q_seed)
                 try:
                     t0 = time.perf_counter()
-                    solver = CsmSolver(store.samples(), target_hint=hint, sample_weights=weights)
+                    solver = CsmSolver(
+                        store.samples(),
+                        target_hint=hint,
+                        sample_weights=weights,
+                        principal_sigma_px=args.principal_sigma,
+                    )
                     t1 = time.perf_counter()
                     xyz = solver.locate(obs)
                     t2 = time.perf_counter()
@@ -257,6 +262,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             "target_frames": args.target_frames,
             "bump_deg": args.bump_deg,
             "sampling_poses": args.poses,
+            "principal_sigma_px": args.principal_sigma,
             "calibration_poses": args.calib_poses,
             "robot": "ur10e, twin's perturbed kinematics (1 mm, 0.05 deg sigma)",
             "cameras": "twin CameraRig: pinhole + k1 = -0.05, 1280x1024, true projection",
@@ -284,6 +290,12 @@ def main() -> int:
     ap.add_argument("--noise-px", type=float, default=0.2)
     ap.add_argument("--jitter-deg", type=float, default=0.0)
     ap.add_argument("--bump-deg", type=float, default=0.5)
+    ap.add_argument(
+        "--principal-sigma",
+        type=float,
+        default=None,
+        help="estimate each camera's principal point in the CSM fit (the image centre a prior of this sigma, px)",
+    )
     ap.add_argument("--target-frames", type=int, default=1, help="frames averaged for the target's pixels")
     args = ap.parse_args()
     out = run(args)

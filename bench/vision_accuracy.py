@@ -53,7 +53,7 @@ from cellctl.csm.positioning import joints_for_juncture
 from cellctl.csm.sampling import cue_positions_nominal, plan_samples
 from cellctl.csm.solver import CsmSolver
 from cellctl.faults import CellFault
-from cellctl.settings import RobotSettings, VisionSettings
+from cellctl.settings import CsmSettings, RobotSettings, VisionSettings
 from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import load_scenario, parse_scenario
 from cellctl.twin.world import GroupTruth, World
@@ -81,6 +81,9 @@ HARD = {
 
 DUMP_DIR: Path | None = None  # --dump
 REGISTERED_DETECT = False  # --registered-detect
+DAEMON_SAMPLING = False  # --daemon-sampling
+PRINCIPAL_SIGMA_PX: float | None = None  # --principal-sigma
+SCAN_MEAN = "dark"  # --scan-mean
 
 
 class TrueCameras:
@@ -192,8 +195,14 @@ def csm_for_group(
     cue_frames: int = 1,
     n_poses: int = 14,
     weight_scale_m: float = 0.10,
+    daemon_sampling: bool = False,
 ) -> tuple[CsmSolver, np.ndarray, int]:
-    """CSM from cue samples near the hint (and the extra hints, e.g. the corner): (solver, joint seed, next seq)."""
+    """CSM from cue samples near the hint (and the extra hints, e.g. the corner): (solver, joint seed, next seq).
+
+    `daemon_sampling`: one plan about the hint with the daemon's `[csm]` defaults instead (`states.sample`:
+    `samples_per_target` poses, `sample_radius_m`, `sample_standoff_m`, `sample_tilt_deg`; the model weighted
+    with `weight_radius_m`), the extra hints ignored: the bench then measures the daemon's sampling design.
+    """
     rig = rig_for(world)
     cams = [f"cam{i}" for i in range(len(rig.models))]
     # One IK branch for every region and the insertion, as the daemon (`states.sample.branch_seed`): seeded from
@@ -202,7 +211,26 @@ def csm_for_group(
     # turned 2.3 rad), and one model cannot fit the arm's kinematic error of both (cam1 residual 1.6-2.2 px).
     q_seed = joints_for_juncture(world.nominal_dh, hint, approach, work_seed(RobotSettings().home_q_rad))
     poses = []
-    for h in (hint, *extra_hints):
+    if daemon_sampling:
+        cs = CsmSettings()
+        qs = joints_for_juncture(world.nominal_dh, hint - cs.sample_standoff_m * approach, approach, q_seed)
+        poses += list(
+            plan_samples(
+                world.nominal_dh,
+                hint,
+                approach,
+                qs,
+                n_poses=cs.samples_per_target,
+                min_poses=max(3, cs.samples_per_target // 2),
+                standoff_m=cs.sample_standoff_m,
+                spread_m=cs.sample_radius_m,
+                tilt_rad=math.radians(cs.sample_tilt_deg),
+                visible=lambda q: within_limits(world.nominal_dh, q),
+                seed=int(rng.integers(0, 2**31 - 1)),
+            ).poses
+        )
+        weight_scale_m = cs.weight_radius_m
+    for h in () if daemon_sampling else (hint, *extra_hints):
         qs = joints_for_juncture(world.nominal_dh, h, approach, q_seed)
         poses += list(
             plan_samples(
@@ -237,7 +265,11 @@ def csm_for_group(
             seq += cue_frames
     world.set_joints(Q_HOME)
     samples = {c: (np.vstack(xyz[c]), np.vstack(xy[c])) for c in cams}
-    return CsmSolver(samples, target_hint=hint, weight_scale_m=weight_scale_m), q_seed, seq
+    return (
+        CsmSolver(samples, target_hint=hint, weight_scale_m=weight_scale_m, principal_sigma_px=PRINCIPAL_SIGMA_PX),
+        q_seed,
+        seq,
+    )
 
 
 def scenario_recipe(world: World) -> Recipe:
@@ -306,6 +338,7 @@ def run_group(
                 cue_frames=cue_frames,
                 n_poses=n_poses,
                 weight_scale_m=weight_scale_m,
+                daemon_sampling=DAEMON_SAMPLING,
             )
         except CellFault as e:  # the CSM model itself failed (e.g. residual above its limit): no vision
             return fault_row(top, e), seq + 1000
@@ -349,10 +382,15 @@ def run_group(
 
     def shoot(cur: ScanPlan) -> None:
         nonlocal seq, t_detect, t_match, n_true, n_found, n_false
+        # Acquire the pass (frames, spots and each frame's shift against the dark frame), then move the spots
+        # into the mean pose and locate them: with `--scan-mean all` that pose is the mean over the dark frames
+        # AND the pass's laser-on frames, whose shifts are measured anyway.
+        acquired = []
         for shot in cur.shots:
             world.set_ptu(shot.pan_rad, shot.tilt_rad)
             world.set_digital_outputs(1 << 1)
-            found = {}
+            raw: dict[str, np.ndarray] = {}
+            shifts: dict[str, tuple[float, float]] = {}
             seqs = {c: seq + k for k, c in enumerate(cams)}
             solver = csm if csm is not None else TrueCameras(world, seqs)
             # Where to look: the models about the shot's aim point (one CSM fit per aim point, shared by its shots).
@@ -372,15 +410,17 @@ def run_group(
                 roi = region_roi(views, c, 0.14, (rig.width, rig.height)) if use_roi else None
                 if c in ref_to_mean and roi is not None and REGISTERED_DETECT:
                     # One registration differences the frames and moves the spots into the mean pose.
-                    found[c], reg = detect_spots_registered(on, off[c], roi=roi, to_mean=ref_to_mean[c])
-                    # This frame's pixels again for the score below (to_mean_pose added the shift, took the mean's).
-                    xy = found[c] if reg is None else found[c] - np.array(reg.shift_px) + np.array(ref_to_mean[c])
+                    found_c, reg = detect_spots_registered(on, off[c], roi=roi, to_mean=(0.0, 0.0))
+                    # This frame's pixels again for the score below (to_mean_pose added the shift).
+                    xy = found_c if reg is None else found_c - np.array(reg.shift_px)
+                    if reg is not None:
+                        shifts[c] = reg.shift_px
                 else:
                     # As the daemon: the detector's own registration, then the frame's shift for the spots.
                     xy = detect_spots(on, off[c], roi=roi) if roi is not None or not use_roi else np.zeros((0, 2))
-                    found[c] = xy
                     if c in ref_to_mean and len(xy) and roi is not None:
-                        found[c] = to_mean_pose(xy, frame_shift(on, off[c], roi=roi), ref_to_mean[c])
+                        shifts[c] = frame_shift(on, off[c], roi=roi)
+                raw[c] = xy
                 t_detect += time.perf_counter() - t0
                 tru = px[vis & np.isfinite(px).all(axis=1)]
                 if roi is not None:  # recall within the region the detector was asked to search
@@ -402,6 +442,20 @@ def run_group(
                     n_false += int((near >= 2.0).sum())
                 else:
                     n_false += len(xy)
+            hits = rig.laser_spot_truth(cams[0], seq - 1)[0]
+            acquired.append((shot, raw, shifts, solver, views, hits))
+        world.set_digital_outputs(0)
+        to_mean = dict(ref_to_mean)
+        if SCAN_MEAN == "all":
+            # The dark frames' mean (u_0 = 0 for the reference) and every laser-on frame's shift, all against the
+            # same reference dark frame: the mean over all of them is the reference's shake about their mean.
+            for c in ref_to_mean:
+                us = [a[2][c] for a in acquired if c in a[2]]
+                n_d = max(1, dark_frames)
+                total = np.array(ref_to_mean[c]) * n_d + np.sum(us, axis=0) if us else np.array(ref_to_mean[c]) * n_d
+                to_mean[c] = tuple(float(v) for v in total / (n_d + len(us)))
+        for shot, raw, shifts, solver, views, hits in acquired:
+            found = {c: to_mean_pose(xy, shifts[c], to_mean[c]) if c in shifts else xy for c, xy in raw.items()}
             t0 = time.perf_counter()
             beams = grid_beams(
                 shot.pan_rad, shot.tilt_rad, mount, tuple(world.scenario.laser.grid), world.scenario.laser.pitch_deg
@@ -420,9 +474,8 @@ def run_group(
             )
             t_match += time.perf_counter() - t0
             pts.append(loc.xyz)
-            true_hits.append(rig.laser_spot_truth(cams[0], seq - 1)[0])
+            true_hits.append(hits)
             origins.append(np.repeat(beam_origin(shot.pan_rad, shot.tilt_rad, mount)[None], len(loc), axis=0))
-        world.set_digital_outputs(0)
 
     out: dict = {"group": top}
     if csm is not None:
@@ -657,9 +710,31 @@ def main() -> int:
         help="one registration per frame differences it for the detector and moves its spots "
         "(shake.detect_spots_registered) instead of the detector's own and frame_shift",
     )
+    ap.add_argument(
+        "--daemon-sampling",
+        action="store_true",
+        help="sample the CSM as the daemon does (one plan about the rough gap, the [csm] defaults) instead of "
+        "four regions (gap, corner, both slot ends)",
+    )
+    ap.add_argument(
+        "--principal-sigma",
+        type=float,
+        default=None,
+        help="estimate each camera's principal point in the CSM fit (the image centre its prior, of this sigma), px",
+    )
+    ap.add_argument(
+        "--scan-mean",
+        choices=("dark", "all"),
+        default="dark",
+        help="the pose the spots are moved into: the mean of the dark frames (the daemon's) or of the dark and "
+        "all laser-on frames of the pass",
+    )
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
-    global DUMP_DIR, REGISTERED_DETECT
+    global DUMP_DIR, REGISTERED_DETECT, DAEMON_SAMPLING, PRINCIPAL_SIGMA_PX, SCAN_MEAN
+    SCAN_MEAN = args.scan_mean
+    DAEMON_SAMPLING = args.daemon_sampling
+    PRINCIPAL_SIGMA_PX = args.principal_sigma
     DUMP_DIR = args.dump
     REGISTERED_DETECT = args.registered_detect
     result: dict = {"bench": "vision_accuracy", "args": vars(args), "scenarios": {}}
