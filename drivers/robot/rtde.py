@@ -56,6 +56,27 @@ from drivers.robot.interface import (
 
 T = TypeVar("T")
 
+# Judging where a finished motion left the arm (`RtdeRobotArm._move`). The receive stream may lag the control
+# interface's progress register; on a loaded host (load 12 on 2 cores) it still showed a `place` move 0.7 mm
+# short 0.3 s after the motion was reported done. After CATCH_UP_WALL_S the arm counts as stopped short once the
+# stream has shown it at rest for CATCH_UP_REST_S of controller time, or once the stream has not advanced for
+# CATCH_UP_STALL_S (a stale stream, e.g. a dropping link, is not catching up); while it still advances and shows
+# the arm moving the judge waits, at most CATCH_UP_CAP_S.
+CATCH_UP_WALL_S = 0.3
+CATCH_UP_REST_S = 0.05
+CATCH_UP_STALL_S = 0.1
+CATCH_UP_CAP_S = 3.0
+
+
+def catch_up_over(wall_s: float, rest_controller_s: float, stalled_s: float) -> bool:
+    """Whether to stop waiting for the receive stream to show the arm at its target: `wall_s` since the motion
+    was reported done, `rest_controller_s` of controller time the stream has shown the arm at rest (0: moving),
+    `stalled_s` of wall time since the stream's controller clock last advanced."""
+    if wall_s >= CATCH_UP_CAP_S:
+        return True
+    return wall_s >= CATCH_UP_WALL_S and (rest_controller_s >= CATCH_UP_REST_S or stalled_s >= CATCH_UP_STALL_S)
+
+
 _QUARANTINE: list[Any] = []
 """ur_rtde objects that cannot be torn down safely after a link loss; kept alive on purpose."""
 
@@ -506,15 +527,22 @@ class RtdeRobotArm:
                 await asyncio.shield(self.stop())
             raise
         # The control interface's stream (progress register) and the receive stream are separate sockets:
-        # give the receive stream a few packets to catch up before judging where the arm ended.
-        deadline = time.monotonic() + 0.3
+        # give the receive stream time to catch up before judging where the arm ended (`catch_up_over`).
+        t0 = advanced_at = time.monotonic()
+        rest_from: float | None = None  # controller time of the first sample of the current rest
+        last_t: float | None = None
         while True:
             st = self._sample()
             self._raise_for_safety(st, what)
             err = error_of(st)
-            if err <= tol and float(np.max(np.abs(st.qd))) < 1e-3:
+            moving = float(np.max(np.abs(st.qd))) >= 1e-3
+            if err <= tol and not moving:
                 return
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if last_t is None or st.t_s > last_t:
+                last_t, advanced_at = st.t_s, now
+            rest_from = None if moving else (st.t_s if rest_from is None else rest_from)
+            if catch_up_over(now - t0, 0.0 if rest_from is None else st.t_s - rest_from, now - advanced_at):
                 break
             await asyncio.sleep(self.poll_period_s)
         if not st.program_running:
