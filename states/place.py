@@ -91,7 +91,11 @@ class Place(StateHandler):
                 await asyncio.sleep(0.01)
         sw.lap("release")
         ctx.holding_load = False
-        cycle_ms = int((time.monotonic() - ctx.cycle_started_s) * 1000)
+        # This group's cycle ends here; what follows (the wait out of the next scan's way, the refit) is the next
+        # group's work and is charged to its cycle, motion included (`_start_next_cycle`).
+        t_delivered = time.monotonic()
+        cycle_ms = int((t_delivered - ctx.cycle_started_s) * 1000)
+        motion_s = ctx.motion_s
         ctx.memory = ctx.memory.delivered(cycle_ms)
         ctx.store.save(ctx.memory)
         if ctx.groups_left is not None:
@@ -101,8 +105,20 @@ class Place(StateHandler):
         # prepared but not started along the place move: the place pose is in the next pass's sight lines
         blocked = watch is not None and "pass" in refit and "started_at" not in refit
         if nxt is not None and blocked and self._scan_follows(ctx):
-            await self._wait_clear_of_scan(ctx, q_place, nxt, refit)
-            sw.lap("clear_scan")
+            q_wait = refit.get("wait")  # found while the arm carried the group (`_prescan_when_clear`)
+            ctx.decision(
+                "scan_wait",
+                {"q_place": np.round(q_place, 4).tolist()},
+                {"q_wait": None if q_wait is None else np.round(q_wait, 4).tolist()},
+                "the place pose is in the next pass's sight lines"
+                + ("" if q_wait is not None else "; no waiting pose clear of it: laser_scan parks at home"),
+            )
+            if q_wait is not None:  # the move and the pass as the background work `laser_scan` awaits
+                from states import background
+                from states.laser_scan import PRESCAN
+
+                group = ctx.group_index + 1
+                background.start(ctx, PRESCAN, self._wait_and_scan(ctx, q_place, q_wait, nxt, refit, group))
         if not ctx.resample_needed:
             if "model" in refit:  # fitted for this target already, while the arm moved
                 ctx.csm = refit["model"]
@@ -117,13 +133,20 @@ class Place(StateHandler):
                 "groups_left": ctx.groups_left,
                 "pallet_empty": ctx.pallet_empty,
                 "resample": ctx.resample_needed,
-                "motion_s": round(ctx.motion_s, 3),
+                "motion_s": round(motion_s, 3),
                 "vision_s": round(ctx.vision_s, 3),
             },
         )
         sw.log(prescan=refit.get("started_at"))
-        ctx.new_cycle()
+        self._start_next_cycle(ctx, t_delivered, ctx.motion_s - motion_s)
         return "placed"
+
+    @staticmethod
+    def _start_next_cycle(ctx: CellContext, started_s: float, motion_s: float) -> None:
+        """The next group's bookkeeping, its cycle started at the delivery with the motion since then."""
+        ctx.new_cycle()
+        ctx.cycle_started_s = started_s
+        ctx.motion_s = motion_s
 
     @staticmethod
     async def _transfer(ctx: CellContext, q_place: np.ndarray) -> None:
@@ -240,6 +263,7 @@ class Place(StateHandler):
             if s_clear is None:
                 # the place pose itself is in the way: `laser_scan` scans once the arm is clear
                 log.warning("next layer's scan not overlapped: the place pose is in its sight lines", sensors_m=sensors)
+                refit["wait"] = await Place._wait_pose(ctx, q_to, nxt, refit)  # for after the delivery
                 await aim
                 return
             while path_fraction(q_from, q_to, current_q(ctx)) < s_clear:
@@ -263,25 +287,27 @@ class Place(StateHandler):
         return not (ctx.cycle_stop_requested or ctx.pallet_empty or ctx.resample_needed or ctx.survey is None)
 
     @staticmethod
-    async def _wait_clear_of_scan(ctx: CellContext, q_place: np.ndarray, nxt: NextLayer, refit: dict[str, Any]) -> None:
-        """The place pose stands in the next pass's sight lines (the default pallet's lower layers: the lines from
-        the stack's face to the pan/tilt head and the cameras pass where the arm is at the outfeed): go on to a
-        waiting pose clear of them, and start the pass along that move once the arm is out of its way.
+    async def _wait_pose(
+        ctx: CellContext, q_place: np.ndarray, nxt: NextLayer, refit: dict[str, Any]
+    ) -> np.ndarray | None:
+        """Where the arm waits out the next pass when the place pose stands in its sight lines (the default pallet's
+        lower layers: the lines from the stack's face to the pan/tilt head and the cameras pass where the arm is at
+        the outfeed); None: nowhere, `laser_scan` parks the arm at home as before. Worked out while the arm carries
+        the group to the place pose; nothing moves here.
 
         Otherwise `laser_scan` parks the arm at home before it scans, and the insertion then turns the elbow over
         from home and comes down over the top of the stack: place -> home 2.34 s, home -> approach 2.5 s over the
         top and 0.5-1 s down (controller profiles, default pallet). From the waiting poses (`wait_poses`: home's
         upright posture in the working branch) it is 1.25 s there and about 2 s to the approach, and the pass
-        starts during the first move. A waiting pose must be clear of every sight line of the pass and reached
-        from the place pose by one checked joint move (`moves_clear_of_stack`, the empty tool against the stack);
-        with none, nothing moves here and `laser_scan` parks the arm at home as before.
+        starts during the first move (`_wait_and_scan`). A waiting pose must be clear of every sight line of the
+        pass and reached from the place pose by one checked joint move (`moves_clear_of_stack`, the empty tool
+        against the stack).
         """
         from states.occlusion import TOOL_BOX, pose_clear
-        from states.transfer import TOOL_MARGIN_M, empty_tool_points, moves_clear_of_stack, stack_box
+        from states.transfer import TOOL_MARGIN_M, StackBox, empty_tool_points, moves_clear_of_stack
 
-        stack = stack_box(ctx)
-        if stack is None:
-            return
+        r = ctx.recipe  # the stack after this delivery: the next layer's survey
+        stack = StackBox(tuple(nxt.survey.corner_m), nxt.survey.yaw_rad, (r.group_size_m[0], r.group_size_m[1]))
         _, starts, ends = refit["pass"]
         dh = nominal_dh(ctx)
         pts = empty_tool_points(ctx.settings.tool.juncture_m[2])
@@ -291,25 +317,51 @@ class Place(StateHandler):
             way = await off_loop(
                 moves_clear_of_stack, dh, q_place, q_wait, pts, stack, TOOL_MARGIN_M, ctx.settings.place.clearance_m
             )
-            if way is None or len(way) != 1:
-                continue
-            ctx.decision(
-                "scan_wait",
-                {"q_place": np.round(q_place, 4).tolist()},
-                {"q_wait": np.round(q_wait, 4).tolist()},
-                "the place pose is in the next pass's sight lines",
+            if way is not None and len(way) == 1:
+                return q_wait
+        return None
+
+    @staticmethod
+    async def _wait_and_scan(
+        ctx: CellContext, q_place: np.ndarray, q_wait: np.ndarray, nxt: NextLayer, refit: dict[str, Any], group: int
+    ) -> Any:
+        """The background work (`states.background`, PRESCAN) that `laser_scan` awaits: the joint move to the
+        waiting pose, and the next pass started along it once the rest of the move keeps the arm out of every
+        sight line (`states.occlusion.clear_from`). Run beside the state handlers, so `place` ends at the delivery
+        as before (a CYCLE STOP pressed after it finishes the next group, as before); the daemon cancels it (and a
+        cancelled move stops the arm) on a fault, a halt, or when the cell goes anywhere but `laser_scan`.
+
+        Returns:
+            The pass (`states.laser_scan.ScanPass`).
+        """
+        from states.laser_scan import acquire, scan_centre
+        from states.occlusion import TOOL_BOX, clear_from, path_fraction
+
+        plan, starts, ends = refit["pass"]
+        move = asyncio.ensure_future(move_joints(ctx, q_wait))
+        scan = None
+        try:
+            s_clear = await off_loop(clear_from, nominal_dh(ctx), q_place, q_wait, starts, ends, TOOL_BOX)
+            # (never None: the waiting pose was checked clear; else the arm would have to get there first)
+            start_at = 1.0 if s_clear is None else s_clear
+            while not move.done() and path_fraction(q_place, q_wait, current_q(ctx)) < start_at:
+                await asyncio.sleep(CLEAR_POLL_S)
+            if move.done():
+                await move  # a failed move raises here as itself, before anything is captured
+            corner = np.asarray(nxt.survey.corner_m, dtype=float)
+            centre = scan_centre(ctx, corner, nxt.survey.yaw_rad)
+            logs.get_logger("cellctl.place").info(
+                "next layer's scan starts along the move to the waiting pose",
+                clear_from=None if s_clear is None else round(s_clear, 3),
+                at_fraction=round(path_fraction(q_place, q_wait, current_q(ctx)), 3),
             )
-            move = asyncio.ensure_future(move_joints(ctx, q_wait))
-            watch = asyncio.ensure_future(Place._prescan_when_clear(ctx, q_place, q_wait, nxt, refit))
-            try:
-                await move
-                await watch
-            finally:
-                for t in (move, watch):
-                    if not t.done():
-                        t.cancel()
-            return
-        ctx.decision("scan_wait", {}, {"q_wait": None}, "no waiting pose clear of the pass: laser_scan parks at home")
+            scan = asyncio.ensure_future(acquire(ctx, plan, corner, centre, group, 0))
+            await move
+            return await scan
+        finally:
+            for t in (move, scan):
+                if t is not None and not t.done():
+                    t.cancel()
 
     @staticmethod
     async def _aim_quietly(ctx: CellContext, aim: Any) -> None:

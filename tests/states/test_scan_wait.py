@@ -1,9 +1,11 @@
 """Where the arm waits out the next layer's scan when the place pose is in its sight lines (`states.place`): a pose
 clear of every sight line of the pass, reached from the place pose by one joint move that keeps the tool out of the
-stack, nearer the next insertion than home; with none, the arm does not move (`laser_scan` parks it at home)."""
+stack, nearer the next insertion than home, the pass started on the way only once the arm is out of it; with no
+such pose, none (`laser_scan` parks the arm at home)."""
 
 from __future__ import annotations
 
+import asyncio
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Any
@@ -12,6 +14,7 @@ import numpy as np
 import pytest
 
 from cellctl.csm.kinematics import ELBOW, dh_for, forward, matrix_to_pose, within_limits
+from cellctl.faults import RobotMotionFailed
 from cellctl.poses import face_axes
 from cellctl.settings import Settings
 from cellctl.twin.ur_emulator_motion import joint_move_duration_s, linear_move_duration_s
@@ -90,55 +93,87 @@ def test_the_lower_layers_wait_clear_of_their_pass_nearer_the_insertion_than_hom
 
 @dataclass
 class _Robot:
+    """Joint moves in small steps along the straight joint path, so the arm is seen on its way."""
+
     q: np.ndarray
+    fail: bool = False
     moves: list[np.ndarray] = field(default_factory=list)
 
     def state(self) -> SimpleNamespace:
         return SimpleNamespace(q=self.q.copy(), qd=(0.0,) * 6)
 
     async def move_joints(self, q: Any, *, speed_rps: float, accel_rps2: float) -> None:
-        self.moves.append(np.asarray(q, dtype=float))
-        self.q = np.asarray(q, dtype=float)
+        q0, q1 = self.q.copy(), np.asarray(q, dtype=float)
+        self.moves.append(q1)
+        for u in np.linspace(0.0, 1.0, 41)[1:]:
+            await asyncio.sleep(0.002)
+            if self.fail and u > 0.5:
+                raise RobotMotionFailed("stopped half way")
+            self.q = q0 + u * (q1 - q0)
 
 
-async def _wait(k: int, starts: np.ndarray, ends: np.ndarray, monkeypatch: pytest.MonkeyPatch) -> tuple[Any, list[Any]]:
+def _placing(k: int, **kw: Any) -> tuple[SimpleNamespace, _Robot, NextLayer, list[Any]]:
     nxt, _, _, _ = _layer(k)
-    robot = _Robot(PLACE.copy())
+    robot = _Robot(PLACE.copy(), **kw)
     decisions: list[Any] = []
     ctx = _ctx(
         devices=SimpleNamespace(robot=robot),
         survey=nxt.survey,
         decision=lambda name, inputs, outcome, reason="": decisions.append((name, outcome)),
     )
-    watched: list[Any] = []
-
-    async def watch(ctx: Any, q_from: Any, q_to: Any, nxt: Any, refit: Any) -> None:
-        watched.append((np.asarray(q_from), np.asarray(q_to)))
-
-    monkeypatch.setattr(Place, "_prescan_when_clear", staticmethod(watch))
-    await Place._wait_clear_of_scan(ctx, PLACE, nxt, {"pass": (None, starts, ends)})  # type: ignore[arg-type]
-    return robot, decisions + watched
+    return ctx, robot, nxt, decisions
 
 
-async def test_the_arm_goes_to_the_waiting_pose_and_the_pass_is_watched_along_that_move(
+async def test_the_waiting_pose_is_clear_of_the_pass_and_nothing_moves_to_choose_it() -> None:
+    ctx, robot, nxt, decisions = _placing(4)
+    _, _, starts, ends = _layer(4)
+    q = await Place._wait_pose(ctx, PLACE, nxt, {"pass": (None, starts, ends)})  # type: ignore[arg-type]
+    assert q is not None and pose_clear(DH, q, starts, ends, TOOL_BOX)
+    assert robot.moves == [] and decisions == []
+
+
+async def test_with_no_waiting_pose_clear_of_the_pass_there_is_none() -> None:
+    ctx, robot, nxt, decisions = _placing(4)
+    up = np.array([0.0, 0.0, 0.5])
+    pts = [forward(DH, q)[:3, 3] for q in wait_poses(ctx, nxt)]  # type: ignore[arg-type]
+    starts, ends = np.array([p - up for p in pts]), np.array([p + up for p in pts])  # through every tool
+    assert await Place._wait_pose(ctx, PLACE, nxt, {"pass": (None, starts, ends)}) is None  # type: ignore[arg-type]
+    assert robot.moves == [] and decisions == []
+
+
+async def test_the_pass_starts_only_with_the_arm_clear_of_it_and_is_what_the_background_work_returns(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    ctx, robot, nxt, _ = _placing(4)
     _, _, starts, ends = _layer(4)
-    robot, log = await _wait(4, starts, ends, monkeypatch)
-    (q,) = robot.moves
-    assert pose_clear(DH, q, starts, ends, TOOL_BOX)
-    (name, outcome), (q_from, q_to) = log
-    assert name == "scan_wait" and np.allclose(outcome["q_wait"], q, atol=1e-4)
-    assert np.allclose(q_from, PLACE) and np.allclose(q_to, q)
+    q_wait = await Place._wait_pose(ctx, PLACE, nxt, {"pass": (None, starts, ends)})  # type: ignore[arg-type]
+    seen: list[np.ndarray] = []
+
+    async def acquire(ctx: Any, plan: Any, corner: Any, centre: Any, group: int, shift: int) -> str:
+        seen.append(robot.q.copy())
+        await asyncio.sleep(0.01)
+        return f"pass of group {group}"
+
+    monkeypatch.setattr("states.laser_scan.acquire", acquire)
+    got = await Place._wait_and_scan(ctx, PLACE, q_wait, nxt, {"pass": (None, starts, ends)}, 5)  # type: ignore[arg-type]
+    assert got == "pass of group 5"
+    (q_at_start,) = seen
+    assert pose_clear(DH, q_at_start, starts, ends, TOOL_BOX)  # nothing captured while the arm was in the way
+    assert np.allclose(robot.q, q_wait)
 
 
-async def test_with_no_waiting_pose_clear_of_the_pass_the_arm_does_not_move(monkeypatch: pytest.MonkeyPatch) -> None:
-    # sight lines through every waiting pose's tool
-    ctx = _ctx()
-    pts = [forward(DH, q)[:3, 3] for q in wait_poses(ctx, _layer(4)[0])]  # type: ignore[arg-type]
-    up = np.array([0.0, 0.0, 0.5])
-    starts = np.array([p - up for p in pts])
-    ends = np.array([p + up for p in pts])
-    robot, log = await _wait(4, starts, ends, monkeypatch)
-    assert robot.moves == []
-    assert log == [("scan_wait", {"q_wait": None})]
+async def test_a_failed_move_to_the_waiting_pose_raises_and_nothing_is_captured(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    ctx, _, nxt, _ = _placing(4, fail=True)
+    _, _, starts, ends = _layer(4)
+    q_wait = await Place._wait_pose(ctx, PLACE, nxt, {"pass": (None, starts, ends)})  # type: ignore[arg-type]
+    seen: list[Any] = []
+
+    async def acquire(*args: Any) -> None:
+        seen.append(args)
+
+    monkeypatch.setattr("states.laser_scan.acquire", acquire)
+    with pytest.raises(RobotMotionFailed):
+        await Place._wait_and_scan(ctx, PLACE, q_wait, nxt, {"pass": (None, starts, ends)}, 5)  # type: ignore[arg-type]
+    assert seen == []
