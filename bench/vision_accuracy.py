@@ -21,8 +21,9 @@ Camera shake (CSM mode; `--no-shake` turns it off): every frame has its own smal
 `cameras.jitter_deg`). The CSM models describe the cameras' mean pose (fitted to cue samples from many frames,
 each sample pose's cue pixels averaged over `--cue-frames` frames), so each shot's spots are moved into that pose
 (`cellctl.vision.shake`: the frame's image shift against the dark frame, the dark frame's against the mean of
-`--dark-frames` dark frames). `--registered-detect`: the detector differences the frames with that same
-registration instead of its own one-step estimate (`shake.detect_spots_registered`).
+the `--dark-frames` dark frames and the pass's laser-on frames, as the daemon; `--scan-mean dark`: of the dark
+frames alone). `--registered-detect`: the detector differences the frames with that same registration instead of
+its own one-step estimate (`shake.detect_spots_registered`).
 
 Error budget per found group (`decomp_mm`, nominal frame, components along the true gap frame s (along the
 face), h (up), d (into the stack)): `total_shd` the located gap centre minus the nominal-frame truth (the point
@@ -60,7 +61,7 @@ from cellctl.twin.world import GroupTruth, World
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan
-from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, to_mean_pose
+from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, pass_mean_pose, to_mean_pose
 from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
 from states.sample import work_seed
 
@@ -83,7 +84,7 @@ DUMP_DIR: Path | None = None  # --dump
 REGISTERED_DETECT = False  # --registered-detect
 DAEMON_SAMPLING = False  # --daemon-sampling
 PRINCIPAL_SIGMA_PX: float | None = None  # --principal-sigma
-SCAN_MEAN = "dark"  # --scan-mean
+SCAN_MEAN = "all"  # --scan-mean
 
 
 class TrueCameras:
@@ -447,13 +448,11 @@ def run_group(
         world.set_digital_outputs(0)
         to_mean = dict(ref_to_mean)
         if SCAN_MEAN == "all":
-            # The dark frames' mean (u_0 = 0 for the reference) and every laser-on frame's shift, all against the
-            # same reference dark frame: the mean over all of them is the reference's shake about their mean.
+            # The dark frames' mean and every laser-on frame's shift, all against the same reference dark frame:
+            # the reference's shake about the mean of all of them (as the daemon, `shake.pass_mean_pose`).
             for c in ref_to_mean:
                 us = [a[2][c] for a in acquired if c in a[2]]
-                n_d = max(1, dark_frames)
-                total = np.array(ref_to_mean[c]) * n_d + np.sum(us, axis=0) if us else np.array(ref_to_mean[c]) * n_d
-                to_mean[c] = tuple(float(v) for v in total / (n_d + len(us)))
+                to_mean[c] = pass_mean_pose(ref_to_mean[c], max(1, dark_frames), us)
         for shot, raw, shifts, solver, views, hits in acquired:
             found = {c: to_mean_pose(xy, shifts[c], to_mean[c]) if c in shifts else xy for c, xy in raw.items()}
             t0 = time.perf_counter()
@@ -725,9 +724,9 @@ def main() -> int:
     ap.add_argument(
         "--scan-mean",
         choices=("dark", "all"),
-        default="dark",
-        help="the pose the spots are moved into: the mean of the dark frames (the daemon's) or of the dark and "
-        "all laser-on frames of the pass",
+        default="all",
+        help="the pose the spots are moved into: the mean of the dark and all laser-on frames of the pass (the "
+        "daemon's, `shake.pass_mean_pose`) or of the dark frames alone (the daemon before session 9)",
     )
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()

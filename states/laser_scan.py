@@ -100,6 +100,25 @@ def shot_beams(ctx: CellContext, pan_rad: float, tilt_rad: float) -> Any:
 
 
 _Boxes = dict[str, Any]  # per camera, a pixel box (x0, y0, x1, y1) or None
+_Shifts = dict[str, tuple[float, float]]  # per camera, a laser-on frame's shift against the dark frame, px
+
+
+def to_pass_mean_pose(
+    shots: list[dict[str, np.ndarray]], shifts: list[_Shifts], dark_to_mean: dict[str, Any], n_dark: int
+) -> tuple[list[dict[str, np.ndarray]], dict[str, tuple[float, float]]]:
+    """A pass's spots moved into the mean pose of its dark and laser-on frames (`shake.pass_mean_pose`): each
+    frame's shift against the dark frame, less the dark frame's shake about that mean. The spots of a frame that
+    could not be registered keep its own shake. Returns the moved spots and, per camera, the mean applied."""
+    from cellctl.vision.shake import pass_mean_pose, to_mean_pose
+
+    applied = {
+        c: pass_mean_pose(tuple(v), n_dark, [sh[c] for sh in shifts if c in sh]) for c, v in dark_to_mean.items()
+    }
+    moved = [
+        {c: to_mean_pose(xy, sh[c], applied[c]) if c in sh and c in applied else xy for c, xy in spots.items()}
+        for spots, sh in zip(shots, shifts, strict=True)
+    ]
+    return moved, applied
 
 
 def shot_rois(views: Any, cam: str, image_size: tuple[int, int], memo: dict[Any, Any] | None = None) -> tuple[Any, Any]:
@@ -220,6 +239,7 @@ def record_spots(
         rois,
         params=SpotParams(),
         shake=shake,
+        pass_mean=shake,
         aims_m=aims,
         ptu_rad=scan.ptu_rad[-n:],
         shots_shake_roi=shake_rois,
@@ -254,6 +274,10 @@ class ScanPass:
     steps: dict[str, float] = field(default_factory=dict)
     q_arm: np.ndarray | None = None  # the arm's joints while the frames were taken
     csm: Any = None  # the CSM model `cache`'s views were linearised from (ctx.csm at the time)
+    # Per camera, the dark frame's shake about the mean pose the spots were moved into (dark and laser-on frames
+    # of this pass, `to_pass_mean_pose`); `to_mean` stays the dark frames' own (a rescan reusing them adds its
+    # own laser-on frames to it).
+    to_mean_applied: dict[str, Any] = field(default_factory=dict)
 
 
 def scan_corner(ctx: CellContext, survey: Any, group_index: int) -> np.ndarray:
@@ -360,34 +384,33 @@ async def acquire(
     ref_caches: dict[str, dict[Any, Any]] = {c: {} for c in off}
     boxes: dict[Any, Any] = {}
 
-    def detect(on: dict[str, Any], shot: Any) -> tuple[dict[str, np.ndarray], _Boxes, _Boxes]:
-        from cellctl.vision.shake import frame_shift, to_mean_pose
+    def detect(on: dict[str, Any], shot: Any) -> tuple[dict[str, np.ndarray], _Shifts, _Boxes, _Boxes]:
+        from cellctl.vision.shake import frame_shift
 
         # Search only where the shot's spots can appear: faster, and no stray blobs from far away.
         views = views_for(ctx, shot.aim_m, cache)
         out = {}
+        shifts: _Shifts = {}
         rois: _Boxes = {}
         shake_rois: _Boxes = {}
         for c in on:
             roi, shake_roi = rois[c], shake_rois[c] = shot_rois(views, c, on[c].image.shape[::-1], boxes)
             xy = detect_spots(on[c].image, off[c].image, roi=roi) if roi is not None else np.zeros((0, 2))
             if len(xy) and shake_roi is not None:
-                # Into the cameras' mean pose (the CSM models'): this frame's shake against the dark frame,
-                # and the dark frame's own about the mean.
-                # (Not registrable, ValueError: the spots keep this frame's shake.)
+                # This frame's shake against the dark frame: the spots go into the cameras' mean pose once the
+                # pass is in (`to_pass_mean_pose`). (Not registrable, ValueError: they keep this frame's shake.)
                 with contextlib.suppress(ValueError):
-                    u = frame_shift(on[c].image, off[c].image, roi=shake_roi, ref_cache=ref_caches[c])
-                    xy = to_mean_pose(xy, u, to_mean[c])
+                    shifts[c] = frame_shift(on[c].image, off[c].image, roi=shake_roi, ref_cache=ref_caches[c])
             out[c] = xy
-        return out, rois, shake_rois
+        return out, shifts, rois, shake_rois
 
-    def timed_detect(on: dict[str, Any], shot: Any) -> tuple[dict[str, np.ndarray], _Boxes, _Boxes, float]:
+    def timed_detect(on: dict[str, Any], shot: Any) -> tuple[dict[str, np.ndarray], _Shifts, _Boxes, _Boxes, float]:
         t1 = time.monotonic()
-        spots, rois, shake_rois = detect(on, shot)
-        return spots, rois, shake_rois, time.monotonic() - t1
+        spots, shifts, rois, shake_rois = detect(on, shot)
+        return spots, shifts, rois, shake_rois, time.monotonic() - t1
 
     # Each shot's spots are searched off the loop while the head moves on to the next shot and captures there.
-    detecting: list[asyncio.Future[tuple[dict[str, np.ndarray], _Boxes, _Boxes, float]]] = []
+    detecting: list[asyncio.Future[tuple[dict[str, np.ndarray], _Shifts, _Boxes, _Boxes, float]]] = []
     await set_output(ctx, grid_do, True)
     sw.lap("laser")
     try:
@@ -409,11 +432,16 @@ async def acquire(
     finally:
         await set_output(ctx, grid_do, False)
         sw.lap("laser")
-    for spots, rois, shake_rois, dt in await asyncio.gather(*detecting):
+    frame_shifts: list[_Shifts] = []
+    for spots, shifts, rois, shake_rois, dt in await asyncio.gather(*detecting):
         p.shots.append(spots)
+        frame_shifts.append(shifts)
         p.rois.append(rois)
         p.shake_rois.append(shake_rois)
         p.vision_s += dt
+    t1 = time.monotonic()
+    p.shots, p.to_mean_applied = to_pass_mean_pose(p.shots, frame_shifts, to_mean, len(darks))
+    p.vision_s += time.monotonic() - t1
     sw.lap("detect_wait")
     p.steps = dict(sw.steps)
     sw.log(shots=len(plan.shots), group=for_group)
@@ -495,7 +523,7 @@ class LaserScan(StateHandler):
                 record_spots,
                 ctx,
                 p.darks,
-                p.to_mean,
+                p.to_mean_applied,
                 p.on_t,
                 scan,
                 (p.centre_m, SHAKE_ROI_RADIUS_M),

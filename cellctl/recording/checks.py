@@ -323,9 +323,11 @@ def _scan_spots(inputs: dict[str, Any]) -> Any:
         if shake and roi is not None:
             with contextlib.suppress(ValueError):  # too little texture: no correction, as in the state
                 to_mean[cam] = mean_pose_shift(d["frames"], roi=roi)
-    shots = []
+    raw: list[dict[str, np.ndarray]] = []
+    shifts: list[dict[str, tuple[float, float]]] = []
     for shot in inputs["shots"]:
         found: dict[str, np.ndarray] = {}
+        moved: dict[str, tuple[float, float]] = {}
         for cam, c in shot["cameras"].items():
             off = dark[cam]["frames"][0]
             roi = _roi(c.get("roi"))
@@ -335,9 +337,21 @@ def _scan_spots(inputs: dict[str, Any]) -> Any:
             xy = detect_spots(c["on"], off, roi=roi, params=params) if roi is not None else np.zeros((0, 2))
             if shake and len(xy) and shake_roi is not None:
                 with contextlib.suppress(ValueError):
-                    xy = to_mean_pose(xy, frame_shift(c["on"], off, roi=shake_roi), to_mean[cam])
+                    moved[cam] = frame_shift(c["on"], off, roi=shake_roi)
             found[cam] = np.asarray(xy, dtype=float).reshape(-1, 2)
-        shots.append(found)
+        raw.append(found)
+        shifts.append(moved)
+    if shake and inputs.get("mean_pose") == "pass":  # the dark and laser-on frames' mean (`pass_mean_pose`)
+        from cellctl.vision.shake import pass_mean_pose
+
+        to_mean = {
+            cam: pass_mean_pose(v, len(dark[cam]["frames"]), [sh[cam] for sh in shifts if cam in sh])
+            for cam, v in to_mean.items()
+        }
+    shots = [
+        {cam: to_mean_pose(xy, sh[cam], to_mean[cam]) if cam in sh else xy for cam, xy in found.items()}
+        for found, sh in zip(raw, shifts, strict=True)
+    ]
     return scan_spots_outcome(to_mean, shots)
 
 
@@ -421,6 +435,7 @@ def scan_spots_inputs(
     aims_m: Sequence[Any] = (),
     ptu_rad: Sequence[Any] = (),
     shots_shake_roi: Sequence[Mapping[str, Any]] | None = None,
+    pass_mean: bool = False,
 ) -> dict[str, Any]:
     """Inputs of a `scan_spots` decision: every frame by topic and acquisition stamp (`frame_at`).
 
@@ -435,6 +450,8 @@ def scan_spots_inputs(
         aims_m, ptu_rad: per shot, the aim point and pan/tilt angles (context for the timeline and plots).
         shots_shake_roi: per shot, per camera, the region the laser-on frame's shake was measured over when it
             is not the search region (None: the search region, for every shot).
+        pass_mean: the mean pose is that of the dark AND the laser-on frames (`shake.pass_mean_pose`); False
+            (recordings made before it): of the dark frames alone.
     """
     from cellctl.recording import topics as tp
 
@@ -454,7 +471,10 @@ def scan_spots_inputs(
         if i < len(ptu_rad):
             shot["ptu_rad"] = [float(x) for x in ptu_rad[i]]
         shots.append(shot)
-    return {"dark": dark, "shake": bool(shake), "params": plain(params), "shots": shots}
+    out = {"dark": dark, "shake": bool(shake), "params": plain(params), "shots": shots}
+    if pass_mean:
+        out["mean_pose"] = "pass"
+    return out
 
 
 def scan_spots_outcome(to_mean_px: Mapping[str, Any], shots: Sequence[Mapping[str, Any]]) -> dict[str, Any]:

@@ -34,6 +34,7 @@ __all__ = [
     "detect_spots_registered",
     "frame_shift",
     "mean_pose_shift",
+    "pass_mean_pose",
     "photometry",
     "register",
     "to_mean_pose",
@@ -664,6 +665,33 @@ def mean_pose_shift(
     # (frame_shift(d_k, d_0) is shake_0 - shake_k, the negative of d_k's shake relative to frame 0.)
     arr = np.asarray(us)
     return float(arr[:, 0].mean()), float(arr[:, 1].mean())
+
+
+def pass_mean_pose(
+    dark_to_mean: tuple[float, float], n_dark: int, shifts: Sequence[tuple[float, float]]
+) -> tuple[float, float]:
+    """The first dark frame's shake about the mean pose of a scan pass's dark AND laser-on frames.
+
+    `dark_to_mean` is `mean_pose_shift` over the pass's `n_dark` dark frames (the mean of their shifts against
+    the first, whose own is 0); `shifts` are the laser-on frames' `frame_shift`s against that same first dark
+    frame, in shot order. Why: the CSM models describe the cameras' long-run pose (fitted to cue samples from
+    hundreds of captures), and the mean of 6 dark frames is off it by the frame jitter / sqrt(6) (0.18 px per
+    axis on the twin's default cameras, 0.45 px a frame); the pass's laser-on frames are registered anyway, and
+    with them the mean is over some 80 frames (`bench/vision_accuracy.py --scan-mean all`). Plain float sums in
+    the given order, so the daemon and the replay check get the same bits.
+
+    Raises:
+        ValueError: n_dark below 1.
+    """
+    if n_dark < 1:
+        raise ValueError(f"n_dark must be at least 1, got {n_dark}")
+    sx = float(dark_to_mean[0]) * n_dark
+    sy = float(dark_to_mean[1]) * n_dark
+    for u in shifts:
+        sx += float(u[0])
+        sy += float(u[1])
+    n = n_dark + len(shifts)
+    return sx / n, sy / n
 
 
 def to_mean_pose(xy: FloatArray, frame_to_ref: tuple[float, float], ref_to_mean: tuple[float, float]) -> FloatArray:

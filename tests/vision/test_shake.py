@@ -16,6 +16,7 @@ from cellctl.vision.shake import (
     detect_spots_registered,
     frame_shift,
     mean_pose_shift,
+    pass_mean_pose,
     register,
     to_mean_pose,
 )
@@ -87,6 +88,49 @@ def test_mean_pose_of_dark_frames_and_spots_moved_into_it() -> None:
     p = np.array([[150.0, 120.0], [40.5, 200.25]])
     xy = to_mean_pose(p + on_shake, frame_shift(on, darks[0]), to_mean)
     np.testing.assert_allclose(xy, p + shakes.mean(axis=0), atol=0.06)
+
+
+def test_a_pass_mean_over_dark_and_laser_on_frames_is_nearer_the_long_run_pose() -> None:
+    # The CSM models describe the cameras' long-run pose (hundreds of cue captures); a pass has 6 dark frames
+    # and 24 laser-on frames, each with its own shake. The spots moved into the mean of all 30 sit nearer the
+    # long-run pose than those moved into the mean of the 6 dark frames.
+    scene = _scene(11)
+    rng = np.random.default_rng(12)
+    errs_dark, errs_pass = [], []
+    for trial in range(4):
+        shakes = rng.normal(0.0, 0.45, (30, 2))  # the twin's default jitter, px per frame (long-run mean 0)
+        darks = [_shaken(scene, tuple(j), 1.5, 100 * trial + k) for k, j in enumerate(shakes[:6])]
+        ons = [_shaken(scene, tuple(j), 1.5, 100 * trial + 50 + k) for k, j in enumerate(shakes[6:])]
+        to_mean = mean_pose_shift(darks)
+        us = [frame_shift(f, darks[0]) for f in ons]
+        p = np.array([[150.0, 120.0]])
+        for to in (to_mean, pass_mean_pose(to_mean, len(darks), us)):
+            xy = to_mean_pose(p + shakes[6], us[0], to)  # a spot of the first laser-on frame
+            (errs_dark if to is to_mean else errs_pass).append(float(np.linalg.norm(xy - p)))
+        # against the pass's own mean pose (what it estimates), it is as good as the registration
+        np.testing.assert_allclose(
+            to_mean_pose(p + shakes[6], us[0], pass_mean_pose(to_mean, len(darks), us)),
+            p + shakes.mean(axis=0),
+            atol=0.06,
+        )
+    assert np.mean(errs_pass) < np.mean(errs_dark)
+
+
+@given(
+    darks=st.lists(st.tuples(st.floats(-2, 2), st.floats(-2, 2)), min_size=1, max_size=8),
+    ons=st.lists(st.tuples(st.floats(-2, 2), st.floats(-2, 2)), max_size=30),
+)
+def test_pass_mean_pose_is_the_mean_of_every_frames_shift(
+    darks: list[tuple[float, float]], ons: list[tuple[float, float]]
+) -> None:
+    # the first dark frame is the reference (its own shift 0); mean_pose_shift gives the darks' mean shift
+    us = [(0.0, 0.0), *darks[1:]]
+    to_mean = tuple(np.mean(us, axis=0))
+    got = pass_mean_pose(to_mean, len(us), ons)  # type: ignore[arg-type]
+    np.testing.assert_allclose(got, np.mean([*us, *ons], axis=0), atol=1e-12)
+    assert pass_mean_pose(to_mean, len(us), []) == pytest.approx(to_mean, abs=1e-12)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="n_dark"):
+        pass_mean_pose(to_mean, 0, ons)  # type: ignore[arg-type]
 
 
 def test_bad_input_is_named() -> None:
