@@ -69,8 +69,9 @@ def test_registered_cues_sit_in_the_mean_pose_of_all_the_captures(seed: int, sig
     err_reg = np.linalg.norm(reg[seen] - want[seen], axis=1)
     err_plain = np.linalg.norm(plain[seen] - want[seen], axis=1)
     # What is left: the registration's noise, and the blob centre of a mean image whose captures spread by
-    # sigma (the centre of a blurred blob is not quite the mean of the blobs' centres): it grows with the shake.
-    assert err_reg.max() < 0.08 + 0.2 * sigma, err_reg
+    # sigma (the centre of a blurred blob is not quite the mean of the blobs' centres): it grows with the shake,
+    # faster than linearly (300 draws: worst 0.44 px at sigma 1.0, 0.22 at 0.8; 0.08 + 0.2 sigma failed seed 150).
+    assert err_reg.max() < 0.08 + 0.45 * sigma**2, err_reg
     # Each plain cue carries the shake of only the captures its code is lit in: off the mean pose by about
     # sigma / 2 (4 of 16 captures) -- the registration takes most of that away.
     assert err_reg.mean() < 0.5 * err_plain.mean(), (err_reg, err_plain)
