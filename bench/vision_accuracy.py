@@ -63,6 +63,7 @@ from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan
 from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, pass_mean_pose, to_mean_pose
 from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
+from states.laser_scan import MATCH_RADIUS_M
 from states.sample import work_seed
 
 HARD = {
@@ -463,7 +464,7 @@ def run_group(
                 found,
                 solver,
                 region_centre_m=np.array(shot.aim_m),
-                region_radius_m=0.25,
+                region_radius_m=MATCH_RADIUS_M,  # the daemon's (`states.laser_scan.match_shot`)
                 beams=beams,
                 views=views,
                 gate_px=gate_px,
