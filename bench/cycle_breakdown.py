@@ -154,9 +154,9 @@ def priced_move(ev: dict[str, Any], dh: Any) -> dict[str, Any]:
 
 
 def motion_budget(moves: list[dict[str, Any]], dh: Any, speed: float, n: int) -> dict[str, Any]:
-    """Per state, the moves of one group in order (the first group's when `n` groups' moves are given: the
-    sequence repeats) and the planned and the measured seconds per group (the call's wall time times the sim's
-    speed: the command's round trip and the end check included)."""
+    """Per state, the planned and the measured seconds per group (the call's wall time times the sim's speed: the
+    command's round trip and the end check included), and the moves in order (all of them: `group_moves` splits
+    them by group)."""
     per: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for ev in moves:
         per[str(ev.get("state"))].append(priced_move(ev, dh))
@@ -166,8 +166,27 @@ def motion_budget(moves: list[dict[str, Any]], dh: Any, speed: float, n: int) ->
             "moves_per_group": round(len(ms) / n, 2),
             "planned_s_per_group": round(sum(m["planned_s"] for m in ms) / n, 3),
             "call_s_per_group": round(sum((m["wall_s"] or 0.0) for m in ms) * speed / n, 3),
-            "moves": ms if n == 1 else ms[: max(1, round(len(ms) / n))],
+            "moves": ms,
         }
+    return out
+
+
+def group_moves(moves: list[dict[str, Any]], dh: Any) -> list[dict[str, Any]]:
+    """The moves split by group, each group ending with its `place` moves (the move to a waiting pose that `place`
+    starts after the delivery is logged in `place` too; what follows the last `place`, such as the park at home,
+    comes out as a last group of its own), with the group's planned seconds."""
+    groups: list[list[dict[str, Any]]] = [[]]
+    prev = None
+    for ev in moves:
+        state = str(ev.get("state"))
+        if prev == "place" and state != "place":
+            groups.append([])
+        groups[-1].append(ev)
+        prev = state
+    out = []
+    for evs in groups:
+        priced = [{"state": str(ev.get("state")), **priced_move(ev, dh)} for ev in evs]
+        out.append({"planned_s": round(sum(m["planned_s"] for m in priced), 3), "moves": priced})
     return out
 
 
@@ -229,11 +248,13 @@ def _budget(out: Path, since: float | None, speed: float, n: int) -> dict[str, A
     if not moves:
         return None
     model = tomllib.loads((out / "config.toml").read_text())["robot"]["model"]
-    budget = motion_budget(moves, dh_for(model), speed, n)
+    dh = dh_for(model)
+    budget = motion_budget(moves, dh, speed, n)
     return {
         "planned_s_per_group": round(sum(v["planned_s_per_group"] for v in budget.values()), 3),
         "call_s_per_group": round(sum(v["call_s_per_group"] for v in budget.values()), 3),
         "per_state": budget,
+        "per_group": group_moves(moves, dh),
     }
 
 

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bench.cycle_breakdown import motion_budget, per_state_activity, real_cell_estimate
+from bench.cycle_breakdown import group_moves, motion_budget, per_state_activity, real_cell_estimate
 
 
 def _ev(t: float, dest: str, still: dict[str, float]) -> tuple[float, str, float | None, dict[str, Any]]:
@@ -75,13 +75,23 @@ def test_the_motion_budget_prices_each_move_by_the_controllers_profile_per_state
     assert budget["lift"]["planned_s_per_group"] == pytest.approx(line["planned_s"], abs=1e-3)
 
 
-def test_the_budget_is_per_group_and_lists_one_groups_moves() -> None:
+def test_the_budget_is_per_group_and_the_moves_split_by_group_at_each_place() -> None:
     from cellctl.csm.kinematics import dh_for
 
+    dh = dh_for("ur10e")
     q0 = [0.0, -1.5, -2.0, -1.0, -1.5, 0.0]
     q1 = [0.5, -1.5, -2.0, -1.0, -1.5, 0.0]
-    moves = [_move("insert", "joint", q0, q1, 2.0, 4.0, 1.0), _move("insert", "joint", q1, q0, 2.0, 4.0, 1.0)]
-    budget = motion_budget(moves, dh_for("ur10e"), speed=1.0, n=2)
-    assert budget["insert"]["moves_per_group"] == 1.0
-    assert len(budget["insert"]["moves"]) == 1
+    moves = [
+        _move("insert", "joint", q0, q1, 2.0, 4.0, 1.0),
+        _move("place", "joint", q1, q0, 2.0, 4.0, 1.0),
+        _move("place", "joint", q0, q1, 2.0, 4.0, 1.0),  # after the delivery, to a waiting pose
+        _move("insert", "joint", q1, q0, 2.0, 4.0, 1.0),
+        _move("place", "joint", q0, q1, 2.0, 4.0, 1.0),
+    ]
+    budget = motion_budget(moves, dh, speed=1.0, n=2)
+    assert budget["insert"]["moves_per_group"] == 1.0 and budget["place"]["moves_per_group"] == 1.5
     assert budget["insert"]["call_s_per_group"] == pytest.approx(1.0)
+    groups = group_moves(moves, dh)
+    assert [[m["state"] for m in g["moves"]] for g in groups] == [["insert", "place", "place"], ["insert", "place"]]
+    one = budget["insert"]["planned_s_per_group"]  # every move here is the same 0.5 rad base turn
+    assert [g["planned_s"] for g in groups] == pytest.approx([3 * one, 2 * one], abs=1e-3)
