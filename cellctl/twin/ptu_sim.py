@@ -22,6 +22,8 @@ Commands (P = pan axis, T = tilt axis; `<n>` a signed decimal integer; positions
 | `PS` `TS` | target speed query | `* <n>` | `* Target Pan speed is <n> positions/sec` |
 | `PA<n>` `TA<n>` | acceleration, steps/s^2 (> 0) | `*` | `*` |
 | `PA` `TA` | acceleration query | `* <n>` | `* Pan acceleration is <n> positions/sec^2` |
+| `PB<n>` `TB<n>` | base (start-up) speed, steps/s | `*` | `*` |
+| `PB` `TB` | base speed query | `* <n>` | `* Current Pan base speed is <n> positions/sec` |
 | `PR` `TR` | resolution query, arc-seconds per step | `* 185.1428` | `* 185.1428 seconds arc per Pan position` |
 | `PN` `PX` `TN` `TX` | min / max position query | `* <n>` | `* Minimum Pan position is <n>` |
 | `PL` `PU` `TL` `TU` | min / max speed query | `* <n>` | `* Maximum Pan speed is <n> positions/sec` |
@@ -40,12 +42,16 @@ Errors (same wording in both feedback modes, so terse mode only shortens success
 `! Minimum allowable Pan speed is <n>`, `! Minimum allowable Pan acceleration is 1`.
 A rejected command changes nothing. A position command that is refused leaves the axis where it is going.
 
-Motion. Each axis follows a trapezoidal velocity profile at its configured speed and acceleration, re-planned
-from its current position and velocity when a new target arrives mid-move (`plan_move`, pure). Time is the
-twin's cell time: with `speed` X the head moves X times faster in wall time.
+Motion. Each axis starts and stops at once at speeds up to its base (start-up) speed and ramps at its
+acceleration above it, up to its target speed (the PTU-D46 manual, section 4.4 and figure 4: "instantaneous
+speed changes" below the base speed, trapezoidal acceleration above it), re-planned from its current position and
+velocity when a new target arrives mid-move (`plan_move`, pure). Time is the twin's cell time: with `speed` X
+the head moves X times faster in wall time.
 
 Defaults (a PTU-E46-17 class unit): 185.1428 arc-s/step (0.0514 deg), pan -3090..3090 (+-159 deg),
-tilt -1555..604 (-80..+31 deg), speed 1000 steps/s, acceleration 2000 steps/s^2, speed limits 10..2900 steps/s.
+tilt -1555..604 (-80..+31 deg), speed 1000 steps/s, base speed 1000 steps/s (the D46 manual's default: at the
+default target speed a move runs at it from start to stop), acceleration 2000 steps/s^2, speed limits 10..2900
+steps/s.
 Feedback terse and echo disabled at power-up (the real unit powers up verbose with echo; clients send `FT ED`
 anyway).
 
@@ -89,17 +95,22 @@ MOVE_DEADBAND_STEPS = _EPS
 
 @dataclass(frozen=True)
 class Phase:
-    """One constant-acceleration piece of a motion profile."""
+    """One constant-acceleration piece of a motion profile; `v_start`, if given, is the velocity the axis jumps
+    to as the piece begins (speeds up to the base speed are reached at once, `plan_move`)."""
 
     duration_s: float
     accel: float
+    v_start: float | None = None
 
 
-def plan_move(p0: float, v0: float, p1: float, vmax: float, amax: float) -> tuple[Phase, ...]:
-    """Time-optimal trapezoidal profile from position p0 with velocity v0 to rest at p1.
+def plan_move(p0: float, v0: float, p1: float, vmax: float, amax: float, vbase: float = 0.0) -> tuple[Phase, ...]:
+    """Time-optimal profile from position p0 with velocity v0 to rest at p1.
 
-    Units are arbitrary but consistent (steps, steps/s, steps/s^2). If the axis moves away from the target, or
-    too fast to stop before it, it first brakes to rest and then starts a fresh profile from there.
+    Units are arbitrary but consistent (steps, steps/s, steps/s^2). Speeds up to the base (start-up) speed
+    `vbase` change at once (the unit starts and stops there instantly); above it the axis accelerates and
+    decelerates at `amax` (trapezoidal), as the PTU-D46 manual's figure 4 shows. If the axis moves away from the
+    target, or too fast to come down to the base speed before it, it first brakes to the base speed and then
+    starts a fresh profile from there. With `vbase` 0 this is the plain trapezoid from and to rest.
 
     Args:
         p0: start position.
@@ -107,27 +118,32 @@ def plan_move(p0: float, v0: float, p1: float, vmax: float, amax: float) -> tupl
         p1: target position.
         vmax: speed limit (> 0); a start speed above it is braked down to it.
         amax: acceleration limit (> 0).
+        vbase: base speed (>= 0); above vmax it counts as vmax.
 
     Raises:
-        ValueError: vmax or amax not positive.
+        ValueError: vmax or amax not positive, vbase negative.
     """
-    if not (vmax > 0 and amax > 0):
-        raise ValueError(f"vmax and amax must be positive, got {vmax}, {amax}")
+    if not (vmax > 0 and amax > 0 and vbase >= 0):
+        raise ValueError(f"vmax and amax must be positive and vbase non-negative, got {vmax}, {amax}, {vbase}")
+    vb = min(vbase, vmax)
     d = p1 - p0
-    if abs(d) < _EPS and abs(v0) < _EPS:
+    if abs(d) < _EPS and (abs(v0) < _EPS or abs(v0) <= vb):
         return ()
     s = 1.0 if d > 0 else -1.0
     if abs(d) < _EPS:
         s = 1.0 if v0 < 0 else -1.0  # at the target but moving: brake, then come back (handled below)
+    jump: float | None = None
     u = v0 * s  # speed toward the target
+    if vb > 0 and abs(v0) <= vb:
+        u, jump = vb, s * vb  # any speed up to the base speed at once: start at it, toward the target
     dist = abs(d)
-    stop_dist = u * u / (2 * amax) if u > 0 else 0.0
+    stop_dist = (u * u - vb * vb) / (2 * amax) if u > vb else 0.0
     if u < -_EPS or stop_dist > dist + _EPS:
-        # Moving away or overshooting: brake to rest first, then plan from the stopping point.
-        t_brake = abs(v0) / amax
+        # Moving away or overshooting: brake to the base speed (rest) first, then plan from that point.
+        t_brake = (abs(v0) - vb) / amax
         brake = Phase(t_brake, -math.copysign(amax, v0))
-        p_stop = p0 + v0 * t_brake / 2
-        return (brake, *plan_move(p_stop, 0.0, p1, vmax, amax))
+        p_stop = p0 + (v0 + math.copysign(vb, v0)) * t_brake / 2
+        return (brake, *plan_move(p_stop, math.copysign(vb, v0), p1, vmax, amax, vbase))
     u = max(u, 0.0)
     phases: list[Phase] = []
     if u > vmax:
@@ -136,27 +152,32 @@ def plan_move(p0: float, v0: float, p1: float, vmax: float, amax: float) -> tupl
         phases.append(Phase(t, -s * amax))
         dist -= (u * u - vmax * vmax) / (2 * amax)
         u = vmax
-    d_full = (vmax * vmax - u * u) / (2 * amax) + vmax * vmax / (2 * amax)
+    d_full = (vmax * vmax - u * u) / (2 * amax) + (vmax * vmax - vb * vb) / (2 * amax)
     if d_full <= dist:
         t_acc = (vmax - u) / amax
         t_cruise = (dist - d_full) / vmax
-        t_dec = vmax / amax
+        t_dec = (vmax - vb) / amax
         phases += [Phase(t_acc, s * amax), Phase(t_cruise, 0.0), Phase(t_dec, -s * amax)]
     else:
-        # Triangle: peak speed vp from u^2 + 2 a x1 = vp^2 and vp^2 = 2 a (dist - x1).
-        vp = math.sqrt(amax * dist + u * u / 2)
-        phases += [Phase((vp - u) / amax, s * amax), Phase(vp / amax, -s * amax)]
-    return tuple(p for p in phases if p.duration_s > 0)
+        # Triangle: peak speed vp from vp^2 - u^2 = 2 a x1 and vp^2 - vb^2 = 2 a (dist - x1).
+        vp = math.sqrt(amax * dist + (u * u + vb * vb) / 2)
+        phases += [Phase((vp - u) / amax, s * amax), Phase((vp - vb) / amax, -s * amax)]
+    kept = [p for p in phases if p.duration_s > 0]
+    if jump is not None and kept:
+        kept[0] = Phase(kept[0].duration_s, kept[0].accel, jump)
+    return tuple(kept)
 
 
 def evaluate_move(p0: float, v0: float, phases: tuple[Phase, ...], t: float) -> tuple[float, float]:
     """Position and velocity at time t (from the profile start) of a profile from `plan_move`.
 
-    Past the last phase the axis rests where the profile ends.
+    Past the last phase the axis rests where the profile ends (from the base speed it stops at once).
     """
     p, v = p0, v0
     remaining = max(t, 0.0)
     for ph in phases:
+        if ph.v_start is not None:
+            v = ph.v_start
         dt = min(remaining, ph.duration_s)
         p += v * dt + 0.5 * ph.accel * dt * dt
         v += ph.accel * dt
@@ -188,17 +209,19 @@ class PtuConfig:
     speed_max_sps: int = 2900
     speed_sps: int = 1000
     accel_sps2: int = 2000
+    base_sps: int = 1000  # start-up speed: reached at once, no ramp below it (PTU-D46 manual: default 1000)
 
 
 class _Axis:
     """One axis: a profile from (p0, v0) starting at cell time t0. Not thread-safe: the simulator locks."""
 
-    def __init__(self, name: str, lo: int, hi: int, res_arcsec: float, speed: int, accel: int) -> None:
+    def __init__(self, name: str, lo: int, hi: int, res_arcsec: float, speed: int, accel: int, base: int = 0) -> None:
         self.name = name
         self.lo, self.hi = lo, hi
         self.res_arcsec = res_arcsec
         self.speed = speed
         self.accel = accel
+        self.base = base
         self.p0 = 0.0
         self.v0 = 0.0
         self.t0 = 0.0
@@ -215,18 +238,20 @@ class _Axis:
     def go(self, t: float, dest: float) -> None:
         p, v = self.state(t)
         self.p0, self.v0, self.t0 = p, v, t
-        self.phases = plan_move(p, v, dest, float(self.speed), float(self.accel))
+        self.phases = plan_move(p, v, dest, float(self.speed), float(self.accel), float(self.base))
 
     def halt(self, t: float) -> None:
         p, v = self.state(t)
         self.p0, self.v0, self.t0 = p, v, t
-        self.phases = (Phase(abs(v) / self.accel, -math.copysign(self.accel, v)),) if abs(v) > _EPS else ()
+        # Down to the base speed at the acceleration, from there to rest at once.
+        above = abs(v) - min(float(self.base), float(self.speed))
+        self.phases = (Phase(above / self.accel, -math.copysign(self.accel, v)),) if above > _EPS else ()
         stop, _ = evaluate_move(p, v, self.phases, math.inf)
         self.dest = round(stop)
         self.pending = None
 
 
-_CMD = re.compile(r"^([PT])([PODSARNXLU])(.*)$")
+_CMD = re.compile(r"^([PT])([PODSABRNXLU])(.*)$")
 _AXIS_NAME = {"P": "Pan", "T": "Tilt"}
 
 
@@ -261,9 +286,10 @@ class PtuSimulator:
         self._echo = echo
         self._slaved = False
         c = self.config
+        motion = (c.speed_sps, c.accel_sps2, c.base_sps)
         self._axes = {
-            "P": _Axis("Pan", c.pan_min_steps, c.pan_max_steps, c.pan_resolution_arcsec, c.speed_sps, c.accel_sps2),
-            "T": _Axis("Tilt", c.tilt_min_steps, c.tilt_max_steps, c.tilt_resolution_arcsec, c.speed_sps, c.accel_sps2),
+            "P": _Axis("Pan", c.pan_min_steps, c.pan_max_steps, c.pan_resolution_arcsec, *motion),
+            "T": _Axis("Tilt", c.tilt_min_steps, c.tilt_max_steps, c.tilt_resolution_arcsec, *motion),
         }
         self._lock = threading.Lock()
         self._stall_until = 0.0
@@ -366,10 +392,10 @@ class PtuSimulator:
         return self.angles()[1]
 
     def axis_settings(self) -> dict[str, dict[str, int]]:
-        """Per axis ("pan", "tilt") the configured speed_sps, accel_sps2 and destination steps."""
+        """Per axis ("pan", "tilt") the configured speed_sps, accel_sps2, base_sps and destination steps."""
         with self._lock:
             return {
-                a.name.lower(): {"speed_sps": a.speed, "accel_sps2": a.accel, "dest_steps": a.dest}
+                a.name.lower(): {"speed_sps": a.speed, "accel_sps2": a.accel, "base_sps": a.base, "dest_steps": a.dest}
                 for a in self._axes.values()
             }
 
@@ -476,7 +502,7 @@ class PtuSimulator:
         key, op, arg = m.groups()
         if arg == "":
             return self._query(key, op)
-        if op not in "POSA":
+        if op not in "POSAB":
             return "! Illegal argument"
         try:
             number = int(arg)
@@ -497,6 +523,7 @@ class PtuSimulator:
             "D": (dest, f"Destination {name} position is {dest}"),
             "S": (ax.speed, f"Target {name} speed is {ax.speed} positions/sec"),
             "A": (ax.accel, f"{name} acceleration is {ax.accel} positions/sec^2"),
+            "B": (ax.base, f"Current {name} base speed is {ax.base} positions/sec"),
             "R": (f"{ax.res_arcsec:.4f}", f"{ax.res_arcsec:.4f} seconds arc per {name} position"),
             "N": (ax.lo, f"Minimum {name} position is {ax.lo}"),
             "X": (ax.hi, f"Maximum {name} position is {ax.hi}"),
@@ -524,12 +551,15 @@ class PtuSimulator:
                     ax.dest = dest
                     ax.go(self.cell_time_s(), float(dest))
                 return "*"
-            if op == "S":
+            if op in "SB":
                 if value > c.speed_max_sps:
                     return f"! Maximum allowable {name} speed is {c.speed_max_sps}"
                 if value < c.speed_min_sps:
                     return f"! Minimum allowable {name} speed is {c.speed_min_sps}"
-                ax.speed = value
+                if op == "S":
+                    ax.speed = value
+                else:
+                    ax.base = value
             else:
                 if value < 1:
                     return f"! Minimum allowable {name} acceleration is 1"

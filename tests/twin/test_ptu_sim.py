@@ -107,6 +107,10 @@ def test_speed_and_acceleration_set_and_query(sim: PtuSimulator, port: serial.Se
     assert ask(port, "TA") == "* 2000"
     s = sim.axis_settings()
     assert s["pan"]["speed_sps"] == 1500 and s["tilt"]["speed_sps"] == 250
+    assert ask(port, "PB") == "* 1000"  # base (start-up) speed, the PTU-D46's default
+    assert ask(port, "TB57") == "*"
+    assert ask(port, "TB") == "* 57"
+    assert sim.axis_settings()["tilt"]["base_sps"] == 57
 
 
 def test_resolution_and_limit_queries(port: serial.Serial) -> None:
@@ -240,3 +244,54 @@ def test_plan_move_from_rest_is_symmetric_and_optimal(p0: float, p1: float, vmax
 def test_plan_move_rejects_bad_limits() -> None:
     with pytest.raises(ValueError):
         plan_move(0, 0, 1, 0, 1)
+    with pytest.raises(ValueError, match="vbase"):
+        plan_move(0, 0, 1, 1, 1, -1)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    p0=finite,
+    v0=st.floats(-3000, 3000),
+    p1=finite,
+    vmax=st.floats(1, 3000),
+    amax=st.floats(1, 10000),
+    vbase=st.floats(0, 3000),
+)
+def test_plan_move_with_a_base_speed_reaches_target_at_rest_within_limits(
+    p0: float, v0: float, p1: float, vmax: float, amax: float, vbase: float
+) -> None:
+    phases = plan_move(p0, v0, p1, vmax, amax, vbase)
+    assert all(ph.duration_s >= 0 and abs(ph.accel) <= amax * (1 + 1e-12) for ph in phases)
+    end_p, end_v = evaluate_move(p0, v0, phases, math.inf)
+    scale = max(1.0, abs(p0), abs(p1), v0 * v0 / amax)
+    assert end_p == pytest.approx(p1, abs=1e-6 * scale)
+    assert end_v == 0.0
+    # Jumps only to speeds the unit reaches at once; never faster than the limit (or the start speed).
+    vb = min(vbase, vmax)
+    assert all(ph.v_start is None or abs(ph.v_start) <= vb * (1 + 1e-12) for ph in phases)
+    total = move_duration(phases)
+    for k in range(21):
+        _, v = evaluate_move(p0, v0, phases, total * k / 20)
+        assert abs(v) <= max(vmax, abs(v0)) * (1 + 1e-9) + 1e-9
+
+
+@given(d=st.floats(1, 5000), vmax=st.floats(10, 2900), amax=st.floats(1, 10000), vbase=st.floats(10, 2900))
+def test_from_rest_a_base_speed_move_is_the_optimal_one(d: float, vmax: float, amax: float, vbase: float) -> None:
+    # Derived independently: at once to vb = min(vbase, vmax), ramp to vmax and back to vb (or a triangle), stop.
+    vb = min(vbase, vmax)
+    ramp = (vmax * vmax - vb * vb) / amax  # the distance of both ramps
+    if d >= ramp:
+        expected = 2 * (vmax - vb) / amax + (d - ramp) / vmax
+    else:
+        vp = math.sqrt(vb * vb + amax * d)
+        expected = 2 * (vp - vb) / amax
+    assert move_duration(plan_move(0.0, 0.0, d, vmax, amax, vbase)) == pytest.approx(expected, rel=1e-9, abs=1e-9)
+
+
+def test_at_the_d46_defaults_a_short_move_runs_at_the_base_speed() -> None:
+    # The scan's moves are 6-13 steps: at the default 1000 steps/s base and target speed they take d / 1000 s,
+    # where a ramp from rest at 2000 steps/s^2 took 2 sqrt(d / 2000) (10 steps: 0.010 s against 0.141 s).
+    c = PtuConfig()
+    phases = plan_move(0.0, 0.0, 10.0, c.speed_sps, c.accel_sps2, c.base_sps)
+    assert move_duration(phases) == pytest.approx(0.010)
+    assert evaluate_move(0.0, 0.0, phases, 0.005) == pytest.approx((5.0, 1000.0))
