@@ -84,7 +84,7 @@ HARD = {
 DUMP_DIR: Path | None = None  # --dump
 REGISTERED_DETECT = False  # --registered-detect
 DAEMON_SAMPLING = False  # --daemon-sampling
-PRINCIPAL_SIGMA_PX: float | None = None  # --principal-sigma
+PRINCIPAL_SIGMA_PX: float | None = CsmSettings().principal_sigma_px  # --principal-sigma
 SCAN_MEAN = "all"  # --scan-mean
 
 
@@ -719,8 +719,9 @@ def main() -> int:
     ap.add_argument(
         "--principal-sigma",
         type=float,
-        default=None,
-        help="estimate each camera's principal point in the CSM fit (the image centre its prior, of this sigma), px",
+        default=CsmSettings().principal_sigma_px,
+        help="the CSM fit's principal point prior, px (default: the daemon's csm.principal_sigma_px; 0: fixed at "
+        "the image centre)",
     )
     ap.add_argument(
         "--scan-mean",
@@ -734,7 +735,7 @@ def main() -> int:
     global DUMP_DIR, REGISTERED_DETECT, DAEMON_SAMPLING, PRINCIPAL_SIGMA_PX, SCAN_MEAN
     SCAN_MEAN = args.scan_mean
     DAEMON_SAMPLING = args.daemon_sampling
-    PRINCIPAL_SIGMA_PX = args.principal_sigma
+    PRINCIPAL_SIGMA_PX = args.principal_sigma or None
     DUMP_DIR = args.dump
     REGISTERED_DETECT = args.registered_detect
     result: dict = {"bench": "vision_accuracy", "args": vars(args), "scenarios": {}}

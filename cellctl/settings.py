@@ -273,6 +273,13 @@ class CsmSettings(Section):
     weight_radius_m: Annotated[float, Field(gt=0, le=1.0)] = 0.15
     max_residual_px: Annotated[float, Field(gt=0, le=20)] = 1.5
     outlier_px: Annotated[float, Field(gt=0, le=50)] = 4.0  # samples farther from a projective fit are dropped
+    # Fit each camera's principal point too, with the image centre as a prior of this sigma (px); None: keep it at
+    # the image centre. With the daemon's sampling plan the fixed centre left the model biased at the slot (noise-
+    # free, +1.2 mm up at the mouth on the default scenario's top group; +0.6 fitted: `bench/csm_location_bias.py`);
+    # end to end on the default scenario's top 4 groups of 6 seeds (`bench/vision_accuracy.py --daemon-sampling`)
+    # insertion target 1.98/3.86 -> 1.75/3.08 mm, and on the default pallet the located slot sat 1.2-4.4 mm high
+    # on layers 0-4 fixed, -1.2..2.5 fitted.
+    principal_sigma_px: Annotated[float, Field(gt=0, le=500)] | None = 50.0
     # Re-sample before the scan when the next target is farther than this from every cue sample. The cues sit
     # about 0.2 m behind the juncture at the approach pose, so 0.30 m lets the next layer (0.12 m lower) use
     # the previous approach's samples: the insert state samples again at the new approach anyway.

@@ -35,6 +35,8 @@ def build_solver(ctx: CellContext, target_hint: Any) -> CsmSolver:
         "max_residual_px": s.max_residual_px,
         "max_target_distance_m": max(s.resample_distance_m, 0.15),
     }
+    if s.principal_sigma_px is not None:
+        params["principal_sigma_px"] = s.principal_sigma_px
     # What `cellctl replay --check` needs to fit the model again (samples before rejection, weights of now).
     ctx.scratch["csm_inputs"] = checks.csm_fit_inputs(samples, weights, target_hint, outlier_px=s.outlier_px, **params)
     rejected: dict[str, int] = {}
