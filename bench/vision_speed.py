@@ -528,6 +528,13 @@ def main() -> int:
         help="detection and shake box: daemon (states/laser_scan.shot_rois: the region cube's box, once per aim), "
         "cube (the same, per frame) or the shot's beam segments inside the region",
     )
+    ap.add_argument(
+        "--principal-sigma",
+        type=float,
+        default=None,
+        help="refit the captured CSM models with this principal point prior, px (0: fixed at the image centre); "
+        "default: as captured",
+    )
     args = ap.parse_args()
     compiled = not args.reference
     caps: list[Capture] = []
@@ -544,6 +551,10 @@ def main() -> int:
             if f is not None:
                 f.write_bytes(pickle.dumps(got))
             caps += got
+    if args.principal_sigma is not None:  # the daemon's csm.principal_sigma_px, on cached captures
+        for cap in caps:
+            cap.solver.principal_sigma_px = args.principal_sigma or None
+            cap.solver._cache.clear()
     t0, c0 = time.perf_counter(), time.process_time()
     warm = warm_up()
     warm_s = {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0, "per_module_wall": warm}
