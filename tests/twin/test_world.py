@@ -7,7 +7,7 @@ import threading
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from cellctl.twin.scenario import Scenario, parse_scenario
@@ -352,6 +352,9 @@ def test_the_slot_floor_front_edge_is_an_exact_arc(r: float, slope: float, cross
     floor = mouth[2] - g.gap_height_m / 2
     inward = np.array(g.insertion_dir)
     c = cross * r * (slope if cross > 0 else 1.0)
+    # The beam crosses the face plane inside the slot's mouth: higher up it lands on the upper group's face (a
+    # random draw, r = 23 mm at slope 3, crossed 62 mm above the 40 mm slot's floor).
+    assume(c < g.gap_height_m - 1e-4)
     on_face = mouth + np.array([0.0, 0.0, -g.gap_height_m / 2 + c])
     d = inward - np.array([0.0, 0.0, slope])
     d /= np.linalg.norm(d)
