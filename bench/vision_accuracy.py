@@ -61,7 +61,7 @@ from cellctl.twin.world import GroupTruth, World
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan
-from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, pass_mean_pose, to_mean_pose
+from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, to_mean_pose, to_pass_mean_pose
 from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
 from states.laser_scan import MATCH_RADIUS_M
 from states.sample import work_seed
@@ -447,15 +447,18 @@ def run_group(
             hits = rig.laser_spot_truth(cams[0], seq - 1)[0]
             acquired.append((shot, raw, shifts, solver, views, hits))
         world.set_digital_outputs(0)
-        to_mean = dict(ref_to_mean)
-        if SCAN_MEAN == "all":
-            # The dark frames' mean and every laser-on frame's shift, all against the same reference dark frame:
-            # the reference's shake about the mean of all of them (as the daemon, `shake.pass_mean_pose`).
-            for c in ref_to_mean:
-                us = [a[2][c] for a in acquired if c in a[2]]
-                to_mean[c] = pass_mean_pose(ref_to_mean[c], max(1, dark_frames), us)
-        for shot, raw, shifts, solver, views, hits in acquired:
-            found = {c: to_mean_pose(xy, shifts[c], to_mean[c]) if c in shifts else xy for c, xy in raw.items()}
+        raws, shifts_all = [a[1] for a in acquired], [a[2] for a in acquired]
+        if SCAN_MEAN == "all":  # the dark frames' and the pass's laser-on frames' mean, as the daemon
+            moved, _ = to_pass_mean_pose(raws, shifts_all, ref_to_mean, max(1, dark_frames))
+        else:
+            moved = [
+                {
+                    c: to_mean_pose(xy, sh[c], ref_to_mean[c]) if c in sh and c in ref_to_mean else xy
+                    for c, xy in r.items()
+                }
+                for r, sh in zip(raws, shifts_all, strict=True)
+            ]
+        for (shot, _raw, _shifts, solver, views, hits), found in zip(acquired, moved, strict=True):
             t0 = time.perf_counter()
             beams = grid_beams(
                 shot.pan_rad, shot.tilt_rad, mount, tuple(world.scenario.laser.grid), world.scenario.laser.pitch_deg

@@ -103,24 +103,6 @@ _Boxes = dict[str, Any]  # per camera, a pixel box (x0, y0, x1, y1) or None
 _Shifts = dict[str, tuple[float, float]]  # per camera, a laser-on frame's shift against the dark frame, px
 
 
-def to_pass_mean_pose(
-    shots: list[dict[str, np.ndarray]], shifts: list[_Shifts], dark_to_mean: dict[str, Any], n_dark: int
-) -> tuple[list[dict[str, np.ndarray]], dict[str, tuple[float, float]]]:
-    """A pass's spots moved into the mean pose of its dark and laser-on frames (`shake.pass_mean_pose`): each
-    frame's shift against the dark frame, less the dark frame's shake about that mean. The spots of a frame that
-    could not be registered keep its own shake. Returns the moved spots and, per camera, the mean applied."""
-    from cellctl.vision.shake import pass_mean_pose, to_mean_pose
-
-    applied = {
-        c: pass_mean_pose(tuple(v), n_dark, [sh[c] for sh in shifts if c in sh]) for c, v in dark_to_mean.items()
-    }
-    moved = [
-        {c: to_mean_pose(xy, sh[c], applied[c]) if c in sh and c in applied else xy for c, xy in spots.items()}
-        for spots, sh in zip(shots, shifts, strict=True)
-    ]
-    return moved, applied
-
-
 def shot_rois(views: Any, cam: str, image_size: tuple[int, int], memo: dict[Any, Any] | None = None) -> tuple[Any, Any]:
     """A shot's two boxes in one camera: where its spots are searched, and where its frame's shake is measured
     (recorded apart, `scan_spots`' shake_roi). Both are the box of the cube of `ROI_RADIUS_M` about the aim point
@@ -275,7 +257,7 @@ class ScanPass:
     q_arm: np.ndarray | None = None  # the arm's joints while the frames were taken
     csm: Any = None  # the CSM model `cache`'s views were linearised from (ctx.csm at the time)
     # Per camera, the dark frame's shake about the mean pose the spots were moved into (dark and laser-on frames
-    # of this pass, `to_pass_mean_pose`); `to_mean` stays the dark frames' own (a rescan reusing them adds its
+    # of this pass, `shake.to_pass_mean_pose`); `to_mean` stays the dark frames' own (a rescan reusing them adds its
     # own laser-on frames to it).
     to_mean_applied: dict[str, Any] = field(default_factory=dict)
 
@@ -439,6 +421,8 @@ async def acquire(
         p.rois.append(rois)
         p.shake_rois.append(shake_rois)
         p.vision_s += dt
+    from cellctl.vision.shake import to_pass_mean_pose
+
     t1 = time.monotonic()
     p.shots, p.to_mean_applied = to_pass_mean_pose(p.shots, frame_shifts, to_mean, len(darks))
     p.vision_s += time.monotonic() - t1

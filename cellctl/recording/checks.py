@@ -341,17 +341,16 @@ def _scan_spots(inputs: dict[str, Any]) -> Any:
             found[cam] = np.asarray(xy, dtype=float).reshape(-1, 2)
         raw.append(found)
         shifts.append(moved)
-    if shake and inputs.get("mean_pose") == "pass":  # the dark and laser-on frames' mean (`pass_mean_pose`)
-        from cellctl.vision.shake import pass_mean_pose
+    if shake and inputs.get("mean_pose") == "pass":  # the dark and laser-on frames' mean, as the state
+        from cellctl.vision.shake import to_pass_mean_pose
 
-        to_mean = {
-            cam: pass_mean_pose(v, len(dark[cam]["frames"]), [sh[cam] for sh in shifts if cam in sh])
-            for cam, v in to_mean.items()
-        }
-    shots = [
-        {cam: to_mean_pose(xy, sh[cam], to_mean[cam]) if cam in sh else xy for cam, xy in found.items()}
-        for found, sh in zip(raw, shifts, strict=True)
-    ]
+        n_dark = len(next(iter(dark.values()))["frames"])  # one capture round per dark frame: alike per camera
+        shots, to_mean = to_pass_mean_pose(raw, shifts, to_mean, n_dark)
+    else:
+        shots = [
+            {cam: to_mean_pose(xy, sh[cam], to_mean[cam]) if cam in sh else xy for cam, xy in found.items()}
+            for found, sh in zip(raw, shifts, strict=True)
+        ]
     return scan_spots_outcome(to_mean, shots)
 
 

@@ -38,6 +38,7 @@ __all__ = [
     "photometry",
     "register",
     "to_mean_pose",
+    "to_pass_mean_pose",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -692,6 +693,27 @@ def pass_mean_pose(
         sy += float(u[1])
     n = n_dark + len(shifts)
     return sx / n, sy / n
+
+
+def to_pass_mean_pose(
+    shots: Sequence[dict[str, FloatArray]],
+    shifts: Sequence[dict[str, tuple[float, float]]],
+    dark_to_mean: dict[str, Any],
+    n_dark: int,
+) -> tuple[list[dict[str, FloatArray]], dict[str, tuple[float, float]]]:
+    """A pass's spots (per shot, per camera, as detected) moved into the mean pose of its dark and laser-on frames
+    (`pass_mean_pose`): each frame's shift against the dark frame (`shifts`, per shot and camera), less the dark
+    frame's shake about that mean. The spots of a frame without a shift (not registered) keep its own shake. The
+    daemon (`states.laser_scan`), its replay check and the accuracy bench call this one function. Returns the
+    moved spots and, per camera, the mean applied."""
+    applied = {
+        c: pass_mean_pose(tuple(v), n_dark, [sh[c] for sh in shifts if c in sh]) for c, v in dark_to_mean.items()
+    }
+    moved = [
+        {c: to_mean_pose(xy, sh[c], applied[c]) if c in sh and c in applied else xy for c, xy in spots.items()}
+        for spots, sh in zip(shots, shifts, strict=True)
+    ]
+    return moved, applied
 
 
 def to_mean_pose(xy: FloatArray, frame_to_ref: tuple[float, float], ref_to_mean: tuple[float, float]) -> FloatArray:
