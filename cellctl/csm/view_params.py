@@ -509,36 +509,21 @@ def estimate_view_params_z0(
     fit_pp = principal_sigma_px is not None
     dc, puc, swc = (np.ascontiguousarray(v, dtype=np.float64) for v in (d, pu, sw))
 
+    # Compiled (`_k_perspective_*`): MINPACK calls these tens of times a fit. With the principal point (x[7:9])
+    # two more columns and its prior's two rows, of weight pixel_sigma / principal_sigma.
+    pp_scale = pixel_sigma_px / principal_sigma_px if principal_sigma_px is not None else 0.0
+
     def fun(x: FloatArray) -> FloatArray:
-        if not fit_pp:  # compiled (`_k_perspective_residual`): the solver's fits never estimate the principal point
-            return _k_perspective_residual(  # type: ignore[no-any-return]
-                np.asarray(x, dtype=np.float64), dc, puc, swc, p, prior_scale, inv_prior
-            )
-        pp = x[7:9] if fit_pp else p
-        r = ((project_perspective(x[:6], x[6], d, pp) - pu) * sw[:, None]).ravel()
-        r = np.append(r, prior_scale * (x[6] - inv_prior))
-        if fit_pp:
-            r = np.append(r, (x[7:9] - p) * (pixel_sigma_px / float(principal_sigma_px or 1.0)))
-        return r
+        xa = np.asarray(x, dtype=np.float64)
+        if not fit_pp:
+            return _k_perspective_residual(xa, dc, puc, swc, p, prior_scale, inv_prior)  # type: ignore[no-any-return]
+        return _k_perspective_pp_residual(xa, dc, puc, swc, p, prior_scale, inv_prior, pp_scale)  # type: ignore[no-any-return]
 
     def jac(x: FloatArray) -> FloatArray:
+        xa = np.asarray(x, dtype=np.float64)
         if not fit_pp:
-            return _k_perspective_jacobian(np.asarray(x, dtype=np.float64), dc, swc, p, prior_scale)  # type: ignore[no-any-return]
-        n = 9 if fit_pp else 7
-        J = np.zeros((2 * len(d) + (3 if fit_pp else 1), n))
-        pp = x[7:9] if fit_pp else p
-        J[: 2 * len(d), :7] = (jacobian_perspective(x[:6], x[6], d, pp) * sw[:, None, None]).reshape(-1, 7)
-        if fit_pp:
-            # d x / d p = 1 - 1 / D for each image axis.
-            D = 1.0 + x[6] * (d @ rotation_of(x[:6])[2])
-            g = (1.0 - 1.0 / D) * sw
-            J[0 : 2 * len(d) : 2, 7] = g
-            J[1 : 2 * len(d) : 2, 8] = g
-            J[-2, 7] = J[-1, 8] = pixel_sigma_px / float(principal_sigma_px or 1.0)
-            J[-3, 6] = prior_scale
-        else:
-            J[-1, 6] = prior_scale
-        return J
+            return _k_perspective_jacobian(xa, dc, swc, p, prior_scale)  # type: ignore[no-any-return]
+        return _k_perspective_pp_jacobian(xa, dc, swc, prior_scale, pp_scale)  # type: ignore[no-any-return]
 
     x0 = np.concatenate([np.asarray(start.c), [1.0 / float(start.z0_m)]])  # type: ignore[arg-type]
     if fit_pp:
@@ -563,11 +548,12 @@ def estimate_view_params_z0(
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Compiled residuals and Jacobians of the two fits MINPACK iterates (`estimate_view_params`, and
-# `estimate_view_params_z0` without the principal point): the same formulas as `project_ortho`,
+# Compiled residuals and Jacobians of the fits MINPACK iterates (`estimate_view_params`, and
+# `estimate_view_params_z0` with a fixed or an estimated principal point): the same formulas as `project_ortho`,
 # `jacobian_ortho`, `project_perspective` and `jacobian_perspective` (tests compare them), as loops over the
-# samples. The numpy forms reach their products through BLAS (d @ M.T), whose summation may fuse multiply and
-# add: the compiled values agree to the last bits, not bit for bit, and the fits to ~1e-12 of their parameters.
+# samples; the principal point's columns are d x / d p = 1 - 1 / D per image axis. The numpy forms reach their
+# products through BLAS (d @ M.T), whose summation may fuse multiply and add: the compiled values agree to the
+# last bits, not bit for bit, and the fits to ~1e-12 of their parameters.
 # ---------------------------------------------------------------------------------------------------------------
 
 
@@ -632,10 +618,10 @@ def _k_ortho_jacobian(c: FloatArray, d: FloatArray, sw: FloatArray) -> FloatArra
 
 
 @njit
-def _k_perspective_residual(
-    x: FloatArray, d: FloatArray, pu: FloatArray, sw: FloatArray, p: FloatArray, prior_scale: float, inv_prior: float
-) -> FloatArray:
-    """`estimate_view_params_z0`'s residuals (fixed principal point): the samples', then the 1 / Z0 prior's."""
+def _k_perspective_fill_residual(
+    x: FloatArray, d: FloatArray, pu: FloatArray, sw: FloatArray, px: float, py: float, out: FloatArray
+) -> None:
+    """The samples' residuals of `project_perspective` about the principal point (px, py), into out[: 2 n]."""
     a11, a12, a13, a21, a22, a23 = _k_view_rows(x)
     c1, c2, c3, c4 = x[0], x[1], x[2], x[3]
     s = c1 * c1 + c2 * c2 + c3 * c3 + c4 * c4  # `rotation_of`: the axis as the cross product of the rows / s
@@ -645,25 +631,55 @@ def _k_perspective_residual(
     r3y = r1z * r2x - r1x * r2z
     r3z = r1x * r2y - r1y * r2x
     inv_z0 = x[6]
-    n = d.shape[0]
-    out = np.empty(2 * n + 1)
-    for k in range(n):
+    for k in range(d.shape[0]):
         dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
         fx = dx * a11 + dy * a12 + dz * a13 + x[4]
         fy = dx * a21 + dy * a22 + dz * a23 + x[5]
         D = 1.0 + inv_z0 * (dx * r3x + dy * r3y + dz * r3z)
-        out[2 * k] = ((p[0] + (fx - p[0]) / D) - pu[k, 0]) * sw[k]
-        out[2 * k + 1] = ((p[1] + (fy - p[1]) / D) - pu[k, 1]) * sw[k]
-    out[2 * n] = prior_scale * (inv_z0 - inv_prior)
+        out[2 * k] = ((px + (fx - px) / D) - pu[k, 0]) * sw[k]
+        out[2 * k + 1] = ((py + (fy - py) / D) - pu[k, 1]) * sw[k]
+
+
+@njit
+def _k_perspective_residual(
+    x: FloatArray, d: FloatArray, pu: FloatArray, sw: FloatArray, p: FloatArray, prior_scale: float, inv_prior: float
+) -> FloatArray:
+    """`estimate_view_params_z0`'s residuals (fixed principal point): the samples', then the 1 / Z0 prior's."""
+    n = d.shape[0]
+    out = np.empty(2 * n + 1)
+    _k_perspective_fill_residual(x, d, pu, sw, p[0], p[1], out)
+    out[2 * n] = prior_scale * (x[6] - inv_prior)
     return out
 
 
 @njit
-def _k_perspective_jacobian(
-    x: FloatArray, d: FloatArray, sw: FloatArray, p: FloatArray, prior_scale: float
+def _k_perspective_pp_residual(
+    x: FloatArray,
+    d: FloatArray,
+    pu: FloatArray,
+    sw: FloatArray,
+    p: FloatArray,
+    prior_scale: float,
+    inv_prior: float,
+    pp_scale: float,
 ) -> FloatArray:
-    """`estimate_view_params_z0`'s Jacobian (fixed principal point): `jacobian_perspective` times the sample
-    weights, then the prior's row."""
+    """`estimate_view_params_z0`'s residuals with the principal point x[7:9] estimated: the samples', the 1 / Z0
+    prior's, then the principal point prior's (about p, weight pp_scale)."""
+    n = d.shape[0]
+    out = np.empty(2 * n + 3)
+    _k_perspective_fill_residual(x, d, pu, sw, x[7], x[8], out)
+    out[2 * n] = prior_scale * (x[6] - inv_prior)
+    out[2 * n + 1] = (x[7] - p[0]) * pp_scale
+    out[2 * n + 2] = (x[8] - p[1]) * pp_scale
+    return out
+
+
+@njit
+def _k_perspective_fill_jacobian(
+    x: FloatArray, d: FloatArray, sw: FloatArray, px: float, py: float, J: FloatArray
+) -> None:
+    """`jacobian_perspective` about the principal point (px, py) times the sample weights, into J[: 2 n, :7]; with
+    9 columns also d x / d p = 1 - 1 / D into columns 7, 8 (J zeroed by the caller)."""
     a11, a12, a13, a21, a22, a23 = _k_view_rows(x)
     c1, c2, c3, c4 = x[0], x[1], x[2], x[3]
     inv_z0 = x[6]
@@ -677,16 +693,15 @@ def _k_perspective_jacobian(
         for j in range(4):
             dr3[i, j] = dm[i, j] / s - m3[i] * cc[j] / (s * s)
     r3x, r3y, r3z = m3[0] / s, m3[1] / s, m3[2] / s
-    n = d.shape[0]
-    J = np.zeros((2 * n + 1, 7))
-    for k in range(n):
+    with_pp = J.shape[1] == 9
+    for k in range(d.shape[0]):
         dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
         fx = dx * a11 + dy * a12 + dz * a13 + x[4]
         fy = dx * a21 + dy * a22 + dz * a23 + x[5]
         depth = dx * r3x + dy * r3y + dz * r3z
         D = 1.0 + inv_z0 * depth
-        relx = (fx - p[0]) / (D * D)
-        rely = (fy - p[1]) / (D * D)
+        relx = (fx - px) / (D * D)
+        rely = (fy - py) / (D * D)
         _k_ortho_rows(x, dx, dy, dz, J, 2 * k, 1.0)
         w = sw[k]
         for j in range(6):
@@ -701,7 +716,37 @@ def _k_perspective_jacobian(
         for j in range(7):
             J[2 * k, j] *= w
             J[2 * k + 1, j] *= w
+        if with_pp:
+            g = (1.0 - 1.0 / D) * w
+            J[2 * k, 7] = g
+            J[2 * k + 1, 8] = g
+
+
+@njit
+def _k_perspective_jacobian(
+    x: FloatArray, d: FloatArray, sw: FloatArray, p: FloatArray, prior_scale: float
+) -> FloatArray:
+    """`estimate_view_params_z0`'s Jacobian (fixed principal point): `jacobian_perspective` times the sample
+    weights, then the prior's row."""
+    n = d.shape[0]
+    J = np.zeros((2 * n + 1, 7))
+    _k_perspective_fill_jacobian(x, d, sw, p[0], p[1], J)
     J[2 * n, 6] = prior_scale
+    return J
+
+
+@njit
+def _k_perspective_pp_jacobian(
+    x: FloatArray, d: FloatArray, sw: FloatArray, prior_scale: float, pp_scale: float
+) -> FloatArray:
+    """`estimate_view_params_z0`'s Jacobian with the principal point x[7:9] estimated (9 columns): the samples'
+    rows, the 1 / Z0 prior's, the principal point prior's two."""
+    n = d.shape[0]
+    J = np.zeros((2 * n + 3, 9))
+    _k_perspective_fill_jacobian(x, d, sw, x[7], x[8], J)
+    J[2 * n, 6] = prior_scale
+    J[2 * n + 1, 7] = pp_scale
+    J[2 * n + 2, 8] = pp_scale
     return J
 
 
@@ -715,3 +760,6 @@ def _warm_up() -> None:
     x = np.append(c, 0.5)
     _k_perspective_residual(x, d, xy, sw, p, 1.0, 0.5)
     _k_perspective_jacobian(x, d, sw, p, 1.0)
+    xp = np.append(x, p)
+    _k_perspective_pp_residual(xp, d, xy, sw, p, 1.0, 0.5, 0.01)
+    _k_perspective_pp_jacobian(xp, d, sw, 1.0, 0.01)

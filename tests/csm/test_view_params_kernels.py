@@ -62,6 +62,48 @@ def test_perspective_residuals_and_jacobian_are_the_models(seed: int, n: int, pr
     _close(vp._k_perspective_jacobian(x, d, sw, p, prior_scale), _perspective_jacobian(x, d, sw, p, prior_scale))
 
 
+def _perspective_pp_residual(x, d, pu, sw, p, prior_scale, inv_prior, pp_scale):  # type: ignore[no-untyped-def]
+    """The same with the principal point x[7:9] estimated (its prior about p): the numpy form the fit had before
+    it was compiled."""
+    r = ((vp.project_perspective(x[:6], x[6], d, x[7:9]) - pu) * sw[:, None]).ravel()
+    return np.concatenate([r, [prior_scale * (x[6] - inv_prior)], (x[7:9] - p) * pp_scale])
+
+
+def _perspective_pp_jacobian(x, d, sw, prior_scale, pp_scale):  # type: ignore[no-untyped-def]
+    J = np.zeros((2 * len(d) + 3, 9))
+    J[: 2 * len(d), :7] = (vp.jacobian_perspective(x[:6], x[6], d, x[7:9]) * sw[:, None, None]).reshape(-1, 7)
+    # d x / d p = 1 - 1 / D for each image axis, D = 1 + r3.d / Z0 with the axis of `rotation_of`.
+    g = (1.0 - 1.0 / (1.0 + x[6] * (d @ vp.rotation_of(x[:6])[2]))) * sw
+    J[0 : 2 * len(d) : 2, 7] = g
+    J[1 : 2 * len(d) : 2, 8] = g
+    J[-3, 6] = prior_scale
+    J[-2, 7] = J[-1, 8] = pp_scale
+    return J
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 300),
+    prior_scale=st.floats(0.01, 100.0),
+    pp_scale=st.floats(1e-4, 1.0),
+)
+def test_principal_point_residuals_and_jacobian_are_the_models(
+    seed: int, n: int, prior_scale: float, pp_scale: float
+) -> None:
+    c, d, pix, sw, p, inv_z0 = _case(seed, n)
+    # The estimated principal point off its prior by up to 60 px.
+    x = np.concatenate([c, inv_z0, p + np.random.default_rng(seed + 1).uniform(-60, 60, 2)])
+    _close(
+        vp._k_perspective_pp_residual(x, d, pix, sw, p, prior_scale, 0.5, pp_scale),
+        _perspective_pp_residual(x, d, pix, sw, p, prior_scale, 0.5, pp_scale),
+    )
+    _close(
+        vp._k_perspective_pp_jacobian(x, d, sw, prior_scale, pp_scale),
+        _perspective_pp_jacobian(x, d, sw, prior_scale, pp_scale),
+    )
+
+
 def _numpy_ortho_residual(c, d, pix, sw):  # type: ignore[no-untyped-def]
     return ((vp.project_ortho(c, d) - pix) * sw[:, None]).ravel()
 
@@ -70,19 +112,34 @@ def _numpy_ortho_jacobian(c, d, sw):  # type: ignore[no-untyped-def]
     return (vp.jacobian_ortho(c, d) * sw[:, None, None]).reshape(-1, 6)
 
 
-@settings(max_examples=20, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(12, 300), z0=st.floats(1.2, 3.5))
-def test_the_fits_are_those_of_the_numpy_forms(seed: int, n: int, z0: float) -> None:
-    # The whole CSM fit (orthographic start, flattening rounds, Z0 joint fit) through the compiled functions and
-    # through the numpy forms: the same model to far below a pixel (MINPACK stops at 1e-12 relative).
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(12, 300),
+    z0=st.floats(1.2, 3.5),
+    principal_sigma=st.sampled_from([None, 5.0, 50.0]),
+)
+def test_the_fits_are_those_of_the_numpy_forms(seed: int, n: int, z0: float, principal_sigma: float | None) -> None:
+    # The whole CSM fit (orthographic start, flattening rounds, Z0 joint fit, with or without the principal point:
+    # the daemon's csm.principal_sigma_px is 50) through the compiled functions and through the numpy forms: the
+    # same model to far below a pixel (MINPACK stops at 1e-12 relative).
     xyz, xy, w, origin, pp = _pinhole_samples(seed, n)
-    got = vp.estimate_view_params_z0(xyz, xy, w, origin, z0, pp)
+    # The prior 20 px off the true principal point, as the image centre is off a real camera's.
+    prior = pp + np.random.default_rng(seed).uniform(-20, 20, 2)
+    got = vp.estimate_view_params_z0(xyz, xy, w, origin, z0, prior, principal_sigma_px=principal_sigma)
     with pytest.MonkeyPatch.context() as m:
         m.setattr(vp, "_k_ortho_residual", _numpy_ortho_residual)
         m.setattr(vp, "_k_ortho_jacobian", _numpy_ortho_jacobian)
         m.setattr(vp, "_k_perspective_residual", _perspective_residual)
         m.setattr(vp, "_k_perspective_jacobian", _perspective_jacobian)
-        want = vp.estimate_view_params_z0(xyz, xy, w, origin, z0, pp)
+        m.setattr(vp, "_k_perspective_pp_residual", _perspective_pp_residual)
+        m.setattr(vp, "_k_perspective_pp_jacobian", _perspective_pp_jacobian)
+        want = vp.estimate_view_params_z0(xyz, xy, w, origin, z0, prior, principal_sigma_px=principal_sigma)
+    if principal_sigma is not None:
+        assert got.principal_px != tuple(prior)  # the principal point was estimated
+        # Few samples leave the principal point itself weakly determined (12 samples: 8e-6 px apart); the
+        # projections below, what the fit is for, still agree to 1e-6 px.
+        np.testing.assert_allclose(got.principal_px, want.principal_px, rtol=0, atol=1e-4)
     probe = origin + np.random.default_rng(seed).uniform(-0.2, 0.2, (50, 3))
     np.testing.assert_allclose(got.project(probe), want.project(probe), rtol=0, atol=1e-6)
     assert got.rms_px == pytest.approx(want.rms_px, rel=1e-6, abs=1e-9)

@@ -51,6 +51,7 @@ def test_kernels_are_cached_where_they_can_be() -> None:
         "_k_select",
         "_k_ortho_residual",
         "_k_perspective_jacobian",
+        "_k_perspective_pp_jacobian",
     ]
     assert all(_jit.CACHED[n] == "numba" for n in names)
 
@@ -67,5 +68,7 @@ def test_warm_up_compiles_every_module() -> None:
         matching._k_select,
         view_params._k_ortho_residual,
         view_params._k_perspective_jacobian,
+        view_params._k_perspective_pp_residual,
+        view_params._k_perspective_pp_jacobian,
     ]
     assert all(k.signatures for k in kernels)
