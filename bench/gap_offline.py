@@ -39,12 +39,27 @@ def _true_clearance(z: np.lib.npyio.NpzFile, centre_z: float, finger_m: float) -
     return min(g_nom[2] + half - (centre_z + finger_m / 2), (centre_z - finger_m / 2) - (g_nom[2] - half))
 
 
+def _edges(z: np.lib.npyio.NpzFile, centre_z: float, height_m: float, checks: dict) -> dict:
+    """How far each located edge lies past the true one toward the finger (top too high, floor too low; mm,
+    nominal frame, vertical), and that minus the edge's own uncertainty: the bound holds while it is <= 0."""
+    g_nom, half = z["gap_centre_nominal"], float(z["gap_height"]) / 2
+    centre_z -= float(checks.get("centre_shift_m", 0.0))  # the measured middle (the finger may sit off it)
+    top_over = (centre_z + height_m / 2) - (g_nom[2] + half)
+    bottom_under = (g_nom[2] - half) - (centre_z - height_m / 2)
+    return {
+        "top_over_mm": round(top_over * 1e3, 2),
+        "bottom_under_mm": round(bottom_under * 1e3, 2),
+        "top_over_minus_u_mm": round((top_over - checks["u_top_m"]) * 1e3, 2),
+        "bottom_under_minus_u_mm": round((bottom_under - checks["u_bottom_m"]) * 1e3, 2),
+    }
+
+
 def replay(path: Path) -> dict:
     """One saved attempt through the fits."""
     z = np.load(path)
-    G, W, D, gh, gd = (float(v) for v in z["recipe"])
+    L, W, G, gh, gd = (float(v) for v in z["recipe"])  # footprint, height (G), slot height and depth
     gw, go = (float(v) for v in z["recipe_lateral"])
-    recipe = Recipe(group_size_m=(G, W, D), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
+    recipe = Recipe(group_size_m=(L, W, G), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
     row: dict = {"file": path.name, "path": str(path), "true_height_mm": round(float(z["gap_height"]) * 1e3, 2)}
     try:
         corner = fit_corner(z["points"], weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=G - 0.01)
@@ -67,8 +82,10 @@ def replay(path: Path) -> dict:
             g = e.context["gap"]
             row["true_clearance_mm"] = round(_true_clearance(z, float(g["centre_m"][2]), float(z["finger"])) * 1e3, 2)
             row["claimed_clearance_mm"] = round(float(g["clearance_mm"]), 2)
+            row.update(_edges(z, float(g["centre_m"][2]), float(g["height_mm"]) * 1e-3, chk))
         return row
     true_clear = _true_clearance(z, float(gap.centre[2]), float(z["finger"]))
+    row.update(_edges(z, float(gap.centre[2]), gap.height_m, gap.checks))
     row.update(
         {
             "height_mm": round(gap.height_m * 1e3, 2),
@@ -105,6 +122,11 @@ def main() -> int:
         "groups": len(groups),
         "found": len(ok),
         "worst_claimed_minus_true_mm": max((r["claimed_minus_true_mm"] for r in ok), default=None),
+        # every attempt that gave a gap, found or refused as too small: how far each edge went past its own bound
+        "worst_top_over_minus_u_mm": max((r["top_over_minus_u_mm"] for r in rows if "top_over_mm" in r), default=None),
+        "worst_bottom_under_minus_u_mm": max(
+            (r["bottom_under_minus_u_mm"] for r in rows if "bottom_under_mm" in r), default=None
+        ),
         "height_err_mm_abs_p95": float(np.percentile([abs(r["height_err_mm"]) for r in ok], 95)) if ok else None,
         "uncertainty_mm_median": float(np.median([r["uncertainty_mm"] for r in ok])) if ok else None,
         "not_found_last_fault": dict(last_faults.most_common()),

@@ -184,6 +184,25 @@ def spot_errors(
     return np.vstack(out) if out else np.zeros((0, 3))
 
 
+def matched_truth(
+    located: list[np.ndarray], hits: list[np.ndarray], shift: np.ndarray, gate_m: float = 0.006
+) -> np.ndarray:
+    """Per located spot (all shots, in order), the nearest true hit of its shot moved by `shift` into the nominal
+    frame (as `spot_errors`), NaN where none is within the gate (a wrong match): saved with `--dump` so that the
+    offline fits can see each spot's own error."""
+    out = []
+    for X, H in zip(located, hits, strict=True):
+        T = np.full((len(X), 3), np.nan)
+        H = H[np.all(np.isfinite(H), axis=1)] - shift
+        if len(X) and len(H):
+            dm = np.linalg.norm(X[:, None] - H[None], axis=2)
+            k = dm.argmin(axis=1)
+            ok = dm[np.arange(len(X)), k] < gate_m
+            T[ok] = H[k[ok]]
+        out.append(T)
+    return np.vstack(out) if out else np.zeros((0, 3))
+
+
 Q_HOME = np.array([0.0, -1.9, 1.9, -1.57, -1.57, 0.0])
 
 
@@ -521,6 +540,13 @@ def run_group(
                 finger_width=world.scenario.tool.finger_width_m,
                 # the nominal-frame point that commands the juncture onto the true gap centre
                 gap_centre_nominal=nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed),
+                # each spot's true hit in the nominal frame (moved by the kinematic error at the gap), NaN if none
+                true_points=matched_truth(
+                    pts,
+                    true_hits,
+                    np.array(gt.gap_centre_m)
+                    - nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed),
+                ),
             )
         t0 = time.perf_counter()
         try:

@@ -44,6 +44,7 @@ __all__ = [
     "GapGeometry",
     "corner_profile_distance",
     "end_boundary_offsets",
+    "finger_offset",
     "fit_corner",
     "fit_edge_profile",
     "fit_plane",
@@ -162,8 +163,9 @@ class Gap:
             the top's bound (half its bracket, the crossing noise, the slope, the edge radius and the frame's
             `frame_uncertainty_m` in quadrature, plus how far misplaced spots reach past it) and the floor's (the
             error of its mean plus the frame's).
-        clearance_m: (height - finger thickness) / 2 - uncertainty_m: what the finger is sure to have above
-            and below it when inserted at `centre`.
+        clearance_m: what the finger is sure to have above and below it when inserted at `centre`: (height -
+            finger thickness) / 2 - uncertainty_m for a finger centred between the measured edges; more where
+            `centre` was moved toward the better-bounded edge (`finger_offset`, `checks["centre_shift_m"]`).
         checks: the numbers behind each verification (for the decision record).
     """
 
@@ -1102,9 +1104,10 @@ def locate_gap(
     checks["u_top_m"] = u_top
     checks["u_bottom_m"] = u_bot
     checks["u_frame_m"] = u_frame
-    clearance = 0.5 * (height - finger_thickness_m) - uncertainty
+    shift, clearance = finger_offset(0.5 * (height - finger_thickness_m), u_top, u_bot, min_clearance_m)
+    checks["centre_shift_m"] = shift
     gap = Gap(
-        centre=centre,
+        centre=centre + shift * R[1],
         height_m=float(height),
         width_m=float(width),
         insertion_dir=insertion_dir,
@@ -1123,6 +1126,27 @@ def locate_gap(
             gap=gap.summary(),
         )
     return gap
+
+
+def finger_offset(half_m: float, u_top_m: float, u_bottom_m: float, min_clearance_m: float) -> tuple[float, float]:
+    """How far to move the finger up (+) from the middle of the measured slot, and the clearance it is then sure
+    of on both sides, m.
+
+    `half_m` is (measured height - finger thickness) / 2; the finger at the middle is sure of half - u_top above it
+    and half - u_bottom below. Where that is enough (or the two bounds are equal) it stays in the middle: the
+    middle is the best guess of the slot's centre. Where it is not, it moves toward the better-bounded edge by as
+    little as gives `min_clearance_m`, and never past the middle of the sure interval [bottom + u_bottom, top -
+    u_top], where both sides have the same sure clearance: in a crunched slot the floor is known to 2-4 mm and the
+    rounded top to 5-8 (bench/gap_offline.py on the pallet bench's scenarios), and the finger centred between the
+    measured edges gave away half of that difference.
+    """
+    above, below = half_m - u_top_m, half_m - u_bottom_m
+    centred = min(above, below)
+    if centred >= min_clearance_m:
+        return 0.0, centred
+    move = min(min_clearance_m - centred, 0.5 * abs(above - below))
+    shift = move if above > below else -move
+    return shift, min(above - shift, below + shift)
 
 
 def _boundary(lo: FloatArray, hi: FloatArray) -> tuple[float, float, int]:

@@ -27,6 +27,7 @@ from cellctl.vision.stack import (
     _floor_height,
     corner_profile_distance,
     end_boundary_offsets,
+    finger_offset,
     fit_corner,
     fit_edge_profile,
     frame_uncertainty,
@@ -128,6 +129,62 @@ def test_crunched_bottom_gap() -> None:
     assert abs(gap.height_m - gt.gap_height_m) < 3e-3
     assert gap.checks["edge_radius_m"] == pytest.approx(0.01, abs=3e-3)
     assert gap.height_m - 2 * gap.uncertainty_m < gt.gap_height_m  # the claimed band fits in the true slot
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    half=st.floats(0.0, 0.03),
+    u_top=st.floats(0.0, 0.012),
+    u_bottom=st.floats(0.0, 0.012),
+    need=st.floats(0.0, 0.008),
+)
+def test_finger_offset_moves_the_least_and_never_loses_clearance(
+    half: float, u_top: float, u_bottom: float, need: float
+) -> None:
+    shift, clearance = finger_offset(half, u_top, u_bottom, need)
+    above, below = half - u_top, half - u_bottom
+    # What it claims is what the finger at the moved centre is sure of on both sides.
+    assert clearance == pytest.approx(min(above - shift, below + shift), abs=1e-12)
+    assert clearance >= min(above, below) - 1e-12  # never worse than the middle
+    assert abs(shift) <= 0.5 * abs(above - below) + 1e-12  # never past the middle of the sure interval
+    if min(above, below) >= need:
+        assert shift == 0.0  # enough in the middle: the middle, the best guess of the slot's centre
+    elif clearance < need - 1e-12:
+        assert clearance == pytest.approx(0.5 * (above + below), abs=1e-12)  # all it can: the sure middle
+    else:
+        assert clearance == pytest.approx(need, abs=1e-12)  # enough, with the least move
+    if shift != 0.0:
+        assert (shift > 0) == (u_top < u_bottom)  # toward the better-bounded edge
+
+
+def test_a_crunched_slot_moves_the_finger_toward_its_better_known_floor() -> None:
+    # A 20 mm slot with 10 mm rounded edges: the floor is known to a few mm, the top (under the rounded ceiling
+    # edge) less well. Asked for more clearance than the middle gives, the finger moves down toward the floor
+    # by as little as gives it, and the claim still holds against the truth on both sides.
+    world = World(parse_scenario({"scenario": {"seed": 2, "groups": 3}, "stack": {"crunch": 0.5}}))
+    while world.top_group != 1:
+        world.remove_top_group()
+    gt = world.group_truth(1)
+    P, O = _scan_points(world, 0.0002, 2, gap_columns=6)
+    corner = fit_corner(P, weights_toward=np.array(gt.corner_m))
+    free = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=-1.0)
+    u_top, u_bot = free.checks["u_top_m"], free.checks["u_bottom_m"]
+    assert u_top > u_bot + 1e-3 and free.checks["centre_shift_m"] == 0.0
+    need = free.clearance_m + 0.25 * (u_top - u_bot)  # more than the middle gives, less than the sure middle
+    gap = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=need)
+    shift = gap.checks["centre_shift_m"]
+    assert shift == pytest.approx(-0.25 * (u_top - u_bot))
+    assert gap.clearance_m == pytest.approx(need)
+    moved = gap.centre - free.centre  # along the slot's height axis (the top normal, within the corner's degree)
+    assert np.linalg.norm(moved) == pytest.approx(abs(shift), abs=1e-9)
+    assert moved @ gap_frame(corner)[1] == pytest.approx(shift, rel=1e-3)
+    # The finger at the moved centre against the true slot: each side at least the claim.
+    t_f = 0.012
+    z_top, z_bot = gt.gap_centre_m[2] + gt.gap_height_m / 2, gt.gap_centre_m[2] - gt.gap_height_m / 2
+    assert z_top - (gap.centre[2] + t_f / 2) >= gap.clearance_m
+    assert (gap.centre[2] - t_f / 2) - z_bot >= gap.clearance_m
+    with pytest.raises(GapTooSmall):  # beyond the sure middle: refused
+        locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=free.clearance_m + 0.6 * (u_top - u_bot))
 
 
 def test_missing_gap_spots_are_not_a_gap() -> None:
