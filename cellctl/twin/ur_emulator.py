@@ -2,8 +2,9 @@
 
 Serves RTDE (30004), the dashboard (29999) and the script port (30003) on one host address, and emulates the
 control script that `RTDEControlInterface` uploads: its command-register handshake, motions with trapezoidal
-profiles under the arm's joint limits, FK/IK through the controller's nominal model, the async progress
-register, protective stops and their recovery. Protocol facts: `shared/specs/ur-rtde-emulator.md`.
+profiles under the arm's joint limits, path moves (`moveJ`/`moveL(path)`, `movePath`) with consecutive moves
+blended by their radii (`ur_emulator_motion.BlendedPath`), FK/IK through the controller's nominal model, the async
+progress register, protective stops and their recovery. Protocol facts: `shared/specs/ur-rtde-emulator.md`.
 
 One global controller state (registers, I/O, joints, program, safety) behind one lock, advanced by a 2 ms
 cycle thread; every RTDE connection has its own recipes and gets consistent snapshots built at cycle ends.
@@ -104,7 +105,9 @@ _PROGRAM_START = re.compile(r"^def (\w+)\(\):[ \t]*\r?$", re.M)
 _PROGRAM_END = re.compile(r"^end[ \t]*\r?$", re.M)
 _REG_OFFSET = re.compile(r"reg_offset_int = # int register offset\s*\n\s*(\d+)")
 _PATH_LINE = re.compile(
-    r"^\s*(movej|movel)\(\s*(p?)\[([^\]]*)\]\s*,\s*a\s*=\s*([-\d.eE+]+)\s*,\s*v\s*=\s*([-\d.eE+]+)", re.M
+    r"^\s*(movej|movel)\(\s*(p?)\[([^\]]*)\]\s*,\s*a\s*=\s*([-\d.eE+]+)\s*,\s*v\s*=\s*([-\d.eE+]+)"
+    r"(?:\s*,\s*r\s*=\s*([-\d.eE+]+))?",
+    re.M,
 )
 
 
@@ -1147,13 +1150,21 @@ class UrControllerEmulator:
         moves = _PATH_LINE.findall("\n".join(block))
         if not moves:
             return self._fail_program("path move: no path in the uploaded script")
-        segments: list[tuple[str, FloatArray, float, float]] = []
-        for kind, _p, vals, a, v in moves:
-            segments.append((kind, np.array([float(x) for x in vals.split(",")]), float(v), float(a)))
-        for kind, target, _v, _a in segments:
-            if kind == "movej" and not kinematics.within_limits(self.dh, target):
-                return self._limit_stop("path movej", target)
-        m = _PathMotion(self, segments)
+        segments: list[motion.PathSegment] = []
+        for kind, pose_flag, vals, a, v, r in moves:
+            target = np.array([float(x) for x in vals.split(",")])
+            seg = motion.PathSegment(kind, target, pose_flag == "p", float(v), float(a), float(r) if r else 0.0)
+            if not (target.shape == (6,) and np.all(np.isfinite(target)) and seg.speed > 0 and seg.accel > 0):
+                return self._fail_program(f"path move: invalid {kind} line")
+            if seg.blend_m < 0 or not math.isfinite(seg.blend_m):
+                return self._fail_program(f"path move: invalid blend radius {seg.blend_m}")
+            if not seg.is_pose and not kinematics.within_limits(self.dh, target):
+                return self._limit_stop(f"path {kind}", target)
+            segments.append(seg)
+        try:
+            m = _PathMotion(self, motion.BlendedPath(self._q, segments, self.dh, self._T_tcp))
+        except ValueError as exc:  # planned before any motion: the controller refuses the whole path
+            return self._fail_program(f"path move: {exc}")
         return self._start_motion(m, asynchronous)
 
     # --- dashboard -----------------------------------------------------------------------------------------------
@@ -1270,33 +1281,30 @@ class UrControllerEmulator:
 
 
 class _PathMotion(motion.Motion):
-    """A sequence of movej/movel segments from an injected path (no blending)."""
+    """An injected path (`motion.BlendedPath`: consecutive segments blended by their radii), with the async
+    progress register showing the latest segment started, as the script's `signal_async_progress(i)` lines do."""
 
     kind = "path"
 
-    def __init__(self, emu: UrControllerEmulator, segments: list[tuple[str, FloatArray, float, float]]) -> None:
+    def __init__(self, emu: UrControllerEmulator, path: motion.BlendedPath) -> None:
         self.emu = emu
-        self.segments = segments
+        self.path = path
         self.index = -1
-        self.current: motion.Motion | None = None
+
+    @property
+    def duration_s(self) -> float:
+        """Planned duration, controller time."""
+        return self.path.duration_s
 
     def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
-        if self.current is None or self.current.done:
-            self.index += 1
-            if self.index >= len(self.segments):
-                self.done = True
-                return q, np.zeros(6)
-            kind, target, v, a = self.segments[self.index]
-            if kind == "movej":
-                self.current = motion.JointMove(q, target, v, a, self.emu.dh)
-            else:
-                self.current = motion.LinearMove(q, target, v, a, self.emu.dh, self.emu._T_tcp)
+        """Advance the path one cycle."""
+        q_new, qd_new = self.path.step(q, qd, dt_s)
+        if self.path.segment_index != self.index and not self.path.failed:
+            self.index = self.path.segment_index
             if self.emu._motion_async:
                 self.emu._write_async(self.index)
-        q, qd = self.current.step(q, qd, dt_s)
-        if self.current.failed:
-            self.failed = self.done = True
-        return q, qd
+        self.done, self.failed = self.path.done, self.path.failed
+        return q_new, qd_new
 
 
 # --- connections --------------------------------------------------------------------------------------------------

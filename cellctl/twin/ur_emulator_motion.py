@@ -396,3 +396,211 @@ class ServoJoint(Motion):
         vmax = np.asarray(self.dh.max_speed_rps) * dt_s
         dq = np.clip(dq, -vmax, vmax)
         return q + dq, dq / dt_s
+
+
+# --- blended paths (`movej` / `movel` lines with a blend radius, run as one motion) -------------------------------
+#
+# A UR controller blends consecutive moves of a path when a move's blend radius r > 0: once the TCP is within r of
+# that move's waypoint it turns into the next move instead of stopping there; the last waypoint (r = 0) is reached
+# exactly and stopped at (URScript manual, movej/movel `r`; PolyScope manual, "Blend parameters" / "Blend
+# trajectories": blends involving a MoveJ are smooth curves in joint space that stay within the blend radius when
+# speed and acceleration give the profile; blends may not overlap). The emulator's blend is a superposition in joint
+# space: the next move starts while the current one is still decelerating, and for the overlap the commanded joint
+# angles are q_a(t) + q_b(t) - q_waypoint (each move on its own rest-to-rest profile, so the joint speeds stay
+# continuous: no stop at the waypoint). The overlap is at most the current move's deceleration and the next move's
+# acceleration (so no joint runs faster than the faster of the two moves would: each contributes a falling or rising
+# ramp share of its own speed), and as long as the TCP stays within r of the waypoint for all of it (bisected on the
+# nominal model when the path is planned). Two blends never overlap: each takes at most a move's acceleration at
+# its start and its deceleration at its end. What this does not model: a real controller's exact blend curve and
+# timing, and its deceleration before sharp turns (the superposed accelerations of a joint that turns back can reach
+# the sum of the two moves' accelerations for the overlap).
+
+BLEND_SAMPLES = 24  # TCP checks per candidate overlap while planning a blend
+_LINE_STEP_M = 0.01  # IK walk along a linear segment while planning (the arm's branch followed continuously)
+
+
+@dataclass(frozen=True)
+class PathSegment:
+    """One line of an injected path.
+
+    Attributes:
+        kind: "movej" or "movel".
+        target: joint angles (6,) or a TCP pose [x, y, z, rx, ry, rz] (`is_pose`).
+        is_pose: the target is a pose (`p[...]`): a movej goes to its IK nearest the segment's start; a movel to a
+            joint target goes to that target's forward kinematics.
+        speed, accel: the leading axis's (movej: rad/s, rad/s^2) or the tool's (movel: m/s, m/s^2).
+        blend_m: blend radius at this segment's end, m (0: stop there).
+    """
+
+    kind: str
+    target: FloatArray
+    is_pose: bool
+    speed: float
+    accel: float
+    blend_m: float = 0.0
+
+
+class _Leg:
+    """One segment on its own rest-to-rest profile, as joint angles at local time t (planned from its start q)."""
+
+    def __init__(self, seg: PathSegment, q0: FloatArray, dh: DhParams, T_ft: FloatArray) -> None:
+        self.kind = seg.kind
+        self.dh, self.T_ft = dh, T_ft
+        self.q0 = np.asarray(q0, float).copy()
+        if seg.kind == "movej":
+            if seg.is_pose:
+                q1 = inverse_kinematics(dh, kinematics.pose_to_matrix(seg.target), self.q0, T_ft)
+                if q1 is None:
+                    raise ValueError("movej to a pose without an IK solution")
+            else:
+                q1 = np.asarray(seg.target, float)
+            self.q1 = np.asarray(q1, float).copy()
+            self.profile = joint_move_profile(self.q0, self.q1, seg.speed, seg.accel, dh)
+            self._table: tuple[FloatArray, FloatArray] | None = None
+            return
+        self.T0 = kinematics.forward(dh, self.q0, T_ft)
+        self.T1 = kinematics.forward(dh, seg.target, T_ft) if not seg.is_pose else kinematics.pose_to_matrix(seg.target)
+        self.rv = kinematics.matrix_to_rotvec(self.T0[:3, :3].T @ self.T1[:3, :3])
+        self.profile = linear_move_profile(
+            kinematics.matrix_to_pose(self.T0), kinematics.matrix_to_pose(self.T1), seg.speed, seg.accel
+        )
+        # Walk the line (path parameter s) so that its joint angles follow one branch, as the cycle's IK does.
+        n = max(2, math.ceil(float(np.linalg.norm(self.T1[:3, 3] - self.T0[:3, 3])) / _LINE_STEP_M) + 1)
+        n = max(n, math.ceil(float(np.linalg.norm(self.rv)) / 0.02) + 1)
+        ss = np.linspace(0.0, 1.0, n)
+        qs = np.empty((n, 6))
+        q = self.q0
+        for k, s in enumerate(ss):
+            q_k = ik_dls(dh, self._pose_at(float(s)), q, T_ft, max_iter=60, tol_pos_m=1e-10, tol_rot_rad=1e-10)
+            if q_k is None or float(np.max(np.abs(q_k - q))) > 0.5 or not kinematics.within_limits(dh, q_k):
+                raise ValueError(f"movel loses the line at {s:.2f} of the way (IK)")
+            qs[k] = q = q_k
+        self._table = (ss, qs)
+        self.q1 = qs[-1].copy()
+        self._seed = self.q0.copy()
+
+    @property
+    def duration_s(self) -> float:
+        """Rest-to-rest duration, controller time."""
+        return self.profile.duration_s
+
+    def _pose_at(self, s: float) -> FloatArray:
+        T = np.eye(4)
+        T[:3, 3] = self.T0[:3, 3] + s * (self.T1[:3, 3] - self.T0[:3, 3])
+        T[:3, :3] = self.T0[:3, :3] @ kinematics.rotvec_to_matrix(s * self.rv)
+        return T
+
+    def planned_q(self, t_s: float) -> FloatArray:
+        """Joint angles at local time t from the planning table (linear: interpolated on the IK walk)."""
+        s = self.profile.position(t_s) if self.profile.duration_s > 0 else 1.0
+        if self._table is None:
+            return self.q0 + (self.q1 - self.q0) * s
+        ss, qs = self._table
+        return np.array([np.interp(s, ss, qs[:, j]) for j in range(6)])
+
+    def q_at(self, t_s: float) -> FloatArray | None:
+        """Joint angles at local time t for the controller's cycle (linear: exact IK from the last one; None when the
+        IK loses the line)."""
+        if self._table is None or t_s <= 0.0:
+            return self.q0.copy() if t_s <= 0.0 else self.planned_q(t_s)
+        if t_s >= self.profile.duration_s:
+            return self.q1.copy()
+        s = self.profile.position(t_s)
+        q = ik_dls(self.dh, self._pose_at(s), self._seed, self.T_ft, max_iter=30, tol_pos_m=1e-7, tol_rot_rad=1e-7)
+        if q is None or float(np.max(np.abs(q - self._seed))) > 0.5:
+            return None
+        self._seed = q
+        return q
+
+
+def blend_overlap_s(a: _Leg, b: _Leg, radius_m: float, dh: DhParams, T_ft: FloatArray) -> float:
+    """The longest overlap (s) of leg b's start with leg a's end whose superposed TCP stays within radius_m of their
+    common waypoint: at most a's deceleration and b's acceleration; 0 for no blend."""
+    if radius_m <= 0.0 or a.duration_s <= 0.0 or b.duration_s <= 0.0:
+        return 0.0
+    q_wp = a.q1
+    x_wp = kinematics.forward(dh, q_wp, T_ft)[:3, 3]
+    tau_max = min(a.profile.t_accel_s, b.profile.t_accel_s)
+
+    def worst(tau: float) -> float:
+        ts = np.linspace(0.0, tau, BLEND_SAMPLES)
+        d = 0.0
+        for t in ts:
+            q = a.planned_q(a.duration_s - tau + t) + b.planned_q(t) - q_wp
+            d = max(d, float(np.linalg.norm(kinematics.forward(dh, q, T_ft)[:3, 3] - x_wp)))
+        return d
+
+    if worst(tau_max) <= radius_m:
+        return tau_max
+    lo, hi = 0.0, tau_max
+    for _ in range(14):
+        mid = 0.5 * (lo + hi)
+        if worst(mid) <= radius_m:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+class BlendedPath(Motion):
+    """A path of movej / movel segments, consecutive ones blended where the first has a blend radius.
+
+    Raises (constructor):
+        ValueError: a segment has no IK solution along its way (the controller refuses the path before moving).
+    """
+
+    kind = "path"
+
+    def __init__(self, q0: FloatArray, segments: list[PathSegment], dh: DhParams, T_flange_tool: FloatArray) -> None:
+        if not segments:
+            raise ValueError("empty path")
+        self.legs: list[_Leg] = []
+        q = np.asarray(q0, float)
+        for seg in segments:
+            leg = _Leg(seg, q, dh, T_flange_tool)
+            self.legs.append(leg)
+            q = leg.q1
+        # a blend is into the next segment: the last waypoint is stopped at, whatever its r
+        pairs = zip(self.legs, self.legs[1:], (seg.blend_m for seg in segments[:-1]), strict=False)
+        self.overlaps_s = [blend_overlap_s(a, b, r, dh, T_flange_tool) for a, b, r in pairs]
+        self.starts_s = [0.0]
+        for leg, tau in zip(self.legs, self.overlaps_s, strict=False):
+            self.starts_s.append(self.starts_s[-1] + leg.duration_s - tau)
+        self.t_s = 0.0
+        self.segment_index = 0
+        """The latest segment started (what the async progress register shows)."""
+        self._first = 0  # first segment not finished yet
+
+    @property
+    def duration_s(self) -> float:
+        """Planned duration, controller time (the blends' overlaps taken off the segments' sum)."""
+        return self.starts_s[-1] + self.legs[-1].duration_s
+
+    def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        """Advance along the path: the segments whose time window holds t, superposed about their waypoints."""
+        self.t_s += dt_s
+        t = self.t_s
+        if t >= self.duration_s:
+            last = self.legs[-1]
+            q_end: FloatArray | None = last.q1
+            if last.kind == "movel":  # the end exactly, as a single movel ends
+                q_end = ik_dls(last.dh, last.T1, q, last.T_ft, max_iter=30, tol_pos_m=1e-10, tol_rot_rad=1e-10)
+                if q_end is None:
+                    self.failed = self.done = True
+                    return q.copy(), np.zeros(6)
+            self.done = True
+            self.segment_index = len(self.legs) - 1
+            return np.asarray(q_end, float).copy(), np.zeros(6)
+        while self._first < len(self.legs) - 1 and t >= self.starts_s[self._first] + self.legs[self._first].duration_s:
+            self._first += 1
+        q_new = self.legs[self._first].q0.copy()
+        for i in range(self._first, len(self.legs)):
+            if self.starts_s[i] > t:
+                break
+            self.segment_index = max(self.segment_index, i)
+            q_i = self.legs[i].q_at(t - self.starts_s[i])
+            if q_i is None:
+                self.failed = self.done = True
+                return q.copy(), np.zeros(6)
+            q_new += q_i - self.legs[i].q0
+        return q_new, (q_new - q) / dt_s

@@ -178,6 +178,56 @@ def test_movel_straight_line(emu: UrEmulatorProcess, rtde_r: object, ready: obje
     assert end - start == pytest.approx(expected, abs=motion_step())
 
 
+def _run_line_path(c: object, r: object, emu: UrEmulatorProcess, path: list[list[float]]) -> list[np.ndarray]:
+    """Send a moveL path asynchronously and sample the TCP (pose, speed) from the receive stream until it ends."""
+    assert c.moveL(path, True)  # type: ignore[attr-defined]
+    samples = []
+    end = np.asarray(path[-1][:3])
+    while True:
+        p = np.asarray(r.getActualTCPPose())  # type: ignore[attr-defined]
+        v = np.asarray(r.getActualTCPSpeed())  # type: ignore[attr-defined]
+        samples.append(np.concatenate([p[:3], [np.linalg.norm(v[:3])]]))
+        if np.linalg.norm(p[:3] - end) < 1e-7 and c.getAsyncOperationProgress() < 0:  # type: ignore[attr-defined]
+            break
+        time.sleep(0.002)
+        assert len(samples) < 20000
+    return samples
+
+
+def test_blended_line_path_turns_through_the_waypoint(emu: UrEmulatorProcess, rtde_r: object, ready: object) -> None:
+    """moveL(path) with a blend radius at the middle waypoint: the arm does not stop there (its speed stays above
+    zero), never leaves the polyline by more than the radius, stops exactly at the last waypoint, and takes less
+    controller time than the same path without the blend."""
+    c, r = ready, rtde_r
+    p0 = np.asarray(r.getActualTCPPose())  # type: ignore[attr-defined]
+    pa, pb = p0.copy(), p0.copy()
+    pa[:3] += [0.12, 0.0, 0.0]
+    pb[:3] = pa[:3] + np.array([0.0, 0.0, -0.12])
+    radius = 0.04
+    spans = {}
+    for blend in (0.0, radius):
+        assert c.moveJ(list(HOME_Q), 3.0, 10.0)  # type: ignore[attr-defined]
+        samples = np.array(_run_line_path(c, r, emu, [[*pa, 0.25, 1.2, blend], [*pb, 0.25, 1.2, 0.0]]))
+        start, end = emu.get("last_motion_span_s")
+        spans[blend] = end - start
+        xs, speed = samples[:, :3], samples[:, 3]
+        off = np.minimum(_dist_to_segment(xs, p0[:3], pa[:3]), _dist_to_segment(xs, pa[:3], pb[:3]))
+        assert off.max() <= blend + 1e-5  # on the lines (the client prints 6 digits), within r of them in the blend
+        np.testing.assert_allclose(xs[-1], pb[:3], atol=1e-7)
+        near_wp = np.linalg.norm(xs - pa[:3], axis=1) < radius
+        if blend > 0:
+            assert speed[near_wp].min() > 0.05  # never at rest about the waypoint (0.25 m/s cruise)
+        else:
+            assert speed[near_wp].min() < 0.05  # unblended it stops there (the stream samples the slow part)
+    assert spans[radius] < spans[0.0] - 0.1
+
+
+def _dist_to_segment(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    s = np.clip(((x - a) @ ab) / float(ab @ ab), 0.0, 1.0)
+    return np.asarray(np.linalg.norm(x - (a + s[:, None] * ab), axis=1))
+
+
 def test_async_move_then_stopl(emu: UrEmulatorProcess, rtde_r: object, ready: object) -> None:
     c, r = ready, rtde_r
     q0 = np.asarray(emu.q)
