@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -79,6 +80,26 @@ class ArmState:
         )
 
 
+@dataclass(frozen=True)
+class PathMove:
+    """One move of a blended path (`RobotArm.move_path`).
+
+    Attributes:
+        kind: "joint" (a movej to q) or "linear" (a movel to q's forward kinematics through the controller's model).
+        q: the move's target joint angles (6,), rad.
+        speed: rad/s (joint: leading axis) or m/s (linear: the tool).
+        accel: rad/s^2 or m/s^2.
+        blend_m: blend radius at q, m: once the tool is within it the arm turns into the next move instead of
+            stopping at q; the blend stays within it of q. 0 for a stop at q; the last move's must be 0.
+    """
+
+    kind: str
+    q: tuple[float, ...]
+    speed: float
+    accel: float
+    blend_m: float = 0.0
+
+
 @runtime_checkable
 class RobotArm(Protocol):
     """UR-class arm. Motions are asynchronous; `state()` returns the latest sample without I/O.
@@ -105,6 +126,11 @@ class RobotArm(Protocol):
 
     async def move_linear(self, pose: FloatArray, *, speed_mps: float, accel_mps2: float) -> None:
         """Straight TCP move to a UR pose vector; returns when the arm is there."""
+        ...
+
+    async def move_path(self, moves: Sequence[PathMove]) -> None:
+        """Consecutive moves as one motion, blended at waypoints with a blend radius; returns when the arm is at the
+        last move's q. Stops, halts and faults as for a single move."""
         ...
 
     async def stop(self, decel_rps2: float = 2.0) -> None:

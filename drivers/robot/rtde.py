@@ -30,7 +30,7 @@ import functools
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
@@ -52,6 +52,7 @@ from drivers.robot.interface import (
     SAFETY_MODE_PROTECTIVE_STOP,
     ArmState,
     FloatArray,
+    PathMove,
 )
 
 T = TypeVar("T")
@@ -507,6 +508,50 @@ class RtdeRobotArm:
             return float(np.linalg.norm(st.tcp_pose[:3] - np.asarray(target[:3])))
 
         await self._move("moveL", lambda c: c.moveL(target, v, a, True), reached, self.linear_tolerance_m)
+
+    async def move_path(self, moves: Sequence[PathMove]) -> None:
+        """Consecutive moves as one motion (ur_rtde `movePath`: the control script runs them as movej / movel
+        lines), blended where a move has a blend radius; returns when the arm is at the last move's q.
+
+        The same command, progress and end judgement as a single move (`_move`): a stop, a halt, a cancellation, a
+        protective stop and a link drop act on it as on `move_joints`. The waypoints are joint angles for both
+        kinds (a linear move goes to their forward kinematics on the controller), so the arm's branch is the
+        caller's; the client writes them with 6 significant digits (at most 5e-6 rad off; the end is judged
+        within `joint_tolerance_rad`).
+
+        Raises:
+            ValueError: no moves, an unknown kind, malformed q, non-positive speed/acceleration, a negative blend
+                radius, or a last move with one (the last waypoint is stopped at).
+            ProtectiveStop, EmergencyStop, RobotNotReady, RobotMotionFailed, RobotLinkLost: as `move_joints`.
+        """
+        import rtde_control
+
+        if not moves:
+            raise ValueError("a path needs at least one move")
+        checked: list[tuple[str, list[float], float, float, float]] = []
+        for k, m in enumerate(moves):
+            if m.kind not in ("joint", "linear"):
+                raise ValueError(f"path move {k}: kind must be 'joint' or 'linear', got {m.kind!r}")
+            blend = float(m.blend_m)
+            if not (blend >= 0.0 and math.isfinite(blend)):
+                raise ValueError(f"path move {k}: blend radius must be >= 0, got {m.blend_m!r}")
+            q = _vector(m.q, 6, f"path move {k} q")
+            checked.append((m.kind, q, _positive(m.speed, "speed"), _positive(m.accel, "accel"), blend))
+        if checked[-1][4] != 0.0:
+            raise ValueError(f"the last move of a path must have blend radius 0, got {checked[-1][4]}")
+        target = checked[-1][1]
+
+        def send(c: Any) -> bool:
+            path = rtde_control.Path()
+            for kind, q, v, a, r in checked:
+                move_type = rtde_control.PathEntry.MoveJ if kind == "joint" else rtde_control.PathEntry.MoveL
+                path.addEntry(rtde_control.PathEntry(move_type, rtde_control.PathEntry.PositionJoints, [*q, v, a, r]))
+            return bool(c.movePath(path, True))
+
+        def reached(st: ArmState) -> float:
+            return float(np.max(np.abs(st.q - np.asarray(target))))
+
+        await self._move("movePath", send, reached, self.joint_tolerance_rad)
 
     async def _move(
         self, what: str, send: Callable[[Any], bool], error_of: Callable[[ArmState], float], tol: float

@@ -32,6 +32,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any
@@ -39,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from cellctl.faults import CellFault, RobotLinkLost
-from drivers.robot.interface import ArmState, FloatArray
+from drivers.robot.interface import ArmState, FloatArray, PathMove
 from drivers.robot.rtde import RtdeRobotArm, _positive
 
 # Calls the child runs for us (coroutines of `RtdeRobotArm`). `stop` and `close` may still help after a loss.
@@ -49,6 +50,7 @@ CALLS = frozenset(
         "close",
         "move_joints",
         "move_linear",
+        "move_path",
         "stop",
         "set_digital_out",
         "set_tcp",
@@ -370,6 +372,11 @@ class RtdeArmProcess:
     async def move_linear(self, pose: FloatArray, *, speed_mps: float, accel_mps2: float) -> None:
         """As `RtdeRobotArm.move_linear`."""
         await self._call("move_linear", np.asarray(pose, dtype=float), speed_mps=speed_mps, accel_mps2=accel_mps2)
+
+    async def move_path(self, moves: Sequence[PathMove]) -> None:
+        """As `RtdeRobotArm.move_path`."""
+        plain = [PathMove(m.kind, tuple(float(v) for v in m.q), m.speed, m.accel, m.blend_m) for m in moves]
+        await self._call("move_path", plain)
 
     async def stop(self, decel_rps2: float = 2.0) -> None:
         """As `RtdeRobotArm.stop` (also sent to a child whose link was lost: its dashboard may still answer)."""

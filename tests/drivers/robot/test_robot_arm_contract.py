@@ -19,7 +19,7 @@ from cellctl.csm import kinematics
 from cellctl.faults import EmergencyStop, ProtectiveStop, RobotLinkLost, RobotMotionFailed, RobotNotReady
 from cellctl.twin.ur_emulator import HOME_Q
 from cellctl.twin.ur_emulator_process import UrEmulatorProcess, free_loopback_host
-from drivers.robot.interface import ArmState, RobotArm
+from drivers.robot.interface import ArmState, PathMove, RobotArm
 
 pytest.importorskip("rtde_control")
 pytestmark = pytest.mark.asyncio(loop_scope="module")
@@ -139,6 +139,98 @@ async def test_cancelled_move_stops_the_arm(rig: Rig) -> None:
         assert time.monotonic() < deadline
         await asyncio.sleep(0.01)
     assert rig.emu.q[0] < q1[0] - 1e-3
+
+
+def _corner_path(blend_m: float) -> list[PathMove]:
+    """Home -> the base turned 1 rad (the place move's turn) -> a lowered reach, as a movej / movej / movel path."""
+    q1 = np.asarray(HOME_Q) + np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    q2 = q1 + np.array([0.2, 0.3, -0.4, 0.1, 0.0, 0.0])
+    q3 = q2 + np.array([0.0, 0.05, 0.05, -0.1, 0.0, 0.0])
+    return [
+        PathMove("joint", tuple(q1), 2.0, 4.0, blend_m),
+        PathMove("joint", tuple(q2), 2.0, 4.0, blend_m),
+        PathMove("linear", tuple(q3), 0.5, 1.5, 0.0),
+    ]
+
+
+async def test_move_path_blends_and_reaches_the_last_waypoint(rig: Rig) -> None:
+    durations = {}
+    for blend in (0.0, 0.1):
+        await rig.arm.move_joints(np.asarray(HOME_Q), speed_rps=3.0, accel_rps2=10.0)
+        path = _corner_path(blend)
+        await rig.arm.move_path(path)
+        np.testing.assert_allclose(rig.emu.q, path[-1].q, atol=1e-5)  # the client writes 6 digits
+        start, end = rig.emu.get("last_motion_span_s")
+        durations[blend] = end - start
+        assert 45 in rig.emu.get("commands_seen")
+    assert durations[0.1] < durations[0.0] - 0.1  # the blends took the stops at both waypoints out
+
+
+async def test_move_path_stops_on_stop_cancel_and_protective_stop(rig: Rig) -> None:
+    q_home = np.asarray(HOME_Q)
+    # a stop (what the daemon's halt sends) ends the path short of its end: the move fails
+    move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1)))
+    while abs(rig.arm.state().q[0] - q_home[0]) < 0.05:
+        await asyncio.sleep(0.005)
+    await rig.arm.stop(decel_rps2=3.0)
+    with pytest.raises(RobotMotionFailed, match="from the target"):
+        await move
+    assert not rig.emu.get("moving")
+    # a cancelled path stops the arm
+    await rig.arm.move_joints(q_home, speed_rps=3.0, accel_rps2=10.0)
+    move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1)))
+    while not rig.emu.get("moving"):
+        await asyncio.sleep(0.005)
+    move.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await move
+    deadline = time.monotonic() + 5.0
+    while rig.emu.get("moving"):
+        assert time.monotonic() < deadline
+        await asyncio.sleep(0.01)
+    assert rig.emu.q[0] < q_home[0] + 1.0
+    # a protective stop during a path is a ProtectiveStop, and nothing recovers by itself
+    await rig.arm.move_joints(q_home, speed_rps=3.0, accel_rps2=10.0)
+    move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1)))
+    while not rig.emu.get("moving"):
+        await asyncio.sleep(0.005)
+    rig.emu.trigger_protective_stop("the load touched the stack")
+    with pytest.raises(ProtectiveStop):
+        await move
+    with pytest.raises(ProtectiveStop):
+        await rig.arm.move_path(_corner_path(0.0))
+    await rig.arm.recover_protective_stop()
+
+
+async def test_move_path_link_drop_is_a_fault(rig: Rig) -> None:
+    from drivers.robot.rtde_process import RtdeArmProcess
+
+    if not isinstance(rig.arm, RtdeArmProcess):
+        # ur_rtde in this process can abort the whole interpreter on a link that drops mid-motion (why the daemon
+        # runs it in a child, `drivers.robot.rtde_process`); seen once here, a 5 min stall and a boost abort
+        pytest.skip("a link drop mid-motion is the child-process driver's to survive")
+    move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1)))
+    while not rig.emu.get("moving"):
+        await asyncio.sleep(0.005)
+    rig.emu.drop_connections(0.6)
+    with pytest.raises((RobotMotionFailed, RobotLinkLost)):
+        await move
+    await rig.arm.connect()
+    await rig.arm.move_joints(np.asarray(HOME_Q), speed_rps=3.0, accel_rps2=10.0)
+    np.testing.assert_allclose(rig.emu.q, HOME_Q, atol=1e-12)
+
+
+async def test_move_path_bad_arguments_are_value_errors(rig: Rig) -> None:
+    path = _corner_path(0.1)
+    with pytest.raises(ValueError):
+        await rig.arm.move_path([])
+    with pytest.raises(ValueError, match="last move"):
+        await rig.arm.move_path([*path[:-1], PathMove("linear", path[-1].q, 0.5, 1.5, 0.05)])
+    with pytest.raises(ValueError):
+        await rig.arm.move_path([PathMove("circle", path[0].q, 1.0, 1.0)])
+    with pytest.raises(ValueError):
+        await rig.arm.move_path([PathMove("joint", path[0].q, 1.0, 1.0, -0.1), path[-1]])
+    assert not rig.emu.get("moving")
 
 
 async def test_digital_outputs_and_tool_input(rig: Rig) -> None:
