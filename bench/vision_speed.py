@@ -29,8 +29,14 @@ Besides time, the figures that the speed must not cost:
   (includes the harmless case of two beams' spots coinciding in one camera),
 - located spots per group, and whether the corner and gap fits succeed (the accuracy bench has their errors).
 
+`--ab REV` times the compute interleaved in one process against git revision REV's kernel modules
+(cellctl/vision/laser.py, cellctl/vision/shake.py, cellctl/csm/view_params.py, loaded from `git show REV:...`
+beside this tree's: the spot detector, the shake registration and the CSM fit of each side), alternating the
+order per group and repeat; it prints both sides' CPU per stage (median and p95 over groups) and how far their
+spots, shake-corrected spots, located points and fits are apart, with both sides' scores.
+
 Usage: .venv/bin/python bench/vision_speed.py [--seeds 2] [--scenarios default,hard] [--repeats 5]
-    [--groups-per-seed 1] [--rescans 0] [--dark-frames 6] [--cache DIR] [--profile] [--reference]
+    [--groups-per-seed 1] [--rescans 0] [--dark-frames 6] [--cache DIR] [--profile] [--reference] [--ab REV]
 """
 
 from __future__ import annotations
@@ -45,7 +51,9 @@ import math
 import os
 import pickle
 import pstats
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -61,11 +69,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import vision_accuracy
 from vision_accuracy import HARD, csm_for_group
 
+from cellctl.csm import solver as csm_solver
+from cellctl.csm import view_params
 from cellctl.csm.solver import CsmSolver
 from cellctl.faults import CellFault, CsmFitFailed
 from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import parse_scenario
 from cellctl.twin.world import World
+from cellctl.vision import laser, shake
 from cellctl.vision._jit import warm_up
 from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
@@ -499,6 +510,128 @@ def spread(v: list[float]) -> dict[str, float | None]:
     return {"median": pct(v, 50), "p95": pct(v, 95), "max": max(v, default=None)}
 
 
+AB_MODULES = {
+    "laser": "cellctl/vision/laser.py",
+    "shake": "cellctl/vision/shake.py",
+    "view_params": "cellctl/csm/view_params.py",
+}
+
+
+def revision_modules(rev: str, tmp: Path) -> dict[str, Any]:
+    """REV's kernel modules (`AB_MODULES`) loaded under their own names beside this tree's (for `--ab`).
+
+    Their CSM fits return this tree's `ViewParams` (the solver and the matching test for it); everything else
+    they import comes from this tree.
+    """
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    out: dict[str, Any] = {}
+    for key, rel in AB_MODULES.items():
+        src = subprocess.run(["git", "show", f"{rev}:{rel}"], cwd=root, check=True, capture_output=True, text=True)
+        name = f"ab_{key}_{abs(hash(rev)) % 10**8}"
+        f = tmp / f"{name}.py"
+        f.write_text(src.stdout)
+        spec = importlib.util.spec_from_file_location(name, f)
+        assert spec is not None and spec.loader is not None
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+        out[key] = mod
+    out["view_params"].ViewParams = view_params.ViewParams
+    for key in ("laser", "shake", "view_params"):
+        out[key]._warm_up()
+    return out
+
+
+def use_side(mods: dict[str, Any]) -> None:
+    """Point the compute (this module's names, the CSM solver's fit) at one side's kernel modules."""
+    g = globals()
+    g["detect_spots"] = mods["laser"].detect_spots
+    g["frame_shift"] = mods["shake"].frame_shift
+    g["mean_pose_shift"] = mods["shake"].mean_pose_shift
+    csm_solver.estimate_view_params_z0 = mods["view_params"].estimate_view_params_z0  # type: ignore[attr-defined]
+    csm_solver.estimate_view_params = mods["view_params"].estimate_view_params  # type: ignore[attr-defined]
+    csm_solver.estimate_view_params_flattened = mods["view_params"].estimate_view_params_flattened  # type: ignore[attr-defined]
+
+
+def ab_compare(caps: list[Capture], rev: str, repeats: int, roi_mode: str) -> dict[str, Any]:
+    """`--ab REV`: REV's kernels (A) against this tree's (B), interleaved per group and repeat, CPU time."""
+    with tempfile.TemporaryDirectory() as tmp:
+        sides = {
+            "A": revision_modules(rev, Path(tmp)),
+            "B": {"laser": laser, "shake": shake, "view_params": view_params},
+        }
+        load_before = load()
+        cpu: dict[str, dict[str, list[list[float]]]] = {k: {st: [] for st in (*STAGES, "total")} for k in sides}
+        first: dict[str, list[dict[str, Any]]] = {k: [] for k in sides}
+        for rep in range(max(1, repeats)):
+            for gi, cap in enumerate(caps):
+                order = list(sides) if (rep + gi) % 2 == 0 else list(sides)[::-1]
+                for k in order:
+                    use_side(sides[k])
+                    res = compute_group(cap, roi_mode)
+                    for st in STAGES:
+                        cpu[k][st].append([gi, res["cpu_stage_s"][st] * 1e3])
+                    cpu[k]["total"].append([gi, sum(res["cpu_stage_s"].values()) * 1e3])
+                    if rep == 0:
+                        first[k].append(res)
+        use_side(sides["B"])
+    n = len(caps)
+
+    def per_group(rows: list[list[float]]) -> list[float]:  # each group's median over its repeats
+        return [float(np.median([v for g, v in rows if g == i])) for i in range(n)]
+
+    out: dict[str, Any] = {"rev": rev, "load_before": load_before, "load_after": load(), "groups": n}
+    for k, label in (("A", f"A ({rev})"), ("B", "B (this tree)")):
+        sc = [score(cap, r) for cap, r in zip(caps, first[k], strict=True)]
+        errs = [e for s in sc for e in s["spot_err_px"]]
+        merrs = [e for s in sc for e in s["mean_pose_err_px"]]
+        out[label] = {
+            "cpu_ms": {st: spread(per_group(v)) for st, v in cpu[k].items()},
+            "spot_err_px": {"median": pct(errs, 50), "p95": pct(errs, 95)},
+            "mean_pose_err_px": {"median": pct(merrs, 50), "p95": pct(merrs, 95)},
+            "spot_recall_mean": float(np.mean([s["recall"] for s in sc])),
+            "false_spots": int(sum(s["false_spots"] for s in sc)),
+            "located": int(sum(s["located"] for s in sc)),
+            "wrong_matches": int(sum(s["wrong_matches"] for s in sc)),
+            "fits_ok": int(sum(s["fit_ok"] for s in sc)),
+        }
+    # How far apart the two sides' answers are (first repeat of each group).
+    spot = moved = located = fit = 0.0
+    same_counts = True
+    for ra, rb in zip(first["A"], first["B"], strict=True):
+        for fa, fb, ma, mb, la, lb in zip(
+            ra["found"], rb["found"], ra["moved"], rb["moved"], ra["located"], rb["located"], strict=True
+        ):
+            for c in fa:
+                if fa[c].shape != fb[c].shape or (ma[c] is None) != (mb[c] is None):
+                    same_counts = False
+                    continue
+                if len(fa[c]):
+                    spot = max(spot, float(np.abs(fa[c] - fb[c]).max()))
+                if ma[c] is not None and len(ma[c]):
+                    moved = max(moved, float(np.abs(ma[c] - mb[c]).max()))
+            if la.xyz.shape != lb.xyz.shape:
+                same_counts = False
+            elif len(la):
+                located = max(located, float(np.nanmax(np.abs(la.xyz - lb.xyz))))
+        if ("fault" in ra["fit"]) != ("fault" in rb["fit"]) or ra["fit"].get("fault") != rb["fit"].get("fault"):
+            same_counts = False
+        elif "fault" not in ra["fit"]:
+            for key in ("corner_m", "gap_centre_m"):
+                fit = max(fit, float(np.abs(np.subtract(ra["fit"][key], rb["fit"][key])).max()))
+            fit = max(fit, abs(ra["fit"]["gap_height_m"] - rb["fit"]["gap_height_m"]))
+    out["A_vs_B"] = {
+        "same_spot_match_and_fault_counts": same_counts,
+        "worst_spot_px": spot,
+        "worst_mean_pose_spot_px": moved,
+        "worst_located_m": located,
+        "worst_corner_gap_m": fit,
+    }
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=2)
@@ -519,6 +652,12 @@ def main() -> int:
         "--registered-detect",
         action="store_true",
         help="one registration per frame for the detector and the spots (shake.detect_spots_registered)",
+    )
+    ap.add_argument(
+        "--ab",
+        metavar="REV",
+        default=None,
+        help="interleave with git revision REV's laser.py, shake.py and view_params.py in one process (A/B)",
     )
     ap.add_argument("--sort", default="tottime", help="pstats sort key for --profile (tottime, cumulative)")
     ap.add_argument(
@@ -555,6 +694,10 @@ def main() -> int:
         for cap in caps:
             cap.solver.principal_sigma_px = args.principal_sigma or None
             cap.solver._cache.clear()
+    if args.ab is not None:
+        warm_up()
+        print(json.dumps(ab_compare(caps, args.ab, args.repeats, args.roi), indent=1))
+        return 0
     t0, c0 = time.perf_counter(), time.process_time()
     warm = warm_up()
     warm_s = {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0, "per_module_wall": warm}
