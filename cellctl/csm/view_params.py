@@ -470,10 +470,11 @@ def estimate_view_params_z0(
 
     The perspective the flattening removes is itself a signal: over samples spread in depth, a wrong Z0 leaves a
     residual that grows with the spread. So Z0 joins C1..C6 in one weighted least-squares fit on the raw pixels
-    (7 parameters, `project_perspective`), started from the flattened fit at the given Z0. The given Z0 is also
-    a prior (relative sigma `z0_sigma_rel` on 1 / Z0): samples with little depth spread hardly constrain Z0, and an
-    unconstrained Z0 then wanders and spoils extrapolation to the target. If the estimate still leaves the bounds,
-    the given Z0 is kept.
+    (7 parameters, `project_perspective`), started from the flattened fit at the given Z0, or, when `initial` is
+    such a fit of the same camera about another origin (the solver's previous one), from that model itself. The
+    given Z0 is also a prior (relative sigma `z0_sigma_rel` on 1 / Z0): samples with little depth spread hardly
+    constrain Z0, and an unconstrained Z0 then wanders and spoils extrapolation to the target. If the estimate
+    still leaves the bounds, the given Z0 is kept.
 
     Args:
         xyz, xy, weights, origin, principal_px, initial: as `estimate_view_params_flattened`.
@@ -491,14 +492,6 @@ def estimate_view_params_z0(
     pts, pix, w = _check_samples(xyz, xy, weights)
     o = np.asarray(origin, dtype=float).reshape(3)
     p = np.asarray(principal_px, dtype=float).reshape(2)
-    z_start = z0_m
-    if initial is not None and initial.z0_m is not None:
-        # The same camera about another origin: its depth moves with the origin along the optical axis.
-        z_init = initial.z0_m + float(initial.optical_axis @ (o - np.asarray(initial.origin_m)))
-        if z0_bounds_m[0] < z_init < z0_bounds_m[1]:
-            z_start = z_init
-    # Two flatten-and-refit rounds give a start close enough for the joint fit below.
-    start = estimate_view_params_flattened(pts, pix, w, o, z_start, p, initial, rounds=2)
     used = w > 0
     d, pu, wu = pts[used] - o, pix[used], w[used] / w[used].max()
     sw = np.sqrt(wu)
@@ -525,26 +518,73 @@ def estimate_view_params_z0(
             return _k_perspective_jacobian(xa, dc, swc, p, prior_scale)  # type: ignore[no-any-return]
         return _k_perspective_pp_jacobian(xa, dc, swc, prior_scale, pp_scale)  # type: ignore[no-any-return]
 
+    def rms_of(x: FloatArray) -> float:
+        r = project_perspective(x[:6], float(x[6]), d, x[7:9] if fit_pp else p) - pu
+        return math.sqrt(float(np.sum(wu * np.sum(r * r, axis=1)) / float(np.sum(wu))))
+
+    def view_of(x: FloatArray, rms: float) -> ViewParams:
+        pp = x[7:9] if fit_pp else p
+        return ViewParams(
+            c=tuple(float(v) for v in x[:6]),  # type: ignore[arg-type]
+            origin_m=tuple(float(v) for v in o),  # type: ignore[arg-type]
+            z0_m=1.0 / float(x[6]),
+            principal_px=(float(pp[0]), float(pp[1])),
+            rms_px=rms,
+            n_samples=len(wu),
+        )
+
+    in_bounds = (1.0 / z0_bounds_m[1], 1.0 / z0_bounds_m[0])
+    warm = _warm_start(initial, o, p, fit_pp, z0_bounds_m)
+    if warm is not None:
+        # The same camera fitted about another origin (the solver's previous fit): the joint fit starts from that
+        # model itself, re-expressed about this origin, instead of from the flattened start below (three more
+        # MINPACK fits: 3/4 of a CSM fit's time). Both starts end at the same minimum (over 144 models of the
+        # speed bench's default groups the maps agree within 3e-6 px, the principal points within 1e-4 px, the
+        # residuals within 4e-9 px, and no fit took the fallbacks below). If the fit leaves the bounds or fits
+        # worse than the model it started from, it is redone from the flattened start.
+        x = _lm(fun, jac, warm, 600)
+        if in_bounds[0] < float(x[6]) < in_bounds[1]:
+            rms = rms_of(x)
+            if rms <= rms_of(warm):
+                return view_of(x, rms)
+    z_start = z0_m
+    if initial is not None and initial.z0_m is not None:
+        # The same camera about another origin: its depth moves with the origin along the optical axis.
+        z_init = initial.z0_m + float(initial.optical_axis @ (o - np.asarray(initial.origin_m)))
+        if z0_bounds_m[0] < z_init < z0_bounds_m[1]:
+            z_start = z_init
+    # Two flatten-and-refit rounds give a start close enough for the joint fit below.
+    start = estimate_view_params_flattened(pts, pix, w, o, z_start, p, initial, rounds=2)
     x0 = np.concatenate([np.asarray(start.c), [1.0 / float(start.z0_m)]])  # type: ignore[arg-type]
     if fit_pp:
         x0 = np.concatenate([x0, p])
     x = _lm(fun, jac, x0, 600)
-    inv_z0 = float(x[6])
-    if not (1.0 / z0_bounds_m[1] < inv_z0 < 1.0 / z0_bounds_m[0]):
+    if not (in_bounds[0] < float(x[6]) < in_bounds[1]):
         return start
-    p = x[7:9] if fit_pp else p
-    r = project_perspective(x[:6], inv_z0, d, p) - pu
-    rms = math.sqrt(float(np.sum(wu * np.sum(r * r, axis=1)) / float(np.sum(wu))))
+    rms = rms_of(x)
     if rms > start.rms_px:
         return start
-    return ViewParams(
-        c=tuple(float(v) for v in x[:6]),  # type: ignore[arg-type]
-        origin_m=start.origin_m,
-        z0_m=1.0 / inv_z0,
-        principal_px=(float(p[0]), float(p[1])),
-        rms_px=rms,
-        n_samples=len(wu),
-    )
+    return view_of(x, rms)
+
+
+def _warm_start(
+    initial: ViewParams | None, o: FloatArray, p: FloatArray, fit_pp: bool, z0_bounds_m: tuple[float, float]
+) -> FloatArray | None:
+    """The joint fit's parameters (C1..C6, 1 / Z0[, principal point]) of `initial`'s pinhole about origin o: the
+    same camera model (x = p + f (X, Y) / Z with f = s Z0), its depth moved along the optical axis, its scale
+    s = f / Z0 with it, C5, C6 the new origin's pixel. None when `initial` is not such a model (no Z0, a
+    principal point other than the fixed one, a depth out of bounds)."""
+    if initial is None or initial.z0_m is None:
+        return None
+    if not fit_pp and tuple(initial.principal_px) != (float(p[0]), float(p[1])):
+        return None
+    z_new = initial.z0_m + float(initial.optical_axis @ (o - np.asarray(initial.origin_m)))
+    if not (z0_bounds_m[0] < z_new < z0_bounds_m[1]):
+        return None
+    q = np.asarray(initial.c[:4], dtype=float) * math.sqrt(initial.z0_m / z_new)
+    c56 = initial.project(o[None, :])[0]
+    x0 = np.concatenate([q, c56, [1.0 / z_new]])
+    return np.concatenate([x0, np.asarray(initial.principal_px, dtype=float)]) if fit_pp else x0
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -144,3 +144,56 @@ def test_the_fits_are_those_of_the_numpy_forms(seed: int, n: int, z0: float, pri
     np.testing.assert_allclose(got.project(probe), want.project(probe), rtol=0, atol=1e-6)
     assert got.rms_px == pytest.approx(want.rms_px, rel=1e-6, abs=1e-9)
     assert np.isfinite(got.rms_px) and got.rms_px < 2.0  # a real fit, not two equal failures
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    shift=st.lists(st.floats(-0.25, 0.25), min_size=3, max_size=3),
+    principal_sigma=st.sampled_from([None, 50.0]),
+)
+def test_the_warm_start_is_the_previous_camera_about_the_new_origin(
+    seed: int, shift: list[float], principal_sigma: float | None
+) -> None:
+    # The previous fit re-expressed about another origin (depth, scale and C5, C6 moved) is the same pinhole:
+    # it predicts the same raw pixels everywhere.
+    xyz, xy, w, origin, pp = _pinhole_samples(seed, 120)
+    prev = vp.estimate_view_params_z0(xyz, xy, w, origin, 2.0, pp, principal_sigma_px=principal_sigma)
+    o = origin + np.array(shift)
+    x0 = vp._warm_start(prev, o, pp, principal_sigma is not None, (0.3, 30.0))
+    assert x0 is not None
+    moved = vp.ViewParams(
+        c=tuple(float(v) for v in x0[:6]),  # type: ignore[arg-type]
+        origin_m=tuple(o),  # type: ignore[arg-type]
+        z0_m=1.0 / x0[6],
+        principal_px=tuple(x0[7:9]) if principal_sigma is not None else tuple(pp),  # type: ignore[arg-type]
+    )
+    probe = origin + np.random.default_rng(seed).uniform(-0.3, 0.3, (50, 3))
+    np.testing.assert_allclose(moved.project(probe), prev.project(probe), rtol=0, atol=1e-8)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(30, 300),
+    shift=st.lists(st.floats(-0.2, 0.2), min_size=3, max_size=3),
+    principal_sigma=st.sampled_from([None, 5.0, 50.0]),
+)
+def test_a_fit_started_from_the_previous_one_is_the_fit_from_the_flattened_start(
+    seed: int, n: int, shift: list[float], principal_sigma: float | None
+) -> None:
+    # As the solver fits: about one origin, then about another with weights toward it, from the previous fit
+    # (warm) or without one (the flattened start): the same model, to far below a pixel.
+    from cellctl.csm.solver import distance_weights
+
+    xyz, xy, w, origin, pp = _pinhole_samples(seed, n)
+    prior = pp + np.random.default_rng(seed).uniform(-20, 20, 2)
+    kw = {"principal_sigma_px": principal_sigma}
+    prev = vp.estimate_view_params_z0(xyz, xy, w * distance_weights(xyz, origin, 0.1), origin, 2.0, prior, **kw)
+    o = origin + np.array(shift)
+    w2 = w * distance_weights(xyz, o, 0.1)
+    warm = vp.estimate_view_params_z0(xyz, xy, w2, o, 2.0, prior, prev, **kw)
+    cold = vp.estimate_view_params_z0(xyz, xy, w2, o, 2.0, prior, **kw)
+    probe = o + np.random.default_rng(seed).uniform(-0.2, 0.2, (50, 3))
+    np.testing.assert_allclose(warm.project(probe), cold.project(probe), rtol=0, atol=1e-5)
+    assert warm.rms_px == pytest.approx(cold.rms_px, rel=1e-6, abs=1e-9)
