@@ -720,6 +720,7 @@ def _k_photometry(
     sol[0] = 1.0
     rr = np.empty(n)
     buf = np.empty(n)
+    scratch = np.empty(n)
     for _ in range(3):
         AtA = np.zeros((p, p))
         Atb = np.zeros(p)
@@ -770,7 +771,7 @@ def _k_photometry(
             if ok[q]:
                 buf[m] = rr[q]
                 m += 1
-        sig = 1.4826 * _k_median(buf, m) + 1e-3
+        sig = 1.4826 * _k_median_bracketed(buf, m, scratch) + 1e-3
         lim = 4.0 * sig + 1.0
         nxt = 0
         for q in range(n):
@@ -793,13 +794,9 @@ def _k_photometry(
 
 
 @njit
-def _k_median(a: NDArray[Any], n: int) -> float:
-    """The median of a[:n] as `_median` computes it (NaN-free input; reorders a[:n]); NaN when n is 0."""
-    if n == 0:
-        return np.nan
-    h = n // 2
-    lo = 0
-    hi = n - 1
+def _k_partition(a: NDArray[Any], lo: int, hi: int, k: int) -> None:
+    """Reorders a[lo : hi + 1] so that a[k] is the value of rank k there and a[lo:k] holds values not above it
+    (quickselect, Hoare partition about the median of three)."""
     while lo < hi:
         mid = (lo + hi) // 2
         p1, p2, p3 = a[lo], a[mid], a[hi]
@@ -822,12 +819,21 @@ def _k_median(a: NDArray[Any], n: int) -> float:
                 a[j] = t
                 i += 1
                 j -= 1
-        if h <= j:
+        if k <= j:
             hi = j
-        elif h >= i:
+        elif k >= i:
             lo = i
         else:
             break
+
+
+@njit
+def _k_median(a: NDArray[Any], n: int) -> float:
+    """The median of a[:n] as `_median` computes it (NaN-free input; reorders a[:n]); NaN when n is 0."""
+    if n == 0:
+        return np.nan
+    h = n // 2
+    _k_partition(a, 0, n - 1, h)
     kth = a[h]
     if n % 2:
         return float(kth)
@@ -837,6 +843,64 @@ def _k_median(a: NDArray[Any], n: int) -> float:
             below = a[q]
     # (a + b) in the input's precision (float32 stays float32, as numpy adds them), halved exactly.
     return float(below + kth) * 0.5
+
+
+_BRACKET_SAMPLE = 127  # values of a large input sampled to bracket its median
+_BRACKET_RANKS = 12  # the bracket: this many sample ranks either side of the median's
+
+
+@njit
+def _k_median_bracketed(a: NDArray[Any], n: int, buf: NDArray[Any]) -> float:
+    """`_k_median(a, n)`, the same value (a median is a function of the values, not of how it is found), in about
+    a quarter of its time for thousands of values; a[:n] is left as it is, buf (at least n, a's dtype) is scratch.
+
+    A sample of the values brackets the median; one pass counts the values below the bracket (keeping the
+    largest of them) and copies those inside it; the median's rank is then selected among those alone (a few
+    hundred of 10k). When the bracket misses the median's rank (values not in random order can fool the
+    sample) the whole input is selected as `_k_median` does.
+    """
+    if n < 512:
+        for q in range(n):
+            buf[q] = a[q]
+        return _k_median(buf, n)
+    h = n // 2
+    m = _BRACKET_SAMPLE
+    smp = np.empty(m, a.dtype)
+    for i in range(m):
+        smp[i] = a[(i * (n - 1)) // (m - 1)]
+    smp.sort()
+    r = (h * m) // n
+    lo = smp[max(0, r - _BRACKET_RANKS)]
+    hi = smp[min(m - 1, r + _BRACKET_RANKS)]
+    below = 0
+    nm = 0
+    top_below = lo
+    for q in range(n):
+        x = a[q]
+        if x < lo:
+            if below == 0 or x > top_below:
+                top_below = x
+            below += 1
+        elif x <= hi:
+            buf[nm] = x
+            nm += 1
+    k = h - below  # the median's rank among the bracketed values
+    if k < 0 or k >= nm or (n % 2 == 0 and k == 0 and below == 0):
+        for q in range(n):
+            buf[q] = a[q]
+        return _k_median(buf, n)
+    _k_partition(buf, 0, nm - 1, k)
+    kth = buf[k]
+    if n % 2:
+        return float(kth)
+    # The value of rank h - 1: the largest of buf[:k], or below the bracket when k is 0.
+    prev = top_below
+    if k > 0:
+        prev = buf[0]
+        for q in range(1, k):
+            if buf[q] > prev:
+                prev = buf[q]
+    return float(prev + kth) * 0.5
 
 
 @njit
@@ -877,7 +941,7 @@ def _k_detect(
             for j in range(npair):
                 dd[k] = abs(d[i * s, 1 + s * j] - d[i * s, s * j])
                 k += 1
-        sigma_d = max(0.25, 1.4826 * _k_median(dd, ndd) / np.sqrt(2.0))
+        sigma_d = max(0.25, 1.4826 * _k_median_bracketed(dd, ndd, np.empty(ndd, np.float32)) / np.sqrt(2.0))
     sigma_r = sigma_d * _MASK_NOISE_GAIN
     thr = max(min_peak_dn, min_snr * sigma_r)
     # --- local maxima above the threshold, row-major (np.nonzero's order)

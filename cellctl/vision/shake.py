@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.vision._jit import njit
-from cellctl.vision.laser import DEFAULT_PARAMS, SpotParams, _k_median, detect_spots  # (the one quickselect median)
+from cellctl.vision.laser import DEFAULT_PARAMS, SpotParams, _k_median_bracketed, detect_spots  # (the one median)
 
 __all__ = [
     "Registration",
@@ -75,19 +75,22 @@ def _resample_numpy(
     rc: NDArray[np.float32], cols: NDArray[np.intp], rows: NDArray[np.intp], u: FloatArray
 ) -> FloatArray:
     """The reference resampling: rc at (cols + u[0], rows + u[1]) (crop pixels), Lanczos-4 at the exact phase,
-    edge pixels replicated; rows and columns of a lattice (the result is (rows.size, cols.size), float64)."""
+    edge pixels replicated; rows and columns of a lattice (the result is (rows.size, cols.size), float64).
+
+    Separable, the eight taps down each column first (sum over the window's rows), then the eight columns.
+    """
     h, w = rc.shape
     fx, fy = math.floor(u[0]), math.floor(u[1])
     wx = [float(v) for v in _lanczos4_weights(float(u[0]) - fx)]
     wy = [float(v) for v in _lanczos4_weights(float(u[1]) - fy)]
     out = np.zeros((rows.size, cols.size))
-    for r in range(8):
-        ri = np.clip(rows + fy - 3 + r, 0, h - 1)
+    for c in range(8):
+        ci = np.clip(cols + fx - 3 + c, 0, w - 1)
         part = np.zeros((rows.size, cols.size))
-        for c in range(8):
-            ci = np.clip(cols + fx - 3 + c, 0, w - 1)
-            part = part + wx[c] * rc[ri][:, ci].astype(np.float64)
-        out = out + wy[r] * part
+        for r in range(8):
+            ri = np.clip(rows + fy - 3 + r, 0, h - 1)
+            part = part + wy[r] * rc[ri][:, ci].astype(np.float64)
+        out = out + wx[c] * part
     return out
 
 
@@ -97,10 +100,14 @@ def _resample_kernel(
 ) -> None:
     """`_resample_numpy` on the lattice cols = c0 + stride i, rows = r0 + stride j, into out (ny * nx,).
 
-    Separable as the reference sums it (the eight taps along each row first, then the eight rows): each source
-    row's horizontal sums are made once and shared by the lattice rows whose window covers it (at a stride
-    below 8 the windows overlap: every third pixel needed 8 / 3 times the sums). The same products and sums
-    in the same order as the reference, so the same floats.
+    Separable as the reference sums it: per lattice row, the eight taps down each source column of the row's
+    window first (contiguous along the rows, which the compiler vectorises), then the eight columns at each
+    lattice column. At a stride of 8 or less the lattice columns' windows cover every column in their span, and
+    all of them are summed; at a larger one only the windows'. The same products and sums in the same order as
+    the reference, so the same floats. (Rows first, the order before, summed each source row's 8 taps at every
+    column of the span, once for all the lattice rows: 80 products per lattice pixel at stride 3 against 32
+    now, but well vectorised; interleaved on a 300 x 300 region, 0.13 -> 0.12 ms at stride 3, the laser-on
+    frames', and 0.10 -> 0.05 ms at stride 6, the dark frames' mean pose.)
     """
     h, w = rc.shape
     fx = math.floor(u0)
@@ -108,72 +115,62 @@ def _resample_kernel(
     wx = _lanczos4_weights_jit(u0 - fx)
     wy = _lanczos4_weights_jit(u1 - fy)
     xa = c0 + fx - 3  # leftmost tap of the first column
-    inside_x = xa >= 0 and xa + stride * (nx - 1) + 7 < w
     ya0 = r0 + fy - 3  # top tap of the first lattice row
-    nrows = stride * (ny - 1) + 8
-    # Horizontal sums of source row ya0 + k (clamped to the crop), k = 0 .. nrows - 1, for the rows any
-    # lattice row uses (with a stride above 8 some rows are skipped).
-    hs = np.empty((nrows, nx))
-    used = np.zeros(nrows, np.bool_)
+    dense = stride <= 8
+    ncols = stride * (nx - 1) + 8 if dense else 8 * nx  # the columns summed (span, or the windows')
+    col = np.empty(ncols, np.int64)  # their source columns, clamped to the crop
+    for x in range(ncols):
+        cx = xa + x if dense else xa + stride * (x // 8) + x % 8
+        col[x] = min(max(cx, 0), w - 1)
+    inside_x = dense and xa >= 0 and xa + ncols - 1 < w
+    v = np.empty(ncols)
+    w0, w1, w2, w3, w4, w5, w6, w7 = wy[0], wy[1], wy[2], wy[3], wy[4], wy[5], wy[6], wy[7]
     for j in range(ny):
-        for r in range(8):
-            used[stride * j + r] = True
-    part = np.empty(nx)
-    # At a small stride every column's sums are made (a contiguous loop the compiler vectorises: 1.65x faster at
-    # stride 3 although it sums 3x as many columns) and the lattice's taken; at a larger one only the lattice's.
-    dense = stride <= 4 and nx > 0
-    nfull = stride * (nx - 1) + 1
-    full = np.empty(nfull if dense else 0)
-    rowd = np.empty(nfull + 7 if dense else 0)
-    w0, w1, w2, w3, w4, w5, w6, w7 = wx[0], wx[1], wx[2], wx[3], wx[4], wx[5], wx[6], wx[7]
-    for k in range(nrows):
-        if not used[k]:
-            continue
-        rr = min(max(ya0 + k, 0), h - 1)
-        row = rc[rr]
-        if dense:
-            if inside_x:
-                for x in range(nfull + 7):
-                    rowd[x] = float(row[xa + x])
-            else:
-                for x in range(nfull + 7):
-                    rowd[x] = float(row[min(max(xa + x, 0), w - 1)])
-            # The same sum as below, tap 0 first: the same floats.
-            for x in range(nfull):
-                full[x] = (
+        ya = ya0 + stride * j
+        y0, y1 = min(max(ya, 0), h - 1), min(max(ya + 1, 0), h - 1)
+        y2, y3 = min(max(ya + 2, 0), h - 1), min(max(ya + 3, 0), h - 1)
+        y4, y5 = min(max(ya + 4, 0), h - 1), min(max(ya + 5, 0), h - 1)
+        y6, y7 = min(max(ya + 6, 0), h - 1), min(max(ya + 7, 0), h - 1)
+        # The reference's sum down a column, tap 0 first from zero (the same floats), all eight taps in one
+        # expression: one store per column (eight passes of v[x] += ... were load-and-store bound).
+        if not inside_x:  # the span reaches past the crop: its columns clamped (replicated edge)
+            for x in range(ncols):
+                k = col[x]
+                v[x] = (
                     (
                         (
-                            ((((0.0 + w0 * rowd[x]) + w1 * rowd[x + 1]) + w2 * rowd[x + 2]) + w3 * rowd[x + 3])
-                            + w4 * rowd[x + 4]
+                            ((((0.0 + w0 * rc[y0, k]) + w1 * rc[y1, k]) + w2 * rc[y2, k]) + w3 * rc[y3, k])
+                            + w4 * rc[y4, k]
                         )
-                        + w5 * rowd[x + 5]
+                        + w5 * rc[y5, k]
                     )
-                    + w6 * rowd[x + 6]
-                ) + w7 * rowd[x + 7]
-            for i in range(nx):
-                part[i] = full[stride * i]
+                    + w6 * rc[y6, k]
+                ) + w7 * rc[y7, k]
         else:
-            for i in range(nx):
-                part[i] = 0.0
-            for c in range(8):
-                wc = wx[c]
-                if inside_x:
-                    for i in range(nx):
-                        part[i] = part[i] + wc * float(row[xa + stride * i + c])
-                else:
-                    for i in range(nx):
-                        part[i] = part[i] + wc * float(row[min(max(xa + stride * i + c, 0), w - 1)])
-        hs[k] = part
-    acc = np.empty(nx)
-    for j in range(ny):
-        for i in range(nx):
-            acc[i] = 0.0
-        for r in range(8):
-            wr = wy[r]
-            hrow = hs[stride * j + r]
-            for i in range(nx):
-                acc[i] = acc[i] + wr * hrow[i]
-        out[j * nx : (j + 1) * nx] = acc
+            for x in range(ncols):
+                k = xa + x
+                v[x] = (
+                    (
+                        (
+                            ((((0.0 + w0 * rc[y0, k]) + w1 * rc[y1, k]) + w2 * rc[y2, k]) + w3 * rc[y3, k])
+                            + w4 * rc[y4, k]
+                        )
+                        + w5 * rc[y5, k]
+                    )
+                    + w6 * rc[y6, k]
+                ) + w7 * rc[y7, k]
+        _lattice_sums(v, wx, stride if dense else 8, nx, out, j * nx)
+
+
+@njit
+def _lattice_sums(v: FloatArray, wx: FloatArray, step: int, nx: int, out: FloatArray, base: int) -> None:
+    """The resampling's second pass: the eight columns' taps at each lattice column of one row, into out."""
+    for i in range(nx):
+        o = step * i
+        acc = 0.0
+        for c in range(8):
+            acc = acc + wx[c] * v[o + c]
+        out[base + i] = acc
 
 
 @njit
@@ -228,6 +225,7 @@ def _gauss_newton_kernel(
     R = np.empty(n)
     use = np.empty(n, np.bool_)
     absr = np.empty(n)
+    scratch = np.empty(n)
     for it in range(iterations):
         # R: the reference at x + u, the Lanczos window at the exact sub-pixel phase (smooth in u: the iteration
         # has a fixed point, and the shift is no longer left at OpenCV's 1/32 px steps).
@@ -253,18 +251,17 @@ def _gauss_newton_kernel(
             if use[q]:
                 absr[m] = abs(fv[q] - (g * R[q] + b))
                 m += 1
+        lim = np.inf
         if m > 0:
-            sig = 1.4826 * _k_median(absr, m) + 1e-3
+            sig = 1.4826 * _k_median_bracketed(absr, m, scratch) + 1e-3
             lim = 4.0 * sig + 1.0
-            for q in range(n):
-                if use[q] and not (abs(fv[q] - (g * R[q] + b)) < lim):
-                    use[q] = False
-        # Normal equations of the rows [R, 1, gfx, gfy] (the ten distinct sums of the symmetric A^T A).
+        # Normal equations of the rows [R, 1, gfx, gfy] (the ten distinct sums of the symmetric A^T A) over the
+        # pixels inside the gate (the gate in the same pass: the same pixels, the same sums).
         s00 = s01 = s02 = s03 = s11 = s12 = s13 = s22 = s23 = s33 = 0.0
         b0 = b1 = b2 = b3 = 0.0
         cnt = 0
         for q in range(n):
-            if not use[q]:
+            if not use[q] or not (abs(fv[q] - (g * R[q] + b)) < lim):
                 continue
             cnt += 1
             a0 = R[q]

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from vision_synth import make_scene, render_spots
 
-from cellctl.vision.laser import SpotParams, _k_median, _median, detect_spot, detect_spots_scored
+from cellctl.vision.laser import SpotParams, _k_median, _k_median_bracketed, _median, detect_spot, detect_spots_scored
 
 H, W = 150, 200
 
@@ -144,3 +144,32 @@ def test_kernel_median_is_numpys(v: np.ndarray, dup: bool) -> None:
         v = np.round(v / 100).astype(np.float32)  # many ties
     assert _k_median(v.copy(), v.size) == _median(v)
     assert _k_median(v.astype(np.float64), v.size) == _median(v.astype(np.float64))
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 20000),
+    kind=st.sampled_from(["residuals", "ties", "sorted", "reversed", "two_levels", "float32", "spikes"]),
+)
+def test_the_bracketed_median_is_the_median(seed: int, n: int, kind: str) -> None:
+    # The same value as the quickselect (and numpy) on inputs that fool a sample's bracket too: sorted or
+    # reversed (a sample of evenly spaced positions), heavy ties, two levels (the bracket collapses to one value).
+    rng = np.random.default_rng(seed)
+    v = np.abs(rng.normal(0.0, 3.0, n))
+    if kind == "ties":
+        v = np.round(v)
+    elif kind == "sorted":
+        v = np.sort(v)
+    elif kind == "reversed":
+        v = np.sort(v)[::-1].copy()
+    elif kind == "two_levels":
+        v = (rng.random(n) < rng.uniform(0.3, 0.7)).astype(np.float64) * 5.0
+    elif kind == "float32":
+        v = v.astype(np.float32)
+    elif kind == "spikes":  # residuals with a tenth far out: laser spots in a registration's gate
+        v[rng.random(n) < 0.1] = 200.0
+    before = v.copy()
+    got = _k_median_bracketed(v, n, np.empty(n, v.dtype))
+    assert got == _k_median(v.copy(), n) == _median(v)
+    assert np.array_equal(v, before)  # the input is left as it was
