@@ -147,30 +147,41 @@ def _resample_kernel(
                     + w6 * rc[y6, k]
                 ) + w7 * rc[y7, k]
         else:
+            # Rows sliced to the span: indexed from zero by the loop counter, the loop vectorises (3x faster
+            # than indexing rc[y, xa + x], whose possibly negative index numba wraps per element).
+            q0, q1, q2, q3 = (
+                rc[y0, xa : xa + ncols],
+                rc[y1, xa : xa + ncols],
+                rc[y2, xa : xa + ncols],
+                rc[y3, xa : xa + ncols],
+            )
+            q4, q5, q6, q7 = (
+                rc[y4, xa : xa + ncols],
+                rc[y5, xa : xa + ncols],
+                rc[y6, xa : xa + ncols],
+                rc[y7, xa : xa + ncols],
+            )
             for x in range(ncols):
-                k = xa + x
                 v[x] = (
-                    (
-                        (
-                            ((((0.0 + w0 * rc[y0, k]) + w1 * rc[y1, k]) + w2 * rc[y2, k]) + w3 * rc[y3, k])
-                            + w4 * rc[y4, k]
-                        )
-                        + w5 * rc[y5, k]
-                    )
-                    + w6 * rc[y6, k]
-                ) + w7 * rc[y7, k]
+                    ((((((0.0 + w0 * q0[x]) + w1 * q1[x]) + w2 * q2[x]) + w3 * q3[x]) + w4 * q4[x]) + w5 * q5[x])
+                    + w6 * q6[x]
+                ) + w7 * q7[x]
         _lattice_sums(v, wx, stride if dense else 8, nx, out, j * nx)
 
 
 @njit
 def _lattice_sums(v: FloatArray, wx: FloatArray, step: int, nx: int, out: FloatArray, base: int) -> None:
     """The resampling's second pass: the eight columns' taps at each lattice column of one row, into out."""
+    w0, w1, w2, w3, w4, w5, w6, w7 = wx[0], wx[1], wx[2], wx[3], wx[4], wx[5], wx[6], wx[7]
+    end = step * (nx - 1) + 1
+    # The eight taps as strided views of v (indexed from zero: see the rows' slices above), summed tap 0 first.
+    p0, p1, p2, p3 = v[0:end:step], v[1 : end + 1 : step], v[2 : end + 2 : step], v[3 : end + 3 : step]
+    p4, p5, p6, p7 = v[4 : end + 4 : step], v[5 : end + 5 : step], v[6 : end + 6 : step], v[7 : end + 7 : step]
+    o = out[base : base + nx]
     for i in range(nx):
-        o = step * i
-        acc = 0.0
-        for c in range(8):
-            acc = acc + wx[c] * v[o + c]
-        out[base + i] = acc
+        o[i] = (
+            ((((((0.0 + w0 * p0[i]) + w1 * p1[i]) + w2 * p2[i]) + w3 * p3[i]) + w4 * p4[i]) + w5 * p5[i]) + w6 * p6[i]
+        ) + w7 * p7[i]
 
 
 @njit
