@@ -763,14 +763,22 @@ def _k_photometry(
         except Exception:  # singular (LinAlgError): no estimate
             return 1.0, 0.0, 0.0, 0.0
         m = 0
-        for q in range(n):
-            t = A[q, 0] * sol[0]
-            for a in range(1, p):
-                t += A[q, a] * sol[a]
-            rr[q] = abs(y[q] - t)
-            if ok[q]:
-                buf[m] = rr[q]
-                m += 1
+        if register:  # the loop below unrolled for four columns (the same sum, in the same order)
+            s0, s1, s2, s3 = sol[0], sol[1], sol[2], sol[3]
+            for q in range(n):
+                rr[q] = abs(y[q] - (((A[q, 0] * s0 + A[q, 1] * s1) + A[q, 2] * s2) + A[q, 3] * s3))
+                if ok[q]:
+                    buf[m] = rr[q]
+                    m += 1
+        else:
+            for q in range(n):
+                t = A[q, 0] * sol[0]
+                for a in range(1, p):
+                    t += A[q, a] * sol[a]
+                rr[q] = abs(y[q] - t)
+                if ok[q]:
+                    buf[m] = rr[q]
+                    m += 1
         sig = 1.4826 * _k_median_bracketed(buf, m, scratch) + 1e-3
         lim = 4.0 * sig + 1.0
         nxt = 0
