@@ -6,6 +6,11 @@ twin's truth) through `fit_corner` and `locate_gap` with the current code, so a 
 or its uncertainty can be judged on dozens of groups in seconds: how many groups are found, and whether the
 claimed clearance stays a bound on the true one (`claimed_minus_true_mm` must stay <= 0).
 
+Dumps that carry each spot's true hit (`true_points`) and the twin's edge radius (`edge_round_m`) also give, per
+attempt that yields a gap, `true_cross_noise_mm` (robust sigma of the spots' crossing heights at the mouth against
+their true hits', the spots around the slot: what `sigma_cross` estimates) and `boundary_over_true_rise_mm` (the
+top's boundary above the true top, minus the under-edge rise for the true radius: what the rise model leaves).
+
 True clearance: a finger centred on the located gap, against the true slot, in the nominal frame (the located
 centre is compared with the nominal-frame point that commands the juncture onto the true centre; the CSM
 positioning error of the arm itself is not in it).
@@ -22,6 +27,7 @@ import re
 import sys
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cellctl.faults import CellFault
 from cellctl.settings import VisionSettings
-from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
+from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, gap_frame, locate_gap, under_edge_rise
 
 
 def _true_clearance(z: np.lib.npyio.NpzFile, centre_z: float, finger_m: float) -> float:
@@ -51,6 +57,30 @@ def _edges(z: np.lib.npyio.NpzFile, centre_z: float, height_m: float, checks: di
         "bottom_under_mm": round(bottom_under * 1e3, 2),
         "top_over_minus_u_mm": round((top_over - checks["u_top_m"]) * 1e3, 2),
         "bottom_under_minus_u_mm": round((bottom_under - checks["u_bottom_m"]) * 1e3, 2),
+    }
+
+
+def _truth_terms(z: np.lib.npyio.NpzFile, corner: Any, checks: dict) -> dict:
+    """The top's terms against the truth, where the dump has it (see the module docstring)."""
+    if "true_points" not in z.files or "edge_round_m" not in z.files or "beam_slope" not in checks:
+        return {}
+    G, gd = float(z["recipe"][2]), float(z["recipe"][4])
+    R = gap_frame(corner)
+    P, O, T = z["points"], z["origins"], z["true_points"]
+    ok = np.all(np.isfinite(T), axis=1)
+    q, qt = (P - corner.point) @ R.T, (T - corner.point) @ R.T
+    b, bt = (P - O) @ R.T, (T - O) @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hc = q[:, 1] - q[:, 2] * b[:, 1] / b[:, 2]
+        hct = qt[:, 1] - qt[:, 2] * bt[:, 1] / bt[:, 2]
+    near = ok & (np.abs(qt[:, 1] + G) < 0.05) & (qt[:, 2] > -0.01) & (qt[:, 2] < gd) & (b[:, 2] > 0)
+    e = (hc - hct)[near]
+    g_nom, half = z["gap_centre_nominal"], float(z["gap_height"]) / 2
+    true_top = float((g_nom + np.array([0.0, 0.0, half]) - corner.point) @ R[1])
+    rise = under_edge_rise(float(z["edge_round_m"]), float(checks["beam_slope"]))
+    return {
+        "true_cross_noise_mm": round(1.4826 * float(np.median(np.abs(e - np.median(e)))) * 1e3, 2) if len(e) else None,
+        "boundary_over_true_rise_mm": round((float(checks["top_boundary_h_m"]) - true_top - rise) * 1e3, 2),
     }
 
 
@@ -83,9 +113,11 @@ def replay(path: Path) -> dict:
             row["true_clearance_mm"] = round(_true_clearance(z, float(g["centre_m"][2]), float(z["finger"])) * 1e3, 2)
             row["claimed_clearance_mm"] = round(float(g["clearance_mm"]), 2)
             row.update(_edges(z, float(g["centre_m"][2]), float(g["height_mm"]) * 1e-3, chk))
+            row.update(_truth_terms(z, corner, chk))
         return row
     true_clear = _true_clearance(z, float(gap.centre[2]), float(z["finger"]))
     row.update(_edges(z, float(gap.centre[2]), gap.height_m, gap.checks))
+    row.update(_truth_terms(z, corner, gap.checks))
     row.update(
         {
             "height_mm": round(gap.height_m * 1e3, 2),
@@ -99,6 +131,13 @@ def replay(path: Path) -> dict:
         }
     )
     return row
+
+
+def _spread(key: str, rows: list[dict]) -> dict:
+    v = [r[key] for r in rows if r.get(key) is not None]
+    if not v:
+        return {}
+    return {key: {"median": round(float(np.median(v)), 2), "sd": round(float(np.std(v)), 2), "n": len(v)}}
 
 
 def main() -> int:
@@ -129,6 +168,9 @@ def main() -> int:
         ),
         "height_err_mm_abs_p95": float(np.percentile([abs(r["height_err_mm"]) for r in ok], 95)) if ok else None,
         "uncertainty_mm_median": float(np.median([r["uncertainty_mm"] for r in ok])) if ok else None,
+        # where the dumps carry the truth: the rise model's residual at the top (median, sd) and the crossing noise
+        **_spread("boundary_over_true_rise_mm", rows),
+        **_spread("true_cross_noise_mm", rows),
         "not_found_last_fault": dict(last_faults.most_common()),
     }
     if args.rows:

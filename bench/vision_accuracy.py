@@ -547,6 +547,7 @@ def run_group(
                     np.array(gt.gap_centre_m)
                     - nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed),
                 ),
+                edge_round_m=world.scenario.stack.edge_round_m,  # the twin's (nominal) edge radius
             )
         t0 = time.perf_counter()
         try:
