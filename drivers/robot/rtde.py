@@ -565,7 +565,9 @@ class RtdeRobotArm:
             ok = await self._run(lambda: self._sent_motion(send, what))
             if not ok:
                 raise self._refused(what)
-            await self._await_motion(what, before, since_ns)
+            await self._await_motion(
+                what, before, since_ns, lambda st: error_of(st) <= tol and float(np.max(np.abs(st.qd))) < 1e-3
+            )
         except asyncio.CancelledError:
             # a cancelled motion must not keep the arm moving
             with contextlib.suppress(CellFault):
@@ -594,7 +596,9 @@ class RtdeRobotArm:
             raise RobotMotionFailed(f"{what}: control program stopped during the motion", error=err)
         raise RobotMotionFailed(f"{what}: stopped {err:.4g} from the target", error=err)
 
-    async def _await_motion(self, what: str, before: int, since_ns: int) -> None:
+    async def _await_motion(
+        self, what: str, before: int, since_ns: int, arrived: Callable[[ArmState], bool] | None = None
+    ) -> None:
         deadline = time.monotonic() + self.motion_timeout_s
         seen_running = False
         while True:
@@ -614,6 +618,12 @@ class RtdeRobotArm:
             # own: it replaces ours and moves the parity on once more)
             stopped = self._stop_sent_ns >= since_ns
             if progress < 0 and (before >= 0 or progress != before or seen_running or stopped):
+                return
+            # A path's op moves the id parity on twice (the script's move thread signals the start, then the path's
+            # first `signal_async_progress(0)` does again), so its end looks like "not started" to the parity test
+            # above; a poll that never saw it running (a loop stalled for the whole path) would wait for the
+            # timeout. Not running with the arm at rest at the target is done too.
+            if progress < 0 and arrived is not None and arrived(st):
                 return
             seen_running = seen_running or progress >= 0
             if time.monotonic() > deadline:
