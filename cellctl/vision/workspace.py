@@ -597,6 +597,8 @@ class _KernelEngine(NumpyEngine):
             raise WorkspaceNotFound("no hull survives the filters", reason="too_few_points")
         order = np.concatenate(([a], upper, [b], lower)).astype(np.int64)
         hull = P[order]
+        if len(hull) < 3:  # every survivor on one line (or tied in x: the two extremes agree on which then)
+            raise WorkspaceNotFound("the surviving points are collinear", reason="too_few_points")
         if check and kern.outside_hull_survivor(self.interior, hull, self.T, float(self.stat_thr),
                                                 *self._cluster_args()):  # fmt: skip
             raise BandTooNarrow

@@ -539,6 +539,8 @@ class NumpyEngine:
         a, b = found[("x-", None)], found[("x+", None)]
         assert a is not None and b is not None
         hull = P[[a, *chain(a, b), b, *chain(b, a)]]
+        if len(hull) < 3:  # every survivor on one line: no area to work in (the compiled engine: the same)
+            raise WorkspaceNotFound("the surviving points are collinear", reason="too_few_points")
         if check:
             self._check_interior(hull)
         return hull
