@@ -141,14 +141,14 @@ async def test_cancelled_move_stops_the_arm(rig: Rig) -> None:
     assert rig.emu.q[0] < q1[0] - 1e-3
 
 
-def _corner_path(blend_m: float) -> list[PathMove]:
+def _corner_path(blend_m: float, joint_speed_rps: float = 2.0) -> list[PathMove]:
     """Home -> the base turned 1 rad (the place move's turn) -> a lowered reach, as a movej / movej / movel path."""
     q1 = np.asarray(HOME_Q) + np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     q2 = q1 + np.array([0.2, 0.3, -0.4, 0.1, 0.0, 0.0])
     q3 = q2 + np.array([0.0, 0.05, 0.05, -0.1, 0.0, 0.0])
     return [
-        PathMove("joint", tuple(q1), 2.0, 4.0, blend_m),
-        PathMove("joint", tuple(q2), 2.0, 4.0, blend_m),
+        PathMove("joint", tuple(q1), joint_speed_rps, 4.0, blend_m),
+        PathMove("joint", tuple(q2), joint_speed_rps, 4.0, blend_m),
         PathMove("linear", tuple(q3), 0.5, 1.5, 0.0),
     ]
 
@@ -209,7 +209,8 @@ async def test_move_path_link_drop_is_a_fault(rig: Rig) -> None:
         # ur_rtde in this process can abort the whole interpreter on a link that drops mid-motion (why the daemon
         # runs it in a child, `drivers.robot.rtde_process`); seen once here, a 5 min stall and a boost abort
         pytest.skip("a link drop mid-motion is the child-process driver's to survive")
-    move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1)))
+    # slow (3.9 s of controller time, 0.8 s wall at speed 5): the drop lands mid-path even when this loop runs late
+    move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1, joint_speed_rps=0.4)))
     while not rig.emu.get("moving"):
         await asyncio.sleep(0.005)
     rig.emu.drop_connections(0.6)
