@@ -28,6 +28,10 @@ def gap_params(ctx: CellContext) -> dict[str, Any]:
         "min_clearance_m": ctx.settings.vision.min_clearance_m,
         "frame_uncertainty_m": frame_uncertainty(float(sigma[2])),
         "location_sigma_m": float(sigma[2]),
+        # The finger moves toward the better-bounded edge only on the last scan attempt: before it, a slot the
+        # middle does not fit is refused and rescanned (more spots, a better measured slot: on the default pallet
+        # the last two layers' rescans took their insertion error from 4.0 / 3.8 to 1.7 / 2.7 mm).
+        "offset_finger": ctx.retries.get(State.LOCATE_GAP.label, 0) >= ctx.settings.vision.max_rescans,
     }
 
 

@@ -27,6 +27,7 @@ pan/tilt head to the spot) each spot gives the height at which its beam crossed 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -598,6 +599,7 @@ def locate_gap(
     edge_radius_max_m: float = 0.03,
     edge_radius_margin_m: float = 0.001,
     min_edge_spots: int = 8,
+    offset_finger: bool = True,
 ) -> Gap:
     """The topmost gap from the spots on and in the front face, verified two ways (see the module docstring).
 
@@ -642,6 +644,9 @@ def locate_gap(
         edge_radius_max_m: the largest edge radius of the bags (the scenario key's range), m: the search range of
             the edge fit, and the fallback without spots at the lower group's edge.
         edge_radius_margin_m: added to the fitted radius's spread for the top's bound (`u_round`), m.
+        offset_finger: where the middle of the measured slot leaves less than `min_clearance_m`, move the finger
+            toward the better-bounded edge (`finger_offset`); False keeps it in the middle (the daemon's earlier
+            scan attempts: a rescan's extra spots measure the slot better than the move makes room).
         min_edge_spots: fewer spots at the lower group's front edge than this: the radius is not fitted.
 
     Raises:
@@ -1104,7 +1109,8 @@ def locate_gap(
     checks["u_top_m"] = u_top
     checks["u_bottom_m"] = u_bot
     checks["u_frame_m"] = u_frame
-    shift, clearance = finger_offset(0.5 * (height - finger_thickness_m), u_top, u_bot, min_clearance_m)
+    need = min_clearance_m if offset_finger else -math.inf  # -inf: the middle is always "enough"
+    shift, clearance = finger_offset(0.5 * (height - finger_thickness_m), u_top, u_bot, need)
     checks["centre_shift_m"] = shift
     gap = Gap(
         centre=centre + shift * R[1],

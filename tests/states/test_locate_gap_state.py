@@ -47,6 +47,7 @@ def _ctx() -> tuple[SimpleNamespace, list[tuple[str, Any, Any, str]]]:
         recipe=Recipe(gap_height_m=float(z["recipe_gap_height_m"])),
         csm=_Csm(params["location_sigma_m"]),
         vision_s=0.0,
+        retries={},
         scratch={},
         recorder=None,
         decision=lambda name, inputs, outcome, reason="": recorded.append((name, inputs, outcome, reason)),
@@ -65,3 +66,15 @@ def test_a_refused_gap_is_recorded_with_its_inputs_and_replays_to_the_same_fault
     # As the recorder stores it (JSON), re-run by the replay checker: the same fault, nothing differs.
     assert checks.run_check(name, checks.plain(inputs), checks.plain(outcome), {}) == []
     assert ctx.vision_s > 0.0
+
+
+def test_the_finger_moves_toward_the_better_bound_only_on_the_last_scan_attempt() -> None:
+    # Before the rescan budget is spent a slot the middle does not fit is refused and rescanned (more spots measure
+    # it better); on the last attempt the finger may move toward the better-bounded edge (`finger_offset`).
+    from states.locate_gap import gap_params
+
+    ctx, _ = _ctx()
+    budget = ctx.settings.vision.max_rescans
+    for used, want in ((0, False), (budget - 1, False), (budget, True)):
+        ctx.retries = {"locate_gap": used} if used else {}
+        assert gap_params(ctx)["offset_finger"] is want  # type: ignore[arg-type]

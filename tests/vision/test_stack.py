@@ -185,6 +185,8 @@ def test_a_crunched_slot_moves_the_finger_toward_its_better_known_floor() -> Non
     assert (gap.centre[2] - t_f / 2) - z_bot >= gap.clearance_m
     with pytest.raises(GapTooSmall):  # beyond the sure middle: refused
         locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=free.clearance_m + 0.6 * (u_top - u_bot))
+    with pytest.raises(GapTooSmall):  # the daemon's earlier attempts keep the middle: refused, rescanned
+        locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=need, offset_finger=False)
 
 
 def test_missing_gap_spots_are_not_a_gap() -> None:
