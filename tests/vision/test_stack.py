@@ -114,15 +114,20 @@ def test_corner_and_gap_on_twin_geometry(seed: int) -> None:
     assert gap.insertion_dir @ np.array(gt.insertion_dir) > math.cos(math.radians(2))
 
 
-def test_crunched_bottom_gap() -> None:
+def _crunched_bottom() -> tuple:
+    """The bottom group of a 3-group stack crunched by half (a 20 mm slot), its scan's spots and corner."""
     world = World(parse_scenario({"scenario": {"seed": 2, "groups": 3}, "stack": {"crunch": 0.5}}))
     while world.top_group != 1:
         world.remove_top_group()
     gt = world.group_truth(1)
-    assert gt.gap_height_m == pytest.approx(0.02)
     # The lowest group is the farthest from the PTU: a denser plan along the slot.
     P, O = _scan_points(world, 0.0002, 2, gap_columns=6)
-    corner = fit_corner(P, weights_toward=np.array(gt.corner_m))
+    return gt, P, O, fit_corner(P, weights_toward=np.array(gt.corner_m))
+
+
+def test_crunched_bottom_gap() -> None:
+    gt, P, O, corner = _crunched_bottom()
+    assert gt.gap_height_m == pytest.approx(0.02)
     # The 20 mm slot's edges are rounded (10 mm): the beams that went in reach 8 mm over its ceiling, and the
     # radius is only known to a mm or two from the floor's front edge; the geometry, not the go/no-go, is tested.
     gap = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=-1.0)
@@ -161,12 +166,7 @@ def test_a_crunched_slot_moves_the_finger_toward_its_better_known_floor() -> Non
     # A 20 mm slot with 10 mm rounded edges: the floor is known to a few mm, the top (under the rounded ceiling
     # edge) less well. Asked for more clearance than the middle gives, the finger moves down toward the floor
     # by as little as gives it, and the claim still holds against the truth on both sides.
-    world = World(parse_scenario({"scenario": {"seed": 2, "groups": 3}, "stack": {"crunch": 0.5}}))
-    while world.top_group != 1:
-        world.remove_top_group()
-    gt = world.group_truth(1)
-    P, O = _scan_points(world, 0.0002, 2, gap_columns=6)
-    corner = fit_corner(P, weights_toward=np.array(gt.corner_m))
+    gt, P, O, corner = _crunched_bottom()
     free = locate_gap(P, corner, Recipe(), beam_origins=O, min_clearance_m=-1.0)
     u_top, u_bot = free.checks["u_top_m"], free.checks["u_bottom_m"]
     assert u_top > u_bot + 1e-3 and free.checks["centre_shift_m"] == 0.0
