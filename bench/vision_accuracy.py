@@ -172,16 +172,11 @@ def spot_errors(
 ) -> np.ndarray:
     """Error vectors (M, 3) of located spots against the nearest true hit of their shot (moved by `shift` into
     the nominal frame); spots farther than the gate from every hit (wrong matches) are left out."""
-    out = []
-    for X, H in zip(located, hits, strict=True):
-        H = H[np.all(np.isfinite(H), axis=1)] - shift
-        if not len(X) or not len(H):
-            continue
-        dm = np.linalg.norm(X[:, None] - H[None], axis=2)
-        k = dm.argmin(axis=1)
-        ok = dm[np.arange(len(X)), k] < gate_m
-        out.append(X[ok] - H[k[ok]])
-    return np.vstack(out) if out else np.zeros((0, 3))
+    T = matched_truth(located, hits, shift, gate_m)
+    if not len(T):
+        return np.zeros((0, 3))
+    ok = np.all(np.isfinite(T), axis=1)
+    return np.vstack(located)[ok] - T[ok]
 
 
 def matched_truth(
@@ -504,6 +499,10 @@ def run_group(
         out["csm_residual_px"] = float(out_csm_res)
         out["csm_sigma_mm"] = (csm_sigma * 1e3).round(3).tolist()
         out["dark_shake_px"] = {c: [round(v, 3) for v in ref_to_mean.get(c, (0.0, 0.0))] for c in cams}
+    # the nominal-frame point that commands the juncture onto the true gap centre, and the kinematic error field
+    # there (nominal -> true): what the located spots are compared with
+    g_nom = nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed)
+    e_pos = np.array(gt.gap_centre_m) - g_nom
     cur = plan
     t_fit = 0.0
     for attempt in range(1 + max_rescans):
@@ -538,15 +537,8 @@ def run_group(
                 recipe_lateral=np.array([recipe.gap_width_m, recipe.gap_offset_m]),
                 finger=world.scenario.tool.finger_thickness_m,
                 finger_width=world.scenario.tool.finger_width_m,
-                # the nominal-frame point that commands the juncture onto the true gap centre
-                gap_centre_nominal=nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed),
-                # each spot's true hit in the nominal frame (moved by the kinematic error at the gap), NaN if none
-                true_points=matched_truth(
-                    pts,
-                    true_hits,
-                    np.array(gt.gap_centre_m)
-                    - nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed),
-                ),
+                gap_centre_nominal=g_nom,
+                true_points=matched_truth(pts, true_hits, e_pos),  # each spot's true hit, nominal frame (NaN: none)
                 edge_round_m=world.scenario.stack.edge_round_m,  # the twin's (nominal) edge radius
             )
         t0 = time.perf_counter()
@@ -582,7 +574,6 @@ def run_group(
             # the corner, the gap relative to the corner, and the located spots' own bias near the gap (the
             # CSM location error plus the frames' jitter; it moves corner and gap alike).
             Rg = true_gap_frame(gt)
-            g_nom = nominal_of(world, np.array(gt.gap_centre_m), np.array(gt.insertion_dir), q_seed)
             c_nom = nominal_of(world, np.array(gt.corner_m), np.array(gt.insertion_dir), q_seed)
             v_c = corner.point - c_nom
             v_t = gap.centre - g_nom
@@ -591,7 +582,6 @@ def run_group(
                 "corner_shd": (Rg @ v_c * 1e3).round(3).tolist(),
                 "gap_in_corner_shd": (Rg @ (v_t - v_c) * 1e3).round(3).tolist(),
             }
-            e_pos = np.array(gt.gap_centre_m) - g_nom  # kinematic error field at the gap (nominal -> true)
             ev = spot_errors(pts, true_hits, e_pos)
             if len(ev):
                 out["spot3d_err_mm"] = float(np.median(np.linalg.norm(ev, axis=1)) * 1e3)
