@@ -258,6 +258,15 @@ class JointMove(Motion):
         return self.q0 + dq * self.profile.position(self.t_s), dq * self.profile.velocity(self.t_s)
 
 
+def pose_on_line(T0: FloatArray, T1: FloatArray, rv: FloatArray, s: float) -> FloatArray:
+    """The tool pose at path parameter s of a movel from T0 to T1 (position linear, orientation turned by s x rv,
+    rv the rotation vector of T0's rotation to T1's in T0's frame)."""
+    T = np.eye(4)
+    T[:3, 3] = T0[:3, 3] + s * (T1[:3, 3] - T0[:3, 3])
+    T[:3, :3] = T0[:3, :3] @ kinematics.rotvec_to_matrix(s * rv)
+    return T
+
+
 class LinearMove(Motion):
     """`movel`: the TCP moves on a straight line (orientation slerped), IK each cycle from the last q."""
 
@@ -287,10 +296,7 @@ class LinearMove(Motion):
         return self.profile.duration_s
 
     def _pose_at(self, s: float) -> FloatArray:
-        T = np.eye(4)
-        T[:3, 3] = self.T0[:3, 3] + s * (self.T1[:3, 3] - self.T0[:3, 3])
-        T[:3, :3] = self.T0[:3, :3] @ kinematics.rotvec_to_matrix(s * self.rv)
-        return T
+        return pose_on_line(self.T0, self.T1, self.rv, s)
 
     def step(self, q: FloatArray, qd: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
         """Advance along the line; fails (stops in place) when IK loses the path."""
@@ -485,10 +491,7 @@ class _Leg:
         return self.profile.duration_s
 
     def _pose_at(self, s: float) -> FloatArray:
-        T = np.eye(4)
-        T[:3, 3] = self.T0[:3, 3] + s * (self.T1[:3, 3] - self.T0[:3, 3])
-        T[:3, :3] = self.T0[:3, :3] @ kinematics.rotvec_to_matrix(s * self.rv)
-        return T
+        return pose_on_line(self.T0, self.T1, self.rv, s)
 
     def planned_q(self, t_s: float) -> FloatArray:
         """Joint angles at local time t from the planning table (linear: interpolated on the IK walk)."""

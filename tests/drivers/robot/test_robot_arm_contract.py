@@ -44,6 +44,22 @@ def emulator() -> Iterator[UrEmulatorProcess]:
     proc.stop()
 
 
+async def _until_moving(rig: Rig, timeout_s: float = 10.0) -> None:
+    """Wait until the emulator reports the arm moving (a started move has reached the controller)."""
+    deadline = time.monotonic() + timeout_s
+    while not rig.emu.get("moving"):
+        assert time.monotonic() < deadline, "the arm never started moving"
+        await asyncio.sleep(0.005)
+
+
+async def _until_still(rig: Rig, timeout_s: float = 5.0) -> None:
+    """Wait until the emulator reports the arm standing still (a stopped move has decelerated)."""
+    deadline = time.monotonic() + timeout_s
+    while rig.emu.get("moving"):
+        assert time.monotonic() < deadline
+        await asyncio.sleep(0.01)
+
+
 def _make_rtde(emu: UrEmulatorProcess) -> RobotArm:
     from drivers.robot.rtde import RtdeRobotArm
 
@@ -129,15 +145,11 @@ async def test_cancelled_move_stops_the_arm(rig: Rig) -> None:
     q1 = np.asarray(HOME_Q)
     q1[0] += 2.0
     move = asyncio.create_task(rig.arm.move_joints(q1, speed_rps=0.5, accel_rps2=1.0))
-    while not rig.emu.get("moving"):
-        await asyncio.sleep(0.005)
+    await _until_moving(rig)
     move.cancel()
     with pytest.raises(asyncio.CancelledError):
         await move
-    deadline = time.monotonic() + 5.0
-    while rig.emu.get("moving"):  # the cancelled move sent a stop: the arm decelerates and stands still
-        assert time.monotonic() < deadline
-        await asyncio.sleep(0.01)
+    await _until_still(rig)  # the cancelled move sent a stop: the arm decelerates and stands still
     assert rig.emu.q[0] < q1[0] - 1e-3
 
 
@@ -179,21 +191,16 @@ async def test_move_path_stops_on_stop_cancel_and_protective_stop(rig: Rig) -> N
     # a cancelled path stops the arm
     await rig.arm.move_joints(q_home, speed_rps=3.0, accel_rps2=10.0)
     move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1)))
-    while not rig.emu.get("moving"):
-        await asyncio.sleep(0.005)
+    await _until_moving(rig)
     move.cancel()
     with pytest.raises(asyncio.CancelledError):
         await move
-    deadline = time.monotonic() + 5.0
-    while rig.emu.get("moving"):
-        assert time.monotonic() < deadline
-        await asyncio.sleep(0.01)
+    await _until_still(rig)
     assert rig.emu.q[0] < q_home[0] + 1.0
     # a protective stop during a path is a ProtectiveStop, and nothing recovers by itself
     await rig.arm.move_joints(q_home, speed_rps=3.0, accel_rps2=10.0)
     move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1)))
-    while not rig.emu.get("moving"):
-        await asyncio.sleep(0.005)
+    await _until_moving(rig)
     rig.emu.trigger_protective_stop("the load touched the stack")
     with pytest.raises(ProtectiveStop):
         await move
@@ -211,8 +218,7 @@ async def test_move_path_link_drop_is_a_fault(rig: Rig) -> None:
         pytest.skip("a link drop mid-motion is the child-process driver's to survive")
     # slow (3.9 s of controller time, 0.8 s wall at speed 5): the drop lands mid-path even when this loop runs late
     move = asyncio.create_task(rig.arm.move_path(_corner_path(0.1, joint_speed_rps=0.4)))
-    while not rig.emu.get("moving"):
-        await asyncio.sleep(0.005)
+    await _until_moving(rig)
     rig.emu.drop_connections(0.6)
     with pytest.raises((RobotMotionFailed, RobotLinkLost)):
         await move
@@ -274,8 +280,7 @@ async def test_protective_stop_then_explicit_recovery(rig: Rig) -> None:
     q1 = np.asarray(HOME_Q)
     q1[0] += 1.5
     move = asyncio.create_task(rig.arm.move_joints(q1, speed_rps=0.5, accel_rps2=1.0))
-    while not rig.emu.get("moving"):
-        await asyncio.sleep(0.005)
+    await _until_moving(rig)
     rig.emu.trigger_protective_stop("finger touched the bags")
     with pytest.raises(ProtectiveStop):
         await move
