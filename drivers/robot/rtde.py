@@ -359,6 +359,10 @@ class RtdeRobotArm:
         if not r.isConnected():
             self._link_lost = True
             raise RobotLinkLost("RTDE receive stream lost", host=self.host)
+        # Each getter reads the newest packet, so fields can come from two packets. The runtime state is read
+        # before the safety fields: a program seen stopped is then never paired with an older packet's normal
+        # safety mode (a protective stop that ends the program read as a plain "program stopped").
+        running = int(r.getRuntimeState()) == _RUNTIME_PLAYING
         bits = int(r.getSafetyStatusBits())
         safety = int(r.getSafetyMode())
         return ArmState(
@@ -371,7 +375,7 @@ class RtdeRobotArm:
             safety_mode=safety,
             protective_stopped=bool(bits & _PROTECTIVE_BIT) or safety == SAFETY_MODE_PROTECTIVE_STOP,
             emergency_stopped=bool(bits & _ESTOP_BITS) or safety in (6, 7),
-            program_running=int(r.getRuntimeState()) == _RUNTIME_PLAYING,
+            program_running=running,
             digital_out_bits=int(r.getActualDigitalOutputBits()),
             digital_in_bits=int(r.getActualDigitalInputBits()),
         )
