@@ -10,7 +10,10 @@ The attempts run pallet by pallet in the daemon's order (group, then attempt), e
 the pallet's other groups before it (each group's latest) as `edge_radius_fits_m` (states/locate_gap.py keeps them
 per recipe, so the daemon's go on from pallet to pallet; here every pallet starts without): `--no-prior` runs each
 attempt alone. `attempts_radius_from_prior` counts the attempts whose ceiling and slot ends took the pallet's
-radius.
+radius. `--min-clearance MM` replays with another `vision.min_clearance_m`; `--finger-move` says which attempts may
+move the finger toward the better-bounded edge (`every`: the library's default and these figures'; `never`;
+`daemon`: from the `vision.max_rescans`-th rescan on, as states/locate_gap.py; the dumps hold 3 attempts a group,
+the daemon's rounds 4, so `daemon` is `never` on them).
 
 Dumps that carry each spot's true hit (`true_points`) and the twin's edge radius (`edge_round_m`) also give, per
 attempt that yields a gap, `true_cross_noise_mm` (robust sigma of the spots' crossing heights at the mouth against
@@ -118,17 +121,42 @@ def _radius(checks: dict) -> dict:
     return out
 
 
+# A dump's name: `<pallet>-g<group>-a<attempt>-<shift>.npz` (bench/vision_accuracy.py --dump).
+_ATTEMPT_NAME = re.compile(r"^(?P<pallet>.*)-g(?P<group>\d+)-a(?P<attempt>\d+)-\d+\.npz$")
+
+
+def _attempt_name(path: Path) -> tuple[str, int, int]:
+    """(pallet, group, attempt) of a dump file; a name that is not a dump's is a pallet of its own, group 0."""
+    m = _ATTEMPT_NAME.match(path.name)
+    if m is None:
+        return str(path.with_suffix("")), 0, 0
+    return str(path.parent / m["pallet"]), int(m["group"]), int(m["attempt"])
+
+
 def _attempt_key(path: Path) -> tuple[int, int]:
-    m = re.search(r"-g(\d+)-a(\d+)-\d+\.npz$", path.name)
-    return (int(m.group(1)), int(m.group(2))) if m else (0, 0)
+    return _attempt_name(path)[1:]
 
 
-def replay_pallets(files: list[Path], prior: bool = True) -> list[dict]:
+# Which attempts may move the finger toward the better-bounded edge (`locate_gap`'s `offset_finger`): every one
+# (the library's default), none, or as the daemon (states/locate_gap.py: from the `vision.max_rescans`-th rescan on).
+FINGER_MOVES = ("every", "never", "daemon")
+
+
+def _offset_finger(policy: str, attempt: int) -> bool:
+    if policy not in FINGER_MOVES:
+        raise ValueError(f"finger move policy must be one of {FINGER_MOVES}, got {policy!r}")
+    return policy == "every" or (policy == "daemon" and attempt >= VisionSettings().max_rescans)
+
+
+def replay_pallets(
+    files: list[Path], prior: bool = True, min_clearance_m: float | None = None, finger_move: str = "every"
+) -> list[dict]:
     """Every attempt, pallet by pallet in the order the daemon meets them, each given the edge-radius fits of the
-    pallet's other groups before it (each group's latest), as the daemon does; `prior=False`: none."""
+    pallet's other groups before it (each group's latest), as the daemon does; `prior=False`: none.
+    `min_clearance_m`: None is `vision.min_clearance_m`'s default; `finger_move`: one of `FINGER_MOVES`."""
     pallets: dict[str, list[Path]] = {}
     for f in files:
-        pallets.setdefault(str(f.parent / re.sub(r"-g\d+-a\d+-\d+\.npz$", "", f.name)), []).append(f)
+        pallets.setdefault(_attempt_name(f)[0], []).append(f)
     rows = []
     for _, fs in sorted(pallets.items()):
         fits: dict[int, float] = {}  # per group, its latest attempt's edge-radius fit (as states/locate_gap.py)
@@ -136,7 +164,13 @@ def replay_pallets(files: list[Path], prior: bool = True) -> list[dict]:
         for f in sorted(fs, key=_attempt_key):
             group = _attempt_key(f)[0]
             others = [v for g, v in fits.items() if g != group] if prior else []
-            row = replay(f, others, corners.get(group))
+            row = replay(
+                f,
+                others,
+                corners.get(group),
+                min_clearance_m=min_clearance_m,
+                offset_finger=_offset_finger(finger_move, _attempt_key(f)[1]),
+            )
             if row.get("_corner") is not None:
                 corners[group] = row["_corner"]
             row.pop("_corner", None)
@@ -157,9 +191,16 @@ def _corner(z: np.lib.npyio.NpzFile, G: float, before: Corner | None) -> Corner:
         return before
 
 
-def replay(path: Path, edge_radius_fits_m: list[float] | None = None, corner_before: Corner | None = None) -> dict:
+def replay(
+    path: Path,
+    edge_radius_fits_m: list[float] | None = None,
+    corner_before: Corner | None = None,
+    min_clearance_m: float | None = None,
+    offset_finger: bool = True,
+) -> dict:
     """One saved attempt through the fits (`edge_radius_fits_m`: the pallet's earlier ones, as the daemon passes
-    them; `corner_before`: the group's corner from its attempt before). The corner used is row["_corner"]."""
+    them; `corner_before`: the group's corner from its attempt before; `min_clearance_m`: None is the setting's
+    default). The corner used is row["_corner"]."""
     z = np.load(path)
     L, W, G, gh, gd = (float(v) for v in z["recipe"])  # footprint, height (G), slot height and depth
     gw, go = (float(v) for v in z["recipe_lateral"])
@@ -175,10 +216,11 @@ def replay(path: Path, edge_radius_fits_m: list[float] | None = None, corner_bef
             beam_origins=z["origins"],
             finger_thickness_m=float(z["finger"]),
             finger_width_m=float(z["finger_width"]) if "finger_width" in z else 0.20,
-            min_clearance_m=VisionSettings().min_clearance_m,
+            min_clearance_m=VisionSettings().min_clearance_m if min_clearance_m is None else min_clearance_m,
             frame_uncertainty_m=frame_uncertainty(float(z["frame_sigma_m"])),
             location_sigma_m=float(z["frame_sigma_m"]),
             edge_radius_fits_m=edge_radius_fits_m or [],
+            offset_finger=offset_finger,
         )
     except CellFault as e:
         row["fault"] = f"{type(e).__name__}: {e.message}"
@@ -228,19 +270,32 @@ def main() -> int:
     ap.add_argument("dump", type=Path, nargs="+", help="dump directories (searched recursively for *.npz)")
     ap.add_argument("--rows", action="store_true", help="print every attempt")
     ap.add_argument("--no-prior", action="store_true", help="no pallet edge-radius prior (each attempt alone)")
+    ap.add_argument(
+        "--min-clearance", type=float, default=None, help="mm the finger must be sure of (default: the setting's)"
+    )
+    ap.add_argument(
+        "--finger-move",
+        choices=FINGER_MOVES,
+        default="every",
+        help="attempts that may move the finger toward the better-bounded edge (daemon: from the max_rescans-th)",
+    )
     args = ap.parse_args()
     files = sorted(f for d in args.dump for f in d.rglob("*.npz"))
-    rows = replay_pallets(files, prior=not args.no_prior)
+    min_clearance_m = None if args.min_clearance is None else args.min_clearance * 1e-3
+    rows = replay_pallets(files, prior=not args.no_prior, min_clearance_m=min_clearance_m, finger_move=args.finger_move)
     # A group is found when any of its attempts is (the daemon stops at the first that is).
     groups: dict[str, list[dict]] = {}
     for r in rows:
-        groups.setdefault(re.sub(r"-a\d+-\d+\.npz$", "", r["path"]), []).append(r)
+        pallet, group, _ = _attempt_name(Path(r["path"]))
+        groups.setdefault(f"{pallet}-g{group}", []).append(r)
     found = {g: next((r for r in rs if "fault" not in r), None) for g, rs in groups.items()}
     ok = [r for r in found.values() if r is not None]
     last_faults = Counter(
         re.sub(r"[-\d.]+", "N", rs[-1]["fault"]) for g, rs in groups.items() if found[g] is None and "fault" in rs[-1]
     )
     out = {
+        "min_clearance_mm": (VisionSettings().min_clearance_m if min_clearance_m is None else min_clearance_m) * 1e3,
+        "finger_move": args.finger_move,
         "attempts": len(rows),
         "groups": len(groups),
         "found": len(ok),
