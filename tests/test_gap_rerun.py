@@ -1,0 +1,64 @@
+"""bench/gap_rerun.py: recorded `locate_gap` decisions re-run with changed keywords, read from a real MCAP file."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+import gap_rerun
+
+from cellctl.recording.checks import gap_inputs, plain
+from cellctl.recording.recorder import Recorder
+from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
+
+FIXTURE = Path(__file__).parent / "vision" / "data" / "edge_fit_collapsed_by_arc_spots.npz"
+
+
+def _record_fixture_decision(run: Path) -> float:
+    """One `locate_gap` decision on the saved spots, recorded as the daemon does; returns its claimed clearance."""
+    z = np.load(FIXTURE)
+    pts = z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"]
+    a, b, c, gh, gd = (float(v) for v in z["recipe"])
+    gw, go = (float(v) for v in z["recipe_lateral"])
+    recipe = Recipe(group_size_m=(a, b, c), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
+    corner = fit_corner(pts, weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=c - 0.01)
+    sigma = float(z["frame_sigma_m"])
+    params = {
+        "beam_origins": z["origins"][z["origin_index"]],
+        "finger_thickness_m": float(z["finger"]),
+        "finger_width_m": float(z["finger_width"]),
+        "min_clearance_m": 0.003,
+        "frame_uncertainty_m": frame_uncertainty(sigma),
+        "location_sigma_m": sigma,
+        "offset_finger": False,
+        "edge_radius_fits_m": [float(v) for v in z["edge_fits_before_m"]],
+    }
+    gap = locate_gap(pts, corner, recipe, **params)
+    rec = Recorder(run / "mcap", metadata={"scenario": "gap_rerun test"}, backend="thread")
+    rec.set_context(group_index=3, cycle_id="c3")
+    rec.decision("locate_gap", gap_inputs(pts, corner, recipe, **params), plain(gap), "verified two ways")
+    stats = rec.close()
+    assert stats["dropped"] == 0, stats
+    return float(gap.clearance_m)
+
+
+def test_rerun_reproduces_the_decision_and_applies_the_overrides(tmp_path: Path) -> None:
+    claimed = _record_fixture_decision(tmp_path)
+    (same,) = gap_rerun.rerun(tmp_path, {})
+    assert same["group"] == 3
+    assert same["as_run"] == same["changed"]
+    assert same["as_run"]["found"] and same["as_run"]["clearance_mm"] == pytest.approx(claimed * 1e3, abs=0.01)
+    # A minimum clearance above the claimed one refuses the same gap (GapTooSmall, same clearance) ...
+    (strict,) = gap_rerun.rerun(tmp_path, {"min_clearance_m": claimed + 0.001})
+    assert strict["changed"]["fault"] == "GapTooSmall"
+    assert strict["changed"]["clearance_mm"] == pytest.approx(claimed * 1e3, abs=0.01)
+    # ... and without the pallet's edge-radius fits the collapsed fit claims mm more (the top without its rise).
+    (alone,) = gap_rerun.rerun(tmp_path, {"edge_radius_fits_m": []})
+    assert alone["changed"]["clearance_mm"] > alone["as_run"]["clearance_mm"] + 2.0
+    s = gap_rerun.summary([same, strict])
+    assert s["3"]["attempts"] == 2 and s["3"]["found_as_run"] == 2 and s["3"]["found_changed"] == 1
