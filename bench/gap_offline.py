@@ -44,15 +44,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cellctl.faults import CellFault, CornerFitFailed
+from cellctl.faults import CellFault
 from cellctl.settings import VisionSettings
 from cellctl.vision.stack import (
     Corner,
     Recipe,
-    fit_corner,
     frame_uncertainty,
     gap_frame,
     locate_gap,
+    refit_or_keep,
     under_edge_rise,
 )
 
@@ -183,12 +183,15 @@ def replay_pallets(
 def _corner(z: np.lib.npyio.NpzFile, G: float, before: Corner | None) -> Corner:
     """The attempt's corner as the daemon gets it (states/fit_corner.py): fitted, or where a refit after a rescan
     of the slot only fails (dumps that say `slot_only`), the group's corner found before."""
-    try:
-        return fit_corner(z["points"], weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=G - 0.01)
-    except CornerFitFailed:
-        if before is None or not ("slot_only" in z.files and bool(z["slot_only"])):
-            raise
-        return before
+    slot_only = "slot_only" in z.files and bool(z["slot_only"])
+    corner, _ = refit_or_keep(
+        z["points"],
+        before if slot_only else None,
+        weights_toward=z["rough"],
+        yaw_rad=float(z["yaw"]),
+        max_depth_m=G - 0.01,
+    )
+    return corner
 
 
 def replay(

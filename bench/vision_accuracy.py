@@ -53,7 +53,7 @@ from cellctl.csm.kinematics import forward, within_limits
 from cellctl.csm.positioning import joints_for_juncture
 from cellctl.csm.sampling import cue_positions_nominal, plan_samples
 from cellctl.csm.solver import CsmSolver
-from cellctl.faults import CellFault, CornerFitFailed
+from cellctl.faults import CellFault
 from cellctl.settings import CsmSettings, RobotSettings, VisionSettings
 from cellctl.twin.render import rig_for
 from cellctl.twin.scenario import load_scenario, parse_scenario
@@ -62,7 +62,7 @@ from cellctl.vision.laser import detect_spots
 from cellctl.vision.matching import linearise, match_spots, region_roi
 from cellctl.vision.scan import PtuMount, ScanPlan, beam_origin, grid_beams, plan_scan, rescan_plan, slot_shots
 from cellctl.vision.shake import detect_spots_registered, frame_shift, mean_pose_shift, to_mean_pose, to_pass_mean_pose
-from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
+from cellctl.vision.stack import Recipe, frame_uncertainty, locate_gap, refit_or_keep
 from states.laser_scan import MATCH_RADIUS_M
 from states.sample import work_seed
 
@@ -553,12 +553,14 @@ def run_group(
         t0 = time.perf_counter()
         gap_checks: dict = {}
         try:
-            try:
-                corner = fit_corner(P, weights_toward=rough, yaw_rad=yaw, max_depth_m=recipe.group_size_m[2] - 0.01)
-            except CornerFitFailed:
-                if not slot_only or corner_prev is None:
-                    raise
-                corner = corner_prev  # as the daemon (states/fit_corner.py): the corner found before stands
+            # as the daemon (states/fit_corner.py): after a slot-only rescan the corner found before may stand
+            corner, _ = refit_or_keep(
+                P,
+                corner_prev if slot_only else None,
+                weights_toward=rough,
+                yaw_rad=yaw,
+                max_depth_m=recipe.group_size_m[2] - 0.01,
+            )
             corner_prev = corner
             if csm is not None:
                 q_c = joints_for_juncture(world.nominal_dh, corner.point, -corner.normals[0], q_seed)

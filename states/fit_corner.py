@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -14,12 +15,20 @@ from cellctl.recording import checks
 from states.common import off_loop
 from states.laser_scan import slot_only_rescan  # the pass just taken shot the slot only
 
+if TYPE_CHECKING:
+    from cellctl.vision.stack import Corner
+
 log = logs.get_logger("cellctl.fit_corner")
 
 
-def fit(ctx: CellContext) -> None:
-    """Fit the corner to `ctx.scan.points_m` (raises CornerFitFailed when the diagnosis fails)."""
-    from cellctl.vision.stack import fit_corner
+def fit(ctx: CellContext, before: Corner | None = None) -> CornerFitFailed | None:
+    """Fit the corner to `ctx.scan.points_m` into `ctx.corner`; where the fit fails and `before` is a corner (found
+    before a rescan of the slot only), that one stands and the refit's error is returned (`refit_or_keep`).
+
+    Raises:
+        CornerFitFailed: the diagnosis fails and there is no corner from before.
+    """
+    from cellctl.vision.stack import refit_or_keep
 
     v = ctx.settings.vision
     params = {
@@ -30,10 +39,13 @@ def fit(ctx: CellContext) -> None:
         "max_depth_m": ctx.recipe.group_size_m[2] - 0.01,  # spots of the group below are not this corner's
     }
     t0 = time.monotonic()
-    ctx.corner = fit_corner(ctx.scan.points_m, **params)
-    ctx.vision_s += time.monotonic() - t0
+    try:
+        ctx.corner, refit_error = refit_or_keep(ctx.scan.points_m, before, **params)
+    finally:
+        ctx.vision_s += time.monotonic() - t0
     ctx.scratch["corner_params"] = params
     ctx.scratch["corner_group"] = ctx.group_index
+    return refit_error
 
 
 class FitCorner(StateHandler):
@@ -43,17 +55,11 @@ class FitCorner(StateHandler):
     timeout_s = 10.0
 
     async def run(self, ctx: CellContext) -> str:
-        # A rescan of the slot only adds spots across the mouth to those the corner was found from. Refitted on
-        # them all, the corner can fail where it had passed: on the pallet bench (scenario 6, bottom group) the
-        # slot's 800 extra spots left the RANSAC no side face ("only one vertical face"), every further slot-only
-        # rescan added more, and the group ended in a fault. The corner found before stands then.
+        # After a rescan of the slot only the corner found before stands where the refit fails (`refit_or_keep`:
+        # on the pallet bench the slot's extra spots left the RANSAC no side face, and the group ended in a fault).
         earlier = ctx.corner if slot_only_rescan(ctx) else None
-        try:
-            await off_loop(fit, ctx)
-        except CornerFitFailed as exc:
-            if earlier is None:
-                raise
-            ctx.corner = earlier
+        exc = await off_loop(fit, ctx, earlier)
+        if exc is not None:  # the refit failed: `earlier` stands
             log.warning(
                 "corner refit failed after a rescan of the slot only: the corner found before stands",
                 reason=exc.message,

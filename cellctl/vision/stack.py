@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -506,6 +506,25 @@ def fit_corner(
 
 
 # --- gap ---------------------------------------------------------------------------------------------------
+
+
+def refit_or_keep(points: FloatArray, before: Corner | None, **fit_kw: Any) -> tuple[Corner, CornerFitFailed | None]:
+    """The corner refitted to `points` (`fit_corner`'s keywords), or `before` with the refit's error where it fails.
+
+    `before` is the corner found before a rescan that shot the slot only (None otherwise: a failed fit raises). Such
+    a rescan adds spots across the mouth to those the corner was found from; refitted on them all, the corner can
+    fail where it had passed (on the pallet bench the slot's 800 extra spots left the RANSAC no side face, and
+    every further slot-only rescan added more). The corner found before stands then.
+
+    Raises:
+        CornerFitFailed: the fit fails and there is no corner from before.
+    """
+    try:
+        return fit_corner(points, **fit_kw), None
+    except CornerFitFailed as exc:
+        if before is None:
+            raise
+        return before, exc
 
 
 def gap_frame(corner: Corner) -> FloatArray:

@@ -36,6 +36,7 @@ from cellctl.vision.stack import (
     frame_uncertainty,
     gap_frame,
     locate_gap,
+    refit_or_keep,
     under_edge_rise,
 )
 
@@ -100,6 +101,22 @@ def test_too_few_points_and_bad_input() -> None:
         fit_corner(np.zeros((30, 2)))
     with pytest.raises(ValueError):
         fit_corner(np.full((30, 3), np.nan))
+
+
+def test_a_failed_refit_keeps_the_corner_from_before_only_when_there_is_one() -> None:
+    rng = np.random.default_rng(2)
+    c = np.array([0.6, -0.3, 0.3])
+    before = fit_corner(_box_corner(rng, 40, np.eye(3), c, 0.0005))
+    # A refit that passes is the new corner, not the one from before.
+    moved = c + np.array([0.002, 0.0, 0.0])
+    again, err = refit_or_keep(_box_corner(rng, 40, np.eye(3), moved, 0.0005), before)
+    assert err is None and again is not before and np.linalg.norm(again.point - moved) < 1.5e-3
+    # Spots of the front face alone (what a slot-only rescan shoots) cannot give a corner.
+    front_only = np.c_[np.full(200, c[0]), rng.uniform(-0.3, 0.0, 200), rng.uniform(0.1, 0.3, 200)]
+    kept, err = refit_or_keep(front_only, before)
+    assert kept is before and isinstance(err, CornerFitFailed)
+    with pytest.raises(CornerFitFailed):
+        refit_or_keep(front_only, None)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 3, 4])
