@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
+from saved_spots import load_saved
 
 from cellctl.faults import CornerFitFailed, GapNotFound, GapNotVerified, GapTooSmall
 from cellctl.twin.scenario import parse_scenario
@@ -401,18 +402,14 @@ def _saved_gap(name: str, **params: object) -> tuple[np.lib.npyio.NpzFile, Corne
     """Saved spots (tests/vision/data/NAME.npz, from `bench/vision_accuracy.py --dump`) through the corner and gap
     fits as the bench calls them (the frame term at 2 location sigmas, as when they were saved; `params` override
     `locate_gap`'s keywords)."""
-    z = np.load(Path(__file__).parent / "data" / f"{name}.npz")
-    pts = z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"]
-    G, W, D, gh, gd = (float(v) for v in z["recipe"])
-    gw, go = (float(v) for v in z["recipe_lateral"])
-    recipe = Recipe(group_size_m=(G, W, D), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
-    corner = fit_corner(pts, weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=G - 0.01)
+    saved = load_saved(name)
+    z, pts, recipe, corner = saved.z, saved.points, saved.recipe, saved.corner()
     sigma = float(z["frame_sigma_m"])
     gap = locate_gap(
         pts,
         corner,
         recipe,
-        beam_origins=z["origins"][z["origin_index"]],
+        beam_origins=saved.origins,
         finger_thickness_m=float(z["finger"]),
         finger_width_m=float(z["finger_width"]),
         min_clearance_m=0.003,

@@ -5,31 +5,26 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 
 import gap_rerun
+from saved_spots import load_saved
 
 from cellctl.recording.checks import gap_inputs, plain
 from cellctl.recording.recorder import Recorder
-from cellctl.vision.stack import Recipe, fit_corner, frame_uncertainty, locate_gap
-
-FIXTURE = Path(__file__).parent / "vision" / "data" / "edge_fit_collapsed_by_arc_spots.npz"
+from cellctl.vision.stack import frame_uncertainty, locate_gap
 
 
 def _record_fixture_decision(run: Path) -> float:
     """One `locate_gap` decision on the saved spots, recorded as the daemon does; returns its claimed clearance."""
-    z = np.load(FIXTURE)
-    pts = z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"]
-    a, b, c, gh, gd = (float(v) for v in z["recipe"])
-    gw, go = (float(v) for v in z["recipe_lateral"])
-    recipe = Recipe(group_size_m=(a, b, c), gap_height_m=gh, gap_depth_m=gd, gap_width_m=gw, gap_offset_m=go)
-    corner = fit_corner(pts, weights_toward=z["rough"], yaw_rad=float(z["yaw"]), max_depth_m=c - 0.01)
+    saved = load_saved("edge_fit_collapsed_by_arc_spots")
+    z = saved.z
+    corner = saved.corner()
     sigma = float(z["frame_sigma_m"])
     params = {
-        "beam_origins": z["origins"][z["origin_index"]],
+        "beam_origins": saved.origins,
         "finger_thickness_m": float(z["finger"]),
         "finger_width_m": float(z["finger_width"]),
         "min_clearance_m": 0.003,
@@ -38,10 +33,10 @@ def _record_fixture_decision(run: Path) -> float:
         "offset_finger": False,
         "edge_radius_fits_m": [float(v) for v in z["edge_fits_before_m"]],
     }
-    gap = locate_gap(pts, corner, recipe, **params)
+    gap = locate_gap(saved.points, corner, saved.recipe, **params)
     rec = Recorder(run / "mcap", metadata={"scenario": "gap_rerun test"}, backend="thread")
     rec.set_context(group_index=3, cycle_id="c3")
-    rec.decision("locate_gap", gap_inputs(pts, corner, recipe, **params), plain(gap), "verified two ways")
+    rec.decision("locate_gap", gap_inputs(saved.points, corner, saved.recipe, **params), plain(gap), "verified")
     stats = rec.close()
     assert stats["dropped"] == 0, stats
     return float(gap.clearance_m)

@@ -9,11 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 
 import gap_offline
-
-FIXTURE = Path(__file__).parent / "vision" / "data" / "edge_fit_collapsed_by_arc_spots.npz"
+from saved_spots import load_saved
 
 
 def test_attempt_names_split_into_pallet_group_and_attempt(tmp_path: Path) -> None:
@@ -37,13 +36,14 @@ def test_finger_move_policies() -> None:
 def test_replay_refuses_below_the_minimum_clearance_it_is_given(tmp_path: Path) -> None:
     # The saved fixture in the dump's layout (bench/vision_accuracy.py --dump), with the pallet's fits not given:
     # alone, its lower edge's fit collapsed and the gap is found with a generous clearance.
-    z = np.load(FIXTURE)
+    saved = load_saved("edge_fit_collapsed_by_arc_spots")
+    z = saved.z
     dump = tmp_path / "hold-1-s1-g7-a0-270.npz"
     keep = ("rough", "yaw", "recipe", "recipe_lateral", "finger", "finger_width", "frame_sigma_m")
     np.savez(
         dump,
-        points=z["xyz_50um"].astype(float) * 5e-5 + z["ref_m"],
-        origins=z["origins"][z["origin_index"]],
+        points=saved.points,
+        origins=saved.origins,
         gap_centre_nominal=z["gap_centre_nominal"],
         gap_height=z["gap_height"],
         **{k: z[k] for k in keep},
