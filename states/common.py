@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -229,11 +229,48 @@ async def both(*aws: Any) -> None:
 
 @dataclass
 class CueCapture:
-    """The frames of one cue sampling pose (`capture_cues`), to be decoded into samples (`add_cue_samples`)."""
+    """The frames of one cue sampling pose (`capture_cues`), to be decoded into samples (`add_cue_samples`).
+
+    `blobs`: per coded pattern, the work finding its blobs in every camera (`cue_frames.pattern_blobs`), started
+    as soon as its captures were in, so that it runs while the next pattern is captured; resolves to
+    (per camera the blobs, compute seconds)."""
 
     q: FloatArray
     off: list[dict[str, Any]]
     coded: list[list[dict[str, Any]]]
+    blobs: list[asyncio.Future[tuple[dict[str, FloatArray], float]]] = field(default_factory=list)
+
+
+def _dark_means(off: list[dict[str, Any]]) -> tuple[dict[str, Any], float]:
+    """Per camera, the mean image of the dark pattern's captures (`cue_frames.mean_image`), and the seconds."""
+    from cellctl.vision.cue_frames import mean_image
+
+    t0 = time.monotonic()
+    return {c: mean_image([fr[c].image for fr in off]) for c in off[0]}, time.monotonic() - t0
+
+
+async def _pattern_blobs(
+    darks: asyncio.Future[tuple[dict[str, Any], float]], captures: list[dict[str, Any]], first: bool
+) -> tuple[dict[str, FloatArray], float]:
+    """One coded pattern's blobs in every camera (`cue_frames.pattern_blobs`) against the dark means, and the
+    compute seconds (the first pattern's include the dark means')."""
+    from cellctl.vision.cue_frames import pattern_blobs
+
+    means, t_means = await asyncio.shield(darks)  # a cancelled pattern leaves the dark means to the others
+
+    def find() -> tuple[dict[str, FloatArray], float]:
+        t0 = time.monotonic()
+        out = {c: pattern_blobs(means[c], [fr[c].image for fr in captures]) for c in means}
+        return out, time.monotonic() - t0 + (t_means if first else 0.0)
+
+    return await off_loop(find)
+
+
+def _retrieved(fut: asyncio.Future[Any]) -> asyncio.Future[Any]:
+    """A future whose failure nobody may await (a capture that failed after it): retrieved when done, so that
+    it does not log "exception never retrieved"; the consumer still gets it as itself."""
+    fut.add_done_callback(lambda f: f.cancelled() or f.exception())
+    return fut
 
 
 async def capture_cues(ctx: CellContext) -> CueCapture:
@@ -255,6 +292,10 @@ async def capture_cues(ctx: CellContext) -> CueCapture:
     off = [await capture_all(ctx) for _ in range(repeats)]
     sw.lap("capture")
     coded: list[list[dict[str, Any]]] = []
+    # The decode's first steps run beside the captures that follow (off the loop): the dark means now, each
+    # coded pattern's blobs once its captures are in; only the registration waits for the last pattern.
+    darks = _retrieved(asyncio.ensure_future(off_loop(_dark_means, off)))
+    blobs: list[asyncio.Future[tuple[dict[str, FloatArray], float]]] = []
     lit: set[int] = set()  # every LED that may be on (switched on, or being switched)
     try:
         for b in range(frames_needed(n_cues)):
@@ -267,12 +308,17 @@ async def capture_cues(ctx: CellContext) -> CueCapture:
                 await asyncio.sleep(ctx.settings.laser.settle_s)
             sw.lap("leds")
             coded.append([await capture_all(ctx) for _ in range(repeats)])
+            blobs.append(_retrieved(asyncio.ensure_future(_pattern_blobs(darks, coded[-1], b == 0))))
             sw.lap("capture")
+    except BaseException:
+        for t in (darks, *blobs):
+            t.cancel()  # on the way out with a fault: the threads finish, nobody waits for them
+        raise
     finally:
         await set_outputs(ctx, dict.fromkeys(lit, False))
     sw.lap("leds")
     sw.log()
-    return CueCapture(q, off, coded)
+    return CueCapture(q, off, coded, blobs)
 
 
 async def add_cue_samples(ctx: CellContext, cap: CueCapture) -> int:
@@ -288,19 +334,21 @@ async def add_cue_samples(ctx: CellContext, cap: CueCapture) -> int:
 
     n_cues = len(ctx.settings.tool.cue_positions_m)
     register = ctx.settings.csm.register_cue_frames
+    found = await asyncio.gather(*cap.blobs) if len(cap.blobs) == len(cap.coded) else None
     t0 = time.monotonic()
 
     def decode() -> dict[str, FloatArray]:
         out = {}
         for c in ctx.devices.cameras:
             dark, coded = [fr[c].image for fr in cap.off], [[fr[c].image for fr in b] for b in cap.coded]
-            out[c], info = decode_pose(dark, coded, n_cues, register=register)
+            blobs = None if found is None else [per_cam[c] for per_cam, _ in found]
+            out[c], info = decode_pose(dark, coded, n_cues, register=register, blobs=blobs)
             if register and not info["registered"]:
                 log.warning("cue frames not registered", camera=c, reason=info.get("reason"))
         return out
 
     pixels = await off_loop(decode)
-    ctx.vision_s += time.monotonic() - t0
+    ctx.vision_s += time.monotonic() - t0 + (0.0 if found is None else sum(dt for _, dt in found))
     seen = [c for c, px in pixels.items() if np.isfinite(px).all(axis=1).any()]
     if len(seen) < 2:
         raise CuesNotVisible(f"cues seen by {len(seen)} camera(s) at q={np.round(cap.q, 3).tolist()}", cameras=seen)

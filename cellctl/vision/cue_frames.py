@@ -15,6 +15,7 @@ as the laser scan's spots (`cellctl.vision.shake`).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,6 +57,13 @@ def cue_roi(
     return max(int(x0), 0), max(int(y0), 0), min(int(x1), w), min(int(y1), h)
 
 
+def pattern_blobs(dark_mean: NDArray[np.uint8], captures: Sequence[NDArray[np.uint8]]) -> FloatArray:
+    """The blobs of one coded pattern (N, 2): the mean image of its captures differenced against the dark
+    pattern's mean image (`mean_image`). `decode_pose` takes them as they are, so a caller may find each
+    pattern's while the next one is being captured."""
+    return detect_spots(mean_image(captures), dark_mean)
+
+
 def decode_pose(
     dark: Sequence[NDArray[np.uint8]],
     coded: Sequence[Sequence[NDArray[np.uint8]]],
@@ -63,6 +71,7 @@ def decode_pose(
     *,
     register: bool = True,
     margin_px: int = ROI_MARGIN_PX,
+    blobs: Sequence[FloatArray] | None = None,
 ) -> tuple[FloatArray, dict[str, object]]:
     """Pixel of every cue (NaN where not identified) from one camera's captures at a pose, and how it was got.
 
@@ -73,6 +82,8 @@ def decode_pose(
         register: move the blobs into the mean pose of all the captures (see the module); False: the blobs of
             each pattern's mean image as they are.
         margin_px: the registration region's margin around the cues.
+        blobs: per coded pattern, its `pattern_blobs` against the mean of `dark`, when the caller found them
+            already (the same answer); None: found here.
 
     Returns:
         ((n_cues, 2) pixels, info): info["registered"] is False when the shifts could not be measured (too little
@@ -84,8 +95,11 @@ def decode_pose(
     """
     if len(dark) == 0 or any(len(b) == 0 for b in coded):
         raise ValueError("every pattern needs at least one capture")
-    dark_mean = mean_image(dark)
-    blobs = [detect_spots(mean_image(b), dark_mean) for b in coded]
+    if blobs is None:
+        dark_mean = mean_image(dark)
+        blobs = [pattern_blobs(dark_mean, b) for b in coded]
+    elif len(blobs) != len(coded):
+        raise ValueError(f"{len(coded)} coded patterns but blobs for {len(blobs)}")
     plain = decode_cues(blobs, n_cues)
     info: dict[str, object] = {"registered": False}
     if not register:
@@ -95,10 +109,17 @@ def decode_pose(
         info["reason"] = "no cue identified"
         return plain, info
     ref = dark[0]
+    # Every capture is registered against the same reference over the same region: its float crop and coarse
+    # level are made once (`shake.register`'s ref_cache: the same arrays, so the same shifts).
+    ref_cache: dict[Any, Any] = {}
+
+    def shift(f: NDArray[np.uint8]) -> FloatArray:
+        return np.asarray(frame_shift(f, ref, roi=roi, ref_cache=ref_cache))
+
     try:
         # u = shake_ref - shake_capture (`shake.frame_shift`): a scene point at x in the capture is at x + u in ref.
-        u_dark = [np.zeros(2)] + [np.asarray(frame_shift(f, ref, roi=roi)) for f in dark[1:]]
-        u_coded = [[np.asarray(frame_shift(f, ref, roi=roi)) for f in b] for b in coded]
+        u_dark = [np.zeros(2)] + [shift(f) for f in dark[1:]]
+        u_coded = [[shift(f) for f in b] for b in coded]
     except ValueError as exc:
         info["reason"] = str(exc)
         return plain, info

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from cellctl.vision.cue_frames import cue_roi, decode_pose
+from cellctl.vision.cue_frames import cue_roi, decode_pose, mean_image, pattern_blobs
 from cellctl.vision.cues import frames_needed, lit_in_frame
 
 H, W = 320, 400
@@ -121,3 +121,19 @@ def test_no_cue_seen_is_not_registered_and_bad_input_is_named() -> None:
 def test_cue_roi_is_clipped_to_the_image() -> None:
     assert cue_roi(np.array([[5.0, 10.0], [np.nan, np.nan], [50.0, 300.0]]), (320, 400), 20) == (0, 0, 71, 320)
     assert cue_roi(np.full((3, 2), np.nan), (320, 400)) is None
+
+
+def test_blobs_found_pattern_by_pattern_give_the_same_cues() -> None:
+    """`capture_cues` finds each pattern's blobs while the next one is captured: the decode from them is the decode
+    from the frames, to the bit (registered and plain); a blob list per pattern is required."""
+    shakes = np.random.default_rng(7).normal(0, 0.6, (16, 2))
+    dark, coded = _pose(shakes, 4, 7)
+    blobs = [pattern_blobs(mean_image(dark), b) for b in coded]
+    for register in (True, False):
+        want, info_want = decode_pose(dark, coded, len(CUES), register=register)
+        got, info_got = decode_pose(dark, coded, len(CUES), register=register, blobs=blobs)
+        assert np.isfinite(want).all(axis=1).sum() >= len(CUES) - 1
+        np.testing.assert_array_equal(got, want)
+        assert info_got == info_want
+    with pytest.raises(ValueError, match="blobs for 2"):
+        decode_pose(dark, coded, len(CUES), blobs=blobs[:2])
