@@ -121,11 +121,7 @@ class Place(StateHandler):
 
                 group = ctx.group_index + 1
                 background.start(ctx, PRESCAN, self._wait_and_scan(ctx, q_place, q_wait, nxt, refit, group))
-        if not ctx.resample_needed:
-            if "model" in refit:  # fitted for this target already, while the arm moved
-                ctx.csm = refit["model"]
-            else:
-                await self._refit_for_next_target(ctx)
+        await self._model_for_next_target(ctx, refit)
         sw.lap("count_refit")
         ctx.decision(
             "placed",
@@ -152,80 +148,22 @@ class Place(StateHandler):
 
     @staticmethod
     async def _carry(ctx: CellContext, q_place: np.ndarray) -> tuple[list[Any], list[float]]:
-        """The way from the lifted pose to the place pose, and the blend radius at each of its corners, checked
-        before any motion: the draw-back out of the slot (`states.lift.draw_back_end`, rising to the clearance), then
-        clear of the stack (`states.transfer`): straight up to the clearance if the draw-back could not rise so far,
-        the base joint alone, and the joint move to the place pose (or that move at once when it keeps the load
-        clear). Every move, and every blend's cut at a corner (`states.blends`), is checked against the remaining
-        stack and the pallet's top; a way that would take the load into either is refused (`PlacePathBlocked`),
-        never driven. A corner whose cut is not clear at any radius is stopped at, as before.
+        """The way from the lifted pose to the place pose and its blend radii (`plan_carry`), checked before any
+        motion: planned by `lift` while the arm rose (`plan_carry_ahead`) when the arm stands where that plan
+        starts, else here. Records the `place_path` decision.
 
-        Returns:
-            The moves (`states.transfer.Move`, the draw-back first, the place pose last) and their blend radii.
+        Raises:
+            PlacePathBlocked: the way would take the load into the stack or the pallet (never driven).
         """
-        from cellctl.csm.kinematics import inverse
-        from states.blends import blend_radii
-        from states.laser_scan import held_load
-        from states.lift import draw_back_end
-        from states.transfer import Move, base_turn, load_points, path_entry_m, remaining_stack, rise_needed_m
-
-        stack = remaining_stack(ctx)
-        if stack is None:
-            raise PlacePathBlocked("no stack estimate to check the place move against")
-        st = ctx.settings.place
-        dh = nominal_dh(ctx)
-        pts = load_points(held_load(ctx))
         q_lifted = current_q(ctx)
-        try:
-            q0 = inverse(dh, draw_back_end(ctx, flange_pose(ctx, q_lifted)), q_lifted)
-        except NoIkSolution as exc:
-            raise PlacePathBlocked(f"cannot draw the group back out of the slot: {exc.message}") from None
-        moves = [Move("linear", q0)]
-        names = ["draw_back"]
-        ground = ctx.settings.pallet.top_z_m  # the pallet and the floor below it reach past the stack's footprint
-        direct = await off_loop(path_entry_m, dh, q0, q_place, pts, stack, st.margin_m, ground)
-        inputs = {
-            "remaining_top_z_m": round(stack.corner_m[2], 4),
-            "ground_z_m": round(ground, 4),
-            "direct_entry_m": round(direct, 3),
-        }
-        if direct > 0.0:
-            rise = rise_needed_m(dh, q0, pts, stack, st.clearance_m)
-            T_up = flange_pose(ctx, q0)
-            T_up[2, 3] += rise
-            q_up = q0
-            if rise > RISE_MIN_M:
-                try:
-                    q_up = inverse(dh, T_up, q0)
-                except NoIkSolution as exc:
-                    raise PlacePathBlocked(f"cannot rise {rise:.3f} m above the stack: {exc.message}") from None
-                moves.append(Move("linear", q_up))
-                names.append("rise")
-            q_turn = base_turn(q_up, q_place)
-            turn = await off_loop(path_entry_m, dh, q_up, q_turn, pts, stack, st.margin_m, ground)
-            rest = await off_loop(path_entry_m, dh, q_turn, q_place, pts, stack, st.margin_m, ground)
-            inputs.update({"rise_m": round(rise, 3), "turn_entry_m": round(turn, 3), "final_entry_m": round(rest, 3)})
-            if turn > 0.0 or rest > 0.0:
-                ctx.decision(
-                    "place_path", inputs, {"moves": []}, "refused: the load would enter the stack or the pallet"
-                )
-                raise PlacePathBlocked(
-                    f"the place move would take the load {max(turn, rest):.3f} m into the stack or below the pallet's "
-                    f"top (straight: {direct:.3f} m)",
-                    **inputs,
-                )
-            moves.append(Move("joint", q_turn))
-            names.append("turn")
-        moves.append(Move("joint", np.asarray(q_place, dtype=float)))
-        names.append("place")
-        radii = await off_loop(blend_radii, dh, q_lifted, moves, pts, stack, st.margin_m, ground)
-        ctx.decision(
-            "place_path",
-            inputs,
-            {"moves": names, "blend_m": radii},
-            "the straight move keeps the load clear" if direct <= 0.0 else "the straight move would enter the stack",
-        )
-        return moves, radii
+        plan = planned_carry(ctx, q_lifted, q_place)
+        if plan is None:
+            plan = await plan_carry(ctx, q_lifted, q_place)
+        inputs, outcome, reason = plan.decision
+        ctx.decision("place_path", inputs, outcome, reason)
+        if plan.refused is not None:
+            raise plan.refused
+        return plan.moves, plan.radii
 
     @staticmethod
     def _next_layer(ctx: CellContext) -> NextLayer | None:
@@ -395,6 +333,19 @@ class Place(StateHandler):
             logs.get_logger("cellctl.place").warning("pan/tilt head not turned toward the next pass", fault=exc.code)
 
     @staticmethod
+    async def _model_for_next_target(ctx: CellContext, refit: dict[str, Any]) -> None:
+        """The CSM model for the next target when the samples still cover it: the one fitted while the arm moved
+        (`_prescan_when_clear`), else fitted now when `laser_scan` follows. When the cell goes home instead (the
+        pallet's last group, a cycle stop) no model is fitted: the next start surveys, samples and fits its own
+        (`calibrate_csm`), and the fit was 0.3 s with the arm standing at the outfeed."""
+        if ctx.resample_needed:
+            return
+        if "model" in refit:  # fitted for this target already, while the arm moved
+            ctx.csm = refit["model"]
+        elif Place._scan_follows(ctx):
+            await Place._refit_for_next_target(ctx)
+
+    @staticmethod
     async def _refit_for_next_target(ctx: CellContext) -> None:
         """The samples still cover the next target: weight the model toward it instead of re-sampling.
 
@@ -417,6 +368,137 @@ class Place(StateHandler):
         target = ctx.survey.rough_gap_center(ctx.recipe)
         ctx.resample_needed = distance_to_samples(ctx, target) > ctx.settings.csm.resample_distance_m
         ctx.scratch["target_estimate"] = np.asarray(target)
+
+
+CARRY_KEY = "carry_plan"  # ctx.scratch: the carry `lift` planned while the arm rose (`plan_carry_ahead`)
+# How near the lifted pose the carry was planned from the arm must stand for `place` to take that plan (rad, every
+# joint): six joints off by 2e-4 rad move no point of the arm or the load (at most 1.4 m from any axis) by more than
+# 6 x 2e-4 x 1.4 m = 1.7 mm, against the stack's margin of `place.margin_m` (3 cm). The controller ends a linear
+# move at its nominal IK of the target, which is where the plan starts (the twin's emulator: within 1.5e-5 rad,
+# the log's 5 decimals).
+CARRY_PLAN_TOL_RAD = 2e-4
+
+
+@dataclass(frozen=True)
+class CarryPlan:
+    """The carry out of the slot to the place pose, checked against the stack (`plan_carry`): the moves
+    (`states.transfer.Move`, the draw-back first) and their blend radii, from `q_lifted` to `q_place`, with the
+    `place_path` decision (inputs, outcome, reason) to record when it is driven. `refused`: the way would take the
+    load into the stack or the pallet (no moves)."""
+
+    q_lifted: np.ndarray
+    q_place: np.ndarray
+    moves: list[Any]
+    radii: list[float]
+    decision: tuple[dict[str, Any], dict[str, Any], str]
+    refused: PlacePathBlocked | None = None
+
+
+async def plan_carry(ctx: CellContext, q_lifted: np.ndarray, q_place: np.ndarray) -> CarryPlan:
+    """The way from the lifted pose to the place pose, and the blend radius at each of its corners: the
+    draw-back out of the slot (`states.lift.draw_back_end`, rising to the clearance), then clear of the stack
+    (`states.transfer`): straight up to the clearance if the draw-back could not rise so far, the base joint
+    alone, and the joint move to the place pose (or that move at once when it keeps the load clear). Every move,
+    and every blend's cut at a corner (`states.blends`), is checked against the remaining stack and the pallet's
+    top; a way that would take the load into either is refused (`CarryPlan.refused`), never driven. A corner
+    whose cut is not clear at any radius is stopped at, as before. Nothing moves here, nothing on ctx changes.
+
+    Raises:
+        PlacePathBlocked: no stack estimate, or the draw-back or the rise is out of reach.
+    """
+    from cellctl.csm.kinematics import inverse
+    from states.blends import blend_radii
+    from states.laser_scan import held_load
+    from states.lift import draw_back_end
+    from states.transfer import Move, base_turn, load_points, path_entry_m, remaining_stack, rise_needed_m
+
+    stack = remaining_stack(ctx)
+    if stack is None:
+        raise PlacePathBlocked("no stack estimate to check the place move against")
+    st = ctx.settings.place
+    dh = nominal_dh(ctx)
+    pts = load_points(held_load(ctx))
+    q_lifted = np.asarray(q_lifted, dtype=float)
+    q_place = np.asarray(q_place, dtype=float)
+    try:
+        q0 = inverse(dh, draw_back_end(ctx, flange_pose(ctx, q_lifted), q_lifted), q_lifted)
+    except NoIkSolution as exc:
+        raise PlacePathBlocked(f"cannot draw the group back out of the slot: {exc.message}") from None
+    moves = [Move("linear", q0)]
+    names = ["draw_back"]
+    ground = ctx.settings.pallet.top_z_m  # the pallet and the floor below it reach past the stack's footprint
+    direct = await off_loop(path_entry_m, dh, q0, q_place, pts, stack, st.margin_m, ground)
+    inputs = {
+        "remaining_top_z_m": round(stack.corner_m[2], 4),
+        "ground_z_m": round(ground, 4),
+        "direct_entry_m": round(direct, 3),
+    }
+    if direct > 0.0:
+        rise = rise_needed_m(dh, q0, pts, stack, st.clearance_m)
+        T_up = flange_pose(ctx, q0)
+        T_up[2, 3] += rise
+        q_up = q0
+        if rise > RISE_MIN_M:
+            try:
+                q_up = inverse(dh, T_up, q0)
+            except NoIkSolution as exc:
+                raise PlacePathBlocked(f"cannot rise {rise:.3f} m above the stack: {exc.message}") from None
+            moves.append(Move("linear", q_up))
+            names.append("rise")
+        q_turn = base_turn(q_up, q_place)
+        turn = await off_loop(path_entry_m, dh, q_up, q_turn, pts, stack, st.margin_m, ground)
+        rest = await off_loop(path_entry_m, dh, q_turn, q_place, pts, stack, st.margin_m, ground)
+        inputs.update({"rise_m": round(rise, 3), "turn_entry_m": round(turn, 3), "final_entry_m": round(rest, 3)})
+        if turn > 0.0 or rest > 0.0:
+            refused = PlacePathBlocked(
+                f"the place move would take the load {max(turn, rest):.3f} m into the stack or below the pallet's "
+                f"top (straight: {direct:.3f} m)",
+                **inputs,
+            )
+            no_moves: dict[str, Any] = {"moves": []}
+            decision = (inputs, no_moves, "refused: the load would enter the stack or the pallet")
+            return CarryPlan(q_lifted, q_place, [], [], decision, refused)
+        moves.append(Move("joint", q_turn))
+        names.append("turn")
+    moves.append(Move("joint", q_place))
+    names.append("place")
+    radii = await off_loop(blend_radii, dh, q_lifted, moves, pts, stack, st.margin_m, ground)
+    reason = "the straight move keeps the load clear" if direct <= 0.0 else "the straight move would enter the stack"
+    return CarryPlan(q_lifted, q_place, moves, radii, (inputs, {"moves": names, "blend_m": radii}, reason))
+
+
+async def plan_carry_ahead(ctx: CellContext, q_lifted: np.ndarray) -> None:
+    """`lift`'s part: the carry planned from the pose the rise ends at, while the arm rises, kept in
+    `ctx.scratch[CARRY_KEY]` for `place` (`planned_carry`) with whatever the planning raised (it is `place`'s
+    fault, raised there, never `lift`'s)."""
+    q_place = np.asarray(ctx.settings.place.place_q_rad, dtype=float)
+    ctx.scratch.pop(CARRY_KEY, None)
+    try:
+        result: CarryPlan | Exception = await plan_carry(ctx, q_lifted, q_place)
+    except Exception as exc:
+        result = exc
+    ctx.scratch[CARRY_KEY] = (getattr(ctx, "cycle_id", None), np.asarray(q_lifted, dtype=float), q_place, result)
+
+
+def planned_carry(ctx: CellContext, q_lifted: np.ndarray, q_place: np.ndarray) -> CarryPlan | None:
+    """The carry `lift` planned (`plan_carry_ahead`), if it was planned for this cycle from where the arm stands
+    (within `CARRY_PLAN_TOL_RAD`) to `q_place`; None: `place` plans it itself. Taken once (a retried `place`
+    plans anew).
+
+    Raises:
+        What the planning raised (PlacePathBlocked), as itself.
+    """
+    ahead = ctx.scratch.pop(CARRY_KEY, None)
+    if ahead is None:
+        return None
+    cycle, q_from, q_to, result = ahead
+    if cycle != getattr(ctx, "cycle_id", None) or not np.array_equal(q_to, np.asarray(q_place, dtype=float)):
+        return None
+    if float(np.max(np.abs(q_from - np.asarray(q_lifted, dtype=float)))) > CARRY_PLAN_TOL_RAD:
+        return None
+    if isinstance(result, Exception):
+        raise result
+    return result  # type: ignore[no-any-return]
 
 
 ON_LEG_RAD = 1e-3

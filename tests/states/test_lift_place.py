@@ -86,6 +86,8 @@ def _inserted(top: float, gap: np.ndarray) -> tuple[SimpleNamespace, _Robot]:
         insert_plan={"direction": A.tolist()},
         holding_load=True,
         decisions=[],
+        scratch={},
+        cycle_id=1,
     )
     ctx.decision = lambda name, inputs, outcome, reason="": ctx.decisions.append((name, outcome))
     return ctx, robot
@@ -164,3 +166,60 @@ async def test_without_a_stack_estimate_or_out_of_reach_the_draw_back_stays_leve
 
     monkeypatch.setattr("cellctl.csm.kinematics.inverse", unreachable)
     assert np.array_equal(rising_draw_back(ctx, T), T)  # type: ignore[arg-type]
+
+
+async def test_the_carry_planned_while_lifting_is_the_one_planned_from_the_lifted_pose() -> None:
+    """`lift` plans the carry while the arm rises; `place` drives that plan, the one it would plan itself from
+    where the arm stands, and records the same decision."""
+    import states.place as place
+
+    top, gap = LAYERS[0]
+    ctx, robot = _inserted(top, gap)
+    assert await Lift().run(ctx) == "lifted"  # type: ignore[arg-type]
+    assert place.CARRY_KEY in ctx.scratch
+    q_place = np.asarray(S.place.place_q_rad)
+    fresh = await place.plan_carry(ctx, robot.q, q_place)  # type: ignore[arg-type]
+    moves, radii = await Place._carry(ctx, q_place)  # type: ignore[arg-type]
+    assert place.CARRY_KEY not in ctx.scratch  # taken once: a retried place plans anew
+    assert radii == fresh.radii and [m.kind for m in moves] == [m.kind for m in fresh.moves]
+    for m, f in zip(moves, fresh.moves, strict=True):
+        np.testing.assert_allclose(m.q, f.q, atol=1e-9)
+    assert ctx.decisions[-1] == ("place_path", fresh.decision[1])
+
+
+async def test_place_plans_anew_when_the_arm_is_not_where_the_carry_was_planned_from() -> None:
+    import states.place as place
+
+    top, gap = LAYERS[1]
+    ctx, robot = _inserted(top, gap)
+    assert await Lift().run(ctx) == "lifted"  # type: ignore[arg-type]
+    planned = ctx.scratch[place.CARRY_KEY][3]
+    robot.q = robot.q + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 3 * place.CARRY_PLAN_TOL_RAD])  # the wrist stopped off
+    moves, _ = await Place._carry(ctx, np.asarray(S.place.place_q_rad))  # type: ignore[arg-type]
+    fresh = await place.plan_carry(ctx, robot.q, np.asarray(S.place.place_q_rad))  # type: ignore[arg-type]
+    np.testing.assert_allclose(moves[0].q, fresh.moves[0].q, atol=1e-12)  # from where the arm is
+    assert not np.allclose(moves[0].q, planned.moves[0].q, atol=1e-6, rtol=0)
+    # a plan of another cycle is not taken either
+    ctx2, _ = _inserted(top, gap)
+    assert await Lift().run(ctx2) == "lifted"  # type: ignore[arg-type]
+    ctx2.cycle_id = 2
+    assert place.planned_carry(ctx2, ctx2.devices.robot.q, np.asarray(S.place.place_q_rad)) is None  # type: ignore[arg-type]
+
+
+async def test_a_carry_refused_while_lifting_is_places_fault_and_no_motion_follows(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import states.place as place
+    from cellctl.faults import PlacePathBlocked
+
+    async def blocked(ctx: Any, q_lifted: Any, q_place: Any) -> Any:
+        raise PlacePathBlocked("the load would enter the stack")
+
+    monkeypatch.setattr(place, "plan_carry", blocked)
+    top, gap = LAYERS[0]
+    ctx, robot = _inserted(top, gap)
+    assert await Lift().run(ctx) == "lifted"  # type: ignore[arg-type]  # the lift itself is done
+    n = len(robot.moves)
+    with pytest.raises(PlacePathBlocked, match="enter the stack"):
+        await Place._carry(ctx, np.asarray(S.place.place_q_rad))  # type: ignore[arg-type]
+    assert len(robot.moves) == n
