@@ -121,6 +121,52 @@ def move_events(log_path: Path, since: float | None = None) -> list[dict[str, An
     return out
 
 
+def _log_events(log_path: Path) -> list[tuple[float, dict[str, Any]]]:
+    """(epoch s, event) of every JSON event of a daemon log."""
+    out = []
+    for line in log_path.read_text(encoding="utf-8", errors="replace").splitlines():
+        body = line[line.index(">") + 1 :] if line.startswith("<") else line
+        try:
+            ev = json.loads(body)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(ev, dict) and "timestamp" in ev:
+            out.append((datetime.fromisoformat(ev["timestamp"].replace("Z", "+00:00")).timestamp(), ev))
+    return out
+
+
+# `states.place`'s log when it starts a pass: "... along the place move" or "... along the move to the waiting pose".
+PASS_START = "next layer's scan starts along"
+
+
+def background_passes(log_path: Path, since: float | None = None, speed: float = 1.0) -> list[dict[str, Any]]:
+    """Each next-layer pass `place` started in the background that ended after epoch s `since`: along which move,
+    from which fraction of it (`clear_from`: from where the rest of the move keeps every sight line of the pass
+    clear; `at_fraction`: where the arm was when it started), the pass's seconds, and how many of them the arm was
+    moving (the pass's span against each `move` event's span: its call's wall seconds up to its log), cell s."""
+    evs = _log_events(log_path)
+    moves = [(t - float(e.get("wall_s") or 0.0), t) for t, e in evs if e.get("event") == "move"]
+    out = []
+    for i, (t0, ev) in enumerate(evs):
+        if not str(ev.get("event", "")).startswith(PASS_START):
+            continue
+        t1 = next((t for t, e in evs[i + 1 :] if e.get("event") == "timing" and e.get("what") == "scan_pass"), None)
+        if t1 is None or (since is not None and t1 < since):
+            continue
+        moving = sum(max(0.0, min(b, t1) - max(a, t0)) for a, b in moves)
+        out.append(
+            {
+                "along": str(ev["event"])[len(PASS_START) :].strip(),
+                "clear_from": ev.get("clear_from"),
+                "at_fraction": ev.get("at_fraction"),
+                "pass_s": round((t1 - t0) * speed, 3),
+                "during_motion_s": round(moving * speed, 3),
+                "share_during_motion": round(moving / (t1 - t0), 3) if t1 > t0 else None,
+            }
+        )
+    return out
+
+
 def priced_move(ev: dict[str, Any], dh: Any) -> dict[str, Any]:
     """One move with its size and the controller's rest-to-rest profile for it (the twin's UR emulator's
     trapezoid, cell s): a joint move's leading joint (rad) and the flange's chord (m), a linear move's path (m)."""
@@ -369,6 +415,9 @@ def main() -> int:
             for what, steps in timing_steps(args.out / "daemon.log", since).items()
         },
         "motion_budget": _budget(args.out, since, speed, n),
+        # The next layer's passes started in the background by `place` (`states.place`), and how much of each ran
+        # while the arm still moved (the rest is `laser_scan`'s wait, `steps_s_per_group.laser_scan`).
+        "background_passes": background_passes(args.out / "daemon.log", since, speed),
         "cycle_s_mean": round(sum(lay["cycle_s"] for lay in picked) / n, 3),
         "motion_s_mean": round(sum(lay.get("motion_s") or 0.0 for lay in picked) / n, 3),
         "not_motion_s_mean": round(sum(lay["cycle_s"] - (lay.get("motion_s") or 0.0) for lay in picked) / n, 3),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -95,3 +96,35 @@ def test_the_budget_is_per_group_and_the_moves_split_by_group_at_each_place() ->
     assert [[m["state"] for m in g["moves"]] for g in groups] == [["insert", "place", "place"], ["insert", "place"]]
     one = budget["insert"]["planned_s_per_group"]  # every move here is the same 0.5 rad base turn
     assert [g["planned_s"] for g in groups] == pytest.approx([3 * one, 2 * one], abs=1e-3)
+
+
+def _line(t: float, **ev: Any) -> str:
+    from datetime import UTC, datetime
+
+    stamp = datetime.fromtimestamp(1_800_000_000 + t, tz=UTC).isoformat().replace("+00:00", "Z")
+    return "<6>" + json.dumps({**ev, "timestamp": stamp})
+
+
+def test_a_background_pass_counts_as_overlapped_only_while_a_move_runs(tmp_path: Any) -> None:
+    from bench.cycle_breakdown import background_passes
+
+    log = tmp_path / "daemon.log"
+    start = "next layer's scan starts along the place move"
+    log.write_text(
+        "\n".join(
+            [
+                _line(0.0, event="transition", dest="place"),
+                _line(1.0, event=start, clear_from=0.9, at_fraction=0.92),
+                _line(1.5, event="move", state="place", wall_s=2.0),  # the carry: from -0.5 s to 1.5 s
+                _line(3.0, event="move", state="laser_scan", wall_s=0.25),  # another move inside the pass
+                _line(4.0, event="timing", what="scan_pass", total_s=3.0),
+                _line(9.0, event="move", state="insert", wall_s=1.0),  # after the pass: not counted
+            ]
+        )
+    )
+    (p,) = background_passes(log, speed=2.0)
+    assert p["along"] == "the place move" and p["clear_from"] == 0.9 and p["at_fraction"] == 0.92
+    assert p["pass_s"] == pytest.approx(6.0)  # cell s at speed 2
+    assert p["during_motion_s"] == pytest.approx(2.0 * (0.5 + 0.25))
+    assert p["share_during_motion"] == pytest.approx(0.25)
+    assert background_passes(log, since=5.0 + 1_800_000_000) == []  # ended before the window
