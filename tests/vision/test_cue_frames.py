@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
@@ -53,6 +53,7 @@ def _pose(shakes: np.ndarray, frames: int, seed: int) -> tuple[list[np.ndarray],
 
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 1000), sigma=st.floats(0.3, 1.0))
+@example(seed=691, sigma=1.0)
 def test_registered_cues_sit_in_the_mean_pose_of_all_the_captures(seed: int, sigma: float) -> None:
     frames = 4
     n_caps = frames * (1 + frames_needed(len(CUES)))
@@ -63,9 +64,11 @@ def test_registered_cues_sit_in_the_mean_pose_of_all_the_captures(seed: int, sig
     plain, _ = decode_pose(dark, coded, len(CUES), register=False)
     assert info["registered"], info
     seen = np.isfinite(plain).all(axis=1)
-    # The registration never loses a cue the plain means identify (at a pixel of shake and more a blurred blob
-    # can be missed by both; identities are `decode_cues`' business).
-    assert np.isfinite(reg[seen]).all() and seen.sum() >= len(CUES) - 1
+    # The registration never loses a cue the plain means identify, and identifies all but one at the most (at a
+    # pixel of shake and more a blurred blob can be missed; identities are `decode_cues`' business). The plain
+    # means may lose more: seed 691 at sigma 1.0 (1.56 px rms) identifies 3 of 6 plain, all 6 registered.
+    assert np.isfinite(reg[seen]).all() and np.isfinite(reg).all(axis=1).sum() >= len(CUES) - 1
+    assert seen.any()
     err_reg = np.linalg.norm(reg[seen] - want[seen], axis=1)
     err_plain = np.linalg.norm(plain[seen] - want[seen], axis=1)
     # What is left: the registration's noise, and the blob centre of a mean image whose captures spread by
