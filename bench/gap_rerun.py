@@ -55,7 +55,10 @@ def rerun(run: Path, overrides: dict[str, Any]) -> list[dict[str, Any]]:
                 continue
             inputs = checks.resolve(json.loads(d.inputs_json), {})
             changed = {**inputs, "params": {**(inputs.get("params") or {}), **overrides}}
-            rows.append({"group": int(d.group_index), "as_run": _outcome(inputs), "changed": _outcome(changed)})
+            try:
+                rows.append({"group": int(d.group_index), "as_run": _outcome(inputs), "changed": _outcome(changed)})
+            except TypeError as exc:  # recorded by a revision whose locate_gap took other keywords
+                raise SystemExit(f"{path}: a locate_gap decision this code cannot re-run: {exc}") from None
     return rows
 
 
