@@ -12,8 +12,7 @@ per recipe, so the daemon's go on from pallet to pallet; here every pallet start
 attempt alone. `attempts_radius_from_prior` counts the attempts whose ceiling and slot ends took the pallet's
 radius. `--min-clearance MM` replays with another `vision.min_clearance_m`; `--finger-move` says which attempts may
 move the finger toward the better-bounded edge (`every`: the library's default and these figures'; `never`;
-`daemon`: from the `vision.max_rescans`-th rescan on, as states/locate_gap.py; the dumps hold 3 attempts a group,
-the daemon's rounds 4, so `daemon` is `never` on them).
+`daemon`: as states/locate_gap.py, from a group's second attempt on, its dumped attempts being one round).
 
 Dumps that carry each spot's true hit (`true_points`) and the twin's edge radius (`edge_round_m`) also give, per
 attempt that yields a gap, `true_cross_noise_mm` (robust sigma of the spots' crossing heights at the mouth against
@@ -55,6 +54,7 @@ from cellctl.vision.stack import (
     refit_or_keep,
     under_edge_rise,
 )
+from states.locate_gap import FINGER_MOVE_AFTER_RESCANS
 
 
 def _true_clearance(z: np.lib.npyio.NpzFile, centre_z: float, finger_m: float) -> float:
@@ -138,14 +138,15 @@ def _attempt_key(path: Path) -> tuple[int, int]:
 
 
 # Which attempts may move the finger toward the better-bounded edge (`locate_gap`'s `offset_finger`): every one
-# (the library's default), none, or as the daemon (states/locate_gap.py: from the `vision.max_rescans`-th rescan on).
+# (the library's default), none, or as the daemon (states/locate_gap.py: from the round's
+# `FINGER_MOVE_AFTER_RESCANS`-th gap rescan on; a dump's attempts are one round).
 FINGER_MOVES = ("every", "never", "daemon")
 
 
 def _offset_finger(policy: str, attempt: int) -> bool:
     if policy not in FINGER_MOVES:
         raise ValueError(f"finger move policy must be one of {FINGER_MOVES}, got {policy!r}")
-    return policy == "every" or (policy == "daemon" and attempt >= VisionSettings().max_rescans)
+    return policy == "every" or (policy == "daemon" and attempt >= FINGER_MOVE_AFTER_RESCANS)
 
 
 def replay_pallets(
@@ -280,7 +281,7 @@ def main() -> int:
         "--finger-move",
         choices=FINGER_MOVES,
         default="every",
-        help="attempts that may move the finger toward the better-bounded edge (daemon: from the max_rescans-th)",
+        help="attempts that may move the finger toward the better-bounded edge (daemon: after a rescan)",
     )
     args = ap.parse_args()
     files = sorted(f for d in args.dump for f in d.rglob("*.npz"))

@@ -19,6 +19,8 @@ from states.common import off_loop
 # the arc from raising the slot's top (`cellctl.vision.stack.locate_gap`'s `edge_radius_fits_m`). A group's own
 # attempts are not among them: they fit the same edge from the same spots and collapse together.
 EDGE_GROUPS_KEPT = 16
+# Gap rescans of a round (`ctx.retries`) after which the finger may move toward the better-bounded edge.
+FINGER_MOVE_AFTER_RESCANS = 1
 
 
 def _edge_fits(ctx: CellContext) -> dict[tuple[str, int], float]:
@@ -57,10 +59,13 @@ def gap_params(ctx: CellContext) -> dict[str, Any]:
         "min_clearance_m": ctx.settings.vision.min_clearance_m,
         "frame_uncertainty_m": frame_uncertainty(float(sigma[2])),
         "location_sigma_m": float(sigma[2]),
-        # The finger moves toward the better-bounded edge only on the last scan attempt: before it, a slot the
-        # middle does not fit is refused and rescanned (more spots, a better measured slot: on the default pallet
-        # the last two layers' rescans took their insertion error from 4.0 / 3.8 to 1.7 / 2.7 mm).
-        "offset_finger": ctx.retries.get(State.LOCATE_GAP.label, 0) >= ctx.settings.vision.max_rescans,
+        # The finger moves toward the better-bounded edge once a rescan has not made the middle enough: a fresh
+        # pass's slot the middle does not fit is refused and rescanned first (more spots, a better measured slot:
+        # on the default pallet the last two layers' rescans took their insertion error from 4.0 / 3.8 to 1.7 /
+        # 2.7 mm), but more rescans rarely help after that. With the move on the round's last attempt only, the
+        # pallet bench's scenario 21 lost its bottom group (2 of its 16 attempts claimed 3.0 mm with the move,
+        # neither a round's last) and 6 others took 2-14 more rescans (bench/gap_rerun.py --offset-finger yes).
+        "offset_finger": ctx.retries.get(State.LOCATE_GAP.label, 0) >= FINGER_MOVE_AFTER_RESCANS,
         "edge_radius_fits_m": other_groups_fits(ctx),
     }
 

@@ -675,8 +675,8 @@ def locate_gap(
             the edge fit, and the fallback without spots at the lower group's edge.
         edge_radius_margin_m: added to the fitted radius's spread for the top's bound (`u_round`), m.
         offset_finger: where the middle of the measured slot leaves less than `min_clearance_m`, move the finger
-            toward the better-bounded edge (`finger_offset`); False keeps it in the middle (the daemon's earlier
-            scan attempts: a rescan's extra spots measure the slot better than the move makes room).
+            toward the better-bounded edge (`finger_offset`); False keeps it in the middle (the daemon's first
+            attempt of a round: a rescan's extra spots measure the slot better than the move makes room).
         min_edge_spots: fewer spots at the lower group's front edge than this: the radius is not fitted.
         edge_radius_fits_m: the edge-radius fits of the pallet's (or recipe's) other groups, the latest attempt's
             of each (`checks["edge_radius_fit_m"]`), m: their median (`edge_radius_prior`) is the radius of the

@@ -71,16 +71,24 @@ def test_a_refused_gap_is_recorded_with_its_inputs_and_replays_to_the_same_fault
     assert ctx.vision_s > 0.0
 
 
-def test_the_finger_moves_toward_the_better_bound_only_on_the_last_scan_attempt() -> None:
-    # Before the rescan budget is spent a slot the middle does not fit is refused and rescanned (more spots measure
-    # it better); on the last attempt the finger may move toward the better-bounded edge (`finger_offset`).
+def test_the_finger_moves_toward_the_better_bound_only_after_a_rescan_of_the_round() -> None:
+    # A fresh pass's slot the middle does not fit is refused and rescanned (more spots measure it better); from the
+    # round's first gap rescan on the finger may move toward the better-bounded edge (`finger_offset`). A rescan
+    # for the corner alone is not one: the slot was not measured again.
     from states.locate_gap import gap_params
 
     ctx, _ = _ctx()
     budget = ctx.settings.vision.max_rescans
-    for used, want in ((0, False), (budget - 1, False), (budget, True)):
-        ctx.retries = {"locate_gap": used} if used else {}
+    for retries, want in (
+        ({}, False),
+        ({"fit_corner": 2}, False),
+        ({"locate_gap": 1}, True),
+        ({"locate_gap": budget}, True),
+    ):
+        ctx.retries = retries
         assert gap_params(ctx)["offset_finger"] is want  # type: ignore[arg-type]
+    ctx.retries.clear()  # a new cycle, or the round after a reset: the pass is fresh again
+    assert gap_params(ctx)["offset_finger"] is False
 
 
 def test_each_groups_latest_edge_fit_refused_or_found_goes_to_the_other_groups_within_its_recipe() -> None:

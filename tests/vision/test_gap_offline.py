@@ -27,8 +27,8 @@ def test_attempt_names_split_into_pallet_group_and_attempt(tmp_path: Path) -> No
 def test_finger_move_policies() -> None:
     assert all(gap_offline._offset_finger("every", a) for a in range(5))
     assert not any(gap_offline._offset_finger("never", a) for a in range(5))
-    last = gap_offline.VisionSettings().max_rescans  # the daemon's: from the max_rescans-th rescan on
-    assert [gap_offline._offset_finger("daemon", a) for a in range(last + 2)] == [False] * last + [True, True]
+    # the daemon's (states/locate_gap.py): the first attempt of a round keeps the middle, the rescans may move
+    assert [gap_offline._offset_finger("daemon", a) for a in range(4)] == [False, True, True, True]
     with pytest.raises(ValueError, match="finger move policy"):
         gap_offline._offset_finger("sometimes", 0)
 
