@@ -12,7 +12,8 @@ per recipe, so the daemon's go on from pallet to pallet; here every pallet start
 attempt alone. `attempts_radius_from_prior` counts the attempts whose ceiling and slot ends took the pallet's
 radius. `--min-clearance MM` replays with another `vision.min_clearance_m`; `--finger-move` says which attempts may
 move the finger toward the better-bounded edge (`every`: the library's default and these figures'; `never`;
-`daemon`: as states/locate_gap.py, from a group's second attempt on, its dumped attempts being one round).
+`daemon`: as states/locate_gap.py, from its `FINGER_MOVE_AFTER_RESCANS`-th rescan on, a group's dumped attempts
+being one round).
 
 Dumps that carry each spot's true hit (`true_points`) and the twin's edge radius (`edge_round_m`) also give, per
 attempt that yields a gap, `true_cross_noise_mm` (robust sigma of the spots' crossing heights at the mouth against
@@ -281,7 +282,7 @@ def main() -> int:
         "--finger-move",
         choices=FINGER_MOVES,
         default="every",
-        help="attempts that may move the finger toward the better-bounded edge (daemon: after a rescan)",
+        help="attempts that may move the finger toward the better-bounded edge (daemon: after its rescans)",
     )
     args = ap.parse_args()
     files = sorted(f for d in args.dump for f in d.rglob("*.npz"))

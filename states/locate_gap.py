@@ -20,7 +20,7 @@ from states.common import off_loop
 # attempts are not among them: they fit the same edge from the same spots and collapse together.
 EDGE_GROUPS_KEPT = 16
 # Gap rescans of a round (`ctx.retries`) after which the finger may move toward the better-bounded edge.
-FINGER_MOVE_AFTER_RESCANS = 1
+FINGER_MOVE_AFTER_RESCANS = 2
 
 
 def _edge_fits(ctx: CellContext) -> dict[tuple[str, int], float]:
@@ -59,12 +59,12 @@ def gap_params(ctx: CellContext) -> dict[str, Any]:
         "min_clearance_m": ctx.settings.vision.min_clearance_m,
         "frame_uncertainty_m": frame_uncertainty(float(sigma[2])),
         "location_sigma_m": float(sigma[2]),
-        # The finger moves toward the better-bounded edge once a rescan has not made the middle enough: a fresh
-        # pass's slot the middle does not fit is refused and rescanned first (more spots, a better measured slot:
-        # on the default pallet the last two layers' rescans took their insertion error from 4.0 / 3.8 to 1.7 /
-        # 2.7 mm), but more rescans rarely help after that. With the move on the round's last attempt only, the
-        # pallet bench's scenario 21 lost its bottom group (2 of its 16 attempts claimed 3.0 mm with the move,
-        # neither a round's last) and 6 others took 2-14 more rescans (bench/gap_rerun.py --offset-finger yes).
+        # The finger moves toward the better-bounded edge once rescans have not made the middle enough: a fresh
+        # pass's slot the middle does not fit is rescanned twice first (more spots, a better measured slot: on the
+        # default pallet the last layer's second rescan found it in the middle, claimed 4.2 mm, insertion error
+        # 1.7 mm, where the move after one rescan claimed 3.0 and erred by 3.9), but more rescans rarely help after
+        # that. With the move on the round's last attempt only, the pallet bench's scenario 21 lost its bottom group
+        # (bench/gap_rerun.py --offset-finger yes: 2 of 16 attempts claimed 3.0 mm with the move, neither a last).
         "offset_finger": ctx.retries.get(State.LOCATE_GAP.label, 0) >= FINGER_MOVE_AFTER_RESCANS,
         "edge_radius_fits_m": other_groups_fits(ctx),
     }

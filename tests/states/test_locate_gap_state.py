@@ -71,18 +71,20 @@ def test_a_refused_gap_is_recorded_with_its_inputs_and_replays_to_the_same_fault
     assert ctx.vision_s > 0.0
 
 
-def test_the_finger_moves_toward_the_better_bound_only_after_a_rescan_of_the_round() -> None:
+def test_the_finger_moves_toward_the_better_bound_only_after_the_rounds_rescans() -> None:
     # A fresh pass's slot the middle does not fit is refused and rescanned (more spots measure it better); from the
-    # round's first gap rescan on the finger may move toward the better-bounded edge (`finger_offset`). A rescan
-    # for the corner alone is not one: the slot was not measured again.
-    from states.locate_gap import gap_params
+    # round's FINGER_MOVE_AFTER_RESCANS-th gap rescan on the finger may move toward the better-bounded edge
+    # (`finger_offset`). A rescan for the corner alone is not one: the slot was not measured again.
+    from states.locate_gap import FINGER_MOVE_AFTER_RESCANS, gap_params
 
     ctx, _ = _ctx()
     budget = ctx.settings.vision.max_rescans
+    assert 1 <= FINGER_MOVE_AFTER_RESCANS <= budget  # a move is possible within a round, never on a fresh pass
     for retries, want in (
         ({}, False),
-        ({"fit_corner": 2}, False),
-        ({"locate_gap": 1}, True),
+        ({"fit_corner": 3}, False),
+        ({"locate_gap": FINGER_MOVE_AFTER_RESCANS - 1}, False),
+        ({"locate_gap": FINGER_MOVE_AFTER_RESCANS}, True),
         ({"locate_gap": budget}, True),
     ):
         ctx.retries = retries

@@ -27,8 +27,9 @@ def test_attempt_names_split_into_pallet_group_and_attempt(tmp_path: Path) -> No
 def test_finger_move_policies() -> None:
     assert all(gap_offline._offset_finger("every", a) for a in range(5))
     assert not any(gap_offline._offset_finger("never", a) for a in range(5))
-    # the daemon's (states/locate_gap.py): the first attempt of a round keeps the middle, the rescans may move
-    assert [gap_offline._offset_finger("daemon", a) for a in range(4)] == [False, True, True, True]
+    # the daemon's (states/locate_gap.py): a round's first attempts keep the middle, its later rescans may move
+    k = gap_offline.FINGER_MOVE_AFTER_RESCANS
+    assert [gap_offline._offset_finger("daemon", a) for a in range(4)] == [a >= k for a in range(4)]
     with pytest.raises(ValueError, match="finger move policy"):
         gap_offline._offset_finger("sometimes", 0)
 
