@@ -70,6 +70,13 @@ CATCH_UP_REST_S = 0.05
 CATCH_UP_STALL_S = 0.1
 CATCH_UP_CAP_S = 3.0
 
+SCRIPT_RESTART_GRACE_S = 1.0
+"""ur_rtde's `movePath` stops the control script, uploads it again with the path and waits until the program runs;
+its own view of "running" can still be the old script's, and then the receive stream shows the restart's gap (the
+program not running) after the path was handed over: seen before the path has run, "not running" fails the path
+only once it has lasted this long (controller time). Nothing moves while no program runs, and a safety stop still
+fails it at once. (One README demo run of 4 at load 14-20 failed 0.17 s into a carry path this way.)"""
+
 PATH_STALL_REST_S = 0.5
 """A path the controller runs ends at its last waypoint, with no stop on the way longer than a blend's turn: once
 the receive stream has shown the arm at rest short of that waypoint for this long (controller time, after the path
@@ -645,6 +652,7 @@ class RtdeRobotArm:
         deadline = time.monotonic() + self.motion_timeout_s
         seen_running = False
         rest_from: float | None = None  # controller time of the first sample of the current rest
+        stopped_from: float | None = None  # controller time of the first "not running" sample before our op ran
         while True:
             try:
                 st = self._sample()
@@ -655,7 +663,14 @@ class RtdeRobotArm:
                 raise
             self._raise_for_safety(st, what)
             if not st.program_running:
-                raise RobotMotionFailed(f"{what}: control program stopped during the motion")
+                # A path's script restart (`SCRIPT_RESTART_GRACE_S`) until our op was seen running, else at once.
+                stopped_from = st.t_s if stopped_from is None else stopped_from
+                if seen_running or stall_target is None or st.t_s - stopped_from >= SCRIPT_RESTART_GRACE_S:
+                    raise RobotMotionFailed(f"{what}: control program stopped during the motion")
+                if time.monotonic() > deadline:
+                    raise RobotMotionFailed(f"{what}: control program not running after {self.motion_timeout_s} s")
+                await asyncio.sleep(self.poll_period_s)
+                continue
             progress = await self._progress()
             # done: not running, and the op id parity moved on (the controller started and ended our op), or our
             # op was seen running, or a stop went out since it was sent (an asynchronous stopJ is an op of its
