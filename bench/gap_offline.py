@@ -147,7 +147,8 @@ FINGER_MOVES = ("every", "never", "daemon")
 def _offset_finger(policy: str, attempt: int) -> bool:
     if policy not in FINGER_MOVES:
         raise ValueError(f"finger move policy must be one of {FINGER_MOVES}, got {policy!r}")
-    return policy == "every" or (policy == "daemon" and attempt >= FINGER_MOVE_AFTER_RESCANS)
+    after = min(FINGER_MOVE_AFTER_RESCANS, VisionSettings().max_rescans)
+    return policy == "every" or (policy == "daemon" and attempt >= after)
 
 
 def replay_pallets(

@@ -65,7 +65,9 @@ def gap_params(ctx: CellContext) -> dict[str, Any]:
         # 1.7 mm, where the move after one rescan claimed 3.0 and erred by 3.9), but more rescans rarely help after
         # that. With the move on the round's last attempt only, the pallet bench's scenario 21 lost its bottom group
         # (bench/gap_rerun.py --offset-finger yes: 2 of 16 attempts claimed 3.0 mm with the move, neither a last).
-        "offset_finger": ctx.retries.get(State.LOCATE_GAP.label, 0) >= FINGER_MOVE_AFTER_RESCANS,
+        # (A budget of fewer rescans moves it on the round's last attempt, as before.)
+        "offset_finger": ctx.retries.get(State.LOCATE_GAP.label, 0)
+        >= min(FINGER_MOVE_AFTER_RESCANS, ctx.settings.vision.max_rescans),
         "edge_radius_fits_m": other_groups_fits(ctx),
     }
 

@@ -91,6 +91,15 @@ def test_the_finger_moves_toward_the_better_bound_only_after_the_rounds_rescans(
         assert gap_params(ctx)["offset_finger"] is want  # type: ignore[arg-type]
     ctx.retries.clear()  # a new cycle, or the round after a reset: the pass is fresh again
     assert gap_params(ctx)["offset_finger"] is False
+    # A smaller rescan budget than that: the move on the round's last attempt (none: on the only one).
+    for small in range(FINGER_MOVE_AFTER_RESCANS):
+        vision = ctx.settings.vision.model_copy(update={"max_rescans": small})
+        ctx.settings = ctx.settings.model_copy(update={"vision": vision})
+        ctx.retries = {"locate_gap": small} if small else {}
+        assert gap_params(ctx)["offset_finger"] is True
+        if small:
+            ctx.retries = {"locate_gap": small - 1} if small > 1 else {}
+            assert gap_params(ctx)["offset_finger"] is False
 
 
 def test_each_groups_latest_edge_fit_refused_or_found_goes_to_the_other_groups_within_its_recipe() -> None:
