@@ -41,14 +41,8 @@ def transition_events(log_path: Path) -> list[tuple[float, str, float | None, di
     """As `transitions`, with each transition's whole log event (the activity meter's `still_s`, `started`,
     `busy_s`: cumulative, `cellctl.activity`)."""
     out: list[tuple[float, str, float | None, dict[str, Any]]] = []
-    for line in log_path.read_text(encoding="utf-8", errors="replace").splitlines():
-        body = line[line.index(">") + 1 :] if line.startswith("<") else line
-        try:
-            ev = json.loads(body)
-        except json.JSONDecodeError:
-            continue
+    for t, ev in _log_events(log_path):
         if ev.get("event") == "transition":
-            t = datetime.fromisoformat(ev["timestamp"].replace("Z", "+00:00")).timestamp()
             m = ev.get("arm_motion_s")
             out.append((t, str(ev["dest"]), None if m is None else float(m), ev))
     return out
@@ -86,13 +80,8 @@ def timing_steps(log_path: Path, since: float | None = None) -> dict[str, dict[s
     """Per `timing` event kind (`what`), the wall seconds of each step summed over the log (from epoch s `since`),
     and `count`."""
     total: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
-    for line in log_path.read_text(encoding="utf-8", errors="replace").splitlines():
-        body = line[line.index(">") + 1 :] if line.startswith("<") else line
-        try:
-            ev = json.loads(body)
-        except json.JSONDecodeError:
-            continue
-        if since is not None and datetime.fromisoformat(ev["timestamp"].replace("Z", "+00:00")).timestamp() < since:
+    for t, ev in _log_events(log_path):
+        if since is not None and t < since:
             continue
         if ev.get("event") == "timing" and isinstance(ev.get("steps"), dict):
             agg = total[str(ev.get("what"))]
@@ -106,23 +95,11 @@ def timing_steps(log_path: Path, since: float | None = None) -> dict[str, dict[s
 def move_events(log_path: Path, since: float | None = None) -> list[dict[str, Any]]:
     """Every `move` event of a daemon log (`states.common`: one per arm move, with its state), from epoch s
     `since`."""
-    out = []
-    for line in log_path.read_text(encoding="utf-8", errors="replace").splitlines():
-        body = line[line.index(">") + 1 :] if line.startswith("<") else line
-        try:
-            ev = json.loads(body)
-        except json.JSONDecodeError:
-            continue
-        if ev.get("event") != "move":
-            continue
-        if since is not None and datetime.fromisoformat(ev["timestamp"].replace("Z", "+00:00")).timestamp() < since:
-            continue
-        out.append(ev)
-    return out
+    return [ev for t, ev in _log_events(log_path) if ev.get("event") == "move" and (since is None or t >= since)]
 
 
 def _log_events(log_path: Path) -> list[tuple[float, dict[str, Any]]]:
-    """(epoch s, event) of every JSON event of a daemon log."""
+    """(epoch s, event) of every JSON event of a daemon log (a journald priority prefix `<N>` is skipped)."""
     out = []
     for line in log_path.read_text(encoding="utf-8", errors="replace").splitlines():
         body = line[line.index(">") + 1 :] if line.startswith("<") else line
