@@ -382,12 +382,10 @@ CARRY_PLAN_TOL_RAD = 2e-4
 @dataclass(frozen=True)
 class CarryPlan:
     """The carry out of the slot to the place pose, checked against the stack (`plan_carry`): the moves
-    (`states.transfer.Move`, the draw-back first) and their blend radii, from `q_lifted` to `q_place`, with the
-    `place_path` decision (inputs, outcome, reason) to record when it is driven. `refused`: the way would take the
-    load into the stack or the pallet (no moves)."""
+    (`states.transfer.Move`, the draw-back first) and their blend radii, with the `place_path` decision (inputs,
+    outcome, reason) to record when it is driven. `refused`: the way would take the load into the stack or the
+    pallet (no moves). (Where it starts and ends is kept beside it, `plan_carry_ahead`.)"""
 
-    q_lifted: np.ndarray
-    q_place: np.ndarray
     moves: list[Any]
     radii: list[float]
     decision: tuple[dict[str, Any], dict[str, Any], str]
@@ -457,14 +455,14 @@ async def plan_carry(ctx: CellContext, q_lifted: np.ndarray, q_place: np.ndarray
             )
             no_moves: dict[str, Any] = {"moves": []}
             decision = (inputs, no_moves, "refused: the load would enter the stack or the pallet")
-            return CarryPlan(q_lifted, q_place, [], [], decision, refused)
+            return CarryPlan([], [], decision, refused)
         moves.append(Move("joint", q_turn))
         names.append("turn")
     moves.append(Move("joint", q_place))
     names.append("place")
     radii = await off_loop(blend_radii, dh, q_lifted, moves, pts, stack, st.margin_m, ground)
     reason = "the straight move keeps the load clear" if direct <= 0.0 else "the straight move would enter the stack"
-    return CarryPlan(q_lifted, q_place, moves, radii, (inputs, {"moves": names, "blend_m": radii}, reason))
+    return CarryPlan(moves, radii, (inputs, {"moves": names, "blend_m": radii}, reason))
 
 
 async def plan_carry_ahead(ctx: CellContext, q_lifted: np.ndarray) -> None:
