@@ -55,7 +55,7 @@ from cellctl.vision.stack import (
     refit_or_keep,
     under_edge_rise,
 )
-from states.locate_gap import FINGER_MOVE_AFTER_RESCANS
+from states.locate_gap import finger_may_move
 
 
 def _true_clearance(z: np.lib.npyio.NpzFile, centre_z: float, finger_m: float) -> float:
@@ -144,11 +144,11 @@ def _attempt_key(path: Path) -> tuple[int, int]:
 FINGER_MOVES = ("every", "never", "daemon")
 
 
-def _offset_finger(policy: str, attempt: int) -> bool:
+def finger_moves(policy: str, attempt: int, max_rescans: int = VisionSettings().max_rescans) -> bool:
+    """`locate_gap`'s `offset_finger` for a round's attempt (0: the fresh pass) under `policy` (`FINGER_MOVES`)."""
     if policy not in FINGER_MOVES:
         raise ValueError(f"finger move policy must be one of {FINGER_MOVES}, got {policy!r}")
-    after = min(FINGER_MOVE_AFTER_RESCANS, VisionSettings().max_rescans)
-    return policy == "every" or (policy == "daemon" and attempt >= after)
+    return policy == "every" or (policy == "daemon" and finger_may_move(attempt, max_rescans))
 
 
 def replay_pallets(
@@ -172,7 +172,7 @@ def replay_pallets(
                 others,
                 corners.get(group),
                 min_clearance_m=min_clearance_m,
-                offset_finger=_offset_finger(finger_move, _attempt_key(f)[1]),
+                offset_finger=finger_moves(finger_move, _attempt_key(f)[1]),
             )
             if row.get("_corner") is not None:
                 corners[group] = row["_corner"]

@@ -48,6 +48,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from gap_offline import FINGER_MOVES, finger_moves
 
 from cellctl.csm.kinematics import forward, within_limits
 from cellctl.csm.positioning import joints_for_juncture
@@ -319,10 +322,13 @@ def run_group(
     n_poses: int = 14,
     weight_scale_m: float = 0.10,
     edge_fits: list[float] | None = None,
+    finger_move: str = "daemon",
 ) -> tuple[dict, int]:
     """One group (the top one) end to end. `edge_fits`: the edge-radius fits of the pallet's groups before it (each
     group's latest attempt's), which each attempt gets as `edge_radius_fits_m`, and to which this group's latest is
-    added at the end, as in the daemon (states/locate_gap.py)."""
+    added at the end, as in the daemon (states/locate_gap.py). `finger_move`: which attempts may move the finger
+    toward the better-bounded edge (`bench/gap_offline.py`'s `FINGER_MOVES`; `daemon`: as states/locate_gap.py,
+    the `max_rescans` attempts being one round)."""
     edge_fits = [] if edge_fits is None else edge_fits
     own_fit: float | None = None
     rig = rig_for(world)
@@ -580,6 +586,7 @@ def run_group(
                 frame_uncertainty_m=0.0 if csm is None else frame_uncertainty(float(csm_sigma[2])),
                 location_sigma_m=0.0 if csm is None else float(csm_sigma[2]),
                 edge_radius_fits_m=list(edge_fits),
+                offset_finger=finger_moves(finger_move, attempt, max_rescans),
             )
             gap_checks = gap.checks
             if csm is not None:
@@ -778,6 +785,13 @@ def main() -> int:
         help="the pose the spots are moved into: the mean of the dark and all laser-on frames of the pass (the "
         "daemon's, `shake.pass_mean_pose`) or of the dark frames alone (the daemon before session 9)",
     )
+    ap.add_argument(
+        "--finger-move",
+        choices=FINGER_MOVES,
+        default="daemon",
+        help="which attempts may move the finger toward the better-bounded edge: as the daemon (from the round's "
+        "second gap rescan on; before session 13 this bench moved it on every attempt), every one, none",
+    )
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
     global DUMP_DIR, REGISTERED_DETECT, DAEMON_SAMPLING, PRINCIPAL_SIGMA_PX, SCAN_MEAN
@@ -820,6 +834,7 @@ def main() -> int:
                         n_poses=args.poses,
                         weight_scale_m=args.weight_scale,
                         edge_fits=edge_fits,
+                        finger_move=args.finger_move,
                     )
                 except CellFault as exc:
                     # A model that cannot be fitted about an aim point (the daemon re-samples on it): the group

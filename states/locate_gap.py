@@ -23,6 +23,13 @@ EDGE_GROUPS_KEPT = 16
 FINGER_MOVE_AFTER_RESCANS = 2
 
 
+def finger_may_move(rescans: int, max_rescans: int) -> bool:
+    """Whether an attempt after `rescans` gap rescans of its round may move the finger toward the better-bounded
+    edge (`locate_gap`'s `offset_finger`): from the `FINGER_MOVE_AFTER_RESCANS`-th on, or on the round's last
+    attempt when the budget (`max_rescans`) is smaller."""
+    return rescans >= min(FINGER_MOVE_AFTER_RESCANS, max_rescans)
+
+
 def _edge_fits(ctx: CellContext) -> dict[tuple[str, int], float]:
     fits: dict[str, dict[tuple[str, int], float]] = ctx.scratch.setdefault("edge_radius_fits", {})
     return fits.setdefault(ctx.recipe_name, {})
@@ -66,8 +73,7 @@ def gap_params(ctx: CellContext) -> dict[str, Any]:
         # that. With the move on the round's last attempt only, the pallet bench's scenario 21 lost its bottom group
         # (bench/gap_rerun.py --offset-finger yes: 2 of 16 attempts claimed 3.0 mm with the move, neither a last).
         # (A budget of fewer rescans moves it on the round's last attempt, as before.)
-        "offset_finger": ctx.retries.get(State.LOCATE_GAP.label, 0)
-        >= min(FINGER_MOVE_AFTER_RESCANS, ctx.settings.vision.max_rescans),
+        "offset_finger": finger_may_move(ctx.retries.get(State.LOCATE_GAP.label, 0), ctx.settings.vision.max_rescans),
         "edge_radius_fits_m": other_groups_fits(ctx),
     }
 

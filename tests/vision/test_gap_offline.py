@@ -25,13 +25,17 @@ def test_attempt_names_split_into_pallet_group_and_attempt(tmp_path: Path) -> No
 
 
 def test_finger_move_policies() -> None:
-    assert all(gap_offline._offset_finger("every", a) for a in range(5))
-    assert not any(gap_offline._offset_finger("never", a) for a in range(5))
+    from states.locate_gap import FINGER_MOVE_AFTER_RESCANS as k
+
+    assert all(gap_offline.finger_moves("every", a) for a in range(5))
+    assert not any(gap_offline.finger_moves("never", a) for a in range(5))
     # the daemon's (states/locate_gap.py): a round's first attempts keep the middle, its later rescans may move
-    k = gap_offline.FINGER_MOVE_AFTER_RESCANS
-    assert [gap_offline._offset_finger("daemon", a) for a in range(4)] == [a >= k for a in range(4)]
+    assert [gap_offline.finger_moves("daemon", a) for a in range(4)] == [a >= k for a in range(4)]
+    # a round shorter than that moves on its last attempt (bench/vision_accuracy.py --rescans 1)
+    assert [gap_offline.finger_moves("daemon", a, max_rescans=1) for a in range(2)] == [False, True]
+    assert gap_offline.finger_moves("daemon", 0, max_rescans=0)
     with pytest.raises(ValueError, match="finger move policy"):
-        gap_offline._offset_finger("sometimes", 0)
+        gap_offline.finger_moves("sometimes", 0)
 
 
 def test_replay_refuses_below_the_minimum_clearance_it_is_given(tmp_path: Path) -> None:
