@@ -793,6 +793,7 @@ def main() -> int:
         "second gap rescan on; before session 13 this bench moved it on every attempt), every one, none",
     )
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--rows", action="store_true", help="add every group's row to the JSON (bench/pallet_vision.py)")
     args = ap.parse_args()
     global DUMP_DIR, REGISTERED_DETECT, DAEMON_SAMPLING, PRINCIPAL_SIGMA_PX, SCAN_MEAN
     SCAN_MEAN = args.scan_mean
@@ -842,12 +843,15 @@ def main() -> int:
                     r = fault_row(world.top_group, exc)
                     seq += 100_000  # fresh frame numbers for the next group
                 r["seed"] = seed
+                r["true_gap_height_mm"] = world.group_truth(int(world.top_group)).gap_height_m * 1e3
                 rows.append(r)
                 if args.verbose:
                     print(json.dumps({k: v for k, v in r.items() if k != "spot_err_px"}), file=sys.stderr)
                 r.pop("gap_checks", None)
                 world.remove_top_group()
         result["scenarios"][name] = summarise(rows)
+        if args.rows:
+            result["scenarios"][name]["rows"] = [{k: v for k, v in r.items() if k != "spot_err_px"} for r in rows]
     print(json.dumps(result, indent=1, default=str))
     return 0
 

@@ -25,8 +25,9 @@ def test_attempt_names_split_into_pallet_group_and_attempt(tmp_path: Path) -> No
 
 
 def test_finger_move_policies() -> None:
-    from states.locate_gap import FINGER_MOVE_AFTER_RESCANS as k
+    from states.locate_gap import FINGER_MOVE_AFTER_RESCANS
 
+    k = FINGER_MOVE_AFTER_RESCANS
     assert all(gap_offline.finger_moves("every", a) for a in range(5))
     assert not any(gap_offline.finger_moves("never", a) for a in range(5))
     # the daemon's (states/locate_gap.py): a round's first attempts keep the middle, its later rescans may move
