@@ -152,11 +152,16 @@ def finger_moves(policy: str, attempt: int, max_rescans: int = VisionSettings().
 
 
 def replay_pallets(
-    files: list[Path], prior: bool = True, min_clearance_m: float | None = None, finger_move: str = "every"
+    files: list[Path],
+    prior: bool = True,
+    min_clearance_m: float | None = None,
+    finger_move: str = "every",
+    top_radius_variation: float = 0.0,
 ) -> list[dict]:
     """Every attempt, pallet by pallet in the order the daemon meets them, each given the edge-radius fits of the
     pallet's other groups before it (each group's latest), as the daemon does; `prior=False`: none.
-    `min_clearance_m`: None is `vision.min_clearance_m`'s default; `finger_move`: one of `FINGER_MOVES`."""
+    `min_clearance_m`: None is `vision.min_clearance_m`'s default; `finger_move`: one of `FINGER_MOVES`;
+    `top_radius_variation`: `locate_gap`'s (0: the daemon's)."""
     pallets: dict[str, list[Path]] = {}
     for f in files:
         pallets.setdefault(_attempt_name(f)[0], []).append(f)
@@ -173,6 +178,7 @@ def replay_pallets(
                 corners.get(group),
                 min_clearance_m=min_clearance_m,
                 offset_finger=finger_moves(finger_move, _attempt_key(f)[1]),
+                top_radius_variation=top_radius_variation,
             )
             if row.get("_corner") is not None:
                 corners[group] = row["_corner"]
@@ -203,6 +209,7 @@ def replay(
     corner_before: Corner | None = None,
     min_clearance_m: float | None = None,
     offset_finger: bool = True,
+    top_radius_variation: float = 0.0,
 ) -> dict:
     """One saved attempt through the fits (`edge_radius_fits_m`: the pallet's earlier ones, as the daemon passes
     them; `corner_before`: the group's corner from its attempt before; `min_clearance_m`: None is the setting's
@@ -227,6 +234,7 @@ def replay(
             location_sigma_m=float(z["frame_sigma_m"]),
             edge_radius_fits_m=edge_radius_fits_m or [],
             offset_finger=offset_finger,
+            top_radius_variation=top_radius_variation,
         )
     except CellFault as e:
         row["fault"] = f"{type(e).__name__}: {e.message}"
@@ -285,10 +293,23 @@ def main() -> int:
         default="every",
         help="attempts that may move the finger toward the better-bounded edge (daemon: after its rescans)",
     )
+    ap.add_argument(
+        "--top-radius-variation",
+        type=float,
+        default=0.0,
+        help="fraction by which the ceiling edge's radius may exceed the radius range in the top's bound (the "
+        "bags' fraying; default 0, the daemon's)",
+    )
     args = ap.parse_args()
     files = sorted(f for d in args.dump for f in d.rglob("*.npz"))
     min_clearance_m = None if args.min_clearance is None else args.min_clearance * 1e-3
-    rows = replay_pallets(files, prior=not args.no_prior, min_clearance_m=min_clearance_m, finger_move=args.finger_move)
+    rows = replay_pallets(
+        files,
+        prior=not args.no_prior,
+        min_clearance_m=min_clearance_m,
+        finger_move=args.finger_move,
+        top_radius_variation=args.top_radius_variation,
+    )
     # A group is found when any of its attempts is (the daemon stops at the first that is).
     groups: dict[str, list[dict]] = {}
     for r in rows:
@@ -301,6 +322,7 @@ def main() -> int:
     )
     out = {
         "min_clearance_mm": (VisionSettings().min_clearance_m if min_clearance_m is None else min_clearance_m) * 1e3,
+        "top_radius_variation": args.top_radius_variation,
         "finger_move": args.finger_move,
         "attempts": len(rows),
         "groups": len(groups),

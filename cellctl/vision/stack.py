@@ -627,6 +627,7 @@ def locate_gap(
     location_sigma_m: float = 0.0,
     edge_radius_max_m: float = 0.03,
     edge_radius_margin_m: float = 0.001,
+    top_radius_variation: float = 0.0,
     min_edge_spots: int = 8,
     offset_finger: bool = True,
     edge_radius_fits_m: Sequence[float] = (),
@@ -674,6 +675,10 @@ def locate_gap(
         edge_radius_max_m: the largest edge radius of the bags (the scenario key's range), m: the search range of
             the edge fit, and the fallback without spots at the lower group's edge.
         edge_radius_margin_m: added to the fitted radius's spread for the top's bound (`u_round`), m.
+        top_radius_variation: the ceiling edge's radius may exceed the range's upper end by this fraction of it in
+            the top's bound (the bags' fraying, `EDGE_RADIUS_VARIATION`); 0, the daemon's: the 3 mm minimum
+            clearance is the margin (README, known limits session 13: 0.3 holds every saved attempt's bound and
+            finds 7 of 236 groups fewer).
         offset_finger: where the middle of the measured slot leaves less than `min_clearance_m`, move the finger
             toward the better-bounded edge (`finger_offset`); False keeps it in the middle (the daemon's first
             attempt of a round: a rescan's extra spots measure the slot better than the move makes room).
@@ -918,7 +923,7 @@ def locate_gap(
         + 1e-3
     )
     checks["bottom_pattern_offset_m"] = bot_offset
-    r_hi = min(r_other_hi + edge_radius_margin_m, edge_radius_max_m)
+    r_hi = min(r_other_hi * (1.0 + top_radius_variation) + edge_radius_margin_m, edge_radius_max_m)
     u_round = under_edge_rise(r_hi, slope) - rise
     h_top -= rise
     checks["edge_radius_m"] = r_other

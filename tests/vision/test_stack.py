@@ -753,3 +753,16 @@ def test_the_side_the_beams_travel_away_from_is_corrected_for_the_rounded_end(se
         else:
             assert "side_right_end_offset_m" not in c
             assert abs(outside) < 1e-3
+
+
+@pytest.mark.parametrize("name", ["edge_fit_collapsed_by_arc_spots", "floor_spots_behind_the_mouth"])
+def test_the_bags_fraying_in_the_tops_radius_range_widens_its_bound_only(name: str) -> None:
+    # `top_radius_variation` (bench/gap_offline.py --top-radius-variation): the ceiling edge's radius may be that
+    # fraction above the range's upper end. It widens the top's bound by the under-edge rise of the extra radius
+    # and moves nothing that was measured: the claim can only fall (README, known limits session 13).
+    _z, _c, plain = _saved_gap(name)
+    _z, _c, frayed = _saved_gap(name, top_radius_variation=0.3)
+    assert frayed.top_h_m == plain.top_h_m and frayed.bottom_h_m == plain.bottom_h_m
+    assert frayed.checks["u_round_m"] > plain.checks["u_round_m"]
+    assert frayed.checks["u_top_m"] >= plain.checks["u_top_m"]
+    assert frayed.clearance_m <= plain.clearance_m
