@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cellctl.faults import CellFault
 from cellctl.recording import checks
 from cellctl.recording.reader import iter_messages
+from cellctl.vision.stack import FRAME_SIGMA_FACTOR
 
 
 def _outcome(inputs: dict[str, Any]) -> dict[str, Any]:
@@ -45,8 +46,10 @@ def _outcome(inputs: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def rerun(run: Path, overrides: dict[str, Any]) -> list[dict[str, Any]]:
-    """Each `locate_gap` decision of the run's event files, as run and with `overrides` in its keywords."""
+def rerun(run: Path, overrides: dict[str, Any], min_frame_sigma_m: float | None = None) -> list[dict[str, Any]]:
+    """Each `locate_gap` decision of the run's event files, as run and with `overrides` in its keywords;
+    `min_frame_sigma_m`: the frame term recomputed from the decision's location sigma with this floor
+    (`cellctl.vision.stack.MIN_FRAME_SIGMA_M`'s role)."""
     rows = []
     for path in sorted((run / "mcap").glob("*.events.mcap")):
         for m in iter_messages(path, topics=["/cell/decision"]):
@@ -54,7 +57,12 @@ def rerun(run: Path, overrides: dict[str, Any]) -> list[dict[str, Any]]:
             if d.name != "locate_gap":
                 continue
             inputs = checks.resolve(json.loads(d.inputs_json), {})
-            changed = {**inputs, "params": {**(inputs.get("params") or {}), **overrides}}
+            params = {**(inputs.get("params") or {}), **overrides}
+            if min_frame_sigma_m is not None:
+                params["frame_uncertainty_m"] = FRAME_SIGMA_FACTOR * max(
+                    float(params.get("location_sigma_m", 0.0)), min_frame_sigma_m
+                )
+            changed = {**inputs, "params": params}
             try:
                 rows.append({"group": int(d.group_index), "as_run": _outcome(inputs), "changed": _outcome(changed)})
             except TypeError as exc:  # recorded by a revision whose locate_gap took other keywords
@@ -89,6 +97,12 @@ def main() -> int:
     ap.add_argument("--offset-finger", choices=("yes", "no"), help="move the finger (yes) or keep it in the middle")
     ap.add_argument("--min-clearance", type=float, help="mm the finger must be sure of")
     ap.add_argument("--no-edge-fits", action="store_true", help="without the pallet's edge-radius fits")
+    ap.add_argument(
+        "--min-frame-sigma",
+        type=float,
+        help="mm: the frame term from each decision's location sigma taken at least this (the daemon's floor: "
+        "cellctl.vision.stack.MIN_FRAME_SIGMA_M)",
+    )
     ap.add_argument("--rows", action="store_true", help="print every decision")
     args = ap.parse_args()
     overrides: dict[str, Any] = {}
@@ -98,11 +112,12 @@ def main() -> int:
         overrides["min_clearance_m"] = args.min_clearance * 1e-3
     if args.no_edge_fits:
         overrides["edge_radius_fits_m"] = []
-    out: dict[str, Any] = {"overrides": overrides, "runs": {}}
+    floor = None if args.min_frame_sigma is None else args.min_frame_sigma * 1e-3
+    out: dict[str, Any] = {"overrides": overrides, "min_frame_sigma_m": floor, "runs": {}}
     for run in args.runs:
         if not (run / "mcap").is_dir():
             raise SystemExit(f"{run}: no mcap/ directory (not a cellctl sim output)")
-        rows = rerun(run, overrides)
+        rows = rerun(run, overrides, floor)
         out["runs"][str(run)] = {"groups": summary(rows), **({"rows": rows} if args.rows else {})}
     print(json.dumps(out, indent=1))
     return 0

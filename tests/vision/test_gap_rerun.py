@@ -57,3 +57,16 @@ def test_rerun_reproduces_the_decision_and_applies_the_overrides(tmp_path: Path)
     assert alone["changed"]["clearance_mm"] > alone["as_run"]["clearance_mm"] + 2.0
     s = gap_rerun.summary([same, strict])
     assert s["3"]["attempts"] == 2 and s["3"]["found_as_run"] == 2 and s["3"]["found_changed"] == 1
+
+
+def test_rerun_with_another_frame_floor_recomputes_the_frame_term(tmp_path: Path) -> None:
+    from cellctl.vision.stack import MIN_FRAME_SIGMA_M
+
+    _record_fixture_decision(tmp_path)
+    sigma = float(load_saved("edge_fit_collapsed_by_arc_spots").z["frame_sigma_m"])
+    # The daemon's own floor gives the decision back as it was made ...
+    (same,) = gap_rerun.rerun(tmp_path, {}, min_frame_sigma_m=MIN_FRAME_SIGMA_M)
+    assert same["changed"] == same["as_run"]
+    # ... a floor above the decision's sigma widens the bounds: the claim falls.
+    (wider,) = gap_rerun.rerun(tmp_path, {}, min_frame_sigma_m=max(sigma, MIN_FRAME_SIGMA_M) + 0.5e-3)
+    assert wider["changed"]["clearance_mm"] < wider["as_run"]["clearance_mm"]
