@@ -690,13 +690,15 @@ def locate_gap(
             own earlier attempts fit the same edge from the same spots: they collapse together.)
 
     Raises:
-        ValueError: malformed points or beam origins.
+        ValueError: malformed points or beam origins, a `top_radius_variation` that is not a fraction >= 0.
         GapNotFound: no floor spots behind the front plane where the recipe puts the slot.
         GapNotVerified: the two ways disagree, or a bracket is too wide to trust.
         GapTooSmall: the verified gap leaves less than `min_clearance_m` above or below the finger.
     """
     p = _as_points(points)
     prior = edge_radius_prior(edge_radius_fits_m)  # (raises on a fit that is not a radius)
+    if not (math.isfinite(top_radius_variation) and top_radius_variation >= 0.0):  # below 0 would shrink the bound
+        raise ValueError(f"top_radius_variation must be a fraction >= 0, got {top_radius_variation!r}")
     R = gap_frame(corner)
     q = (p - corner.point) @ R.T  # (s, h, d)
     s, h, d = q[:, 0], q[:, 1], q[:, 2]

@@ -766,3 +766,6 @@ def test_the_bags_fraying_in_the_tops_radius_range_widens_its_bound_only(name: s
     assert frayed.checks["u_round_m"] > plain.checks["u_round_m"]
     assert frayed.checks["u_top_m"] >= plain.checks["u_top_m"]
     assert frayed.clearance_m <= plain.clearance_m
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="top_radius_variation"):
+            _saved_gap(name, top_radius_variation=bad)
