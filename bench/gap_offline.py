@@ -170,14 +170,14 @@ def replay_pallets(
         fits: dict[int, float] = {}  # per group, its latest attempt's edge-radius fit (as states/locate_gap.py)
         corners: dict[int, Corner] = {}  # per group, the corner of its latest attempt
         for f in sorted(fs, key=_attempt_key):
-            group = _attempt_key(f)[0]
+            group, attempt = _attempt_key(f)
             others = [v for g, v in fits.items() if g != group] if prior else []
             row = replay(
                 f,
                 others,
                 corners.get(group),
                 min_clearance_m=min_clearance_m,
-                offset_finger=finger_moves(finger_move, _attempt_key(f)[1]),
+                offset_finger=finger_moves(finger_move, attempt),
                 top_radius_variation=top_radius_variation,
             )
             if row.get("_corner") is not None:

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cellctl.faults import CellFault
 from cellctl.recording import checks
 from cellctl.recording.reader import iter_messages
-from cellctl.vision.stack import FRAME_SIGMA_FACTOR
+from cellctl.vision.stack import frame_uncertainty
 
 
 def _outcome(inputs: dict[str, Any]) -> dict[str, Any]:
@@ -59,7 +59,7 @@ def rerun(run: Path, overrides: dict[str, Any], min_frame_sigma_m: float | None 
             inputs = checks.resolve(json.loads(d.inputs_json), {})
             params = {**(inputs.get("params") or {}), **overrides}
             if min_frame_sigma_m is not None:
-                params["frame_uncertainty_m"] = FRAME_SIGMA_FACTOR * max(
+                params["frame_uncertainty_m"] = frame_uncertainty(
                     float(params.get("location_sigma_m", 0.0)), min_frame_sigma_m
                 )
             changed = {**inputs, "params": params}

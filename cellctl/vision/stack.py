@@ -79,10 +79,11 @@ FRAME_SIGMA_FACTOR = 3.5
 MIN_FRAME_SIGMA_M = 0.35e-3
 
 
-def frame_uncertainty(location_sigma_m: float) -> float:
+def frame_uncertainty(location_sigma_m: float, min_sigma_m: float = MIN_FRAME_SIGMA_M) -> float:
     """How far the located spots near the gap may be off vertically all together, m (`locate_gap`'s
-    `frame_uncertainty_m`), from the CSM's location sigma there."""
-    return FRAME_SIGMA_FACTOR * max(float(location_sigma_m), MIN_FRAME_SIGMA_M)
+    `frame_uncertainty_m`), from the CSM's location sigma there, taken at least `min_sigma_m` (the daemon's:
+    `MIN_FRAME_SIGMA_M`; `bench/gap_rerun.py --min-frame-sigma` tries others)."""
+    return FRAME_SIGMA_FACTOR * max(float(location_sigma_m), min_sigma_m)
 
 
 # The top's part from the floor spots' depth error against the mouth plane: this many CSM location sigmas (the
